@@ -1,0 +1,5 @@
+//! Criterion benches of the workspace: `cargo bench -- <regex>` runs a subset.
+
+mod benchmarks;
+
+criterion::criterion_main!(benchmarks::safety::benches);

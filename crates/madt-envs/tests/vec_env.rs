@@ -1,0 +1,217 @@
+//! VecEnv: auto-reset, seeding, threading independence, error paths.
+
+use madt_envs::{
+    ActionSpace, Actions, EnvError, EnvSpec, EpisodeStats, MultiAgentEnv, StepBuffers, VecEnv,
+    check_discrete_actions,
+};
+
+/// Each episode's length is drawn from its seed (2..=5 steps); the state carries the seed so
+/// tests can see which episode an env is in. Reward = sum of actions; action 2 is masked out
+/// on odd steps; violation = number of agents choosing action 1.
+struct SeededEnv {
+    spec: EnvSpec,
+    stats: EpisodeStats,
+    t: usize,
+    len: usize,
+    seed: u64,
+    running: bool,
+}
+
+impl SeededEnv {
+    fn new() -> Self {
+        Self {
+            spec: EnvSpec {
+                id: "seeded".into(),
+                obs_dims: vec![2, 2],
+                state_dim: 2,
+                action_spaces: vec![ActionSpace::Discrete { n: 3 }; 2],
+                safety_kinds: vec!["ones".into()],
+                episode_limit: 4,
+            },
+            stats: EpisodeStats::new(1),
+            t: 0,
+            len: 0,
+            seed: 0,
+            running: false,
+        }
+    }
+
+    fn observe(&self, out: &mut StepBuffers) {
+        for a in 0..2 {
+            out.obs_of_mut(a)
+                .copy_from_slice(&[self.t as f32, a as f32]);
+            let avail = out.avail_of_mut(a);
+            avail.fill(1);
+            avail[2] = u8::from(self.t.is_multiple_of(2));
+        }
+        out.state
+            .copy_from_slice(&[self.t as f32, (self.seed % 1000) as f32]);
+        self.stats.write(&mut out.info);
+    }
+}
+
+impl MultiAgentEnv for SeededEnv {
+    fn spec(&self) -> &EnvSpec {
+        &self.spec
+    }
+
+    fn reset(&mut self, seed: u64, out: &mut StepBuffers) -> madt_envs::Result<()> {
+        out.check(&self.spec)?;
+        self.seed = seed;
+        self.len = 2 + (seed % 4) as usize;
+        self.t = 0;
+        self.running = true;
+        self.stats.reset();
+        out.reward = 0.0;
+        out.violations.fill(0.0);
+        out.terminated = false;
+        out.truncated = false;
+        self.observe(out);
+        Ok(())
+    }
+
+    fn step(&mut self, actions: Actions<'_>, out: &mut StepBuffers) -> madt_envs::Result<()> {
+        if !self.running {
+            return Err(EnvError::NeedsReset);
+        }
+        check_discrete_actions(&self.spec, actions, &out.avail)?;
+        let Actions::Discrete(a) = actions else {
+            unreachable!()
+        };
+        self.t += 1;
+        out.reward = a.iter().sum::<u32>() as f32;
+        out.violations[0] = a.iter().filter(|&&x| x == 1).count() as f32;
+        out.terminated = self.t >= self.len && self.len < self.spec.episode_limit;
+        out.truncated = !out.terminated && self.t >= self.spec.episode_limit;
+        self.running = !(out.terminated || out.truncated);
+        self.stats.record(out.reward, &out.violations);
+        self.observe(out);
+        Ok(())
+    }
+}
+
+fn run(threads: usize, steps: usize) -> Vec<(Vec<f32>, f32, bool, bool, f64)> {
+    let envs = (0..5).map(|_| SeededEnv::new()).collect();
+    let mut v = VecEnv::new(envs, 11, threads).unwrap();
+    v.reset().unwrap();
+    let mut log = Vec::new();
+    for _ in 0..steps {
+        v.step(Actions::Discrete(&[1; 10])).unwrap();
+        for i in 0..v.len() {
+            let b = v.buffers(i);
+            log.push((
+                b.state.clone(),
+                b.reward,
+                b.terminated,
+                b.truncated,
+                b.info.episode_return,
+            ));
+        }
+    }
+    log
+}
+
+#[test]
+fn results_do_not_depend_on_threads() {
+    assert_eq!(run(1, 40), run(2, 40));
+    assert_eq!(run(2, 40), run(3, 40));
+}
+
+#[test]
+fn auto_reset_keeps_the_outcome_and_the_final_observation() {
+    let mut v = VecEnv::new(vec![SeededEnv::new()], 5, 1).unwrap();
+    v.reset().unwrap();
+    let first_seed_tag = v.buffers(0).state[1];
+    let mut steps = 0;
+    loop {
+        v.step(Actions::Discrete(&[1, 0])).unwrap();
+        steps += 1;
+        if v.terminal(0).is_some() {
+            break;
+        }
+        assert!(steps < 10, "episodes last at most 4 steps");
+    }
+    let terminal = v.terminal(0).unwrap();
+    let now = v.buffers(0);
+    // The outcome of the final step survives the reset ...
+    assert!(now.done());
+    assert_eq!((now.reward, now.violations[0]), (1.0, 1.0));
+    assert_eq!(now.info.episode_step, steps);
+    assert_eq!(now.info.episode_cost, vec![steps as f64]);
+    assert_eq!(now.info.episode_return, terminal.info.episode_return);
+    // ... the final observation is kept aside, and the observation is the next episode's.
+    assert_eq!(terminal.state[0], steps as f32);
+    assert_eq!(now.state[0], 0.0);
+    assert_ne!(now.state[1], first_seed_tag);
+    assert_eq!(v.episodes_started(0), 2);
+    // The next step is an ordinary step of the new episode.
+    v.step(Actions::Discrete(&[0, 0])).unwrap();
+    assert!(v.terminal(0).is_none());
+    assert_eq!(v.buffers(0).info.episode_step, 1);
+}
+
+#[test]
+fn bad_actions_and_misuse_are_errors() {
+    let mut v = VecEnv::new(vec![SeededEnv::new(), SeededEnv::new()], 0, 2).unwrap();
+    assert_eq!(
+        v.step(Actions::Discrete(&[0; 4])),
+        Err(EnvError::NeedsReset)
+    );
+    v.reset().unwrap();
+    assert!(matches!(
+        v.step(Actions::Discrete(&[0; 3])),
+        Err(EnvError::WrongActionCount {
+            expected: 4,
+            got: 3
+        })
+    ));
+    assert!(matches!(
+        v.step(Actions::Discrete(&[0, 0, 0, 7])),
+        Err(EnvError::InvalidAction { agent: 1, .. })
+    ));
+    assert!(matches!(
+        v.step(Actions::Continuous(&[0.0; 4])),
+        Err(EnvError::WrongActionKind { .. })
+    ));
+    // Nothing moved: step 0 still allows action 2; after one step it is masked out.
+    assert_eq!(v.buffers(0).info.episode_step, 0);
+    v.step(Actions::Discrete(&[2, 2, 2, 2])).unwrap();
+    assert!(matches!(
+        v.step(Actions::Discrete(&[2, 0, 0, 0])),
+        Err(EnvError::InvalidAction { agent: 0, .. })
+    ));
+}
+
+#[test]
+fn construction_is_validated() {
+    assert!(matches!(
+        VecEnv::<SeededEnv>::new(vec![], 0, 1),
+        Err(EnvError::InvalidVecEnv(_))
+    ));
+    assert!(matches!(
+        VecEnv::new(vec![SeededEnv::new()], 0, 0),
+        Err(EnvError::InvalidVecEnv(_))
+    ));
+    let mut other = SeededEnv::new();
+    other.spec.episode_limit = 9;
+    assert!(matches!(
+        VecEnv::new(vec![SeededEnv::new(), other], 0, 1),
+        Err(EnvError::InvalidVecEnv(_))
+    ));
+}
+
+#[test]
+fn buffers_for_another_spec_are_refused() {
+    let mut env = SeededEnv::new();
+    let mut spec = env.spec().clone();
+    spec.state_dim = 3;
+    let mut wrong = StepBuffers::new(&spec);
+    assert!(matches!(
+        env.reset(0, &mut wrong),
+        Err(EnvError::BufferShape {
+            name: "state",
+            expected: 2,
+            got: 3
+        })
+    ));
+}

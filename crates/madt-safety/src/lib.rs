@@ -1,0 +1,14 @@
+#![doc = include_str!("../README.md")]
+#![warn(missing_docs)]
+
+mod error;
+mod multiplier;
+mod penalty;
+mod spec;
+mod stg;
+
+pub use error::{Result, SafetyError};
+pub use multiplier::{LagrangeMultiplier, MultiplierConfig, MultiplierRule};
+pub use penalty::SafetyPenalty;
+pub use spec::{SafetyKind, SafetySpec};
+pub use stg::{Stg, StgSequence, relabel};

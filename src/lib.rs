@@ -1,0 +1,23 @@
+//! # so2-madt
+//!
+//! Safe offline-to-online multi-agent reinforcement learning with Decision Transformers: the
+//! pipelines and the `so2-madt` command line over the workspace's crates, which are re-exported
+//! here so one dependency gives the whole toolkit.
+//!
+//! | crate | what it holds |
+//! | --- | --- |
+//! | [`envs`] | `MultiAgentEnv`, spaces, the threaded `VecEnv` |
+//! | [`data`] | offline episodes and datasets |
+//! | [`safety`] | Safety-To-Go, the safety penalty, Lagrange multipliers |
+//! | [`model`] | the multi-agent Decision Transformer |
+//! | [`credit`] | the Agent Prioritization Module |
+//! | [`ppo`] | the online stage's PPO over `Actor`/`Critic` |
+
+pub use madt_credit as credit;
+pub use madt_data as data;
+pub use madt_envs as envs;
+pub use madt_model as model;
+pub use madt_ppo as ppo;
+pub use madt_safety as safety;
+
+pub mod cli;
