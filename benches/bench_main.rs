@@ -2,4 +2,4 @@
 
 mod benchmarks;
 
-criterion::criterion_main!(benchmarks::safety::benches);
+criterion::criterion_main!(benchmarks::envs::benches, benchmarks::safety::benches);

@@ -11,12 +11,17 @@ fn so2_madt(args: &[&str], stdin: Option<&str>) -> (bool, String, String) {
         .stderr(std::process::Stdio::piped())
         .spawn()
         .expect("the binary starts");
-    child
+    // The binary may reject its arguments and exit before reading stdin: a broken pipe
+    // then is expected, any other write error is not.
+    match child
         .stdin
         .take()
         .unwrap()
         .write_all(stdin.unwrap_or("").as_bytes())
-        .unwrap();
+    {
+        Err(e) if e.kind() != std::io::ErrorKind::BrokenPipe => panic!("writing stdin: {e}"),
+        _ => {}
+    }
     let out = child.wait_with_output().unwrap();
     (
         out.status.success(),

@@ -1,1 +1,2 @@
+pub mod envs;
 pub mod safety;

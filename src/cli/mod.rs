@@ -1,10 +1,12 @@
 //! The `so2-madt` command line: argument types and the commands behind them, so the binary
 //! stays a thin `main` and every command is testable as a function.
 
+mod env;
 mod stg;
 
 use clap::{Parser, Subcommand};
 
+pub use env::{BenchEnvArgs, EnvBenchReport, EnvCommand, bench_env};
 pub use stg::StgArgs;
 
 /// so2-madt: safe offline-to-online multi-agent RL with Decision Transformers.
@@ -19,13 +21,28 @@ pub struct Cli {
 /// The commands.
 #[derive(Debug, Subcommand)]
 pub enum Command {
+    /// Inspect environments (`env info smac:2s3z`, `env list`).
+    #[command(subcommand)]
+    Env(EnvCommand),
+    /// Measure throughput (`bench env --env smac:2s3z --envs 2 --steps 20000`).
+    #[command(subcommand)]
+    Bench(BenchCommand),
     /// Safety-To-Go of a recorded trajectory of violations: STG_t = V - sum_{k<t} c_k per kind.
     Stg(StgArgs),
+}
+
+/// `so2-madt bench ...`.
+#[derive(Debug, Subcommand)]
+pub enum BenchCommand {
+    /// Environment steps per second with random valid actions and auto-reset.
+    Env(BenchEnvArgs),
 }
 
 /// Runs a parsed command line, writing its report to `out`.
 pub fn run(cli: Cli, out: &mut dyn std::io::Write) -> anyhow::Result<()> {
     match cli.command {
+        Command::Env(command) => env::run(&command, out),
+        Command::Bench(BenchCommand::Env(args)) => env::run_bench(&args, out),
         Command::Stg(args) => stg::run(&args, out),
     }
 }

@@ -1,5 +1,7 @@
 //! The [`MultiAgentEnv`] trait: PettingZoo's parallel API with Gymnasium's terminated/truncated split.
 
+use rand::Rng;
+
 use crate::{EnvError, EnvSpec, Result, StepBuffers};
 
 /// A joint action of all agents, flat.
@@ -111,4 +113,42 @@ pub fn check_continuous_actions(spec: &EnvSpec, actions: Actions<'_>) -> Result<
         start += dim;
     }
     Ok(())
+}
+
+/// A uniformly random available action per agent. `avail` is `[n_agents, n_actions]`
+/// (any discrete environment); every row must have an available action.
+pub fn random_valid_actions<R: Rng + ?Sized>(
+    avail: &[u8],
+    n_actions: usize,
+    rng: &mut R,
+    out: &mut [u32],
+) {
+    for (row, action) in avail.chunks_exact(n_actions).zip(out.iter_mut()) {
+        let count = row.iter().filter(|&&x| x != 0).count();
+        let mut pick = rng.random_range(0..count.max(1));
+        *action = 0;
+        for (k, &x) in row.iter().enumerate() {
+            if x != 0 {
+                if pick == 0 {
+                    *action = k as u32;
+                    break;
+                }
+                pick -= 1;
+            }
+        }
+    }
+}
+
+impl<E: MultiAgentEnv + ?Sized> MultiAgentEnv for Box<E> {
+    fn spec(&self) -> &EnvSpec {
+        (**self).spec()
+    }
+
+    fn reset(&mut self, seed: u64, out: &mut StepBuffers) -> Result<()> {
+        (**self).reset(seed, out)
+    }
+
+    fn step(&mut self, actions: Actions<'_>, out: &mut StepBuffers) -> Result<()> {
+        (**self).step(actions, out)
+    }
 }

@@ -2,14 +2,21 @@
 #![warn(missing_docs)]
 
 mod buffers;
+mod checker;
 mod env;
 mod error;
+mod registry;
 pub mod seed;
+pub mod smac;
 mod spec;
 mod vec_env;
 
 pub use buffers::{EpisodeStats, StepBuffers, StepInfo};
-pub use env::{Actions, MultiAgentEnv, check_continuous_actions, check_discrete_actions};
+pub use checker::{CheckReport, check_env};
+pub use env::{
+    Actions, MultiAgentEnv, check_continuous_actions, check_discrete_actions, random_valid_actions,
+};
 pub use error::{EnvError, Result};
+pub use registry::{env_ids, make_env};
 pub use spec::{ActionSpace, EnvSpec};
 pub use vec_env::VecEnv;

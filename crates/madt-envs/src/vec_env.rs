@@ -205,10 +205,14 @@ impl<E: MultiAgentEnv> VecEnv<E> {
                 .enumerate()
                 .try_for_each(|(i, s)| f(i, s, chunk(i))),
             Some(pool) => {
+                // One contiguous run of environments per thread: a step of one env takes
+                // microseconds, so finer splitting would cost more than it balances.
+                let per_thread = self.slots.len().div_ceil(pool.current_num_threads());
                 let slots = &mut self.slots;
                 pool.install(|| {
                     slots
                         .par_iter_mut()
+                        .with_min_len(per_thread)
                         .enumerate()
                         .try_for_each(|(i, s)| f(i, s, chunk(i)))
                 })

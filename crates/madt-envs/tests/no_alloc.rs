@@ -1,0 +1,84 @@
+//! The hot path allocates nothing: `step` (and `reset`) of the simulator and of a `VecEnv`
+//! with one thread, heuristic and random policies included, counted by a global allocator.
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+use madt_envs::seed::SplitMix64;
+use madt_envs::smac::{HeuristicPolicy, MAPS, SmacEnv};
+use madt_envs::{Actions, MultiAgentEnv, StepBuffers, VecEnv, random_valid_actions};
+
+struct Counting;
+
+static ALLOCATIONS: AtomicUsize = AtomicUsize::new(0);
+
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        unsafe { System.alloc(layout) }
+    }
+
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        unsafe { System.dealloc(ptr, layout) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+fn allocations() -> usize {
+    ALLOCATIONS.load(Ordering::Relaxed)
+}
+
+// One test function: the counter is global, and parallel tests would count each other.
+#[test]
+fn stepping_allocates_nothing() {
+    for map in MAPS {
+        let mut env = SmacEnv::new(map.name).unwrap();
+        let spec = env.spec().clone();
+        let n_actions = spec.n_actions().unwrap();
+        let mut out = StepBuffers::new(&spec);
+        let mut heuristic = HeuristicPolicy::new(&env);
+        let mut rng = SplitMix64::new(0);
+        let mut actions = vec![0u32; spec.n_agents()];
+        env.reset(0, &mut out).unwrap();
+        let before = allocations();
+        for t in 0..2000u64 {
+            if out.done() {
+                env.reset(t, &mut out).unwrap();
+                heuristic.reset();
+            }
+            if t % 2 == 0 {
+                heuristic.actions(&env, &out.avail, &mut actions);
+            } else {
+                random_valid_actions(&out.avail, n_actions, &mut rng, &mut actions);
+            }
+            env.step(Actions::Discrete(&actions), &mut out).unwrap();
+        }
+        assert_eq!(
+            allocations() - before,
+            0,
+            "{}: the hot path allocated",
+            map.name
+        );
+    }
+
+    let envs = (0..3).map(|_| SmacEnv::new("2s3z").unwrap()).collect();
+    let mut v = VecEnv::new(envs, 0, 1).unwrap();
+    v.reset().unwrap();
+    let mut rng = SplitMix64::new(0);
+    let mut actions = vec![0u32; 15];
+    let before = allocations();
+    for _ in 0..2000 {
+        for i in 0..3 {
+            random_valid_actions(
+                &v.buffers(i).avail,
+                11,
+                &mut rng,
+                &mut actions[i * 5..(i + 1) * 5],
+            );
+        }
+        v.step(Actions::Discrete(&actions)).unwrap();
+    }
+    assert_eq!(allocations() - before, 0, "VecEnv::step allocated");
+}
