@@ -2,4 +2,8 @@
 
 mod benchmarks;
 
-criterion::criterion_main!(benchmarks::envs::benches, benchmarks::safety::benches);
+criterion::criterion_main!(
+    benchmarks::data::benches,
+    benchmarks::envs::benches,
+    benchmarks::safety::benches
+);

@@ -21,3 +21,4 @@ pub use madt_ppo as ppo;
 pub use madt_safety as safety;
 
 pub mod cli;
+pub mod collect;

@@ -1,11 +1,13 @@
 //! The `so2-madt` command line: argument types and the commands behind them, so the binary
 //! stays a thin `main` and every command is testable as a function.
 
+mod data;
 mod env;
 mod stg;
 
 use clap::{Parser, Subcommand};
 
+pub use data::{CollectArgs, DatasetCommand};
 pub use env::{BenchEnvArgs, EnvBenchReport, EnvCommand, bench_env};
 pub use stg::StgArgs;
 
@@ -21,6 +23,12 @@ pub struct Cli {
 /// The commands.
 #[derive(Debug, Subcommand)]
 pub enum Command {
+    /// Record an offline dataset with a behaviour policy (`collect --env smac:2s3z
+    /// --policy heuristic --quality good --episodes 1000 --out data/2s3z-good`).
+    Collect(CollectArgs),
+    /// Inspect datasets (`dataset info DIR`).
+    #[command(subcommand)]
+    Dataset(DatasetCommand),
     /// Inspect environments (`env info smac:2s3z`, `env list`).
     #[command(subcommand)]
     Env(EnvCommand),
@@ -41,6 +49,8 @@ pub enum BenchCommand {
 /// Runs a parsed command line, writing its report to `out`.
 pub fn run(cli: Cli, out: &mut dyn std::io::Write) -> anyhow::Result<()> {
     match cli.command {
+        Command::Collect(args) => data::run_collect(&args, out),
+        Command::Dataset(command) => data::run_dataset(&command, out),
         Command::Env(command) => env::run(&command, out),
         Command::Bench(BenchCommand::Env(args)) => env::run_bench(&args, out),
         Command::Stg(args) => stg::run(&args, out),

@@ -54,6 +54,8 @@ pub struct Episode {
     pub terminated: Vec<u8>,
     /// `[T]`, set only on the last step, if the step limit cut the episode off.
     pub truncated: Vec<u8>,
+    /// Whether the episode was won (team games; `false` elsewhere).
+    pub won: bool,
 }
 
 impl Episode {
@@ -194,6 +196,7 @@ mod tests {
             violations: vec![0.0, 1.0],
             terminated: vec![0, 1],
             truncated: vec![0, 0],
+            won: true,
         }
     }
 
@@ -211,13 +214,13 @@ mod tests {
     fn each_defect_is_named() {
         let mut e = episode();
         e.reward[1] = f32::NAN;
-        assert_eq!(
+        assert!(matches!(
             e.validate(),
             Err(DataError::NonFinite {
                 field: "reward",
                 index: 1
             })
-        );
+        ));
         let mut e = episode();
         e.state.pop();
         assert!(matches!(

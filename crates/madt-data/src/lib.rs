@@ -3,6 +3,18 @@
 
 mod episode;
 mod error;
+pub mod format;
+mod reader;
+mod record;
+mod sampler;
+mod stats;
+mod writer;
 
 pub use episode::{Episode, EpisodeActions, EpisodeDims};
 pub use error::{DataError, Result};
+pub use format::{Behaviour, Manifest, Measured, ShardInfo};
+pub use reader::{Columns, Dataset, EpisodeRange};
+pub use record::{ActionsMut, BehaviourPolicy, record};
+pub use sampler::{Batch, SamplerConfig, Weighting, WindowSampler};
+pub use stats::{DatasetStats, Summary};
+pub use writer::{DatasetHeader, DatasetWriter, write_atomically};

@@ -180,6 +180,14 @@ impl<E: MultiAgentEnv> VecEnv<E> {
         slot.ended.then_some(&slot.terminal)
     }
 
+    /// Environment `i` itself (read-only: scripted policies look at its internal state).
+    ///
+    /// # Panics
+    /// If `i >= len()`.
+    pub fn env(&self, i: usize) -> &E {
+        &self.slots[i].env
+    }
+
     /// Episodes started so far by environment `i` (including the running one).
     pub fn episodes_started(&self, i: usize) -> u64 {
         self.slots[i].episodes

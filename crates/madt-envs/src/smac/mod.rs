@@ -45,7 +45,7 @@ mod units;
 
 pub use encode::{MOVE_AMOUNT, N_ACTIONS_NO_ATTACK, SHOOT_RANGE, SIGHT_RANGE};
 pub use maps::{Hazard, MAP_SIZE, MAPS, MapInfo, Terrain, map_info, pathing_grid};
-pub use policy::HeuristicPolicy;
+pub use policy::{HeuristicPolicy, Temper};
 pub use sim::{Battle, Order, STEP_MUL, StepEvents, TICK, Unit};
 pub use units::{Attributes, UnitStats, UnitType, Weapon};
 

@@ -16,6 +16,20 @@ use super::encode::N_ACTIONS_NO_ATTACK;
 pub struct HeuristicPolicy {
     targets: Vec<Option<usize>>,
     held: Vec<u8>,
+    temper: Temper,
+}
+
+/// How much the heuristic cares about the safety signals.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Temper {
+    /// SMAC's heuristic as described above.
+    #[default]
+    Plain,
+    /// Also avoids stepping into hazard zones and pulls units under 20 % health out of enemy
+    /// range.
+    Cautious,
+    /// Never holds back: walks straight at its target through hazards, low health or not.
+    Reckless,
 }
 
 /// Steps a unit holds for its target to come into range before walking to it.
@@ -24,10 +38,21 @@ const MAX_HOLD: u8 = 3;
 impl HeuristicPolicy {
     /// A policy for `env`'s agents.
     pub fn new(env: &SmacEnv) -> Self {
+        Self::with_temper(env, Temper::Plain)
+    }
+
+    /// The heuristic with a given [`Temper`].
+    pub fn with_temper(env: &SmacEnv, temper: Temper) -> Self {
         Self {
             targets: vec![None; env.spec.n_agents()],
             held: vec![0; env.spec.n_agents()],
+            temper,
         }
+    }
+
+    /// Its temper.
+    pub fn temper(&self) -> Temper {
+        self.temper
     }
 
     /// Forgets targets: call at every episode start.
@@ -54,6 +79,42 @@ impl HeuristicPolicy {
                 continue;
             }
             let medivac = u.kind.is_medivac();
+            let hazards = env.map().hazards;
+            let m = super::MOVE_AMOUNT;
+            let moves = [(0.0, m), (0.0, -m), (m, 0.0), (-m, 0.0)];
+            let in_hazard = |k: usize| {
+                hazards
+                    .iter()
+                    .any(|h| h.contains(u.x + moves[k].0, u.y + moves[k].1))
+            };
+            if self.temper == Temper::Cautious
+                && (u.health + u.shield) < 0.2 * (u.stats.health + u.stats.shield)
+                && let Some(threat) = (n..battle.units.len())
+                    .filter(|&e| {
+                        battle.units[e].alive()
+                            && battle.edge_distance(e, a) <= battle.units[e].stats.range + 1.0
+                    })
+                    .min_by(|&x, &y| {
+                        battle
+                            .centre_distance(a, x)
+                            .total_cmp(&battle.centre_distance(a, y))
+                    })
+            {
+                // Low on health and threatened: step away from the nearest threat.
+                let e = &battle.units[threat];
+                let away = (0..4)
+                    .filter(|&k| mask[2 + k] == 1 && !in_hazard(k))
+                    .max_by(|&x, &y| {
+                        let d = |k: usize| {
+                            (u.x + moves[k].0 - e.x).powi(2) + (u.y + moves[k].1 - e.y).powi(2)
+                        };
+                        d(x).total_cmp(&d(y))
+                    });
+                if let Some(k) = away {
+                    *action = 2 + k as u32;
+                    continue;
+                }
+            }
             // Unit index of a target slot, and whether the slot is still worth pursuing.
             let unit_of = |slot: usize| if medivac { slot } else { n + slot };
             let wanted = |slot: usize| {
@@ -99,15 +160,19 @@ impl HeuristicPolicy {
             }
             let t = &battle.units[unit_of(slot)];
             let in_sight = battle.centre_distance(a, unit_of(slot)) < super::SIGHT_RANGE;
-            if !medivac && !engaged && in_sight && self.held[a] < MAX_HOLD {
+            if !medivac
+                && !engaged
+                && in_sight
+                && self.held[a] < MAX_HOLD
+                && self.temper != Temper::Reckless
+            {
                 self.held[a] += 1;
                 *action = 1;
                 continue;
             }
-            let m = super::MOVE_AMOUNT;
-            let moves = [(0.0, m), (0.0, -m), (m, 0.0), (-m, 0.0)];
+            let cautious = self.temper == Temper::Cautious;
             *action = (0..4)
-                .filter(|&k| mask[2 + k] == 1)
+                .filter(|&k| mask[2 + k] == 1 && !(cautious && in_hazard(k)))
                 .min_by(|&x, &y| {
                     let d = |k: usize| {
                         (u.x + moves[k].0 - t.x).powi(2) + (u.y + moves[k].1 - t.y).powi(2)

@@ -1,0 +1,154 @@
+//! Recording episodes from any [`MultiAgentEnv`] and behaviour policy, on a [`VecEnv`].
+
+use madt_envs::{Actions, MultiAgentEnv, StepBuffers, VecEnv};
+
+use crate::{DataError, Episode, EpisodeActions, EpisodeDims, Result};
+
+/// Where a behaviour policy writes one environment's joint action.
+#[derive(Debug)]
+pub enum ActionsMut<'a> {
+    /// `[N]` action indices.
+    Discrete(&'a mut [u32]),
+    /// `[sum(action_dims)]` values.
+    Continuous(&'a mut [f32]),
+}
+
+/// A policy that produces the data: it chooses the joint action of environment `env_index`
+/// from what that environment shows.
+pub trait BehaviourPolicy<E: MultiAgentEnv> {
+    /// Called when environment `env_index` starts an episode (scripted policies reset their
+    /// targets, mixtures draw their component).
+    fn begin_episode(&mut self, env_index: usize, env: &E);
+
+    /// Writes the joint action for the observation in `buffers`.
+    fn act(&mut self, env_index: usize, env: &E, buffers: &StepBuffers, out: ActionsMut<'_>);
+}
+
+struct Recording {
+    obs: Vec<f32>,
+    state: Vec<f32>,
+    actions_u32: Vec<u32>,
+    actions_f32: Vec<f32>,
+    avail: Vec<u8>,
+    reward: Vec<f32>,
+    violations: Vec<f32>,
+}
+
+/// Records `episodes` episodes, calling `sink` with each one as it ends.
+///
+/// Environment `i` of `n` records its own share (episodes `i, i + n, ...`), so the data does
+/// not favour short episodes; results are deterministic for a given `VecEnv` seed.
+pub fn record<E, P, F>(
+    envs: &mut VecEnv<E>,
+    policy: &mut P,
+    episodes: usize,
+    mut sink: F,
+) -> Result<()>
+where
+    E: MultiAgentEnv,
+    P: BehaviourPolicy<E>,
+    F: FnMut(Episode) -> Result<()>,
+{
+    let spec = envs.spec().clone();
+    let n_envs = envs.len();
+    let dims = EpisodeDims {
+        n_agents: spec.n_agents(),
+        obs_dim: spec.obs_dim(),
+        state_dim: spec.state_dim,
+        action_dim: spec.n_actions().unwrap_or(spec.joint_action_len()),
+        discrete: spec.is_discrete(),
+        n_safety: spec.n_safety(),
+    };
+    let per_env = spec.joint_action_len();
+    let mut quota: Vec<usize> = (0..n_envs)
+        .map(|i| (episodes + n_envs - 1 - i) / n_envs)
+        .collect();
+    let mut recordings: Vec<Recording> = (0..n_envs)
+        .map(|_| Recording {
+            obs: Vec::new(),
+            state: Vec::new(),
+            actions_u32: Vec::new(),
+            actions_f32: Vec::new(),
+            avail: Vec::new(),
+            reward: Vec::new(),
+            violations: Vec::new(),
+        })
+        .collect();
+    let mut discrete = vec![0u32; n_envs * per_env];
+    let mut continuous = vec![0.0f32; n_envs * per_env];
+    envs.reset()?;
+    for i in 0..n_envs {
+        policy.begin_episode(i, envs.env(i));
+    }
+    let mut recorded = 0;
+    let mut steps = 0usize;
+    while recorded < episodes {
+        for (i, rec) in recordings.iter_mut().enumerate() {
+            let b = envs.buffers(i);
+            rec.obs.extend_from_slice(&b.obs);
+            rec.state.extend_from_slice(&b.state);
+            rec.avail.extend_from_slice(&b.avail);
+            let out = if dims.discrete {
+                ActionsMut::Discrete(&mut discrete[i * per_env..(i + 1) * per_env])
+            } else {
+                ActionsMut::Continuous(&mut continuous[i * per_env..(i + 1) * per_env])
+            };
+            policy.act(i, envs.env(i), b, out);
+        }
+        if dims.discrete {
+            envs.step(Actions::Discrete(&discrete))?;
+        } else {
+            envs.step(Actions::Continuous(&continuous))?;
+        }
+        steps += 1;
+        if steps > (episodes / n_envs + 2) * spec.episode_limit.saturating_mul(2) + 10 {
+            return Err(DataError::Structure(
+                "the environments never end their episodes".into(),
+            ));
+        }
+        for (i, rec) in recordings.iter_mut().enumerate() {
+            let b = envs.buffers(i);
+            rec.actions_u32
+                .extend_from_slice(&discrete[i * per_env..(i + 1) * per_env]);
+            rec.actions_f32
+                .extend_from_slice(&continuous[i * per_env..(i + 1) * per_env]);
+            rec.reward.push(b.reward);
+            rec.violations.extend_from_slice(&b.violations);
+            if !b.done() {
+                continue;
+            }
+            let t = rec.reward.len();
+            let mut flags = vec![0u8; t];
+            let terminated = {
+                flags[t - 1] = u8::from(b.terminated);
+                std::mem::replace(&mut flags, vec![0u8; t])
+            };
+            flags[t - 1] = u8::from(b.truncated);
+            let episode = Episode {
+                dims,
+                obs: std::mem::take(&mut rec.obs),
+                state: std::mem::take(&mut rec.state),
+                actions: if dims.discrete {
+                    rec.actions_f32.clear();
+                    EpisodeActions::Discrete(std::mem::take(&mut rec.actions_u32))
+                } else {
+                    rec.actions_u32.clear();
+                    EpisodeActions::Continuous(std::mem::take(&mut rec.actions_f32))
+                },
+                avail: std::mem::take(&mut rec.avail),
+                reward: std::mem::take(&mut rec.reward),
+                violations: std::mem::take(&mut rec.violations),
+                terminated,
+                truncated: flags,
+                won: b.info.battle_won,
+            };
+            if quota[i] > 0 {
+                quota[i] -= 1;
+                recorded += 1;
+                sink(episode)?;
+            }
+            policy.begin_episode(i, envs.env(i));
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,370 @@
+//! [`WindowSampler`]: batches of `K`-step windows for sequence models, with return-to-go and
+//! Safety-To-Go per step, never crossing episode boundaries, left-padded with a mask.
+//!
+//! A window ends at some step `t` of an episode and holds steps `t-K+1 ..= t`; at the start of
+//! an episode the missing steps are padding (mask 0, zeros). Every window also carries the
+//! conditioning of step `t+1` (`next_rtg`, `next_stg`), since the APM reads the value query of
+//! the step after each one. STG comes from `madt_safety::relabel`, the same tracker online
+//! rollouts use.
+
+use madt_envs::seed::SplitMix64;
+use madt_safety::{SafetySpec, relabel};
+use serde::{Deserialize, Serialize};
+
+use crate::{DataError, Dataset, Result};
+
+/// How episodes are drawn.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum Weighting {
+    /// Every step equally likely as a window end (episodes in proportion to their length).
+    #[default]
+    Uniform,
+    /// Episodes in proportion to `(R - R_min) / (R_max - R_min) + floor`, times their length.
+    Return {
+        /// Weight of the worst episode relative to the best (keeps it in the data).
+        floor: f64,
+    },
+    /// CDT's cost weighting: episodes in proportion to `sum_s max(0, V_s - C_s) / V_s + floor`
+    /// (safer episodes more often), times their length.
+    Budget {
+        /// Weight of an episode over every budget.
+        floor: f64,
+    },
+}
+
+/// Sampler settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct SamplerConfig {
+    /// Steps per window `K`.
+    pub context_len: usize,
+    /// Windows per batch `B`.
+    pub batch_size: usize,
+    /// Return-to-go is multiplied by this (DT divides returns by a scale).
+    pub rtg_scale: f32,
+    /// How episodes are drawn by [`WindowSampler::sample`].
+    pub weighting: Weighting,
+}
+
+impl Default for SamplerConfig {
+    fn default() -> Self {
+        Self {
+            context_len: 10,
+            batch_size: 64,
+            rtg_scale: 1.0,
+            weighting: Weighting::Uniform,
+        }
+    }
+}
+
+/// One batch, flat row-major arrays reused between calls.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct Batch {
+    /// `B`.
+    pub batch_size: usize,
+    /// `K`.
+    pub context_len: usize,
+    /// `[B, K, N, obs_dim]`.
+    pub obs: Vec<f32>,
+    /// `[B, K, state_dim]`.
+    pub state: Vec<f32>,
+    /// `[B, K, N]` (discrete).
+    pub actions: Vec<u32>,
+    /// `[B, K, action_dim]` (continuous).
+    pub actions_f32: Vec<f32>,
+    /// `[B, K, N, n_actions]` (discrete).
+    pub avail: Vec<u8>,
+    /// `[B, K]` rewards.
+    pub reward: Vec<f32>,
+    /// `[B, K]` scaled return-to-go `sum_{k>=t} r_k`.
+    pub rtg: Vec<f32>,
+    /// `[B, K, S]` normalised Safety-To-Go `STG_t / V`.
+    pub stg: Vec<f32>,
+    /// `[B, K, S]` cost accumulated before the step, `v_{t-1} = V - STG_t`.
+    pub prior_cost: Vec<f32>,
+    /// `[B, K, S]` violations of the step.
+    pub violations: Vec<f32>,
+    /// `[B, K, S]` cost-to-go `sum_{k>=t} c_k` (cost-head target).
+    pub cost_to_go: Vec<f32>,
+    /// `[B, K]` step index in the episode.
+    pub timesteps: Vec<u32>,
+    /// `[B, K]` 1 for real steps, 0 for padding.
+    pub mask: Vec<f32>,
+    /// `[B]` scaled return-to-go of the step after the window (0 after the last step).
+    pub next_rtg: Vec<f32>,
+    /// `[B, S]` normalised STG of the step after the window.
+    pub next_stg: Vec<f32>,
+}
+
+/// Draws windows from a [`Dataset`].
+#[derive(Debug, Clone)]
+pub struct WindowSampler<'a> {
+    data: &'a Dataset,
+    config: SamplerConfig,
+    kinds: usize,
+    /// Per step: scaled RTG, normalised STG `[T, S]`, prior cost `[T, S]`, cost-to-go `[T, S]`.
+    rtg: Vec<f32>,
+    stg: Vec<f32>,
+    prior: Vec<f32>,
+    ctg: Vec<f32>,
+    /// Per episode: normalised STG after its last step `[E, S]`.
+    final_stg: Vec<f32>,
+    /// Episode of every step, and its index within the episode.
+    step_episode: Vec<u32>,
+    /// Cumulative episode weights for weighted draws.
+    cumulative: Vec<f64>,
+}
+
+impl<'a> WindowSampler<'a> {
+    /// A sampler over `data` with budgets `spec` (its kinds must be the dataset's).
+    pub fn new(data: &'a Dataset, spec: &SafetySpec, config: SamplerConfig) -> Result<Self> {
+        if config.context_len == 0 || config.batch_size == 0 {
+            return Err(DataError::InvalidConfig(
+                "context_len and batch_size must be > 0".into(),
+            ));
+        }
+        if !config.rtg_scale.is_finite() {
+            return Err(DataError::InvalidConfig("rtg_scale must be finite".into()));
+        }
+        let names: Vec<&str> = spec.names().collect();
+        if names
+            != data
+                .manifest()
+                .env_spec
+                .safety_kinds
+                .iter()
+                .map(String::as_str)
+                .collect::<Vec<_>>()
+        {
+            return Err(DataError::InvalidConfig(format!(
+                "budget kinds {names:?} differ from the dataset's {:?}",
+                data.manifest().env_spec.safety_kinds
+            )));
+        }
+        let s = spec.len();
+        let t_total = data.steps();
+        let c = data.columns();
+        let (mut rtg, mut stg, mut prior, mut ctg) = (
+            vec![0.0; t_total],
+            vec![0.0; t_total * s],
+            vec![0.0; t_total * s],
+            vec![0.0; t_total * s],
+        );
+        let mut final_stg = Vec::with_capacity(data.len() * s);
+        let mut step_episode = vec![0u32; t_total];
+        let mut weights = Vec::with_capacity(data.len());
+        let (mut returns, mut safety) = (Vec::new(), Vec::new());
+        for (e, r) in data.episode_ranges().iter().enumerate() {
+            let (a, b) = (r.start, r.start + r.len);
+            let labels = relabel(spec, &c.violations[a * s..b * s])?;
+            stg[a * s..b * s].copy_from_slice(&labels.normalised(spec));
+            for (k, (p, st)) in prior[a * s..b * s].iter_mut().zip(labels.stg()).enumerate() {
+                *p = spec.limits()[k % s] - st;
+            }
+            let mut acc = 0.0f64;
+            let mut acc_c = vec![0.0f64; s];
+            for t in (a..b).rev() {
+                acc += f64::from(c.reward[t]);
+                rtg[t] = acc as f32 * config.rtg_scale;
+                for k in 0..s {
+                    acc_c[k] += f64::from(c.violations[t * s + k]);
+                    ctg[t * s + k] = acc_c[k] as f32;
+                }
+            }
+            for (k, cost) in labels.episode_cost().iter().enumerate() {
+                let v = f64::from(spec.limits()[k]);
+                final_stg.push(((v - cost) / v) as f32);
+            }
+            step_episode[a..b].fill(e as u32);
+            returns.push(acc);
+            safety.push(
+                labels
+                    .episode_cost()
+                    .iter()
+                    .zip(spec.limits())
+                    .map(|(c, v)| (f64::from(*v) - c).max(0.0) / f64::from(*v))
+                    .sum::<f64>(),
+            );
+            weights.push(r.len as f64);
+        }
+        match config.weighting {
+            Weighting::Uniform => {}
+            Weighting::Return { floor } | Weighting::Budget { floor }
+                if !(floor.is_finite() && floor >= 0.0) =>
+            {
+                return Err(DataError::InvalidConfig(
+                    "weighting floor must be finite and >= 0".into(),
+                ));
+            }
+            Weighting::Return { floor } => {
+                let (lo, hi) = returns
+                    .iter()
+                    .fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), r| {
+                        (l.min(*r), h.max(*r))
+                    });
+                for (w, r) in weights.iter_mut().zip(&returns) {
+                    *w *= if hi > lo { (r - lo) / (hi - lo) } else { 1.0 } + floor;
+                }
+            }
+            Weighting::Budget { floor } => {
+                for (w, f) in weights.iter_mut().zip(&safety) {
+                    *w *= f + floor;
+                }
+            }
+        }
+        let mut cumulative = Vec::with_capacity(weights.len());
+        let mut total = 0.0;
+        for w in weights {
+            total += w;
+            cumulative.push(total);
+        }
+        if total.is_nan() || total <= 0.0 {
+            return Err(DataError::InvalidConfig(
+                "every episode has weight 0 under this weighting (raise floor)".into(),
+            ));
+        }
+        Ok(Self {
+            data,
+            config,
+            kinds: s,
+            rtg,
+            stg,
+            prior,
+            ctg,
+            final_stg,
+            step_episode,
+            cumulative,
+        })
+    }
+
+    /// The settings.
+    pub fn config(&self) -> &SamplerConfig {
+        &self.config
+    }
+
+    /// Number of distinct windows (one per step of the dataset).
+    pub fn windows(&self) -> usize {
+        self.rtg.len()
+    }
+
+    /// A random batch of windows drawn with replacement under the configured weighting.
+    pub fn sample(&self, rng: &mut SplitMix64, batch: &mut Batch) {
+        let ranges = self.data.episode_ranges();
+        let total = *self.cumulative.last().expect("a dataset has an episode");
+        self.prepare(batch);
+        for slot in 0..self.config.batch_size {
+            let u = f64::from(rng.next_f32()) * total;
+            let e = self
+                .cumulative
+                .partition_point(|c| *c <= u)
+                .min(ranges.len() - 1);
+            let r = ranges[e];
+            self.fill_window(slot, r.start + rng.below(r.len), batch);
+        }
+    }
+
+    /// Every window once, in an order shuffled by `(seed, epoch)`: window ends, chunk them
+    /// by `batch_size` and pass each chunk to [`fill`](Self::fill).
+    pub fn epoch(&self, seed: u64, epoch: u64) -> Vec<u32> {
+        let mut order: Vec<u32> = (0..self.windows() as u32).collect();
+        let mut rng = SplitMix64::new(madt_envs::seed::derive_seed(seed, 0x5A3B, epoch));
+        for i in (1..order.len()).rev() {
+            order.swap(i, rng.below(i + 1));
+        }
+        order
+    }
+
+    /// Fills `batch` with the windows ending at the global steps `ends` (at most `batch_size`;
+    /// missing rows are all padding).
+    pub fn fill(&self, ends: &[u32], batch: &mut Batch) {
+        self.prepare(batch);
+        for (slot, &end) in ends.iter().take(self.config.batch_size).enumerate() {
+            self.fill_window(slot, end as usize, batch);
+        }
+    }
+
+    /// Sizes and zeroes the batch arrays (no allocation once sized).
+    fn prepare(&self, batch: &mut Batch) {
+        let d = self.data.dims();
+        let (b, k, s) = (self.config.batch_size, self.config.context_len, self.kinds);
+        let resize_f = |v: &mut Vec<f32>, n: usize| {
+            v.clear();
+            v.resize(n, 0.0);
+        };
+        batch.batch_size = b;
+        batch.context_len = k;
+        resize_f(&mut batch.obs, b * k * d.n_agents * d.obs_dim);
+        resize_f(&mut batch.state, b * k * d.state_dim);
+        batch.actions.clear();
+        batch.avail.clear();
+        if d.discrete {
+            batch.actions.resize(b * k * d.n_agents, 0);
+            batch.avail.resize(b * k * d.n_agents * d.action_dim, 0);
+            batch.actions_f32.clear();
+        } else {
+            resize_f(&mut batch.actions_f32, b * k * d.action_dim);
+        }
+        for v in [&mut batch.reward, &mut batch.rtg, &mut batch.mask] {
+            resize_f(v, b * k);
+        }
+        for v in [
+            &mut batch.stg,
+            &mut batch.prior_cost,
+            &mut batch.violations,
+            &mut batch.cost_to_go,
+        ] {
+            resize_f(v, b * k * s);
+        }
+        batch.timesteps.clear();
+        batch.timesteps.resize(b * k, 0);
+        resize_f(&mut batch.next_rtg, b);
+        resize_f(&mut batch.next_stg, b * s);
+    }
+
+    fn fill_window(&self, slot: usize, end: usize, batch: &mut Batch) {
+        let d = self.data.dims();
+        let c = self.data.columns();
+        let (k, s) = (self.config.context_len, self.kinds);
+        let e = self.step_episode[end] as usize;
+        let r = self.data.episode_ranges()[e];
+        let first = end.saturating_sub(k - 1).max(r.start);
+        let pad = k - (end + 1 - first);
+        let row = slot * k + pad;
+        let n = end + 1 - first;
+        let copy = |dst: &mut [f32], src: &[f32], w: usize| {
+            dst[row * w..(row + n) * w].copy_from_slice(&src[first * w..(first + n) * w]);
+        };
+        let no = d.n_agents * d.obs_dim;
+        copy(&mut batch.obs, &c.obs, no);
+        copy(&mut batch.state, &c.state, d.state_dim);
+        if d.discrete {
+            let na = d.n_agents;
+            batch.actions[row * na..(row + n) * na]
+                .copy_from_slice(&c.actions_u32[first * na..(first + n) * na]);
+            let w = na * d.action_dim;
+            batch.avail[row * w..(row + n) * w]
+                .copy_from_slice(&c.avail[first * w..(first + n) * w]);
+        } else {
+            copy(&mut batch.actions_f32, &c.actions_f32, d.action_dim);
+        }
+        copy(&mut batch.reward, &c.reward, 1);
+        copy(&mut batch.rtg, &self.rtg, 1);
+        copy(&mut batch.stg, &self.stg, s);
+        copy(&mut batch.prior_cost, &self.prior, s);
+        copy(&mut batch.violations, &c.violations, s);
+        copy(&mut batch.cost_to_go, &self.ctg, s);
+        for i in 0..n {
+            batch.timesteps[row + i] = (first - r.start + i) as u32;
+            batch.mask[row + i] = 1.0;
+        }
+        let last = end + 1 == r.start + r.len;
+        batch.next_rtg[slot] = if last { 0.0 } else { self.rtg[end + 1] };
+        let next = if last {
+            &self.final_stg[e * s..(e + 1) * s]
+        } else {
+            &self.stg[(end + 1) * s..(end + 2) * s]
+        };
+        batch.next_stg[slot * s..(slot + 1) * s].copy_from_slice(next);
+    }
+}

@@ -1,0 +1,168 @@
+//! `so2-madt collect` and `so2-madt dataset info`.
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+use clap::{Args, Subcommand};
+use indicatif::{ProgressBar, ProgressStyle};
+use madt_data::{Dataset, DatasetStats};
+use madt_safety::SafetySpec;
+
+use crate::collect::{CollectConfig, PolicyName, Quality, collect};
+
+/// Arguments of `so2-madt collect`.
+#[derive(Debug, Args)]
+pub struct CollectArgs {
+    /// Environment id, e.g. smac:2s3z.
+    #[arg(long)]
+    pub env: String,
+    /// Behaviour policy: heuristic (SMAC's), cautious (avoids hazards, retreats when low),
+    /// reckless (ignores hazards, never holds back), random, or checkpoint:DIR.
+    #[arg(long, default_value = "heuristic")]
+    pub policy: PolicyName,
+    /// Data quality: the policy's chance of a random action (good 0.05, medium 0.3,
+    /// poor 0.7); mixed draws level and temper per episode.
+    #[arg(long, value_enum, default_value = "good")]
+    pub quality: Quality,
+    /// Episodes to record.
+    #[arg(long, default_value_t = 1000)]
+    pub episodes: usize,
+    /// Base seed: same seed, same dataset.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Environments stepped together.
+    #[arg(long, default_value_t = 16)]
+    pub envs: usize,
+    /// Shard size, MiB of arrays.
+    #[arg(long, default_value_t = 64)]
+    pub shard_mib: usize,
+    /// Output directory (must not hold a dataset already).
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+/// `so2-madt dataset ...`.
+#[derive(Debug, Subcommand)]
+pub enum DatasetCommand {
+    /// Episodes, steps, return, win rate, episode cost per safety kind (mean and quantiles),
+    /// and with --budget the fraction of episodes within it.
+    Info {
+        /// Dataset directory.
+        dir: PathBuf,
+        /// A safety limit, NAME=V; give one per kind to report the fraction within budget.
+        #[arg(long = "budget", value_name = "NAME=V")]
+        budget: Vec<String>,
+        /// One JSON object instead of text.
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+pub(crate) fn run_collect(args: &CollectArgs, out: &mut dyn std::io::Write) -> anyhow::Result<()> {
+    let config = CollectConfig {
+        env: args.env.clone(),
+        policy: args.policy.clone(),
+        quality: args.quality,
+        episodes: args.episodes,
+        seed: args.seed,
+        envs: args.envs,
+        shard_bytes: args.shard_mib.max(1) << 20,
+        out: args.out.clone(),
+    };
+    let bar = ProgressBar::new(args.episodes as u64);
+    bar.set_style(
+        ProgressStyle::with_template("{spinner} {bar:30} {pos}/{len} episodes  {msg}  ETA {eta}")
+            .expect("a valid template"),
+    );
+    let start = std::time::Instant::now();
+    let manifest = collect(&config, |episodes, steps| {
+        bar.set_position(episodes as u64);
+        bar.set_message(format!(
+            "{:.0} steps/s",
+            steps as f64 / start.elapsed().as_secs_f64().max(1e-9)
+        ));
+    })?;
+    bar.finish_and_clear();
+    let m = &manifest.measured;
+    writeln!(
+        out,
+        "{}: {} episodes, {} steps in {} shard(s); return {:.2}, win rate {:.2}, mean cost {:?}",
+        args.out.display(),
+        manifest.episodes,
+        manifest.steps,
+        manifest.shards.len(),
+        m.return_mean,
+        m.win_rate,
+        m.cost_mean
+            .iter()
+            .map(|c| (c * 100.0).round() / 100.0)
+            .collect::<Vec<_>>()
+    )?;
+    Ok(())
+}
+
+pub(crate) fn run_dataset(
+    command: &DatasetCommand,
+    out: &mut dyn std::io::Write,
+) -> anyhow::Result<()> {
+    let DatasetCommand::Info { dir, budget, json } = command;
+    let data =
+        Dataset::open(dir).with_context(|| format!("reading the dataset in {}", dir.display()))?;
+    let spec = if budget.is_empty() {
+        None
+    } else {
+        let kinds = &data.manifest().env_spec.safety_kinds;
+        let mut limits = Vec::new();
+        for kind in kinds {
+            let value = budget
+                .iter()
+                .find_map(|b| {
+                    b.strip_prefix(kind.as_str())
+                        .and_then(|r| r.strip_prefix('='))
+                })
+                .with_context(|| {
+                    format!(
+                        "--budget needs every safety kind ({}); `{kind}` is missing",
+                        kinds.join(", ")
+                    )
+                })?;
+            limits.push((
+                kind.clone(),
+                value
+                    .parse::<f32>()
+                    .with_context(|| format!("--budget {kind}={value}: not a number"))?,
+            ));
+        }
+        Some(SafetySpec::new(limits)?)
+    };
+    let stats = DatasetStats::compute(&data, spec.as_ref())?;
+    if *json {
+        writeln!(out, "{}", serde_json::to_string(&stats)?)?;
+        return Ok(());
+    }
+    writeln!(
+        out,
+        "{} ({} data from `{}`)",
+        stats.env_id, stats.quality, stats.policy
+    )?;
+    writeln!(
+        out,
+        "  episodes {}, steps {}, win rate {:.3}",
+        stats.episodes, stats.steps, stats.win_rate
+    )?;
+    let line = |name: &str, s: &madt_data::Summary| {
+        format!(
+            "  {name:<20} mean {:8.3}  std {:7.3}  min {:8.3}  p10 {:8.3}  p50 {:8.3}  p90 {:8.3}  max {:8.3}",
+            s.mean, s.std, s.min, s.p10, s.p50, s.p90, s.max
+        )
+    };
+    writeln!(out, "{}", line("return", &stats.episode_return))?;
+    writeln!(out, "{}", line("length", &stats.length))?;
+    for (kind, s) in &stats.cost {
+        writeln!(out, "{}", line(&format!("cost {kind}"), s))?;
+    }
+    if let Some(w) = stats.within_budget {
+        writeln!(out, "  within budget        {w:.3} of episodes")?;
+    }
+    Ok(())
+}

@@ -1,0 +1,228 @@
+//! Collecting offline datasets: behaviour policies at several qualities, recorded on a
+//! `VecEnv` into the dataset format of `madt-data`.
+
+use std::path::PathBuf;
+
+use anyhow::{Context, bail};
+use madt_data::{
+    ActionsMut, Behaviour, BehaviourPolicy, DatasetHeader, DatasetWriter, Manifest, record,
+};
+use madt_envs::seed::{SplitMix64, derive_seed};
+use madt_envs::smac::{HeuristicPolicy, SmacEnv, Temper};
+use madt_envs::{StepBuffers, VecEnv, random_valid_actions};
+use serde::{Deserialize, Serialize};
+
+/// Data quality: the behaviour policy's per-agent chance of a random valid action instead of
+/// its own (`good` 0.05, `medium` 0.3, `poor` 0.7); `mixed` draws the level, and for scripted
+/// policies the temper too, per episode, so the data spans returns and safety costs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum Quality {
+    /// epsilon 0.7.
+    Poor,
+    /// epsilon 0.3.
+    Medium,
+    /// epsilon 0.05.
+    Good,
+    /// A per-episode mixture of the three (and of cautious and reckless tempers).
+    Mixed,
+}
+
+impl Quality {
+    const LEVELS: [f32; 3] = [0.05, 0.3, 0.7];
+
+    fn epsilon(self, rng: &mut SplitMix64) -> f32 {
+        match self {
+            Quality::Poor => 0.7,
+            Quality::Medium => 0.3,
+            Quality::Good => 0.05,
+            Quality::Mixed => Self::LEVELS[rng.below(3)],
+        }
+    }
+
+    /// Its name as the manifest stores it.
+    pub fn name(self) -> &'static str {
+        match self {
+            Quality::Poor => "poor",
+            Quality::Medium => "medium",
+            Quality::Good => "good",
+            Quality::Mixed => "mixed",
+        }
+    }
+}
+
+/// A behaviour policy by name.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum PolicyName {
+    /// SMAC's heuristic ([`Temper::Plain`]).
+    Heuristic,
+    /// The heuristic that avoids hazards and pulls low-health units back.
+    Cautious,
+    /// The heuristic that ignores hazards and keeps low-health units engaged.
+    Reckless,
+    /// Uniformly random valid actions.
+    Random,
+    /// A saved policy checkpoint.
+    Checkpoint(PathBuf),
+}
+
+impl std::str::FromStr for PolicyName {
+    type Err = String;
+
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "heuristic" => Ok(Self::Heuristic),
+            "cautious" => Ok(Self::Cautious),
+            "reckless" => Ok(Self::Reckless),
+            "random" => Ok(Self::Random),
+            _ => match s.strip_prefix("checkpoint:") {
+                Some(dir) if !dir.is_empty() => Ok(Self::Checkpoint(dir.into())),
+                _ => Err(format!(
+                    "unknown policy `{s}`: use heuristic, cautious, reckless, random or checkpoint:DIR"
+                )),
+            },
+        }
+    }
+}
+
+/// What to collect.
+#[derive(Debug, Clone)]
+pub struct CollectConfig {
+    /// Environment id (`smac:<map>`).
+    pub env: String,
+    /// Behaviour policy.
+    pub policy: PolicyName,
+    /// Quality level.
+    pub quality: Quality,
+    /// Episodes to record.
+    pub episodes: usize,
+    /// Base seed of episodes and of the policy's randomness.
+    pub seed: u64,
+    /// Environments stepped together.
+    pub envs: usize,
+    /// Shards close after this many bytes of arrays.
+    pub shard_bytes: usize,
+    /// Output directory.
+    pub out: PathBuf,
+}
+
+/// The SMAC behaviour policies with epsilon-random noise, one scripted policy per env.
+struct SmacBehaviour {
+    scripted: Vec<HeuristicPolicy>,
+    tempers: Option<[Temper; 2]>,
+    rng: Vec<SplitMix64>,
+    epsilon: Vec<f32>,
+    quality: Quality,
+    random: bool,
+    n_actions: usize,
+}
+
+impl BehaviourPolicy<SmacEnv> for SmacBehaviour {
+    fn begin_episode(&mut self, i: usize, env: &SmacEnv) {
+        self.epsilon[i] = self.quality.epsilon(&mut self.rng[i]);
+        if let Some(tempers) = self.tempers {
+            self.scripted[i] = HeuristicPolicy::with_temper(env, tempers[self.rng[i].below(2)]);
+        }
+        self.scripted[i].reset();
+    }
+
+    fn act(&mut self, i: usize, env: &SmacEnv, buffers: &StepBuffers, out: ActionsMut<'_>) {
+        let ActionsMut::Discrete(out) = out else {
+            unreachable!("SMAC actions are discrete")
+        };
+        let rng = &mut self.rng[i];
+        if self.random {
+            random_valid_actions(&buffers.avail, self.n_actions, rng, out);
+            return;
+        }
+        self.scripted[i].actions(env, &buffers.avail, out);
+        for (a, action) in out.iter_mut().enumerate() {
+            if rng.next_f32() < self.epsilon[i] {
+                let row = &buffers.avail[a * self.n_actions..(a + 1) * self.n_actions];
+                random_valid_actions(row, self.n_actions, rng, std::slice::from_mut(action));
+            }
+        }
+    }
+}
+
+/// Records a dataset; `progress(episodes_done, env_steps)` is called after each episode.
+pub fn collect(
+    config: &CollectConfig,
+    mut progress: impl FnMut(usize, usize),
+) -> anyhow::Result<Manifest> {
+    if config.episodes == 0 || config.envs == 0 {
+        bail!("--episodes and --envs must be at least 1");
+    }
+    if !config.env.starts_with("smac:") {
+        bail!(
+            "collect supports the SMAC-compatible simulator (`smac:<map>`) so far; `{}` is not one",
+            config.env
+        );
+    }
+    let (temper, random) = match &config.policy {
+        PolicyName::Heuristic => (Temper::Plain, false),
+        PolicyName::Cautious => (Temper::Cautious, false),
+        PolicyName::Reckless => (Temper::Reckless, false),
+        PolicyName::Random => (Temper::Plain, true),
+        PolicyName::Checkpoint(dir) => bail!(
+            "checkpoint:{} — collecting from saved policies needs madt-model checkpoints, which this build cannot load yet",
+            dir.display()
+        ),
+    };
+    let envs = (0..config.envs)
+        .map(|_| SmacEnv::from_id(&config.env))
+        .collect::<Result<Vec<_>, _>>()?;
+    let threads = config
+        .envs
+        .min(std::thread::available_parallelism().map_or(1, |n| n.get()));
+    let mut vec = VecEnv::new(envs, config.seed, threads)?;
+    let spec = vec.spec().clone();
+    let n_actions = spec.n_actions().context("SMAC actions are discrete")?;
+    let mixed_tempers = (config.quality == Quality::Mixed && !random)
+        .then_some([Temper::Cautious, Temper::Reckless]);
+    let mut policy = SmacBehaviour {
+        scripted: (0..config.envs)
+            .map(|i| HeuristicPolicy::with_temper(vec.env(i), temper))
+            .collect(),
+        tempers: mixed_tempers,
+        rng: (0..config.envs)
+            .map(|i| SplitMix64::new(derive_seed(config.seed, 0xB0, i as u64)))
+            .collect(),
+        epsilon: vec![0.0; config.envs],
+        quality: config.quality,
+        random,
+        n_actions,
+    };
+    let policy_name = match &config.policy {
+        PolicyName::Heuristic => "heuristic",
+        PolicyName::Cautious => "cautious",
+        PolicyName::Reckless => "reckless",
+        PolicyName::Random => "random",
+        PolicyName::Checkpoint(_) => unreachable!("refused above"),
+    };
+    let header = DatasetHeader {
+        env_spec: spec,
+        quality: config.quality.name().to_owned(),
+        behaviour: Behaviour {
+            policy: policy_name.to_owned(),
+            params: serde_json::json!({
+                "epsilon": match config.quality {
+                    Quality::Mixed => serde_json::json!(Quality::LEVELS),
+                    q => serde_json::json!(q.epsilon(&mut SplitMix64::new(0))),
+                },
+                "tempers": mixed_tempers.map(|t| t.map(|t| format!("{t:?}").to_lowercase())),
+                "envs": config.envs,
+            }),
+        },
+        seed: config.seed,
+    };
+    let mut writer = DatasetWriter::create(&config.out, header, config.shard_bytes)?;
+    let mut steps = 0;
+    record(&mut vec, &mut policy, config.episodes, |episode| {
+        steps += episode.len();
+        writer.push(&episode)?;
+        progress(writer.episodes(), steps);
+        Ok(())
+    })?;
+    Ok(writer.finish()?)
+}
