@@ -5,5 +5,6 @@ mod benchmarks;
 criterion::criterion_main!(
     benchmarks::data::benches,
     benchmarks::envs::benches,
+    benchmarks::kernels::benches,
     benchmarks::safety::benches
 );

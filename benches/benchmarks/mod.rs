@@ -1,3 +1,4 @@
 pub mod data;
 pub mod envs;
+pub mod kernels;
 pub mod safety;

@@ -1,12 +1,16 @@
 //! The `so2-madt` command line: argument types and the commands behind them, so the binary
 //! stays a thin `main` and every command is testable as a function.
 
+mod bench_transformer;
 mod data;
 mod env;
 mod stg;
 
 use clap::{Parser, Subcommand};
 
+pub use bench_transformer::{
+    BenchTransformerArgs, KernelsArg, TrainingStep, TransformerBenchReport, bench_transformer,
+};
 pub use data::{CollectArgs, DatasetCommand};
 pub use env::{BenchEnvArgs, EnvBenchReport, EnvCommand, bench_env};
 pub use stg::StgArgs;
@@ -44,6 +48,8 @@ pub enum Command {
 pub enum BenchCommand {
     /// Environment steps per second with random valid actions and auto-reset.
     Env(BenchEnvArgs),
+    /// Median training-step time of a small causal transformer (fwd + bwd + AdamW).
+    Transformer(BenchTransformerArgs),
 }
 
 /// Runs a parsed command line, writing its report to `out`.
@@ -53,6 +59,7 @@ pub fn run(cli: Cli, out: &mut dyn std::io::Write) -> anyhow::Result<()> {
         Command::Dataset(command) => data::run_dataset(&command, out),
         Command::Env(command) => env::run(&command, out),
         Command::Bench(BenchCommand::Env(args)) => env::run_bench(&args, out),
+        Command::Bench(BenchCommand::Transformer(args)) => bench_transformer::run(&args, out),
         Command::Stg(args) => stg::run(&args, out),
     }
 }

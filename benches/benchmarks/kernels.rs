@@ -1,0 +1,116 @@
+//! Fused kernels against the plain candle composition: attention and layer norm forward +
+//! backward over sizes, and the full training step of `so2-madt bench transformer`.
+
+use std::time::Duration;
+
+use candle_core::{DType, Device, Var};
+use criterion::{BenchmarkId, Criterion, Throughput, criterion_group};
+use so2_madt::cli::{BenchTransformerArgs, KernelsArg, TrainingStep};
+use so2_madt::model::kernels::{self, reference};
+
+fn attention(c: &mut Criterion) {
+    let dev = Device::Cpu;
+    let mut group = c.benchmark_group("attention_fwd_bwd");
+    group
+        .sample_size(10)
+        .measurement_time(Duration::from_secs(2))
+        .warm_up_time(Duration::from_millis(300));
+    for (t, d) in [(16, 32), (60, 64), (120, 32), (256, 128), (512, 256)] {
+        let heads = 2;
+        let qkv = Var::randn(0f32, 1.0, (8, t, 3 * d), &dev).expect("var");
+        group.throughput(Throughput::Elements((8 * t) as u64));
+        for (name, fused) in [("fused", true), ("plain", false)] {
+            group.bench_with_input(BenchmarkId::new(name, format!("T{t}_D{d}")), &t, |b, _| {
+                b.iter(|| {
+                    let y = if fused {
+                        kernels::causal_attention(qkv.as_tensor(), heads)
+                    } else {
+                        reference::causal_attention(qkv.as_tensor(), heads)
+                    }
+                    .expect("forward");
+                    y.sum_all().expect("sum").backward().expect("backward")
+                })
+            });
+        }
+    }
+    group.finish();
+}
+
+fn layer_norm(c: &mut Criterion) {
+    let dev = Device::Cpu;
+    let mut group = c.benchmark_group("layer_norm_fwd_bwd");
+    group
+        .sample_size(10)
+        .measurement_time(Duration::from_secs(2))
+        .warm_up_time(Duration::from_millis(300));
+    for (rows, d) in [
+        (64 * 16, 32),
+        (64 * 60, 64),
+        (64 * 120, 128),
+        (64 * 512, 256),
+    ] {
+        let x = Var::randn(0f32, 1.0, (rows, d), &dev).expect("var");
+        let w = Var::ones(d, DType::F32, &dev).expect("var");
+        let bias = Var::zeros(d, DType::F32, &dev).expect("var");
+        group.throughput(Throughput::Elements(rows as u64));
+        for (name, fused) in [("fused", true), ("plain", false)] {
+            group.bench_with_input(
+                BenchmarkId::new(name, format!("N{rows}_D{d}")),
+                &d,
+                |b, _| {
+                    b.iter(|| {
+                        let y = if fused {
+                            kernels::layer_norm(
+                                x.as_tensor(),
+                                w.as_tensor(),
+                                bias.as_tensor(),
+                                1e-5,
+                            )
+                        } else {
+                            reference::layer_norm(
+                                x.as_tensor(),
+                                w.as_tensor(),
+                                bias.as_tensor(),
+                                1e-5,
+                            )
+                        }
+                        .expect("forward");
+                        y.sum_all().expect("sum").backward().expect("backward")
+                    })
+                },
+            );
+        }
+    }
+    group.finish();
+}
+
+fn training_step(c: &mut Criterion) {
+    let mut group = c.benchmark_group("training_step");
+    group
+        .sample_size(10)
+        .measurement_time(Duration::from_secs(3))
+        .warm_up_time(Duration::from_millis(300));
+    for (seq, d) in [(60, 64), (120, 32)] {
+        for (name, kernels) in [("fused", KernelsArg::Fused), ("plain", KernelsArg::Plain)] {
+            let args = BenchTransformerArgs {
+                batch: 64,
+                seq,
+                d_model: d,
+                layers: 2,
+                heads: 2,
+                in_dim: 100,
+                classes: 10,
+                steps: 1,
+                kernels,
+                json: false,
+            };
+            let mut model = TrainingStep::new(&args).expect("model");
+            group.bench_function(BenchmarkId::new(name, format!("B64_T{seq}_D{d}")), |b| {
+                b.iter(|| model.step().expect("step"))
+            });
+        }
+    }
+    group.finish();
+}
+
+criterion_group!(benches, attention, layer_norm, training_step);

@@ -1,0 +1,160 @@
+//! Layer normalisation over the last dimension, forward and backward.
+
+use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor, bail};
+use rayon::prelude::*;
+
+use super::{f32_slice, rows_per_task};
+
+struct LayerNorm {
+    eps: f32,
+}
+
+/// Mean and reciprocal standard deviation of a row.
+#[inline]
+fn moments(x: &[f32], eps: f32) -> (f32, f32) {
+    let n = x.len() as f32;
+    let mean = x.iter().sum::<f32>() / n;
+    let var = x.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / n;
+    (mean, 1.0 / (var + eps).sqrt())
+}
+
+impl CustomOp3 for LayerNorm {
+    fn name(&self) -> &'static str {
+        "madt-layer-norm"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let x = f32_slice(s1, l1, self.name())?;
+        let w = f32_slice(s2, l2, self.name())?;
+        let b = f32_slice(s3, l3, self.name())?;
+        let d = w.len();
+        if b.len() != d || l1.dims().last() != Some(&d) {
+            bail!(
+                "{}: weight and bias must match the last dimension",
+                self.name()
+            );
+        }
+        let chunk = d * rows_per_task(d);
+        let mut y = vec![0f32; x.len()];
+        y.par_chunks_mut(chunk)
+            .zip(x.par_chunks(chunk))
+            .for_each(|(y, x)| {
+                for (y, x) in y.chunks_exact_mut(d).zip(x.chunks_exact(d)) {
+                    let (mean, rstd) = moments(x, self.eps);
+                    for i in 0..d {
+                        y[i] = (x[i] - mean) * rstd * w[i] + b[i];
+                    }
+                }
+            });
+        Ok((CpuStorage::F32(y), l1.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _b: &Tensor,
+        _y: &Tensor,
+        dy: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let packed =
+            x.apply_op3_no_bwd(w, &dy.contiguous()?, &LayerNormBackward { eps: self.eps })?;
+        let n = x.elem_count();
+        let d = w.elem_count();
+        let dx = packed.narrow(0, 0, n)?.reshape(x.shape())?;
+        let dw = packed.narrow(0, n, d)?;
+        let db = packed.narrow(0, n + d, d)?;
+        Ok((Some(dx), Some(dw), Some(db)))
+    }
+}
+
+/// `(x, w, dy) -> [dx (flat), dw, db]` in one flat tensor.
+struct LayerNormBackward {
+    eps: f32,
+}
+
+impl CustomOp3 for LayerNormBackward {
+    fn name(&self) -> &'static str {
+        "madt-layer-norm-bwd"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let x = f32_slice(s1, l1, self.name())?;
+        let w = f32_slice(s2, l2, self.name())?;
+        let dy = f32_slice(s3, l3, self.name())?;
+        let d = w.len();
+        let n = x.len();
+        let chunk = d * rows_per_task(d);
+        let mut out = vec![0f32; n + 2 * d];
+        let (dx, _) = out.split_at_mut(n);
+        // Each task returns its partial sums of dw and db; they are added up afterwards.
+        let partials: Vec<Vec<f32>> = dx
+            .par_chunks_mut(chunk)
+            .zip(x.par_chunks(chunk).zip(dy.par_chunks(chunk)))
+            .map(|(dx, (x, dy))| {
+                let mut acc = vec![0f32; 2 * d];
+                for ((dx, x), dy) in dx
+                    .chunks_exact_mut(d)
+                    .zip(x.chunks_exact(d))
+                    .zip(dy.chunks_exact(d))
+                {
+                    let (mean, rstd) = moments(x, self.eps);
+                    let (mut mean_g, mut mean_gx) = (0f32, 0f32);
+                    for i in 0..d {
+                        let xhat = (x[i] - mean) * rstd;
+                        let g = dy[i] * w[i];
+                        acc[i] += dy[i] * xhat;
+                        acc[d + i] += dy[i];
+                        mean_g += g;
+                        mean_gx += g * xhat;
+                    }
+                    mean_g /= d as f32;
+                    mean_gx /= d as f32;
+                    for i in 0..d {
+                        let xhat = (x[i] - mean) * rstd;
+                        dx[i] = rstd * (dy[i] * w[i] - mean_g - xhat * mean_gx);
+                    }
+                }
+                acc
+            })
+            .collect();
+        let tail = &mut out[n..];
+        for p in partials {
+            for (t, v) in tail.iter_mut().zip(p) {
+                *t += v;
+            }
+        }
+        Ok((CpuStorage::F32(out), Shape::from(n + 2 * d)))
+    }
+}
+
+/// Layer normalisation over the last dimension (biased variance, as PyTorch), with a backward
+/// for `x`, `weight` and `bias` (unlike `candle_nn::LayerNorm` on contiguous input).
+///
+/// # Shapes
+/// - `x`: `[..., D]` f32
+/// - `weight`, `bias`: `[D]`
+/// - output: `[..., D]`
+pub fn layer_norm(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f32) -> Result<Tensor> {
+    x.contiguous()?.apply_op3(
+        &weight.contiguous()?,
+        &bias.contiguous()?,
+        LayerNorm { eps },
+    )
+}

@@ -1,0 +1,55 @@
+//! Fused CPU kernels with a backward, as candle custom ops.
+//!
+//! candle 0.11's fast fused ops (`ops::softmax_last_dim`, `ops::layer_norm`, `LayerNorm` on
+//! contiguous input, `ops::sdpa`) have no backward: gradients silently stop there. These
+//! kernels are fused *and* differentiable. Each forward is one pass over its data on the
+//! rayon pool; each backward is one more fused kernel. Every kernel is checked against the
+//! plain composition of differentiable candle ops in [`reference`] (values and gradients) and
+//! by finite differences.
+//!
+//! ```
+//! use candle_core::{Device, Tensor, Var};
+//! use madt_model::kernels;
+//! let dev = Device::Cpu;
+//! let x = Var::randn(0f32, 1.0, (2, 5, 8), &dev)?;
+//! let w = Var::ones(8, candle_core::DType::F32, &dev)?;
+//! let b = Var::zeros(8, candle_core::DType::F32, &dev)?;
+//! let y = kernels::layer_norm(x.as_tensor(), w.as_tensor(), b.as_tensor(), 1e-5)?;
+//! let grads = y.sqr()?.sum_all()?.backward()?;
+//! assert!(grads.get(x.as_tensor()).is_some() && grads.get(w.as_tensor()).is_some());
+//! # Ok::<(), candle_core::Error>(())
+//! ```
+
+mod attention;
+mod bias;
+mod gelu;
+mod layer_norm;
+pub mod reference;
+mod softmax;
+
+pub use attention::{attention_probs, causal_attention};
+pub use bias::bias_add;
+pub use gelu::gelu;
+pub use layer_norm::layer_norm;
+pub use softmax::softmax_last_dim;
+
+use candle_core::{CpuStorage, Layout, Result, bail};
+
+/// The contiguous f32 data of a custom op's input.
+fn f32_slice<'a>(storage: &'a CpuStorage, layout: &Layout, op: &str) -> Result<&'a [f32]> {
+    let CpuStorage::F32(data) = storage else {
+        bail!("{op}: only f32 tensors are supported")
+    };
+    match layout.contiguous_offsets() {
+        Some((start, end)) => Ok(&data[start..end]),
+        None => bail!("{op}: the input must be contiguous"),
+    }
+}
+
+/// Rows of at least this many elements per rayon task: smaller tasks cost more to schedule
+/// than they save.
+const MIN_TASK_ELEMS: usize = 1 << 13;
+
+fn rows_per_task(row_len: usize) -> usize {
+    MIN_TASK_ELEMS.div_ceil(row_len.max(1)).max(1)
+}

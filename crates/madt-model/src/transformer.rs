@@ -1,0 +1,125 @@
+//! A causal pre-LN transformer: `L x [LN, QKV, causal attention, proj, residual, LN, MLP
+//! (GELU), residual]` and a final LN, on the fused kernels.
+//!
+//! ```
+//! use candle_core::{DType, Device, Tensor};
+//! use candle_nn::{VarBuilder, VarMap};
+//! use madt_model::{Kernels, transformer};
+//! let varmap = VarMap::new();
+//! let vb = VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
+//! let net = transformer(32, 2, 2, 4, vb.pp("transformer"))?;
+//! let x = Tensor::randn(0f32, 1.0, (3, 7, 32), &Device::Cpu)?;
+//! let (y, probs) = net.forward(&x, Kernels::Fused, true)?;
+//! assert_eq!(y.dims(), &[3, 7, 32]);
+//! assert_eq!(probs.unwrap().dims(), &[3, 2, 7, 7]); // last layer, per head
+//! # Ok::<(), candle_core::Error>(())
+//! ```
+
+use candle_core::{Result, Tensor};
+use candle_nn::{Linear, VarBuilder};
+
+use crate::kernels::{self, reference};
+use crate::layers::{Kernels, LayerNorm, apply, layer_norm, linear};
+
+/// One pre-LN block. Tensors under `vb`: `ln1`, `qkv`, `proj`, `ln2`, `fc1`, `fc2`.
+#[derive(Debug, Clone)]
+pub struct Block {
+    ln1: LayerNorm,
+    qkv: Linear,
+    proj: Linear,
+    ln2: LayerNorm,
+    fc1: Linear,
+    fc2: Linear,
+    n_heads: usize,
+}
+
+/// A block of width `d` with `n_heads` heads and an MLP of `mlp_ratio * d`.
+pub fn block(d: usize, n_heads: usize, mlp_ratio: usize, vb: VarBuilder) -> Result<Block> {
+    Ok(Block {
+        ln1: layer_norm(d, vb.pp("ln1"))?,
+        qkv: linear(d, 3 * d, vb.pp("qkv"))?,
+        proj: linear(d, d, vb.pp("proj"))?,
+        ln2: layer_norm(d, vb.pp("ln2"))?,
+        fc1: linear(d, mlp_ratio * d, vb.pp("fc1"))?,
+        fc2: linear(mlp_ratio * d, d, vb.pp("fc2"))?,
+        n_heads,
+    })
+}
+
+impl Block {
+    /// # Shapes
+    /// - `x`: `[batch, tokens, d]`
+    /// - output: `[batch, tokens, d]`, and with `want_probs` the attention probabilities
+    ///   `[batch, heads, tokens, tokens]` (no gradient)
+    pub fn forward(
+        &self,
+        x: &Tensor,
+        k: Kernels,
+        want_probs: bool,
+    ) -> Result<(Tensor, Option<Tensor>)> {
+        let qkv = apply(&self.qkv, &self.ln1.forward(x, k)?, k)?;
+        let probs = if want_probs {
+            Some(kernels::attention_probs(&qkv, self.n_heads)?)
+        } else {
+            None
+        };
+        let attended = match k {
+            Kernels::Fused => kernels::causal_attention(&qkv, self.n_heads)?,
+            Kernels::Plain => reference::causal_attention(&qkv, self.n_heads)?,
+        };
+        let x = (x + apply(&self.proj, &attended, k)?)?;
+        let hidden = apply(&self.fc1, &self.ln2.forward(&x, k)?, k)?;
+        let hidden = match k {
+            Kernels::Fused => kernels::gelu(&hidden)?,
+            Kernels::Plain => reference::gelu(&hidden)?,
+        };
+        Ok(((&x + apply(&self.fc2, &hidden, k)?)?, probs))
+    }
+}
+
+/// `n_layers` blocks and a final layer norm. Tensors under `vb`: `blocks.{i}`, `ln_f`.
+#[derive(Debug, Clone)]
+pub struct Transformer {
+    blocks: Vec<Block>,
+    ln_f: LayerNorm,
+}
+
+/// A transformer of `n_layers` blocks of width `d`.
+pub fn transformer(
+    d: usize,
+    n_layers: usize,
+    n_heads: usize,
+    mlp_ratio: usize,
+    vb: VarBuilder,
+) -> Result<Transformer> {
+    let blocks = (0..n_layers)
+        .map(|i| block(d, n_heads, mlp_ratio, vb.pp(format!("blocks.{i}"))))
+        .collect::<Result<_>>()?;
+    Ok(Transformer {
+        blocks,
+        ln_f: layer_norm(d, vb.pp("ln_f"))?,
+    })
+}
+
+impl Transformer {
+    /// # Shapes
+    /// - `x`: `[batch, tokens, d]` token embeddings
+    /// - output: `[batch, tokens, d]`, and with `want_probs` the last layer's attention
+    ///   probabilities `[batch, heads, tokens, tokens]`
+    pub fn forward(
+        &self,
+        x: &Tensor,
+        k: Kernels,
+        want_probs: bool,
+    ) -> Result<(Tensor, Option<Tensor>)> {
+        let mut h = x.clone();
+        let mut probs = None;
+        let last = self.blocks.len().saturating_sub(1);
+        for (i, b) in self.blocks.iter().enumerate() {
+            let (next, p) = b.forward(&h, k, want_probs && i == last)?;
+            h = next;
+            probs = p.or(probs);
+        }
+        Ok((self.ln_f.forward(&h, k)?, probs))
+    }
+}

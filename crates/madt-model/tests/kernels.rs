@@ -1,0 +1,216 @@
+//! Every fused kernel against the plain candle composition (values and gradients) on random
+//! shapes, and against finite differences.
+
+use candle_core::{DType, Device, Tensor, Var};
+use madt_model::kernels::{self, reference};
+use proptest::prelude::*;
+
+fn max_rel_err(a: &Tensor, b: &Tensor) -> f32 {
+    let a = a.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let b = b.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    assert_eq!(a.len(), b.len());
+    let scale = b.iter().fold(1e-3f32, |m, x| m.max(x.abs()));
+    a.iter()
+        .zip(&b)
+        .fold(0.0, |m, (x, y)| m.max((x - y).abs() / scale))
+}
+
+/// Runs `f` on the vars, backpropagates `sum(y * r)` for a fixed random `r`, and returns the
+/// output and every var's gradient.
+fn forward_backward(
+    vars: &[Var],
+    r: &Tensor,
+    f: &dyn Fn(&[Tensor]) -> Tensor,
+) -> (Tensor, Vec<Tensor>) {
+    let inputs: Vec<Tensor> = vars.iter().map(|v| v.as_tensor().clone()).collect();
+    let y = f(&inputs);
+    let loss = (&y * r).unwrap().sum_all().unwrap();
+    let grads = loss.backward().unwrap();
+    let g = vars
+        .iter()
+        .map(|v| {
+            grads
+                .get(v.as_tensor())
+                .expect("every input has a gradient")
+                .clone()
+        })
+        .collect();
+    (y, g)
+}
+
+fn check_against_reference(
+    vars: &[Var],
+    fused: &dyn Fn(&[Tensor]) -> Tensor,
+    plain: &dyn Fn(&[Tensor]) -> Tensor,
+) -> Result<(), TestCaseError> {
+    let y0 = fused(
+        &vars
+            .iter()
+            .map(|v| v.as_tensor().clone())
+            .collect::<Vec<_>>(),
+    );
+    let r = Tensor::randn(0f32, 1.0, y0.shape(), &Device::Cpu).unwrap();
+    let (yf, gf) = forward_backward(vars, &r, fused);
+    let (yp, gp) = forward_backward(vars, &r, plain);
+    prop_assert!(
+        max_rel_err(&yf, &yp) < 1e-4,
+        "values differ: {}",
+        max_rel_err(&yf, &yp)
+    );
+    for (i, (a, b)) in gf.iter().zip(&gp).enumerate() {
+        prop_assert!(
+            max_rel_err(a, b) < 2e-4,
+            "gradient {i} differs: {}",
+            max_rel_err(a, b)
+        );
+    }
+    Ok(())
+}
+
+/// Directional finite difference of `sum(f(x) * r)` along a random direction, against the
+/// backward's gradient.
+fn check_finite_differences(vars: &[Var], f: &dyn Fn(&[Tensor]) -> Tensor) {
+    let dev = Device::Cpu;
+    let x: Vec<Tensor> = vars.iter().map(|v| v.as_tensor().clone()).collect();
+    let r = Tensor::randn(0f32, 1.0, f(&x).shape(), &dev).unwrap();
+    let (_, grads) = forward_backward(vars, &r, f);
+    let dirs: Vec<Tensor> = x
+        .iter()
+        .map(|t| Tensor::randn(0f32, 1.0, t.shape(), &dev).unwrap())
+        .collect();
+    let analytic: f64 = grads
+        .iter()
+        .zip(&dirs)
+        .map(|(g, u)| {
+            (g * u)
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .to_dtype(DType::F64)
+                .unwrap()
+                .to_scalar::<f64>()
+                .unwrap()
+        })
+        .sum();
+    let h = 1e-2;
+    let at = |sign: f64| -> f64 {
+        let shifted: Vec<Tensor> = x
+            .iter()
+            .zip(&dirs)
+            .map(|(t, u)| (t + (u * (sign * h)).unwrap()).unwrap())
+            .collect();
+        (f(&shifted) * &r)
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .to_dtype(DType::F64)
+            .unwrap()
+            .to_scalar::<f64>()
+            .unwrap()
+    };
+    let numeric = (at(1.0) - at(-1.0)) / (2.0 * h);
+    let err = (numeric - analytic).abs() / analytic.abs().max(1.0);
+    assert!(
+        err < 1e-2,
+        "finite differences {numeric} vs backward {analytic}"
+    );
+}
+
+fn var(shape: &[usize], scale: f32) -> Var {
+    Var::from_tensor(
+        &(Tensor::randn(0f32, 1.0, shape, &Device::Cpu).unwrap() * f64::from(scale)).unwrap(),
+    )
+    .unwrap()
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::with_cases(24))]
+
+    #[test]
+    fn attention_matches_the_composition(b in 1usize..4, t in 1usize..40, heads in 1usize..4, dh in 1usize..17) {
+        let qkv = var(&[b, t, 3 * heads * dh], 1.0);
+        check_against_reference(
+            &[qkv],
+            &|x| kernels::causal_attention(&x[0], heads).unwrap(),
+            &|x| reference::causal_attention(&x[0], heads).unwrap(),
+        )?;
+    }
+
+    #[test]
+    fn layer_norm_matches_the_composition(rows in 1usize..70, d in 2usize..130) {
+        let (x, w, bias) = (var(&[rows, d], 2.0), var(&[d], 1.0), var(&[d], 1.0));
+        check_against_reference(
+            &[x, w, bias],
+            &|v| kernels::layer_norm(&v[0], &v[1], &v[2], 1e-5).unwrap(),
+            &|v| reference::layer_norm(&v[0], &v[1], &v[2], 1e-5).unwrap(),
+        )?;
+    }
+
+    #[test]
+    fn softmax_matches_the_composition(rows in 1usize..50, d in 1usize..70) {
+        check_against_reference(
+            &[var(&[rows, d], 3.0)],
+            &|v| kernels::softmax_last_dim(&v[0]).unwrap(),
+            &|v| reference::softmax_last_dim(&v[0]).unwrap(),
+        )?;
+    }
+
+    #[test]
+    fn gelu_matches_the_composition(n in 1usize..20000) {
+        check_against_reference(
+            &[var(&[n], 3.0)],
+            &|v| kernels::gelu(&v[0]).unwrap(),
+            &|v| reference::gelu(&v[0]).unwrap(),
+        )?;
+    }
+}
+
+#[test]
+fn kernels_match_finite_differences() {
+    check_finite_differences(&[var(&[2, 9, 3 * 2 * 4], 1.0)], &|x| {
+        kernels::causal_attention(&x[0], 2).unwrap()
+    });
+    check_finite_differences(
+        &[var(&[7, 16], 1.0), var(&[16], 1.0), var(&[16], 1.0)],
+        &|v| kernels::layer_norm(&v[0], &v[1], &v[2], 1e-5).unwrap(),
+    );
+    check_finite_differences(&[var(&[5, 11], 1.0)], &|v| {
+        kernels::softmax_last_dim(&v[0]).unwrap()
+    });
+    check_finite_differences(&[var(&[300], 2.0)], &|v| kernels::gelu(&v[0]).unwrap());
+}
+
+#[test]
+fn attention_probs_are_causal_distributions() {
+    let qkv = Tensor::randn(0f32, 1.0, (2, 6, 3 * 8), &Device::Cpu).unwrap();
+    let p = kernels::attention_probs(&qkv, 2).unwrap();
+    assert_eq!(p.dims(), &[2, 2, 6, 6]);
+    let rows = p.to_vec3::<f32>().err();
+    assert!(rows.is_some(), "4-D");
+    let p = p.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    for row in 0..2 * 2 * 6 {
+        let i = row % 6;
+        let r = &p[row * 6..(row + 1) * 6];
+        assert!((r.iter().sum::<f32>() - 1.0).abs() < 1e-5);
+        assert!(r[i + 1..].iter().all(|&x| x == 0.0));
+    }
+}
+
+#[test]
+fn bad_inputs_are_errors() {
+    let dev = Device::Cpu;
+    let x = Tensor::zeros((2, 5, 7), DType::F32, &dev).unwrap();
+    assert!(
+        kernels::causal_attention(&x, 2).is_err(),
+        "7 does not split into q, k, v"
+    );
+    let x = Tensor::zeros((2, 5, 12), DType::F32, &dev).unwrap();
+    assert!(
+        kernels::causal_attention(&x, 3).is_err(),
+        "d_model 4 does not split into 3 heads"
+    );
+    let w = Tensor::ones(5, DType::F32, &dev).unwrap();
+    assert!(kernels::layer_norm(&x, &w, &w, 1e-5).is_err());
+    let x64 = Tensor::zeros((2, 3), DType::F64, &dev).unwrap();
+    assert!(kernels::softmax_last_dim(&x64).is_err());
+}

@@ -1,0 +1,61 @@
+//! The transformer: every parameter learns, and fused and plain kernels agree.
+
+use candle_core::{DType, Device, Tensor};
+use candle_nn::{VarBuilder, VarMap};
+use madt_model::{Kernels, transformer};
+
+fn net(varmap: &VarMap) -> madt_model::Transformer {
+    let vb = VarBuilder::from_varmap(varmap, DType::F32, &Device::Cpu);
+    transformer(16, 2, 2, 4, vb.pp("t")).unwrap()
+}
+
+#[test]
+fn every_parameter_receives_a_finite_nonzero_gradient() {
+    for k in [Kernels::Fused, Kernels::Plain] {
+        let varmap = VarMap::new();
+        let t = net(&varmap);
+        let x = Tensor::randn(0f32, 1.0, (3, 9, 16), &Device::Cpu).unwrap();
+        let (y, _) = t.forward(&x, k, false).unwrap();
+        let r = Tensor::randn(0f32, 1.0, y.shape(), &Device::Cpu).unwrap();
+        let grads = (y * r).unwrap().sum_all().unwrap().backward().unwrap();
+        let data = varmap.data().lock().unwrap();
+        assert_eq!(
+            data.len(),
+            2 * 12 + 2,
+            "12 tensors per block and the final norm"
+        );
+        for (name, var) in data.iter() {
+            let g = grads
+                .get(var.as_tensor())
+                .unwrap_or_else(|| panic!("{k:?}: `{name}` got no gradient"));
+            let g = g.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            assert!(
+                g.iter().all(|x| x.is_finite()),
+                "{k:?}: `{name}` has a non-finite gradient"
+            );
+            assert!(
+                g.iter().any(|x| *x != 0.0),
+                "{k:?}: `{name}` has an all-zero gradient"
+            );
+        }
+    }
+}
+
+#[test]
+fn fused_and_plain_agree() {
+    let varmap = VarMap::new();
+    let t = net(&varmap);
+    let x = Tensor::randn(0f32, 1.0, (2, 7, 16), &Device::Cpu).unwrap();
+    let (a, pa) = t.forward(&x, Kernels::Fused, true).unwrap();
+    let (b, _) = t.forward(&x, Kernels::Plain, false).unwrap();
+    let diff = (a - b)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap();
+    assert!(diff < 1e-4, "max difference {diff}");
+    assert_eq!(pa.unwrap().dims(), &[2, 2, 7, 7]);
+}
