@@ -16,6 +16,52 @@ pub enum AgentMode {
     Independent,
 }
 
+/// The action space the heads produce.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum ActionKind {
+    /// `n` discrete actions: categorical head with availability masks.
+    Discrete {
+        /// Number of actions.
+        n: usize,
+    },
+    /// A `dim`-dimensional box: Gaussian head with bounded log-std.
+    Continuous {
+        /// Action dimensions per agent.
+        dim: usize,
+    },
+}
+
+/// The sizes of the task a model is built for (from the environment's spec).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DtTask {
+    /// Agents `N`.
+    pub n_agents: usize,
+    /// Per-agent observation size (padded to the largest agent's).
+    pub obs_dim: usize,
+    /// Actions.
+    pub action: ActionKind,
+    /// Safety kinds `S`.
+    pub n_safety: usize,
+}
+
+impl DtTask {
+    /// Checks that every size is positive.
+    pub fn validate(&self) -> Result<()> {
+        let action = match self.action {
+            ActionKind::Discrete { n } => n,
+            ActionKind::Continuous { dim } => dim,
+        };
+        if self.n_agents == 0 || self.obs_dim == 0 || action == 0 || self.n_safety == 0 {
+            return Err(ModelError::InvalidConfig(format!(
+                "every task size must be > 0: {self:?}"
+            )));
+        }
+        Ok(())
+    }
+}
+
 /// Architecture and conditioning switches. Task sizes (agents, observation and action
 /// spaces, safety kinds) come from the environment's spec when the model is built.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -6,6 +6,23 @@ pub enum ModelError {
     /// A configuration value out of range, or values that contradict each other.
     #[error("invalid model config: {0}")]
     InvalidConfig(String),
+    /// A checkpoint that does not fit the model: a missing, extra or mis-shaped tensor, or an
+    /// unreadable file.
+    #[error("checkpoint {}: {what}", path.display())]
+    Checkpoint {
+        /// The checkpoint file or directory.
+        path: std::path::PathBuf,
+        /// What is wrong (names the tensor).
+        what: String,
+    },
+    /// A batch tensor of the wrong shape or dtype.
+    #[error("input `{name}`: {message}")]
+    Input {
+        /// Argument name.
+        name: &'static str,
+        /// What is wrong.
+        message: String,
+    },
     /// An error from candle.
     #[error(transparent)]
     Candle(#[from] candle_core::Error),

@@ -1,13 +1,17 @@
 #![doc = include_str!("../README.md")]
 #![warn(missing_docs)]
 
+mod checkpoint;
 mod config;
+mod dt;
 mod error;
 pub mod kernels;
 mod layers;
 mod transformer;
 
-pub use config::{AgentMode, DtConfig};
+pub use checkpoint::{load_checkpoint, save_checkpoint};
+pub use config::{ActionKind, AgentMode, DtConfig, DtTask};
+pub use dt::{DecisionTransformer, DtInput, DtOutput, decision_transformer, masked_logits};
 pub use error::{ModelError, Result};
 pub use layers::{Kernels, LayerNorm, layer_norm, linear};
 pub use transformer::{Block, Transformer, block, transformer};

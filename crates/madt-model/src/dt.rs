@@ -1,0 +1,322 @@
+//! The multi-agent Decision Transformer of SO2-MADT.
+//!
+//! Per timestep the sequence holds `[RTG_t, STG_t, o_t^{p1}, a_t^{p1}, ..., o_t^{pN}, a_t^{pN}]`
+//! (agents in their acting order), followed by the conditioning tokens of the step after the
+//! window, so that every step has a value query that sees all of its actions. Each token is its
+//! modality's embedding plus a learned timestep embedding, plus an agent-identity embedding on
+//! agent tokens. One causal mask: agent `p_k`'s action is predicted from its observation token
+//! and sees the history, the conditioning and the actions already chosen by `p_1..p_{k-1}`.
+//!
+//! Heads: action on observation tokens (categorical under the availability mask, or Gaussian),
+//! per-agent Q on action tokens, value on each step's STG token (RTG without STG), expected
+//! cost per safety kind on action tokens.
+//!
+//! In [`AgentMode::Independent`] (MADT) every agent has its own sequence `[RTG, STG, o, a]`
+//! per step and sees no other agent.
+
+use candle_core::{D, DType, Module, Result as CResult, Tensor};
+use candle_nn::{Embedding, Init, Linear, VarBuilder};
+
+use crate::config::{ActionKind, AgentMode, DtConfig, DtTask};
+use crate::layers::{Kernels, LayerNorm, apply, layer_norm, linear};
+use crate::transformer::{Transformer, transformer};
+use crate::{ModelError, Result};
+
+/// One batch of windows, agents in acting order.
+#[derive(Debug, Clone, Copy)]
+pub struct DtInput<'a> {
+    /// `[B, K, N, obs_dim]` f32.
+    pub obs: &'a Tensor,
+    /// `[B, K, N]` u32 (discrete) or `[B, K, N, dim]` f32 (continuous).
+    pub actions: &'a Tensor,
+    /// `[B, K]` f32 scaled return-to-go.
+    pub rtg: &'a Tensor,
+    /// `[B, K, S]` f32 normalised STG.
+    pub stg: &'a Tensor,
+    /// `[B, K]` u32 step index in the episode.
+    pub timesteps: &'a Tensor,
+    /// `[B]` f32 return-to-go of the step after the window.
+    pub next_rtg: &'a Tensor,
+    /// `[B, S]` f32 STG of the step after the window.
+    pub next_stg: &'a Tensor,
+    /// `[B, N]` u32 agent id at each acting position (the priority order).
+    pub agent_ids: &'a Tensor,
+}
+
+/// What the model predicts.
+#[derive(Debug, Clone)]
+pub struct DtOutput {
+    /// `[B, K, N, n]` action logits (discrete) or `[B, K, N, dim]` Gaussian means.
+    pub action: Tensor,
+    /// `[B, K, N, dim]` Gaussian log standard deviations, bounded (continuous only).
+    pub log_std: Option<Tensor>,
+    /// `[B, K, N]` Q of each agent's action.
+    pub q: Tensor,
+    /// `[B, K + 1]` value of each step (and of the step after the window).
+    pub value: Tensor,
+    /// `[B, K, N, S]` expected cost from each agent's action on.
+    pub cost: Tensor,
+    /// Last layer's attention probabilities `[B', heads, tokens, tokens]`, when asked
+    /// (`B' = B` joint, `B * N` independent).
+    pub attention: Option<Tensor>,
+}
+
+/// The model. Tensors under `vb`: `embed.{rtg,stg,obs,action,time,agent}`, `embed_ln`,
+/// `transformer`, `head.{action,log_std,q,value,cost}`.
+#[derive(Debug, Clone)]
+pub struct DecisionTransformer {
+    config: DtConfig,
+    task: DtTask,
+    rtg: Linear,
+    stg: Option<Linear>,
+    obs: Linear,
+    action_discrete: Option<Embedding>,
+    action_continuous: Option<Linear>,
+    time: Embedding,
+    agent: Embedding,
+    embed_ln: LayerNorm,
+    transformer: Transformer,
+    action_head: Linear,
+    log_std_head: Option<Linear>,
+    q_head: Linear,
+    value_head: Linear,
+    cost_head: Linear,
+}
+
+fn embedding(n: usize, d: usize, vb: VarBuilder) -> CResult<Embedding> {
+    let w = vb.get_with_hints(
+        (n, d),
+        "weight",
+        Init::Randn {
+            mean: 0.0,
+            stdev: 0.02,
+        },
+    )?;
+    Ok(Embedding::new(w, d))
+}
+
+/// Builds the model for `task` with architecture `config`.
+pub fn decision_transformer(
+    config: &DtConfig,
+    task: &DtTask,
+    vb: VarBuilder,
+) -> Result<DecisionTransformer> {
+    config.validate()?;
+    task.validate()?;
+    let d = config.d_model;
+    let e = vb.pp("embed");
+    let h = vb.pp("head");
+    let (action_discrete, action_continuous, out_dim) = match task.action {
+        ActionKind::Discrete { n } => (Some(embedding(n, d, e.pp("action"))?), None, n),
+        ActionKind::Continuous { dim } => (None, Some(linear(dim, d, e.pp("action"))?), dim),
+    };
+    Ok(DecisionTransformer {
+        config: config.clone(),
+        task: *task,
+        rtg: linear(1, d, e.pp("rtg"))?,
+        stg: if config.use_stg {
+            Some(linear(task.n_safety, d, e.pp("stg"))?)
+        } else {
+            None
+        },
+        obs: linear(task.obs_dim, d, e.pp("obs"))?,
+        action_discrete,
+        action_continuous,
+        time: embedding(config.max_timestep, d, e.pp("time"))?,
+        agent: embedding(task.n_agents, d, e.pp("agent"))?,
+        embed_ln: layer_norm(d, vb.pp("embed_ln"))?,
+        transformer: transformer(
+            d,
+            config.n_layers,
+            config.n_heads,
+            config.mlp_ratio,
+            vb.pp("transformer"),
+        )?,
+        action_head: linear(d, out_dim, h.pp("action"))?,
+        log_std_head: match task.action {
+            ActionKind::Continuous { dim } => Some(linear(d, dim, h.pp("log_std"))?),
+            ActionKind::Discrete { .. } => None,
+        },
+        q_head: linear(d, 1, h.pp("q"))?,
+        value_head: linear(d, 1, h.pp("value"))?,
+        cost_head: linear(d, task.n_safety, h.pp("cost"))?,
+    })
+}
+
+fn check(name: &'static str, t: &Tensor, dims: &[usize]) -> Result<()> {
+    if t.dims() != dims {
+        return Err(ModelError::Input {
+            name,
+            message: format!("shape {:?}, expected {dims:?}", t.dims()),
+        });
+    }
+    Ok(())
+}
+
+impl DecisionTransformer {
+    /// The architecture.
+    pub fn config(&self) -> &DtConfig {
+        &self.config
+    }
+
+    /// The task sizes.
+    pub fn task(&self) -> &DtTask {
+        &self.task
+    }
+
+    /// Runs the model on a batch of windows.
+    ///
+    /// # Shapes
+    /// See [`DtInput`] and [`DtOutput`]; `K <= config.context_len`.
+    pub fn forward(
+        &self,
+        x: &DtInput<'_>,
+        kernels: Kernels,
+        want_attention: bool,
+    ) -> Result<DtOutput> {
+        let (b, k, n, o) = x.obs.dims4()?;
+        let t = &self.task;
+        let s = t.n_safety;
+        if n != t.n_agents || o != t.obs_dim || k > self.config.context_len || k == 0 {
+            return Err(ModelError::Input {
+                name: "obs",
+                message: format!(
+                    "shape {:?}, expected [B, K <= {}, {}, {}]",
+                    x.obs.dims(),
+                    self.config.context_len,
+                    t.n_agents,
+                    t.obs_dim
+                ),
+            });
+        }
+        check("rtg", x.rtg, &[b, k])?;
+        check("stg", x.stg, &[b, k, s])?;
+        check("timesteps", x.timesteps, &[b, k])?;
+        check("next_rtg", x.next_rtg, &[b])?;
+        check("next_stg", x.next_stg, &[b, s])?;
+        check("agent_ids", x.agent_ids, &[b, n])?;
+        let d = self.config.d_model;
+
+        // Embeddings, each [B, K, *, d].
+        let time = self.time.forward(x.timesteps)?.unsqueeze(2)?; // [B, K, 1, d]
+        let next_time = (x.timesteps.narrow(1, k - 1, 1)? + 1.0)?
+            .clamp(0f64, (self.config.max_timestep - 1) as f64)?;
+        let next_time = self.time.forward(&next_time.to_dtype(DType::U32)?)?; // [B, 1, d]
+        let agent = self.agent.forward(x.agent_ids)?.unsqueeze(1)?; // [B, 1, N, d]
+        let rtg = apply(&self.rtg, &x.rtg.unsqueeze(2)?, kernels)?.unsqueeze(2)?; // [B, K, 1, d]
+        let obs = apply(&self.obs, x.obs, kernels)?.broadcast_add(&agent)?;
+        let act = match (&self.action_discrete, &self.action_continuous) {
+            (Some(e), _) => {
+                check("actions", x.actions, &[b, k, n])?;
+                e.forward(x.actions)?
+            }
+            (_, Some(l)) => apply(l, x.actions, kernels)?,
+            _ => unreachable!("one action embedding exists"),
+        }
+        .broadcast_add(&agent)?;
+        let mut cond = vec![rtg];
+        if let Some(stg) = &self.stg {
+            cond.push(apply(stg, x.stg, kernels)?.unsqueeze(2)?);
+        }
+        let c = cond.len();
+        let next_rtg = apply(&self.rtg, &x.next_rtg.reshape((b, 1, 1))?, kernels)?; // [B, 1, d]
+        let mut next_cond = vec![next_rtg];
+        if let Some(stg) = &self.stg {
+            next_cond.push(apply(stg, &x.next_stg.unsqueeze(1)?, kernels)?);
+        }
+        let next_cond = Tensor::cat(&next_cond, 1)?.broadcast_add(&next_time)?; // [B, c, d]
+        let cond = Tensor::cat(&cond, 2)?; // [B, K, c, d]
+
+        // Token sequences and the transformer.
+        let (seqs, per_step) = match self.config.agent_mode {
+            AgentMode::Joint => {
+                let agents = Tensor::stack(&[&obs, &act], 3)?.reshape((b, k, 2 * n, d))?;
+                let steps = Tensor::cat(&[&cond, &agents], 2)?.broadcast_add(&time)?; // [B, K, c + 2N, d]
+                let p = c + 2 * n;
+                (
+                    Tensor::cat(&[&steps.reshape((b, k * p, d))?, &next_cond], 1)?,
+                    p,
+                )
+            }
+            AgentMode::Independent => {
+                // [B, K, N, c + 2, d] -> [B * N, K * (c + 2), d]
+                let cond_n = cond.unsqueeze(2)?.broadcast_as((b, k, n, c, d))?;
+                let own = Tensor::stack(&[&obs, &act], 3)?; // [B, K, N, 2, d]
+                let steps = Tensor::cat(&[&cond_n, &own], 3)?.broadcast_add(&time.unsqueeze(3)?)?;
+                let p = c + 2;
+                let steps = steps.permute((0, 2, 1, 3, 4))?.reshape((b * n, k * p, d))?;
+                let next_n = next_cond
+                    .unsqueeze(1)?
+                    .broadcast_as((b, n, c, d))?
+                    .reshape((b * n, c, d))?;
+                (Tensor::cat(&[&steps, &next_n], 1)?, p)
+            }
+        };
+        let seqs = self.embed_ln.forward(&seqs.contiguous()?, kernels)?;
+        let (h, attention) = self.transformer.forward(&seqs, kernels, want_attention)?;
+
+        // Token outputs back to [B, K, N, 2, d] (observation, action) and the value tokens.
+        let (agents_out, value_tokens) = match self.config.agent_mode {
+            AgentMode::Joint => {
+                let steps = h.narrow(1, 0, k * per_step)?.reshape((b, k, per_step, d))?;
+                let agents = steps.narrow(2, c, 2 * n)?.reshape((b, k, n, 2, d))?;
+                let values = steps.narrow(2, c - 1, 1)?.squeeze(2)?; // [B, K, d]
+                let last = h.narrow(1, k * per_step + c - 1, 1)?; // [B, 1, d]
+                (agents, Tensor::cat(&[&values, &last], 1)?)
+            }
+            AgentMode::Independent => {
+                let steps = h
+                    .narrow(1, 0, k * per_step)?
+                    .reshape((b, n, k, per_step, d))?;
+                let agents = steps.narrow(3, c, 2)?.permute((0, 2, 1, 3, 4))?; // [B, K, N, 2, d]
+                // Every agent's sequence has its own value query: average them per step.
+                let values = steps.narrow(3, c - 1, 1)?.squeeze(3)?.mean(1)?; // [B, K, d]
+                let last = h
+                    .narrow(1, k * per_step + c - 1, 1)?
+                    .reshape((b, n, 1, d))?
+                    .mean(1)?;
+                (agents, Tensor::cat(&[&values, &last], 1)?)
+            }
+        };
+        let obs_tokens = agents_out.narrow(3, 0, 1)?.squeeze(3)?.contiguous()?;
+        let act_tokens = agents_out.narrow(3, 1, 1)?.squeeze(3)?.contiguous()?;
+        let action = apply(&self.action_head, &obs_tokens, kernels)?;
+        let log_std = match &self.log_std_head {
+            Some(head) => {
+                // tanh into [log_std_min, log_std_max] (ODT's bounded log-std).
+                let (lo, hi) = (
+                    f64::from(self.config.log_std_min),
+                    f64::from(self.config.log_std_max),
+                );
+                let raw = apply(head, &obs_tokens, kernels)?.tanh()?;
+                Some(((raw + 1.0)? * (0.5 * (hi - lo)))?.affine(1.0, lo)?)
+            }
+            None => None,
+        };
+        Ok(DtOutput {
+            action,
+            log_std,
+            q: apply(&self.q_head, &act_tokens, kernels)?.squeeze(D::Minus1)?,
+            value: apply(&self.value_head, &value_tokens.contiguous()?, kernels)?
+                .squeeze(D::Minus1)?,
+            cost: apply(&self.cost_head, &act_tokens, kernels)?,
+            attention,
+        })
+    }
+}
+
+/// Logits with unavailable actions at `-inf`, so their probability is exactly 0. Rows with no
+/// available action at all (padding) are left unmasked, so they stay finite.
+///
+/// # Shapes
+/// - `logits`: `[..., n]` f32; `avail`: `[..., n]` u8 (nonzero = available)
+pub fn masked_logits(logits: &Tensor, avail: &Tensor) -> Result<Tensor> {
+    let avail = avail.to_dtype(DType::U8)?;
+    let any = avail
+        .to_dtype(DType::F32)?
+        .sum_keepdim(D::Minus1)?
+        .gt(0.0)?;
+    let keep = avail.broadcast_maximum(&any.eq(0.0)?.to_dtype(DType::U8)?)?;
+    let neg = Tensor::full(f32::NEG_INFINITY, logits.shape(), logits.device())?;
+    Ok(keep.where_cond(logits, &neg)?)
+}

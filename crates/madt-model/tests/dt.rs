@@ -1,0 +1,337 @@
+//! The Decision Transformer: gradients reach every parameter, the causal structure of the
+//! token layout holds, masks are exact, checkpoints round-trip and refuse what does not fit.
+
+use candle_core::{DType, Device, IndexOp, Tensor};
+use candle_nn::{VarBuilder, VarMap};
+use madt_model::{
+    ActionKind, AgentMode, DecisionTransformer, DtConfig, DtInput, DtTask, Kernels, ModelError,
+    decision_transformer, load_checkpoint, masked_logits, save_checkpoint,
+};
+
+const B: usize = 2;
+const K: usize = 3;
+const N: usize = 3;
+const O: usize = 5;
+const A: usize = 4;
+const S: usize = 2;
+
+fn config(mode: AgentMode, use_stg: bool) -> DtConfig {
+    DtConfig {
+        d_model: 16,
+        n_layers: 2,
+        n_heads: 2,
+        context_len: K,
+        max_timestep: 50,
+        agent_mode: mode,
+        use_stg,
+        ..DtConfig::so2_base()
+    }
+}
+
+fn task(action: ActionKind) -> DtTask {
+    DtTask {
+        n_agents: N,
+        obs_dim: O,
+        action,
+        n_safety: S,
+    }
+}
+
+struct Inputs {
+    obs: Tensor,
+    actions: Tensor,
+    rtg: Tensor,
+    stg: Tensor,
+    timesteps: Tensor,
+    next_rtg: Tensor,
+    next_stg: Tensor,
+    agent_ids: Tensor,
+}
+
+impl Inputs {
+    fn new(continuous: bool) -> Self {
+        let dev = Device::Cpu;
+        let actions = if continuous {
+            Tensor::randn(0f32, 1.0, (B, K, N, 2), &dev).unwrap()
+        } else {
+            Tensor::from_vec(
+                (0..B * K * N).map(|i| (i % A) as u32).collect::<Vec<_>>(),
+                (B, K, N),
+                &dev,
+            )
+            .unwrap()
+        };
+        Self {
+            obs: Tensor::randn(0f32, 1.0, (B, K, N, O), &dev).unwrap(),
+            actions,
+            rtg: Tensor::randn(0f32, 1.0, (B, K), &dev).unwrap(),
+            stg: Tensor::rand(0f32, 1.0, (B, K, S), &dev).unwrap(),
+            timesteps: Tensor::from_vec(
+                (0..B * K).map(|i| (i % K) as u32 + 4).collect::<Vec<_>>(),
+                (B, K),
+                &dev,
+            )
+            .unwrap(),
+            next_rtg: Tensor::randn(0f32, 1.0, B, &dev).unwrap(),
+            next_stg: Tensor::rand(0f32, 1.0, (B, S), &dev).unwrap(),
+            agent_ids: Tensor::from_vec(vec![2u32, 0, 1, 0, 1, 2], (B, N), &dev).unwrap(),
+        }
+    }
+
+    fn view(&self) -> DtInput<'_> {
+        DtInput {
+            obs: &self.obs,
+            actions: &self.actions,
+            rtg: &self.rtg,
+            stg: &self.stg,
+            timesteps: &self.timesteps,
+            next_rtg: &self.next_rtg,
+            next_stg: &self.next_stg,
+            agent_ids: &self.agent_ids,
+        }
+    }
+}
+
+fn build(cfg: &DtConfig, t: &DtTask) -> (DecisionTransformer, VarMap) {
+    let varmap = VarMap::new();
+    let vb = VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
+    (decision_transformer(cfg, t, vb).unwrap(), varmap)
+}
+
+#[test]
+fn every_parameter_receives_a_finite_nonzero_gradient() {
+    let cases = [
+        (AgentMode::Joint, true, ActionKind::Discrete { n: A }),
+        (AgentMode::Joint, false, ActionKind::Discrete { n: A }),
+        (AgentMode::Independent, true, ActionKind::Discrete { n: A }),
+        (AgentMode::Joint, true, ActionKind::Continuous { dim: 2 }),
+    ];
+    for (mode, stg, action) in cases {
+        let continuous = matches!(action, ActionKind::Continuous { .. });
+        let (model, varmap) = build(&config(mode, stg), &task(action));
+        let x = Inputs::new(continuous);
+        let out = model.forward(&x.view(), Kernels::Fused, false).unwrap();
+        let target = |t: &Tensor| Tensor::randn(0f32, 1.0, t.shape(), &Device::Cpu).unwrap();
+        let mse = |t: &Tensor| (t - target(t)).unwrap().sqr().unwrap().mean_all().unwrap();
+        let policy = if continuous {
+            let std = out.log_std.as_ref().unwrap();
+            ((&out.action - &x.actions).unwrap().sqr().unwrap() + std)
+                .unwrap()
+                .mean_all()
+                .unwrap()
+        } else {
+            let logits = out.action.reshape((B * K * N, A)).unwrap();
+            candle_nn::loss::cross_entropy(&logits, &x.actions.flatten_all().unwrap()).unwrap()
+        };
+        let loss = (policy + mse(&out.q) + mse(&out.value) + mse(&out.cost)).unwrap();
+        let grads = loss.backward().unwrap();
+        let data = varmap.data().lock().unwrap();
+        for (name, var) in data.iter() {
+            let g = grads
+                .get(var.as_tensor())
+                .unwrap_or_else(|| panic!("{mode:?}/{stg}: `{name}` got no gradient"));
+            let g = g.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            assert!(
+                g.iter().all(|v| v.is_finite()),
+                "`{name}`: non-finite gradient"
+            );
+            assert!(
+                g.iter().any(|v| *v != 0.0),
+                "{mode:?}/{stg}: `{name}` has an all-zero gradient"
+            );
+        }
+        assert_eq!(out.value.dims(), &[B, K + 1]);
+        assert_eq!(out.cost.dims(), &[B, K, N, S]);
+        assert_eq!(out.q.dims(), &[B, K, N]);
+    }
+}
+
+fn logits_of(model: &DecisionTransformer, x: &Inputs) -> (Tensor, Tensor) {
+    let out = model.forward(&x.view(), Kernels::Fused, false).unwrap();
+    (out.action, out.value)
+}
+
+fn changed(a: &Tensor, b: &Tensor) -> bool {
+    (a - b)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap()
+        > 1e-6
+}
+
+#[test]
+fn the_causal_structure_of_the_token_layout() {
+    let (model, _) = build(
+        &config(AgentMode::Joint, true),
+        &task(ActionKind::Discrete { n: A }),
+    );
+    let x = Inputs::new(false);
+    let (logits, value) = logits_of(&model, &x);
+    // Change the action of the agent acting second at step 1 of batch row 0.
+    let mut actions = x.actions.to_vec3::<u32>().unwrap();
+    actions[0][1][1] = (actions[0][1][1] + 1) % A as u32;
+    let y = Inputs {
+        actions: Tensor::new(actions, &Device::Cpu).unwrap(),
+        obs: x.obs.clone(),
+        rtg: x.rtg.clone(),
+        stg: x.stg.clone(),
+        timesteps: x.timesteps.clone(),
+        next_rtg: x.next_rtg.clone(),
+        next_stg: x.next_stg.clone(),
+        agent_ids: x.agent_ids.clone(),
+    };
+    let (logits2, value2) = logits_of(&model, &y);
+    let at = |l: &Tensor, t: usize, agent: usize| l.i((0, t, agent)).unwrap();
+    assert!(
+        !changed(&at(&logits, 1, 0), &at(&logits2, 1, 0)),
+        "the first agent cannot see later actions of its step"
+    );
+    assert!(
+        !changed(&at(&logits, 1, 1), &at(&logits2, 1, 1)),
+        "an agent's action is predicted without it"
+    );
+    assert!(
+        changed(&at(&logits, 1, 2), &at(&logits2, 1, 2)),
+        "the third agent sees the second's action"
+    );
+    assert!(
+        changed(&at(&logits, 2, 0), &at(&logits2, 2, 0)),
+        "later steps see it"
+    );
+    assert!(
+        !changed(&value.i((0, 1)).unwrap(), &value2.i((0, 1)).unwrap()),
+        "the value of a step precedes its actions"
+    );
+    assert!(
+        changed(&value.i((0, 2)).unwrap(), &value2.i((0, 2)).unwrap()),
+        "the next step's value query sees them"
+    );
+    assert!(
+        !changed(&logits.i(1).unwrap(), &logits2.i(1).unwrap()),
+        "other batch rows are untouched"
+    );
+
+    // Independent agents see nobody else.
+    let (model, _) = build(
+        &config(AgentMode::Independent, true),
+        &task(ActionKind::Discrete { n: A }),
+    );
+    let (l1, _) = logits_of(&model, &x);
+    let (l2, _) = logits_of(&model, &y);
+    assert!(!changed(&at(&l1, 1, 2), &at(&l2, 1, 2)) && !changed(&at(&l1, 2, 0), &at(&l2, 2, 0)));
+    assert!(
+        changed(&at(&l1, 2, 1), &at(&l2, 2, 1)),
+        "an agent sees its own past actions"
+    );
+}
+
+#[test]
+fn masked_actions_get_probability_exactly_zero() {
+    let dev = Device::Cpu;
+    let logits = Tensor::randn(0f32, 1.0, (3, 4), &dev).unwrap();
+    let avail = Tensor::new(&[[1u8, 0, 1, 0], [0, 0, 0, 1], [0, 0, 0, 0]], &dev).unwrap();
+    let p = madt_model::kernels::softmax_last_dim(&masked_logits(&logits, &avail).unwrap())
+        .unwrap()
+        .to_vec2::<f32>()
+        .unwrap();
+    assert_eq!((p[0][1], p[0][3], p[1][0]), (0.0, 0.0, 0.0));
+    assert_eq!(p[1][3], 1.0);
+    assert!(
+        p[2].iter().all(|x| x.is_finite() && *x > 0.0),
+        "padding rows stay finite"
+    );
+}
+
+#[test]
+fn checkpoints_round_trip_and_refuse_what_does_not_fit() {
+    let dir = std::env::temp_dir().join(format!("madt-model-ckpt-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let t = task(ActionKind::Discrete { n: A });
+    let (model, varmap) = build(&config(AgentMode::Joint, true), &t);
+    save_checkpoint(&dir, &model, &varmap).unwrap();
+    let (loaded, _) = load_checkpoint(&dir, Some(&t), &Device::Cpu).unwrap();
+    let x = Inputs::new(false);
+    assert!(!changed(
+        &logits_of(&model, &x).0,
+        &logits_of(&loaded, &x).0
+    ));
+
+    let other = DtTask { n_agents: 5, ..t };
+    assert!(matches!(
+        load_checkpoint(&dir, Some(&other), &Device::Cpu),
+        Err(ModelError::Checkpoint { .. })
+    ));
+
+    let weights = dir.join("model.safetensors");
+    let mut tensors = candle_core::safetensors::load(&weights, &Device::Cpu).unwrap();
+    let original = tensors.clone();
+    tensors.remove("head.q.bias");
+    candle_core::safetensors::save(&tensors, &weights).unwrap();
+    let e = load_checkpoint(&dir, None, &Device::Cpu)
+        .err()
+        .expect("refused")
+        .to_string();
+    assert!(e.contains("`head.q.bias` is missing"), "{e}");
+
+    let mut tensors = original.clone();
+    tensors.insert(
+        "head.extra".into(),
+        Tensor::zeros(3, DType::F32, &Device::Cpu).unwrap(),
+    );
+    candle_core::safetensors::save(&tensors, &weights).unwrap();
+    let e = load_checkpoint(&dir, None, &Device::Cpu)
+        .err()
+        .expect("refused")
+        .to_string();
+    assert!(e.contains("`head.extra` is not part of this model"), "{e}");
+
+    let mut tensors = original.clone();
+    tensors.insert(
+        "embed.obs.weight".into(),
+        Tensor::zeros((16, 6), DType::F32, &Device::Cpu).unwrap(),
+    );
+    candle_core::safetensors::save(&tensors, &weights).unwrap();
+    let e = load_checkpoint(&dir, None, &Device::Cpu)
+        .err()
+        .expect("refused")
+        .to_string();
+    assert!(e.contains("`embed.obs.weight`"), "{e}");
+
+    std::fs::write(dir.join("config.json"), "{\"config\": {}}").unwrap();
+    assert!(matches!(
+        load_checkpoint(&dir, None, &Device::Cpu),
+        Err(ModelError::Checkpoint { .. })
+    ));
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+#[test]
+fn bad_inputs_are_typed_errors() {
+    let (model, _) = build(
+        &config(AgentMode::Joint, true),
+        &task(ActionKind::Discrete { n: A }),
+    );
+    let x = Inputs::new(false);
+    let bad = Tensor::zeros((B, K + 1), DType::F32, &Device::Cpu).unwrap();
+    let v = DtInput {
+        rtg: &bad,
+        ..x.view()
+    };
+    assert!(matches!(
+        model.forward(&v, Kernels::Fused, false),
+        Err(ModelError::Input { name: "rtg", .. })
+    ));
+    let obs = Tensor::zeros((B, K, N, O + 1), DType::F32, &Device::Cpu).unwrap();
+    let v = DtInput {
+        obs: &obs,
+        ..x.view()
+    };
+    assert!(matches!(
+        model.forward(&v, Kernels::Fused, false),
+        Err(ModelError::Input { name: "obs", .. })
+    ));
+}
