@@ -14,10 +14,11 @@
 //! In [`AgentMode::Independent`] (MADT) every agent has its own sequence `[RTG, STG, o, a]`
 //! per step and sees no other agent.
 
-use candle_core::{D, DType, Module, Result as CResult, Tensor};
+use candle_core::{D, DType, Device, Module, Result as CResult, Tensor};
 use candle_nn::{Embedding, Init, Linear, VarBuilder};
 
 use crate::config::{ActionKind, AgentMode, DtConfig, DtTask};
+use crate::decode::{ActionDistribution, ActionInput, ActionValue};
 use crate::layers::{Kernels, LayerNorm, apply, layer_norm, linear};
 use crate::transformer::{Transformer, transformer};
 use crate::{ModelError, Result};
@@ -151,6 +152,12 @@ fn check(name: &'static str, t: &Tensor, dims: &[usize]) -> Result<()> {
         });
     }
     Ok(())
+}
+
+impl DecisionTransformer {
+    pub(crate) fn transformer_ref(&self) -> &Transformer {
+        &self.transformer
+    }
 }
 
 impl DecisionTransformer {
@@ -319,4 +326,130 @@ pub fn masked_logits(logits: &Tensor, avail: &Tensor) -> Result<Tensor> {
     let keep = avail.broadcast_maximum(&any.eq(0.0)?.to_dtype(DType::U8)?)?;
     let neg = Tensor::full(f32::NEG_INFINITY, logits.shape(), logits.device())?;
     Ok(keep.where_cond(logits, &neg)?)
+}
+
+/// Single-token pieces of the forward, for the incremental decoder.
+impl DecisionTransformer {
+    pub(crate) fn embed_norm(&self, token: &Tensor) -> Result<Tensor> {
+        Ok(self.embed_ln.forward(token, Kernels::Fused)?)
+    }
+
+    pub(crate) fn time_of(&self, timestep: u32, device: &Device) -> Result<Tensor> {
+        let t = timestep.min(self.config().max_timestep as u32 - 1);
+        Ok(self.time.forward(&Tensor::new(&[[t]], device)?)?) // [1, 1, d]
+    }
+
+    pub(crate) fn embed_conditioning(
+        &self,
+        rtg: f32,
+        stg: &[f32],
+        timestep: u32,
+        device: &Device,
+    ) -> Result<Vec<Tensor>> {
+        let time = self.time_of(timestep, device)?;
+        let mut tokens =
+            vec![(apply(&self.rtg, &Tensor::new(&[[[rtg]]], device)?, Kernels::Fused)? + &time)?];
+        if let Some(l) = &self.stg {
+            let stg = Tensor::from_vec(stg.to_vec(), (1, 1, stg.len()), device)?;
+            tokens.push((apply(l, &stg, Kernels::Fused)? + &time)?);
+        }
+        Ok(tokens)
+    }
+
+    pub(crate) fn agent_of(&self, agent: usize, device: &Device) -> Result<Tensor> {
+        Ok(self
+            .agent
+            .forward(&Tensor::new(&[[agent as u32]], device)?)?)
+    }
+
+    pub(crate) fn embed_observation(
+        &self,
+        agent: usize,
+        obs: &[f32],
+        timestep: u32,
+        device: &Device,
+    ) -> Result<Tensor> {
+        if obs.len() != self.task().obs_dim {
+            return Err(ModelError::Input {
+                name: "obs",
+                message: format!("{} values, expected {}", obs.len(), self.task().obs_dim),
+            });
+        }
+        let o = Tensor::from_vec(obs.to_vec(), (1, 1, obs.len()), device)?;
+        Ok(
+            ((apply(&self.obs, &o, Kernels::Fused)? + self.agent_of(agent, device)?)?
+                + self.time_of(timestep, device)?)?,
+        )
+    }
+
+    pub(crate) fn embed_action(
+        &self,
+        agent: usize,
+        action: ActionInput<'_>,
+        timestep: u32,
+        device: &Device,
+    ) -> Result<Tensor> {
+        let e = match (action, self.task().action) {
+            (ActionInput::Discrete(a), ActionKind::Discrete { n }) if (a as usize) < n => self
+                .action_discrete
+                .as_ref()
+                .expect("discrete")
+                .forward(&Tensor::new(&[[a]], device)?)?,
+            (ActionInput::Continuous(v), ActionKind::Continuous { dim }) if v.len() == dim => {
+                let v = Tensor::from_vec(v.to_vec(), (1, 1, dim), device)?;
+                apply(
+                    self.action_continuous.as_ref().expect("continuous"),
+                    &v,
+                    Kernels::Fused,
+                )?
+            }
+            (a, kind) => {
+                return Err(ModelError::Input {
+                    name: "action",
+                    message: format!("{a:?} does not fit {kind:?}"),
+                });
+            }
+        };
+        Ok(((e + self.agent_of(agent, device)?)? + self.time_of(timestep, device)?)?)
+    }
+
+    pub(crate) fn value_of(&self, out: &Tensor) -> Result<Tensor> {
+        Ok(self
+            .value_head
+            .forward(&out.unsqueeze(0)?)?
+            .flatten_all()?
+            .squeeze(0)?)
+    }
+
+    pub(crate) fn action_of(&self, out: &Tensor) -> Result<ActionDistribution> {
+        let x = out.unsqueeze(0)?;
+        let action = self.action_head.forward(&x)?.squeeze(0)?;
+        let log_std = match &self.log_std_head {
+            Some(h) => {
+                let (lo, hi) = (
+                    f64::from(self.config().log_std_min),
+                    f64::from(self.config().log_std_max),
+                );
+                Some(
+                    ((h.forward(&x)?.tanh()? + 1.0)? * (0.5 * (hi - lo)))?
+                        .affine(1.0, lo)?
+                        .squeeze(0)?,
+                )
+            }
+            None => None,
+        };
+        Ok(ActionDistribution { action, log_std })
+    }
+
+    pub(crate) fn action_value_of(&self, out: &Tensor) -> Result<ActionValue> {
+        let x = out.unsqueeze(0)?;
+        Ok(ActionValue {
+            q: self.q_head.forward(&x)?.flatten_all()?.squeeze(0)?,
+            cost: self
+                .cost_head
+                .forward(&x)?
+                .squeeze(0)?
+                .to_dtype(DType::F32)?,
+        })
+    }
 }

@@ -3,6 +3,7 @@
 
 mod checkpoint;
 mod config;
+mod decode;
 mod dt;
 mod error;
 pub mod kernels;
@@ -11,7 +12,8 @@ mod transformer;
 
 pub use checkpoint::{load_checkpoint, save_checkpoint};
 pub use config::{ActionKind, AgentMode, DtConfig, DtTask};
+pub use decode::{ActionDistribution, ActionInput, ActionValue, DtDecoder};
 pub use dt::{DecisionTransformer, DtInput, DtOutput, decision_transformer, masked_logits};
 pub use error::{ModelError, Result};
 pub use layers::{Kernels, LayerNorm, layer_norm, linear};
-pub use transformer::{Block, Transformer, block, transformer};
+pub use transformer::{Block, KvCache, Transformer, block, transformer};

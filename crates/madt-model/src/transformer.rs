@@ -123,3 +123,110 @@ impl Transformer {
         Ok((self.ln_f.forward(&h, k)?, probs))
     }
 }
+
+/// The keys and values one block has seen, for incremental decoding: `[tokens, d]` each,
+/// heads as contiguous `dh`-column blocks (the layout of the fused attention).
+#[derive(Debug, Clone, Default)]
+pub struct KvCache {
+    k: Vec<f32>,
+    v: Vec<f32>,
+    tokens: usize,
+}
+
+impl KvCache {
+    /// Tokens cached.
+    pub fn len(&self) -> usize {
+        self.tokens
+    }
+
+    /// Whether nothing is cached.
+    pub fn is_empty(&self) -> bool {
+        self.tokens == 0
+    }
+
+    /// Forgets every token.
+    pub fn clear(&mut self) {
+        self.k.clear();
+        self.v.clear();
+        self.tokens = 0;
+    }
+}
+
+impl Block {
+    /// The block on `m` new tokens that follow the cached ones; appends their keys and values.
+    ///
+    /// # Shapes
+    /// - `x`: `[1, m, d]`; output: `[1, m, d]`
+    pub fn forward_cached(&self, x: &Tensor, cache: &mut KvCache) -> Result<Tensor> {
+        let (_, m, d) = x.dims3()?;
+        let qkv = apply(
+            &self.qkv,
+            &self.ln1.forward(x, Kernels::Fused)?,
+            Kernels::Fused,
+        )?;
+        let qkv = qkv.flatten_all()?.to_vec1::<f32>()?;
+        for i in 0..m {
+            let row = &qkv[i * 3 * d..(i + 1) * 3 * d];
+            cache.k.extend_from_slice(&row[d..2 * d]);
+            cache.v.extend_from_slice(&row[2 * d..]);
+        }
+        cache.tokens += m;
+        let (h, dh) = (self.n_heads, d / self.n_heads);
+        let scale = 1.0 / (dh as f32).sqrt();
+        let total = cache.tokens;
+        let mut out = vec![0f32; m * d];
+        let mut p = vec![0f32; total];
+        for i in 0..m {
+            let visible = total - m + i + 1;
+            for head in 0..h {
+                let q = &qkv[i * 3 * d + head * dh..i * 3 * d + (head + 1) * dh];
+                let mut max = f32::NEG_INFINITY;
+                for (j, pj) in p[..visible].iter_mut().enumerate() {
+                    let k = &cache.k[j * d + head * dh..j * d + (head + 1) * dh];
+                    *pj = scale * q.iter().zip(k).map(|(a, b)| a * b).sum::<f32>();
+                    max = max.max(*pj);
+                }
+                let mut sum = 0.0;
+                for pj in &mut p[..visible] {
+                    *pj = (*pj - max).exp();
+                    sum += *pj;
+                }
+                let o = &mut out[i * d + head * dh..i * d + (head + 1) * dh];
+                for (j, pj) in p[..visible].iter().enumerate() {
+                    let v = &cache.v[j * d + head * dh..j * d + (head + 1) * dh];
+                    for (o, v) in o.iter_mut().zip(v) {
+                        *o += pj / sum * v;
+                    }
+                }
+            }
+        }
+        let attended = Tensor::from_vec(out, (1, m, d), x.device())?;
+        let x = (x + apply(&self.proj, &attended, Kernels::Fused)?)?;
+        let hidden = kernels::gelu(&apply(
+            &self.fc1,
+            &self.ln2.forward(&x, Kernels::Fused)?,
+            Kernels::Fused,
+        )?)?;
+        &x + apply(&self.fc2, &hidden, Kernels::Fused)?
+    }
+}
+
+impl Transformer {
+    /// Caches for incremental decoding, one per block.
+    pub fn new_caches(&self) -> Vec<KvCache> {
+        vec![KvCache::default(); self.blocks.len()]
+    }
+
+    /// The transformer on `m` new tokens that follow the cached ones (equal to the uncached
+    /// forward on the whole sequence, restricted to the new tokens).
+    ///
+    /// # Shapes
+    /// - `x`: `[1, m, d]`; output: `[1, m, d]`
+    pub fn forward_cached(&self, x: &Tensor, caches: &mut [KvCache]) -> Result<Tensor> {
+        let mut h = x.clone();
+        for (b, cache) in self.blocks.iter().zip(caches.iter_mut()) {
+            h = b.forward_cached(&h, cache)?;
+        }
+        self.ln_f.forward(&h, Kernels::Fused)
+    }
+}
