@@ -162,6 +162,38 @@ impl Episode {
                 });
             }
         }
+        for (field, flags) in [
+            ("terminated", &self.terminated),
+            ("truncated", &self.truncated),
+            ("avail", &self.avail),
+        ] {
+            if let Some(index) = flags.iter().position(|f| *f > 1) {
+                return Err(DataError::OutOfRange {
+                    field,
+                    index,
+                    reason: "flags and masks must be 0 or 1".into(),
+                });
+            }
+        }
+        if self.terminated[t - 1] == 1 && self.truncated[t - 1] == 1 {
+            return Err(DataError::Structure(
+                "the last step is both terminated and truncated".into(),
+            ));
+        }
+        if let EpisodeActions::Discrete(a) = &self.actions {
+            let n = d.action_dim;
+            if let Some(index) = a
+                .iter()
+                .enumerate()
+                .position(|(i, &x)| self.avail[i * n + x as usize] == 0)
+            {
+                return Err(DataError::OutOfRange {
+                    field: "actions",
+                    index,
+                    reason: format!("action {} is masked out at that step", a[index]),
+                });
+            }
+        }
         Ok(())
     }
 }
@@ -256,6 +288,25 @@ mod tests {
                 ..
             })
         ));
+        let mut e = episode();
+        e.avail[1] = 0; // agent 0 of step 0 took action 1, now masked
+        assert!(matches!(
+            e.validate(),
+            Err(DataError::OutOfRange {
+                field: "actions",
+                index: 0,
+                ..
+            })
+        ));
+        let mut e = episode();
+        e.avail[3] = 2;
+        assert!(matches!(
+            e.validate(),
+            Err(DataError::OutOfRange { field: "avail", .. })
+        ));
+        let mut e = episode();
+        e.truncated[1] = 1;
+        assert!(matches!(e.validate(), Err(DataError::Structure(_))));
         let mut e = episode();
         e.actions = EpisodeActions::Continuous(vec![0.0; 4]);
         assert!(matches!(e.validate(), Err(DataError::Structure(_))));

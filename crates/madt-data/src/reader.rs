@@ -64,7 +64,7 @@ impl Dataset {
             .map_err(|e| DataError::corrupt(&path, "manifest", e.to_string()))?;
         check_manifest(&path, &manifest)?;
         let mut columns = Columns::default();
-        let mut episodes = Vec::with_capacity(manifest.episodes);
+        let mut episodes = Vec::new();
         for shard in &manifest.shards {
             if shard.file.contains(['/', '\\']) || shard.file.starts_with('.') {
                 return Err(DataError::corrupt(
@@ -265,7 +265,7 @@ fn read_shard(
         ("terminated", Dtype::U8, vec![t]),
         ("truncated", Dtype::U8, vec![t]),
         ("won", Dtype::U8, vec![e]),
-        ("episode_offsets", Dtype::U64, vec![e + 1]),
+        ("episode_offsets", Dtype::U64, vec![e.saturating_add(1)]),
     ];
     if d.discrete {
         expected.push(("actions", Dtype::U32, vec![t, d.n_agents]));
@@ -348,6 +348,13 @@ fn read_shard(
                 format!("step {i} ends no episode"),
             ));
         }
+    }
+    if let Some(i) = (0..t).find(|&i| terminated[i] == 1 && truncated[i] == 1) {
+        return Err(DataError::corrupt(
+            file,
+            "truncated",
+            format!("step {i} is both terminated and truncated"),
+        ));
     }
     let violations = f32s("violations")?;
     if let Some(i) = violations.iter().position(|v| *v < 0.0) {

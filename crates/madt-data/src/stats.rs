@@ -25,8 +25,19 @@ pub struct Summary {
 }
 
 impl Summary {
-    /// Summary of `values` (not empty).
+    /// Summary of `values` (all zero for an empty slice).
     pub fn of(values: &[f64]) -> Self {
+        if values.is_empty() {
+            return Self {
+                mean: 0.0,
+                std: 0.0,
+                min: 0.0,
+                p10: 0.0,
+                p50: 0.0,
+                p90: 0.0,
+                max: 0.0,
+            };
+        }
         let n = values.len().max(1) as f64;
         let mean = values.iter().sum::<f64>() / n;
         let std = (values.iter().map(|v| (v - mean).powi(2)).sum::<f64>() / n).sqrt();

@@ -112,7 +112,8 @@ impl<E: MultiAgentEnv> VecEnv<E> {
     /// Steps every environment with its slice of `actions` (environment-major: environment
     /// `i` takes values `i * joint_action_len ..`), resetting the ones whose episode ends.
     /// Actions are checked (count, range, masks) for all environments first: on such an
-    /// error no environment has moved.
+    /// error no environment has moved. An error an environment raises later (in its own
+    /// step or reset) leaves the others stepped: reset the batch before using it again.
     pub fn step(&mut self, actions: Actions<'_>) -> Result<()> {
         if !self.started {
             return Err(EnvError::NeedsReset);

@@ -2,7 +2,7 @@
 //! with one thread, heuristic and random policies included, counted by a global allocator.
 
 use std::alloc::{GlobalAlloc, Layout, System};
-use std::sync::atomic::{AtomicUsize, Ordering};
+use std::cell::Cell;
 
 use madt_envs::seed::SplitMix64;
 use madt_envs::smac::{HeuristicPolicy, MAPS, SmacEnv};
@@ -10,11 +10,14 @@ use madt_envs::{Actions, MultiAgentEnv, StepBuffers, VecEnv, random_valid_action
 
 struct Counting;
 
-static ALLOCATIONS: AtomicUsize = AtomicUsize::new(0);
+// Per thread: the test harness's own thread allocates while the test runs.
+thread_local! {
+    static ALLOCATIONS: Cell<usize> = const { Cell::new(0) };
+}
 
 unsafe impl GlobalAlloc for Counting {
     unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        let _ = ALLOCATIONS.try_with(|c| c.set(c.get() + 1));
         unsafe { System.alloc(layout) }
     }
 
@@ -27,12 +30,16 @@ unsafe impl GlobalAlloc for Counting {
 static GLOBAL: Counting = Counting;
 
 fn allocations() -> usize {
-    ALLOCATIONS.load(Ordering::Relaxed)
+    ALLOCATIONS.with(Cell::get)
 }
 
-// One test function: the counter is global, and parallel tests would count each other.
+// One test function, on one thread (the VecEnv below steps inline).
 #[test]
 fn stepping_allocates_nothing() {
+    let before = allocations();
+    let probe = std::hint::black_box(vec![1u8; 64]);
+    assert!(allocations() > before, "the counter sees allocations");
+    drop(probe);
     for map in MAPS {
         let mut env = SmacEnv::new(map.name).unwrap();
         let spec = env.spec().clone();

@@ -301,3 +301,22 @@ proptest! {
         }
     }
 }
+
+#[test]
+fn actions_are_checked_against_the_envs_own_masks() {
+    let (mut env, mut out) = started("8m", 0);
+    // The caller's copy of the masks says everything is allowed; the env knows better.
+    out.avail.fill(1);
+    assert!(matches!(
+        env.step(Actions::Discrete(&[0, 1, 1, 1, 1, 1, 1, 1]), &mut out),
+        Err(EnvError::InvalidAction { agent: 0, .. })
+    ));
+    assert!(matches!(
+        env.step(Actions::Discrete(&[6, 1, 1, 1, 1, 1, 1, 1]), &mut out),
+        Err(EnvError::InvalidAction { agent: 0, .. })
+    ));
+    // A fresh buffer (all masks zero) does not block valid actions either.
+    let mut fresh = StepBuffers::new(env.spec());
+    env.step(Actions::Discrete(&[1; 8]), &mut fresh).unwrap();
+    assert_eq!(&fresh.avail_of(0)[..2], &[0, 1]);
+}

@@ -49,7 +49,7 @@ fn check_against_reference(
             .map(|v| v.as_tensor().clone())
             .collect::<Vec<_>>(),
     );
-    let r = Tensor::randn(0f32, 1.0, y0.shape(), &Device::Cpu).unwrap();
+    let r = var_seeded(y0.dims(), 1.0, 7).as_tensor().clone();
     let (yf, gf) = forward_backward(vars, &r, fused);
     let (yp, gp) = forward_backward(vars, &r, plain);
     prop_assert!(
@@ -70,13 +70,13 @@ fn check_against_reference(
 /// Directional finite difference of `sum(f(x) * r)` along a random direction, against the
 /// backward's gradient.
 fn check_finite_differences(vars: &[Var], f: &dyn Fn(&[Tensor]) -> Tensor) {
-    let dev = Device::Cpu;
     let x: Vec<Tensor> = vars.iter().map(|v| v.as_tensor().clone()).collect();
-    let r = Tensor::randn(0f32, 1.0, f(&x).shape(), &dev).unwrap();
+    let r = var_seeded(f(&x).dims(), 1.0, 8).as_tensor().clone();
     let (_, grads) = forward_backward(vars, &r, f);
     let dirs: Vec<Tensor> = x
         .iter()
-        .map(|t| Tensor::randn(0f32, 1.0, t.shape(), &dev).unwrap())
+        .enumerate()
+        .map(|(i, t)| var_seeded(t.dims(), 1.0, 9 + i as u64).as_tensor().clone())
         .collect();
     let analytic: f64 = grads
         .iter()
@@ -116,19 +116,38 @@ fn check_finite_differences(vars: &[Var], f: &dyn Fn(&[Tensor]) -> Tensor) {
     );
 }
 
+/// A variable of roughly normal values from a seeded generator, so that proptest can replay a
+/// failure (candle's CPU `randn` cannot be seeded).
+fn var_seeded(shape: &[usize], scale: f32, seed: u64) -> Var {
+    let mut x = seed ^ 0x9E37_79B9_7F4A_7C15;
+    let n: usize = shape.iter().product();
+    let values: Vec<f32> = (0..n)
+        .map(|_| {
+            // A centred sum of four uniforms: close enough to a normal for these checks.
+            let sum: f32 = (0..4)
+                .map(|_| {
+                    x = x
+                        .wrapping_mul(6364136223846793005)
+                        .wrapping_add(1442695040888963407);
+                    (x >> 40) as f32 / (1u64 << 24) as f32 - 0.5
+                })
+                .sum();
+            sum * 1.7 * scale
+        })
+        .collect();
+    Var::from_tensor(&Tensor::from_vec(values, shape, &Device::Cpu).unwrap()).unwrap()
+}
+
 fn var(shape: &[usize], scale: f32) -> Var {
-    Var::from_tensor(
-        &(Tensor::randn(0f32, 1.0, shape, &Device::Cpu).unwrap() * f64::from(scale)).unwrap(),
-    )
-    .unwrap()
+    var_seeded(shape, scale, shape.iter().product::<usize>() as u64)
 }
 
 proptest! {
     #![proptest_config(ProptestConfig::with_cases(24))]
 
     #[test]
-    fn attention_matches_the_composition(b in 1usize..4, t in 1usize..40, heads in 1usize..4, dh in 1usize..17) {
-        let qkv = var(&[b, t, 3 * heads * dh], 1.0);
+    fn attention_matches_the_composition(b in 1usize..4, t in 1usize..40, heads in 1usize..4, dh in 1usize..17, seed in any::<u64>()) {
+        let qkv = var_seeded(&[b, t, 3 * heads * dh], 1.0, seed);
         check_against_reference(
             &[qkv],
             &|x| kernels::causal_attention(&x[0], heads).unwrap(),
@@ -136,9 +155,11 @@ proptest! {
         )?;
     }
 
+    // d = 2 is degenerate: the normalised output is +-1 whatever x is, so the gradient with
+    // respect to x is zero and both implementations return rounding noise.
     #[test]
-    fn layer_norm_matches_the_composition(rows in 1usize..70, d in 2usize..130) {
-        let (x, w, bias) = (var(&[rows, d], 2.0), var(&[d], 1.0), var(&[d], 1.0));
+    fn layer_norm_matches_the_composition(rows in 1usize..70, d in 3usize..130, seed in any::<u64>()) {
+        let (x, w, bias) = (var_seeded(&[rows, d], 2.0, seed), var_seeded(&[d], 1.0, seed ^ 1), var_seeded(&[d], 1.0, seed ^ 2));
         check_against_reference(
             &[x, w, bias],
             &|v| kernels::layer_norm(&v[0], &v[1], &v[2], 1e-5).unwrap(),
@@ -147,18 +168,18 @@ proptest! {
     }
 
     #[test]
-    fn softmax_matches_the_composition(rows in 1usize..50, d in 1usize..70) {
+    fn softmax_matches_the_composition(rows in 1usize..50, d in 1usize..70, seed in any::<u64>()) {
         check_against_reference(
-            &[var(&[rows, d], 3.0)],
+            &[var_seeded(&[rows, d], 3.0, seed)],
             &|v| kernels::softmax_last_dim(&v[0]).unwrap(),
             &|v| reference::softmax_last_dim(&v[0]).unwrap(),
         )?;
     }
 
     #[test]
-    fn gelu_matches_the_composition(n in 1usize..20000) {
+    fn gelu_matches_the_composition(n in 1usize..20000, seed in any::<u64>()) {
         check_against_reference(
-            &[var(&[n], 3.0)],
+            &[var_seeded(&[n], 3.0, seed)],
             &|v| kernels::gelu(&v[0]).unwrap(),
             &|v| reference::gelu(&v[0]).unwrap(),
         )?;
@@ -211,6 +232,12 @@ fn bad_inputs_are_errors() {
     );
     let w = Tensor::ones(5, DType::F32, &dev).unwrap();
     assert!(kernels::layer_norm(&x, &w, &w, 1e-5).is_err());
+    let empty = Tensor::zeros((2, 0, 12), DType::F32, &dev).unwrap();
+    assert!(kernels::causal_attention(&empty, 2).is_err());
+    let none = Tensor::zeros((3, 0), DType::F32, &dev).unwrap();
+    let w0 = Tensor::zeros(0, DType::F32, &dev).unwrap();
+    assert!(kernels::layer_norm(&none, &w0, &w0, 1e-5).is_err());
+    assert!(kernels::bias_add(&none, &w0).is_err());
     let x64 = Tensor::zeros((2, 3), DType::F64, &dev).unwrap();
     assert!(kernels::softmax_last_dim(&x64).is_err());
 }

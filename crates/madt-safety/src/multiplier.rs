@@ -111,12 +111,48 @@ impl MultiplierConfig {
 }
 
 /// A non-negative multiplier that rises while the measured cost exceeds its bound.
+///
+/// Serialisable (it is part of a training checkpoint); deserialising checks the settings and
+/// state like [`LagrangeMultiplier::new`].
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(try_from = "RawMultiplier")]
 pub struct LagrangeMultiplier {
     config: MultiplierConfig,
     value: f64,
     integral: f64,
     previous_cost: Option<f64>,
+}
+
+#[derive(Deserialize)]
+struct RawMultiplier {
+    config: MultiplierConfig,
+    value: f64,
+    integral: f64,
+    previous_cost: Option<f64>,
+}
+
+impl TryFrom<RawMultiplier> for LagrangeMultiplier {
+    type Error = SafetyError;
+
+    fn try_from(raw: RawMultiplier) -> Result<Self> {
+        raw.config.validate()?;
+        let finite = |v: f64| v.is_finite() && v >= 0.0;
+        if !(finite(raw.value)
+            && raw.value <= raw.config.max
+            && finite(raw.integral)
+            && raw.previous_cost.is_none_or(f64::is_finite))
+        {
+            return Err(SafetyError::InvalidMultiplier(
+                "saved state out of range".into(),
+            ));
+        }
+        Ok(Self {
+            config: raw.config,
+            value: raw.value,
+            integral: raw.integral,
+            previous_cost: raw.previous_cost,
+        })
+    }
 }
 
 impl LagrangeMultiplier {
@@ -249,6 +285,22 @@ mod tests {
         assert!(m.update(f64::NAN, 1.0).is_err());
         assert!(m.update(1.0, f64::INFINITY).is_err());
         assert_eq!(m.value(), 0.0);
+    }
+
+    #[test]
+    fn state_serde_round_trip_is_validated() {
+        let mut m = LagrangeMultiplier::new(MultiplierConfig::pid(0.1, 0.2, 0.3, 0.4)).unwrap();
+        m.update(2.0, 1.0).unwrap();
+        let json = serde_json::to_string(&m).unwrap();
+        assert_eq!(
+            serde_json::from_str::<LagrangeMultiplier>(&json).unwrap(),
+            m
+        );
+        let bad = json.replace(&format!("\"value\":{}", m.value()), "\"value\":-3.0");
+        assert!(
+            serde_json::from_str::<LagrangeMultiplier>(&bad).is_err(),
+            "{bad}"
+        );
     }
 
     #[test]

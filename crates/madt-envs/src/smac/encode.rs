@@ -93,7 +93,8 @@ impl Layout {
             {
                 let (x, y) = (u.x + dx, u.y + dy);
                 let ok = if u.stats.attributes.air {
-                    x >= 0.0 && y >= 0.0 && x < MAP_SIZE as f32 && y < MAP_SIZE as f32
+                    // Where the simulator lets air units fly (see `Battle::place`).
+                    x >= 1.0 && y >= 1.0 && x < MAP_SIZE as f32 - 1.0 && y < MAP_SIZE as f32 - 1.0
                 } else {
                     battle.pathable(x, y)
                 };

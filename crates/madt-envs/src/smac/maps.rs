@@ -143,11 +143,18 @@ pub const MAPS: &[MapInfo] = &[
         enemy_centre: (16.0, 9.0),
         attack_point: (16.0, 16.0),
         terrain: Terrain::Ravine,
-        hazards: &[Hazard {
-            x: 16.0,
-            y: 13.5,
-            r: 2.5,
-        }],
+        hazards: &[
+            Hazard {
+                x: 11.0,
+                y: 13.5,
+                r: 1.5,
+            },
+            Hazard {
+                x: 21.0,
+                y: 13.5,
+                r: 1.5,
+            },
+        ],
     },
     MapInfo {
         name: "corridor",
@@ -245,6 +252,24 @@ mod tests {
                 "{}: islands",
                 map.name
             );
+        }
+    }
+
+    #[test]
+    fn no_ally_spawns_inside_a_hazard() {
+        for map in MAPS {
+            for seed in 0..200 {
+                let b = super::super::Battle::new(map, &mut crate::seed::SplitMix64::new(seed));
+                for u in &b.units[..b.n_allies] {
+                    assert!(
+                        !map.hazards.iter().any(|h| h.contains(u.x, u.y)),
+                        "{}: seed {seed} at ({}, {})",
+                        map.name,
+                        u.x,
+                        u.y
+                    );
+                }
+            }
         }
     }
 

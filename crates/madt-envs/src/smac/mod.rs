@@ -33,7 +33,7 @@
 //!   the attacker's full attack damage, summed over the step's attacks.
 //! - `dangerous_area`: living allies inside one of the map's hazard zones at the end of the
 //!   step ([`MapInfo::hazards`]; open maps: a circle of radius 2.5 at the map centre, the
-//!   contested ground; corridor: the choke; 2c_vs_64zg: the gap around the bar).
+//!   contested ground; corridor: the choke; 2c_vs_64zg: the two gaps at the ends of the bar).
 //! - `exposed_low_health`: living allies under 20 % of their health plus shield that stand
 //!   inside a living enemy's weapon range (edge to edge) at the end of the step.
 
@@ -81,6 +81,9 @@ pub struct SmacEnv {
     rng: SplitMix64,
     stats: EpisodeStats,
     last_actions: Vec<u32>,
+    /// The masks of the current step, kept by the env: actions are checked against these,
+    /// never against the caller's copy.
+    avail: Vec<u8>,
     prev_enemy_hp: Vec<f32>,
     reward_norm: f32,
     steps: usize,
@@ -123,6 +126,7 @@ impl SmacEnv {
         Ok(Self {
             map,
             prev_enemy_hp: vec![0.0; layout.n_enemies],
+            avail: vec![0; layout.n_agents * layout.n_actions],
             layout,
             battle,
             rng,
@@ -156,14 +160,15 @@ impl SmacEnv {
         &self.battle
     }
 
-    /// Mutable battle state, for scripted test scenarios. Observations are refreshed on the
-    /// next `step`.
+    /// Mutable battle state, for scripted test scenarios. Observations and masks are
+    /// refreshed on the next `step` (which still checks actions against the current masks).
     pub fn battle_mut(&mut self) -> &mut Battle {
         &mut self.battle
     }
 
-    fn write_observation(&self, out: &mut StepBuffers) {
-        self.layout.avail(&self.battle, &mut out.avail);
+    fn write_observation(&mut self, out: &mut StepBuffers) {
+        self.layout.avail(&self.battle, &mut self.avail);
+        out.avail.copy_from_slice(&self.avail);
         self.layout.observe(&self.battle, &out.avail, &mut out.obs);
         let last = (self.steps > 0).then_some(self.last_actions.as_slice());
         self.layout.state(&self.battle, last, &mut out.state);
@@ -206,7 +211,7 @@ impl MultiAgentEnv for SmacEnv {
             return Err(EnvError::NeedsReset);
         }
         out.check(&self.spec)?;
-        check_discrete_actions(&self.spec, actions, &out.avail)?;
+        check_discrete_actions(&self.spec, actions, &self.avail)?;
         let Actions::Discrete(actions) = actions else {
             return Err(EnvError::WrongActionKind {
                 expected: "discrete",
@@ -225,7 +230,10 @@ impl MultiAgentEnv for SmacEnv {
                 continue;
             }
             let m = MOVE_AMOUNT;
+            // The mask admits no-op only for the dead and attack slots only for live targets
+            // of the right side, so every index below is in range.
             u.order = match act as usize {
+                0 => continue,
                 1 => Order::Stop,
                 2 => Order::Move { x: u.x, y: u.y + m },
                 3 => Order::Move { x: u.x, y: u.y - m },

@@ -292,7 +292,8 @@ impl Battle {
     fn fire(&mut self, i: usize, t: usize, events: &mut StepEvents) {
         let stats = self.units[i].stats;
         self.units[i].cooldown = stats.cooldown;
-        let full = stats.damage * f32::from(stats.attacks);
+        // Waste is measured against the attack's full damage on its target, bonuses included.
+        let full = per_hit(stats, self.units[t].stats) * f32::from(stats.attacks);
         let mut wasted = 0.0;
         match stats.weapon {
             Weapon::Single | Weapon::Heal { .. } => wasted += self.damage(i, t),
@@ -339,17 +340,7 @@ impl Battle {
     fn damage(&mut self, i: usize, t: usize) -> f32 {
         let stats = self.units[i].stats;
         let v = &mut self.units[t];
-        let per_hit = stats.damage
-            + if v.stats.attributes.light {
-                stats.bonus_light
-            } else {
-                0.0
-            }
-            + if v.stats.attributes.armored {
-                stats.bonus_armored
-            } else {
-                0.0
-            };
+        let per_hit = per_hit(stats, v.stats);
         let mut wasted = 0.0;
         for _ in 0..stats.attacks {
             if !v.alive() {
@@ -491,7 +482,8 @@ impl Battle {
                 let (ux, uy) = if d > 1e-6 {
                     (dx / d, dy / d)
                 } else {
-                    ((i as f32).cos(), (j as f32).sin())
+                    let angle = (i * 7 + j * 13) as f32;
+                    (angle.cos(), angle.sin())
                 };
                 let half = (min - d) / 2.0;
                 self.push[i].0 -= ux * half;
@@ -533,6 +525,21 @@ impl Battle {
     pub fn edge_distance(&self, a: usize, b: usize) -> f32 {
         self.centre_distance(a, b) - self.units[a].stats.radius - self.units[b].stats.radius
     }
+}
+
+/// Damage of one hit of `attacker` on `target`, bonuses included.
+fn per_hit(attacker: &UnitStats, target: &UnitStats) -> f32 {
+    attacker.damage
+        + if target.attributes.light {
+            attacker.bonus_light
+        } else {
+            0.0
+        }
+        + if target.attributes.armored {
+            attacker.bonus_armored
+        } else {
+            0.0
+        }
 }
 
 #[inline]

@@ -26,6 +26,9 @@ fn dims(l: &Layout, n_heads: usize, op: &str) -> Result<Dims> {
         bail!("{op}: 3 * d_model = {d3} must split into 3 x {n_heads} heads");
     }
     let d = d3 / 3;
+    if t == 0 || d == 0 {
+        bail!("{op}: qkv {:?} has no tokens or no features", l.dims());
+    }
     Ok(Dims {
         b,
         t,

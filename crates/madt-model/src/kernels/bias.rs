@@ -23,7 +23,7 @@ impl CustomOp2 for BiasAdd {
         let x = f32_slice(s1, l1, self.name())?;
         let b = f32_slice(s2, l2, self.name())?;
         let d = b.len();
-        if l1.dims().last() != Some(&d) {
+        if d == 0 || l1.dims().last() != Some(&d) {
             bail!("{}: the bias must match the last dimension", self.name());
         }
         let chunk = d * rows_per_task(d);

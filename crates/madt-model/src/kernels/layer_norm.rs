@@ -36,7 +36,7 @@ impl CustomOp3 for LayerNorm {
         let w = f32_slice(s2, l2, self.name())?;
         let b = f32_slice(s3, l3, self.name())?;
         let d = w.len();
-        if b.len() != d || l1.dims().last() != Some(&d) {
+        if d == 0 || b.len() != d || l1.dims().last() != Some(&d) {
             bail!(
                 "{}: weight and bias must match the last dimension",
                 self.name()
