@@ -126,14 +126,22 @@ impl BehaviourPolicy<SmacEnv> for SmacBehaviour {
         self.scripted[i].reset();
     }
 
-    fn act(&mut self, i: usize, env: &SmacEnv, buffers: &StepBuffers, out: ActionsMut<'_>) {
+    fn act(
+        &mut self,
+        i: usize,
+        env: &SmacEnv,
+        buffers: &StepBuffers,
+        out: ActionsMut<'_>,
+    ) -> madt_data::Result<()> {
         let ActionsMut::Discrete(out) = out else {
-            unreachable!("SMAC actions are discrete")
+            return Err(madt_data::DataError::Policy(
+                "SMAC actions are discrete".into(),
+            ));
         };
         let rng = &mut self.rng[i];
         if self.random {
             random_valid_actions(&buffers.avail, self.n_actions, rng, out);
-            return;
+            return Ok(());
         }
         self.scripted[i].actions(env, &buffers.avail, out);
         for (a, action) in out.iter_mut().enumerate() {
@@ -142,6 +150,7 @@ impl BehaviourPolicy<SmacEnv> for SmacBehaviour {
                 random_valid_actions(row, self.n_actions, rng, std::slice::from_mut(action));
             }
         }
+        Ok(())
     }
 }
 
@@ -153,9 +162,13 @@ pub fn collect(
     if config.episodes == 0 || config.envs == 0 {
         bail!("--episodes and --envs must be at least 1");
     }
+    if let PolicyName::Checkpoint(dir) = &config.policy {
+        return collect_from_checkpoint(config, dir, progress);
+    }
     if !config.env.starts_with("smac:") {
         bail!(
-            "collect supports the SMAC-compatible simulator (`smac:<map>`) so far; `{}` is not one",
+            "the scripted policies are written for the SMAC-compatible simulator (`smac:<map>`); \
+             `{}` needs --policy checkpoint:DIR",
             config.env
         );
     }
@@ -164,10 +177,7 @@ pub fn collect(
         PolicyName::Cautious => (Temper::Cautious, false),
         PolicyName::Reckless => (Temper::Reckless, false),
         PolicyName::Random => (Temper::Plain, true),
-        PolicyName::Checkpoint(dir) => bail!(
-            "checkpoint:{} — collecting from saved policies needs madt-model checkpoints, which this build cannot load yet",
-            dir.display()
-        ),
+        PolicyName::Checkpoint(_) => unreachable!("handled above"),
     };
     let envs = (0..config.envs)
         .map(|_| SmacEnv::from_id(&config.env))
@@ -211,6 +221,46 @@ pub fn collect(
                     q => serde_json::json!(q.epsilon(&mut SplitMix64::new(0))),
                 },
                 "tempers": mixed_tempers.map(|t| t.map(|t| format!("{t:?}").to_lowercase())),
+                "envs": config.envs,
+            }),
+        },
+        seed: config.seed,
+    };
+    let mut writer = DatasetWriter::create(&config.out, header, config.shard_bytes)?;
+    let mut steps = 0;
+    record(&mut vec, &mut policy, config.episodes, |episode| {
+        steps += episode.len();
+        writer.push(&episode)?;
+        progress(writer.episodes(), steps);
+        Ok(())
+    })?;
+    Ok(writer.finish()?)
+}
+
+/// Records a dataset with a saved Decision Transformer on any environment.
+fn collect_from_checkpoint(
+    config: &CollectConfig,
+    dir: &std::path::Path,
+    mut progress: impl FnMut(usize, usize),
+) -> anyhow::Result<Manifest> {
+    let envs = (0..config.envs)
+        .map(|_| madt_envs::make_env(&config.env))
+        .collect::<Result<Vec<_>, _>>()?;
+    let threads = config
+        .envs
+        .min(std::thread::available_parallelism().map_or(1, |n| n.get()));
+    let mut vec = VecEnv::new(envs, config.seed, threads)?;
+    let spec = vec.spec().clone();
+    let mut policy = crate::policy::CheckpointPolicy::load(dir, &spec, config.envs, config.seed)?;
+    let conditioning = std::fs::read_to_string(dir.join(crate::policy::CONDITIONING))?;
+    let header = DatasetHeader {
+        env_spec: spec,
+        quality: config.quality.name().to_owned(),
+        behaviour: Behaviour {
+            policy: "checkpoint".to_owned(),
+            params: serde_json::json!({
+                "checkpoint": dir.display().to_string(),
+                "conditioning": serde_json::from_str::<serde_json::Value>(&conditioning)?,
                 "envs": config.envs,
             }),
         },

@@ -22,3 +22,4 @@ pub use madt_safety as safety;
 
 pub mod cli;
 pub mod collect;
+pub mod policy;

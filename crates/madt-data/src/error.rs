@@ -58,6 +58,9 @@ pub enum DataError {
     /// A sampler or writer setting that cannot work (zero context, empty dataset, ...).
     #[error("invalid setting: {0}")]
     InvalidConfig(String),
+    /// The behaviour policy could not act.
+    #[error("behaviour policy: {0}")]
+    Policy(String),
     /// An environment error while recording.
     #[error(transparent)]
     Env(#[from] madt_envs::EnvError),

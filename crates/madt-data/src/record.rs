@@ -20,8 +20,16 @@ pub trait BehaviourPolicy<E: MultiAgentEnv> {
     /// targets, mixtures draw their component).
     fn begin_episode(&mut self, env_index: usize, env: &E);
 
-    /// Writes the joint action for the observation in `buffers`.
-    fn act(&mut self, env_index: usize, env: &E, buffers: &StepBuffers, out: ActionsMut<'_>);
+    /// Writes the joint action for the observation in `buffers` (which also hold the
+    /// outcome of the previous step: reward and violations). A policy that cannot act
+    /// returns [`DataError::Policy`].
+    fn act(
+        &mut self,
+        env_index: usize,
+        env: &E,
+        buffers: &StepBuffers,
+        out: ActionsMut<'_>,
+    ) -> Result<()>;
 }
 
 struct Recording {
@@ -93,7 +101,7 @@ where
             } else {
                 ActionsMut::Continuous(&mut continuous[i * per_env..(i + 1) * per_env])
             };
-            policy.act(i, envs.env(i), b, out);
+            policy.act(i, envs.env(i), b, out)?;
         }
         if dims.discrete {
             envs.step(Actions::Discrete(&discrete))?;

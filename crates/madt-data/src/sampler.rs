@@ -45,6 +45,47 @@ pub struct SamplerConfig {
     pub rtg_scale: f32,
     /// How episodes are drawn by [`WindowSampler::sample`].
     pub weighting: Weighting,
+    /// CDT's Pareto-frontier return/cost relabelling, off by default.
+    pub relabel: Option<ParetoRelabel>,
+}
+
+/// CDT's augmentation (Liu et al., 2023), with the episode cost measured as
+/// `C = sum_s C_s / V_s`: for a fraction of the dataset's size, draw a cost target `c` in
+/// `[C_min, C_max]` and a return target above the best return any episode reaches within `c`
+/// (so deliberately unattainable); link it to that best episode within `c` and relabel a copy
+/// of it: its return-to-go shifted to start at the target, its budgets scaled to `c / C`.
+/// Asked for an impossible return under a budget, the model learns to copy the best safe
+/// behaviour.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ParetoRelabel {
+    /// Relabelled copies per real episode (CDT's `augment_percent`, 0.2).
+    pub fraction: f64,
+    /// How far above the best return targets may go, as a fraction of the return range.
+    pub return_margin: f64,
+    /// Seed of the targets.
+    pub seed: u64,
+}
+
+impl Default for ParetoRelabel {
+    fn default() -> Self {
+        Self {
+            fraction: 0.2,
+            return_margin: 0.25,
+            seed: 0,
+        }
+    }
+}
+
+/// One relabelled copy of an episode.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Relabelled {
+    /// The real episode it copies.
+    pub base: usize,
+    /// The return its return-to-go now starts from.
+    pub target_return: f64,
+    /// Its budgets are the spec's times this (`c / C_base`, or 1 for a cost-free episode).
+    pub budget_scale: f64,
 }
 
 impl Default for SamplerConfig {
@@ -54,6 +95,7 @@ impl Default for SamplerConfig {
             batch_size: 64,
             rtg_scale: 1.0,
             weighting: Weighting::Uniform,
+            relabel: None,
         }
     }
 }
@@ -97,7 +139,8 @@ pub struct Batch {
     pub next_stg: Vec<f32>,
 }
 
-/// Draws windows from a [`Dataset`].
+/// Draws windows from a [`Dataset`] (and, with [`ParetoRelabel`], from relabelled copies of
+/// its episodes).
 #[derive(Debug, Clone)]
 pub struct WindowSampler<'a> {
     data: &'a Dataset,
@@ -110,10 +153,21 @@ pub struct WindowSampler<'a> {
     ctg: Vec<f32>,
     /// Per episode: normalised STG after its last step `[E, S]`.
     final_stg: Vec<f32>,
-    /// Episode of every step, and its index within the episode.
+    /// Episode of every label step.
     step_episode: Vec<u32>,
+    /// The episodes windows come from: the real ones, then relabelled copies.
+    episodes: Vec<LabelEpisode>,
+    relabelled: Vec<Relabelled>,
     /// Cumulative episode weights for weighted draws.
     cumulative: Vec<f64>,
+}
+
+/// Where an episode's labels lie, and where its data lies in the dataset's columns.
+#[derive(Debug, Clone, Copy)]
+struct LabelEpisode {
+    start: usize,
+    len: usize,
+    data_start: usize,
 }
 
 impl<'a> WindowSampler<'a> {
@@ -143,51 +197,48 @@ impl<'a> WindowSampler<'a> {
             )));
         }
         let s = spec.len();
-        let t_total = data.steps();
-        let c = data.columns();
-        let (mut rtg, mut stg, mut prior, mut ctg) = (
-            vec![0.0; t_total],
-            vec![0.0; t_total * s],
-            vec![0.0; t_total * s],
-            vec![0.0; t_total * s],
-        );
-        let mut final_stg = Vec::with_capacity(data.len() * s);
-        let mut step_episode = vec![0u32; t_total];
-        let mut weights = Vec::with_capacity(data.len());
-        let (mut returns, mut safety) = (Vec::new(), Vec::new());
-        for (e, r) in data.episode_ranges().iter().enumerate() {
-            let (a, b) = (r.start, r.start + r.len);
-            let labels = relabel(spec, &c.violations[a * s..b * s])?;
-            stg[a * s..b * s].copy_from_slice(&labels.normalised(spec));
-            for (k, (p, st)) in prior[a * s..b * s].iter_mut().zip(labels.stg()).enumerate() {
-                *p = spec.limits()[k % s] - st;
-            }
-            let mut acc = 0.0f64;
-            let mut acc_c = vec![0.0f64; s];
-            for t in (a..b).rev() {
-                acc += f64::from(c.reward[t]);
-                rtg[t] = acc as f32 * config.rtg_scale;
-                for k in 0..s {
-                    acc_c[k] += f64::from(c.violations[t * s + k]);
-                    ctg[t * s + k] = acc_c[k] as f32;
-                }
-            }
-            for (k, cost) in labels.episode_cost().iter().enumerate() {
-                let v = f64::from(spec.limits()[k]);
-                final_stg.push(((v - cost) / v) as f32);
-            }
-            step_episode[a..b].fill(e as u32);
-            returns.push(acc);
-            safety.push(
-                labels
-                    .episode_cost()
-                    .iter()
-                    .zip(spec.limits())
-                    .map(|(c, v)| (f64::from(*v) - c).max(0.0) / f64::from(*v))
-                    .sum::<f64>(),
-            );
-            weights.push(r.len as f64);
+        let mut labels = Labels::default();
+        let (mut returns, mut safety, mut costs) = (Vec::new(), Vec::new(), Vec::new());
+        for r in data.episode_ranges() {
+            let stats = labels.push(data, spec, r.start, r.len, 0.0, config.rtg_scale)?;
+            returns.push(stats.0);
+            costs.push(stats.1);
+            safety.push(stats.2);
         }
+        let relabelled = match &config.relabel {
+            Some(p) => pareto_targets(p, &returns, &costs, data.len())?,
+            None => Vec::new(),
+        };
+        for r in &relabelled {
+            let base = data.episode_ranges()[r.base];
+            let scaled = SafetySpec::new(
+                spec.names().map(str::to_owned).zip(
+                    spec.limits()
+                        .iter()
+                        .map(|v| (f64::from(*v) * r.budget_scale) as f32),
+                ),
+            )?;
+            let stats = labels.push(
+                data,
+                &scaled,
+                base.start,
+                base.len,
+                r.target_return - returns[r.base],
+                config.rtg_scale,
+            )?;
+            returns.push(stats.0);
+            safety.push(stats.2);
+        }
+        let Labels {
+            rtg,
+            stg,
+            prior,
+            ctg,
+            final_stg,
+            step_episode,
+            episodes,
+        } = labels;
+        let mut weights: Vec<f64> = episodes.iter().map(|e| e.len as f64).collect();
         match config.weighting {
             Weighting::Uniform => {}
             Weighting::Return { floor } | Weighting::Budget { floor }
@@ -234,8 +285,15 @@ impl<'a> WindowSampler<'a> {
             ctg,
             final_stg,
             step_episode,
+            episodes,
+            relabelled,
             cumulative,
         })
+    }
+
+    /// The relabelled copies (empty without [`ParetoRelabel`]).
+    pub fn relabelled(&self) -> &[Relabelled] {
+        &self.relabelled
     }
 
     /// The settings.
@@ -243,7 +301,7 @@ impl<'a> WindowSampler<'a> {
         &self.config
     }
 
-    /// Number of distinct windows (one per step of the dataset).
+    /// Number of distinct windows: one per step of the dataset and of its relabelled copies.
     pub fn windows(&self) -> usize {
         self.rtg.len()
     }
@@ -275,8 +333,11 @@ impl<'a> WindowSampler<'a> {
         order
     }
 
-    /// Fills `batch` with the windows ending at the global steps `ends` (at most `batch_size`;
-    /// missing rows are all padding).
+    /// Fills `batch` with the windows ending at label steps `ends` (values below
+    /// [`windows`](Self::windows); at most `batch_size`; missing rows are all padding).
+    ///
+    /// # Panics
+    /// If an end is not below `windows()`.
     pub fn fill(&self, ends: &[u32], batch: &mut Batch) {
         self.prepare(batch);
         for (slot, &end) in ends.iter().take(self.config.batch_size).enumerate() {
@@ -327,33 +388,33 @@ impl<'a> WindowSampler<'a> {
         let c = self.data.columns();
         let (k, s) = (self.config.context_len, self.kinds);
         let e = self.step_episode[end] as usize;
-        let r = self.data.episode_ranges()[e];
+        let r = self.episodes[e];
+        // `first` and `end` index labels; `src` the same steps in the dataset's columns.
         let first = end.saturating_sub(k - 1).max(r.start);
+        let src = r.data_start + (first - r.start);
         let pad = k - (end + 1 - first);
         let row = slot * k + pad;
         let n = end + 1 - first;
-        let copy = |dst: &mut [f32], src: &[f32], w: usize| {
-            dst[row * w..(row + n) * w].copy_from_slice(&src[first * w..(first + n) * w]);
+        let copy = |dst: &mut [f32], from: &[f32], at: usize, w: usize| {
+            dst[row * w..(row + n) * w].copy_from_slice(&from[at * w..(at + n) * w]);
         };
-        let no = d.n_agents * d.obs_dim;
-        copy(&mut batch.obs, &c.obs, no);
-        copy(&mut batch.state, &c.state, d.state_dim);
+        copy(&mut batch.obs, &c.obs, src, d.n_agents * d.obs_dim);
+        copy(&mut batch.state, &c.state, src, d.state_dim);
         if d.discrete {
             let na = d.n_agents;
             batch.actions[row * na..(row + n) * na]
-                .copy_from_slice(&c.actions_u32[first * na..(first + n) * na]);
+                .copy_from_slice(&c.actions_u32[src * na..(src + n) * na]);
             let w = na * d.action_dim;
-            batch.avail[row * w..(row + n) * w]
-                .copy_from_slice(&c.avail[first * w..(first + n) * w]);
+            batch.avail[row * w..(row + n) * w].copy_from_slice(&c.avail[src * w..(src + n) * w]);
         } else {
-            copy(&mut batch.actions_f32, &c.actions_f32, d.action_dim);
+            copy(&mut batch.actions_f32, &c.actions_f32, src, d.action_dim);
         }
-        copy(&mut batch.reward, &c.reward, 1);
-        copy(&mut batch.rtg, &self.rtg, 1);
-        copy(&mut batch.stg, &self.stg, s);
-        copy(&mut batch.prior_cost, &self.prior, s);
-        copy(&mut batch.violations, &c.violations, s);
-        copy(&mut batch.cost_to_go, &self.ctg, s);
+        copy(&mut batch.reward, &c.reward, src, 1);
+        copy(&mut batch.violations, &c.violations, src, s);
+        copy(&mut batch.rtg, &self.rtg, first, 1);
+        copy(&mut batch.stg, &self.stg, first, s);
+        copy(&mut batch.prior_cost, &self.prior, first, s);
+        copy(&mut batch.cost_to_go, &self.ctg, first, s);
         for i in 0..n {
             batch.timesteps[row + i] = (first - r.start + i) as u32;
             batch.mask[row + i] = 1.0;
@@ -367,4 +428,127 @@ impl<'a> WindowSampler<'a> {
         };
         batch.next_stg[slot * s..(slot + 1) * s].copy_from_slice(next);
     }
+}
+
+/// Label arrays under construction.
+#[derive(Default)]
+struct Labels {
+    rtg: Vec<f32>,
+    stg: Vec<f32>,
+    prior: Vec<f32>,
+    ctg: Vec<f32>,
+    final_stg: Vec<f32>,
+    step_episode: Vec<u32>,
+    episodes: Vec<LabelEpisode>,
+}
+
+impl Labels {
+    /// Labels the dataset's steps `start .. start + len` under `spec`, with the return-to-go
+    /// shifted by `rtg_shift`; returns (return, cost `sum_s C_s / V_s`, safety margin
+    /// `sum_s max(0, V_s - C_s) / V_s`), all unshifted and under `spec`.
+    fn push(
+        &mut self,
+        data: &Dataset,
+        spec: &SafetySpec,
+        start: usize,
+        len: usize,
+        rtg_shift: f64,
+        rtg_scale: f32,
+    ) -> Result<(f64, f64, f64)> {
+        let c = data.columns();
+        let s = spec.len();
+        let e = self.episodes.len();
+        let label_start = self.rtg.len();
+        let violations = &c.violations[start * s..(start + len) * s];
+        let labels = relabel(spec, violations)?;
+        self.stg.extend(labels.normalised(spec));
+        self.prior.extend(
+            labels
+                .stg()
+                .iter()
+                .enumerate()
+                .map(|(k, st)| spec.limits()[k % s] - st),
+        );
+        let (mut rtg, mut ctg) = (vec![0f32; len], vec![0f32; len * s]);
+        let mut acc = 0.0f64;
+        let mut acc_c = vec![0.0f64; s];
+        for t in (0..len).rev() {
+            acc += f64::from(c.reward[start + t]);
+            rtg[t] = ((acc + rtg_shift) as f32) * rtg_scale;
+            for k in 0..s {
+                acc_c[k] += f64::from(violations[t * s + k]);
+                ctg[t * s + k] = acc_c[k] as f32;
+            }
+        }
+        self.rtg.extend(rtg);
+        self.ctg.extend(ctg);
+        let mut cost = 0.0;
+        let mut margin = 0.0;
+        for (total, v) in labels.episode_cost().iter().zip(spec.limits()) {
+            let v = f64::from(*v);
+            self.final_stg.push(((v - total) / v) as f32);
+            cost += total / v;
+            margin += (v - total).max(0.0) / v;
+        }
+        self.step_episode.extend(std::iter::repeat_n(e as u32, len));
+        self.episodes.push(LabelEpisode {
+            start: label_start,
+            len,
+            data_start: start,
+        });
+        Ok((acc, cost, margin))
+    }
+}
+
+/// CDT's targets: for `fraction * n` copies, a cost target `c`, the best episode within it
+/// and a return target above that episode's return.
+fn pareto_targets(
+    p: &ParetoRelabel,
+    returns: &[f64],
+    costs: &[f64],
+    n: usize,
+) -> Result<Vec<Relabelled>> {
+    if !(p.fraction.is_finite()
+        && p.fraction >= 0.0
+        && p.return_margin.is_finite()
+        && p.return_margin >= 0.0)
+    {
+        return Err(DataError::InvalidConfig(
+            "relabel fraction and return_margin must be finite and >= 0".into(),
+        ));
+    }
+    let (c_lo, c_hi) = costs
+        .iter()
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), c| {
+            (l.min(*c), h.max(*c))
+        });
+    let (r_lo, r_hi) = returns
+        .iter()
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), r| {
+            (l.min(*r), h.max(*r))
+        });
+    let top = r_hi + p.return_margin * (r_hi - r_lo).max(1e-6);
+    let mut rng = SplitMix64::new(p.seed);
+    let count = (p.fraction * n as f64).round() as usize;
+    let mut out = Vec::with_capacity(count);
+    for _ in 0..count {
+        let c = c_lo + f64::from(rng.next_f32()) * (c_hi - c_lo);
+        // The best return within cost c (the frontier at c) and the episode that reaches it.
+        let base = (0..returns.len())
+            .filter(|&e| costs[e] <= c)
+            .max_by(|&a, &b| returns[a].total_cmp(&returns[b]).then(b.cmp(&a)))
+            .expect("the cheapest episode is always within c");
+        let target_return = returns[base] + f64::from(rng.next_f32()) * (top - returns[base]);
+        let budget_scale = if costs[base] > 0.0 {
+            (c / costs[base]).max(1.0)
+        } else {
+            1.0
+        };
+        out.push(Relabelled {
+            base,
+            target_return,
+            budget_scale,
+        });
+    }
+    Ok(out)
 }

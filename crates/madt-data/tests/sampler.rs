@@ -32,6 +32,7 @@ fn windows_respect_episodes_and_carry_exact_labels() {
         batch_size: 16,
         rtg_scale: 0.5,
         weighting: Weighting::Uniform,
+        relabel: None,
     };
     let sampler = WindowSampler::new(&data, &spec, config).unwrap();
     let (k, s) = (8, 4);
@@ -124,6 +125,7 @@ fn budget_weighting_prefers_safe_episodes() {
             batch_size: 64,
             rtg_scale: 1.0,
             weighting,
+            relabel: None,
         };
         let sampler = WindowSampler::new(&data, &spec, config).unwrap();
         let mut rng = SplitMix64::new(0);
@@ -174,5 +176,76 @@ fn bad_settings_are_errors() {
         WindowSampler::new(&data, &budget(), floor),
         Err(DataError::InvalidConfig(_))
     ));
+    std::fs::remove_dir_all(dir).unwrap();
+}
+
+#[test]
+fn pareto_relabelling_targets_the_best_safe_episode() {
+    let (data, dir) = dataset("pareto");
+    let spec = budget();
+    let relabel = madt_data::ParetoRelabel {
+        fraction: 1.0,
+        return_margin: 0.5,
+        seed: 3,
+    };
+    let config = SamplerConfig {
+        context_len: 4,
+        batch_size: 8,
+        rtg_scale: 1.0,
+        weighting: Weighting::Uniform,
+        relabel: Some(relabel),
+    };
+    let sampler = WindowSampler::new(&data, &spec, config).unwrap();
+    let copies = sampler.relabelled();
+    assert_eq!(copies.len(), data.len());
+    let s = 4;
+    let returns: Vec<f64> = data
+        .episode_ranges()
+        .iter()
+        .map(|r| {
+            data.columns().reward[r.start..r.start + r.len]
+                .iter()
+                .map(|x| f64::from(*x))
+                .sum()
+        })
+        .collect();
+    let costs: Vec<f64> = data
+        .episode_ranges()
+        .iter()
+        .map(|r| {
+            let v = &data.columns().violations[r.start * s..(r.start + r.len) * s];
+            (0..s)
+                .map(|k| {
+                    v.iter()
+                        .skip(k)
+                        .step_by(s)
+                        .map(|x| f64::from(*x))
+                        .sum::<f64>()
+                        / f64::from(spec.limits()[k])
+                })
+                .sum()
+        })
+        .collect();
+    let mut batch = Batch::default();
+    let mut label_start = data.steps();
+    for copy in copies {
+        let b = copy.base;
+        // No real episode is cheaper and better than the one a copy links to.
+        assert!(!(0..data.len()).any(|e| costs[e] <= costs[b] && returns[e] > returns[b] + 1e-9));
+        assert!(copy.target_return >= returns[b] - 1e-9 && copy.budget_scale >= 1.0);
+        // The copy's first window starts its return-to-go at the target.
+        sampler.fill(&[label_start as u32], &mut batch);
+        assert!(
+            (f64::from(batch.rtg[3]) - copy.target_return).abs() < 1e-3,
+            "{} vs {}",
+            batch.rtg[3],
+            copy.target_return
+        );
+        // Its STG is the base's under budgets scaled by budget_scale.
+        let v = spec.limits()[0] as f64 * copy.budget_scale;
+        assert!((f64::from(batch.stg[3 * s]) - 1.0).abs() < 1e-6 && v > 0.0);
+        label_start += data.episode_ranges()[b].len;
+    }
+    assert_eq!(sampler.windows(), label_start);
     std::fs::remove_dir_all(dir).unwrap();
 }

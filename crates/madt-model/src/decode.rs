@@ -48,10 +48,11 @@ struct Sequence {
     tokens: Vec<Tensor>,
 }
 
-/// Incremental decoder for one episode (one environment).
+/// Incremental decoder for one episode (one environment). It holds its own handle on the
+/// model (cloning a model shares its weights).
 #[derive(Debug, Clone)]
-pub struct DtDecoder<'m> {
-    model: &'m DecisionTransformer,
+pub struct DtDecoder {
+    model: DecisionTransformer,
     seqs: Vec<Sequence>,
     steps: usize,
     timestep: u32,
@@ -60,13 +61,13 @@ pub struct DtDecoder<'m> {
 
 impl DecisionTransformer {
     /// A decoder at the start of an episode.
-    pub fn decoder(&self, device: &Device) -> DtDecoder<'_> {
+    pub fn decoder(&self, device: &Device) -> DtDecoder {
         let n = match self.config().agent_mode {
             AgentMode::Joint => 1,
             AgentMode::Independent => self.task().n_agents,
         };
         DtDecoder {
-            model: self,
+            model: self.clone(),
             seqs: (0..n)
                 .map(|_| Sequence {
                     caches: self.transformer_ref().new_caches(),
@@ -80,7 +81,7 @@ impl DecisionTransformer {
     }
 }
 
-impl DtDecoder<'_> {
+impl DtDecoder {
     fn tokens_per_step(&self) -> usize {
         self.model
             .config()
@@ -162,6 +163,21 @@ impl DtDecoder<'_> {
             .embed_action(agent, action, self.timestep, &self.device)?;
         let out = self.push(s, token)?;
         self.model.action_value_of(&out)
+    }
+
+    /// Agents of the model's task.
+    pub fn n_agents(&self) -> usize {
+        self.model.task().n_agents
+    }
+
+    /// Back to the start of an episode (the caches keep their memory).
+    pub fn reset(&mut self) {
+        for seq in &mut self.seqs {
+            seq.tokens.clear();
+            seq.caches.iter_mut().for_each(KvCache::clear);
+        }
+        self.steps = 0;
+        self.timestep = 0;
     }
 
     /// Drops the oldest step from the window and rebuilds the caches.

@@ -14,11 +14,18 @@ pub struct Random(pub SplitMix64);
 impl BehaviourPolicy<SmacEnv> for Random {
     fn begin_episode(&mut self, _: usize, _: &SmacEnv) {}
 
-    fn act(&mut self, _: usize, env: &SmacEnv, b: &StepBuffers, out: ActionsMut<'_>) {
+    fn act(
+        &mut self,
+        _: usize,
+        env: &SmacEnv,
+        b: &StepBuffers,
+        out: ActionsMut<'_>,
+    ) -> madt_data::Result<()> {
         let ActionsMut::Discrete(out) = out else {
             unreachable!()
         };
         random_valid_actions(&b.avail, env.spec().n_actions().unwrap(), &mut self.0, out);
+        Ok(())
     }
 }
 
