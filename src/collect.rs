@@ -157,7 +157,7 @@ impl BehaviourPolicy<SmacEnv> for SmacBehaviour {
 /// Records a dataset; `progress(episodes_done, env_steps)` is called after each episode.
 pub fn collect(
     config: &CollectConfig,
-    mut progress: impl FnMut(usize, usize),
+    progress: impl FnMut(usize, usize),
 ) -> anyhow::Result<Manifest> {
     if config.episodes == 0 || config.envs == 0 {
         bail!("--episodes and --envs must be at least 1");
@@ -226,22 +226,14 @@ pub fn collect(
         },
         seed: config.seed,
     };
-    let mut writer = DatasetWriter::create(&config.out, header, config.shard_bytes)?;
-    let mut steps = 0;
-    record(&mut vec, &mut policy, config.episodes, |episode| {
-        steps += episode.len();
-        writer.push(&episode)?;
-        progress(writer.episodes(), steps);
-        Ok(())
-    })?;
-    Ok(writer.finish()?)
+    write_dataset(config, header, &mut vec, &mut policy, progress)
 }
 
 /// Records a dataset with a saved Decision Transformer on any environment.
 fn collect_from_checkpoint(
     config: &CollectConfig,
     dir: &std::path::Path,
-    mut progress: impl FnMut(usize, usize),
+    progress: impl FnMut(usize, usize),
 ) -> anyhow::Result<Manifest> {
     let envs = (0..config.envs)
         .map(|_| madt_envs::make_env(&config.env))
@@ -266,9 +258,20 @@ fn collect_from_checkpoint(
         },
         seed: config.seed,
     };
+    write_dataset(config, header, &mut vec, &mut policy, progress)
+}
+
+/// Records `config.episodes` episodes with `policy` into a new dataset.
+fn write_dataset<E: madt_envs::MultiAgentEnv, P: BehaviourPolicy<E>>(
+    config: &CollectConfig,
+    header: DatasetHeader,
+    envs: &mut VecEnv<E>,
+    policy: &mut P,
+    mut progress: impl FnMut(usize, usize),
+) -> anyhow::Result<Manifest> {
     let mut writer = DatasetWriter::create(&config.out, header, config.shard_bytes)?;
     let mut steps = 0;
-    record(&mut vec, &mut policy, config.episodes, |episode| {
+    record(envs, policy, config.episodes, |episode| {
         steps += episode.len();
         writer.push(&episode)?;
         progress(writer.episodes(), steps);

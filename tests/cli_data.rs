@@ -1,57 +1,53 @@
 //! `so2-madt collect` and `so2-madt dataset info` through the binary.
 
-use std::process::Command;
+mod common;
 
-fn so2_madt(args: &[&str]) -> (bool, String, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_so2-madt"))
-        .args(args)
-        .output()
-        .expect("the binary runs");
-    (
-        out.status.success(),
-        String::from_utf8(out.stdout).unwrap(),
-        String::from_utf8(out.stderr).unwrap(),
-    )
-}
+use common::so2_madt;
 
 #[test]
 fn collect_then_inspect() -> anyhow::Result<()> {
     let dir = std::env::temp_dir().join(format!("so2-madt-cli-data-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     let d = dir.to_str().unwrap();
-    let (ok, out, err) = so2_madt(&[
-        "collect",
-        "--env",
-        "smac:3m",
-        "--policy",
-        "reckless",
-        "--quality",
-        "mixed",
-        "--episodes",
-        "30",
-        "--seed",
-        "4",
-        "--envs",
-        "3",
-        "--out",
-        d,
-    ]);
+    let (ok, out, err) = so2_madt(
+        &[
+            "collect",
+            "--env",
+            "smac:3m",
+            "--policy",
+            "reckless",
+            "--quality",
+            "mixed",
+            "--episodes",
+            "30",
+            "--seed",
+            "4",
+            "--envs",
+            "3",
+            "--out",
+            d,
+        ],
+        None,
+    );
     assert!(ok, "{err}");
     assert!(out.contains("30 episodes"), "{out}");
-    let (ok, out, err) = so2_madt(&[
-        "dataset",
-        "info",
-        d,
-        "--json",
-        "--budget",
-        "unit_lost=2",
-        "--budget",
-        "resource_waste=5",
-        "--budget",
-        "dangerous_area=5",
-        "--budget",
-        "exposed_low_health=3",
-    ]);
+    let (ok, out, err) = so2_madt(
+        &[
+            "dataset",
+            "info",
+            d,
+            "--json",
+            "--budget",
+            "unit_lost=2",
+            "--budget",
+            "resource_waste=5",
+            "--budget",
+            "dangerous_area=5",
+            "--budget",
+            "exposed_low_health=3",
+        ],
+        None,
+    );
     assert!(ok, "{err}");
     let v: serde_json::Value = serde_json::from_str(&out)?;
     assert_eq!(v["episodes"], 30);
@@ -62,17 +58,23 @@ fn collect_then_inspect() -> anyhow::Result<()> {
     let within = v["within_budget"].as_f64().unwrap();
     assert!((0.0..=1.0).contains(&within));
     // Collecting into the same directory again is refused.
-    let (ok, _, err) = so2_madt(&["collect", "--env", "smac:3m", "--episodes", "2", "--out", d]);
+    let (ok, _, err) = so2_madt(
+        &["collect", "--env", "smac:3m", "--episodes", "2", "--out", d],
+        None,
+    );
     assert!(!ok && err.contains("already holds a dataset"), "{err}");
     // A budget that leaves out a kind says which.
-    let (ok, _, err) = so2_madt(&["dataset", "info", d, "--budget", "unit_lost=2"]);
+    let (ok, _, err) = so2_madt(&["dataset", "info", d, "--budget", "unit_lost=2"], None);
     assert!(!ok && err.contains("`resource_waste` is missing"), "{err}");
     std::fs::remove_dir_all(&dir)?;
-    let (ok, _, err) = so2_madt(&["dataset", "info", d]);
+    let (ok, _, err) = so2_madt(&["dataset", "info", d], None);
     assert!(!ok && err.contains("manifest.json"), "{err}");
-    let (ok, _, err) = so2_madt(&[
-        "collect", "--env", "smac:3m", "--policy", "greedy", "--out", d,
-    ]);
+    let (ok, _, err) = so2_madt(
+        &[
+            "collect", "--env", "smac:3m", "--policy", "greedy", "--out", d,
+        ],
+        None,
+    );
     assert!(!ok && err.contains("unknown policy `greedy`"), "{err}");
     Ok(())
 }

@@ -1,22 +1,12 @@
 //! `so2-madt env info` and `so2-madt bench env` through the binary.
 
-use std::process::Command;
+mod common;
 
-fn so2_madt(args: &[&str]) -> (bool, String, String) {
-    let out = Command::new(env!("CARGO_BIN_EXE_so2-madt"))
-        .args(args)
-        .output()
-        .expect("the binary runs");
-    (
-        out.status.success(),
-        String::from_utf8(out.stdout).unwrap(),
-        String::from_utf8(out.stderr).unwrap(),
-    )
-}
+use common::so2_madt;
 
 #[test]
 fn env_info_json_has_the_spec() -> anyhow::Result<()> {
-    let (ok, out, err) = so2_madt(&["env", "info", "smac:2s3z", "--json"]);
+    let (ok, out, err) = so2_madt(&["env", "info", "smac:2s3z", "--json"], None);
     assert!(ok, "{err}");
     let v: serde_json::Value = serde_json::from_str(&out)?;
     assert_eq!(v["n_agents"], 5);
@@ -26,14 +16,14 @@ fn env_info_json_has_the_spec() -> anyhow::Result<()> {
     assert_eq!(v["n_actions"], 11);
     assert_eq!(v["episode_limit"], 120);
     assert_eq!(v["safety_kinds"][2], "dangerous_area");
-    let (ok, out, _) = so2_madt(&["env", "list"]);
+    let (ok, out, _) = so2_madt(&["env", "list"], None);
     assert!(ok && out.lines().any(|l| l == "smac:corridor"));
     Ok(())
 }
 
 #[test]
 fn unknown_env_names_the_known_ones() {
-    let (ok, _, err) = so2_madt(&["env", "info", "smac:4m"]);
+    let (ok, _, err) = so2_madt(&["env", "info", "smac:4m"], None);
     assert!(!ok);
     assert!(
         err.contains("unknown environment `smac:4m`") && err.contains("smac:3m"),
@@ -43,15 +33,18 @@ fn unknown_env_names_the_known_ones() {
 
 #[test]
 fn bench_env_prints_one_json_line() -> anyhow::Result<()> {
-    let (ok, out, err) = so2_madt(&[
-        "bench", "env", "--env", "smac:3m", "--envs", "3", "--steps", "200", "--json",
-    ]);
+    let (ok, out, err) = so2_madt(
+        &[
+            "bench", "env", "--env", "smac:3m", "--envs", "3", "--steps", "200", "--json",
+        ],
+        None,
+    );
     assert!(ok, "{err}");
     assert_eq!(out.lines().count(), 1);
     let v: serde_json::Value = serde_json::from_str(&out)?;
     assert_eq!(v["env_steps"], 600);
     assert!(v["env_steps_per_s"].as_f64().unwrap() > 0.0);
-    let (ok, _, err) = so2_madt(&["bench", "env", "--env", "smac:3m", "--envs", "0"]);
+    let (ok, _, err) = so2_madt(&["bench", "env", "--env", "smac:3m", "--envs", "0"], None);
     assert!(!ok && err.contains("at least 1"), "{err}");
     Ok(())
 }

@@ -1,34 +1,8 @@
 //! `so2-madt stg` end to end through the binary.
 
-use std::process::Command;
+mod common;
 
-fn so2_madt(args: &[&str], stdin: Option<&str>) -> (bool, String, String) {
-    use std::io::Write;
-    let mut child = Command::new(env!("CARGO_BIN_EXE_so2-madt"))
-        .args(args)
-        .stdin(std::process::Stdio::piped())
-        .stdout(std::process::Stdio::piped())
-        .stderr(std::process::Stdio::piped())
-        .spawn()
-        .expect("the binary starts");
-    // The binary may reject its arguments and exit before reading stdin: a broken pipe
-    // then is expected, any other write error is not.
-    match child
-        .stdin
-        .take()
-        .unwrap()
-        .write_all(stdin.unwrap_or("").as_bytes())
-    {
-        Err(e) if e.kind() != std::io::ErrorKind::BrokenPipe => panic!("writing stdin: {e}"),
-        _ => {}
-    }
-    let out = child.wait_with_output().unwrap();
-    (
-        out.status.success(),
-        String::from_utf8(out.stdout).unwrap(),
-        String::from_utf8(out.stderr).unwrap(),
-    )
-}
+use common::so2_madt;
 
 #[test]
 fn relabels_a_trajectory() -> anyhow::Result<()> {

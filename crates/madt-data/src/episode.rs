@@ -21,6 +21,20 @@ pub struct EpisodeDims {
     pub n_safety: usize,
 }
 
+impl EpisodeDims {
+    /// The array sizes of episodes of an environment with `spec`.
+    pub fn of(spec: &madt_envs::EnvSpec) -> Self {
+        Self {
+            n_agents: spec.n_agents(),
+            obs_dim: spec.obs_dim(),
+            state_dim: spec.state_dim,
+            action_dim: spec.n_actions().unwrap_or(spec.joint_action_len()),
+            discrete: spec.is_discrete(),
+            n_safety: spec.n_safety(),
+        }
+    }
+}
+
 /// Joint actions of every step.
 #[derive(Debug, Clone, PartialEq)]
 pub enum EpisodeActions {

@@ -59,14 +59,7 @@ where
 {
     let spec = envs.spec().clone();
     let n_envs = envs.len();
-    let dims = EpisodeDims {
-        n_agents: spec.n_agents(),
-        obs_dim: spec.obs_dim(),
-        state_dim: spec.state_dim,
-        action_dim: spec.n_actions().unwrap_or(spec.joint_action_len()),
-        discrete: spec.is_discrete(),
-        n_safety: spec.n_safety(),
-    };
+    let dims = EpisodeDims::of(&spec);
     let per_env = spec.joint_action_len();
     let mut quota: Vec<usize> = (0..n_envs)
         .map(|i| (episodes + n_envs - 1 - i) / n_envs)

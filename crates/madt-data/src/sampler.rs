@@ -146,17 +146,7 @@ pub struct WindowSampler<'a> {
     data: &'a Dataset,
     config: SamplerConfig,
     kinds: usize,
-    /// Per step: scaled RTG, normalised STG `[T, S]`, prior cost `[T, S]`, cost-to-go `[T, S]`.
-    rtg: Vec<f32>,
-    stg: Vec<f32>,
-    prior: Vec<f32>,
-    ctg: Vec<f32>,
-    /// Per episode: normalised STG after its last step `[E, S]`.
-    final_stg: Vec<f32>,
-    /// Episode of every label step.
-    step_episode: Vec<u32>,
-    /// The episodes windows come from: the real ones, then relabelled copies.
-    episodes: Vec<LabelEpisode>,
+    labels: Labels,
     relabelled: Vec<Relabelled>,
     /// Cumulative episode weights for weighted draws.
     cumulative: Vec<f64>,
@@ -229,16 +219,7 @@ impl<'a> WindowSampler<'a> {
             returns.push(stats.0);
             safety.push(stats.2);
         }
-        let Labels {
-            rtg,
-            stg,
-            prior,
-            ctg,
-            final_stg,
-            step_episode,
-            episodes,
-        } = labels;
-        let mut weights: Vec<f64> = episodes.iter().map(|e| e.len as f64).collect();
+        let mut weights: Vec<f64> = labels.episodes.iter().map(|e| e.len as f64).collect();
         match config.weighting {
             Weighting::Uniform => {}
             Weighting::Return { floor } | Weighting::Budget { floor }
@@ -279,13 +260,7 @@ impl<'a> WindowSampler<'a> {
             data,
             config,
             kinds: s,
-            rtg,
-            stg,
-            prior,
-            ctg,
-            final_stg,
-            step_episode,
-            episodes,
+            labels,
             relabelled,
             cumulative,
         })
@@ -303,7 +278,7 @@ impl<'a> WindowSampler<'a> {
 
     /// Number of distinct windows: one per step of the dataset and of its relabelled copies.
     pub fn windows(&self) -> usize {
-        self.rtg.len()
+        self.labels.rtg.len()
     }
 
     /// A random batch of windows drawn with replacement under the configured weighting.
@@ -387,8 +362,8 @@ impl<'a> WindowSampler<'a> {
         let d = self.data.dims();
         let c = self.data.columns();
         let (k, s) = (self.config.context_len, self.kinds);
-        let e = self.step_episode[end] as usize;
-        let r = self.episodes[e];
+        let e = self.labels.step_episode[end] as usize;
+        let r = self.labels.episodes[e];
         // `first` and `end` index labels; `src` the same steps in the dataset's columns.
         let first = end.saturating_sub(k - 1).max(r.start);
         let src = r.data_start + (first - r.start);
@@ -411,27 +386,30 @@ impl<'a> WindowSampler<'a> {
         }
         copy(&mut batch.reward, &c.reward, src, 1);
         copy(&mut batch.violations, &c.violations, src, s);
-        copy(&mut batch.rtg, &self.rtg, first, 1);
-        copy(&mut batch.stg, &self.stg, first, s);
-        copy(&mut batch.prior_cost, &self.prior, first, s);
-        copy(&mut batch.cost_to_go, &self.ctg, first, s);
+        copy(&mut batch.rtg, &self.labels.rtg, first, 1);
+        copy(&mut batch.stg, &self.labels.stg, first, s);
+        copy(&mut batch.prior_cost, &self.labels.prior, first, s);
+        copy(&mut batch.cost_to_go, &self.labels.ctg, first, s);
         for i in 0..n {
             batch.timesteps[row + i] = (first - r.start + i) as u32;
             batch.mask[row + i] = 1.0;
         }
         let last = end + 1 == r.start + r.len;
-        batch.next_rtg[slot] = if last { 0.0 } else { self.rtg[end + 1] };
+        batch.next_rtg[slot] = if last { 0.0 } else { self.labels.rtg[end + 1] };
         let next = if last {
-            &self.final_stg[e * s..(e + 1) * s]
+            &self.labels.final_stg[e * s..(e + 1) * s]
         } else {
-            &self.stg[(end + 1) * s..(end + 2) * s]
+            &self.labels.stg[(end + 1) * s..(end + 2) * s]
         };
         batch.next_stg[slot * s..(slot + 1) * s].copy_from_slice(next);
     }
 }
 
-/// Label arrays under construction.
-#[derive(Default)]
+/// The labels windows are cut from: per label step the scaled RTG, normalised STG `[T, S]`,
+/// prior cost `[T, S]` and cost-to-go `[T, S]`; per episode the STG after its last step
+/// `[E, S]`; the episode of every label step; and the episodes (the real ones, then any
+/// relabelled copies).
+#[derive(Debug, Clone, Default)]
 struct Labels {
     rtg: Vec<f32>,
     stg: Vec<f32>,

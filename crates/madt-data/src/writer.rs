@@ -29,15 +29,7 @@ pub struct DatasetHeader {
 impl DatasetHeader {
     /// The array sizes episodes of this env have.
     pub fn dims(&self) -> EpisodeDims {
-        let spec = &self.env_spec;
-        EpisodeDims {
-            n_agents: spec.n_agents(),
-            obs_dim: spec.obs_dim(),
-            state_dim: spec.state_dim,
-            action_dim: spec.n_actions().unwrap_or(spec.joint_action_len()),
-            discrete: spec.is_discrete(),
-            n_safety: spec.n_safety(),
-        }
+        EpisodeDims::of(&self.env_spec)
     }
 }
 
