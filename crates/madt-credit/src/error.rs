@@ -11,6 +11,14 @@ pub enum CreditError {
         /// The rejected order.
         order: Vec<usize>,
     },
+    /// A vector with one value per agent has the wrong length.
+    #[error("expected {expected} values (one per agent), got {got}")]
+    WrongLength {
+        /// Agents.
+        expected: usize,
+        /// Values given.
+        got: usize,
+    },
     /// A contribution score is NaN or infinite.
     #[error("the contribution of agent {agent} is not finite ({value})")]
     NonFinite {
@@ -19,6 +27,22 @@ pub enum CreditError {
         /// The rejected value.
         value: f32,
     },
+}
+
+/// A tensor argument of the wrong shape, or a bad setting.
+#[derive(Debug, thiserror::Error)]
+pub enum ApmError {
+    /// Shapes that do not fit together.
+    #[error("`{name}`: {message}")]
+    Input {
+        /// Argument name.
+        name: &'static str,
+        /// What is wrong.
+        message: String,
+    },
+    /// An error from candle.
+    #[error(transparent)]
+    Candle(#[from] candle_core::Error),
 }
 
 /// Shorthand for results of this crate.

@@ -1,8 +1,10 @@
 #![doc = include_str!("../README.md")]
 #![warn(missing_docs)]
 
+mod apm;
 mod error;
 mod order;
 
-pub use error::{CreditError, Result};
+pub use apm::{ContributionTracker, JointLayout, advantage, alpha, contributions, loss_weights};
+pub use error::{ApmError, CreditError, Result};
 pub use order::AgentOrder;
