@@ -2,7 +2,11 @@
 #![warn(missing_docs)]
 
 mod error;
+mod gae;
+mod loss;
 mod policy;
 
 pub use error::{PpoError, Result};
+pub use gae::{Segment, gae, normalise};
+pub use loss::{approx_kl, clipped_surrogate, clipped_value_loss};
 pub use policy::{Acted, ActionMode, Actor, Critic, Evaluated, PolicyBatch};
