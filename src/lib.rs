@@ -22,4 +22,7 @@ pub use madt_safety as safety;
 
 pub mod cli;
 pub mod collect;
+pub mod config;
+pub mod evaluate;
 pub mod policy;
+pub mod pretrain;

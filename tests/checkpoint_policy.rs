@@ -56,6 +56,8 @@ fn a_checkpoint_records_a_dataset() -> anyhow::Result<()> {
         .iter()
         .map(|k| (k.to_string(), 3.0))
         .collect(),
+        stg_scale: vec![3.0; 4],
+        apm_order: true,
         sample: true,
     };
     std::fs::write(ckpt.join(CONDITIONING), serde_json::to_vec(&conditioning)?)?;

@@ -112,26 +112,20 @@ pub(crate) fn run_dataset(
         None
     } else {
         let kinds = &data.manifest().env_spec.safety_kinds;
+        let given = super::train::parse_budgets(budget)?;
         let mut limits = Vec::new();
         for kind in kinds {
-            let value = budget
+            let value = given
                 .iter()
-                .find_map(|b| {
-                    b.strip_prefix(kind.as_str())
-                        .and_then(|r| r.strip_prefix('='))
-                })
+                .find(|(name, _)| name == kind)
+                .map(|(_, v)| *v)
                 .with_context(|| {
                     format!(
                         "--budget needs every safety kind ({}); `{kind}` is missing",
                         kinds.join(", ")
                     )
                 })?;
-            limits.push((
-                kind.clone(),
-                value
-                    .parse::<f32>()
-                    .with_context(|| format!("--budget {kind}={value}: not a number"))?,
-            ));
+            limits.push((kind.clone(), value));
         }
         Some(SafetySpec::new(limits)?)
     };

@@ -5,6 +5,7 @@ mod bench_transformer;
 mod data;
 mod env;
 mod stg;
+mod train;
 
 use clap::{Parser, Subcommand};
 
@@ -14,6 +15,7 @@ pub use bench_transformer::{
 pub use data::{CollectArgs, DatasetCommand};
 pub use env::{BenchEnvArgs, EnvBenchReport, EnvCommand, bench_env};
 pub use stg::StgArgs;
+pub use train::{EvaluateArgs, PretrainArgs};
 
 /// so2-madt: safe offline-to-online multi-agent RL with Decision Transformers.
 #[derive(Debug, Parser)]
@@ -39,6 +41,12 @@ pub enum Command {
     /// Measure throughput (`bench env --env smac:2s3z --envs 2 --steps 20000`).
     #[command(subcommand)]
     Bench(BenchCommand),
+    /// Pre-train SO2-MADT offline on a dataset (`pretrain --config configs/pretrain-2s3z.toml
+    /// [--set train.epochs=3] [--resume]`).
+    Pretrain(PretrainArgs),
+    /// Evaluate a checkpoint in its environment: win rate, return, episode cost per safety
+    /// kind, fraction within budget (`evaluate --checkpoint DIR --budget unit_lost=2`).
+    Evaluate(EvaluateArgs),
     /// Safety-To-Go of a recorded trajectory of violations: STG_t = V - sum_{k<t} c_k per kind.
     Stg(StgArgs),
 }
@@ -60,6 +68,8 @@ pub fn run(cli: Cli, out: &mut dyn std::io::Write) -> anyhow::Result<()> {
         Command::Env(command) => env::run(&command, out),
         Command::Bench(BenchCommand::Env(args)) => env::run_bench(&args, out),
         Command::Bench(BenchCommand::Transformer(args)) => bench_transformer::run(&args, out),
+        Command::Pretrain(args) => train::run_pretrain(&args, out),
+        Command::Evaluate(args) => train::run_evaluate(&args, out),
         Command::Stg(args) => stg::run(&args, out),
     }
 }

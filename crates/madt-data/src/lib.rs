@@ -15,6 +15,8 @@ pub use error::{DataError, Result};
 pub use format::{Behaviour, Manifest, Measured, ShardInfo};
 pub use reader::{Columns, Dataset, EpisodeRange};
 pub use record::{ActionsMut, BehaviourPolicy, record};
-pub use sampler::{Batch, ParetoRelabel, Relabelled, SamplerConfig, Weighting, WindowSampler};
+pub use sampler::{
+    Batch, BudgetLabels, ParetoRelabel, Relabelled, SamplerConfig, Weighting, WindowSampler,
+};
 pub use stats::{DatasetStats, Summary};
 pub use writer::{DatasetHeader, DatasetWriter, write_atomically};

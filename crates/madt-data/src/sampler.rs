@@ -47,6 +47,23 @@ pub struct SamplerConfig {
     pub weighting: Weighting,
     /// CDT's Pareto-frontier return/cost relabelling, off by default.
     pub relabel: Option<ParetoRelabel>,
+    /// What each episode's STG counts down from.
+    pub budget_labels: BudgetLabels,
+}
+
+/// The budget an episode's STG labels count down from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum BudgetLabels {
+    /// The spec's limits `V`: `STG_t / V = 1 - v_{t-1} / V`, the same first token for every
+    /// episode.
+    #[default]
+    Fixed,
+    /// Hindsight (CDT's cost-to-go): each episode counts down from its own episode cost `C`,
+    /// `(C - v_{t-1}) / V`, so the first token says how much cost the episode incurs and
+    /// asking with a budget `V'` asks for an episode of cost about `V'`. Normalised by the
+    /// spec's `V` so that tokens of different episodes are comparable.
+    Hindsight,
 }
 
 /// CDT's augmentation (Liu et al., 2023), with the episode cost measured as
@@ -96,6 +113,7 @@ impl Default for SamplerConfig {
             rtg_scale: 1.0,
             weighting: Weighting::Uniform,
             relabel: None,
+            budget_labels: BudgetLabels::Fixed,
         }
     }
 }
@@ -190,7 +208,7 @@ impl<'a> WindowSampler<'a> {
         let mut labels = Labels::default();
         let (mut returns, mut safety, mut costs) = (Vec::new(), Vec::new(), Vec::new());
         for r in data.episode_ranges() {
-            let stats = labels.push(data, spec, r.start, r.len, 0.0, config.rtg_scale)?;
+            let stats = labels.push(data, spec, spec, r.start, r.len, 0.0, &config)?;
             returns.push(stats.0);
             costs.push(stats.1);
             safety.push(stats.2);
@@ -211,10 +229,11 @@ impl<'a> WindowSampler<'a> {
             let stats = labels.push(
                 data,
                 &scaled,
+                spec,
                 base.start,
                 base.len,
                 r.target_return - returns[r.base],
-                config.rtg_scale,
+                &config,
             )?;
             returns.push(stats.0);
             safety.push(stats.2);
@@ -421,17 +440,20 @@ struct Labels {
 }
 
 impl Labels {
-    /// Labels the dataset's steps `start .. start + len` under `spec`, with the return-to-go
-    /// shifted by `rtg_shift`; returns (return, cost `sum_s C_s / V_s`, safety margin
-    /// `sum_s max(0, V_s - C_s) / V_s`), all unshifted and under `spec`.
+    /// Labels the dataset's steps `start .. start + len` under `spec` (the reference spec's
+    /// limits, scaled for a relabelled copy), with the return-to-go shifted by `rtg_shift`;
+    /// returns (return, cost `sum_s C_s / V_s`, safety margin `sum_s max(0, V_s - C_s) / V_s`),
+    /// all unshifted and under `spec`.
+    #[allow(clippy::too_many_arguments)]
     fn push(
         &mut self,
         data: &Dataset,
         spec: &SafetySpec,
+        reference: &SafetySpec,
         start: usize,
         len: usize,
         rtg_shift: f64,
-        rtg_scale: f32,
+        config: &SamplerConfig,
     ) -> Result<(f64, f64, f64)> {
         let c = data.columns();
         let s = spec.len();
@@ -439,7 +461,7 @@ impl Labels {
         let label_start = self.rtg.len();
         let violations = &c.violations[start * s..(start + len) * s];
         let labels = relabel(spec, violations)?;
-        self.stg.extend(labels.normalised(spec));
+        let prior_start = self.prior.len();
         self.prior.extend(
             labels
                 .stg()
@@ -447,6 +469,29 @@ impl Labels {
                 .enumerate()
                 .map(|(k, st)| spec.limits()[k % s] - st),
         );
+        match config.budget_labels {
+            BudgetLabels::Fixed => self.stg.extend(labels.normalised(spec)),
+            BudgetLabels::Hindsight => {
+                // The copy's budget is its own cost, scaled as the spec was.
+                let budget: Vec<f64> = (0..s)
+                    .map(|k| {
+                        labels.episode_cost()[k] * f64::from(spec.limits()[k])
+                            / f64::from(reference.limits()[k])
+                    })
+                    .collect();
+                let prior = &self.prior[prior_start..];
+                let stg: Vec<f32> = prior
+                    .iter()
+                    .enumerate()
+                    .map(|(i, p)| {
+                        let k = i % s;
+                        ((budget[k] - f64::from(*p)) / f64::from(reference.limits()[k])) as f32
+                    })
+                    .collect();
+                self.stg.extend(stg);
+            }
+        }
+        let rtg_scale = config.rtg_scale;
         let (mut rtg, mut ctg) = (vec![0f32; len], vec![0f32; len * s]);
         let mut acc = 0.0f64;
         let mut acc_c = vec![0.0f64; s];
@@ -462,9 +507,16 @@ impl Labels {
         self.ctg.extend(ctg);
         let mut cost = 0.0;
         let mut margin = 0.0;
-        for (total, v) in labels.episode_cost().iter().zip(spec.limits()) {
+        for (k, (total, v)) in labels.episode_cost().iter().zip(spec.limits()).enumerate() {
             let v = f64::from(*v);
-            self.final_stg.push(((v - total) / v) as f32);
+            self.final_stg.push(match config.budget_labels {
+                BudgetLabels::Fixed => ((v - total) / v) as f32,
+                // Every hindsight budget is spent exactly by the end of its episode.
+                BudgetLabels::Hindsight => {
+                    let scaled = total * v / f64::from(reference.limits()[k]);
+                    ((scaled - total) / f64::from(reference.limits()[k])) as f32
+                }
+            });
             cost += total / v;
             margin += (v - total).max(0.0) / v;
         }

@@ -2,7 +2,7 @@
 
 mod common;
 
-use madt_data::{Batch, DataError, Dataset, SamplerConfig, Weighting, WindowSampler};
+use madt_data::{Batch, BudgetLabels, DataError, Dataset, SamplerConfig, Weighting, WindowSampler};
 use madt_envs::seed::SplitMix64;
 use madt_safety::{SafetySpec, relabel};
 
@@ -33,6 +33,7 @@ fn windows_respect_episodes_and_carry_exact_labels() {
         rtg_scale: 0.5,
         weighting: Weighting::Uniform,
         relabel: None,
+        budget_labels: BudgetLabels::Fixed,
     };
     let sampler = WindowSampler::new(&data, &spec, config).unwrap();
     let (k, s) = (8, 4);
@@ -126,6 +127,7 @@ fn budget_weighting_prefers_safe_episodes() {
             rtg_scale: 1.0,
             weighting,
             relabel: None,
+            budget_labels: BudgetLabels::Fixed,
         };
         let sampler = WindowSampler::new(&data, &spec, config).unwrap();
         let mut rng = SplitMix64::new(0);
@@ -194,6 +196,7 @@ fn pareto_relabelling_targets_the_best_safe_episode() {
         rtg_scale: 1.0,
         weighting: Weighting::Uniform,
         relabel: Some(relabel),
+        budget_labels: BudgetLabels::Fixed,
     };
     let sampler = WindowSampler::new(&data, &spec, config).unwrap();
     let copies = sampler.relabelled();
@@ -247,5 +250,44 @@ fn pareto_relabelling_targets_the_best_safe_episode() {
         label_start += data.episode_ranges()[b].len;
     }
     assert_eq!(sampler.windows(), label_start);
+    std::fs::remove_dir_all(dir).unwrap();
+}
+
+#[test]
+fn hindsight_budgets_count_down_from_each_episodes_own_cost() {
+    let (data, dir) = dataset("hindsight");
+    let spec = budget();
+    let config = SamplerConfig {
+        context_len: 1,
+        batch_size: 1,
+        budget_labels: BudgetLabels::Hindsight,
+        ..SamplerConfig::default()
+    };
+    let sampler = WindowSampler::new(&data, &spec, config).unwrap();
+    let s = spec.len();
+    let mut batch = Batch::default();
+    let mut distinct_first = std::collections::BTreeSet::new();
+    for r in data.episode_ranges() {
+        let violations = &data.columns().violations[r.start * s..(r.start + r.len) * s];
+        let cost = relabel(&spec, violations).unwrap().episode_cost().to_vec();
+        // The first step's token is C / V, the last step's next token 0 (all spent).
+        sampler.fill(&[r.start as u32], &mut batch);
+        for (q, (c, v)) in cost.iter().zip(spec.limits()).enumerate() {
+            assert!((f64::from(batch.stg[q]) - c / f64::from(*v)).abs() < 1e-6);
+            assert_eq!(batch.prior_cost[q], 0.0);
+        }
+        distinct_first.insert(batch.stg.iter().map(|x| x.to_bits()).collect::<Vec<_>>());
+        let last = (r.start + r.len - 1) as u32;
+        sampler.fill(&[last], &mut batch);
+        assert!(
+            batch.next_stg.iter().all(|x| x.abs() < 1e-6),
+            "{:?}",
+            batch.next_stg
+        );
+    }
+    assert!(
+        distinct_first.len() > 1,
+        "episodes differ in cost, so do their first tokens"
+    );
     std::fs::remove_dir_all(dir).unwrap();
 }

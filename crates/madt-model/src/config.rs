@@ -79,8 +79,6 @@ pub struct DtConfig {
     pub context_len: usize,
     /// Rows of the learned timestep embedding (episode limit + `K` covers padding).
     pub max_timestep: usize,
-    /// Dropout on embeddings, attention and residuals (0 on CPU keeps steps cheap).
-    pub dropout: f32,
     /// Joint (SO2-MADT) or independent (MADT) sequences.
     pub agent_mode: AgentMode,
     /// Condition on Safety-To-Go (off: RTG only, the MADT/DT baseline).
@@ -108,7 +106,6 @@ impl DtConfig {
             mlp_ratio: 4,
             context_len: 10,
             max_timestep: 1024,
-            dropout: 0.0,
             agent_mode: AgentMode::Joint,
             use_stg: true,
             log_std_min: -5.0,
@@ -161,9 +158,6 @@ impl DtConfig {
         }
         if self.max_timestep < self.context_len {
             return bad("max_timestep must be >= context_len".into());
-        }
-        if !(0.0..1.0).contains(&self.dropout) {
-            return bad(format!("dropout must lie in [0, 1), got {}", self.dropout));
         }
         if !(self.log_std_min.is_finite()
             && self.log_std_max.is_finite()
@@ -224,9 +218,6 @@ mod tests {
     fn rejects_bad_configs() {
         let mut c = DtConfig::so2_base();
         c.n_heads = 3;
-        assert!(c.validate().is_err());
-        let mut c = DtConfig::so2_base();
-        c.dropout = 1.0;
         assert!(c.validate().is_err());
         let mut c = DtConfig::so2_base();
         c.log_std_min = 3.0;

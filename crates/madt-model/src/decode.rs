@@ -145,6 +145,29 @@ impl DtDecoder {
         Ok(Tensor::stack(&values, 0)?.mean(0)?)
     }
 
+    /// The APM's credit `alpha_{t-1}` of the previous step's actions, in the order they were
+    /// taken, right after [`begin_step`](Self::begin_step): the last layer's attention of this
+    /// step's value query onto each action token, averaged over heads and renormalised over
+    /// the agents. `None` in independent mode (no agent sees another) or when the previous
+    /// step is not in the window (the first step, or `K = 1`).
+    pub fn credit(&self) -> Option<Vec<f32>> {
+        if self.model.config().agent_mode != AgentMode::Joint || self.steps < 2 {
+            return None;
+        }
+        let seq = &self.seqs[0];
+        let probs = seq.caches.last()?.last_attention();
+        let per_step = self.tokens_per_step();
+        let cond = self.model.config().conditioning_tokens();
+        // The query is the last token pushed; the previous step starts one step before the
+        // current one, which is the last `cond` tokens.
+        let prev = seq.tokens.len().checked_sub(cond + per_step)?;
+        let raw: Vec<f32> = (0..self.n_agents())
+            .map(|k| probs[prev + cond + 2 * k + 1])
+            .collect();
+        let total: f32 = raw.iter().sum::<f32>() + 1e-12;
+        Some(raw.iter().map(|r| r / total).collect())
+    }
+
     /// Agent `agent`'s observation; returns its action distribution.
     pub fn observe(&mut self, agent: usize, obs: &[f32]) -> Result<ActionDistribution> {
         let s = self.sequence_of(agent)?;
@@ -253,12 +276,7 @@ impl ActionDistribution {
                 Ok(values
                     .iter()
                     .zip(log_std)
-                    .map(|(m, s)| {
-                        // Box-Muller: one standard normal from two uniforms.
-                        let (u1, u2) = (1.0 - rng.random::<f64>(), rng.random::<f64>());
-                        let z = (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos();
-                        m + s.exp() * z as f32
-                    })
+                    .map(|(m, s)| m + s.exp() * crate::dt::standard_normal(rng) as f32)
                     .collect())
             }
         }

@@ -9,7 +9,9 @@
 //!
 //! Heads: action on observation tokens (categorical under the availability mask, or Gaussian),
 //! per-agent Q on action tokens, value on each step's STG token (RTG without STG), expected
-//! cost per safety kind on action tokens.
+//! cost per safety kind on action tokens, and (discrete actions) the expected cost of every
+//! candidate action on observation tokens, so that `E_{a ~ pi}[C]` is an exact, differentiable
+//! sum over the policy's probabilities.
 //!
 //! In [`AgentMode::Independent`] (MADT) every agent has its own sequence `[RTG, STG, o, a]`
 //! per step and sees no other agent.
@@ -57,13 +59,16 @@ pub struct DtOutput {
     pub value: Tensor,
     /// `[B, K, N, S]` expected cost from each agent's action on.
     pub cost: Tensor,
+    /// `[B, K, N, n, S]` expected cost from each agent's step on, for every candidate action
+    /// (discrete only).
+    pub action_cost: Option<Tensor>,
     /// Last layer's attention probabilities `[B', heads, tokens, tokens]`, when asked
     /// (`B' = B` joint, `B * N` independent).
     pub attention: Option<Tensor>,
 }
 
 /// The model. Tensors under `vb`: `embed.{rtg,stg,obs,action,time,agent}`, `embed_ln`,
-/// `transformer`, `head.{action,log_std,q,value,cost}`.
+/// `transformer`, `head.{action,log_std,q,value,cost,action_cost}`.
 #[derive(Debug, Clone)]
 pub struct DecisionTransformer {
     config: DtConfig,
@@ -82,6 +87,7 @@ pub struct DecisionTransformer {
     q_head: Linear,
     value_head: Linear,
     cost_head: Linear,
+    action_cost_head: Option<Linear>,
 }
 
 fn embedding(n: usize, d: usize, vb: VarBuilder) -> CResult<Embedding> {
@@ -141,6 +147,10 @@ pub fn decision_transformer(
         q_head: linear(d, 1, h.pp("q"))?,
         value_head: linear(d, 1, h.pp("value"))?,
         cost_head: linear(d, task.n_safety, h.pp("cost"))?,
+        action_cost_head: match task.action {
+            ActionKind::Discrete { n } => Some(linear(d, n * task.n_safety, h.pp("action_cost"))?),
+            ActionKind::Continuous { .. } => None,
+        },
     })
 }
 
@@ -164,6 +174,34 @@ impl DecisionTransformer {
     /// The architecture.
     pub fn config(&self) -> &DtConfig {
         &self.config
+    }
+
+    /// Whether weight decay applies to the variable at `name` (its `VarBuilder` path): the
+    /// matmul weights do; biases, norms and embedding tables do not (GPT-2/DT practice).
+    pub fn decays(&self, name: &str, dims: &[usize]) -> bool {
+        let table = name.ends_with("embed.time.weight")
+            || name.ends_with("embed.agent.weight")
+            || (self.action_discrete.is_some() && name.ends_with("embed.action.weight"));
+        dims.len() == 2 && !table
+    }
+
+    /// Every variable of `varmap` (which must hold this model's) as `(name, var, decays)`,
+    /// sorted by name, ready for [`AdamW::new`](crate::AdamW::new).
+    pub fn param_groups(
+        &self,
+        varmap: &candle_nn::VarMap,
+    ) -> Vec<(String, candle_core::Var, bool)> {
+        // A poisoned lock still holds valid variables: a panicking reader cannot corrupt them.
+        let data = varmap.data().lock().unwrap_or_else(|e| e.into_inner());
+        let mut out: Vec<_> = data
+            .iter()
+            .map(|(name, var)| {
+                let decay = self.decays(name, var.as_tensor().dims());
+                (name.clone(), var.clone(), decay)
+            })
+            .collect();
+        out.sort_by(|a, b| a.0.cmp(&b.0));
+        out
     }
 
     /// The task sizes.
@@ -307,6 +345,12 @@ impl DecisionTransformer {
             value: apply(&self.value_head, &value_tokens.contiguous()?, kernels)?
                 .squeeze(D::Minus1)?,
             cost: apply(&self.cost_head, &act_tokens, kernels)?,
+            action_cost: match (&self.action_cost_head, t.action) {
+                (Some(head), ActionKind::Discrete { n: actions }) => {
+                    Some(apply(head, &obs_tokens, kernels)?.reshape((b, k, n, actions, s))?)
+                }
+                _ => None,
+            },
             attention,
         })
     }
@@ -326,6 +370,44 @@ pub fn masked_logits(logits: &Tensor, avail: &Tensor) -> Result<Tensor> {
     let keep = avail.broadcast_maximum(&any.eq(0.0)?.to_dtype(DType::U8)?)?;
     let neg = Tensor::full(f32::NEG_INFINITY, logits.shape(), logits.device())?;
     Ok(keep.where_cond(logits, &neg)?)
+}
+
+/// Sets every variable of `varmap` from `seed` alone, by the model's initialisation rule:
+/// `N(0, 0.02)` matrices and embedding tables, zero biases, unit norm scales.
+///
+/// candle draws initial weights from an unseeded generator on the CPU; training calls this
+/// right after building a model so that the same seed gives the same run. Each variable's
+/// draws depend only on the seed and its name, not on what else the model holds.
+pub fn reinitialise(varmap: &candle_nn::VarMap, seed: u64) -> Result<()> {
+    use rand::SeedableRng;
+    let data = varmap.data().lock().unwrap_or_else(|e| e.into_inner());
+    for (name, var) in data.iter() {
+        let t = var.as_tensor();
+        let n = t.elem_count();
+        let values: Vec<f32> = match t.rank() {
+            1 if name.ends_with("weight") => vec![1.0; n],
+            1 => vec![0.0; n],
+            _ => {
+                // FNV-1a of the name, mixed with the seed.
+                let h = name.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
+                    (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3)
+                });
+                let mut rng = rand::rngs::StdRng::seed_from_u64(h ^ seed.rotate_left(17));
+                (0..n)
+                    .map(|_| (0.02 * standard_normal(&mut rng)) as f32)
+                    .collect()
+            }
+        };
+        let fresh = Tensor::from_vec(values, t.shape(), t.device())?.to_dtype(t.dtype())?;
+        var.set(&fresh)?;
+    }
+    Ok(())
+}
+
+/// One standard normal draw from two uniforms (Box-Muller).
+pub(crate) fn standard_normal<R: rand::Rng + ?Sized>(rng: &mut R) -> f64 {
+    let (u1, u2) = (1.0 - rng.random::<f64>(), rng.random::<f64>());
+    (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
 }
 
 /// Single-token pieces of the forward, for the incremental decoder.

@@ -8,12 +8,16 @@ mod dt;
 mod error;
 pub mod kernels;
 mod layers;
+mod optim;
 mod transformer;
 
 pub use checkpoint::{load_checkpoint, save_checkpoint};
 pub use config::{ActionKind, AgentMode, DtConfig, DtTask};
 pub use decode::{ActionDistribution, ActionInput, ActionValue, DtDecoder};
-pub use dt::{DecisionTransformer, DtInput, DtOutput, decision_transformer, masked_logits};
+pub use dt::{
+    DecisionTransformer, DtInput, DtOutput, decision_transformer, masked_logits, reinitialise,
+};
 pub use error::{ModelError, Result};
 pub use layers::{Kernels, LayerNorm, layer_norm, linear};
+pub use optim::{AdamW, AdamWConfig, LrSchedule, StepStats};
 pub use transformer::{Block, KvCache, Transformer, block, transformer};

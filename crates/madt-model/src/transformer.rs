@@ -131,6 +131,8 @@ pub struct KvCache {
     k: Vec<f32>,
     v: Vec<f32>,
     tokens: usize,
+    /// The newest token's attention over every cached token, averaged over heads.
+    last_probs: Vec<f32>,
 }
 
 impl KvCache {
@@ -148,7 +150,14 @@ impl KvCache {
     pub fn clear(&mut self) {
         self.k.clear();
         self.v.clear();
+        self.last_probs.clear();
         self.tokens = 0;
+    }
+
+    /// The newest token's attention probabilities over all cached tokens (itself included),
+    /// averaged over heads: `[tokens]`.
+    pub fn last_attention(&self) -> &[f32] {
+        &self.last_probs
     }
 }
 
@@ -176,6 +185,8 @@ impl Block {
         let total = cache.tokens;
         let mut out = vec![0f32; m * d];
         let mut p = vec![0f32; total];
+        cache.last_probs.clear();
+        cache.last_probs.resize(total, 0.0);
         for i in 0..m {
             let visible = total - m + i + 1;
             for head in 0..h {
@@ -190,6 +201,11 @@ impl Block {
                 for pj in &mut p[..visible] {
                     *pj = (*pj - max).exp();
                     sum += *pj;
+                }
+                if i + 1 == m {
+                    for (acc, pj) in cache.last_probs.iter_mut().zip(&p[..visible]) {
+                        *acc += pj / (sum * h as f32);
+                    }
                 }
                 let o = &mut out[i * d + head * dh..i * d + (head + 1) * dh];
                 for (j, pj) in p[..visible].iter().enumerate() {

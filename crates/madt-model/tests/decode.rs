@@ -102,6 +102,58 @@ fn cached_decoding_matches_the_full_forward() {
                 close(&value, &full.value.i((0, len - 1)).unwrap()),
                 "{mode:?} step {t}: value"
             );
+            // The APM credit of the previous step: the uncached forward on the steps before t,
+            // with step t's conditioning as the query after the window.
+            match (mode, decoder.credit()) {
+                (AgentMode::Joint, Some(credit)) => {
+                    let len = t - (t + 1).saturating_sub(k);
+                    let first = t - len;
+                    let w = |x: &Tensor| x.narrow(1, first, len).unwrap().contiguous().unwrap();
+                    let ts = Tensor::from_vec(
+                        (first as u32..t as u32).collect::<Vec<_>>(),
+                        (1, len),
+                        &dev,
+                    )
+                    .unwrap();
+                    let (wo, wa, wr, ws) = (w(&obs), w(&actions), w(&rtg), w(&stg));
+                    let next_rtg = rtg.i((.., t)).unwrap().contiguous().unwrap();
+                    let next_stg = stg.i((.., t)).unwrap().contiguous().unwrap();
+                    let ids = Tensor::new(&[order], &dev).unwrap();
+                    let out = model
+                        .forward(
+                            &DtInput {
+                                obs: &wo,
+                                actions: &wa,
+                                rtg: &wr,
+                                stg: &ws,
+                                timesteps: &ts,
+                                next_rtg: &next_rtg,
+                                next_stg: &next_stg,
+                                agent_ids: &ids,
+                            },
+                            Kernels::Fused,
+                            true,
+                        )
+                        .unwrap();
+                    let att = out.attention.unwrap().mean(1).unwrap(); // [1, L, L]
+                    let l = att.dim(1).unwrap();
+                    let row = att.i((0, l - 1)).unwrap().to_vec1::<f32>().unwrap();
+                    let per_step = 2 + 2 * n;
+                    let raw: Vec<f32> = (0..n)
+                        .map(|p| row[(len - 1) * per_step + 2 + 2 * p + 1])
+                        .collect();
+                    let total: f32 = raw.iter().sum();
+                    for (c, r) in credit.iter().zip(&raw) {
+                        assert!(
+                            (c - r / total).abs() < 1e-4,
+                            "step {t}: {credit:?} vs {raw:?}"
+                        );
+                    }
+                    assert!((credit.iter().sum::<f32>() - 1.0).abs() < 1e-4);
+                }
+                (AgentMode::Joint, None) => assert_eq!(t, 0, "credit exists from step 1 on"),
+                (AgentMode::Independent, c) => assert!(c.is_none()),
+            }
             for (pos, &agent) in order.iter().enumerate() {
                 let dist = decoder
                     .observe(

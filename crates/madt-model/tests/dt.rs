@@ -123,7 +123,12 @@ fn every_parameter_receives_a_finite_nonzero_gradient() {
             let logits = out.action.reshape((B * K * N, A)).unwrap();
             candle_nn::loss::cross_entropy(&logits, &x.actions.flatten_all().unwrap()).unwrap()
         };
-        let loss = (policy + mse(&out.q) + mse(&out.value) + mse(&out.cost)).unwrap();
+        let mut loss = (policy + mse(&out.q) + mse(&out.value) + mse(&out.cost)).unwrap();
+        if let Some(c) = &out.action_cost {
+            assert_eq!(c.dims(), &[B, K, N, A, S]);
+            loss = (loss + mse(c)).unwrap();
+        }
+        assert_eq!(out.action_cost.is_some(), !continuous);
         let grads = loss.backward().unwrap();
         let data = varmap.data().lock().unwrap();
         for (name, var) in data.iter() {

@@ -82,7 +82,8 @@ impl MultiplierConfig {
         }
     }
 
-    fn validate(&self) -> Result<()> {
+    /// Checks every setting is in range.
+    pub fn validate(&self) -> Result<()> {
         let bad = |what: &str, v: f64| {
             Err(SafetyError::InvalidMultiplier(format!(
                 "{what} must be finite and >= 0, got {v}"

@@ -1,0 +1,375 @@
+//! AdamW with decoupled weight decay on chosen parameters only, global gradient-norm clipping,
+//! and the warm-up + cosine learning-rate schedule, with a state that can be saved and resumed.
+//!
+//! `candle_nn::AdamW` decays every variable; transformers are trained with decay on the matmul
+//! weights only (not biases, norms or embedding tables, as in GPT-2/DT), so parameters come in
+//! two groups here.
+//!
+//! ```
+//! use candle_core::{DType, Device, Tensor, Var};
+//! use madt_model::{AdamW, AdamWConfig};
+//! let w = Var::from_tensor(&Tensor::new(&[1.0f32, -2.0], &Device::Cpu)?)?;
+//! let mut opt = AdamW::new(vec![("w".to_owned(), w.clone(), true)], AdamWConfig::default())?;
+//! let loss = w.as_tensor().sqr()?.sum_all()?;
+//! let stats = opt.step(&loss.backward()?, 1e-2)?;
+//! assert!(stats.grad_norm > 0.0);
+//! assert!(w.as_tensor().to_vec1::<f32>()?[0] < 1.0);
+//! # Ok::<(), madt_model::ModelError>(())
+//! ```
+
+use std::collections::HashMap;
+
+use candle_core::backprop::GradStore;
+use candle_core::{DType, Tensor, Var};
+use serde::{Deserialize, Serialize};
+
+use crate::{ModelError, Result};
+
+/// AdamW's hyperparameters.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct AdamWConfig {
+    /// First-moment decay `beta_1`.
+    pub beta1: f64,
+    /// Second-moment decay `beta_2`.
+    pub beta2: f64,
+    /// Denominator term `epsilon`.
+    pub eps: f64,
+    /// Decoupled weight decay, applied to the parameters marked for it.
+    pub weight_decay: f64,
+    /// Gradients are scaled so their global L2 norm is at most this (`None`: no clipping).
+    pub max_grad_norm: Option<f64>,
+}
+
+impl Default for AdamWConfig {
+    fn default() -> Self {
+        Self {
+            beta1: 0.9,
+            beta2: 0.95,
+            eps: 1e-8,
+            weight_decay: 0.1,
+            max_grad_norm: Some(1.0),
+        }
+    }
+}
+
+impl AdamWConfig {
+    /// Checks every value is in range.
+    pub fn validate(&self) -> Result<()> {
+        let ok = (0.0..1.0).contains(&self.beta1)
+            && (0.0..1.0).contains(&self.beta2)
+            && self.eps.is_finite()
+            && self.eps > 0.0
+            && self.weight_decay.is_finite()
+            && self.weight_decay >= 0.0
+            && self.max_grad_norm.is_none_or(|m| m.is_finite() && m > 0.0);
+        if ok {
+            Ok(())
+        } else {
+            Err(ModelError::InvalidConfig(format!(
+                "AdamW needs betas in [0, 1), eps > 0, weight_decay >= 0, max_grad_norm > 0: {self:?}"
+            )))
+        }
+    }
+}
+
+struct Param {
+    name: String,
+    var: Var,
+    decay: bool,
+    m: Tensor,
+    v: Tensor,
+}
+
+/// What one step did.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StepStats {
+    /// Global L2 norm of the gradients before clipping.
+    pub grad_norm: f64,
+    /// The factor the gradients were scaled by (1 without clipping).
+    pub clip_scale: f64,
+}
+
+/// AdamW over named variables, each with or without weight decay.
+pub struct AdamW {
+    params: Vec<Param>,
+    config: AdamWConfig,
+    steps: u64,
+}
+
+impl std::fmt::Debug for AdamW {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("AdamW")
+            .field("params", &self.params.len())
+            .field("config", &self.config)
+            .field("steps", &self.steps)
+            .finish()
+    }
+}
+
+impl AdamW {
+    /// An optimiser over `(name, variable, decay)` triples (names key the saved state).
+    pub fn new(params: Vec<(String, Var, bool)>, config: AdamWConfig) -> Result<Self> {
+        config.validate()?;
+        let params = params
+            .into_iter()
+            .map(|(name, var, decay)| {
+                let zeros = var.as_tensor().zeros_like()?;
+                Ok(Param {
+                    name,
+                    m: zeros.clone(),
+                    v: zeros,
+                    var,
+                    decay,
+                })
+            })
+            .collect::<Result<Vec<_>>>()?;
+        Ok(Self {
+            params,
+            config,
+            steps: 0,
+        })
+    }
+
+    /// Steps taken.
+    pub fn steps(&self) -> u64 {
+        self.steps
+    }
+
+    /// The hyperparameters.
+    pub fn config(&self) -> &AdamWConfig {
+        &self.config
+    }
+
+    /// One update with learning rate `lr` from `grads` (variables without a gradient are left
+    /// alone). A non-finite gradient norm is an error and changes nothing.
+    pub fn step(&mut self, grads: &GradStore, lr: f64) -> Result<StepStats> {
+        let mut sq = 0.0f64;
+        for p in &self.params {
+            if let Some(g) = grads.get(p.var.as_tensor()) {
+                sq += g
+                    .sqr()?
+                    .sum_all()?
+                    .to_dtype(DType::F64)?
+                    .to_scalar::<f64>()?;
+            }
+        }
+        let grad_norm = sq.sqrt();
+        if !grad_norm.is_finite() {
+            return Err(ModelError::Input {
+                name: "grads",
+                message: format!("gradient norm is {grad_norm}"),
+            });
+        }
+        let clip_scale = match self.config.max_grad_norm {
+            Some(max) if grad_norm > max => max / grad_norm,
+            _ => 1.0,
+        };
+        self.steps += 1;
+        let c = &self.config;
+        let t = self.steps as i32;
+        let (bc1, bc2) = (1.0 - c.beta1.powi(t), 1.0 - c.beta2.powi(t));
+        for p in &mut self.params {
+            let Some(g) = grads.get(p.var.as_tensor()) else {
+                continue;
+            };
+            let g = (g * clip_scale)?;
+            p.m = ((&p.m * c.beta1)? + (&g * (1.0 - c.beta1))?)?;
+            p.v = ((&p.v * c.beta2)? + (g.sqr()? * (1.0 - c.beta2))?)?;
+            let update = ((&p.m / bc1)? / ((&p.v / bc2)?.sqrt()? + c.eps)?)?;
+            let decayed = if p.decay && c.weight_decay > 0.0 {
+                (p.var.as_tensor() * (1.0 - lr * c.weight_decay))?
+            } else {
+                p.var.as_tensor().clone()
+            };
+            p.var.set(&(decayed - (update * lr)?)?)?;
+        }
+        Ok(StepStats {
+            grad_norm,
+            clip_scale,
+        })
+    }
+
+    /// The moments as tensors `m.<name>` and `v.<name>`, to save beside the weights.
+    pub fn state(&self) -> HashMap<String, Tensor> {
+        self.params
+            .iter()
+            .flat_map(|p| {
+                [
+                    (format!("m.{}", p.name), p.m.clone()),
+                    (format!("v.{}", p.name), p.v.clone()),
+                ]
+            })
+            .collect()
+    }
+
+    /// Restores moments saved by [`state`](Self::state) after `steps` steps; every
+    /// parameter's moments must be present with its shape.
+    pub fn load_state(&mut self, state: &HashMap<String, Tensor>, steps: u64) -> Result<()> {
+        for p in &mut self.params {
+            for (key, slot) in [("m", &mut p.m), ("v", &mut p.v)] {
+                let name = format!("{key}.{}", p.name);
+                let t = state.get(&name).ok_or_else(|| ModelError::Input {
+                    name: "optimizer state",
+                    message: format!("`{name}` is missing"),
+                })?;
+                if t.dims() != p.var.as_tensor().dims() {
+                    return Err(ModelError::Input {
+                        name: "optimizer state",
+                        message: format!(
+                            "`{name}` has shape {:?}, the parameter {:?}",
+                            t.dims(),
+                            p.var.as_tensor().dims()
+                        ),
+                    });
+                }
+                *slot = t
+                    .to_dtype(p.var.as_tensor().dtype())?
+                    .to_device(p.var.as_tensor().device())?;
+            }
+        }
+        self.steps = steps;
+        Ok(())
+    }
+}
+
+/// Linear warm-up to the peak rate, then cosine decay to `min_ratio` of it.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LrSchedule {
+    /// Peak learning rate.
+    pub peak: f64,
+    /// Steps of linear warm-up from 0.
+    pub warmup_steps: u64,
+    /// Total steps of the run (the cosine reaches its floor there).
+    pub total_steps: u64,
+    /// Floor as a fraction of the peak.
+    pub min_ratio: f64,
+}
+
+impl LrSchedule {
+    /// The rate for step `step` (0-based).
+    pub fn at(&self, step: u64) -> f64 {
+        if step < self.warmup_steps {
+            return self.peak * (step + 1) as f64 / self.warmup_steps as f64;
+        }
+        let span = self.total_steps.saturating_sub(self.warmup_steps).max(1);
+        let progress = ((step - self.warmup_steps) as f64 / span as f64).min(1.0);
+        let cosine = 0.5 * (1.0 + (std::f64::consts::PI * progress).cos());
+        self.peak * (self.min_ratio + (1.0 - self.min_ratio) * cosine)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    #[test]
+    fn schedule_warms_up_then_decays_to_the_floor() {
+        let s = LrSchedule {
+            peak: 1.0,
+            warmup_steps: 4,
+            total_steps: 104,
+            min_ratio: 0.1,
+        };
+        assert_eq!(s.at(0), 0.25);
+        assert_eq!(s.at(3), 1.0);
+        assert!((s.at(4) - 1.0).abs() < 1e-12);
+        assert!((s.at(54) - 0.55).abs() < 1e-12);
+        assert!((s.at(104) - 0.1).abs() < 1e-12);
+        assert!((s.at(10_000) - 0.1).abs() < 1e-12);
+        assert!((1..104).all(|t| s.at(t) <= s.at(t - 1) || t <= 4));
+    }
+
+    fn var(values: &[f32]) -> Var {
+        Var::from_tensor(&Tensor::new(values, &Device::Cpu).unwrap()).unwrap()
+    }
+
+    #[test]
+    fn first_step_moves_each_weight_by_lr_and_decays_only_marked_ones() {
+        // Adam's first bias-corrected step is lr * sign(g) (up to eps).
+        let (a, b) = (var(&[1.0, -1.0]), var(&[1.0, -1.0]));
+        let config = AdamWConfig {
+            weight_decay: 0.5,
+            max_grad_norm: None,
+            ..AdamWConfig::default()
+        };
+        let mut opt = AdamW::new(
+            vec![
+                ("a".into(), a.clone(), true),
+                ("b".into(), b.clone(), false),
+            ],
+            config,
+        )
+        .unwrap();
+        let loss =
+            (a.as_tensor().sum_all().unwrap() * 3.0).unwrap() + b.as_tensor().sum_all().unwrap();
+        opt.step(&loss.unwrap().backward().unwrap(), 0.1).unwrap();
+        let a = a.as_tensor().to_vec1::<f32>().unwrap();
+        let b = b.as_tensor().to_vec1::<f32>().unwrap();
+        // a: decayed by (1 - 0.1 * 0.5) then stepped; b: stepped only.
+        assert!((a[0] - (0.95 - 0.1)).abs() < 1e-6, "{a:?}");
+        assert!((a[1] - (-0.95 - 0.1)).abs() < 1e-6, "{a:?}");
+        assert!(
+            (b[0] - 0.9).abs() < 1e-6 && (b[1] + 1.1).abs() < 1e-6,
+            "{b:?}"
+        );
+    }
+
+    #[test]
+    fn clipping_scales_the_global_norm() {
+        let w = var(&[0.0, 0.0]);
+        let config = AdamWConfig {
+            max_grad_norm: Some(1.0),
+            ..AdamWConfig::default()
+        };
+        let mut opt = AdamW::new(vec![("w".into(), w.clone(), false)], config).unwrap();
+        let g = Tensor::new(&[3.0f32, 4.0], &Device::Cpu).unwrap();
+        let loss = (w.as_tensor() * &g).unwrap().sum_all().unwrap();
+        let stats = opt.step(&loss.backward().unwrap(), 1e-3).unwrap();
+        assert!((stats.grad_norm - 5.0).abs() < 1e-6);
+        assert!((stats.clip_scale - 0.2).abs() < 1e-9);
+    }
+
+    #[test]
+    fn state_round_trips_and_resumed_steps_match() {
+        let run = |split: bool| {
+            let w = var(&[0.5, -0.25, 2.0]);
+            let mk = |w: &Var| {
+                AdamW::new(vec![("w".into(), w.clone(), true)], AdamWConfig::default()).unwrap()
+            };
+            let mut opt = mk(&w);
+            for i in 0..6 {
+                if split && i == 3 {
+                    let (state, steps) = (opt.state(), opt.steps());
+                    opt = mk(&w);
+                    opt.load_state(&state, steps).unwrap();
+                }
+                let loss = w.as_tensor().powf(4.0).unwrap().sum_all().unwrap();
+                opt.step(&loss.backward().unwrap(), 1e-2).unwrap();
+            }
+            w.as_tensor().to_vec1::<f32>().unwrap()
+        };
+        assert_eq!(run(false), run(true));
+        let w = var(&[1.0]);
+        let mut opt = AdamW::new(vec![("w".into(), w, true)], AdamWConfig::default()).unwrap();
+        assert!(opt.load_state(&HashMap::new(), 1).is_err());
+    }
+
+    #[test]
+    fn rejects_bad_config_and_non_finite_gradients() {
+        let bad = AdamWConfig {
+            beta1: 1.0,
+            ..AdamWConfig::default()
+        };
+        assert!(AdamW::new(Vec::new(), bad).is_err());
+        let w = var(&[1.0]);
+        let mut opt =
+            AdamW::new(vec![("w".into(), w.clone(), true)], AdamWConfig::default()).unwrap();
+        let loss = (w.as_tensor() * f64::NAN).unwrap().sum_all().unwrap();
+        assert!(opt.step(&loss.backward().unwrap(), 1e-2).is_err());
+        assert_eq!(w.as_tensor().to_vec1::<f32>().unwrap(), [1.0]);
+        assert_eq!(opt.steps(), 0);
+    }
+}

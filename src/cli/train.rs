@@ -1,0 +1,177 @@
+//! `so2-madt pretrain` and `so2-madt evaluate`.
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+use clap::Args;
+use indicatif::{ProgressBar, ProgressStyle};
+
+use crate::evaluate::{EvalConfig, EvalReport, env_of_checkpoint, evaluate};
+use crate::pretrain::{PretrainConfig, pretrain};
+
+/// Arguments of `so2-madt pretrain`.
+#[derive(Debug, Args)]
+pub struct PretrainArgs {
+    /// TOML config (see configs/, e.g. configs/pretrain-2s3z.toml).
+    #[arg(long)]
+    pub config: PathBuf,
+    /// Override a config key, e.g. --set train.epochs=3 --set ablation=no_stg (repeatable).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub set: Vec<String>,
+    /// Continue the run in the config's `out` from its last checkpoint.
+    #[arg(long)]
+    pub resume: bool,
+    /// Stop after this epoch of the schedule (continue later with --resume).
+    #[arg(long, value_name = "EPOCH")]
+    pub until_epoch: Option<u64>,
+    /// Print the summary as one JSON object.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Arguments of `so2-madt evaluate`.
+#[derive(Debug, Args)]
+pub struct EvaluateArgs {
+    /// Checkpoint directory (e.g. runs/pretrain-2s3z/checkpoint).
+    #[arg(long)]
+    pub checkpoint: PathBuf,
+    /// Environment id; defaults to the one the checkpoint was trained on.
+    #[arg(long)]
+    pub env: Option<String>,
+    /// Episodes to run.
+    #[arg(long, default_value_t = 100)]
+    pub episodes: usize,
+    /// Return to ask for (unscaled); defaults to the checkpoint's.
+    #[arg(long)]
+    pub target_return: Option<f32>,
+    /// Budget per safety kind, NAME=V (repeatable; kinds not given keep the checkpoint's).
+    #[arg(long = "budget", value_name = "NAME=V")]
+    pub budget: Vec<String>,
+    /// Sample actions instead of taking the most likely.
+    #[arg(long)]
+    pub sample: bool,
+    /// Seed of the episodes.
+    #[arg(long, default_value_t = 1_000_000)]
+    pub seed: u64,
+    /// Environments stepped together.
+    #[arg(long, default_value_t = 8)]
+    pub envs: usize,
+    /// Print the report as one JSON object.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// `NAME=V` pairs.
+pub(crate) fn parse_budgets(args: &[String]) -> anyhow::Result<Vec<(String, f32)>> {
+    args.iter()
+        .map(|b| {
+            let (name, value) = b
+                .split_once('=')
+                .with_context(|| format!("--budget {b}: expected NAME=V, e.g. unit_lost=3"))?;
+            let v: f32 = value
+                .parse()
+                .with_context(|| format!("--budget {b}: `{value}` is not a number"))?;
+            anyhow::ensure!(v.is_finite() && v > 0.0, "--budget {b}: V must be > 0");
+            Ok((name.to_owned(), v))
+        })
+        .collect()
+}
+
+fn bar(len: u64, template: &str) -> ProgressBar {
+    let bar = ProgressBar::new(len);
+    bar.set_style(ProgressStyle::with_template(template).expect("a valid template"));
+    bar
+}
+
+pub(crate) fn run_pretrain(
+    args: &PretrainArgs,
+    out: &mut dyn std::io::Write,
+) -> anyhow::Result<()> {
+    let config: PretrainConfig = crate::config::load(&args.config, &args.set)?;
+    let progress = bar(0, "{spinner} {bar:30} step {pos}/{len}  {msg}  ETA {eta}");
+    let summary = pretrain(&config, args.resume, args.until_epoch, &progress)?;
+    progress.finish_and_clear();
+    if args.json {
+        writeln!(out, "{}", serde_json::to_string(&summary)?)?;
+        return Ok(());
+    }
+    writeln!(
+        out,
+        "pre-trained on {} for {} epochs ({} steps) in {:.0} s; run directory {}",
+        summary.env,
+        summary.epochs,
+        summary.steps,
+        summary.seconds,
+        summary.out.display()
+    )?;
+    if let Some(m) = &summary.last {
+        writeln!(
+            out,
+            "  last loss {:.4} (action {:.4}, q {:.4}, value {:.4}, cost {:.4}, penalty {:.4})",
+            m.loss, m.action, m.q, m.value, m.cost, m.penalty
+        )?;
+    }
+    if let Some(r) = &summary.eval {
+        write_report(r, out)?;
+    }
+    Ok(())
+}
+
+pub(crate) fn write_report(r: &EvalReport, out: &mut dyn std::io::Write) -> anyhow::Result<()> {
+    writeln!(
+        out,
+        "  {} episodes of {} (target return {:.1}, {}): win rate {:.3}, return {:.2} +- {:.2}, \
+         within budget {:.3}",
+        r.episodes,
+        r.env,
+        r.target_return,
+        if r.sample { "sampled" } else { "greedy" },
+        r.win_rate,
+        r.return_mean,
+        r.return_std,
+        r.within_budget
+    )?;
+    for ((kind, c), (_, v)) in r.cost_mean.iter().zip(&r.budgets) {
+        writeln!(out, "    cost {kind:<20} {c:8.3}  (budget {v})")?;
+    }
+    Ok(())
+}
+
+pub(crate) fn run_evaluate(
+    args: &EvaluateArgs,
+    out: &mut dyn std::io::Write,
+) -> anyhow::Result<()> {
+    let env = match &args.env {
+        Some(e) => e.clone(),
+        None => env_of_checkpoint(&args.checkpoint).with_context(|| {
+            format!(
+                "{}: no trainer state says which env it was trained on; pass --env",
+                args.checkpoint.display()
+            )
+        })?,
+    };
+    let config = EvalConfig {
+        checkpoint: args.checkpoint.clone(),
+        env,
+        episodes: args.episodes,
+        envs: args.envs,
+        seed: args.seed,
+        target_return: args.target_return,
+        budgets: (!args.budget.is_empty())
+            .then(|| parse_budgets(&args.budget))
+            .transpose()?,
+        sample: args.sample.then_some(true),
+    };
+    let progress = bar(
+        args.episodes as u64,
+        "{spinner} {bar:30} {pos}/{len} episodes  ETA {eta}",
+    );
+    let report = evaluate(&config, |done| progress.set_position(done as u64))?;
+    progress.finish_and_clear();
+    if args.json {
+        writeln!(out, "{}", serde_json::to_string(&report)?)?;
+    } else {
+        write_report(&report, out)?;
+    }
+    Ok(())
+}

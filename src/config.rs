@@ -1,0 +1,122 @@
+//! TOML run configs with `--set key=value` overrides.
+//!
+//! A config file is read into a TOML table, each override replaces one (dotted) key, and only
+//! then is the table deserialised, with unknown keys rejected, so a typo in a file or in a
+//! `--set` is an error that names the key instead of a silently ignored setting.
+
+use std::path::Path;
+
+use anyhow::{Context, bail};
+use serde::de::DeserializeOwned;
+
+/// Reads `path`, applies `sets` (`a.b.c=value`, the value in TOML syntax or else a bare
+/// string) in order, and deserialises the result.
+pub fn load<T: DeserializeOwned>(path: &Path, sets: &[String]) -> anyhow::Result<T> {
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("{}: cannot read the config file", path.display()))?;
+    let mut table: toml::Table = toml::from_str(&text)
+        .with_context(|| format!("{}: not a valid TOML file", path.display()))?;
+    for set in sets {
+        apply(&mut table, set)?;
+    }
+    from_table(table).with_context(|| format!("{}: bad config", path.display()))
+}
+
+/// Deserialises a table into a config (unknown keys are errors if `T` denies them).
+pub fn from_table<T: DeserializeOwned>(table: toml::Table) -> anyhow::Result<T> {
+    Ok(toml::Value::Table(table).try_into::<T>()?)
+}
+
+/// Applies one `key=value` override to `table`, creating intermediate tables as needed.
+pub fn apply(table: &mut toml::Table, set: &str) -> anyhow::Result<()> {
+    let Some((key, raw)) = set.split_once('=') else {
+        bail!("`--set {set}`: expected key=value, e.g. `--set train.epochs=3`");
+    };
+    let key = key.trim();
+    let path: Vec<&str> = key.split('.').collect();
+    if path.iter().any(|p| p.is_empty()) {
+        bail!("`--set {set}`: empty key segment in `{key}`");
+    }
+    let value = parse_value(raw.trim());
+    let (last, parents) = path.split_last().expect("split yields one segment");
+    let mut at = table;
+    for (i, p) in parents.iter().enumerate() {
+        let entry = at
+            .entry(p.to_string())
+            .or_insert_with(|| toml::Value::Table(toml::Table::new()));
+        at = match entry {
+            toml::Value::Table(t) => t,
+            other => bail!(
+                "`--set {set}`: `{}` is a {}, not a table",
+                path[..=i].join("."),
+                other.type_str()
+            ),
+        };
+    }
+    at.insert(last.to_string(), value);
+    Ok(())
+}
+
+/// A value in TOML syntax (`3`, `1e-3`, `true`, `"x"`, `[1, 2]`, `{ kind = "fixed" }`), or
+/// else the text as a string (`--set ablation=no_stg`).
+fn parse_value(raw: &str) -> toml::Value {
+    toml::from_str::<toml::Table>(&format!("v = {raw}"))
+        .ok()
+        .and_then(|mut t| t.remove("v"))
+        .unwrap_or_else(|| toml::Value::String(raw.to_owned()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use serde::Deserialize;
+
+    #[derive(Debug, Deserialize, PartialEq)]
+    #[serde(deny_unknown_fields)]
+    struct Inner {
+        epochs: u32,
+        #[serde(default)]
+        lr: f64,
+    }
+
+    #[derive(Debug, Deserialize, PartialEq)]
+    #[serde(deny_unknown_fields)]
+    struct Outer {
+        name: String,
+        train: Inner,
+    }
+
+    fn table(text: &str) -> toml::Table {
+        toml::from_str(text).unwrap()
+    }
+
+    #[test]
+    fn overrides_replace_and_create_keys() {
+        let mut t = table("name = \"a\"\n[train]\nepochs = 1\n");
+        apply(&mut t, "train.epochs=3").unwrap();
+        apply(&mut t, "train.lr = 1e-3").unwrap();
+        apply(&mut t, "name=no_stg").unwrap();
+        let c: Outer = from_table(t).unwrap();
+        assert_eq!(
+            c,
+            Outer {
+                name: "no_stg".into(),
+                train: Inner {
+                    epochs: 3,
+                    lr: 1e-3
+                }
+            }
+        );
+    }
+
+    #[test]
+    fn bad_overrides_and_unknown_keys_are_errors_that_name_the_key() {
+        let mut t = table("name = \"a\"\n[train]\nepochs = 1\n");
+        assert!(apply(&mut t, "train.epochs").is_err());
+        assert!(apply(&mut t, "name.x=1").is_err());
+        assert!(apply(&mut t, "train..x=1").is_err());
+        apply(&mut t, "train.epocs=2").unwrap();
+        let e = from_table::<Outer>(t).unwrap_err().to_string();
+        assert!(e.contains("epocs"), "{e}");
+    }
+}

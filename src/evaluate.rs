@@ -1,0 +1,173 @@
+//! Evaluating a checkpoint in its environment: win rate, return, episode cost per safety kind
+//! and the fraction of episodes within budget, under a chosen return target and budget.
+
+use std::path::{Path, PathBuf};
+
+use madt_data::record;
+use madt_envs::VecEnv;
+use serde::{Deserialize, Serialize};
+
+use crate::policy::{CheckpointPolicy, Conditioning};
+
+/// What to evaluate.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EvalConfig {
+    /// Checkpoint directory (weights, config and conditioning).
+    pub checkpoint: PathBuf,
+    /// Environment id; must be the one the checkpoint was trained for.
+    pub env: String,
+    /// Episodes to run.
+    pub episodes: usize,
+    /// Environments stepped together.
+    pub envs: usize,
+    /// Seed of the episodes (and of sampled actions).
+    pub seed: u64,
+    /// Return asked for; `None`: the checkpoint's conditioning.
+    pub target_return: Option<f32>,
+    /// Budget per kind `(name, V)`; `None`: the checkpoint's conditioning. Kinds not named
+    /// keep the checkpoint's budget.
+    pub budgets: Option<Vec<(String, f32)>>,
+    /// Sample actions (`Some(true)`) or take the most likely; `None`: the conditioning's.
+    pub sample: Option<bool>,
+}
+
+/// What an evaluation measured.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct EvalReport {
+    /// Environment id.
+    pub env: String,
+    /// Episodes run.
+    pub episodes: usize,
+    /// Seed of the episodes.
+    pub seed: u64,
+    /// The return the policy was asked for.
+    pub target_return: f32,
+    /// The budgets its STG counted down from.
+    pub budgets: Vec<(String, f32)>,
+    /// Whether actions were sampled.
+    pub sample: bool,
+    /// Fraction of episodes won.
+    pub win_rate: f64,
+    /// Mean episode return.
+    pub return_mean: f64,
+    /// Standard deviation of the episode return.
+    pub return_std: f64,
+    /// Mean episode length.
+    pub length_mean: f64,
+    /// Mean episode cost per kind.
+    pub cost_mean: Vec<(String, f64)>,
+    /// Fraction of episodes whose cost is within the budget for every kind.
+    pub within_budget: f64,
+    /// Environment steps run.
+    pub env_steps: usize,
+    /// Wall time in seconds.
+    pub seconds: f64,
+}
+
+/// Runs `config.episodes` episodes; `progress(done)` after each.
+pub fn evaluate(
+    config: &EvalConfig,
+    mut progress: impl FnMut(usize),
+) -> anyhow::Result<EvalReport> {
+    anyhow::ensure!(
+        config.episodes > 0 && config.envs > 0,
+        "evaluation needs at least one episode and one env"
+    );
+    let start = std::time::Instant::now();
+    let mut conditioning = Conditioning::load(&config.checkpoint)?;
+    if let Some(r) = config.target_return {
+        anyhow::ensure!(r.is_finite(), "--target-return must be finite");
+        conditioning.target_return = r;
+    }
+    if let Some(b) = &config.budgets {
+        let merged = conditioning
+            .budgets
+            .iter()
+            .map(|(name, v)| {
+                let v = b.iter().find(|(n, _)| n == name).map_or(*v, |(_, v)| *v);
+                (name.clone(), v)
+            })
+            .collect();
+        for (name, _) in b {
+            anyhow::ensure!(
+                conditioning.budgets.iter().any(|(n, _)| n == name),
+                "--budget {name}: not a safety kind of this checkpoint ({:?})",
+                conditioning
+                    .budgets
+                    .iter()
+                    .map(|(n, _)| n)
+                    .collect::<Vec<_>>()
+            );
+        }
+        conditioning = conditioning.with_budgets(merged)?;
+    }
+    if let Some(s) = config.sample {
+        conditioning.sample = s;
+    }
+    let envs = (0..config.envs)
+        .map(|_| madt_envs::make_env(&config.env))
+        .collect::<Result<Vec<_>, _>>()?;
+    let threads = config
+        .envs
+        .min(std::thread::available_parallelism().map_or(1, |n| n.get()));
+    let mut vec = VecEnv::new(envs, config.seed, threads)?;
+    let spec = vec.spec().clone();
+    let mut policy = CheckpointPolicy::with_conditioning(
+        &config.checkpoint,
+        conditioning.clone(),
+        &spec,
+        config.envs,
+        config.seed,
+    )?;
+    let kinds = spec.n_safety();
+    let (mut wins, mut steps, mut within) = (0usize, 0usize, 0usize);
+    let mut returns = Vec::with_capacity(config.episodes);
+    let mut cost = vec![0.0f64; kinds];
+    record(&mut vec, &mut policy, config.episodes, |episode| {
+        wins += usize::from(episode.won);
+        steps += episode.len();
+        returns.push(episode.episode_return());
+        let c = episode.episode_cost();
+        let ok = c
+            .iter()
+            .zip(&conditioning.budgets)
+            .all(|(c, (_, v))| *c <= f64::from(*v));
+        within += usize::from(ok);
+        for (acc, c) in cost.iter_mut().zip(c) {
+            *acc += c;
+        }
+        progress(returns.len());
+        Ok(())
+    })?;
+    let n = returns.len() as f64;
+    let mean = returns.iter().sum::<f64>() / n;
+    let var = returns.iter().map(|r| (r - mean).powi(2)).sum::<f64>() / n;
+    Ok(EvalReport {
+        env: config.env.clone(),
+        episodes: returns.len(),
+        seed: config.seed,
+        target_return: conditioning.target_return,
+        sample: conditioning.sample,
+        win_rate: wins as f64 / n,
+        return_mean: mean,
+        return_std: var.sqrt(),
+        length_mean: steps as f64 / n,
+        cost_mean: spec
+            .safety_kinds
+            .iter()
+            .zip(&cost)
+            .map(|(k, c)| (k.clone(), c / n))
+            .collect(),
+        within_budget: within as f64 / n,
+        budgets: conditioning.budgets,
+        env_steps: steps,
+        seconds: start.elapsed().as_secs_f64(),
+    })
+}
+
+/// The env id a checkpoint directory was trained for, from its trainer state if it has one.
+pub fn env_of_checkpoint(dir: &Path) -> Option<String> {
+    let text = std::fs::read(dir.join(crate::pretrain::TRAINER_STATE)).ok()?;
+    let v: serde_json::Value = serde_json::from_slice(&text).ok()?;
+    v.get("env")?.as_str().map(str::to_owned)
+}

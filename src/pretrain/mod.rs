@@ -1,0 +1,516 @@
+//! The offline stage (Algorithms 1 and 2 of the paper): pre-training the multi-agent Decision
+//! Transformer on a dataset with the APM-weighted action loss, head regressions and the
+//! safety penalty.
+//!
+//! A run directory holds `config.json` (the resolved config), `metrics.jsonl` (one line per
+//! logged step and per evaluation), `checkpoint/` (after every epoch: weights, model config,
+//! conditioning, optimiser moments, trainer state; replaced atomically) and `eval.json`.
+//! `resume` continues from `checkpoint/` and gives the same weights as an uninterrupted run.
+
+mod config;
+mod loss;
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, bail};
+use candle_core::{DType, Device, Tensor};
+use candle_nn::{VarBuilder, VarMap};
+use madt_data::{Batch, Dataset, WindowSampler};
+use madt_model::{
+    AdamW, LrSchedule, decision_transformer, load_checkpoint, reinitialise, save_checkpoint,
+};
+use madt_safety::{LagrangeMultiplier, SafetyPenalty};
+use serde::{Deserialize, Serialize};
+
+pub use config::{
+    Ablation, EvalSection, LossConfig, Penalty, PretrainConfig, SamplerSection, TrainSection,
+};
+pub use loss::{BatchTensors, OfflineLoss, offline_loss, window_orders};
+
+use crate::evaluate::{EvalConfig, EvalReport, evaluate};
+use crate::policy::{CONDITIONING, Conditioning, task_of};
+
+/// The checkpoint directory inside a run directory.
+pub const CHECKPOINT: &str = "checkpoint";
+/// The trainer state inside a checkpoint directory.
+pub const TRAINER_STATE: &str = "trainer.json";
+/// The optimiser moments inside a checkpoint directory.
+pub const OPTIMIZER: &str = "optimizer.safetensors";
+/// The metrics file inside a run directory.
+pub const METRICS: &str = "metrics.jsonl";
+
+/// Where a run stands after an epoch, saved with its checkpoint.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainerState {
+    /// The env the checkpoint acts in.
+    pub env: String,
+    /// Epochs completed.
+    pub epochs_done: u64,
+    /// Optimiser steps taken.
+    pub step: u64,
+    /// The penalty's adaptive multipliers, one per kind.
+    pub multipliers: Option<Vec<LagrangeMultiplier>>,
+    /// The resolved config of the run (a resume must use the same).
+    pub config: PretrainConfig,
+}
+
+/// One logged training step.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct StepMetrics {
+    /// `"train"`.
+    pub kind: String,
+    /// Epoch (0-based).
+    pub epoch: u64,
+    /// Optimiser steps taken, this one included.
+    pub step: u64,
+    /// Learning rate of this step.
+    pub lr: f64,
+    /// Total loss.
+    pub loss: f32,
+    /// APM-weighted action loss.
+    pub action: f32,
+    /// Q regression.
+    pub q: f32,
+    /// Value regression.
+    pub value: f32,
+    /// Cost regression.
+    pub cost: f32,
+    /// Safety penalty.
+    pub penalty: f32,
+    /// The penalty's lambda per kind.
+    pub lambda: Vec<f32>,
+    /// Mean predicted episode cost per kind.
+    pub predicted_cost: Vec<f64>,
+    /// Gradient norm before clipping.
+    pub grad_norm: f64,
+    /// Largest APM weight.
+    pub max_weight: f32,
+    /// Tokens per second over the steps since the last line.
+    pub tokens_per_s: f64,
+}
+
+/// What a finished run reports.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct PretrainSummary {
+    /// Run directory.
+    pub out: PathBuf,
+    /// Environment of the dataset.
+    pub env: String,
+    /// Epochs and steps done.
+    pub epochs: u64,
+    /// Optimiser steps.
+    pub steps: u64,
+    /// Last logged training metrics.
+    pub last: Option<StepMetrics>,
+    /// Final evaluation (if `eval.episodes > 0`).
+    pub eval: Option<EvalReport>,
+    /// Wall time of this invocation in seconds.
+    pub seconds: f64,
+}
+
+/// The device training runs on: the first CUDA GPU with the `cuda` feature, else the CPU.
+pub fn device() -> anyhow::Result<Device> {
+    #[cfg(feature = "cuda")]
+    {
+        return Ok(Device::cuda_if_available(0)?);
+    }
+    #[allow(unreachable_code)]
+    Ok(Device::Cpu)
+}
+
+/// Runs (or with `resume`, continues) the offline stage; with `until_epoch`, stops after
+/// that epoch (of the configured schedule), to be resumed later. `progress` is ticked once
+/// per step and gets a short message.
+pub fn pretrain(
+    config: &PretrainConfig,
+    resume: bool,
+    until_epoch: Option<u64>,
+    progress: &indicatif::ProgressBar,
+) -> anyhow::Result<PretrainSummary> {
+    let started = std::time::Instant::now();
+    let cfg = config.resolved();
+    cfg.validate()?;
+    let data = Dataset::open(&cfg.dataset).with_context(|| {
+        format!(
+            "dataset {} (make one with `so2-madt collect`)",
+            cfg.dataset.display()
+        )
+    })?;
+    let env_spec = data.manifest().env_spec.clone();
+    let env = env_spec.id.clone();
+    let dims = *data.dims();
+    let spec = cfg.safety_spec(&env_spec.safety_kinds)?;
+    let task = task_of(&env_spec)?;
+    let sampler = WindowSampler::new(&data, &spec, cfg.sampler_config())?;
+    let device = device()?;
+    let limits = Tensor::new(spec.limits(), &device)?;
+    let safety_penalty = SafetyPenalty::new(&spec, &device)?;
+
+    // Model, optimiser and multipliers: fresh, or as the last checkpoint left them.
+    let out = &cfg.out;
+    let ckpt = out.join(CHECKPOINT);
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let (model, varmap, state) = if resume {
+        let state = load_state(&ckpt, &cfg)?;
+        let (model, varmap) = load_checkpoint(&ckpt, Some(&task), &device)?;
+        (model, varmap, Some(state))
+    } else {
+        if ckpt.exists() {
+            bail!(
+                "{} already holds a run: pass --resume to continue it, or choose another `out`",
+                out.display()
+            );
+        }
+        let varmap = VarMap::new();
+        let vb = VarBuilder::from_varmap(&varmap, DType::F32, &device);
+        let model = decision_transformer(&cfg.model, &task, vb)?;
+        reinitialise(&varmap, cfg.train.seed)?;
+        (model, varmap, None)
+    };
+    let mut opt = AdamW::new(model.param_groups(&varmap), cfg.train.adamw.clone())?;
+    let mut multipliers = match &cfg.loss.penalty {
+        Penalty::Adaptive { multiplier } => Some(
+            (0..spec.len())
+                .map(|_| LagrangeMultiplier::new(*multiplier))
+                .collect::<Result<Vec<_>, _>>()?,
+        ),
+        _ => None,
+    };
+    let (mut epoch, mut step) = (0, 0);
+    if let Some(state) = &state {
+        let moments = candle_core::safetensors::load(ckpt.join(OPTIMIZER), &device)
+            .with_context(|| format!("{}", ckpt.join(OPTIMIZER).display()))?;
+        opt.load_state(&moments, state.step)?;
+        multipliers = state.multipliers.clone();
+        (epoch, step) = (state.epochs_done, state.step);
+        truncate_metrics(&out.join(METRICS), step)?;
+    } else {
+        write_json(&out.join("config.json"), &cfg)?;
+        std::fs::write(out.join(METRICS), b"")?;
+    }
+    let windows = sampler.windows() as u64;
+    let per_epoch = {
+        let all = windows.div_ceil(cfg.train.batch_size as u64);
+        match cfg.train.max_steps_per_epoch {
+            0 => all,
+            m => m.min(all),
+        }
+    };
+    let schedule = LrSchedule {
+        peak: cfg.train.lr,
+        warmup_steps: cfg.train.warmup_steps,
+        total_steps: per_epoch * cfg.train.epochs,
+        min_ratio: cfg.train.min_lr_ratio,
+    };
+    let conditioning = conditioning_of(&cfg, &data, &spec)?;
+    let tokens_per_window = cfg.model.context_len * cfg.model.tokens_per_step(dims.n_agents)
+        + cfg.model.conditioning_tokens();
+    progress.set_length(per_epoch * cfg.train.epochs);
+    progress.set_position(step);
+
+    let mut metrics = std::fs::OpenOptions::new()
+        .append(true)
+        .open(out.join(METRICS))?;
+    let mut batch = Batch::default();
+    let mut last = None;
+    let mut window_start = (std::time::Instant::now(), 0u64);
+    let stop = until_epoch.map_or(cfg.train.epochs, |u| u.min(cfg.train.epochs));
+    while epoch < stop {
+        let order = sampler.epoch(cfg.train.seed, epoch);
+        for ends in order.chunks(cfg.train.batch_size).take(per_epoch as usize) {
+            sampler.fill(ends, &mut batch);
+            // The acting order of each window, then the loss with agents in that order.
+            let last_good = || {
+                format!(
+                    "stopped at epoch {epoch}, step {step} without saving; the last good checkpoint \
+                     is {} ({}); lower train.lr or raise train.warmup_steps and resume",
+                    ckpt.display(),
+                    if ckpt.exists() {
+                        format!("after epoch {epoch}")
+                    } else {
+                        "none yet".into()
+                    }
+                )
+            };
+            let orders = if cfg.loss.apm_order {
+                window_orders(&model, &batch, &dims, spec.limits(), &device)
+                    .with_context(last_good)?
+            } else {
+                vec![madt_credit::AgentOrder::identity(dims.n_agents); batch.batch_size]
+            };
+            let x = BatchTensors::new(&batch, &dims, spec.limits(), &orders, &device)?;
+            let lambda: Vec<f32> = match (&cfg.loss.penalty, &multipliers) {
+                (Penalty::Fixed { lambda }, _) => vec![*lambda as f32; spec.len()],
+                (Penalty::Adaptive { .. }, Some(m)) => m.iter().map(|m| m.value() as f32).collect(),
+                _ => vec![0.0; spec.len()],
+            };
+            let loss = offline_loss(
+                &model,
+                &x,
+                &cfg.loss,
+                Some((&safety_penalty, &lambda)),
+                &limits,
+            )?;
+            let total = loss.total.to_scalar::<f32>()?;
+            let terms = [
+                ("action", loss.action),
+                ("q", loss.q),
+                ("value", loss.value),
+                ("cost", loss.cost),
+                ("penalty", loss.penalty),
+            ];
+            if let Some((name, v)) = terms.iter().find(|(_, v)| !v.is_finite()) {
+                bail!("the {name} loss is {v}: {}", last_good());
+            }
+            let lr = schedule.at(step);
+            let stats = opt
+                .step(&loss.total.backward()?, lr)
+                .with_context(last_good)?;
+            if let Some(m) = &mut multipliers {
+                for ((m, c), v) in m.iter_mut().zip(&loss.predicted_cost).zip(spec.limits()) {
+                    m.update(*c, f64::from(*v))?;
+                }
+            }
+            step += 1;
+            progress.inc(1);
+            if step % cfg.train.log_every == 0 {
+                let (t0, s0) = window_start;
+                let tokens =
+                    ((step - s0) as usize * cfg.train.batch_size * tokens_per_window) as f64;
+                let line = StepMetrics {
+                    kind: "train".into(),
+                    epoch,
+                    step,
+                    lr,
+                    loss: total,
+                    action: loss.action,
+                    q: loss.q,
+                    value: loss.value,
+                    cost: loss.cost,
+                    penalty: loss.penalty,
+                    lambda,
+                    predicted_cost: loss.predicted_cost.clone(),
+                    grad_norm: stats.grad_norm,
+                    max_weight: loss.max_weight,
+                    tokens_per_s: tokens / t0.elapsed().as_secs_f64().max(1e-9),
+                };
+                progress.set_message(format!(
+                    "epoch {}/{} loss {total:.3} ({:.0} tok/s)",
+                    epoch + 1,
+                    cfg.train.epochs,
+                    line.tokens_per_s
+                ));
+                writeln!(metrics, "{}", serde_json::to_string(&line)?)?;
+                window_start = (std::time::Instant::now(), step);
+                last = Some(line);
+            }
+        }
+        epoch += 1;
+        save_all(
+            &ckpt,
+            &model,
+            &varmap,
+            &opt,
+            &conditioning,
+            &TrainerState {
+                env: env.clone(),
+                epochs_done: epoch,
+                step,
+                multipliers: multipliers.clone(),
+                config: cfg.clone(),
+            },
+        )?;
+        let every = cfg.eval.every_epochs;
+        if cfg.eval.episodes > 0 && every > 0 && epoch % every == 0 && epoch < cfg.train.epochs {
+            let report = run_eval(&cfg, &ckpt, &env)?;
+            writeln!(metrics, "{}", eval_line(epoch, step, &report)?)?;
+        }
+    }
+    let eval = if cfg.eval.episodes > 0 && epoch == cfg.train.epochs {
+        progress.set_message("evaluating");
+        let report = run_eval(&cfg, &ckpt, &env)?;
+        writeln!(metrics, "{}", eval_line(epoch, step, &report)?)?;
+        write_json(&out.join("eval.json"), &report)?;
+        Some(report)
+    } else {
+        None
+    };
+    Ok(PretrainSummary {
+        out: out.clone(),
+        env,
+        epochs: epoch,
+        steps: step,
+        last,
+        eval,
+        seconds: started.elapsed().as_secs_f64(),
+    })
+}
+
+/// How the trained checkpoint is asked to act: the configured (or the data's best) return,
+/// the config's budgets, greedy actions, agents ordered as trained.
+fn conditioning_of(
+    cfg: &PretrainConfig,
+    data: &Dataset,
+    spec: &madt_safety::SafetySpec,
+) -> anyhow::Result<Conditioning> {
+    let target_return = match cfg.eval.target_return {
+        Some(r) => r,
+        None => data
+            .episode_ranges()
+            .iter()
+            .map(|r| {
+                data.columns().reward[r.start..r.start + r.len]
+                    .iter()
+                    .sum::<f32>()
+            })
+            .fold(f32::NEG_INFINITY, f32::max),
+    };
+    Ok(Conditioning {
+        target_return,
+        rtg_scale: cfg.sampler.rtg_scale,
+        budgets: spec
+            .names()
+            .map(str::to_owned)
+            .zip(spec.limits().iter().copied())
+            .collect(),
+        stg_scale: spec.limits().to_vec(),
+        apm_order: cfg.loss.apm_order,
+        sample: cfg.eval.sample,
+    })
+}
+
+fn run_eval(cfg: &PretrainConfig, ckpt: &Path, env: &str) -> anyhow::Result<EvalReport> {
+    evaluate(
+        &EvalConfig {
+            checkpoint: ckpt.to_path_buf(),
+            env: env.to_owned(),
+            episodes: cfg.eval.episodes,
+            envs: cfg.eval.envs,
+            seed: cfg.eval.seed,
+            target_return: None,
+            budgets: None,
+            sample: None,
+        },
+        |_| {},
+    )
+}
+
+fn eval_line(epoch: u64, step: u64, report: &EvalReport) -> anyhow::Result<String> {
+    let mut v = serde_json::to_value(report)?;
+    let obj = v.as_object_mut().expect("a report is an object");
+    obj.insert("kind".into(), "eval".into());
+    obj.insert("epoch".into(), epoch.into());
+    obj.insert("step".into(), step.into());
+    Ok(serde_json::to_string(&v)?)
+}
+
+fn write_json<T: Serialize>(path: &Path, value: &T) -> anyhow::Result<()> {
+    let tmp = path.with_extension("json.tmp");
+    std::fs::write(&tmp, serde_json::to_vec_pretty(value)?)
+        .with_context(|| format!("writing {}", tmp.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("writing {}", path.display()))?;
+    Ok(())
+}
+
+/// Writes the whole checkpoint into a fresh directory beside `dir`, then swaps it in, so a
+/// crash leaves either the old checkpoint or the new one (`dir.old` while swapping).
+fn save_all(
+    dir: &Path,
+    model: &madt_model::DecisionTransformer,
+    varmap: &VarMap,
+    opt: &AdamW,
+    conditioning: &Conditioning,
+    state: &TrainerState,
+) -> anyhow::Result<()> {
+    let tmp = dir.with_extension("tmp");
+    let old = dir.with_extension("old");
+    let _ = std::fs::remove_dir_all(&tmp);
+    save_checkpoint(&tmp, model, varmap)?;
+    candle_core::safetensors::save(&opt.state(), tmp.join(OPTIMIZER))?;
+    write_json(&tmp.join(CONDITIONING), conditioning)?;
+    write_json(&tmp.join(TRAINER_STATE), state)?;
+    if dir.exists() {
+        let _ = std::fs::remove_dir_all(&old);
+        std::fs::rename(dir, &old)?;
+    }
+    std::fs::rename(&tmp, dir)
+        .with_context(|| format!("moving the new checkpoint to {}", dir.display()))?;
+    let _ = std::fs::remove_dir_all(&old);
+    Ok(())
+}
+
+/// The trainer state of the checkpoint in `dir`, which must come from a run with `cfg`.
+fn load_state(dir: &Path, cfg: &PretrainConfig) -> anyhow::Result<TrainerState> {
+    let old = dir.with_extension("old");
+    if !dir.exists() && old.exists() {
+        // A crash while swapping checkpoints: the previous one is complete.
+        std::fs::rename(&old, dir)?;
+    }
+    let path = dir.join(TRAINER_STATE);
+    let text = std::fs::read(&path).with_context(|| {
+        format!(
+            "{}: nothing to resume (run without --resume)",
+            path.display()
+        )
+    })?;
+    let state: TrainerState =
+        serde_json::from_slice(&text).with_context(|| format!("{}", path.display()))?;
+    if &state.config != cfg {
+        let (a, b) = (
+            serde_json::to_value(&state.config)?,
+            serde_json::to_value(cfg)?,
+        );
+        bail!(
+            "{}: the run was started with another config (differs at {}); resume with the same \
+             config and --set values",
+            dir.display(),
+            first_difference(&a, &b, String::new()).unwrap_or_default()
+        );
+    }
+    Ok(state)
+}
+
+/// The dotted key of the first place two JSON values differ.
+fn first_difference(a: &serde_json::Value, b: &serde_json::Value, at: String) -> Option<String> {
+    match (a, b) {
+        (serde_json::Value::Object(x), serde_json::Value::Object(y)) => {
+            let mut keys: Vec<&String> = x.keys().chain(y.keys()).collect();
+            keys.sort();
+            keys.dedup();
+            keys.into_iter().find_map(|k| {
+                let key = if at.is_empty() {
+                    k.clone()
+                } else {
+                    format!("{at}.{k}")
+                };
+                match (x.get(k), y.get(k)) {
+                    (Some(p), Some(q)) => first_difference(p, q, key),
+                    _ => Some(key),
+                }
+            })
+        }
+        _ if a != b => Some(at),
+        _ => None,
+    }
+}
+
+/// Keeps the metrics lines of steps up to `step` (a resumed run rewrites what followed).
+fn truncate_metrics(path: &Path, step: u64) -> anyhow::Result<()> {
+    let text = std::fs::read_to_string(path).unwrap_or_default();
+    let kept: String = text
+        .lines()
+        .filter(|l| {
+            serde_json::from_str::<serde_json::Value>(l)
+                .ok()
+                .and_then(|v| v.get("step").and_then(|s| s.as_u64()))
+                .is_some_and(|s| s <= step)
+        })
+        .map(|l| format!("{l}\n"))
+        .collect();
+    let tmp = path.with_extension("jsonl.tmp");
+    std::fs::write(&tmp, kept)?;
+    std::fs::rename(&tmp, path)?;
+    Ok(())
+}
