@@ -24,5 +24,7 @@ pub mod cli;
 pub mod collect;
 pub mod config;
 pub mod evaluate;
+pub mod finetune;
+pub mod mappo;
 pub mod policy;
 pub mod pretrain;

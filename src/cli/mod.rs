@@ -15,7 +15,7 @@ pub use bench_transformer::{
 pub use data::{CollectArgs, DatasetCommand};
 pub use env::{BenchEnvArgs, EnvBenchReport, EnvCommand, bench_env};
 pub use stg::StgArgs;
-pub use train::{EvaluateArgs, PretrainArgs};
+pub use train::{EvaluateArgs, FinetuneArgs, PretrainArgs, TrainMappoArgs};
 
 /// so2-madt: safe offline-to-online multi-agent RL with Decision Transformers.
 #[derive(Debug, Parser)]
@@ -44,6 +44,12 @@ pub enum Command {
     /// Pre-train SO2-MADT offline on a dataset (`pretrain --config configs/pretrain-2s3z.toml
     /// [--set train.epochs=3] [--resume]`).
     Pretrain(PretrainArgs),
+    /// Fine-tune a pre-trained SO2-MADT checkpoint online with PPO (`finetune --checkpoint
+    /// runs/pretrain-2s3z/checkpoint --config configs/finetune-2s3z.toml`).
+    Finetune(FinetuneArgs),
+    /// Train the MAPPO baseline online from scratch (`train-mappo --config configs/mappo-3m.toml`;
+    /// with --lagrangian, MAPPO-L under the config's cost budgets).
+    TrainMappo(TrainMappoArgs),
     /// Evaluate a checkpoint in its environment: win rate, return, episode cost per safety
     /// kind, fraction within budget (`evaluate --checkpoint DIR --budget unit_lost=2`).
     Evaluate(EvaluateArgs),
@@ -70,6 +76,8 @@ pub fn run(cli: Cli, out: &mut dyn std::io::Write) -> anyhow::Result<()> {
         Command::Bench(BenchCommand::Transformer(args)) => bench_transformer::run(&args, out),
         Command::Pretrain(args) => train::run_pretrain(&args, out),
         Command::Evaluate(args) => train::run_evaluate(&args, out),
+        Command::TrainMappo(args) => train::run_train_mappo(&args, out),
+        Command::Finetune(args) => train::run_finetune(&args, out),
         Command::Stg(args) => stg::run(&args, out),
     }
 }

@@ -7,6 +7,8 @@ use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 
 use crate::evaluate::{EvalConfig, EvalReport, env_of_checkpoint, evaluate};
+use crate::finetune::{FinetuneConfig, finetune};
+use crate::mappo::{MappoConfig, train_mappo};
 use crate::pretrain::{PretrainConfig, pretrain};
 
 /// Arguments of `so2-madt pretrain`.
@@ -24,6 +26,45 @@ pub struct PretrainArgs {
     /// Stop after this epoch of the schedule (continue later with --resume).
     #[arg(long, value_name = "EPOCH")]
     pub until_epoch: Option<u64>,
+    /// Print the summary as one JSON object.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Arguments of `so2-madt finetune`.
+#[derive(Debug, Args)]
+pub struct FinetuneArgs {
+    /// The pre-trained checkpoint (e.g. runs/pretrain-2s3z/checkpoint); overrides the
+    /// config's `checkpoint`.
+    #[arg(long)]
+    pub checkpoint: Option<PathBuf>,
+    /// TOML config (e.g. configs/finetune-2s3z.toml).
+    #[arg(long)]
+    pub config: PathBuf,
+    /// Override a config key, e.g. --set iterations=5 (repeatable).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub set: Vec<String>,
+    /// Continue the run in the config's `out` from its last checkpoint.
+    #[arg(long)]
+    pub resume: bool,
+    /// Print the summary as one JSON object.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Arguments of `so2-madt train-mappo`.
+#[derive(Debug, Args)]
+pub struct TrainMappoArgs {
+    /// TOML config (e.g. configs/mappo-3m.toml).
+    #[arg(long)]
+    pub config: PathBuf,
+    /// Override a config key, e.g. --set total_env_steps=200000 (repeatable).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub set: Vec<String>,
+    /// MAPPO-L: constrain the episode cost with the config's [lagrangian] budgets; without
+    /// this flag the section is ignored and plain MAPPO runs.
+    #[arg(long)]
+    pub lagrangian: bool,
     /// Print the summary as one JSON object.
     #[arg(long)]
     pub json: bool,
@@ -172,6 +213,89 @@ pub(crate) fn run_evaluate(
         writeln!(out, "{}", serde_json::to_string(&report)?)?;
     } else {
         write_report(&report, out)?;
+    }
+    Ok(())
+}
+
+pub(crate) fn run_train_mappo(
+    args: &TrainMappoArgs,
+    out: &mut dyn std::io::Write,
+) -> anyhow::Result<()> {
+    let mut config: MappoConfig = crate::config::load(&args.config, &args.set)?;
+    if args.lagrangian {
+        anyhow::ensure!(
+            config.lagrangian.is_some(),
+            "{}: --lagrangian needs a [lagrangian.budget] section (e.g. unit_lost = 2.0)",
+            args.config.display()
+        );
+    } else {
+        config.lagrangian = None;
+    }
+    let progress = bar(
+        0,
+        "{spinner} {bar:30} {pos}/{len} env steps  {msg}  ETA {eta}",
+    );
+    let summary = train_mappo(&config, &progress)?;
+    progress.finish_and_clear();
+    if args.json {
+        writeln!(out, "{}", serde_json::to_string(&summary)?)?;
+        return Ok(());
+    }
+    writeln!(
+        out,
+        "{} on {}: {} env steps in {:.0} s; run directory {}",
+        if args.lagrangian { "MAPPO-L" } else { "MAPPO" },
+        config.env,
+        summary.env_steps,
+        summary.seconds,
+        summary.out.display()
+    )?;
+    if let Some(e) = &summary.eval {
+        writeln!(
+            out,
+            "  greedy: win rate {:.3}, return {:.2}, cost {:?}, within budget {:.3}",
+            e.win_rate, e.return_mean, e.cost_mean, e.within_budget
+        )?;
+    }
+    Ok(())
+}
+
+pub(crate) fn run_finetune(
+    args: &FinetuneArgs,
+    out: &mut dyn std::io::Write,
+) -> anyhow::Result<()> {
+    let mut sets = args.set.clone();
+    if let Some(c) = &args.checkpoint {
+        sets.push(format!(
+            "checkpoint={}",
+            toml::Value::String(c.display().to_string())
+        ));
+    }
+    let config: FinetuneConfig = crate::config::load(&args.config, &sets)?;
+    let progress = bar(
+        0,
+        "{spinner} {bar:30} iteration {pos}/{len}  {msg}  ETA {eta}",
+    );
+    let summary = finetune(&config, args.resume, &progress)?;
+    progress.finish_and_clear();
+    if args.json {
+        writeln!(out, "{}", serde_json::to_string(&summary)?)?;
+        return Ok(());
+    }
+    writeln!(
+        out,
+        "fine-tuned {} for {} iterations ({} env steps) in {:.0} s; run directory {}",
+        config.checkpoint.display(),
+        summary.iterations,
+        summary.env_steps,
+        summary.seconds,
+        summary.out.display()
+    )?;
+    for (label, r) in [("before", &summary.before), ("after", &summary.after)] {
+        if let Some(r) = r {
+            writeln!(out, "{label}:")?;
+            write_report(r, out)?;
+        }
     }
     Ok(())
 }

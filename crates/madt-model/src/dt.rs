@@ -379,6 +379,16 @@ pub fn masked_logits(logits: &Tensor, avail: &Tensor) -> Result<Tensor> {
 /// right after building a model so that the same seed gives the same run. Each variable's
 /// draws depend only on the seed and its name, not on what else the model holds.
 pub fn reinitialise(varmap: &candle_nn::VarMap, seed: u64) -> Result<()> {
+    reinitialise_with(varmap, seed, |_, _| 0.02)
+}
+
+/// [`reinitialise`] with the standard deviation of every matrix chosen by `std(name, dims)`
+/// (e.g. He initialisation `sqrt(2 / fan_in)` for ReLU networks).
+pub fn reinitialise_with(
+    varmap: &candle_nn::VarMap,
+    seed: u64,
+    std: impl Fn(&str, &[usize]) -> f64,
+) -> Result<()> {
     use rand::SeedableRng;
     let data = varmap.data().lock().unwrap_or_else(|e| e.into_inner());
     for (name, var) in data.iter() {
@@ -393,8 +403,9 @@ pub fn reinitialise(varmap: &candle_nn::VarMap, seed: u64) -> Result<()> {
                     (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3)
                 });
                 let mut rng = rand::rngs::StdRng::seed_from_u64(h ^ seed.rotate_left(17));
+                let sd = std(name, t.dims());
                 (0..n)
-                    .map(|_| (0.02 * standard_normal(&mut rng)) as f32)
+                    .map(|_| (sd * standard_normal(&mut rng)) as f32)
                     .collect()
             }
         };

@@ -16,6 +16,7 @@ pub use config::{ActionKind, AgentMode, DtConfig, DtTask};
 pub use decode::{ActionDistribution, ActionInput, ActionValue, DtDecoder};
 pub use dt::{
     DecisionTransformer, DtInput, DtOutput, decision_transformer, masked_logits, reinitialise,
+    reinitialise_with,
 };
 pub use error::{ModelError, Result};
 pub use layers::{Kernels, LayerNorm, layer_norm, linear};

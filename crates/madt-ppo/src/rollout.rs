@@ -1,0 +1,341 @@
+//! [`Rollout`]: `T` steps of `E` environments, time-major, with everything PPO and
+//! PPO-Lagrangian need: per-agent observations, global state (critic input), availability
+//! masks, actions and their log-probabilities, reward and cost values, rewards, per-kind
+//! costs, terminated vs truncated, and the bootstrap values of the states after each step.
+
+use crate::gae::{Segment, gae};
+use crate::{PpoError, Result};
+
+/// Sizes of a rollout.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct RolloutDims {
+    /// Steps per environment `T`.
+    pub steps: usize,
+    /// Environments `E`.
+    pub envs: usize,
+    /// Agents `N`.
+    pub n_agents: usize,
+    /// Observation size per agent.
+    pub obs_dim: usize,
+    /// Critic input size (global state, plus STG for SO2-MADT).
+    pub critic_dim: usize,
+    /// Discrete actions per agent (0 for continuous).
+    pub n_actions: usize,
+    /// Cost signals (safety kinds) with a cost critic each (0 for plain PPO).
+    pub n_costs: usize,
+}
+
+/// Rollout storage; sample `i = t * E + e` is environment `e` at step `t`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Rollout {
+    /// Sizes.
+    pub dims: RolloutDims,
+    /// `[T, E, N, obs_dim]`.
+    pub obs: Vec<f32>,
+    /// `[T, E, critic_dim]`.
+    pub critic_input: Vec<f32>,
+    /// `[T, E, N, n_actions]`.
+    pub avail: Vec<u8>,
+    /// `[T, E, N]` discrete actions.
+    pub actions: Vec<u32>,
+    /// `[T, E, N]`.
+    pub log_probs: Vec<f32>,
+    /// `[T, E]` `V(s_t)`.
+    pub values: Vec<f32>,
+    /// `[T, E]` `V(s_{t+1})`, or of the final state when step `t` truncated its episode.
+    pub next_values: Vec<f32>,
+    /// `[T, E, K]` cost values `V_c,k(s_t)`.
+    pub cost_values: Vec<f32>,
+    /// `[T, E, K]` cost values of the next (or final) state.
+    pub next_cost_values: Vec<f32>,
+    /// `[T, E]` team reward of step `t`.
+    pub rewards: Vec<f32>,
+    /// `[T, E, K]` cost of step `t` per kind.
+    pub costs: Vec<f32>,
+    /// `[T, E]` step `t` ended its episode by the task's rules.
+    pub terminated: Vec<bool>,
+    /// `[T, E]` step `t` ended its episode by the step limit.
+    pub truncated: Vec<bool>,
+    /// `[T, E]` reward advantages (after [`compute_advantages`](Self::compute_advantages)).
+    pub advantages: Vec<f32>,
+    /// `[T, E]` reward returns (critic targets).
+    pub returns: Vec<f32>,
+    /// `[T, E, K]` cost advantages.
+    pub cost_advantages: Vec<f32>,
+    /// `[T, E, K]` cost returns.
+    pub cost_returns: Vec<f32>,
+}
+
+impl Rollout {
+    /// Zeroed storage for `dims`.
+    pub fn new(dims: RolloutDims) -> Self {
+        let s = dims.steps * dims.envs;
+        let a = s * dims.n_agents;
+        let k = s * dims.n_costs;
+        Self {
+            dims,
+            obs: vec![0.0; a * dims.obs_dim],
+            critic_input: vec![0.0; s * dims.critic_dim],
+            avail: vec![0; a * dims.n_actions],
+            actions: vec![0; a],
+            log_probs: vec![0.0; a],
+            values: vec![0.0; s],
+            next_values: vec![0.0; s],
+            cost_values: vec![0.0; k],
+            next_cost_values: vec![0.0; k],
+            rewards: vec![0.0; s],
+            costs: vec![0.0; k],
+            terminated: vec![false; s],
+            truncated: vec![false; s],
+            advantages: vec![0.0; s],
+            returns: vec![0.0; s],
+            cost_advantages: vec![0.0; k],
+            cost_returns: vec![0.0; k],
+        }
+    }
+
+    /// Samples `T * E`.
+    pub fn len(&self) -> usize {
+        self.dims.steps * self.dims.envs
+    }
+
+    /// Whether the rollout holds no sample.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// GAE(gamma, lambda) per environment for the reward and for every cost kind, with
+    /// terminated and truncated steps told apart (see [`gae`]).
+    pub fn compute_advantages(&mut self, gamma: f32, lambda: f32) -> Result<()> {
+        let (t, e, k) = (self.dims.steps, self.dims.envs, self.dims.n_costs);
+        let column = |v: &[f32], env: usize, width: usize, kind: usize| -> Vec<f32> {
+            (0..t).map(|s| v[(s * e + env) * width + kind]).collect()
+        };
+        let (mut adv, mut ret) = (vec![0.0; t], vec![0.0; t]);
+        for env in 0..e {
+            let terminated: Vec<bool> = (0..t).map(|s| self.terminated[s * e + env]).collect();
+            let truncated: Vec<bool> = (0..t).map(|s| self.truncated[s * e + env]).collect();
+            for kind in 0..=k {
+                let (r, v, nv) = if kind == 0 {
+                    (
+                        column(&self.rewards, env, 1, 0),
+                        column(&self.values, env, 1, 0),
+                        column(&self.next_values, env, 1, 0),
+                    )
+                } else {
+                    (
+                        column(&self.costs, env, k, kind - 1),
+                        column(&self.cost_values, env, k, kind - 1),
+                        column(&self.next_cost_values, env, k, kind - 1),
+                    )
+                };
+                let segment = Segment {
+                    rewards: &r,
+                    values: &v,
+                    next_values: &nv,
+                    terminated: &terminated,
+                    truncated: &truncated,
+                };
+                gae(&segment, gamma, lambda, &mut adv, &mut ret)?;
+                for s in 0..t {
+                    let i = s * e + env;
+                    if kind == 0 {
+                        self.advantages[i] = adv[s];
+                        self.returns[i] = ret[s];
+                    } else {
+                        self.cost_advantages[i * k + kind - 1] = adv[s];
+                        self.cost_returns[i * k + kind - 1] = ret[s];
+                    }
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// The samples split into `n` minibatches in an order shuffled by `rng`.
+    pub fn minibatches(&self, n: usize, rng: &mut dyn rand::RngCore) -> Result<Vec<Vec<usize>>> {
+        if n == 0 || n > self.len() {
+            return Err(PpoError::Input {
+                name: "minibatches",
+                message: format!("{n} minibatches of {} samples", self.len()),
+            });
+        }
+        let mut order: Vec<usize> = (0..self.len()).collect();
+        for i in (1..order.len()).rev() {
+            order.swap(i, (rng.next_u64() % (i as u64 + 1)) as usize);
+        }
+        let size = order.len().div_ceil(n);
+        Ok(order.chunks(size).map(<[usize]>::to_vec).collect())
+    }
+}
+
+/// PPO-Lagrangian's combined advantage `(A_r - sum_k lambda_k A_c,k) / (1 + sum_k lambda_k)`
+/// (the normalisation keeps its scale as the multipliers grow), per sample.
+///
+/// # Shapes
+/// - `reward`: `[M]`; `costs`: `[M, K]` row-major; `lambda`: `[K]`; output `[M]`
+pub fn lagrangian_advantages(reward: &[f32], costs: &[f32], lambda: &[f32]) -> Result<Vec<f32>> {
+    let k = lambda.len();
+    if costs.len() != reward.len() * k {
+        return Err(PpoError::Input {
+            name: "costs",
+            message: format!(
+                "{} values for {} samples x {k} kinds",
+                costs.len(),
+                reward.len()
+            ),
+        });
+    }
+    let scale = 1.0 + lambda.iter().sum::<f32>();
+    Ok(reward
+        .iter()
+        .enumerate()
+        .map(|(i, r)| {
+            let c: f32 = (0..k).map(|j| lambda[j] * costs[i * k + j]).sum();
+            (r - c) / scale
+        })
+        .collect())
+}
+
+/// Running mean and variance of value targets (MAPPO's value normalisation): the critic
+/// predicts normalised values; GAE works on denormalised ones.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct ValueNorm {
+    mean: f64,
+    var: f64,
+    count: f64,
+}
+
+impl Default for ValueNorm {
+    fn default() -> Self {
+        Self {
+            mean: 0.0,
+            var: 1.0,
+            count: 1e-4,
+        }
+    }
+}
+
+impl ValueNorm {
+    /// Folds a batch of targets into the statistics (parallel Welford).
+    pub fn update(&mut self, targets: &[f32]) {
+        if targets.is_empty() {
+            return;
+        }
+        let n = targets.len() as f64;
+        let mean = targets.iter().map(|x| f64::from(*x)).sum::<f64>() / n;
+        let var = targets
+            .iter()
+            .map(|x| (f64::from(*x) - mean).powi(2))
+            .sum::<f64>()
+            / n;
+        let total = self.count + n;
+        let delta = mean - self.mean;
+        self.mean += delta * n / total;
+        self.var =
+            (self.var * self.count + var * n + delta * delta * self.count * n / total) / total;
+        self.count = total;
+    }
+
+    /// `(x - mean) / std`.
+    pub fn normalise(&self, x: f32) -> f32 {
+        ((f64::from(x) - self.mean) / self.std()) as f32
+    }
+
+    /// `x * std + mean`.
+    pub fn denormalise(&self, x: f32) -> f32 {
+        (f64::from(x) * self.std() + self.mean) as f32
+    }
+
+    fn std(&self) -> f64 {
+        self.var.max(1e-8).sqrt()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn dims(steps: usize, envs: usize, n_costs: usize) -> RolloutDims {
+        RolloutDims {
+            steps,
+            envs,
+            n_agents: 2,
+            obs_dim: 3,
+            critic_dim: 4,
+            n_actions: 5,
+            n_costs,
+        }
+    }
+
+    #[test]
+    fn advantages_follow_each_environments_column() {
+        // Two envs; env 1 has env 0's data shifted, costs equal the rewards.
+        let mut r = Rollout::new(dims(3, 2, 1));
+        for t in 0..3 {
+            for e in 0..2 {
+                let i = t * 2 + e;
+                r.rewards[i] = (t + 1) as f32 + e as f32;
+                r.costs[i] = r.rewards[i];
+                r.values[i] = 0.5;
+                r.cost_values[i] = 0.5;
+                r.next_values[i] = 0.5;
+                r.next_cost_values[i] = 0.5;
+            }
+        }
+        r.terminated[2 * 2] = true; // env 0 terminates at its last step
+        r.truncated[2 + 1] = true; // env 1 truncates at step 1
+        r.compute_advantages(0.9, 0.8).unwrap();
+        for e in 0..2 {
+            let col = |v: &[f32]| (0..3).map(|t| v[t * 2 + e]).collect::<Vec<_>>();
+            let (rw, vv, nv) = (col(&r.rewards), col(&r.values), col(&r.next_values));
+            let term: Vec<bool> = (0..3).map(|t| r.terminated[t * 2 + e]).collect();
+            let trunc: Vec<bool> = (0..3).map(|t| r.truncated[t * 2 + e]).collect();
+            let (mut a, mut ret) = (vec![0.0; 3], vec![0.0; 3]);
+            let seg = Segment {
+                rewards: &rw,
+                values: &vv,
+                next_values: &nv,
+                terminated: &term,
+                truncated: &trunc,
+            };
+            gae(&seg, 0.9, 0.8, &mut a, &mut ret).unwrap();
+            assert_eq!(col(&r.advantages), a);
+            assert_eq!(col(&r.returns), ret);
+            assert_eq!(col(&r.cost_advantages), a, "costs equal rewards here");
+        }
+    }
+
+    #[test]
+    fn minibatches_partition_the_samples() {
+        use rand::SeedableRng;
+        let r = Rollout::new(dims(5, 3, 0));
+        let mut rng = rand::rngs::StdRng::seed_from_u64(1);
+        let mb = r.minibatches(4, &mut rng).unwrap();
+        assert_eq!(mb.len(), 4);
+        let mut all: Vec<usize> = mb.concat();
+        all.sort();
+        assert_eq!(all, (0..15).collect::<Vec<_>>());
+        assert!(r.minibatches(0, &mut rng).is_err());
+        assert!(r.minibatches(16, &mut rng).is_err());
+    }
+
+    #[test]
+    fn lagrangian_advantage_and_value_norm() {
+        let a = lagrangian_advantages(&[1.0, 2.0], &[1.0, 0.0, 4.0, 2.0], &[0.5, 1.0]).unwrap();
+        assert!((a[0] - (1.0 - 0.5) / 2.5).abs() < 1e-6);
+        assert!((a[1] - (2.0 - 2.0 - 2.0) / 2.5).abs() < 1e-6);
+        assert_eq!(
+            lagrangian_advantages(&[1.0], &[1.0], &[0.0]).unwrap(),
+            [1.0]
+        );
+        assert!(lagrangian_advantages(&[1.0], &[1.0], &[0.0, 0.0]).is_err());
+        let mut n = ValueNorm::default();
+        let xs: Vec<f32> = (0..1000).map(|i| 10.0 + (i % 7) as f32).collect();
+        n.update(&xs[..400]);
+        n.update(&xs[400..]);
+        let mean = xs.iter().sum::<f32>() / 1000.0;
+        assert!(n.normalise(mean).abs() < 1e-3);
+        assert!((n.denormalise(n.normalise(12.5)) - 12.5).abs() < 1e-4);
+    }
+}

@@ -1,0 +1,915 @@
+//! The online stage of SO2-MADT (Algorithm 3): PPO fine-tuning of a pre-trained Decision
+//! Transformer, written top to bottom.
+//!
+//! Each iteration: every environment plays `episodes_per_env` whole episodes with the DT as
+//! the actor (sampled actions, RTG and STG counted down from the observed reward and
+//! violations every step); a centralised critic `V_phi(s_t, STG_t)` gives GAE advantages; the
+//! PPO surrogate of each agent is weighted by its APM credit `N alpha_t^n` (eq. 5, mean 1);
+//! a KL anchor to the frozen pre-trained policy, decaying linearly, and a critic warm-up with
+//! the actor frozen guard against the offline-to-online dip. The agents' acting order is
+//! fixed within an episode (so the training windows see the order the actions were taken in)
+//! and updated between episodes from the running APM contributions.
+//!
+//! Iterations start from freshly seeded episodes, so a run resumed from its checkpoint (taken
+//! after every iteration) continues exactly as an uninterrupted one.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, bail};
+use candle_core::{D, DType, Device, Tensor};
+use candle_nn::{VarBuilder, VarMap};
+use madt_credit::{AgentOrder, ContributionTracker, JointLayout, alpha};
+use madt_data::{Batch, EpisodeDims};
+use madt_envs::seed::{SplitMix64, derive_seed};
+use madt_envs::{Actions, MultiAgentEnv, StepBuffers};
+use madt_model::{
+    ActionInput, AdamW, AdamWConfig, AgentMode, DecisionTransformer, DtInput, Kernels,
+    load_checkpoint, masked_logits, save_checkpoint,
+};
+use madt_ppo::{Critic, Segment, clipped_surrogate, gae, normalise};
+use madt_safety::{SafetySpec, Stg};
+use serde::{Deserialize, Serialize};
+
+use crate::evaluate::{EvalConfig, EvalReport, evaluate};
+use crate::mappo::{init_mlp, mlp_critic};
+use crate::policy::{CONDITIONING, Conditioning, task_of};
+use crate::pretrain::BatchTensors;
+
+/// Fine-tuning settings.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FinetuneConfig {
+    /// The pre-trained checkpoint (from `so2-madt pretrain`).
+    pub checkpoint: PathBuf,
+    /// Run directory: `config.json`, `metrics.jsonl`, `checkpoint/`.
+    pub out: PathBuf,
+    /// Seed of the episodes, the sampled actions and the critic's weights.
+    #[serde(default)]
+    pub seed: u64,
+    /// PPO iterations.
+    pub iterations: u64,
+    /// Environments per iteration.
+    #[serde(default = "default_envs")]
+    pub envs: usize,
+    /// Whole episodes each environment plays per iteration.
+    #[serde(default = "default_episodes")]
+    pub episodes_per_env: usize,
+    /// Hidden width of the critic.
+    #[serde(default = "default_hidden")]
+    pub hidden: usize,
+    /// PPO and the guards.
+    #[serde(default)]
+    pub ppo: FinetunePpo,
+    /// Greedy evaluation.
+    #[serde(default)]
+    pub eval: FinetuneEval,
+}
+
+fn default_envs() -> usize {
+    8
+}
+fn default_episodes() -> usize {
+    1
+}
+fn default_hidden() -> usize {
+    64
+}
+
+/// PPO's hyperparameters and the offline-to-online guards.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct FinetunePpo {
+    /// Discount `gamma`.
+    pub gamma: f32,
+    /// GAE's `lambda`.
+    pub gae_lambda: f32,
+    /// Surrogate clip `epsilon`.
+    pub clip: f64,
+    /// Entropy bonus coefficient.
+    pub entropy_coef: f64,
+    /// PPO epochs per iteration.
+    pub epochs: usize,
+    /// Windows per minibatch.
+    pub minibatch_size: usize,
+    /// Actor (DT) learning rate.
+    pub actor_lr: f64,
+    /// Critic learning rate.
+    pub critic_lr: f64,
+    /// Global gradient-norm clip.
+    pub max_grad_norm: f64,
+    /// Iterations that train the critic only, the actor frozen.
+    pub critic_warmup_iterations: u64,
+    /// Initial coefficient of `KL(pi || pi_pretrained)`.
+    pub anchor_coef: f64,
+    /// The anchor decays linearly to 0 over this many actor iterations.
+    pub anchor_decay_iterations: u64,
+    /// Weight each agent's surrogate by its APM credit `N alpha` (eq. 5).
+    pub apm_weights: bool,
+}
+
+impl Default for FinetunePpo {
+    fn default() -> Self {
+        Self {
+            gamma: 0.99,
+            gae_lambda: 0.95,
+            clip: 0.2,
+            entropy_coef: 0.0,
+            epochs: 2,
+            minibatch_size: 64,
+            actor_lr: 1e-5,
+            critic_lr: 5e-4,
+            max_grad_norm: 1.0,
+            critic_warmup_iterations: 2,
+            anchor_coef: 0.5,
+            anchor_decay_iterations: 10,
+            apm_weights: true,
+        }
+    }
+}
+
+/// Greedy evaluation between iterations.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct FinetuneEval {
+    /// Episodes per evaluation.
+    pub episodes: usize,
+    /// Evaluate after every this many iterations (and before the first, and at the end).
+    pub every_iterations: u64,
+    /// Seed of the evaluation episodes.
+    pub seed: u64,
+}
+
+impl Default for FinetuneEval {
+    fn default() -> Self {
+        Self {
+            episodes: 32,
+            every_iterations: 1,
+            seed: 1_000_000,
+        }
+    }
+}
+
+/// One `metrics.jsonl` line.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct FinetuneMetrics {
+    /// `"train"` (the iteration's sampled episodes) or `"eval"` (greedy).
+    pub kind: String,
+    /// Iterations done.
+    pub iteration: u64,
+    /// Environment steps so far.
+    pub env_steps: u64,
+    /// Episodes behind the figures.
+    pub episodes: usize,
+    /// Fraction won.
+    pub win_rate: f64,
+    /// Mean return.
+    pub return_mean: f64,
+    /// Mean episode cost per kind.
+    pub cost_mean: Vec<f64>,
+    /// Fraction of episodes within every budget.
+    pub within_budget: f64,
+    /// The anchor's coefficient this iteration.
+    pub anchor_coef: f64,
+    /// Mean KL to the pre-trained policy over the last epoch (train lines).
+    pub kl_to_pretrained: f64,
+}
+
+/// Where a run stands, saved with its checkpoint.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct FinetuneState {
+    env: String,
+    iteration: u64,
+    env_steps: u64,
+    contributions: Vec<f32>,
+    /// Optimiser steps of the actor and the critic.
+    steps: (u64, u64),
+    config: FinetuneConfig,
+}
+
+/// A finished run.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct FinetuneSummary {
+    /// Run directory.
+    pub out: PathBuf,
+    /// Iterations done.
+    pub iterations: u64,
+    /// Environment steps done.
+    pub env_steps: u64,
+    /// Greedy evaluation of the pre-trained checkpoint.
+    pub before: Option<EvalReport>,
+    /// Greedy evaluation after the last iteration.
+    pub after: Option<EvalReport>,
+    /// Wall time, seconds.
+    pub seconds: f64,
+}
+
+/// One recorded episode, steps in time order, agents by id.
+#[derive(Debug, Default, Clone)]
+struct Played {
+    order: Vec<usize>,
+    obs: Vec<f32>,
+    state_stg: Vec<f32>,
+    avail: Vec<u8>,
+    actions: Vec<u32>,
+    log_probs: Vec<f32>,
+    rtg: Vec<f32>,
+    stg: Vec<f32>,
+    rewards: Vec<f32>,
+    terminated: bool,
+    final_state_stg: Vec<f32>,
+    info: madt_envs::StepInfo,
+}
+
+impl Played {
+    fn len(&self) -> usize {
+        self.rewards.len()
+    }
+}
+
+/// Runs (or with `resume`, continues) fine-tuning.
+pub fn finetune(
+    config: &FinetuneConfig,
+    resume: bool,
+    progress: &indicatif::ProgressBar,
+) -> anyhow::Result<FinetuneSummary> {
+    let started = std::time::Instant::now();
+    let device = Device::Cpu;
+    let p = &config.ppo;
+    anyhow::ensure!(
+        config.envs > 0 && config.episodes_per_env > 0,
+        "envs and episodes_per_env must be > 0"
+    );
+    anyhow::ensure!(
+        p.epochs > 0 && p.minibatch_size > 0,
+        "ppo.epochs and ppo.minibatch_size must be > 0"
+    );
+    let ckpt = config.out.join("checkpoint");
+    std::fs::create_dir_all(&config.out)?;
+
+    // The pre-trained policy, its conditioning and env.
+    let source = if resume {
+        ckpt.clone()
+    } else {
+        config.checkpoint.clone()
+    };
+    if !resume && ckpt.exists() {
+        bail!(
+            "{} already holds a run: pass --resume, or choose another `out`",
+            config.out.display()
+        );
+    }
+    let conditioning = Conditioning::load(&config.checkpoint)?;
+    let env_id = crate::evaluate::env_of_checkpoint(&config.checkpoint).with_context(|| {
+        format!(
+            "{}: not a pre-training checkpoint (no trainer state)",
+            config.checkpoint.display()
+        )
+    })?;
+    let mut envs: Vec<Box<dyn MultiAgentEnv>> = (0..config.envs)
+        .map(|_| madt_envs::make_env(&env_id))
+        .collect::<Result<_, _>>()?;
+    let spec = envs[0].spec().clone();
+    let task = task_of(&spec)?;
+    let n_actions = spec
+        .n_actions()
+        .context("fine-tuning is implemented for discrete actions")?;
+    let (model, varmap) = load_checkpoint(&source, Some(&task), &device)?;
+    let (reference, _) = load_checkpoint(&config.checkpoint, Some(&task), &device)?;
+    anyhow::ensure!(
+        model.config().agent_mode == AgentMode::Joint || !p.apm_weights,
+        "ppo.apm_weights needs a joint-mode model"
+    );
+    let budget = SafetySpec::new(conditioning.budgets.iter().cloned())?;
+    let (n, o, s) = (spec.n_agents(), spec.obs_dim(), spec.n_safety());
+    let critic_dim = spec.state_dim + s;
+    let mut critic_vars = VarMap::new();
+    let critic = mlp_critic(
+        critic_dim,
+        config.hidden,
+        VarBuilder::from_varmap(&critic_vars, DType::F32, &device),
+    )?;
+    let adam = |clip: f64| AdamWConfig {
+        weight_decay: 0.0,
+        max_grad_norm: Some(clip),
+        ..AdamWConfig::default()
+    };
+    let mut actor_opt = AdamW::new(model.param_groups(&varmap), adam(p.max_grad_norm))?;
+    let critic_params = |vars: &VarMap| {
+        let data = vars.data().lock().unwrap_or_else(|e| e.into_inner());
+        let mut v: Vec<_> = data
+            .iter()
+            .map(|(k, v)| (k.clone(), v.clone(), false))
+            .collect();
+        v.sort_by(|a, b| a.0.cmp(&b.0));
+        v
+    };
+    let mut critic_opt;
+    let mut tracker = ContributionTracker::new(n);
+    let (mut iteration, mut env_steps) = (0u64, 0u64);
+    let metrics_path = config.out.join("metrics.jsonl");
+    if resume {
+        let state: FinetuneState =
+            serde_json::from_slice(&std::fs::read(ckpt.join("finetune.json"))?)?;
+        // Iterations may be raised to extend a run: nothing before them depends on the total.
+        let same = FinetuneConfig {
+            iterations: config.iterations,
+            ..state.config.clone()
+        };
+        if &same != config {
+            bail!(
+                "{}: the run was started with another config; resume with the same one (only \
+                 `iterations` may change)",
+                ckpt.display()
+            );
+        }
+        critic_vars.load(ckpt.join("critic.safetensors"))?;
+        critic_opt = AdamW::new(critic_params(&critic_vars), adam(p.max_grad_norm))?;
+        for (opt, name, steps) in [
+            (&mut actor_opt, "actor", state.steps.0),
+            (&mut critic_opt, "critic", state.steps.1),
+        ] {
+            let moments = candle_core::safetensors::load(
+                ckpt.join(format!("{name}-optimizer.safetensors")),
+                &device,
+            )?;
+            opt.load_state(&moments, steps)?;
+        }
+        tracker.update(&state.contributions)?;
+        (iteration, env_steps) = (state.iteration, state.env_steps);
+        let kept: String = std::fs::read_to_string(&metrics_path)
+            .unwrap_or_default()
+            .lines()
+            .filter(|l| {
+                serde_json::from_str::<serde_json::Value>(l)
+                    .ok()
+                    .and_then(|v| v["iteration"].as_u64())
+                    .is_some_and(|i| i <= iteration)
+            })
+            .map(|l| format!("{l}\n"))
+            .collect();
+        std::fs::write(&metrics_path, kept)?;
+    } else {
+        init_mlp(&critic_vars, derive_seed(config.seed, 0xC7, 0), 2, 1.0)?;
+        critic_opt = AdamW::new(critic_params(&critic_vars), adam(p.max_grad_norm))?;
+        std::fs::write(
+            config.out.join("config.json"),
+            serde_json::to_vec_pretty(config)?,
+        )?;
+        std::fs::write(&metrics_path, b"")?;
+    }
+    let mut metrics = std::fs::OpenOptions::new()
+        .append(true)
+        .open(&metrics_path)?;
+    let eval = |dir: &Path| -> anyhow::Result<EvalReport> {
+        evaluate(
+            &EvalConfig {
+                checkpoint: dir.to_path_buf(),
+                env: env_id.clone(),
+                episodes: config.eval.episodes,
+                envs: config.envs,
+                seed: config.eval.seed,
+                target_return: None,
+                budgets: None,
+                sample: Some(false),
+            },
+            |_| {},
+        )
+    };
+    let before = if config.eval.episodes > 0 {
+        let r = eval(&config.checkpoint)?;
+        if !resume {
+            writeln!(
+                metrics,
+                "{}",
+                serde_json::to_string(&eval_line(&r, 0, 0, 0.0))?
+            )?;
+        }
+        Some(r)
+    } else {
+        None
+    };
+    progress.set_length(config.iterations);
+    progress.set_position(iteration);
+    let dims = EpisodeDims {
+        n_agents: n,
+        obs_dim: o,
+        state_dim: spec.state_dim,
+        action_dim: n_actions,
+        discrete: true,
+        n_safety: s,
+    };
+    let k = model.config().context_len;
+    let mut after = None;
+
+    while iteration < config.iterations {
+        // 1. Play whole episodes with the current DT (sampled actions).
+        let order = tracker.order()?;
+        let mut played = Vec::new();
+        let mut rng = SplitMix64::new(derive_seed(config.seed, 0xF1, iteration));
+        for (i, env) in envs.iter_mut().enumerate() {
+            for ep in 0..config.episodes_per_env {
+                let seed = derive_seed(
+                    config.seed,
+                    iteration,
+                    (i * config.episodes_per_env + ep) as u64,
+                );
+                let episode = play(
+                    env.as_mut(),
+                    &model,
+                    &conditioning,
+                    &budget,
+                    order.as_slice(),
+                    seed,
+                    &mut rng,
+                    &mut tracker,
+                )?;
+                env_steps += episode.len() as u64;
+                played.push(episode);
+            }
+        }
+        let anchor = if iteration < p.critic_warmup_iterations {
+            p.anchor_coef
+        } else {
+            let t = (iteration - p.critic_warmup_iterations) as f64;
+            p.anchor_coef * (1.0 - t / p.anchor_decay_iterations.max(1) as f64).max(0.0)
+        };
+
+        // 2. Values and GAE per episode.
+        let mut samples = Vec::new(); // (episode, step)
+        let (mut advantages, mut returns) = (Vec::new(), Vec::new());
+        for (e, ep) in played.iter().enumerate() {
+            let t = ep.len();
+            let states = Tensor::from_slice(&ep.state_stg, (t, critic_dim), &device)?;
+            let values = critic.values(&states)?.to_vec1::<f32>()?;
+            let final_value = critic
+                .values(&Tensor::from_slice(
+                    &ep.final_state_stg,
+                    (1, critic_dim),
+                    &device,
+                )?)?
+                .to_vec1::<f32>()?[0];
+            let mut next: Vec<f32> = values[1..].to_vec();
+            next.push(final_value);
+            let mut terminated = vec![false; t];
+            let mut truncated = vec![false; t];
+            terminated[t - 1] = ep.terminated;
+            truncated[t - 1] = !ep.terminated;
+            let (mut a, mut r) = (vec![0.0; t], vec![0.0; t]);
+            gae(
+                &Segment {
+                    rewards: &ep.rewards,
+                    values: &values,
+                    next_values: &next,
+                    terminated: &terminated,
+                    truncated: &truncated,
+                },
+                p.gamma,
+                p.gae_lambda,
+                &mut a,
+                &mut r,
+            )?;
+            advantages.extend(a);
+            returns.extend(r);
+            samples.extend((0..t).map(|step| (e, step)));
+        }
+        normalise(&mut advantages);
+
+        // 3. PPO epochs over minibatches of windows.
+        let train_actor = iteration >= p.critic_warmup_iterations;
+        let mut kl_sum = (0.0, 0usize);
+        for epoch in 0..p.epochs {
+            let mut idx: Vec<usize> = (0..samples.len()).collect();
+            let mut shuffle =
+                SplitMix64::new(derive_seed(config.seed, 0x5B + epoch as u64, iteration));
+            for i in (1..idx.len()).rev() {
+                idx.swap(i, shuffle.below(i + 1));
+            }
+            for chunk in idx.chunks(p.minibatch_size) {
+                // Critic.
+                let states: Vec<f32> = chunk
+                    .iter()
+                    .flat_map(|&i| {
+                        let (e, t) = samples[i];
+                        played[e].state_stg[t * critic_dim..(t + 1) * critic_dim]
+                            .iter()
+                            .copied()
+                    })
+                    .collect();
+                let v = critic.values(&Tensor::from_vec(
+                    states,
+                    (chunk.len(), critic_dim),
+                    &device,
+                )?)?;
+                let target = Tensor::from_vec(
+                    chunk.iter().map(|&i| returns[i]).collect::<Vec<_>>(),
+                    chunk.len(),
+                    &device,
+                )?;
+                let value_loss = ((v - target)?.sqr()?.mean_all()? * 0.5)?;
+                check_finite(&value_loss, "critic", iteration)?;
+                critic_opt.step(&value_loss.backward()?, p.critic_lr)?;
+                if !train_actor {
+                    continue;
+                }
+                // Actor: the window ending at each sample's step, agents in their episode's order.
+                let (batch, orders, old_lp) = windows(&played, &samples, chunk, k, &dims);
+                let x = BatchTensors::new(&batch, &dims, budget.limits(), &orders, &device)?;
+                let input = DtInput {
+                    obs: &x.obs,
+                    actions: &x.actions,
+                    rtg: &x.rtg,
+                    stg: &x.stg,
+                    timesteps: &x.timesteps,
+                    next_rtg: &x.next_rtg,
+                    next_stg: &x.next_stg,
+                    agent_ids: &x.agent_ids,
+                };
+                let out = model.forward(&input, Kernels::Fused, p.apm_weights)?;
+                let b = chunk.len();
+                let last = |t: &Tensor| t.narrow(1, k - 1, 1)?.squeeze(1)?.contiguous();
+                let avail = last(x.avail.as_ref().expect("discrete"))?;
+                let lp_all = candle_nn::ops::log_softmax(
+                    &masked_logits(&last(&out.action)?, &avail)?,
+                    D::Minus1,
+                )?;
+                let actions = last(&x.actions)?;
+                let lp = lp_all.gather(&actions.unsqueeze(2)?, 2)?.squeeze(2)?; // [B, N]
+                let old = Tensor::from_vec(old_lp, (b, n), &device)?;
+                let adv: Vec<f32> = chunk.iter().map(|&i| advantages[i]).collect();
+                let adv = Tensor::from_vec(adv, (b, 1), &device)?
+                    .broadcast_as((b, n))?
+                    .contiguous()?;
+                let weights = if p.apm_weights {
+                    let layout = JointLayout {
+                        cond_tokens: model.config().conditioning_tokens(),
+                        n_agents: n,
+                        steps: k,
+                    };
+                    let a = alpha(out.attention.as_ref().expect("asked for"), &layout)?;
+                    Some((last(&a)? * n as f64)?.detach())
+                } else {
+                    None
+                };
+                let surrogate = clipped_surrogate(&lp, &old, &adv, p.clip, weights.as_ref())?;
+                // KL(pi || pi_pretrained) at the step, masked actions contributing 0.
+                let ref_out = reference.forward(&input, Kernels::Fused, false)?;
+                let ref_lp = candle_nn::ops::log_softmax(
+                    &masked_logits(&last(&ref_out.action)?, &avail)?,
+                    D::Minus1,
+                )?
+                .detach();
+                let finite = lp_all.ge(f32::MIN)?;
+                let zero = lp_all.zeros_like()?;
+                let (safe, safe_ref) = (
+                    finite.where_cond(&lp_all, &zero)?,
+                    finite.where_cond(&ref_lp, &zero)?,
+                );
+                let probs = safe.exp()?.broadcast_mul(&finite.to_dtype(DType::F32)?)?;
+                let kl = (&probs * (&safe - &safe_ref)?)?.sum(2)?.mean_all()?;
+                let entropy = (&probs * &safe)?.sum(2)?.neg()?.mean_all()?;
+                let loss = ((surrogate + (&kl * anchor)?)? - (entropy * p.entropy_coef)?)?;
+                check_finite(&loss, "actor", iteration)?;
+                kl_sum.0 += f64::from(kl.to_scalar::<f32>()?);
+                kl_sum.1 += 1;
+                actor_opt.step(&loss.backward()?, p.actor_lr)?;
+            }
+        }
+        iteration += 1;
+
+        // 4. Log, save, evaluate.
+        let mut train = Summary::default();
+        for ep in &played {
+            train.add(&ep.info, &conditioning);
+        }
+        let kl_mean = if kl_sum.1 > 0 {
+            kl_sum.0 / kl_sum.1 as f64
+        } else {
+            0.0
+        };
+        let mut line = train.line("train", iteration, env_steps, anchor);
+        line.kl_to_pretrained = kl_mean;
+        writeln!(metrics, "{}", serde_json::to_string(&line)?)?;
+        save(
+            &ckpt,
+            &model,
+            &varmap,
+            &critic_vars,
+            &actor_opt,
+            &critic_opt,
+            &FinetuneState {
+                env: env_id.clone(),
+                iteration,
+                env_steps,
+                contributions: tracker.contributions().to_vec(),
+                steps: (actor_opt.steps(), critic_opt.steps()),
+                config: config.clone(),
+            },
+            &config.checkpoint,
+        )?;
+        let every = config.eval.every_iterations.max(1);
+        if config.eval.episodes > 0 && (iteration % every == 0 || iteration == config.iterations) {
+            let r = eval(&ckpt)?;
+            progress.set_message(format!(
+                "greedy win rate {:.2}, return {:.2}, within budget {:.2}",
+                r.win_rate, r.return_mean, r.within_budget
+            ));
+            writeln!(
+                metrics,
+                "{}",
+                serde_json::to_string(&eval_line(&r, iteration, env_steps, anchor))?
+            )?;
+            after = Some(r);
+        }
+        progress.set_position(iteration);
+    }
+    Ok(FinetuneSummary {
+        out: config.out.clone(),
+        iterations: iteration,
+        env_steps,
+        before,
+        after,
+        seconds: started.elapsed().as_secs_f64(),
+    })
+}
+
+/// Plays one episode with sampled actions; agents act in `order` throughout, and the running
+/// APM contributions in `tracker` are updated from the decoder's credit.
+#[allow(clippy::too_many_arguments)]
+fn play(
+    env: &mut dyn MultiAgentEnv,
+    model: &DecisionTransformer,
+    conditioning: &Conditioning,
+    budget: &SafetySpec,
+    order: &[usize],
+    seed: u64,
+    rng: &mut SplitMix64,
+    tracker: &mut ContributionTracker,
+) -> anyhow::Result<Played> {
+    let spec = env.spec().clone();
+    let (n, na, s) = (
+        spec.n_agents(),
+        spec.n_actions().unwrap_or(0),
+        spec.n_safety(),
+    );
+    let mut b = StepBuffers::new(&spec);
+    env.reset(seed, &mut b)?;
+    let mut decoder = model.decoder(&Device::Cpu);
+    let mut stg = Stg::new(budget);
+    let mut rtg = conditioning.target_return;
+    let mut ep = Played {
+        order: order.to_vec(),
+        ..Played::default()
+    };
+    let mut actions = vec![0u32; n];
+    let mut token = vec![0f32; s];
+    let (mut last_q, mut last_value) = (vec![0f32; n], 0f32);
+    let mut t = 0u32;
+    loop {
+        for ((x, r), v) in token
+            .iter_mut()
+            .zip(stg.remaining())
+            .zip(&conditioning.stg_scale)
+        {
+            *x = r / v;
+        }
+        let value = decoder
+            .begin_step(rtg * conditioning.rtg_scale, &token, t)?
+            .to_scalar::<f32>()?;
+        if let Some(credit) = decoder.credit() {
+            let mut adv = vec![0f32; n];
+            for (pos, &agent) in order.iter().enumerate() {
+                adv[agent] = credit[pos] * (last_q[agent] - last_value);
+            }
+            tracker.update(&adv)?;
+        }
+        last_value = value;
+        ep.obs.extend_from_slice(&b.obs);
+        ep.state_stg.extend_from_slice(&b.state);
+        ep.state_stg.extend_from_slice(&token);
+        ep.avail.extend_from_slice(&b.avail);
+        ep.rtg.push(rtg * conditioning.rtg_scale);
+        ep.stg.extend_from_slice(&token);
+        let mut log_probs = vec![0f32; n];
+        for &a in order {
+            let dist = decoder.observe(a, b.obs_of(a))?;
+            let mask = &b.avail[a * na..(a + 1) * na];
+            let chosen = dist.sample(Some(mask), rng)?[0] as u32;
+            log_probs[a] = masked_log_prob(&dist.action.to_vec1::<f32>()?, mask, chosen as usize);
+            actions[a] = chosen;
+            last_q[a] = decoder
+                .act(a, ActionInput::Discrete(chosen))?
+                .q
+                .to_scalar::<f32>()?;
+        }
+        ep.actions.extend_from_slice(&actions);
+        ep.log_probs.extend_from_slice(&log_probs);
+        env.step(Actions::Discrete(&actions), &mut b)?;
+        ep.rewards.push(b.reward);
+        rtg -= b.reward;
+        stg.update(&b.violations)?;
+        t += 1;
+        if b.done() {
+            ep.terminated = b.terminated;
+            ep.final_state_stg.extend_from_slice(&b.state);
+            for ((x, r), v) in token
+                .iter_mut()
+                .zip(stg.remaining())
+                .zip(&conditioning.stg_scale)
+            {
+                *x = r / v;
+            }
+            ep.final_state_stg.extend_from_slice(&token);
+            ep.info = b.info.clone();
+            // The conditioning after the last step, for the last window's value query.
+            ep.rtg.push(rtg * conditioning.rtg_scale);
+            ep.stg.extend_from_slice(&token);
+            return Ok(ep);
+        }
+    }
+}
+
+/// `log softmax(logits)[chosen]` over the available actions.
+fn masked_log_prob(logits: &[f32], mask: &[u8], chosen: usize) -> f32 {
+    let max = logits
+        .iter()
+        .zip(mask)
+        .filter(|(_, m)| **m != 0)
+        .map(|(l, _)| *l)
+        .fold(f32::NEG_INFINITY, f32::max);
+    let sum: f32 = logits
+        .iter()
+        .zip(mask)
+        .filter(|(_, m)| **m != 0)
+        .map(|(l, _)| (l - max).exp())
+        .sum();
+    logits[chosen] - max - sum.ln()
+}
+
+/// The windows of `K` steps ending at each sample of `chunk`, as a sampler batch; with the
+/// episode's order per window and the old log-probabilities in acting order.
+fn windows(
+    played: &[Played],
+    samples: &[(usize, usize)],
+    chunk: &[usize],
+    k: usize,
+    d: &EpisodeDims,
+) -> (Batch, Vec<AgentOrder>, Vec<f32>) {
+    let (b, n, o, na, s) = (chunk.len(), d.n_agents, d.obs_dim, d.action_dim, d.n_safety);
+    let mut batch = Batch {
+        batch_size: b,
+        context_len: k,
+        obs: vec![0.0; b * k * n * o],
+        actions: vec![0; b * k * n],
+        avail: vec![0; b * k * n * na],
+        rtg: vec![0.0; b * k],
+        stg: vec![0.0; b * k * s],
+        prior_cost: vec![0.0; b * k * s],
+        cost_to_go: vec![0.0; b * k * s],
+        timesteps: vec![0; b * k],
+        mask: vec![0.0; b * k],
+        next_rtg: vec![0.0; b],
+        next_stg: vec![0.0; b * s],
+        ..Batch::default()
+    };
+    let mut orders = Vec::with_capacity(b);
+    let mut old = Vec::with_capacity(b * n);
+    for (slot, &i) in chunk.iter().enumerate() {
+        let (e, end) = samples[i];
+        let ep = &played[e];
+        let first = (end + 1).saturating_sub(k);
+        let len = end + 1 - first;
+        let row = slot * k + (k - len);
+        let copy = |dst: &mut [f32], src: &[f32], w: usize| {
+            dst[row * w..(row + len) * w].copy_from_slice(&src[first * w..(first + len) * w]);
+        };
+        copy(&mut batch.obs, &ep.obs, n * o);
+        copy(&mut batch.rtg, &ep.rtg, 1);
+        copy(&mut batch.stg, &ep.stg, s);
+        batch.actions[row * n..(row + len) * n]
+            .copy_from_slice(&ep.actions[first * n..(first + len) * n]);
+        batch.avail[row * n * na..(row + len) * n * na]
+            .copy_from_slice(&ep.avail[first * n * na..(first + len) * n * na]);
+        for j in 0..len {
+            batch.timesteps[row + j] = (first + j) as u32;
+            batch.mask[row + j] = 1.0;
+        }
+        batch.next_rtg[slot] = ep.rtg[end + 1];
+        batch.next_stg[slot * s..(slot + 1) * s]
+            .copy_from_slice(&ep.stg[(end + 1) * s..(end + 2) * s]);
+        let order =
+            AgentOrder::from_permutation(ep.order.clone()).expect("an order is a permutation");
+        old.extend(ep.order.iter().map(|&a| ep.log_probs[end * n + a]));
+        orders.push(order);
+    }
+    (batch, orders, old)
+}
+
+#[derive(Debug, Default)]
+struct Summary {
+    n: usize,
+    wins: usize,
+    ret: f64,
+    cost: Vec<f64>,
+    within: usize,
+}
+
+impl Summary {
+    fn add(&mut self, info: &madt_envs::StepInfo, c: &Conditioning) {
+        self.n += 1;
+        self.wins += usize::from(info.battle_won);
+        self.ret += info.episode_return;
+        if self.cost.is_empty() {
+            self.cost = vec![0.0; info.episode_cost.len()];
+        }
+        for (a, x) in self.cost.iter_mut().zip(&info.episode_cost) {
+            *a += x;
+        }
+        self.within += usize::from(
+            info.episode_cost
+                .iter()
+                .zip(&c.budgets)
+                .all(|(x, (_, v))| *x <= f64::from(*v)),
+        );
+    }
+
+    fn line(&self, kind: &str, iteration: u64, env_steps: u64, anchor: f64) -> FinetuneMetrics {
+        let n = self.n.max(1) as f64;
+        FinetuneMetrics {
+            kind: kind.into(),
+            iteration,
+            env_steps,
+            episodes: self.n,
+            win_rate: self.wins as f64 / n,
+            return_mean: self.ret / n,
+            cost_mean: self.cost.iter().map(|x| x / n).collect(),
+            within_budget: self.within as f64 / n,
+            anchor_coef: anchor,
+            kl_to_pretrained: 0.0,
+        }
+    }
+}
+
+fn eval_line(r: &EvalReport, iteration: u64, env_steps: u64, anchor: f64) -> FinetuneMetrics {
+    FinetuneMetrics {
+        kind: "eval".into(),
+        iteration,
+        env_steps,
+        episodes: r.episodes,
+        win_rate: r.win_rate,
+        return_mean: r.return_mean,
+        cost_mean: r.cost_mean.iter().map(|(_, c)| *c).collect(),
+        within_budget: r.within_budget,
+        anchor_coef: anchor,
+        kl_to_pretrained: 0.0,
+    }
+}
+
+fn check_finite(loss: &Tensor, what: &str, iteration: u64) -> anyhow::Result<()> {
+    let v = loss.to_scalar::<f32>()?;
+    if !v.is_finite() {
+        bail!(
+            "the {what} loss is {v} in iteration {iteration}; stopped without saving, the last \
+             good checkpoint is kept; lower ppo.actor_lr / ppo.critic_lr and resume"
+        );
+    }
+    Ok(())
+}
+
+#[allow(clippy::too_many_arguments)]
+fn save(
+    dir: &Path,
+    model: &DecisionTransformer,
+    varmap: &VarMap,
+    critic: &VarMap,
+    actor_opt: &AdamW,
+    critic_opt: &AdamW,
+    state: &FinetuneState,
+    pretrained: &Path,
+) -> anyhow::Result<()> {
+    let tmp = dir.with_extension("tmp");
+    let _ = std::fs::remove_dir_all(&tmp);
+    save_checkpoint(&tmp, model, varmap)?;
+    critic.save(tmp.join("critic.safetensors"))?;
+    candle_core::safetensors::save(&actor_opt.state(), tmp.join("actor-optimizer.safetensors"))?;
+    candle_core::safetensors::save(
+        &critic_opt.state(),
+        tmp.join("critic-optimizer.safetensors"),
+    )?;
+    std::fs::copy(pretrained.join(CONDITIONING), tmp.join(CONDITIONING))?;
+    // The trainer state names the env, as a pre-training checkpoint's does.
+    std::fs::write(
+        tmp.join(crate::pretrain::TRAINER_STATE),
+        serde_json::to_vec(&serde_json::json!({"env": state.env}))?,
+    )?;
+    std::fs::write(tmp.join("finetune.json"), serde_json::to_vec_pretty(state)?)?;
+    let old = dir.with_extension("old");
+    if dir.exists() {
+        let _ = std::fs::remove_dir_all(&old);
+        std::fs::rename(dir, &old)?;
+    }
+    std::fs::rename(&tmp, dir)?;
+    let _ = std::fs::remove_dir_all(&old);
+    Ok(())
+}

@@ -1,0 +1,169 @@
+//! The online stage: MAPPO and MAPPO-L through the binary, and SO2-MADT fine-tuning from a
+//! pre-trained checkpoint, resumed exactly.
+
+mod common;
+
+use std::path::{Path, PathBuf};
+
+use common::so2_madt;
+use so2_madt::collect::{CollectConfig, PolicyName, Quality, collect};
+use so2_madt::finetune::{FinetuneConfig, finetune};
+use so2_madt::pretrain::{PretrainConfig, pretrain};
+
+fn root(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("so2-madt-online-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+fn lines(path: &Path) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(path)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect()
+}
+
+#[test]
+fn mappo_and_mappo_l_run_through_the_binary() {
+    let dir = root("mappo");
+    let config = dir.join("mappo.toml");
+    std::fs::write(
+        &config,
+        format!(
+            "env = \"smac:3m\"\nout = \"{}\"\ntotal_env_steps = 1600\nenvs = 4\nrollout_steps = 50\n\
+             hidden = 16\n[lagrangian]\nbudget = {{ dangerous_area = 0.01 }}\n\
+             multiplier = {{ init = 0.0, rule = \"gradient_ascent\", lr = 0.5 }}\n\
+             [eval]\nevery_steps = 800\nepisodes = 4\n",
+            dir.join("run").display()
+        ),
+    )
+    .unwrap();
+    let c = config.to_str().unwrap();
+    let (ok, out, err) = so2_madt(&["train-mappo", "--config", c, "--json"], None);
+    assert!(ok, "{err}");
+    let summary: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
+    assert_eq!(summary["env_steps"], 1600);
+    let m = lines(&dir.join("run/metrics.jsonl"));
+    assert!(m.iter().any(|l| l["kind"] == "eval"));
+    assert!(
+        m.iter().all(|l| l["lambda"].as_array().unwrap().is_empty()),
+        "plain MAPPO"
+    );
+    assert!(dir.join("run/checkpoint/actor.safetensors").exists());
+
+    // MAPPO-L: far over its tiny budget, the multiplier rises above 0.
+    let (ok, _, err) = so2_madt(
+        &[
+            "train-mappo",
+            "--config",
+            c,
+            "--lagrangian",
+            "--set",
+            "total_env_steps=3200",
+        ],
+        None,
+    );
+    assert!(ok, "{err}");
+    let m = lines(&dir.join("run/metrics.jsonl"));
+    let last = m.iter().rev().find(|l| l["kind"] == "train").unwrap();
+    assert!(last["lambda"][0].as_f64().unwrap() > 0.0, "{last}");
+
+    // A constraint on a kind the env does not have is refused with its name.
+    let (ok, _, err) = so2_madt(
+        &[
+            "train-mappo",
+            "--config",
+            c,
+            "--lagrangian",
+            "--set",
+            "lagrangian.budget={ fuel = 1.0 }",
+        ],
+        None,
+    );
+    assert!(!ok && err.contains("fuel"), "{err}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+fn pretrained(dir: &Path) -> PathBuf {
+    let data = dir.join("data");
+    collect(
+        &CollectConfig {
+            env: "smac:3m".into(),
+            policy: PolicyName::Heuristic,
+            quality: Quality::Good,
+            episodes: 16,
+            seed: 2,
+            envs: 4,
+            shard_bytes: 1 << 20,
+            out: data.clone(),
+        },
+        |_, _| {},
+    )
+    .unwrap();
+    let text = format!(
+        "dataset = \"{}\"\nout = \"{}\"\n[budget]\nunit_lost = 2.0\nresource_waste = 1.0\n\
+         dangerous_area = 10.0\nexposed_low_health = 4.0\n[model]\nd_model = 16\nn_layers = 1\n\
+         n_heads = 2\ncontext_len = 3\nmax_timestep = 64\n[train]\nepochs = 1\nbatch_size = 16\n\
+         max_steps_per_epoch = 4\n[eval]\nepisodes = 0\n",
+        data.display(),
+        dir.join("pre").display()
+    );
+    let config: PretrainConfig =
+        so2_madt::config::from_table(toml::from_str(&text).unwrap()).unwrap();
+    pretrain(&config, false, None, &indicatif::ProgressBar::hidden()).unwrap();
+    dir.join("pre/checkpoint")
+}
+
+#[test]
+fn finetuning_runs_and_resumes_exactly() {
+    let dir = root("finetune");
+    let ckpt = pretrained(&dir);
+    let config = |out: &str, iterations: u64| -> FinetuneConfig {
+        let text = format!(
+            "checkpoint = \"{}\"\nout = \"{}\"\niterations = {iterations}\nenvs = 2\n\
+             episodes_per_env = 1\nhidden = 16\n[ppo]\ncritic_warmup_iterations = 1\n\
+             minibatch_size = 16\nactor_lr = 1e-4\n[eval]\nepisodes = 2\nevery_iterations = 2\n",
+            ckpt.display(),
+            dir.join(out).display()
+        );
+        so2_madt::config::from_table(toml::from_str(&text).unwrap()).unwrap()
+    };
+    let bar = indicatif::ProgressBar::hidden();
+    let straight = finetune(&config("a", 3), false, &bar).unwrap();
+    assert_eq!(straight.iterations, 3);
+    assert!(straight.before.is_some() && straight.after.is_some());
+    finetune(&config("b", 2), false, &bar).unwrap();
+    let resumed = finetune(&config("b", 3), true, &bar).unwrap();
+    assert_eq!(resumed.env_steps, straight.env_steps);
+    for file in [
+        "model.safetensors",
+        "critic.safetensors",
+        "actor-optimizer.safetensors",
+    ] {
+        let read = |run: &str| std::fs::read(dir.join(run).join("checkpoint").join(file)).unwrap();
+        assert!(read("a") == read("b"), "{file} differs after resuming");
+    }
+    // The actor moved away from the pre-trained weights (after the critic's warm-up).
+    let pre = std::fs::read(ckpt.join("model.safetensors")).unwrap();
+    assert!(pre != std::fs::read(dir.join("a/checkpoint/model.safetensors")).unwrap());
+    // The fine-tuned checkpoint is a checkpoint like any other: evaluate takes it.
+    let a = dir.join("a/checkpoint");
+    let (ok, out, err) = so2_madt(
+        &[
+            "evaluate",
+            "--checkpoint",
+            a.to_str().unwrap(),
+            "--episodes",
+            "2",
+            "--envs",
+            "1",
+            "--json",
+        ],
+        None,
+    );
+    assert!(ok, "{err}");
+    assert!(out.contains("\"win_rate\""));
+    std::fs::remove_dir_all(&dir).unwrap();
+}
