@@ -26,5 +26,7 @@ pub mod config;
 pub mod evaluate;
 pub mod finetune;
 pub mod mappo;
+pub mod pipeline;
 pub mod policy;
 pub mod pretrain;
+pub mod report;

@@ -53,8 +53,23 @@ pub enum Command {
     /// Evaluate a checkpoint in its environment: win rate, return, episode cost per safety
     /// kind, fraction within budget (`evaluate --checkpoint DIR --budget unit_lost=2`).
     Evaluate(EvaluateArgs),
+    /// Learning curves (win rate, return, episode cost per kind with its budget; seeds of a
+    /// run grouped as mean and interquartile band) as SVG, and a markdown summary
+    /// (`report runs/mappo-3m-seed0 runs/mappo-3m-seed1 --out runs/report`).
+    Report(ReportArgs),
     /// Safety-To-Go of a recorded trajectory of violations: STG_t = V - sum_{k<t} c_k per kind.
     Stg(StgArgs),
+}
+
+/// Arguments of `so2-madt report`.
+#[derive(Debug, clap::Args)]
+pub struct ReportArgs {
+    /// Run directories (each with a metrics.jsonl); `NAME-seed<N>` directories are grouped.
+    #[arg(required = true)]
+    pub runs: Vec<std::path::PathBuf>,
+    /// Where the SVG files and summary.md go.
+    #[arg(long, default_value = "runs/report")]
+    pub out: std::path::PathBuf,
 }
 
 /// `so2-madt bench ...`.
@@ -78,6 +93,13 @@ pub fn run(cli: Cli, out: &mut dyn std::io::Write) -> anyhow::Result<()> {
         Command::Evaluate(args) => train::run_evaluate(&args, out),
         Command::TrainMappo(args) => train::run_train_mappo(&args, out),
         Command::Finetune(args) => train::run_finetune(&args, out),
+        Command::Report(args) => {
+            let files = crate::report::render(&args.runs, &args.out)?;
+            for f in files {
+                writeln!(out, "{}", f.display())?;
+            }
+            Ok(())
+        }
         Command::Stg(args) => stg::run(&args, out),
     }
 }

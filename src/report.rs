@@ -1,0 +1,348 @@
+//! `so2-madt report RUN_DIR...`: learning curves and a summary table from run directories.
+//!
+//! Every run directory's `metrics.jsonl` evaluation lines (`"kind": "eval"`) become a curve of
+//! win rate, return and episode cost per safety kind against environment steps (pre-training
+//! runs, which take none, against optimiser steps). Runs whose directory names differ only by
+//! a `-seed<N>` suffix form one group, drawn as its mean with the interquartile band, as the
+//! paper's figures 3-5. A kind's budget, when the run has one (its checkpoint's
+//! conditioning, or MAPPO-L's constraint), is drawn as a dashed line. SVG files and
+//! `summary.md` are written to the output directory.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use plotters::prelude::*;
+
+/// `(x, mean, first quartile, third quartile)` per x.
+type Band = Vec<(f64, f64, f64, f64)>;
+/// A named band per group.
+type Series = Vec<(String, Band)>;
+
+/// One run's evaluation curve.
+#[derive(Debug, Clone)]
+struct Curve {
+    x: Vec<f64>,
+    win: Vec<f64>,
+    ret: Vec<f64>,
+    cost: Vec<Vec<f64>>,
+}
+
+#[derive(Debug, Clone)]
+struct Run {
+    dir: PathBuf,
+    curve: Curve,
+    kinds: Vec<String>,
+    budget: BTreeMap<String, f64>,
+    x_label: &'static str,
+}
+
+fn read_run(dir: &Path) -> anyhow::Result<Run> {
+    let path = dir.join("metrics.jsonl");
+    let text = std::fs::read_to_string(&path)
+        .with_context(|| format!("{}: not a run directory (no metrics.jsonl)", dir.display()))?;
+    let mut curve = Curve {
+        x: vec![],
+        win: vec![],
+        ret: vec![],
+        cost: vec![],
+    };
+    let mut x_label = "environment steps";
+    let mut kinds = Vec::new();
+    for (i, line) in text.lines().enumerate() {
+        let v: serde_json::Value = serde_json::from_str(line)
+            .with_context(|| format!("{} line {}: not JSON", path.display(), i + 1))?;
+        if v["kind"] != "eval" {
+            continue;
+        }
+        let x = match v
+            .get("env_steps")
+            .and_then(|s| s.as_f64())
+            .filter(|_| v.get("step").is_none())
+        {
+            Some(x) => x,
+            None => {
+                x_label = "optimiser steps";
+                v["step"].as_f64().unwrap_or(0.0)
+            }
+        };
+        let costs: Vec<f64> = match &v["cost_mean"] {
+            serde_json::Value::Array(a) => a
+                .iter()
+                .map(|c| c.as_f64().or_else(|| c[1].as_f64()).unwrap_or(f64::NAN))
+                .collect(),
+            _ => Vec::new(),
+        };
+        if kinds.is_empty() {
+            kinds = match &v["cost_mean"] {
+                serde_json::Value::Array(a) if a.first().is_some_and(|c| c.is_array()) => a
+                    .iter()
+                    .map(|c| c[0].as_str().unwrap_or("?").to_owned())
+                    .collect(),
+                _ => (0..costs.len()).map(|k| format!("kind {k}")).collect(),
+            };
+        }
+        curve.x.push(x);
+        curve.win.push(v["win_rate"].as_f64().unwrap_or(f64::NAN));
+        curve
+            .ret
+            .push(v["return_mean"].as_f64().unwrap_or(f64::NAN));
+        curve.cost.push(costs);
+    }
+    anyhow::ensure!(
+        !curve.x.is_empty(),
+        "{}: no evaluation lines to plot",
+        path.display()
+    );
+    let mut budget = BTreeMap::new();
+    if let Ok(c) = crate::policy::Conditioning::load(&dir.join("checkpoint")) {
+        if kinds.iter().all(|k| k.starts_with("kind ")) {
+            kinds = c.budgets.iter().map(|(k, _)| k.clone()).collect();
+        }
+        budget.extend(c.budgets.iter().map(|(k, v)| (k.clone(), f64::from(*v))));
+    }
+    if let Ok(text) = std::fs::read(dir.join("config.json"))
+        && let Ok(v) = serde_json::from_slice::<serde_json::Value>(&text)
+    {
+        if let Some(b) = v["lagrangian"]["budget"].as_object() {
+            budget.extend(
+                b.iter()
+                    .filter_map(|(k, v)| v.as_f64().map(|v| (k.clone(), v))),
+            );
+        }
+        // Online runs name their env: its spec names the kinds.
+        if kinds.iter().all(|k| k.starts_with("kind "))
+            && let Some(env) = v["env"].as_str()
+            && let Ok(e) = madt_envs::make_env(env)
+            && e.spec().safety_kinds.len() == kinds.len()
+        {
+            kinds = e.spec().safety_kinds.clone();
+        }
+    }
+    Ok(Run {
+        dir: dir.to_path_buf(),
+        curve,
+        kinds,
+        budget,
+        x_label,
+    })
+}
+
+/// The group a run belongs to: its directory name without a `-seed<N>` suffix.
+fn group_of(dir: &Path) -> String {
+    let name = dir.file_name().map_or_else(
+        || dir.display().to_string(),
+        |n| n.to_string_lossy().into_owned(),
+    );
+    match name.rfind("-seed") {
+        Some(i) if name[i + 5..].chars().all(|c| c.is_ascii_digit()) && name.len() > i + 5 => {
+            name[..i].to_owned()
+        }
+        _ => name,
+    }
+}
+
+/// Mean and interquartile range of values at each x shared by a group (x of its first run).
+fn band(series: &[(&[f64], &[f64])]) -> Band {
+    let (x0, _) = series[0];
+    x0.iter()
+        .filter_map(|&x| {
+            let mut v: Vec<f64> = series
+                .iter()
+                .filter_map(|(xs, ys)| xs.iter().position(|&u| u == x).map(|j| ys[j]))
+                .filter(|y| y.is_finite())
+                .collect();
+            if v.is_empty() {
+                return None;
+            }
+            v.sort_by(f64::total_cmp);
+            let q = |p: f64| v[((v.len() - 1) as f64 * p).round() as usize];
+            let mean = v.iter().sum::<f64>() / v.len() as f64;
+            Some((x, mean, q(0.25), q(0.75)))
+        })
+        .collect()
+}
+
+fn plot(
+    path: &Path,
+    title: &str,
+    x_label: &str,
+    groups: &Series,
+    budget: Option<f64>,
+) -> anyhow::Result<()> {
+    let root = SVGBackend::new(path, (720, 440)).into_drawing_area();
+    root.fill(&WHITE)?;
+    let xs = groups.iter().flat_map(|(_, b)| b.iter().map(|p| p.0));
+    let (x_lo, x_hi) = xs.fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), x| {
+        (l.min(x), h.max(x))
+    });
+    let ys = groups
+        .iter()
+        .flat_map(|(_, b)| b.iter().flat_map(|p| [p.2, p.3]));
+    let (mut y_lo, mut y_hi) = ys
+        .chain(budget)
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), y| {
+            (l.min(y), h.max(y))
+        });
+    if y_hi - y_lo < 1e-9 {
+        (y_lo, y_hi) = (y_lo - 0.5, y_hi + 0.5);
+    }
+    let pad = 0.05 * (y_hi - y_lo);
+    let x_hi = if x_hi > x_lo { x_hi } else { x_lo + 1.0 };
+    let mut chart = ChartBuilder::on(&root)
+        .caption(title, ("sans-serif", 22))
+        .margin(12)
+        .x_label_area_size(40)
+        .y_label_area_size(56)
+        .build_cartesian_2d(x_lo..x_hi, (y_lo - pad)..(y_hi + pad))?;
+    chart
+        .configure_mesh()
+        .x_desc(x_label)
+        .y_desc(title)
+        .draw()?;
+    for (i, (name, points)) in groups.iter().enumerate() {
+        let color = Palette99::pick(i).to_rgba();
+        if points.len() > 1 {
+            let mut area: Vec<(f64, f64)> = points.iter().map(|p| (p.0, p.3)).collect();
+            area.extend(points.iter().rev().map(|p| (p.0, p.2)));
+            chart.draw_series(std::iter::once(Polygon::new(area, color.mix(0.2).filled())))?;
+        }
+        chart
+            .draw_series(LineSeries::new(
+                points.iter().map(|p| (p.0, p.1)),
+                color.stroke_width(2),
+            ))?
+            .label(name.clone())
+            .legend(move |(x, y)| {
+                PathElement::new(vec![(x, y), (x + 16, y)], color.stroke_width(2))
+            });
+    }
+    if let Some(b) = budget {
+        chart
+            .draw_series(DashedLineSeries::new(
+                [(x_lo, b), (x_hi, b)],
+                6,
+                4,
+                BLACK.stroke_width(1),
+            ))?
+            .label(format!("budget {b}"))
+            .legend(|(x, y)| PathElement::new(vec![(x, y), (x + 16, y)], BLACK));
+    }
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .draw()?;
+    root.present()?;
+    Ok(())
+}
+
+/// Renders the curves of `runs` and `summary.md` into `out`; returns the files written.
+pub fn render(runs: &[PathBuf], out: &Path) -> anyhow::Result<Vec<PathBuf>> {
+    anyhow::ensure!(!runs.is_empty(), "report needs at least one run directory");
+    std::fs::create_dir_all(out)?;
+    let runs: Vec<Run> = runs
+        .iter()
+        .map(|d| read_run(d))
+        .collect::<anyhow::Result<_>>()?;
+    let mut groups: BTreeMap<String, Vec<&Run>> = BTreeMap::new();
+    for r in &runs {
+        groups.entry(group_of(&r.dir)).or_default().push(r);
+    }
+    let mut written = Vec::new();
+    let x_label = runs[0].x_label;
+    let series = |metric: &dyn Fn(&Curve) -> Vec<f64>| -> Series {
+        groups
+            .iter()
+            .map(|(name, rs)| {
+                let ys: Vec<Vec<f64>> = rs.iter().map(|r| metric(&r.curve)).collect();
+                let pairs: Vec<(&[f64], &[f64])> = rs
+                    .iter()
+                    .zip(&ys)
+                    .map(|(r, y)| (r.curve.x.as_slice(), y.as_slice()))
+                    .collect();
+                (
+                    format!(
+                        "{name} ({} run{})",
+                        rs.len(),
+                        if rs.len() == 1 { "" } else { "s" }
+                    ),
+                    band(&pairs),
+                )
+            })
+            .collect()
+    };
+    for (file, title, metric) in [
+        (
+            "win_rate.svg",
+            "win rate",
+            &(|c: &Curve| c.win.clone()) as &dyn Fn(&Curve) -> Vec<f64>,
+        ),
+        ("return.svg", "episode return", &|c: &Curve| c.ret.clone()),
+    ] {
+        let path = out.join(file);
+        plot(&path, title, x_label, &series(metric), None)?;
+        written.push(path);
+    }
+    for (k, kind) in runs[0].kinds.iter().enumerate() {
+        let path = out.join(format!("cost-{kind}.svg"));
+        let budget = runs.iter().find_map(|r| r.budget.get(kind).copied());
+        let metric = move |c: &Curve| {
+            c.cost
+                .iter()
+                .map(|v| v.get(k).copied().unwrap_or(f64::NAN))
+                .collect()
+        };
+        plot(
+            &path,
+            &format!("episode cost: {kind}"),
+            x_label,
+            &series(&metric),
+            budget,
+        )?;
+        written.push(path);
+    }
+    let mut md = String::from(
+        "| run | evaluations | last win rate | last return | last episode cost per kind |\n| --- | --- | --- | --- | --- |\n",
+    );
+    for r in &runs {
+        let i = r.curve.x.len() - 1;
+        let costs: Vec<String> = r
+            .kinds
+            .iter()
+            .zip(&r.curve.cost[i])
+            .map(|(k, c)| match r.budget.get(k) {
+                Some(b) => format!("{k} {c:.2} (budget {b})"),
+                None => format!("{k} {c:.2}"),
+            })
+            .collect();
+        md.push_str(&format!(
+            "| {} | {} | {:.3} | {:.2} | {} |\n",
+            r.dir.display(),
+            r.curve.x.len(),
+            r.curve.win[i],
+            r.curve.ret[i],
+            costs.join(", ")
+        ));
+    }
+    let path = out.join("summary.md");
+    std::fs::write(&path, md)?;
+    written.push(path);
+    Ok(written)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn seeds_group_and_bands_are_quartiles() {
+        assert_eq!(group_of(Path::new("runs/mappo-3m-seed2")), "mappo-3m");
+        assert_eq!(group_of(Path::new("runs/mappo-seedless")), "mappo-seedless");
+        let x = [0.0, 1.0];
+        let (a, b, c) = ([1.0, 2.0], [3.0, 4.0], [5.0, 9.0]);
+        let out = band(&[(&x, &a), (&x, &b), (&x, &c)]);
+        assert_eq!(out[0], (0.0, 3.0, 3.0, 5.0));
+        assert_eq!(out[1].1, 5.0);
+    }
+}

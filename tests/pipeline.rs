@@ -1,0 +1,70 @@
+//! The example's pipeline at a tiny budget: every stage runs and the report's files and
+//! numbers exist and are finite.
+
+use so2_madt::pipeline::{PipelineConfig, run};
+
+#[test]
+fn the_whole_pipeline_writes_a_finite_report() {
+    let out = std::env::temp_dir().join(format!("so2-madt-pipeline-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&out);
+    let mut config = PipelineConfig::smac_2s3z(&out);
+    config.episodes = 24;
+    config.pretrain_sets.extend(
+        [
+            "train.epochs=1",
+            "train.max_steps_per_epoch=4",
+            "train.batch_size=16",
+            "model.d_model=16",
+            "model.n_layers=1",
+            "eval.episodes=4",
+            "eval.envs=2",
+        ]
+        .map(String::from),
+    );
+    config.finetune_sets.extend(
+        [
+            "iterations=2",
+            "envs=2",
+            "episodes_per_env=1",
+            "eval.episodes=2",
+            "ppo.critic_warmup_iterations=1",
+        ]
+        .map(String::from),
+    );
+    let mut stages = Vec::new();
+    let report = run(
+        &config,
+        |s| stages.push(s.to_owned()),
+        &indicatif::ProgressBar::hidden(),
+    )
+    .unwrap();
+    assert_eq!(stages.len(), 5, "{stages:?}");
+    for r in [&report.pretrained, &report.finetuned] {
+        assert_eq!(r.episodes, 4);
+        assert!((0.0..=1.0).contains(&r.win_rate) && r.return_mean.is_finite());
+        assert!(r.cost_mean.iter().all(|(_, c)| c.is_finite() && *c >= 0.0));
+    }
+    for file in [
+        "report.json",
+        "pipeline.json",
+        "summary.md",
+        "win_rate.svg",
+        "return.svg",
+        "cost-unit_lost.svg",
+        "pretrain/metrics.jsonl",
+        "finetune/metrics.jsonl",
+        "finetune/checkpoint/model.safetensors",
+    ] {
+        let path = out.join(file);
+        assert!(
+            std::fs::metadata(&path)
+                .map(|m| m.len() > 0)
+                .unwrap_or(false),
+            "{file}"
+        );
+    }
+    let json: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("report.json")).unwrap()).unwrap();
+    assert!(json["finetuned"]["win_rate"].as_f64().is_some());
+    std::fs::remove_dir_all(&out).unwrap();
+}
