@@ -235,13 +235,7 @@ fn collect_from_checkpoint(
     dir: &std::path::Path,
     progress: impl FnMut(usize, usize),
 ) -> anyhow::Result<Manifest> {
-    let envs = (0..config.envs)
-        .map(|_| madt_envs::make_env(&config.env))
-        .collect::<Result<Vec<_>, _>>()?;
-    let threads = config
-        .envs
-        .min(std::thread::available_parallelism().map_or(1, |n| n.get()));
-    let mut vec = VecEnv::new(envs, config.seed, threads)?;
+    let mut vec = madt_envs::make_vec_env(&config.env, config.envs, config.seed)?;
     let spec = vec.spec().clone();
     let mut policy = crate::policy::CheckpointPolicy::load(dir, &spec, config.envs, config.seed)?;
     let conditioning = std::fs::read_to_string(dir.join(crate::policy::CONDITIONING))?;

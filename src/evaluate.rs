@@ -4,7 +4,6 @@
 use std::path::{Path, PathBuf};
 
 use madt_data::record;
-use madt_envs::VecEnv;
 use serde::{Deserialize, Serialize};
 
 use crate::policy::{CheckpointPolicy, Conditioning};
@@ -104,13 +103,7 @@ pub fn evaluate(
     if let Some(s) = config.sample {
         conditioning.sample = s;
     }
-    let envs = (0..config.envs)
-        .map(|_| madt_envs::make_env(&config.env))
-        .collect::<Result<Vec<_>, _>>()?;
-    let threads = config
-        .envs
-        .min(std::thread::available_parallelism().map_or(1, |n| n.get()));
-    let mut vec = VecEnv::new(envs, config.seed, threads)?;
+    let mut vec = madt_envs::make_vec_env(&config.env, config.envs, config.seed)?;
     let spec = vec.spec().clone();
     let mut policy = CheckpointPolicy::with_conditioning(
         &config.checkpoint,

@@ -30,3 +30,4 @@ pub mod pipeline;
 pub mod policy;
 pub mod pretrain;
 pub mod report;
+pub mod run_dir;

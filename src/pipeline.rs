@@ -2,7 +2,7 @@
 //! pre-train SO2-MADT, evaluate, fine-tune online, evaluate again, and write a report
 //! directory (the configs used, both stages' metrics, a summary, plots).
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use anyhow::Context;
 use serde::{Deserialize, Serialize};
@@ -11,6 +11,7 @@ use crate::collect::{CollectConfig, PolicyName, Quality, collect};
 use crate::evaluate::EvalReport;
 use crate::finetune::{FinetuneConfig, finetune};
 use crate::pretrain::{PretrainConfig, pretrain};
+use crate::run_dir::write_json;
 
 /// The embedded pre-training config (`configs/pretrain-2s3z.toml`).
 pub const PRETRAIN_2S3Z: &str = include_str!("../configs/pretrain-2s3z.toml");
@@ -35,7 +36,7 @@ pub struct PipelineConfig {
 }
 
 impl PipelineConfig {
-    /// The main job's defaults (about 7 minutes on 2 cores).
+    /// The main job's defaults (about 8 minutes on 2 cores).
     pub fn smac_2s3z(out: impl Into<PathBuf>) -> Self {
         Self {
             out: out.into(),
@@ -173,11 +174,4 @@ pub fn run(
     stage("writing the report");
     crate::report::render(&[out.join("pretrain"), out.join("finetune")], out)?;
     Ok(report)
-}
-
-fn write_json<T: Serialize>(path: &Path, value: &T) -> anyhow::Result<()> {
-    let tmp = path.with_extension("json.tmp");
-    std::fs::write(&tmp, serde_json::to_vec_pretty(value)?)?;
-    std::fs::rename(&tmp, path)?;
-    Ok(())
 }

@@ -24,8 +24,8 @@ use madt_data::{Batch, EpisodeDims};
 use madt_envs::seed::{SplitMix64, derive_seed};
 use madt_envs::{Actions, MultiAgentEnv, StepBuffers};
 use madt_model::{
-    ActionInput, AdamW, AdamWConfig, AgentMode, DecisionTransformer, DtInput, Kernels,
-    load_checkpoint, masked_logits, save_checkpoint,
+    ActionInput, AdamW, AdamWConfig, AgentMode, DecisionTransformer, Kernels, load_checkpoint,
+    masked_logits, save_checkpoint,
 };
 use madt_ppo::{Critic, Segment, clipped_surrogate, gae, normalise};
 use madt_safety::{SafetySpec, Stg};
@@ -296,15 +296,7 @@ pub fn finetune(
         ..AdamWConfig::default()
     };
     let mut actor_opt = AdamW::new(model.param_groups(&varmap), adam(p.max_grad_norm))?;
-    let critic_params = |vars: &VarMap| {
-        let data = vars.data().lock().unwrap_or_else(|e| e.into_inner());
-        let mut v: Vec<_> = data
-            .iter()
-            .map(|(k, v)| (k.clone(), v.clone(), false))
-            .collect();
-        v.sort_by(|a, b| a.0.cmp(&b.0));
-        v
-    };
+    let critic_params = |vars: &VarMap| madt_model::named_params(vars, |_, _| false);
     let mut critic_opt;
     let mut tracker = ContributionTracker::new(n);
     let (mut iteration, mut env_steps) = (0u64, 0u64);
@@ -516,16 +508,7 @@ pub fn finetune(
                 // Actor: the window ending at each sample's step, agents in their episode's order.
                 let (batch, orders, old_lp) = windows(&played, &samples, chunk, k, &dims);
                 let x = BatchTensors::new(&batch, &dims, budget.limits(), &orders, &device)?;
-                let input = DtInput {
-                    obs: &x.obs,
-                    actions: &x.actions,
-                    rtg: &x.rtg,
-                    stg: &x.stg,
-                    timesteps: &x.timesteps,
-                    next_rtg: &x.next_rtg,
-                    next_stg: &x.next_stg,
-                    agent_ids: &x.agent_ids,
-                };
+                let input = x.input();
                 let out = model.forward(&input, Kernels::Fused, p.apm_weights)?;
                 let b = chunk.len();
                 let last = |t: &Tensor| t.narrow(1, k - 1, 1)?.squeeze(1)?.contiguous();
@@ -888,28 +871,21 @@ fn save(
     state: &FinetuneState,
     pretrained: &Path,
 ) -> anyhow::Result<()> {
-    let tmp = dir.with_extension("tmp");
-    let _ = std::fs::remove_dir_all(&tmp);
-    save_checkpoint(&tmp, model, varmap)?;
-    critic.save(tmp.join("critic.safetensors"))?;
-    candle_core::safetensors::save(&actor_opt.state(), tmp.join("actor-optimizer.safetensors"))?;
-    candle_core::safetensors::save(
-        &critic_opt.state(),
-        tmp.join("critic-optimizer.safetensors"),
-    )?;
-    std::fs::copy(pretrained.join(CONDITIONING), tmp.join(CONDITIONING))?;
-    // The trainer state names the env, as a pre-training checkpoint's does.
-    std::fs::write(
-        tmp.join(crate::pretrain::TRAINER_STATE),
-        serde_json::to_vec(&serde_json::json!({"env": state.env}))?,
-    )?;
-    std::fs::write(tmp.join("finetune.json"), serde_json::to_vec_pretty(state)?)?;
-    let old = dir.with_extension("old");
-    if dir.exists() {
-        let _ = std::fs::remove_dir_all(&old);
-        std::fs::rename(dir, &old)?;
-    }
-    std::fs::rename(&tmp, dir)?;
-    let _ = std::fs::remove_dir_all(&old);
-    Ok(())
+    crate::run_dir::replace_dir(dir, |tmp| {
+        save_checkpoint(tmp, model, varmap)?;
+        critic.save(tmp.join("critic.safetensors"))?;
+        candle_core::safetensors::save(
+            &actor_opt.state(),
+            tmp.join("actor-optimizer.safetensors"),
+        )?;
+        candle_core::safetensors::save(
+            &critic_opt.state(),
+            tmp.join("critic-optimizer.safetensors"),
+        )?;
+        std::fs::copy(pretrained.join(CONDITIONING), tmp.join(CONDITIONING))?;
+        // The trainer state names the env, as a pre-training checkpoint's does.
+        let env = serde_json::json!({ "env": state.env });
+        crate::run_dir::write_json(&tmp.join(crate::pretrain::TRAINER_STATE), &env)?;
+        crate::run_dir::write_json(&tmp.join("finetune.json"), state)
+    })
 }

@@ -14,7 +14,7 @@ use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use madt_envs::seed::derive_seed;
 use madt_envs::{Actions, VecEnv};
-use madt_model::{AdamW, AdamWConfig};
+use madt_model::{AdamW, AdamWConfig, named_params};
 use madt_ppo::{
     ActionMode, Actor, Critic, PolicyBatch, Rollout, RolloutDims, ValueNorm, approx_kl,
     clipped_surrogate, clipped_value_loss, lagrangian_advantages, normalise,
@@ -266,13 +266,7 @@ pub fn train_mappo(
         p.epochs > 0 && p.minibatches > 0,
         "ppo.epochs and ppo.minibatches must be > 0"
     );
-    let envs = (0..config.envs)
-        .map(|_| madt_envs::make_env(&config.env))
-        .collect::<Result<Vec<_>, _>>()?;
-    let threads = config
-        .envs
-        .min(std::thread::available_parallelism().map_or(1, |n| n.get()));
-    let mut vec = VecEnv::new(envs, config.seed, threads)?;
+    let mut vec = madt_envs::make_vec_env(&config.env, config.envs, config.seed)?;
     let spec = vec.spec().clone();
     let n_actions = spec
         .n_actions()
@@ -343,15 +337,7 @@ pub fn train_mappo(
         eps: 1e-5,
         ..AdamWConfig::default()
     };
-    let named = |vars: &VarMap| -> Vec<(String, candle_core::Var, bool)> {
-        let data = vars.data().lock().unwrap_or_else(|e| e.into_inner());
-        let mut v: Vec<_> = data
-            .iter()
-            .map(|(n, v)| (n.clone(), v.clone(), false))
-            .collect();
-        v.sort_by(|a, b| a.0.cmp(&b.0));
-        v
-    };
+    let named = |vars: &VarMap| named_params(vars, |_, _| false);
     let mut actor_opt = AdamW::new(named(&agent.actor_vars), adam(p.max_grad_norm))?;
     let mut critic_opts = agent
         .critic_vars
@@ -720,29 +706,18 @@ fn save(
     config: &MappoConfig,
     env_steps: u64,
 ) -> anyhow::Result<()> {
-    let tmp = dir.with_extension("tmp");
-    let _ = std::fs::remove_dir_all(&tmp);
-    std::fs::create_dir_all(&tmp)?;
-    agent.actor_vars.save(tmp.join("actor.safetensors"))?;
-    for (c, v) in agent.critic_vars.iter().enumerate() {
-        v.save(tmp.join(format!("critic-{c}.safetensors")))?;
-    }
-    std::fs::write(
-        tmp.join("mappo.json"),
-        serde_json::to_vec_pretty(&serde_json::json!({
+    crate::run_dir::replace_dir(dir, |tmp| {
+        agent.actor_vars.save(tmp.join("actor.safetensors"))?;
+        for (c, v) in agent.critic_vars.iter().enumerate() {
+            v.save(tmp.join(format!("critic-{c}.safetensors")))?;
+        }
+        let state = serde_json::json!({
             "config": config,
             "env_steps": env_steps,
             "value_norms": agent.norms,
-        }))?,
-    )?;
-    let old = dir.with_extension("old");
-    if dir.exists() {
-        let _ = std::fs::remove_dir_all(&old);
-        std::fs::rename(dir, &old)?;
-    }
-    std::fs::rename(&tmp, dir)?;
-    let _ = std::fs::remove_dir_all(&old);
-    Ok(())
+        });
+        crate::run_dir::write_json(&tmp.join("mappo.json"), &state)
+    })
 }
 
 #[cfg(test)]

@@ -132,7 +132,8 @@ impl BatchTensors {
         })
     }
 
-    fn input(&self) -> DtInput<'_> {
+    /// The model's view of the batch.
+    pub fn input(&self) -> DtInput<'_> {
         DtInput {
             obs: &self.obs,
             actions: &self.actions,

@@ -30,6 +30,7 @@ pub use loss::{BatchTensors, OfflineLoss, offline_loss, window_orders};
 
 use crate::evaluate::{EvalConfig, EvalReport, evaluate};
 use crate::policy::{CONDITIONING, Conditioning, task_of};
+use crate::run_dir::{recover, replace_dir, write_json};
 
 /// The checkpoint directory inside a run directory.
 pub const CHECKPOINT: &str = "checkpoint";
@@ -406,16 +407,7 @@ fn eval_line(epoch: u64, step: u64, report: &EvalReport) -> anyhow::Result<Strin
     Ok(serde_json::to_string(&v)?)
 }
 
-fn write_json<T: Serialize>(path: &Path, value: &T) -> anyhow::Result<()> {
-    let tmp = path.with_extension("json.tmp");
-    std::fs::write(&tmp, serde_json::to_vec_pretty(value)?)
-        .with_context(|| format!("writing {}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("writing {}", path.display()))?;
-    Ok(())
-}
-
-/// Writes the whole checkpoint into a fresh directory beside `dir`, then swaps it in, so a
-/// crash leaves either the old checkpoint or the new one (`dir.old` while swapping).
+/// Writes the whole checkpoint, replacing the previous one atomically.
 fn save_all(
     dir: &Path,
     model: &madt_model::DecisionTransformer,
@@ -424,30 +416,17 @@ fn save_all(
     conditioning: &Conditioning,
     state: &TrainerState,
 ) -> anyhow::Result<()> {
-    let tmp = dir.with_extension("tmp");
-    let old = dir.with_extension("old");
-    let _ = std::fs::remove_dir_all(&tmp);
-    save_checkpoint(&tmp, model, varmap)?;
-    candle_core::safetensors::save(&opt.state(), tmp.join(OPTIMIZER))?;
-    write_json(&tmp.join(CONDITIONING), conditioning)?;
-    write_json(&tmp.join(TRAINER_STATE), state)?;
-    if dir.exists() {
-        let _ = std::fs::remove_dir_all(&old);
-        std::fs::rename(dir, &old)?;
-    }
-    std::fs::rename(&tmp, dir)
-        .with_context(|| format!("moving the new checkpoint to {}", dir.display()))?;
-    let _ = std::fs::remove_dir_all(&old);
-    Ok(())
+    replace_dir(dir, |tmp| {
+        save_checkpoint(tmp, model, varmap)?;
+        candle_core::safetensors::save(&opt.state(), tmp.join(OPTIMIZER))?;
+        write_json(&tmp.join(CONDITIONING), conditioning)?;
+        write_json(&tmp.join(TRAINER_STATE), state)
+    })
 }
 
 /// The trainer state of the checkpoint in `dir`, which must come from a run with `cfg`.
 fn load_state(dir: &Path, cfg: &PretrainConfig) -> anyhow::Result<TrainerState> {
-    let old = dir.with_extension("old");
-    if !dir.exists() && old.exists() {
-        // A crash while swapping checkpoints: the previous one is complete.
-        std::fs::rename(&old, dir)?;
-    }
+    recover(dir)?;
     let path = dir.join(TRAINER_STATE);
     let text = std::fs::read(&path).with_context(|| {
         format!(

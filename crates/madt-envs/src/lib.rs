@@ -17,6 +17,6 @@ pub use env::{
     Actions, MultiAgentEnv, check_continuous_actions, check_discrete_actions, random_valid_actions,
 };
 pub use error::{EnvError, Result};
-pub use registry::{env_ids, make_env};
+pub use registry::{env_ids, make_env, make_vec_env};
 pub use spec::{ActionSpace, EnvSpec};
 pub use vec_env::VecEnv;

@@ -1,6 +1,6 @@
 //! Environments by id: `smac:<map>` (and `mamujoco:<Robot>-<conf>` with the `mujoco` feature).
 
-use crate::{EnvError, MultiAgentEnv, Result};
+use crate::{EnvError, MultiAgentEnv, Result, VecEnv};
 
 /// Every id this build knows.
 pub fn env_ids() -> Vec<String> {
@@ -19,4 +19,14 @@ pub fn make_env(id: &str) -> Result<Box<dyn MultiAgentEnv>> {
         id: id.to_owned(),
         known: env_ids().join(", "),
     })
+}
+
+/// `envs` environments with id `id` on a [`VecEnv`] seeded with `seed`, on as many threads as
+/// there are environments or cores, whichever is fewer.
+pub fn make_vec_env(id: &str, envs: usize, seed: u64) -> Result<VecEnv<Box<dyn MultiAgentEnv>>> {
+    let boxed = (0..envs)
+        .map(|_| make_env(id))
+        .collect::<Result<Vec<_>>>()?;
+    let threads = envs.min(std::thread::available_parallelism().map_or(1, |n| n.get()));
+    VecEnv::new(boxed, seed, threads)
 }

@@ -191,17 +191,7 @@ impl DecisionTransformer {
         &self,
         varmap: &candle_nn::VarMap,
     ) -> Vec<(String, candle_core::Var, bool)> {
-        // A poisoned lock still holds valid variables: a panicking reader cannot corrupt them.
-        let data = varmap.data().lock().unwrap_or_else(|e| e.into_inner());
-        let mut out: Vec<_> = data
-            .iter()
-            .map(|(name, var)| {
-                let decay = self.decays(name, var.as_tensor().dims());
-                (name.clone(), var.clone(), decay)
-            })
-            .collect();
-        out.sort_by(|a, b| a.0.cmp(&b.0));
-        out
+        crate::named_params(varmap, |name, dims| self.decays(name, dims))
     }
 
     /// The task sizes.

@@ -20,5 +20,5 @@ pub use dt::{
 };
 pub use error::{ModelError, Result};
 pub use layers::{Kernels, LayerNorm, layer_norm, linear};
-pub use optim::{AdamW, AdamWConfig, LrSchedule, StepStats};
+pub use optim::{AdamW, AdamWConfig, LrSchedule, StepStats, named_params};
 pub use transformer::{Block, KvCache, Transformer, block, transformer};

@@ -233,6 +233,28 @@ impl AdamW {
     }
 }
 
+/// Every variable of `varmap` as `(name, var, decays)` sorted by name (a stable order for the
+/// saved moments), `decays(name, dims)` choosing the ones weight decay applies to.
+pub fn named_params(
+    varmap: &candle_nn::VarMap,
+    decays: impl Fn(&str, &[usize]) -> bool,
+) -> Vec<(String, Var, bool)> {
+    // A poisoned lock still holds valid variables: a panicking reader cannot corrupt them.
+    let data = varmap.data().lock().unwrap_or_else(|e| e.into_inner());
+    let mut out: Vec<_> = data
+        .iter()
+        .map(|(name, var)| {
+            (
+                name.clone(),
+                var.clone(),
+                decays(name, var.as_tensor().dims()),
+            )
+        })
+        .collect();
+    out.sort_by(|a, b| a.0.cmp(&b.0));
+    out
+}
+
 /// Linear warm-up to the peak rate, then cosine decay to `min_ratio` of it.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
