@@ -5,8 +5,11 @@
 //! runs, which take none, against optimiser steps). Runs whose directory names differ only by
 //! a `-seed<N>` suffix form one group, drawn as its mean with the interquartile band, as the
 //! paper's figures 3-5. A kind's budget, when the run has one (its checkpoint's
-//! conditioning, or MAPPO-L's constraint), is drawn as a dashed line. SVG files and
-//! `summary.md` are written to the output directory.
+//! conditioning, or MAPPO-L's constraint), is drawn as a dashed line. Each plot is written as
+//! SVG and PNG, with `summary.md`, to the output directory.
+//!
+//! Text needs a TrueType font: `$SO2_MADT_FONT`, else DejaVu Sans or Liberation Sans where
+//! Debian puts them. Without one the summary is still written and the error says what to set.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -163,14 +166,64 @@ fn band(series: &[(&[f64], &[f64])]) -> Band {
         .collect()
 }
 
+/// Where a sans-serif TrueType font may be.
+const FONT_PATHS: [&str; 3] = [
+    "/usr/share/fonts/truetype/dejavu/DejaVuSans.ttf",
+    "/usr/share/fonts/truetype/liberation/LiberationSans-Regular.ttf",
+    "/usr/share/fonts/TTF/DejaVuSans.ttf",
+];
+
+/// Registers a font for plot text once; the error says how to provide one.
+fn ensure_font() -> anyhow::Result<()> {
+    static FONT: std::sync::OnceLock<Result<(), String>> = std::sync::OnceLock::new();
+    FONT.get_or_init(|| {
+        let candidates: Vec<PathBuf> = std::env::var_os("SO2_MADT_FONT")
+            .map(PathBuf::from)
+            .into_iter()
+            .chain(FONT_PATHS.iter().map(PathBuf::from))
+            .collect();
+        let path = candidates.iter().find(|p| p.is_file()).ok_or_else(|| {
+            format!(
+                "plots need a TrueType font for their text: none at {FONT_PATHS:?}; set \
+                 SO2_MADT_FONT=/path/to/font.ttf (or install fonts-dejavu-core)"
+            )
+        })?;
+        let bytes = std::fs::read(path).map_err(|e| format!("{}: {e}", path.display()))?;
+        // plotters keeps fonts for the life of the program.
+        let bytes: &'static [u8] = Box::leak(bytes.into_boxed_slice());
+        plotters::style::register_font("sans-serif", FontStyle::Normal, bytes)
+            .map_err(|_| format!("{}: not a TrueType font", path.display()))
+    })
+    .clone()
+    .map_err(anyhow::Error::msg)
+}
+
+/// The plot as `<path>.svg` and `<path>.png`.
 fn plot(
     path: &Path,
     title: &str,
     x_label: &str,
     groups: &Series,
-    budget: Option<f64>,
-) -> anyhow::Result<()> {
-    let root = SVGBackend::new(path, (720, 440)).into_drawing_area();
+    budgets: &[f64],
+) -> anyhow::Result<Vec<PathBuf>> {
+    let (svg, png) = (path.with_extension("svg"), path.with_extension("png"));
+    let area = SVGBackend::new(&svg, (720, 440)).into_drawing_area();
+    draw(area, title, x_label, groups, budgets)?;
+    let area = BitMapBackend::new(&png, (720, 440)).into_drawing_area();
+    draw(area, title, x_label, groups, budgets)?;
+    Ok(vec![svg, png])
+}
+
+fn draw<B: DrawingBackend>(
+    root: DrawingArea<B, plotters::coord::Shift>,
+    title: &str,
+    x_label: &str,
+    groups: &Series,
+    budgets: &[f64],
+) -> anyhow::Result<()>
+where
+    B::ErrorType: 'static,
+{
     root.fill(&WHITE)?;
     let xs = groups.iter().flat_map(|(_, b)| b.iter().map(|p| p.0));
     let (x_lo, x_hi) = xs.fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), x| {
@@ -180,7 +233,7 @@ fn plot(
         .iter()
         .flat_map(|(_, b)| b.iter().flat_map(|p| [p.2, p.3]));
     let (mut y_lo, mut y_hi) = ys
-        .chain(budget)
+        .chain(budgets.iter().copied())
         .fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), y| {
             (l.min(y), h.max(y))
         });
@@ -217,7 +270,7 @@ fn plot(
                 PathElement::new(vec![(x, y), (x + 16, y)], color.stroke_width(2))
             });
     }
-    if let Some(b) = budget {
+    for &b in budgets {
         chart
             .draw_series(DashedLineSeries::new(
                 [(x_lo, b), (x_hi, b)],
@@ -250,7 +303,11 @@ pub fn render(runs: &[PathBuf], out: &Path) -> anyhow::Result<Vec<PathBuf>> {
         groups.entry(group_of(&r.dir)).or_default().push(r);
     }
     let mut written = Vec::new();
-    let x_label = runs[0].x_label;
+    let x_label = if runs.iter().all(|r| r.x_label == runs[0].x_label) {
+        runs[0].x_label
+    } else {
+        "environment steps (optimiser steps for pre-training)"
+    };
     let series = |metric: &dyn Fn(&Curve) -> Vec<f64>| -> Series {
         groups
             .iter()
@@ -272,36 +329,46 @@ pub fn render(runs: &[PathBuf], out: &Path) -> anyhow::Result<Vec<PathBuf>> {
             })
             .collect()
     };
-    for (file, title, metric) in [
-        (
-            "win_rate.svg",
-            "win rate",
-            &(|c: &Curve| c.win.clone()) as &dyn Fn(&Curve) -> Vec<f64>,
-        ),
-        ("return.svg", "episode return", &|c: &Curve| c.ret.clone()),
-    ] {
-        let path = out.join(file);
-        plot(&path, title, x_label, &series(metric), None)?;
-        written.push(path);
-    }
-    for (k, kind) in runs[0].kinds.iter().enumerate() {
-        let path = out.join(format!("cost-{kind}.svg"));
-        let budget = runs.iter().find_map(|r| r.budget.get(kind).copied());
-        let metric = move |c: &Curve| {
-            c.cost
+    let plots = || -> anyhow::Result<Vec<PathBuf>> {
+        ensure_font()?;
+        let mut files = Vec::new();
+        for (file, title, metric) in [
+            (
+                "win_rate",
+                "win rate",
+                &(|c: &Curve| c.win.clone()) as &dyn Fn(&Curve) -> Vec<f64>,
+            ),
+            ("return", "episode return", &|c: &Curve| c.ret.clone()),
+        ] {
+            files.extend(plot(
+                &out.join(file),
+                title,
+                x_label,
+                &series(metric),
+                &[],
+            )?);
+        }
+        for (k, kind) in runs[0].kinds.iter().enumerate() {
+            // Every distinct budget the runs were held to.
+            let mut budgets: Vec<f64> = runs
                 .iter()
-                .map(|v| v.get(k).copied().unwrap_or(f64::NAN))
-                .collect()
-        };
-        plot(
-            &path,
-            &format!("episode cost: {kind}"),
-            x_label,
-            &series(&metric),
-            budget,
-        )?;
-        written.push(path);
-    }
+                .filter_map(|r| r.budget.get(kind).copied())
+                .collect();
+            budgets.sort_by(f64::total_cmp);
+            budgets.dedup();
+            let metric = move |c: &Curve| {
+                c.cost
+                    .iter()
+                    .map(|v| v.get(k).copied().unwrap_or(f64::NAN))
+                    .collect()
+            };
+            let title = format!("episode cost: {kind}");
+            let path = out.join(format!("cost-{kind}"));
+            files.extend(plot(&path, &title, x_label, &series(&metric), &budgets)?);
+        }
+        Ok(files)
+    };
+    let plotted = plots();
     let mut md = String::from(
         "| run | evaluations | last win rate | last return | last episode cost per kind |\n| --- | --- | --- | --- | --- |\n",
     );
@@ -327,6 +394,8 @@ pub fn render(runs: &[PathBuf], out: &Path) -> anyhow::Result<Vec<PathBuf>> {
     }
     let path = out.join("summary.md");
     std::fs::write(&path, md)?;
+    // The table is written even when the plots cannot be.
+    written.extend(plotted?);
     written.push(path);
     Ok(written)
 }
