@@ -340,13 +340,7 @@ pub fn render(runs: &[PathBuf], out: &Path) -> anyhow::Result<Vec<PathBuf>> {
             ),
             ("return", "episode return", &|c: &Curve| c.ret.clone()),
         ] {
-            files.extend(plot(
-                &out.join(file),
-                title,
-                x_label,
-                &series(metric),
-                &[],
-            )?);
+            files.extend(plot(&out.join(file), title, x_label, &series(metric), &[])?);
         }
         for (k, kind) in runs[0].kinds.iter().enumerate() {
             // Every distinct budget the runs were held to.
