@@ -120,6 +120,8 @@ struct EnvState {
     /// Q of each agent's last action (by agent id) and the value of its step.
     last_q: Vec<f32>,
     last_value: f32,
+    /// Why the episode's first window could not be padded, reported at the first action.
+    pad_error: Option<String>,
 }
 
 impl CheckpointPolicy {
@@ -177,6 +179,7 @@ impl CheckpointPolicy {
                     order: AgentOrder::identity(n),
                     last_q: vec![0.0; n],
                     last_value: 0.0,
+                    pad_error: None,
                 })
                 .collect(),
             normalised: vec![0.0; budget.len()],
@@ -188,6 +191,9 @@ impl CheckpointPolicy {
     fn act_one(&mut self, i: usize, b: &StepBuffers, out: ActionsMut<'_>) -> anyhow::Result<()> {
         let c = &self.conditioning;
         let e = &mut self.envs[i];
+        if let Some(err) = e.pad_error.take() {
+            bail!("padding the first window: {err}");
+        }
         if e.t > 0 {
             // The buffers hold the outcome of the previous step.
             e.rtg -= b.reward;
@@ -260,6 +266,9 @@ impl<E: MultiAgentEnv> BehaviourPolicy<E> for CheckpointPolicy {
     fn begin_episode(&mut self, i: usize, _env: &E) {
         let e = &mut self.envs[i];
         e.decoder.reset();
+        // The window starts left-padded, as in training (a fresh decoder cannot fail this).
+        let identity: Vec<usize> = (0..e.last_q.len()).collect();
+        e.pad_error = e.decoder.pad(&identity).err().map(|err| err.to_string());
         e.stg.reset();
         e.rtg = self.conditioning.target_return;
         e.t = 0;

@@ -247,6 +247,7 @@ pub fn finetune(
     );
     let ckpt = config.out.join("checkpoint");
     std::fs::create_dir_all(&config.out)?;
+    crate::run_dir::recover(&ckpt)?;
 
     // The pre-trained policy, its conditioning and env.
     let source = if resume {
@@ -397,11 +398,16 @@ pub fn finetune(
 
     while iteration < config.iterations {
         // 1. Play whole episodes with the current DT (sampled actions).
-        let order = tracker.order()?;
         let mut played = Vec::new();
         let mut rng = SplitMix64::new(derive_seed(config.seed, 0xF1, iteration));
         for (i, env) in envs.iter_mut().enumerate() {
             for ep in 0..config.episodes_per_env {
+                // Re-ranked between episodes (by id for a model trained without the APM order).
+                let order = if conditioning.apm_order {
+                    tracker.order()?
+                } else {
+                    AgentOrder::identity(n)
+                };
                 let seed = derive_seed(
                     config.seed,
                     iteration,
@@ -639,6 +645,8 @@ fn play(
     let mut b = StepBuffers::new(&spec);
     env.reset(seed, &mut b)?;
     let mut decoder = model.decoder(&Device::Cpu);
+    // Left-padded like the training windows (and like the update's windows below).
+    decoder.pad(order)?;
     let mut stg = Stg::new(budget);
     let mut rtg = conditioning.target_return;
     let mut ep = Played {

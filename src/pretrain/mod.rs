@@ -153,6 +153,7 @@ pub fn pretrain(
     let out = &cfg.out;
     let ckpt = out.join(CHECKPOINT);
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    recover(&ckpt)?;
     let (model, varmap, state) = if resume {
         let state = load_state(&ckpt, &cfg)?;
         let (model, varmap) = load_checkpoint(&ckpt, Some(&task), &device)?;
@@ -426,7 +427,6 @@ fn save_all(
 
 /// The trainer state of the checkpoint in `dir`, which must come from a run with `cfg`.
 fn load_state(dir: &Path, cfg: &PretrainConfig) -> anyhow::Result<TrainerState> {
-    recover(dir)?;
     let path = dir.join(TRAINER_STATE);
     let text = std::fs::read(&path).with_context(|| {
         format!(

@@ -188,6 +188,45 @@ impl DtDecoder {
         self.model.action_value_of(&out)
     }
 
+    /// Fills the window with the `K - 1` padding steps training puts before an episode's
+    /// first steps (zero RTG, STG, observations and action 0 or the zero vector, timestep 0,
+    /// agents in `order`), so that the first `K - 1` steps are decoded exactly as the training
+    /// windows that contain them were seen: the sampler left-pads, and the model's attention
+    /// does see padded tokens. Call right after [`reset`](Self::reset).
+    pub fn pad(&mut self, order: &[usize]) -> Result<()> {
+        let task = *self.model.task();
+        if self.steps != 0 || order.len() != task.n_agents {
+            return Err(ModelError::Input {
+                name: "order",
+                message: format!(
+                    "pad() needs a fresh episode and an order of {} agents (got {} agents, {} steps in)",
+                    task.n_agents,
+                    order.len(),
+                    self.steps
+                ),
+            });
+        }
+        let zeros_obs = vec![0f32; task.obs_dim];
+        let zeros_stg = vec![0f32; task.n_safety];
+        let zero_action = match task.action {
+            crate::ActionKind::Discrete { .. } => Vec::new(),
+            crate::ActionKind::Continuous { dim } => vec![0f32; dim],
+        };
+        for _ in 1..self.model.config().context_len {
+            self.begin_step(0.0, &zeros_stg, 0)?;
+            for &a in order {
+                self.observe(a, &zeros_obs)?;
+                let action = if zero_action.is_empty() {
+                    ActionInput::Discrete(0)
+                } else {
+                    ActionInput::Continuous(&zero_action)
+                };
+                self.act(a, action)?;
+            }
+        }
+        Ok(())
+    }
+
     /// Agents of the model's task.
     pub fn n_agents(&self) -> usize {
         self.model.task().n_agents

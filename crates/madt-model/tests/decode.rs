@@ -210,3 +210,88 @@ fn greedy_and_sampled_actions_respect_the_mask() {
     let s = gauss.sample(None, &mut rng).unwrap();
     assert!((s[0] - 1.0).abs() < 1e-3 && (s[1] + 1.0).abs() < 1e-3);
 }
+
+#[test]
+fn padded_decoding_matches_the_left_padded_training_window() {
+    let dev = Device::Cpu;
+    let (k, n, o, a, s) = (3usize, 2usize, 4usize, 5usize, 2usize);
+    let config = DtConfig {
+        d_model: 16,
+        n_layers: 2,
+        n_heads: 2,
+        context_len: k,
+        max_timestep: 40,
+        ..DtConfig::so2_base()
+    };
+    let task = DtTask {
+        n_agents: n,
+        obs_dim: o,
+        action: ActionKind::Discrete { n: a },
+        n_safety: s,
+    };
+    let varmap = VarMap::new();
+    let model = decision_transformer(
+        &config,
+        &task,
+        VarBuilder::from_varmap(&varmap, DType::F32, &dev),
+    )
+    .unwrap();
+    madt_model::reinitialise(&varmap, 5).unwrap();
+    let obs = Tensor::randn(0f32, 1.0, (1, 2, n, o), &dev).unwrap();
+    let order = [1usize, 0];
+    let mut decoder = model.decoder(&dev);
+    decoder.pad(&order).unwrap();
+    assert!(
+        decoder.pad(&order).is_err(),
+        "only a fresh episode is padded"
+    );
+    for t in 0..2usize {
+        decoder.begin_step(0.5, &[1.0, 0.5], t as u32).unwrap();
+        // The sampler's window ending at t: K - 1 - t padding steps of zeros, then steps 0..=t.
+        let pad = k - 1 - t;
+        let zeros = Tensor::zeros((1, pad, n, o), DType::F32, &dev).unwrap();
+        let wo = Tensor::cat(&[&zeros, &obs.narrow(1, 0, t + 1).unwrap()], 1).unwrap();
+        let wa = Tensor::zeros((1, k, n), DType::U32, &dev).unwrap();
+        let rtg: Vec<f32> = (0..k).map(|i| if i < pad { 0.0 } else { 0.5 }).collect();
+        let stg: Vec<f32> = (0..k)
+            .flat_map(|i| if i < pad { [0.0, 0.0] } else { [1.0, 0.5] })
+            .collect();
+        let ts: Vec<u32> = (0..k).map(|i| i.saturating_sub(pad) as u32).collect();
+        let (wr, ws) = (
+            Tensor::from_vec(rtg, (1, k), &dev).unwrap(),
+            Tensor::from_vec(stg, (1, k, s), &dev).unwrap(),
+        );
+        let ts = Tensor::from_vec(ts, (1, k), &dev).unwrap();
+        let (nr, ns) = (
+            Tensor::zeros(1, DType::F32, &dev).unwrap(),
+            Tensor::zeros((1, s), DType::F32, &dev).unwrap(),
+        );
+        let ids = Tensor::new(&[[1u32, 0]], &dev).unwrap();
+        let full = model
+            .forward(
+                &DtInput {
+                    obs: &wo,
+                    actions: &wa,
+                    rtg: &wr,
+                    stg: &ws,
+                    timesteps: &ts,
+                    next_rtg: &nr,
+                    next_stg: &ns,
+                    agent_ids: &ids,
+                },
+                Kernels::Fused,
+                false,
+            )
+            .unwrap();
+        for (pos, &agent) in order.iter().enumerate() {
+            let dist = decoder
+                .observe(agent, &obs.i((0, t, pos)).unwrap().to_vec1().unwrap())
+                .unwrap();
+            assert!(
+                close(&dist.action, &full.action.i((0, k - 1, pos)).unwrap()),
+                "step {t}, agent {agent}"
+            );
+            decoder.act(agent, ActionInput::Discrete(0)).unwrap();
+        }
+    }
+}
