@@ -99,6 +99,7 @@ fn every_parameter_gets_a_gradient_from_the_offline_loss() -> anyhow::Result<()>
             &task,
             VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu),
         )?;
+        so2_madt::model::reinitialise(&varmap, 11)?;
         let dims = *data.dims();
         let orders = window_orders(&model, &batch, &dims, spec.limits(), &Device::Cpu)?;
         assert_eq!(orders.len(), 16);

@@ -95,7 +95,12 @@ impl Inputs {
 fn build(cfg: &DtConfig, t: &DtTask) -> (DecisionTransformer, VarMap) {
     let varmap = VarMap::new();
     let vb = VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
-    (decision_transformer(cfg, t, vb).unwrap(), varmap)
+    let model = decision_transformer(cfg, t, vb).unwrap();
+    // Seeded, and with weights large enough that every dependency the structure test looks
+    // for moves the outputs well above its threshold (N(0, 0.02) weights can leave an
+    // existing dependency below 1e-6).
+    madt_model::reinitialise_with(&varmap, 7, |_, _| 0.2).unwrap();
+    (model, varmap)
 }
 
 #[test]
