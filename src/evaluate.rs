@@ -164,3 +164,55 @@ pub fn env_of_checkpoint(dir: &Path) -> Option<String> {
     let v: serde_json::Value = serde_json::from_slice(&text).ok()?;
     v.get("env")?.as_str().map(str::to_owned)
 }
+
+/// Sums over finished episodes: wins, return, cost per kind, episodes within budget.
+#[derive(Debug, Clone, Default)]
+pub struct EpisodeTally {
+    n: usize,
+    wins: usize,
+    ret: f64,
+    cost: Vec<f64>,
+    within: usize,
+}
+
+impl EpisodeTally {
+    /// Adds an episode from its final info; `within` says whether it kept the budget.
+    pub fn add(&mut self, info: &madt_envs::StepInfo, within: bool) {
+        self.n += 1;
+        self.wins += usize::from(info.battle_won);
+        self.ret += info.episode_return;
+        if self.cost.is_empty() {
+            self.cost = vec![0.0; info.episode_cost.len()];
+        }
+        for (a, c) in self.cost.iter_mut().zip(&info.episode_cost) {
+            *a += c;
+        }
+        self.within += usize::from(within);
+    }
+
+    /// Episodes added.
+    pub fn episodes(&self) -> usize {
+        self.n
+    }
+
+    /// Fraction won (0 without episodes).
+    pub fn win_rate(&self) -> f64 {
+        self.wins as f64 / self.n.max(1) as f64
+    }
+
+    /// Mean return.
+    pub fn return_mean(&self) -> f64 {
+        self.ret / self.n.max(1) as f64
+    }
+
+    /// Mean episode cost per kind.
+    pub fn cost_mean(&self) -> Vec<f64> {
+        let n = self.n.max(1) as f64;
+        self.cost.iter().map(|c| c / n).collect()
+    }
+
+    /// Fraction of episodes within budget.
+    pub fn within_budget(&self) -> f64 {
+        self.within as f64 / self.n.max(1) as f64
+    }
+}

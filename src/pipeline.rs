@@ -139,7 +139,7 @@ pub fn run(
     let _ = std::fs::remove_dir_all(&ft.out);
     stage("fine-tuning online");
     let t2 = std::time::Instant::now();
-    let tuned = finetune(&ft, false, bar)?;
+    finetune(&ft, false, bar)?;
     let t_ft = t2.elapsed().as_secs_f64();
     // The fine-tuning run's own last evaluation uses its (smaller) episode count; evaluate
     // the result exactly as the pre-trained checkpoint was.
@@ -157,7 +157,6 @@ pub fn run(
         },
         |_| {},
     )?;
-    let _ = tuned;
     let report = PipelineReport {
         env: pretrained.env.clone(),
         data: (manifest.measured.win_rate, manifest.measured.return_mean),

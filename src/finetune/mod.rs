@@ -31,7 +31,7 @@ use madt_ppo::{Critic, Segment, clipped_surrogate, gae, normalise};
 use madt_safety::{SafetySpec, Stg};
 use serde::{Deserialize, Serialize};
 
-use crate::evaluate::{EvalConfig, EvalReport, evaluate};
+use crate::evaluate::{EpisodeTally, EvalConfig, EvalReport, evaluate};
 use crate::mappo::{init_mlp, mlp_critic};
 use crate::policy::{CONDITIONING, Conditioning, task_of};
 use crate::pretrain::BatchTensors;
@@ -568,16 +568,22 @@ pub fn finetune(
         iteration += 1;
 
         // 4. Log, save, evaluate.
-        let mut train = Summary::default();
+        let mut train = EpisodeTally::default();
         for ep in &played {
-            train.add(&ep.info, &conditioning);
+            let within = ep
+                .info
+                .episode_cost
+                .iter()
+                .zip(&conditioning.budgets)
+                .all(|(x, (_, v))| *x <= f64::from(*v));
+            train.add(&ep.info, within);
         }
         let kl_mean = if kl_sum.1 > 0 {
             kl_sum.0 / kl_sum.1 as f64
         } else {
             0.0
         };
-        let mut line = train.line("train", iteration, env_steps, anchor);
+        let mut line = train_line(&train, iteration, env_steps, anchor);
         line.kl_to_pretrained = kl_mean;
         writeln!(metrics, "{}", serde_json::to_string(&line)?)?;
         save(
@@ -797,48 +803,18 @@ fn windows(
     (batch, orders, old)
 }
 
-#[derive(Debug, Default)]
-struct Summary {
-    n: usize,
-    wins: usize,
-    ret: f64,
-    cost: Vec<f64>,
-    within: usize,
-}
-
-impl Summary {
-    fn add(&mut self, info: &madt_envs::StepInfo, c: &Conditioning) {
-        self.n += 1;
-        self.wins += usize::from(info.battle_won);
-        self.ret += info.episode_return;
-        if self.cost.is_empty() {
-            self.cost = vec![0.0; info.episode_cost.len()];
-        }
-        for (a, x) in self.cost.iter_mut().zip(&info.episode_cost) {
-            *a += x;
-        }
-        self.within += usize::from(
-            info.episode_cost
-                .iter()
-                .zip(&c.budgets)
-                .all(|(x, (_, v))| *x <= f64::from(*v)),
-        );
-    }
-
-    fn line(&self, kind: &str, iteration: u64, env_steps: u64, anchor: f64) -> FinetuneMetrics {
-        let n = self.n.max(1) as f64;
-        FinetuneMetrics {
-            kind: kind.into(),
-            iteration,
-            env_steps,
-            episodes: self.n,
-            win_rate: self.wins as f64 / n,
-            return_mean: self.ret / n,
-            cost_mean: self.cost.iter().map(|x| x / n).collect(),
-            within_budget: self.within as f64 / n,
-            anchor_coef: anchor,
-            kl_to_pretrained: 0.0,
-        }
+fn train_line(t: &EpisodeTally, iteration: u64, env_steps: u64, anchor: f64) -> FinetuneMetrics {
+    FinetuneMetrics {
+        kind: "train".into(),
+        iteration,
+        env_steps,
+        episodes: t.episodes(),
+        win_rate: t.win_rate(),
+        return_mean: t.return_mean(),
+        cost_mean: t.cost_mean(),
+        within_budget: t.within_budget(),
+        anchor_coef: anchor,
+        kl_to_pretrained: 0.0,
     }
 }
 

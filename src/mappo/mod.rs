@@ -23,6 +23,8 @@ use madt_safety::{LagrangeMultiplier, MultiplierConfig};
 use rand::SeedableRng;
 use serde::{Deserialize, Serialize};
 
+use crate::evaluate::EpisodeTally;
+
 pub use mlp::{Mlp, MlpActor, MlpCritic, init_mlp, mlp, mlp_actor, mlp_critic};
 
 /// MAPPO's settings (the defaults are the MAPPO paper's SMAC values where CPU allows).
@@ -175,56 +177,33 @@ pub struct OnlineMetrics {
     pub entropy: f64,
 }
 
-/// Accumulates finished episodes.
-#[derive(Debug, Default)]
-struct Episodes {
-    n: usize,
-    wins: usize,
-    ret: f64,
-    cost: Vec<f64>,
-    within: usize,
+/// Whether an episode kept every constrained kind within its budget.
+fn within(info: &madt_envs::StepInfo, budget: &[(usize, f32)]) -> bool {
+    budget
+        .iter()
+        .all(|(k, v)| info.episode_cost[*k] <= f64::from(*v))
 }
 
-impl Episodes {
-    fn add(&mut self, info: &madt_envs::StepInfo, budget: &[(usize, f32)]) {
-        self.n += 1;
-        self.wins += usize::from(info.battle_won);
-        self.ret += info.episode_return;
-        if self.cost.is_empty() {
-            self.cost = vec![0.0; info.episode_cost.len()];
-        }
-        for (a, c) in self.cost.iter_mut().zip(&info.episode_cost) {
-            *a += c;
-        }
-        self.within += usize::from(
-            budget
-                .iter()
-                .all(|(k, v)| info.episode_cost[*k] <= f64::from(*v)),
-        );
-    }
-
-    fn line(
-        &self,
-        kind: &str,
-        env_steps: u64,
-        seconds: f64,
-        lambda: Vec<f64>,
-        kl: f64,
-    ) -> OnlineMetrics {
-        let n = self.n.max(1) as f64;
-        OnlineMetrics {
-            kind: kind.into(),
-            env_steps,
-            seconds,
-            episodes: self.n,
-            win_rate: self.wins as f64 / n,
-            return_mean: self.ret / n,
-            cost_mean: self.cost.iter().map(|c| c / n).collect(),
-            within_budget: self.within as f64 / n,
-            lambda,
-            approx_kl: kl,
-            entropy: 0.0,
-        }
+fn line(
+    t: &EpisodeTally,
+    kind: &str,
+    env_steps: u64,
+    seconds: f64,
+    lambda: Vec<f64>,
+    kl: f64,
+) -> OnlineMetrics {
+    OnlineMetrics {
+        kind: kind.into(),
+        env_steps,
+        seconds,
+        episodes: t.episodes(),
+        win_rate: t.win_rate(),
+        return_mean: t.return_mean(),
+        cost_mean: t.cost_mean(),
+        within_budget: t.within_budget(),
+        lambda,
+        approx_kl: kl,
+        entropy: 0.0,
     }
 }
 
@@ -372,7 +351,7 @@ pub fn train_mappo(
 
     while env_steps < config.total_env_steps {
         // 1. Roll out.
-        let mut finished = Episodes::default();
+        let mut finished = EpisodeTally::default();
         for t in 0..config.rollout_steps {
             let base = t * e;
             for i in 0..e {
@@ -428,7 +407,7 @@ pub fn train_mappo(
                     rollout.costs[(base + i) * k + j] = b.violations[*kind];
                 }
                 if ended {
-                    finished.add(&b.info, &constrained);
+                    finished.add(&b.info, within(&b.info, &constrained));
                 }
             }
             let next = values_of(&agent, &Tensor::from_vec(next_state, (e, sd), &device)?)?;
@@ -446,10 +425,11 @@ pub fn train_mappo(
 
         // 2. Advantages, multipliers.
         rollout.compute_advantages(p.gamma, p.gae_lambda)?;
-        if finished.n > 0 {
+        if finished.episodes() > 0 {
+            let cost = finished.cost_mean();
             for (j, m) in multipliers.iter_mut().enumerate() {
                 let (kind, budget) = constrained[j];
-                m.update(finished.cost[kind] / finished.n as f64, f64::from(budget))?;
+                m.update(cost[kind], f64::from(budget))?;
             }
         }
         let lambda: Vec<f32> = multipliers.iter().map(|m| m.value() as f32).collect();
@@ -571,8 +551,8 @@ pub fn train_mappo(
         }
         let seconds = start.elapsed().as_secs_f64();
         let lambdas: Vec<f64> = multipliers.iter().map(LagrangeMultiplier::value).collect();
-        if finished.n > 0 {
-            let mut line = finished.line("train", env_steps, seconds, lambdas.clone(), kl);
+        if finished.episodes() > 0 {
+            let mut line = line(&finished, "train", env_steps, seconds, lambdas.clone(), kl);
             line.entropy = entropy.unwrap_or(0.0);
             writeln!(metrics, "{}", serde_json::to_string(&line)?)?;
         }
@@ -581,7 +561,8 @@ pub fn train_mappo(
         if env_steps >= next_eval || env_steps >= config.total_env_steps {
             next_eval += config.eval.every_steps.max(1);
             let eval = evaluate_greedy(&agent.actor, config, &constrained)?;
-            let line = eval.line(
+            let line = line(
+                &eval,
                 "eval",
                 env_steps,
                 start.elapsed().as_secs_f64(),
@@ -645,7 +626,7 @@ fn evaluate_greedy(
     actor: &MlpActor,
     config: &MappoConfig,
     constrained: &[(usize, f32)],
-) -> anyhow::Result<Episodes> {
+) -> anyhow::Result<EpisodeTally> {
     let device = Device::Cpu;
     let e = config.envs.min(config.eval.episodes.max(1));
     let envs = (0..e)
@@ -666,7 +647,7 @@ fn evaluate_greedy(
         .map(|i| (config.eval.episodes.max(1) - i).div_ceil(e))
         .collect();
     let mut count = vec![0usize; e];
-    let mut done = Episodes::default();
+    let mut done = EpisodeTally::default();
     let mut rng = rand::rngs::StdRng::seed_from_u64(0);
     while count.iter().zip(&quota).any(|(c, q)| c < q) {
         let mut obs = Vec::with_capacity(e * n * o);
@@ -692,7 +673,7 @@ fn evaluate_greedy(
             if let Some(t) = vec.terminal(i)
                 && count[i] < quota[i]
             {
-                done.add(&t.info, constrained);
+                done.add(&t.info, within(&t.info, constrained));
                 count[i] += 1;
             }
         }
@@ -746,7 +727,7 @@ mod tests {
             .unwrap();
             init_mlp(&vars, seed, 2, 3.0).unwrap();
             let e = evaluate_greedy(&actor, &config, &[]).unwrap();
-            results.push((e.n, e.ret));
+            results.push((e.episodes(), e.return_mean()));
         }
         assert_ne!(results[0], results[1]);
     }
