@@ -8,4 +8,11 @@ cd "$(dirname "$0")/.."
 export RAYON_NUM_THREADS="${RAYON_NUM_THREADS:-2}"
 export PROPTEST_CASES="${PROPTEST_CASES:-256}"
 
+# Real MuJoCo for the `mujoco` feature, from PyPI (idempotent).
+./scripts/setup-mujoco.sh
+
 cargo test --workspace --locked "$@"
+# Multi-agent MuJoCo: madt-envs (parity with Gymnasium-Robotics, checker, VecEnv) and the
+# CLI's env commands, with the feature on.
+cargo test --locked -p madt-envs --features mujoco "$@"
+cargo test --locked -p so2-madt --features mujoco --test cli_env "$@"

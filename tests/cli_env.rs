@@ -48,3 +48,46 @@ fn bench_env_prints_one_json_line() -> anyhow::Result<()> {
     assert!(!ok && err.contains("at least 1"), "{err}");
     Ok(())
 }
+
+#[test]
+#[cfg(not(feature = "mujoco"))]
+fn mamujoco_without_the_feature_says_how_to_get_it() {
+    let (ok, _, err) = so2_madt(&["env", "info", "mamujoco:HalfCheetah-2x3"], None);
+    assert!(
+        !ok && err.contains("`mujoco` cargo feature") && err.contains("setup-mujoco.sh"),
+        "{err}"
+    );
+}
+
+#[test]
+#[cfg(feature = "mujoco")]
+fn mamujoco_info_and_bench() -> anyhow::Result<()> {
+    let (ok, out, err) = so2_madt(&["env", "info", "mamujoco:Ant-4x2", "--json"], None);
+    assert!(ok, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out)?;
+    assert_eq!(v["n_agents"], 4);
+    assert_eq!(v["obs_dim"], 42);
+    assert_eq!(v["obs_dims"], serde_json::json!([42, 42, 42, 42]));
+    assert_eq!(v["state_dim"], 105);
+    assert_eq!(v["action_dims"], serde_json::json!([2, 2, 2, 2]));
+    assert_eq!(v["episode_limit"], 1000);
+    assert_eq!(v["safety_kinds"], serde_json::json!(["velocity"]));
+    let (ok, out, _) = so2_madt(&["env", "list"], None);
+    assert!(ok && out.lines().filter(|l| l.starts_with("mamujoco:")).count() == 10);
+    let args = [
+        "bench",
+        "env",
+        "--env",
+        "mamujoco:HalfCheetah-2x3",
+        "--envs",
+        "2",
+        "--steps",
+        "300",
+        "--json",
+    ];
+    let (ok, out, err) = so2_madt(&args, None);
+    assert!(ok, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out)?;
+    assert_eq!(v["env_steps"], 600);
+    Ok(())
+}

@@ -5,14 +5,17 @@ use std::time::Instant;
 use anyhow::Context;
 use clap::{Args, Subcommand};
 use madt_envs::seed::{SplitMix64, derive_seed};
-use madt_envs::{Actions, MultiAgentEnv, VecEnv, make_env, random_valid_actions};
+use madt_envs::{
+    Actions, MultiAgentEnv, VecEnv, make_env, random_box_actions, random_valid_actions,
+};
 use serde::Serialize;
 
 /// `so2-madt env ...`.
 #[derive(Debug, Subcommand)]
 pub enum EnvCommand {
     /// Print an environment's spec: agents, observation/state/action sizes, episode limit,
-    /// safety kinds (ids: `smac:<map>`, e.g. smac:2s3z).
+    /// safety kinds (ids: `smac:<map>`, e.g. smac:2s3z; with the `mujoco` feature
+    /// `mamujoco:<Robot>-<conf>`, e.g. mamujoco:HalfCheetah-2x3).
     Info {
         /// Environment id.
         id: String,
@@ -152,34 +155,39 @@ pub fn bench_env(id: &str, envs: usize, steps: usize, seed: u64) -> anyhow::Resu
     let mut vec = VecEnv::new(batch, seed, threads)?;
     let spec = vec.spec().clone();
     let n = spec.n_agents();
-    let n_actions = spec
-        .n_actions()
-        .context("bench env draws random valid discrete actions; this env is continuous")?;
     let mut rngs: Vec<SplitMix64> = (0..envs)
         .map(|i| SplitMix64::new(derive_seed(seed, 1 << 32, i as u64)))
         .collect();
-    let mut actions = vec![0u32; envs * n];
+    let per_env = spec.joint_action_len();
+    let mut discrete = vec![0u32; envs * n];
+    let mut continuous = vec![0.0f32; envs * per_env];
     vec.reset()?;
-    let mut step =
-        |vec: &mut VecEnv<Box<dyn MultiAgentEnv>>, actions: &mut [u32]| -> anyhow::Result<()> {
-            for (i, rng) in rngs.iter_mut().enumerate() {
-                random_valid_actions(
-                    &vec.buffers(i).avail,
-                    n_actions,
-                    rng,
-                    &mut actions[i * n..(i + 1) * n],
-                );
+    let mut step = |vec: &mut VecEnv<Box<dyn MultiAgentEnv>>| -> anyhow::Result<()> {
+        match spec.n_actions() {
+            Some(n_actions) => {
+                for (i, rng) in rngs.iter_mut().enumerate() {
+                    let slots = &mut discrete[i * n..(i + 1) * n];
+                    random_valid_actions(&vec.buffers(i).avail, n_actions, rng, slots);
+                }
+                vec.step(Actions::Discrete(&discrete))?;
             }
-            vec.step(Actions::Discrete(actions))?;
-            Ok(())
-        };
+            None => {
+                for (i, rng) in rngs.iter_mut().enumerate() {
+                    let slots = &mut continuous[i * per_env..(i + 1) * per_env];
+                    random_box_actions(&spec, rng, slots);
+                }
+                vec.step(Actions::Continuous(&continuous))?;
+            }
+        }
+        Ok(())
+    };
     for _ in 0..steps.div_ceil(10) {
-        step(&mut vec, &mut actions)?;
+        step(&mut vec)?;
     }
     let episodes_before: u64 = (0..envs).map(|i| vec.episodes_started(i)).sum();
     let start = Instant::now();
     for _ in 0..steps {
-        step(&mut vec, &mut actions)?;
+        step(&mut vec)?;
     }
     let seconds = start.elapsed().as_secs_f64();
     let episodes = (0..envs).map(|i| vec.episodes_started(i)).sum::<u64>() - episodes_before;

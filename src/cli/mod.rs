@@ -75,7 +75,8 @@ pub struct ReportArgs {
 /// `so2-madt bench ...`.
 #[derive(Debug, Subcommand)]
 pub enum BenchCommand {
-    /// Environment steps per second with random valid actions and auto-reset.
+    /// Environment steps per second with random valid (or, continuous, uniform) actions and
+    /// auto-reset.
     Env(BenchEnvArgs),
     /// Median training-step time of a small causal transformer (fwd + bwd + AdamW).
     Transformer(BenchTransformerArgs),

@@ -62,15 +62,7 @@ pub fn check_env<E: MultiAgentEnv>(
                     Actions::Discrete(&discrete)
                 }
                 None => {
-                    let mut at = 0;
-                    for space in &spec.action_spaces {
-                        if let crate::ActionSpace::Continuous { dim, low, high } = *space {
-                            for v in &mut continuous[at..at + dim] {
-                                *v = rng.uniform(low, high);
-                            }
-                            at += dim;
-                        }
-                    }
+                    crate::random_box_actions(&spec, &mut rng, &mut continuous);
                     Actions::Continuous(&continuous)
                 }
             };

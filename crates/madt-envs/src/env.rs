@@ -2,7 +2,7 @@
 
 use rand::Rng;
 
-use crate::{EnvError, EnvSpec, Result, StepBuffers};
+use crate::{ActionSpace, EnvError, EnvSpec, Result, StepBuffers};
 
 /// A joint action of all agents, flat.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -102,7 +102,12 @@ pub fn check_continuous_actions(spec: &EnvSpec, actions: Actions<'_>) -> Result<
         });
     }
     let mut start = 0;
-    for (agent, dim) in spec.action_dims().into_iter().enumerate() {
+    for (agent, dim) in spec
+        .action_spaces
+        .iter()
+        .map(ActionSpace::flat_len)
+        .enumerate()
+    {
         if let Some(v) = values[start..start + dim].iter().find(|v| !v.is_finite()) {
             return Err(EnvError::InvalidAction {
                 agent,
@@ -136,6 +141,20 @@ pub fn random_valid_actions<R: Rng + ?Sized>(
                 pick -= 1;
             }
         }
+    }
+}
+
+/// A uniformly random joint action in each agent's box (any continuous environment); `out`
+/// is `[sum(action_dims)]`. Discrete agents' slots are left alone.
+pub fn random_box_actions(spec: &EnvSpec, rng: &mut crate::seed::SplitMix64, out: &mut [f32]) {
+    let mut at = 0;
+    for space in &spec.action_spaces {
+        if let ActionSpace::Continuous { dim, low, high } = *space {
+            for v in &mut out[at..at + dim] {
+                *v = rng.uniform(low, high);
+            }
+        }
+        at += space.flat_len();
     }
 }
 

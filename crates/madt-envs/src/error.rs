@@ -51,6 +51,15 @@ pub enum EnvError {
     /// A spec that contradicts itself (no agents, zero-sized spaces, ...).
     #[error("invalid environment spec: {0}")]
     InvalidSpec(String),
+    /// Multi-agent MuJoCo is not built in or not installed (the message says how to fix it).
+    #[error("multi-agent MuJoCo unavailable: {0}")]
+    MujocoUnavailable(String),
+    /// An initial state of the wrong size, or not finite.
+    #[error("invalid initial state: {0}")]
+    InvalidInitialState(String),
+    /// MuJoCo refused a model or failed to allocate its data.
+    #[error("MuJoCo: {0}")]
+    Physics(String),
     /// A `VecEnv` needs at least one environment, all with the same spec.
     #[error("invalid VecEnv: {0}")]
     InvalidVecEnv(String),

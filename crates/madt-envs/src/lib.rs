@@ -5,6 +5,7 @@ mod buffers;
 mod checker;
 mod env;
 mod error;
+pub mod mamujoco;
 mod registry;
 pub mod seed;
 pub mod smac;
@@ -14,7 +15,8 @@ mod vec_env;
 pub use buffers::{EpisodeStats, StepBuffers, StepInfo};
 pub use checker::{CheckReport, check_env};
 pub use env::{
-    Actions, MultiAgentEnv, check_continuous_actions, check_discrete_actions, random_valid_actions,
+    Actions, MultiAgentEnv, check_continuous_actions, check_discrete_actions, random_box_actions,
+    random_valid_actions,
 };
 pub use error::{EnvError, Result};
 pub use registry::{env_ids, make_env, make_vec_env};

@@ -4,16 +4,29 @@ use crate::{EnvError, MultiAgentEnv, Result, VecEnv};
 
 /// Every id this build knows.
 pub fn env_ids() -> Vec<String> {
-    crate::smac::MAPS
+    let smac = crate::smac::MAPS.iter().map(|m| format!("smac:{}", m.name));
+    let mamujoco = crate::mamujoco::TASKS
         .iter()
-        .map(|m| format!("smac:{}", m.name))
-        .collect()
+        .filter(|_| cfg!(feature = "mujoco"))
+        .map(crate::mamujoco::Task::id);
+    smac.chain(mamujoco).collect()
 }
 
 /// The environment with id `id`, boxed.
 pub fn make_env(id: &str) -> Result<Box<dyn MultiAgentEnv>> {
     if id.starts_with("smac:") {
         return Ok(Box::new(crate::smac::SmacEnv::from_id(id)?));
+    }
+    if id.starts_with(crate::mamujoco::PREFIX) {
+        #[cfg(feature = "mujoco")]
+        return Ok(Box::new(crate::mamujoco::MaMujocoEnv::from_id(id)?));
+        #[cfg(not(feature = "mujoco"))]
+        {
+            crate::mamujoco::Task::from_id(id)?;
+            return Err(EnvError::MujocoUnavailable(format!(
+                "{id} needs the `mujoco` cargo feature (and scripts/setup-mujoco.sh)"
+            )));
+        }
     }
     Err(EnvError::UnknownEnv {
         id: id.to_owned(),

@@ -1,5 +1,6 @@
 //! The hot path allocates nothing: `step` (and `reset`) of the simulator and of a `VecEnv`
-//! with one thread, heuristic and random policies included, counted by a global allocator.
+//! with one thread, heuristic and random policies included, counted by a global allocator;
+//! with the `mujoco` feature, every multi-agent MuJoCo task too.
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
@@ -88,4 +89,27 @@ fn stepping_allocates_nothing() {
         v.step(Actions::Discrete(&actions)).unwrap();
     }
     assert_eq!(allocations() - before, 0, "VecEnv::step allocated");
+
+    #[cfg(feature = "mujoco")]
+    for task in madt_envs::mamujoco::TASKS {
+        let mut env = madt_envs::mamujoco::MaMujocoEnv::from_id(&task.id()).unwrap();
+        let spec = env.spec().clone();
+        let mut out = StepBuffers::new(&spec);
+        let mut actions = vec![0.0f32; spec.joint_action_len()];
+        env.reset(0, &mut out).unwrap();
+        let before = allocations();
+        for t in 0..300u64 {
+            if out.done() {
+                env.reset(t, &mut out).unwrap();
+            }
+            madt_envs::random_box_actions(&spec, &mut rng, &mut actions);
+            env.step(Actions::Continuous(&actions), &mut out).unwrap();
+        }
+        assert_eq!(
+            allocations() - before,
+            0,
+            "{}: the hot path allocated",
+            task.id()
+        );
+    }
 }
