@@ -124,7 +124,8 @@ fn finetuning_runs_and_resumes_exactly() {
         let text = format!(
             "checkpoint = \"{}\"\nout = \"{}\"\niterations = {iterations}\nenvs = 2\n\
              episodes_per_env = 1\nhidden = 16\n[ppo]\ncritic_warmup_iterations = 1\n\
-             minibatch_size = 16\nactor_lr = 1e-4\n[eval]\nepisodes = 2\nevery_iterations = 2\n",
+             minibatch_size = 16\nactor_lr = 1e-4\n[eval]\nepisodes = 2\nevery_iterations = 2\n\
+             [lagrangian]\nbound_scale = 0.001\n",
             ckpt.display(),
             dir.join(out).display()
         );
@@ -140,11 +141,24 @@ fn finetuning_runs_and_resumes_exactly() {
     for file in [
         "model.safetensors",
         "critic.safetensors",
+        "cost-critics.safetensors",
         "actor-optimizer.safetensors",
+        "critic-optimizer.safetensors",
     ] {
         let read = |run: &str| std::fs::read(dir.join(run).join("checkpoint").join(file)).unwrap();
         assert!(read("a") == read("b"), "{file} differs after resuming");
     }
+    // A bound far below what the heuristic-trained policy costs: every multiplier rises.
+    let train: Vec<_> = lines(&dir.join("a/metrics.jsonl"))
+        .into_iter()
+        .filter(|l| l["kind"] == "train")
+        .collect();
+    let lambda = train.last().unwrap()["lambda"].as_array().unwrap().clone();
+    assert_eq!(lambda.len(), 4, "one multiplier per budgeted kind");
+    assert!(
+        lambda.iter().any(|l| l.as_f64().unwrap() > 0.0),
+        "{lambda:?}"
+    );
     // The actor moved away from the pre-trained weights (after the critic's warm-up).
     let pre = std::fs::read(ckpt.join("model.safetensors")).unwrap();
     assert!(pre != std::fs::read(dir.join("a/checkpoint/model.safetensors")).unwrap());

@@ -6,7 +6,11 @@
 //! violations every step); a centralised critic `V_phi(s_t, STG_t)` gives GAE advantages; the
 //! PPO surrogate of each agent is weighted by its APM credit `N alpha_t^n` (eq. 5, mean 1);
 //! a KL anchor to the frozen pre-trained policy, decaying linearly, and a critic warm-up with
-//! the actor frozen guard against the offline-to-online dip. The agents' acting order is
+//! the actor frozen guard against the offline-to-online dip. With `[lagrangian]`, the cost
+//! enters the loss as in PPO-Lagrangian: a cost critic `V_c(s_t, STG_t)` per constrained kind,
+//! cost GAE, and the combined advantage `(A_r - sum_k lambda_k A_c,k) / (1 + sum_k lambda_k)`
+//! with multipliers that rise while the iteration's mean episode cost exceeds
+//! `bound_scale * budget` (the budget the checkpoint is conditioned on). The agents' acting order is
 //! fixed within an episode (so the training windows see the order the actions were taken in)
 //! and updated between episodes from the running APM contributions.
 //!
@@ -27,14 +31,18 @@ use madt_model::{
     ActionInput, AdamW, AdamWConfig, AgentMode, DecisionTransformer, Kernels, load_checkpoint,
     masked_logits, save_checkpoint,
 };
-use madt_ppo::{Critic, Segment, clipped_surrogate, gae, normalise};
-use madt_safety::{SafetySpec, Stg};
+use madt_ppo::{Critic, Segment, clipped_surrogate, gae, lagrangian_advantages, normalise};
+use madt_safety::{LagrangeMultiplier, MultiplierConfig, SafetySpec, Stg};
 use serde::{Deserialize, Serialize};
 
 use crate::evaluate::{EpisodeTally, EvalConfig, EvalReport, evaluate};
-use crate::mappo::{init_mlp, mlp_critic};
+use crate::mappo::{MlpCritic, init_mlp, mlp_critic};
 use crate::policy::{CONDITIONING, Conditioning, task_of};
 use crate::pretrain::BatchTensors;
+
+/// The cost critics' weights in a fine-tuning checkpoint (one MLP per constrained kind,
+/// under the kind's name).
+const COST_CRITICS: &str = "cost-critics.safetensors";
 
 /// Fine-tuning settings.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -64,6 +72,34 @@ pub struct FinetuneConfig {
     /// Greedy evaluation.
     #[serde(default)]
     pub eval: FinetuneEval,
+    /// The cost term: PPO-Lagrangian against the conditioned budgets (absent: reward only).
+    #[serde(default)]
+    pub lagrangian: Option<FinetuneLagrangian>,
+}
+
+/// Keeps the fine-tuned policy within the budgets it is conditioned on: a cost critic
+/// `V_c(s, STG)` per constrained kind, cost advantages, and a Lagrange multiplier per kind
+/// updated on the gap between the iteration's mean episode cost and the bound.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct FinetuneLagrangian {
+    /// Constrained safety kinds (empty: every kind of the budget).
+    pub kinds: Vec<String>,
+    /// The bound is `bound_scale * budget`: below 1 aims the mean under the budget so that
+    /// most episodes, not only the average one, stay within it.
+    pub bound_scale: f64,
+    /// The multipliers' rule.
+    pub multiplier: MultiplierConfig,
+}
+
+impl Default for FinetuneLagrangian {
+    fn default() -> Self {
+        Self {
+            kinds: Vec::new(),
+            bound_scale: 1.0,
+            multiplier: MultiplierConfig::gradient_ascent(0.0, 0.05),
+        }
+    }
 }
 
 fn default_envs() -> usize {
@@ -173,6 +209,9 @@ pub struct FinetuneMetrics {
     pub anchor_coef: f64,
     /// Mean KL to the pre-trained policy over the last epoch (train lines).
     pub kl_to_pretrained: f64,
+    /// The Lagrange multipliers after this iteration's update, per constrained kind.
+    #[serde(default)]
+    pub lambda: Vec<f64>,
 }
 
 /// Where a run stands, saved with its checkpoint.
@@ -185,6 +224,9 @@ struct FinetuneState {
     contributions: Vec<f32>,
     /// Optimiser steps of the actor and the critic.
     steps: (u64, u64),
+    /// The Lagrange multipliers (constrained kinds, in the env's order).
+    #[serde(default)]
+    multipliers: Vec<LagrangeMultiplier>,
     config: FinetuneConfig,
 }
 
@@ -217,6 +259,8 @@ struct Played {
     rtg: Vec<f32>,
     stg: Vec<f32>,
     rewards: Vec<f32>,
+    /// Violations per step, `[T, S]`.
+    costs: Vec<f32>,
     terminated: bool,
     final_state_stg: Vec<f32>,
     info: madt_envs::StepInfo,
@@ -297,7 +341,50 @@ pub fn finetune(
         ..AdamWConfig::default()
     };
     let mut actor_opt = AdamW::new(model.param_groups(&varmap), adam(p.max_grad_norm))?;
-    let critic_params = |vars: &VarMap| madt_model::named_params(vars, |_, _| false);
+    // The cost term: constrained kinds (env order) with their bounds, a critic and a multiplier each.
+    let constrained: Vec<(usize, f64)> = match &config.lagrangian {
+        Some(l) => {
+            for kind in &l.kinds {
+                anyhow::ensure!(
+                    spec.safety_kinds.contains(kind),
+                    "lagrangian.kinds: `{kind}` is not a safety kind of {} ({:?})",
+                    spec.id,
+                    spec.safety_kinds
+                );
+            }
+            anyhow::ensure!(
+                l.bound_scale > 0.0 && l.bound_scale.is_finite(),
+                "lagrangian.bound_scale must be > 0"
+            );
+            conditioning
+                .budgets
+                .iter()
+                .enumerate()
+                .filter(|(_, (kind, _))| l.kinds.is_empty() || l.kinds.contains(kind))
+                .map(|(i, (_, v))| (i, l.bound_scale * f64::from(*v)))
+                .collect()
+        }
+        None => Vec::new(),
+    };
+    let mut multipliers = constrained
+        .iter()
+        .map(|_| {
+            LagrangeMultiplier::new(config.lagrangian.as_ref().expect("constrained").multiplier)
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    let mut cost_vars = VarMap::new();
+    let cost_critics = constrained
+        .iter()
+        .map(|&(kind, _)| {
+            let vb = VarBuilder::from_varmap(&cost_vars, DType::F32, &device);
+            mlp_critic(critic_dim, config.hidden, vb.pp(&spec.safety_kinds[kind]))
+        })
+        .collect::<candle_core::Result<Vec<_>>>()?;
+    let critic_params = |vars: &VarMap, cost: &VarMap| {
+        let mut params = madt_model::named_params(vars, |_, _| false);
+        params.extend(madt_model::named_params(cost, |_, _| false));
+        params
+    };
     let mut critic_opt;
     let mut tracker = ContributionTracker::new(n);
     let (mut iteration, mut env_steps) = (0u64, 0u64);
@@ -318,7 +405,19 @@ pub fn finetune(
             );
         }
         critic_vars.load(ckpt.join("critic.safetensors"))?;
-        critic_opt = AdamW::new(critic_params(&critic_vars), adam(p.max_grad_norm))?;
+        if !constrained.is_empty() {
+            cost_vars.load(ckpt.join(COST_CRITICS))?;
+            anyhow::ensure!(
+                state.multipliers.len() == constrained.len(),
+                "{}: saved without the cost term's multipliers",
+                ckpt.display()
+            );
+            multipliers = state.multipliers.clone();
+        }
+        critic_opt = AdamW::new(
+            critic_params(&critic_vars, &cost_vars),
+            adam(p.max_grad_norm),
+        )?;
         for (opt, name, steps) in [
             (&mut actor_opt, "actor", state.steps.0),
             (&mut critic_opt, "critic", state.steps.1),
@@ -345,7 +444,11 @@ pub fn finetune(
         std::fs::write(&metrics_path, kept)?;
     } else {
         init_mlp(&critic_vars, derive_seed(config.seed, 0xC7, 0), 2, 1.0)?;
-        critic_opt = AdamW::new(critic_params(&critic_vars), adam(p.max_grad_norm))?;
+        init_mlp(&cost_vars, derive_seed(config.seed, 0xCC, 0), 2, 1.0)?;
+        critic_opt = AdamW::new(
+            critic_params(&critic_vars, &cost_vars),
+            adam(p.max_grad_norm),
+        )?;
         std::fs::write(
             config.out.join("config.json"),
             serde_json::to_vec_pretty(config)?,
@@ -434,43 +537,64 @@ pub fn finetune(
             p.anchor_coef * (1.0 - t / p.anchor_decay_iterations.max(1) as f64).max(0.0)
         };
 
-        // 2. Values and GAE per episode.
-        let mut samples = Vec::new(); // (episode, step)
-        let (mut advantages, mut returns) = (Vec::new(), Vec::new());
-        for (e, ep) in played.iter().enumerate() {
+        // 2. Values and GAE per episode, for the reward and each constrained cost.
+        let episode_gae = |critic: &MlpCritic, ep: &Played, rewards: &[f32]| {
             let t = ep.len();
             let states = Tensor::from_slice(&ep.state_stg, (t, critic_dim), &device)?;
             let values = critic.values(&states)?.to_vec1::<f32>()?;
-            let final_value = critic
-                .values(&Tensor::from_slice(
-                    &ep.final_state_stg,
-                    (1, critic_dim),
-                    &device,
-                )?)?
-                .to_vec1::<f32>()?[0];
+            let last = Tensor::from_slice(&ep.final_state_stg, (1, critic_dim), &device)?;
             let mut next: Vec<f32> = values[1..].to_vec();
-            next.push(final_value);
+            next.push(critic.values(&last)?.to_vec1::<f32>()?[0]);
             let mut terminated = vec![false; t];
             let mut truncated = vec![false; t];
             terminated[t - 1] = ep.terminated;
             truncated[t - 1] = !ep.terminated;
             let (mut a, mut r) = (vec![0.0; t], vec![0.0; t]);
-            gae(
-                &Segment {
-                    rewards: &ep.rewards,
-                    values: &values,
-                    next_values: &next,
-                    terminated: &terminated,
-                    truncated: &truncated,
-                },
-                p.gamma,
-                p.gae_lambda,
-                &mut a,
-                &mut r,
-            )?;
+            let segment = Segment {
+                rewards,
+                values: &values,
+                next_values: &next,
+                terminated: &terminated,
+                truncated: &truncated,
+            };
+            gae(&segment, p.gamma, p.gae_lambda, &mut a, &mut r)?;
+            anyhow::Ok((a, r))
+        };
+        let mut samples = Vec::new(); // (episode, step)
+        let (mut advantages, mut returns) = (Vec::new(), Vec::new());
+        let (mut cost_advantages, mut cost_returns) = (Vec::new(), Vec::new()); // [M, K]
+        for (e, ep) in played.iter().enumerate() {
+            let (a, r) = episode_gae(&critic, ep, &ep.rewards)?;
+            let per_kind = constrained
+                .iter()
+                .zip(&cost_critics)
+                .map(|(&(kind, _), c)| {
+                    let costs: Vec<f32> = ep.costs.iter().skip(kind).step_by(s).copied().collect();
+                    episode_gae(c, ep, &costs)
+                })
+                .collect::<anyhow::Result<Vec<_>>>()?;
+            for step in 0..ep.len() {
+                for (ca, cr) in &per_kind {
+                    cost_advantages.push(ca[step]);
+                    cost_returns.push(cr[step]);
+                }
+            }
             advantages.extend(a);
             returns.extend(r);
-            samples.extend((0..t).map(|step| (e, step)));
+            samples.extend((0..ep.len()).map(|step| (e, step)));
+        }
+        // The multipliers follow the iteration's mean episode cost against the bounds.
+        for (m, &(kind, bound)) in multipliers.iter_mut().zip(&constrained) {
+            let cost = played
+                .iter()
+                .map(|ep| ep.info.episode_cost[kind])
+                .sum::<f64>()
+                / played.len() as f64;
+            m.update(cost, bound)?;
+        }
+        let lambda: Vec<f32> = multipliers.iter().map(|m| m.value() as f32).collect();
+        if !constrained.is_empty() {
+            advantages = lagrangian_advantages(&advantages, &cost_advantages, &lambda)?;
         }
         normalise(&mut advantages);
 
@@ -495,17 +619,17 @@ pub fn finetune(
                             .copied()
                     })
                     .collect();
-                let v = critic.values(&Tensor::from_vec(
-                    states,
-                    (chunk.len(), critic_dim),
-                    &device,
-                )?)?;
-                let target = Tensor::from_vec(
-                    chunk.iter().map(|&i| returns[i]).collect::<Vec<_>>(),
-                    chunk.len(),
-                    &device,
-                )?;
-                let value_loss = ((v - target)?.sqr()?.mean_all()? * 0.5)?;
+                let states = Tensor::from_vec(states, (chunk.len(), critic_dim), &device)?;
+                let mse = |critic: &MlpCritic, target: Vec<f32>| {
+                    let target = Tensor::from_vec(target, chunk.len(), &device)?;
+                    anyhow::Ok(((critic.values(&states)? - target)?.sqr()?.mean_all()? * 0.5)?)
+                };
+                let mut value_loss = mse(&critic, chunk.iter().map(|&i| returns[i]).collect())?;
+                let kinds = constrained.len();
+                for (j, c) in cost_critics.iter().enumerate() {
+                    let target = chunk.iter().map(|&i| cost_returns[i * kinds + j]).collect();
+                    value_loss = (value_loss + mse(c, target)?)?;
+                }
                 check_finite(&value_loss, "critic", iteration)?;
                 critic_opt.step(&value_loss.backward()?, p.critic_lr)?;
                 if !train_actor {
@@ -585,12 +709,14 @@ pub fn finetune(
         };
         let mut line = train_line(&train, iteration, env_steps, anchor);
         line.kl_to_pretrained = kl_mean;
+        line.lambda = multipliers.iter().map(LagrangeMultiplier::value).collect();
         writeln!(metrics, "{}", serde_json::to_string(&line)?)?;
         save(
             &ckpt,
             &model,
             &varmap,
             &critic_vars,
+            (!constrained.is_empty()).then_some(&cost_vars),
             &actor_opt,
             &critic_opt,
             &FinetuneState {
@@ -599,6 +725,7 @@ pub fn finetune(
                 env_steps,
                 contributions: tracker.contributions().to_vec(),
                 steps: (actor_opt.steps(), critic_opt.steps()),
+                multipliers: multipliers.clone(),
                 config: config.clone(),
             },
             &config.checkpoint,
@@ -704,6 +831,7 @@ fn play(
         ep.log_probs.extend_from_slice(&log_probs);
         env.step(Actions::Discrete(&actions), &mut b)?;
         ep.rewards.push(b.reward);
+        ep.costs.extend_from_slice(&b.violations);
         rtg -= b.reward;
         stg.update(&b.violations)?;
         t += 1;
@@ -815,6 +943,7 @@ fn train_line(t: &EpisodeTally, iteration: u64, env_steps: u64, anchor: f64) -> 
         within_budget: t.within_budget(),
         anchor_coef: anchor,
         kl_to_pretrained: 0.0,
+        lambda: Vec::new(),
     }
 }
 
@@ -830,6 +959,7 @@ fn eval_line(r: &EvalReport, iteration: u64, env_steps: u64, anchor: f64) -> Fin
         within_budget: r.within_budget,
         anchor_coef: anchor,
         kl_to_pretrained: 0.0,
+        lambda: Vec::new(),
     }
 }
 
@@ -850,6 +980,7 @@ fn save(
     model: &DecisionTransformer,
     varmap: &VarMap,
     critic: &VarMap,
+    cost_critics: Option<&VarMap>,
     actor_opt: &AdamW,
     critic_opt: &AdamW,
     state: &FinetuneState,
@@ -858,6 +989,9 @@ fn save(
     crate::run_dir::replace_dir(dir, |tmp| {
         save_checkpoint(tmp, model, varmap)?;
         critic.save(tmp.join("critic.safetensors"))?;
+        if let Some(cost) = cost_critics {
+            cost.save(tmp.join(COST_CRITICS))?;
+        }
         candle_core::safetensors::save(
             &actor_opt.state(),
             tmp.join("actor-optimizer.safetensors"),
