@@ -12,7 +12,9 @@ export PROPTEST_CASES="${PROPTEST_CASES:-256}"
 ./scripts/setup-mujoco.sh
 
 cargo test --workspace --locked "$@"
-# Multi-agent MuJoCo: madt-envs (parity with Gymnasium-Robotics, checker, VecEnv) and the
-# CLI's env commands, with the feature on.
-cargo test --locked -p madt-envs --features mujoco "$@"
-cargo test --locked -p so2-madt --features mujoco --test cli_env "$@"
+# Multi-agent MuJoCo with the feature on: madt-envs' MuJoCo tests (parity with
+# Gymnasium-Robotics, checker, VecEnv, no allocation) and the CLI's env commands. One
+# workspace-wide invocation, so the rebuild the feature causes happens once.
+cargo test --workspace --locked --features so2-madt/mujoco \
+    --test mamujoco --test mamujoco_parity --test mamujoco_missing_assets --test no_alloc \
+    --test cli_env "$@"

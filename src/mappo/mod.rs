@@ -560,26 +560,29 @@ pub fn train_mappo(
         // 4. Greedy evaluation.
         if env_steps >= next_eval || env_steps >= config.total_env_steps {
             next_eval += config.eval.every_steps.max(1);
-            let eval = evaluate_greedy(&agent.actor, config, &constrained)?;
-            let line = line(
-                &eval,
-                "eval",
-                env_steps,
-                start.elapsed().as_secs_f64(),
-                lambdas,
-                kl,
-            );
-            progress.set_message(format!(
-                "greedy win rate {:.2}, return {:.2}, lambda {:?}",
-                line.win_rate,
-                line.return_mean,
-                line.lambda
-                    .iter()
-                    .map(|l| (l * 100.0).round() / 100.0)
-                    .collect::<Vec<_>>()
-            ));
-            writeln!(metrics, "{}", serde_json::to_string(&line)?)?;
-            last_eval = Some(line);
+            // `eval.episodes = 0` turns evaluation off; the checkpoint is still saved.
+            if config.eval.episodes > 0 {
+                let eval = evaluate_greedy(&agent.actor, config, &constrained)?;
+                let line = line(
+                    &eval,
+                    "eval",
+                    env_steps,
+                    start.elapsed().as_secs_f64(),
+                    lambdas,
+                    kl,
+                );
+                progress.set_message(format!(
+                    "greedy win rate {:.2}, return {:.2}, lambda {:?}",
+                    line.win_rate,
+                    line.return_mean,
+                    line.lambda
+                        .iter()
+                        .map(|l| (l * 100.0).round() / 100.0)
+                        .collect::<Vec<_>>()
+                ));
+                writeln!(metrics, "{}", serde_json::to_string(&line)?)?;
+                last_eval = Some(line);
+            }
             save(&agent, &config.out.join("checkpoint"), config, env_steps)?;
         }
     }
@@ -628,7 +631,7 @@ fn evaluate_greedy(
     constrained: &[(usize, f32)],
 ) -> anyhow::Result<EpisodeTally> {
     let device = Device::Cpu;
-    let e = config.envs.min(config.eval.episodes.max(1));
+    let e = config.envs.min(config.eval.episodes).max(1);
     let envs = (0..e)
         .map(|_| madt_envs::make_env(&config.env))
         .collect::<Result<Vec<_>, _>>()?;
@@ -644,7 +647,7 @@ fn evaluate_greedy(
     // Env i runs its own share of the episodes (i, i + e, ...), so short episodes are not
     // over-represented.
     let quota: Vec<usize> = (0..e)
-        .map(|i| (config.eval.episodes.max(1) - i).div_ceil(e))
+        .map(|i| config.eval.episodes.saturating_sub(i).div_ceil(e))
         .collect();
     let mut count = vec![0usize; e];
     let mut done = EpisodeTally::default();

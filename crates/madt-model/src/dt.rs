@@ -233,9 +233,11 @@ impl DecisionTransformer {
         let d = self.config.d_model;
 
         // Embeddings, each [B, K, *, d].
-        let time = self.time.forward(x.timesteps)?.unsqueeze(2)?; // [B, K, 1, d]
-        let next_time = (x.timesteps.narrow(1, k - 1, 1)? + 1.0)?
-            .clamp(0f64, (self.config.max_timestep - 1) as f64)?;
+        // Steps past the table share its last row, as in incremental decoding (`time_of`).
+        let last_time = (self.config.max_timestep - 1) as f64;
+        let timesteps = x.timesteps.clamp(0f64, last_time)?;
+        let time = self.time.forward(&timesteps)?.unsqueeze(2)?; // [B, K, 1, d]
+        let next_time = (x.timesteps.narrow(1, k - 1, 1)? + 1.0)?.clamp(0f64, last_time)?;
         let next_time = self.time.forward(&next_time.to_dtype(DType::U32)?)?; // [B, 1, d]
         let agent = self.agent.forward(x.agent_ids)?.unsqueeze(1)?; // [B, 1, N, d]
         let rtg = apply(&self.rtg, &x.rtg.unsqueeze(2)?, kernels)?.unsqueeze(2)?; // [B, K, 1, d]

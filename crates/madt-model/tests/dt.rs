@@ -345,3 +345,27 @@ fn bad_inputs_are_typed_errors() {
         Err(ModelError::Input { name: "obs", .. })
     ));
 }
+
+#[test]
+fn timesteps_past_the_table_share_its_last_row() {
+    // An episode longer than `max_timestep` must not fail the batched forward: its late steps
+    // embed as the last row, as the incremental decoder does.
+    let (model, _) = build(
+        &config(AgentMode::Joint, true),
+        &task(ActionKind::Discrete { n: A }),
+    );
+    let mut x = Inputs::new(false);
+    let at = |t: u32| Tensor::from_vec(vec![t; B * K], (B, K), &Device::Cpu).unwrap();
+    x.timesteps = at(49);
+    let last = model
+        .forward(&x.view(), Kernels::Fused, false)
+        .unwrap()
+        .action;
+    x.timesteps = at(500);
+    let past = model
+        .forward(&x.view(), Kernels::Fused, false)
+        .unwrap()
+        .action;
+    let diff = (last - past).unwrap().abs().unwrap().max_all().unwrap();
+    assert_eq!(diff.to_scalar::<f32>().unwrap(), 0.0);
+}

@@ -164,8 +164,16 @@ impl Rollout {
         for i in (1..order.len()).rev() {
             order.swap(i, (rng.next_u64() % (i as u64 + 1)) as usize);
         }
-        let size = order.len().div_ceil(n);
-        Ok(order.chunks(size).map(<[usize]>::to_vec).collect())
+        // Exactly `n` minibatches whose sizes differ by at most one.
+        let (base, extra) = (order.len() / n, order.len() % n);
+        let mut start = 0;
+        Ok((0..n)
+            .map(|i| {
+                let len = base + usize::from(i < extra);
+                start += len;
+                order[start - len..start].to_vec()
+            })
+            .collect())
     }
 }
 
@@ -313,6 +321,17 @@ mod tests {
         let mut rng = rand::rngs::StdRng::seed_from_u64(1);
         let mb = r.minibatches(4, &mut rng).unwrap();
         assert_eq!(mb.len(), 4);
+        // 15 samples in 4: sizes 4, 4, 4, 3 (a ceiling split would give 4, 4, 4, 3 too, but
+        // 9 in 4 would come out as 3 minibatches of 3).
+        assert_eq!(mb.iter().map(Vec::len).collect::<Vec<_>>(), [4, 4, 4, 3]);
+        let nine = Rollout::new(dims(3, 3, 0));
+        let sizes: Vec<usize> = nine
+            .minibatches(4, &mut rng)
+            .unwrap()
+            .iter()
+            .map(Vec::len)
+            .collect();
+        assert_eq!(sizes, [3, 2, 2, 2]);
         let mut all: Vec<usize> = mb.concat();
         all.sort();
         assert_eq!(all, (0..15).collect::<Vec<_>>());
