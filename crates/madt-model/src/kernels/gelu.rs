@@ -9,6 +9,36 @@ const FRAC_1_SQRT_2: f32 = std::f32::consts::FRAC_1_SQRT_2;
 /// 1 / sqrt(2 pi).
 const INV_SQRT_2PI: f32 = 0.398_942_3;
 
+/// `erf(x)` for f32 as a rational function of `x` on `[-4, 4]` (erf is +-1 in f32 beyond):
+/// the odd/even minimax polynomials Eigen and XLA use, a few ulp from libm's `erff` and, unlike
+/// a call into libm, branch-free, so the loops around it vectorise.
+#[inline]
+fn erf(x: f32) -> f32 {
+    let x = x.clamp(-4.0, 4.0);
+    let x2 = x * x;
+    let p = [
+        -2.726_142_3e-10,
+        2.770_681_4e-8,
+        -2.101_024e-6,
+        -5.692_506_4e-5,
+        -7.349_906_3e-4,
+        -2.954_6e-3,
+        -1.609_603_3e-2,
+    ]
+    .iter()
+    .fold(0.0, |acc, &c| acc * x2 + c);
+    let q = [
+        -1.456_607_2e-5,
+        -2.133_740_6e-4,
+        -1.682_827e-3,
+        -7.373_329e-3,
+        -1.426_474e-2,
+    ]
+    .iter()
+    .fold(0.0, |acc, &c| acc * x2 + c);
+    x * p / q
+}
+
 struct Gelu;
 
 impl CustomOp1 for Gelu {
@@ -23,7 +53,7 @@ impl CustomOp1 for Gelu {
             .zip(x.par_chunks(MIN_TASK_ELEMS))
             .for_each(|(y, x)| {
                 for (y, &x) in y.iter_mut().zip(x) {
-                    *y = 0.5 * x * (1.0 + libm::erff(x * FRAC_1_SQRT_2));
+                    *y = 0.5 * x * (1.0 + erf(x * FRAC_1_SQRT_2));
                 }
             });
         Ok((CpuStorage::F32(y), l.shape().clone()))
@@ -59,7 +89,7 @@ impl CustomOp2 for GeluBackward {
             )
             .for_each(|(dx, (x, dy))| {
                 for ((o, &x), &g) in dx.iter_mut().zip(x).zip(dy) {
-                    let cdf = 0.5 * (1.0 + libm::erff(x * FRAC_1_SQRT_2));
+                    let cdf = 0.5 * (1.0 + erf(x * FRAC_1_SQRT_2));
                     let pdf = INV_SQRT_2PI * (-0.5 * x * x).exp();
                     *o = g * (cdf + x * pdf);
                 }
@@ -75,4 +105,18 @@ impl CustomOp2 for GeluBackward {
 /// - output: same shape
 pub fn gelu(x: &Tensor) -> Result<Tensor> {
     x.contiguous()?.apply_op1(Gelu)
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn erf_matches_libm() {
+        let mut worst = 0f32;
+        for i in -100_000..=100_000 {
+            let x = i as f32 * 6e-5;
+            worst = worst.max((super::erf(x) - libm::erff(x)).abs());
+        }
+        assert!(worst < 5e-7, "max |erf - erff| = {worst}");
+        assert!((super::erf(10.0) - 1.0).abs() < 2e-7 && (super::erf(-10.0) + 1.0).abs() < 2e-7);
+    }
 }
