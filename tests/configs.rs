@@ -1,0 +1,29 @@
+//! Every config shipped in `configs/` parses as the run config its name says (unknown keys
+//! are errors), so a typo there fails here rather than at the start of a long run.
+
+use so2_madt::config::load;
+use so2_madt::finetune::FinetuneConfig;
+use so2_madt::mappo::MappoConfig;
+use so2_madt::pretrain::PretrainConfig;
+
+#[test]
+fn shipped_configs_parse() -> anyhow::Result<()> {
+    let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/configs");
+    let mut seen = 0;
+    for entry in std::fs::read_dir(dir)? {
+        let path = entry?.path();
+        let name = path.file_name().unwrap().to_string_lossy().into_owned();
+        if name.starts_with("pretrain-") {
+            load::<PretrainConfig>(&path, &[])?;
+        } else if name.starts_with("finetune-") {
+            load::<FinetuneConfig>(&path, &[])?;
+        } else if name.starts_with("mappo-") {
+            load::<MappoConfig>(&path, &[])?;
+        } else {
+            panic!("{name}: no run config named like that");
+        }
+        seen += 1;
+    }
+    assert!(seen >= 4, "only {seen} configs");
+    Ok(())
+}
