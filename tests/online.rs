@@ -132,6 +132,10 @@ fn finetuning_runs_and_resumes_exactly() {
         so2_madt::config::from_table(toml::from_str(&text).unwrap()).unwrap()
     };
     let bar = indicatif::ProgressBar::hidden();
+    let mut bad = config("bad", 1);
+    bad.lagrangian.as_mut().unwrap().kinds = vec!["fuel".into()];
+    let err = finetune(&bad, false, &bar).unwrap_err().to_string();
+    assert!(err.contains("`fuel` is not a safety kind"), "{err}");
     let straight = finetune(&config("a", 3), false, &bar).unwrap();
     assert_eq!(straight.iterations, 3);
     assert!(straight.before.is_some() && straight.after.is_some());

@@ -1,5 +1,5 @@
-//! Without the MJCF files the environment says how to get them (its own test binary: it sets
-//! a process-wide variable).
+//! Without the MJCF files the environment says how to get them, and a wrong or broken file
+//! is a typed error (its own test binary: it sets a process-wide variable).
 #![cfg(feature = "mujoco")]
 
 use madt_envs::EnvError;
@@ -17,4 +17,17 @@ fn missing_assets_name_the_setup_script() {
         }
         other => panic!("expected MujocoUnavailable, got {other:?}"),
     }
+    // Another robot's model under HalfCheetah's name, then a file that is not MJCF.
+    let real = madt_envs::mamujoco::assets_dir_default();
+    std::fs::copy(real.join("hopper.xml"), empty.join("half_cheetah.xml")).unwrap();
+    match MaMujocoEnv::from_id("mamujoco:HalfCheetah-2x3") {
+        Err(EnvError::Physics(msg)) => assert!(msg.contains("(nq, nv, nu, nbody)"), "{msg}"),
+        other => panic!("expected Physics, got {other:?}"),
+    }
+    std::fs::write(empty.join("half_cheetah.xml"), "<mujoco><worldbody><body>").unwrap();
+    assert!(matches!(
+        MaMujocoEnv::from_id("mamujoco:HalfCheetah-2x3"),
+        Err(EnvError::Physics(_))
+    ));
+    std::fs::remove_dir_all(&empty).unwrap();
 }

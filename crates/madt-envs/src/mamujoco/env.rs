@@ -16,15 +16,15 @@ use crate::{
 /// Folder of Gymnasium's MJCF files: `$SO2_MADT_MUJOCO_ASSETS`, else the workspace's
 /// `vendor/mujoco/assets` that `scripts/setup-mujoco.sh` fills.
 pub fn assets_dir() -> PathBuf {
-    std::env::var_os("SO2_MADT_MUJOCO_ASSETS").map_or_else(
-        || {
-            PathBuf::from(concat!(
-                env!("CARGO_MANIFEST_DIR"),
-                "/../../vendor/mujoco/assets"
-            ))
-        },
-        PathBuf::from,
-    )
+    std::env::var_os("SO2_MADT_MUJOCO_ASSETS").map_or_else(assets_dir_default, PathBuf::from)
+}
+
+/// The workspace's `vendor/mujoco/assets`, whatever `$SO2_MADT_MUJOCO_ASSETS` says.
+pub fn assets_dir_default() -> PathBuf {
+    PathBuf::from(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../../vendor/mujoco/assets"
+    ))
 }
 
 /// A multi-agent MuJoCo task (see the [module docs](super)).

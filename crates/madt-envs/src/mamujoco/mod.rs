@@ -19,7 +19,7 @@ mod layout;
 mod robots;
 
 #[cfg(feature = "mujoco")]
-pub use env::{MaMujocoEnv, assets_dir};
+pub use env::{MaMujocoEnv, assets_dir, assets_dir_default};
 pub use layout::{AgentLayout, agent_layout};
 pub use robots::{Dynamics, Joint, Robot, Source};
 
