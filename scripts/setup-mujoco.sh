@@ -15,7 +15,14 @@ cd "$(dirname "$0")/.."
 
 dest=vendor/mujoco
 stamp="$dest/.complete-mujoco-3.17.0-gymnasium-1.4.0"
-[[ -f "$stamp" ]] && exit 0
+complete() {
+    [[ -f "$stamp" && -f "$dest/lib/libmujoco.so.3.17.0" && -L "$dest/lib/libmujoco.so" ]] || return 1
+    for name in half_cheetah.xml walker2d_v5.xml ant.xml hopper.xml; do
+        [[ -f "$dest/assets/$name" ]] || return 1
+    done
+}
+complete && exit 0
+rm -f "$stamp"
 
 case "$(uname -m)" in
 x86_64) platform=manylinux_2_28_x86_64 ;;

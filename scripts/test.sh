@@ -8,10 +8,17 @@ cd "$(dirname "$0")/.."
 export RAYON_NUM_THREADS="${RAYON_NUM_THREADS:-2}"
 export PROPTEST_CASES="${PROPTEST_CASES:-256}"
 
-# Real MuJoCo for the `mujoco` feature, from PyPI (idempotent).
-./scripts/setup-mujoco.sh
+# Real MuJoCo for the `mujoco` feature, from PyPI (idempotent). SO2_MADT_SKIP_MUJOCO=1 runs
+# everything else on a machine without PyPI.
+if [[ "${SO2_MADT_SKIP_MUJOCO:-0}" != 1 ]]; then
+    ./scripts/setup-mujoco.sh
+fi
 
 cargo test --workspace --locked "$@"
+if [[ "${SO2_MADT_SKIP_MUJOCO:-0}" == 1 ]]; then
+    echo "test.sh: SO2_MADT_SKIP_MUJOCO=1: the multi-agent MuJoCo tests were skipped" >&2
+    exit 0
+fi
 # Multi-agent MuJoCo with the feature on: madt-envs' MuJoCo tests (parity with
 # Gymnasium-Robotics, checker, VecEnv, no allocation) and the CLI's env commands. One
 # workspace-wide invocation, so the rebuild the feature causes happens once.

@@ -152,6 +152,27 @@ fn finetuning_runs_and_resumes_exactly() {
         let read = |run: &str| std::fs::read(dir.join(run).join("checkpoint").join(file)).unwrap();
         assert!(read("a") == read("b"), "{file} differs after resuming");
     }
+    // The default, reward-only fine-tuning resumes exactly too, and saves no cost critics.
+    let plain = |out: &str, iterations: u64| FinetuneConfig {
+        lagrangian: None,
+        ..config(out, iterations)
+    };
+    finetune(&plain("c", 3), false, &bar).unwrap();
+    finetune(&plain("d", 2), false, &bar).unwrap();
+    finetune(&plain("d", 3), true, &bar).unwrap();
+    for file in [
+        "model.safetensors",
+        "critic.safetensors",
+        "actor-optimizer.safetensors",
+        "critic-optimizer.safetensors",
+    ] {
+        let read = |run: &str| std::fs::read(dir.join(run).join("checkpoint").join(file)).unwrap();
+        assert!(
+            read("c") == read("d"),
+            "{file} differs after resuming without the cost term"
+        );
+    }
+    assert!(!dir.join("c/checkpoint/cost-critics.safetensors").exists());
     // A bound far below what the heuristic-trained policy costs: every multiplier rises.
     let train: Vec<_> = lines(&dir.join("a/metrics.jsonl"))
         .into_iter()

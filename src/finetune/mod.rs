@@ -366,6 +366,11 @@ pub fn finetune(
         }
         None => Vec::new(),
     };
+    anyhow::ensure!(
+        config.lagrangian.is_none() || !constrained.is_empty(),
+        "[lagrangian] constrains no kind: the checkpoint's conditioning has no budget for {:?}",
+        config.lagrangian.as_ref().map(|l| &l.kinds)
+    );
     let mut multipliers = constrained
         .iter()
         .map(|_| {

@@ -7,7 +7,9 @@ use madt_envs::mamujoco::MaMujocoEnv;
 
 #[test]
 fn missing_assets_name_the_setup_script() {
-    let empty = std::env::temp_dir().join("so2-madt-no-mujoco-assets");
+    let empty =
+        std::env::temp_dir().join(format!("so2-madt-no-mujoco-assets-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&empty);
     std::fs::create_dir_all(&empty).unwrap();
     // SAFETY: the only test of this binary; nothing else reads the environment concurrently.
     unsafe { std::env::set_var("SO2_MADT_MUJOCO_ASSETS", &empty) };

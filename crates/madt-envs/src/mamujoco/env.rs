@@ -55,6 +55,15 @@ impl MaMujocoEnv {
     /// The environment of `mamujoco:<Robot>-<conf>`, its model loaded from [`assets_dir`].
     pub fn from_id(id: &str) -> Result<Self> {
         let task = Task::from_id(id)?;
+        // SAFETY: mj_version only reads a constant of the loaded library.
+        let linked = unsafe { mujoco_rs::mujoco_c::mj_version() } as u32;
+        if linked != mujoco_rs::mujoco_c::mjVERSION_HEADER {
+            return Err(EnvError::MujocoUnavailable(format!(
+                "the loaded libmujoco is version {linked}, these bindings need {}: run \
+                 scripts/setup-mujoco.sh and rebuild",
+                mujoco_rs::mujoco_c::mjVERSION_HEADER
+            )));
+        }
         let path = assets_dir().join(task.robot.xml_file());
         if !path.is_file() {
             return Err(EnvError::MujocoUnavailable(format!(
