@@ -4,7 +4,7 @@
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor, bail};
 use rayon::prelude::*;
 
-use super::f32_slice;
+use super::{dot, f32_slice};
 
 #[derive(Clone, Copy)]
 struct Dims {
@@ -36,11 +36,6 @@ fn dims(l: &Layout, n_heads: usize, op: &str) -> Result<Dims> {
         h: n_heads,
         dh: d / n_heads,
     })
-}
-
-#[inline]
-fn dot(a: &[f32], b: &[f32]) -> f32 {
-    a.iter().zip(b).map(|(x, y)| x * y).sum()
 }
 
 #[inline]

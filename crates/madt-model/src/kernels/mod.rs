@@ -46,6 +46,57 @@ fn f32_slice<'a>(storage: &'a CpuStorage, layout: &Layout, op: &str) -> Result<&
     }
 }
 
+/// Lanes of the reductions below: a single running sum is a serial chain the compiler must
+/// keep in order; eight independent partial sums let it use SIMD registers.
+const LANES: usize = 8;
+
+/// `sum_i a_i b_i`, lane-parallel.
+#[inline]
+fn dot(a: &[f32], b: &[f32]) -> f32 {
+    let (ca, cb) = (a.chunks_exact(LANES), b.chunks_exact(LANES));
+    let tail: f32 = ca
+        .remainder()
+        .iter()
+        .zip(cb.remainder())
+        .map(|(x, y)| x * y)
+        .sum();
+    let mut acc = [0f32; LANES];
+    for (x, y) in ca.zip(cb) {
+        for i in 0..LANES {
+            acc[i] += x[i] * y[i];
+        }
+    }
+    acc.iter().sum::<f32>() + tail
+}
+
+/// `sum_i a_i`, lane-parallel.
+#[inline]
+fn sum(a: &[f32]) -> f32 {
+    let chunks = a.chunks_exact(LANES);
+    let tail: f32 = chunks.remainder().iter().sum();
+    let mut acc = [0f32; LANES];
+    for x in chunks {
+        for i in 0..LANES {
+            acc[i] += x[i];
+        }
+    }
+    acc.iter().sum::<f32>() + tail
+}
+
+/// `sum_i (a_i - c)^2`, lane-parallel.
+#[inline]
+fn sum_sq_dev(a: &[f32], c: f32) -> f32 {
+    let chunks = a.chunks_exact(LANES);
+    let tail: f32 = chunks.remainder().iter().map(|x| (x - c) * (x - c)).sum();
+    let mut acc = [0f32; LANES];
+    for x in chunks {
+        for i in 0..LANES {
+            acc[i] += (x[i] - c) * (x[i] - c);
+        }
+    }
+    acc.iter().sum::<f32>() + tail
+}
+
 /// Rows of at least this many elements per rayon task: smaller tasks cost more to schedule
 /// than they save.
 const MIN_TASK_ELEMS: usize = 1 << 13;

@@ -68,7 +68,7 @@ impl CustomOp2 for SoftmaxBackward {
                     .zip(y.chunks_exact(d))
                     .zip(dy.chunks_exact(d))
                 {
-                    let dot: f32 = y.iter().zip(dy).map(|(a, b)| a * b).sum();
+                    let dot = super::dot(y, dy);
                     for ((o, y), g) in dx.iter_mut().zip(y).zip(dy) {
                         *o = y * (g - dot);
                     }
