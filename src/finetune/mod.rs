@@ -371,12 +371,13 @@ pub fn finetune(
         "[lagrangian] constrains no kind: the checkpoint's conditioning has no budget for {:?}",
         config.lagrangian.as_ref().map(|l| &l.kinds)
     );
-    let mut multipliers = constrained
-        .iter()
-        .map(|_| {
-            LagrangeMultiplier::new(config.lagrangian.as_ref().expect("constrained").multiplier)
-        })
-        .collect::<Result<Vec<_>, _>>()?;
+    let mut multipliers = match &config.lagrangian {
+        Some(l) => constrained
+            .iter()
+            .map(|_| LagrangeMultiplier::new(l.multiplier))
+            .collect::<Result<Vec<_>, _>>()?,
+        None => Vec::new(),
+    };
     let mut cost_vars = VarMap::new();
     let cost_critics = constrained
         .iter()

@@ -4,7 +4,8 @@
 use candle_core::{DType, Device, IndexOp, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use madt_model::{
-    ActionInput, ActionKind, AgentMode, DtConfig, DtInput, DtTask, Kernels, decision_transformer,
+    ActionInput, ActionKind, AgentMode, DecisionTransformer, DtConfig, DtInput, DtTask, Kernels,
+    decision_transformer,
 };
 
 fn close(a: &Tensor, b: &Tensor) -> bool {
@@ -19,34 +20,40 @@ fn close(a: &Tensor, b: &Tensor) -> bool {
         < 1e-4
 }
 
+/// A discrete-action model with `K = k`, `N = n` agents, observations of `o`, `a` actions and
+/// `s` safety kinds.
+fn discrete_model(
+    (k, n, o, a, s): (usize, usize, usize, usize, usize),
+    mode: AgentMode,
+) -> (DecisionTransformer, VarMap) {
+    let config = DtConfig {
+        d_model: 16,
+        n_layers: 2,
+        n_heads: 2,
+        context_len: k,
+        max_timestep: 40,
+        agent_mode: mode,
+        ..DtConfig::so2_base()
+    };
+    let task = DtTask {
+        n_agents: n,
+        obs_dim: o,
+        action: ActionKind::Discrete { n: a },
+        n_safety: s,
+    };
+    let varmap = VarMap::new();
+    let vb = VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu);
+    let model = decision_transformer(&config, &task, vb).unwrap();
+    (model, varmap)
+}
+
 #[test]
 fn cached_decoding_matches_the_full_forward() {
     let dev = Device::Cpu;
     let (k, n, o, a, s) = (3usize, 3usize, 4usize, 5usize, 2usize);
     let steps = 5; // beyond K: the window slides twice
     for mode in [AgentMode::Joint, AgentMode::Independent] {
-        let config = DtConfig {
-            d_model: 16,
-            n_layers: 2,
-            n_heads: 2,
-            context_len: k,
-            max_timestep: 40,
-            agent_mode: mode,
-            ..DtConfig::so2_base()
-        };
-        let task = DtTask {
-            n_agents: n,
-            obs_dim: o,
-            action: ActionKind::Discrete { n: a },
-            n_safety: s,
-        };
-        let varmap = VarMap::new();
-        let model = decision_transformer(
-            &config,
-            &task,
-            VarBuilder::from_varmap(&varmap, DType::F32, &dev),
-        )
-        .unwrap();
+        let (model, _) = discrete_model((k, n, o, a, s), mode);
         let obs = Tensor::randn(0f32, 1.0, (1, steps, n, o), &dev).unwrap();
         let actions = Tensor::from_vec(
             (0..steps * n)
@@ -215,27 +222,7 @@ fn greedy_and_sampled_actions_respect_the_mask() {
 fn padded_decoding_matches_the_left_padded_training_window() {
     let dev = Device::Cpu;
     let (k, n, o, a, s) = (3usize, 2usize, 4usize, 5usize, 2usize);
-    let config = DtConfig {
-        d_model: 16,
-        n_layers: 2,
-        n_heads: 2,
-        context_len: k,
-        max_timestep: 40,
-        ..DtConfig::so2_base()
-    };
-    let task = DtTask {
-        n_agents: n,
-        obs_dim: o,
-        action: ActionKind::Discrete { n: a },
-        n_safety: s,
-    };
-    let varmap = VarMap::new();
-    let model = decision_transformer(
-        &config,
-        &task,
-        VarBuilder::from_varmap(&varmap, DType::F32, &dev),
-    )
-    .unwrap();
+    let (model, varmap) = discrete_model((k, n, o, a, s), AgentMode::Joint);
     madt_model::reinitialise(&varmap, 5).unwrap();
     let obs = Tensor::randn(0f32, 1.0, (1, 2, n, o), &dev).unwrap();
     let order = [1usize, 0];
