@@ -1,5 +1,5 @@
-//! Fused kernels against the plain candle composition: attention and layer norm forward +
-//! backward over sizes, and the full training step of `so2-madt bench transformer`.
+//! Fused kernels against the plain candle composition: attention, layer norm and the linear
+//! layer forward + backward over sizes, and the full training step of `so2-madt bench transformer`.
 
 use std::time::Duration;
 
@@ -84,6 +84,45 @@ fn layer_norm(c: &mut Criterion) {
     group.finish();
 }
 
+fn linear(c: &mut Criterion) {
+    let dev = Device::Cpu;
+    let mut group = c.benchmark_group("linear_fwd_bwd");
+    group
+        .sample_size(10)
+        .measurement_time(Duration::from_secs(2))
+        .warm_up_time(Duration::from_millis(300));
+    for (rows, k, n) in [
+        (64 * 16, 32, 96),
+        (64 * 60, 64, 256),
+        (64 * 60, 256, 64),
+        (64 * 120, 128, 512),
+    ] {
+        let x = Var::randn(0f32, 1.0, (rows, k), &dev).expect("var");
+        let w = Var::randn(0f32, 0.02, (n, k), &dev).expect("var");
+        let bias = Var::zeros(n, DType::F32, &dev).expect("var");
+        group.throughput(Throughput::Elements(rows as u64));
+        for (name, fused) in [("fused", true), ("plain", false)] {
+            group.bench_with_input(
+                BenchmarkId::new(name, format!("N{rows}_{k}x{n}")),
+                &k,
+                |b, _| {
+                    b.iter(|| {
+                        let (x, w, bias) = (x.as_tensor(), w.as_tensor(), bias.as_tensor());
+                        let y = if fused {
+                            kernels::linear(x, w, bias)
+                        } else {
+                            reference::linear(x, w, bias)
+                        }
+                        .expect("forward");
+                        y.sum_all().expect("sum").backward().expect("backward")
+                    })
+                },
+            );
+        }
+    }
+    group.finish();
+}
+
 fn training_step(c: &mut Criterion) {
     let mut group = c.benchmark_group("training_step");
     group
@@ -113,4 +152,4 @@ fn training_step(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, attention, layer_norm, training_step);
+criterion_group!(benches, attention, layer_norm, linear, training_step);

@@ -5,10 +5,10 @@
 use std::time::Instant;
 
 use clap::Args;
-use madt_model::{Kernels, linear, transformer};
+use madt_model::{Kernels, forward_linear, linear, transformer};
 use serde::Serialize;
 
-use candle_core::{DType, Device, Module, Tensor};
+use candle_core::{DType, Device, Tensor};
 use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarBuilder, VarMap};
 
 /// Arguments of `so2-madt bench transformer`.
@@ -141,12 +141,10 @@ impl TrainingStep {
 
     /// One forward, backward and AdamW step.
     pub fn step(&mut self) -> anyhow::Result<()> {
-        let h = self.embed.forward(&self.x)?;
+        let h = forward_linear(&self.embed, &self.x, self.kernels)?;
         let (h, _) = self.net.forward(&h, self.kernels, false)?;
-        let logits = self
-            .head
-            .forward(&h)?
-            .reshape((self.tokens, self.classes))?;
+        let logits =
+            forward_linear(&self.head, &h, self.kernels)?.reshape((self.tokens, self.classes))?;
         let loss = candle_nn::loss::cross_entropy(&logits, &self.y)?;
         self.opt.backward_step(&loss)?;
         Ok(())

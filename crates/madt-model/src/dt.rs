@@ -21,7 +21,7 @@ use candle_nn::{Embedding, Init, Linear, VarBuilder};
 
 use crate::config::{ActionKind, AgentMode, DtConfig, DtTask};
 use crate::decode::{ActionDistribution, ActionInput, ActionValue};
-use crate::layers::{Kernels, LayerNorm, apply, layer_norm, linear};
+use crate::layers::{Kernels, LayerNorm, forward_linear, layer_norm, linear};
 use crate::transformer::{Transformer, transformer};
 use crate::{ModelError, Result};
 
@@ -240,26 +240,26 @@ impl DecisionTransformer {
         let next_time = (x.timesteps.narrow(1, k - 1, 1)? + 1.0)?.clamp(0f64, last_time)?;
         let next_time = self.time.forward(&next_time.to_dtype(DType::U32)?)?; // [B, 1, d]
         let agent = self.agent.forward(x.agent_ids)?.unsqueeze(1)?; // [B, 1, N, d]
-        let rtg = apply(&self.rtg, &x.rtg.unsqueeze(2)?, kernels)?.unsqueeze(2)?; // [B, K, 1, d]
-        let obs = apply(&self.obs, x.obs, kernels)?.broadcast_add(&agent)?;
+        let rtg = forward_linear(&self.rtg, &x.rtg.unsqueeze(2)?, kernels)?.unsqueeze(2)?; // [B, K, 1, d]
+        let obs = forward_linear(&self.obs, x.obs, kernels)?.broadcast_add(&agent)?;
         let act = match (&self.action_discrete, &self.action_continuous) {
             (Some(e), _) => {
                 check("actions", x.actions, &[b, k, n])?;
                 e.forward(x.actions)?
             }
-            (_, Some(l)) => apply(l, x.actions, kernels)?,
+            (_, Some(l)) => forward_linear(l, x.actions, kernels)?,
             _ => unreachable!("one action embedding exists"),
         }
         .broadcast_add(&agent)?;
         let mut cond = vec![rtg];
         if let Some(stg) = &self.stg {
-            cond.push(apply(stg, x.stg, kernels)?.unsqueeze(2)?);
+            cond.push(forward_linear(stg, x.stg, kernels)?.unsqueeze(2)?);
         }
         let c = cond.len();
-        let next_rtg = apply(&self.rtg, &x.next_rtg.reshape((b, 1, 1))?, kernels)?; // [B, 1, d]
+        let next_rtg = forward_linear(&self.rtg, &x.next_rtg.reshape((b, 1, 1))?, kernels)?; // [B, 1, d]
         let mut next_cond = vec![next_rtg];
         if let Some(stg) = &self.stg {
-            next_cond.push(apply(stg, &x.next_stg.unsqueeze(1)?, kernels)?);
+            next_cond.push(forward_linear(stg, &x.next_stg.unsqueeze(1)?, kernels)?);
         }
         let next_cond = Tensor::cat(&next_cond, 1)?.broadcast_add(&next_time)?; // [B, c, d]
         let cond = Tensor::cat(&cond, 2)?; // [B, K, c, d]
@@ -317,7 +317,7 @@ impl DecisionTransformer {
         };
         let obs_tokens = agents_out.narrow(3, 0, 1)?.squeeze(3)?.contiguous()?;
         let act_tokens = agents_out.narrow(3, 1, 1)?.squeeze(3)?.contiguous()?;
-        let action = apply(&self.action_head, &obs_tokens, kernels)?;
+        let action = forward_linear(&self.action_head, &obs_tokens, kernels)?;
         let log_std = match &self.log_std_head {
             Some(head) => {
                 // tanh into [log_std_min, log_std_max] (ODT's bounded log-std).
@@ -325,7 +325,7 @@ impl DecisionTransformer {
                     f64::from(self.config.log_std_min),
                     f64::from(self.config.log_std_max),
                 );
-                let raw = apply(head, &obs_tokens, kernels)?.tanh()?;
+                let raw = forward_linear(head, &obs_tokens, kernels)?.tanh()?;
                 Some(((raw + 1.0)? * (0.5 * (hi - lo)))?.affine(1.0, lo)?)
             }
             None => None,
@@ -333,14 +333,14 @@ impl DecisionTransformer {
         Ok(DtOutput {
             action,
             log_std,
-            q: apply(&self.q_head, &act_tokens, kernels)?.squeeze(D::Minus1)?,
-            value: apply(&self.value_head, &value_tokens.contiguous()?, kernels)?
+            q: forward_linear(&self.q_head, &act_tokens, kernels)?.squeeze(D::Minus1)?,
+            value: forward_linear(&self.value_head, &value_tokens.contiguous()?, kernels)?
                 .squeeze(D::Minus1)?,
-            cost: apply(&self.cost_head, &act_tokens, kernels)?,
+            cost: forward_linear(&self.cost_head, &act_tokens, kernels)?,
             action_cost: match (&self.action_cost_head, t.action) {
-                (Some(head), ActionKind::Discrete { n: actions }) => {
-                    Some(apply(head, &obs_tokens, kernels)?.reshape((b, k, n, actions, s))?)
-                }
+                (Some(head), ActionKind::Discrete { n: actions }) => Some(
+                    forward_linear(head, &obs_tokens, kernels)?.reshape((b, k, n, actions, s))?,
+                ),
                 _ => None,
             },
             attention,
@@ -432,11 +432,13 @@ impl DecisionTransformer {
         device: &Device,
     ) -> Result<Vec<Tensor>> {
         let time = self.time_of(timestep, device)?;
-        let mut tokens =
-            vec![(apply(&self.rtg, &Tensor::new(&[[[rtg]]], device)?, Kernels::Fused)? + &time)?];
+        let mut tokens = vec![
+            (forward_linear(&self.rtg, &Tensor::new(&[[[rtg]]], device)?, Kernels::Fused)?
+                + &time)?,
+        ];
         if let Some(l) = &self.stg {
             let stg = Tensor::from_vec(stg.to_vec(), (1, 1, stg.len()), device)?;
-            tokens.push((apply(l, &stg, Kernels::Fused)? + &time)?);
+            tokens.push((forward_linear(l, &stg, Kernels::Fused)? + &time)?);
         }
         Ok(tokens)
     }
@@ -462,7 +464,7 @@ impl DecisionTransformer {
         }
         let o = Tensor::from_vec(obs.to_vec(), (1, 1, obs.len()), device)?;
         Ok(
-            ((apply(&self.obs, &o, Kernels::Fused)? + self.agent_of(agent, device)?)?
+            ((forward_linear(&self.obs, &o, Kernels::Fused)? + self.agent_of(agent, device)?)?
                 + self.time_of(timestep, device)?)?,
         )
     }
@@ -482,7 +484,7 @@ impl DecisionTransformer {
                 .forward(&Tensor::new(&[[a]], device)?)?,
             (ActionInput::Continuous(v), ActionKind::Continuous { dim }) if v.len() == dim => {
                 let v = Tensor::from_vec(v.to_vec(), (1, 1, dim), device)?;
-                apply(
+                forward_linear(
                     self.action_continuous.as_ref().expect("continuous"),
                     &v,
                     Kernels::Fused,

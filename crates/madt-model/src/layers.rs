@@ -61,24 +61,11 @@ impl LayerNorm {
     }
 }
 
-/// Applies a `Linear`: one GEMM over all leading dimensions, then the fused bias addition
-/// (whose backward is one parallel reduction rather than candle's single-threaded sum).
-pub(crate) fn apply(l: &Linear, x: &Tensor, k: Kernels) -> Result<Tensor> {
+/// Applies a `Linear` over the last dimension: with the fused kernels one op forward and
+/// backward ([`kernels::linear`]), otherwise candle's own `Linear`.
+pub fn forward_linear(l: &Linear, x: &Tensor, k: Kernels) -> Result<Tensor> {
     match (k, l.bias()) {
-        (Kernels::Fused, Some(bias)) => {
-            let dims = x.dims();
-            let (lead, d) = (
-                dims[..dims.len() - 1].iter().product::<usize>(),
-                dims[dims.len() - 1],
-            );
-            let y = x
-                .contiguous()?
-                .reshape((lead, d))?
-                .matmul(&l.weight().t()?)?;
-            let mut shape = dims.to_vec();
-            *shape.last_mut().expect("a feature dimension") = l.weight().dim(0)?;
-            kernels::bias_add(&y, bias)?.reshape(shape)
-        }
+        (Kernels::Fused, Some(bias)) => kernels::linear(x, l.weight(), bias),
         _ => l.forward(x),
     }
 }

@@ -19,6 +19,6 @@ pub use dt::{
     reinitialise_with,
 };
 pub use error::{ModelError, Result};
-pub use layers::{Kernels, LayerNorm, layer_norm, linear};
+pub use layers::{Kernels, LayerNorm, forward_linear, layer_norm, linear};
 pub use optim::{AdamW, AdamWConfig, LrSchedule, StepStats, named_params};
 pub use transformer::{Block, KvCache, Transformer, block, transformer};

@@ -19,7 +19,7 @@ use candle_core::{Result, Tensor};
 use candle_nn::{Linear, VarBuilder};
 
 use crate::kernels::{self, reference};
-use crate::layers::{Kernels, LayerNorm, apply, layer_norm, linear};
+use crate::layers::{Kernels, LayerNorm, forward_linear, layer_norm, linear};
 
 /// One pre-LN block. Tensors under `vb`: `ln1`, `qkv`, `proj`, `ln2`, `fc1`, `fc2`.
 #[derive(Debug, Clone)]
@@ -57,7 +57,7 @@ impl Block {
         k: Kernels,
         want_probs: bool,
     ) -> Result<(Tensor, Option<Tensor>)> {
-        let qkv = apply(&self.qkv, &self.ln1.forward(x, k)?, k)?;
+        let qkv = forward_linear(&self.qkv, &self.ln1.forward(x, k)?, k)?;
         let probs = if want_probs {
             Some(kernels::attention_probs(&qkv, self.n_heads)?)
         } else {
@@ -67,13 +67,13 @@ impl Block {
             Kernels::Fused => kernels::causal_attention(&qkv, self.n_heads)?,
             Kernels::Plain => reference::causal_attention(&qkv, self.n_heads)?,
         };
-        let x = (x + apply(&self.proj, &attended, k)?)?;
-        let hidden = apply(&self.fc1, &self.ln2.forward(&x, k)?, k)?;
+        let x = (x + forward_linear(&self.proj, &attended, k)?)?;
+        let hidden = forward_linear(&self.fc1, &self.ln2.forward(&x, k)?, k)?;
         let hidden = match k {
             Kernels::Fused => kernels::gelu(&hidden)?,
             Kernels::Plain => reference::gelu(&hidden)?,
         };
-        Ok(((&x + apply(&self.fc2, &hidden, k)?)?, probs))
+        Ok(((&x + forward_linear(&self.fc2, &hidden, k)?)?, probs))
     }
 }
 
@@ -168,7 +168,7 @@ impl Block {
     /// - `x`: `[1, m, d]`; output: `[1, m, d]`
     pub fn forward_cached(&self, x: &Tensor, cache: &mut KvCache) -> Result<Tensor> {
         let (_, m, d) = x.dims3()?;
-        let qkv = apply(
+        let qkv = forward_linear(
             &self.qkv,
             &self.ln1.forward(x, Kernels::Fused)?,
             Kernels::Fused,
@@ -217,13 +217,13 @@ impl Block {
             }
         }
         let attended = Tensor::from_vec(out, (1, m, d), x.device())?;
-        let x = (x + apply(&self.proj, &attended, Kernels::Fused)?)?;
-        let hidden = kernels::gelu(&apply(
+        let x = (x + forward_linear(&self.proj, &attended, Kernels::Fused)?)?;
+        let hidden = kernels::gelu(&forward_linear(
             &self.fc1,
             &self.ln2.forward(&x, Kernels::Fused)?,
             Kernels::Fused,
         )?)?;
-        &x + apply(&self.fc2, &hidden, Kernels::Fused)?
+        &x + forward_linear(&self.fc2, &hidden, Kernels::Fused)?
     }
 }
 

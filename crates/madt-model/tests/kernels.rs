@@ -146,12 +146,23 @@ proptest! {
     #![proptest_config(ProptestConfig::with_cases(24))]
 
     #[test]
-    fn attention_matches_the_composition(b in 1usize..4, t in 1usize..40, heads in 1usize..4, dh in 1usize..17, seed in any::<u64>()) {
+    fn attention_matches_the_composition(b in 1usize..4, t in 1usize..70, heads in 1usize..4, dh in 1usize..17, seed in any::<u64>()) {
         let qkv = var_seeded(&[b, t, 3 * heads * dh], 1.0, seed);
         check_against_reference(
             &[qkv],
             &|x| kernels::causal_attention(&x[0], heads).unwrap(),
             &|x| reference::causal_attention(&x[0], heads).unwrap(),
+        )?;
+    }
+
+    #[test]
+    fn linear_matches_the_composition(lead in proptest::collection::vec(1usize..9, 1..4), k in 1usize..70, n in 1usize..70, seed in any::<u64>()) {
+        let x_shape: Vec<usize> = lead.iter().copied().chain([k]).collect();
+        let (x, w, bias) = (var_seeded(&x_shape, 1.0, seed), var_seeded(&[n, k], 0.5, seed ^ 1), var_seeded(&[n], 1.0, seed ^ 2));
+        check_against_reference(
+            &[x, w, bias],
+            &|v| kernels::linear(&v[0], &v[1], &v[2]).unwrap(),
+            &|v| reference::linear(&v[0], &v[1], &v[2]).unwrap(),
         )?;
     }
 
@@ -199,6 +210,10 @@ fn kernels_match_finite_differences() {
         kernels::softmax_last_dim(&v[0]).unwrap()
     });
     check_finite_differences(&[var(&[300], 2.0)], &|v| kernels::gelu(&v[0]).unwrap());
+    check_finite_differences(
+        &[var(&[3, 5, 12], 1.0), var(&[7, 12], 0.5), var(&[7], 1.0)],
+        &|v| kernels::linear(&v[0], &v[1], &v[2]).unwrap(),
+    );
 }
 
 #[test]
@@ -237,7 +252,22 @@ fn bad_inputs_are_errors() {
     let none = Tensor::zeros((3, 0), DType::F32, &dev).unwrap();
     let w0 = Tensor::zeros(0, DType::F32, &dev).unwrap();
     assert!(kernels::layer_norm(&none, &w0, &w0, 1e-5).is_err());
-    assert!(kernels::bias_add(&none, &w0).is_err());
+    let w35 = Tensor::zeros((3, 5), DType::F32, &dev).unwrap();
+    let b3 = Tensor::zeros(3, DType::F32, &dev).unwrap();
+    assert!(
+        kernels::linear(&x, &w35, &b3).is_err(),
+        "12 features, weight expects 5"
+    );
+    let x5 = Tensor::zeros((4, 5), DType::F32, &dev).unwrap();
+    assert!(
+        kernels::linear(&x5, &w35, &w0).is_err(),
+        "bias of 0 for 3 outputs"
+    );
+    assert!(kernels::linear(&x5, &b3, &b3).is_err(), "a 1-D weight");
+    assert!(
+        kernels::linear(&Tensor::zeros((), DType::F32, &dev).unwrap(), &w35, &b3).is_err(),
+        "a scalar input"
+    );
     let x64 = Tensor::zeros((2, 3), DType::F64, &dev).unwrap();
     assert!(kernels::softmax_last_dim(&x64).is_err());
 }

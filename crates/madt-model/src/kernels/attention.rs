@@ -4,7 +4,9 @@
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor, bail};
 use rayon::prelude::*;
 
-use super::{dot, f32_slice};
+use super::matmul::{View, gemm_strided};
+use super::simd::{exp, multiversion, weighted_rows};
+use super::{dot, f32_slice, max, sum};
 
 #[derive(Clone, Copy)]
 struct Dims {
@@ -13,7 +15,14 @@ struct Dims {
     d: usize,
     h: usize,
     dh: usize,
+    /// `t` rounded up to whole vectors: the row length of the per-head scratch, so that every
+    /// loop over key positions runs in whole vectors (a scalar tail per query row would cost
+    /// as much as the vector body for short rows).
+    tp: usize,
 }
+
+/// Floats per vector register the padding rounds to (AVX2).
+const PAD: usize = 8;
 
 fn dims(l: &Layout, n_heads: usize, op: &str) -> Result<Dims> {
     let &[b, t, d3] = l.dims() else {
@@ -35,62 +44,146 @@ fn dims(l: &Layout, n_heads: usize, op: &str) -> Result<Dims> {
         d,
         h: n_heads,
         dh: d / n_heads,
+        tp: t.next_multiple_of(PAD),
     })
 }
 
-#[inline]
-fn axpy(alpha: f32, x: &[f32], y: &mut [f32]) {
-    for (y, x) in y.iter_mut().zip(x) {
-        *y += alpha * x;
-    }
-}
-
-/// Per-(batch, head) scratch: this head's q, k, v as contiguous `[T, dh]` and the `[T, T]`
-/// causal probabilities.
+/// Per-(batch, head) scratch: this head's queries `[T, dh]`, keys and values `[Tp, dh]` and
+/// transposed `[dh, Tp]`, and the causal probabilities `[T, Tp]` (rows padded with zeros).
+///
+/// Each product takes the layout in which it is a vector-matrix product over contiguous
+/// rows ([`weighted_rows`]): the scores `q_i K^T` and score gradients `dy_i V^T` of one query
+/// row read the transposed keys and values, the sums over keys `p_i V` and `ds_i K` the
+/// row-major ones. Query row `i` works on its first `round_up(i + 1, 8)` keys; the padding
+/// keys get probability exactly 0, so they add nothing.
 struct Head {
     q: Vec<f32>,
     k: Vec<f32>,
     v: Vec<f32>,
+    kt: Vec<f32>,
+    vt: Vec<f32>,
     p: Vec<f32>,
+    /// The backward's score gradients `dS`, laid out as `p`.
+    ds: Vec<f32>,
 }
 
 impl Head {
     fn new(dm: Dims) -> Self {
+        let n = dm.tp * dm.dh;
         Self {
             q: vec![0.0; dm.t * dm.dh],
-            k: vec![0.0; dm.t * dm.dh],
-            v: vec![0.0; dm.t * dm.dh],
-            p: vec![0.0; dm.t * dm.t],
+            k: vec![0.0; n],
+            v: vec![0.0; n],
+            kt: vec![0.0; n],
+            vt: vec![0.0; n],
+            p: vec![0.0; dm.t * dm.tp],
+            ds: vec![0.0; dm.t * dm.tp],
         }
     }
 
+    /// Keys query row `i` computes with: its `i + 1` causal ones and padding.
+    #[inline(always)]
+    fn span(i: usize) -> usize {
+        (i + 1).next_multiple_of(PAD)
+    }
+
     /// Loads head `h` of one batch row of qkv and computes the causal softmax probabilities.
+    #[inline(always)]
     fn load(&mut self, qkv: &[f32], h: usize, dm: Dims) {
-        let (t, d, dh) = (dm.t, dm.d, dm.dh);
+        let (t, tp, d, dh) = (dm.t, dm.tp, dm.d, dm.dh);
         for i in 0..t {
             let row = &qkv[i * 3 * d..(i + 1) * 3 * d];
-            self.q[i * dh..(i + 1) * dh].copy_from_slice(&row[h * dh..(h + 1) * dh]);
-            self.k[i * dh..(i + 1) * dh].copy_from_slice(&row[d + h * dh..d + (h + 1) * dh]);
-            self.v[i * dh..(i + 1) * dh]
-                .copy_from_slice(&row[2 * d + h * dh..2 * d + (h + 1) * dh]);
+            let (q, k, v) = (
+                &row[h * dh..(h + 1) * dh],
+                &row[d + h * dh..d + (h + 1) * dh],
+                &row[2 * d + h * dh..2 * d + (h + 1) * dh],
+            );
+            self.q[i * dh..(i + 1) * dh].copy_from_slice(q);
+            self.k[i * dh..(i + 1) * dh].copy_from_slice(k);
+            self.v[i * dh..(i + 1) * dh].copy_from_slice(v);
+            for c in 0..dh {
+                self.kt[c * tp + i] = k[c];
+                self.vt[c * tp + i] = v[c];
+            }
         }
         let scale = 1.0 / (dh as f32).sqrt();
         for i in 0..t {
-            let qi = &self.q[i * dh..(i + 1) * dh];
-            let p = &mut self.p[i * t..(i + 1) * t];
-            let mut m = f32::NEG_INFINITY;
-            for (pj, kj) in p[..=i].iter_mut().zip(self.k.chunks_exact(dh)) {
-                *pj = scale * dot(qi, kj);
-                m = m.max(*pj);
+            let s = &mut self.p[i * tp..i * tp + Self::span(i)];
+            weighted_rows(&self.q[i * dh..(i + 1) * dh], &self.kt, tp, s);
+            s[i + 1..].fill(f32::NEG_INFINITY);
+            let m = max(s);
+            s.iter_mut().for_each(|x| *x = exp(scale * (*x - m)));
+            let inv = 1.0 / sum(s);
+            s.iter_mut().for_each(|x| *x *= inv);
+        }
+    }
+}
+
+multiversion! {
+    /// One batch row of the forward: `y [T, d]` from `qkv [T, 3d]`.
+    fn attend(head: &mut Head, y: &mut [f32], qkv: &[f32], dm: Dims) {
+        let (t, tp, d, dh) = (dm.t, dm.tp, dm.d, dm.dh);
+        for h in 0..dm.h {
+            head.load(qkv, h, dm);
+            let p = View::new(&head.p, t, tp);
+            let v = View::new(&head.v, tp, dh);
+            gemm_strided(&mut y[h * dh..], d, p, v, false, false);
+        }
+    }
+}
+
+multiversion! {
+    /// One batch row of the backward: `dqkv [T, 3d]` from `qkv [T, 3d]` and `dy [T, d]`.
+    fn attend_backward(
+        head: &mut Head,
+        dqkv: &mut [f32],
+        qkv: &[f32],
+        dy: &[f32],
+        dm: Dims,
+    ) {
+        let (t, tp, d, dh) = (dm.t, dm.tp, dm.d, dm.dh);
+        let scale = 1.0 / (dh as f32).sqrt();
+        for h in 0..dm.h {
+            head.load(qkv, h, dm);
+            for i in 0..t {
+                let dyi = &dy[i * d + h * dh..i * d + (h + 1) * dh];
+                let span = Head::span(i);
+                let p = &head.p[i * tp..i * tp + span];
+                // dP_ij = dy_i . v_j; dS_ij = P_ij (dP_ij - sum_j P_ij dP_ij).
+                let ds = &mut head.ds[i * tp..i * tp + span];
+                weighted_rows(dyi, &head.vt, tp, ds);
+                let weighted = dot(p, ds);
+                for (s, &pj) in ds.iter_mut().zip(p) {
+                    *s = pj * (*s - weighted) * scale;
+                }
             }
-            let mut sum = 0.0;
-            for pj in &mut p[..=i] {
-                *pj = (*pj - m).exp();
-                sum += *pj;
+            // dQ = dS K, dK = dS^T Q and dV = P^T dY (dS and P are zero above the diagonal)
+            // as GEMMs straight into this head's columns of dqkv.
+            let ds_m = View::new(&head.ds, t, tp);
+            let k = View::new(&head.k, tp, dh);
+            gemm_strided(&mut dqkv[h * dh..], 3 * d, ds_m, k, false, false);
+            let p_t = View::new(&head.p, t, tp).t();
+            let ds_t = View::new(&head.ds, t, tp).t();
+            let (p_t, ds_t) = (p_t.first_rows(t), ds_t.first_rows(t));
+            let q = View::new(&head.q, t, dh);
+            let dy_h = View::strided(dy, h * dh, t, dh, d);
+            gemm_strided(&mut dqkv[d + h * dh..], 3 * d, ds_t, q, false, false);
+            gemm_strided(&mut dqkv[2 * d + h * dh..], 3 * d, p_t, dy_h, false, false);
+        }
+    }
+}
+
+multiversion! {
+    /// One batch row of every head's probabilities, `out [H, T, T]`.
+    fn probs_of_row(head: &mut Head, out: &mut [f32], qkv: &[f32], dm: Dims) {
+        let (t, tp) = (dm.t, dm.tp);
+        for h in 0..dm.h {
+            head.load(qkv, h, dm);
+            for i in 0..t {
+                let row = &mut out[(h * t + i) * t..(h * t + i + 1) * t];
+                row[..=i].copy_from_slice(&head.p[i * tp..i * tp + i + 1]);
+                row[i + 1..].fill(0.0);
             }
-            let inv = 1.0 / sum;
-            p[..=i].iter_mut().for_each(|x| *x *= inv);
-            p[i + 1..].fill(0.0);
         }
     }
 }
@@ -107,24 +200,11 @@ impl CustomOp1 for CausalAttention {
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let qkv = f32_slice(s, l, self.name())?;
         let dm = dims(l, self.n_heads, self.name())?;
-        let (t, d, dh) = (dm.t, dm.d, dm.dh);
+        let (t, d) = (dm.t, dm.d);
         let mut y = vec![0f32; dm.b * t * d];
         y.par_chunks_mut(t * d)
             .zip(qkv.par_chunks(t * 3 * d))
-            .for_each_init(
-                || Head::new(dm),
-                |head, (y, qkv)| {
-                    for h in 0..dm.h {
-                        head.load(qkv, h, dm);
-                        for i in 0..t {
-                            let out = &mut y[i * d + h * dh..i * d + (h + 1) * dh];
-                            for j in 0..=i {
-                                axpy(head.p[i * t + j], &head.v[j * dh..(j + 1) * dh], out);
-                            }
-                        }
-                    }
-                },
-            );
+            .for_each_init(|| Head::new(dm), |head, (y, qkv)| attend(head, y, qkv, dm));
         Ok((CpuStorage::F32(y), Shape::from((dm.b, t, d))))
     }
 
@@ -159,53 +239,13 @@ impl CustomOp2 for CausalAttentionBackward {
         let qkv = f32_slice(s1, l1, self.name())?;
         let dy = f32_slice(s2, l2, self.name())?;
         let dm = dims(l1, self.n_heads, self.name())?;
-        let (t, d, dh) = (dm.t, dm.d, dm.dh);
-        let scale = 1.0 / (dh as f32).sqrt();
+        let (t, d) = (dm.t, dm.d);
         let mut dqkv = vec![0f32; qkv.len()];
         dqkv.par_chunks_mut(t * 3 * d)
             .zip(qkv.par_chunks(t * 3 * d).zip(dy.par_chunks(t * d)))
             .for_each_init(
-                || (Head::new(dm), vec![0f32; t], vec![0f32; t * dh]),
-                |(head, ds, dk), (dqkv, (qkv, dy))| {
-                    for h in 0..dm.h {
-                        head.load(qkv, h, dm);
-                        dk.fill(0.0);
-                        for i in 0..t {
-                            let dyi = &dy[i * d + h * dh..i * d + (h + 1) * dh];
-                            let p = &head.p[i * t..(i + 1) * t];
-                            // dP_ij = dy_i . v_j; dS_ij = P_ij (dP_ij - sum_j P_ij dP_ij).
-                            let mut weighted = 0.0;
-                            for j in 0..=i {
-                                ds[j] = dot(dyi, &head.v[j * dh..(j + 1) * dh]);
-                                weighted += p[j] * ds[j];
-                            }
-                            let dq = &mut dqkv[i * 3 * d + h * dh..i * 3 * d + (h + 1) * dh];
-                            for j in 0..=i {
-                                let s = p[j] * (ds[j] - weighted) * scale;
-                                axpy(s, &head.k[j * dh..(j + 1) * dh], dq);
-                                axpy(
-                                    s,
-                                    &head.q[i * dh..(i + 1) * dh],
-                                    &mut dk[j * dh..(j + 1) * dh],
-                                );
-                            }
-                        }
-                        // dv_j = sum_{i >= j} P_ij dy_i, and dk into place.
-                        for j in 0..t {
-                            let row = &mut dqkv[j * 3 * d..(j + 1) * 3 * d];
-                            row[d + h * dh..d + (h + 1) * dh]
-                                .copy_from_slice(&dk[j * dh..(j + 1) * dh]);
-                            let dv = &mut row[2 * d + h * dh..2 * d + (h + 1) * dh];
-                            for i in j..t {
-                                axpy(
-                                    head.p[i * t + j],
-                                    &dy[i * d + h * dh..i * d + (h + 1) * dh],
-                                    dv,
-                                );
-                            }
-                        }
-                    }
-                },
+                || Head::new(dm),
+                |head, (dqkv, (qkv, dy))| attend_backward(head, dqkv, qkv, dy, dm),
             );
         Ok((CpuStorage::F32(dqkv), l1.shape().clone()))
     }
@@ -241,12 +281,7 @@ impl CustomOp1 for AttentionProbs {
             .zip(qkv.par_chunks(t * 3 * dm.d))
             .for_each_init(
                 || Head::new(dm),
-                |head, (out, qkv)| {
-                    for hh in 0..h {
-                        head.load(qkv, hh, dm);
-                        out[hh * t * t..(hh + 1) * t * t].copy_from_slice(&head.p);
-                    }
-                },
+                |head, (out, qkv)| probs_of_row(head, out, qkv, dm),
             );
         Ok((CpuStorage::F32(probs), Shape::from((dm.b, h, t, t))))
     }

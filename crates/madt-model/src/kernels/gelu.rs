@@ -3,6 +3,7 @@
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
+use super::simd::{exp, multiversion};
 use super::{MIN_TASK_ELEMS, f32_slice};
 
 const FRAC_1_SQRT_2: f32 = std::f32::consts::FRAC_1_SQRT_2;
@@ -12,7 +13,7 @@ const INV_SQRT_2PI: f32 = 0.398_942_3;
 /// `erf(x)` for f32 as a rational function of `x` on `[-4, 4]` (erf is +-1 in f32 beyond):
 /// the odd/even minimax polynomials Eigen and XLA use, a few ulp from libm's `erff` and, unlike
 /// a call into libm, branch-free, so the loops around it vectorise.
-#[inline]
+#[inline(always)]
 fn erf(x: f32) -> f32 {
     let x = x.clamp(-4.0, 4.0);
     let x2 = x * x;
@@ -39,6 +40,24 @@ fn erf(x: f32) -> f32 {
     x * p / q
 }
 
+multiversion! {
+    fn gelu_chunk(x: &[f32], y: &mut [f32]) {
+        for (y, &x) in y.iter_mut().zip(x) {
+            *y = 0.5 * x * (1.0 + erf(x * FRAC_1_SQRT_2));
+        }
+    }
+}
+
+multiversion! {
+    fn gelu_backward_chunk(x: &[f32], dy: &[f32], dx: &mut [f32]) {
+        for ((o, &x), &g) in dx.iter_mut().zip(x).zip(dy) {
+            let cdf = 0.5 * (1.0 + erf(x * FRAC_1_SQRT_2));
+            let pdf = INV_SQRT_2PI * exp(-0.5 * x * x);
+            *o = g * (cdf + x * pdf);
+        }
+    }
+}
+
 struct Gelu;
 
 impl CustomOp1 for Gelu {
@@ -51,11 +70,7 @@ impl CustomOp1 for Gelu {
         let mut y = vec![0f32; x.len()];
         y.par_chunks_mut(MIN_TASK_ELEMS)
             .zip(x.par_chunks(MIN_TASK_ELEMS))
-            .for_each(|(y, x)| {
-                for (y, &x) in y.iter_mut().zip(x) {
-                    *y = 0.5 * x * (1.0 + erf(x * FRAC_1_SQRT_2));
-                }
-            });
+            .for_each(|(y, x)| gelu_chunk(x, y));
         Ok((CpuStorage::F32(y), l.shape().clone()))
     }
 
@@ -87,13 +102,7 @@ impl CustomOp2 for GeluBackward {
                 x.par_chunks(MIN_TASK_ELEMS)
                     .zip(dy.par_chunks(MIN_TASK_ELEMS)),
             )
-            .for_each(|(dx, (x, dy))| {
-                for ((o, &x), &g) in dx.iter_mut().zip(x).zip(dy) {
-                    let cdf = 0.5 * (1.0 + erf(x * FRAC_1_SQRT_2));
-                    let pdf = INV_SQRT_2PI * (-0.5 * x * x).exp();
-                    *o = g * (cdf + x * pdf);
-                }
-            });
+            .for_each(|(dx, (x, dy))| gelu_backward_chunk(x, dy, dx));
         Ok((CpuStorage::F32(dx), l1.shape().clone()))
     }
 }

@@ -3,6 +3,7 @@
 use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor, bail};
 use rayon::prelude::*;
 
+use super::simd::multiversion;
 use super::{f32_slice, rows_per_task};
 
 struct LayerNorm {
@@ -10,12 +11,62 @@ struct LayerNorm {
 }
 
 /// Mean and reciprocal standard deviation of a row.
-#[inline]
+#[inline(always)]
 fn moments(x: &[f32], eps: f32) -> (f32, f32) {
     let n = x.len() as f32;
     let mean = super::sum(x) / n;
     let var = super::sum_sq_dev(x, mean) / n;
     (mean, 1.0 / (var + eps).sqrt())
+}
+
+multiversion! {
+    /// Normalises the `d`-wide rows of `x` into `y`.
+    fn normalise_rows(x: &[f32], y: &mut [f32], w: &[f32], b: &[f32], eps: f32) {
+        let d = w.len();
+        for (y, x) in y.chunks_exact_mut(d).zip(x.chunks_exact(d)) {
+            let (mean, rstd) = moments(x, eps);
+            for i in 0..d {
+                y[i] = (x[i] - mean) * rstd * w[i] + b[i];
+            }
+        }
+    }
+}
+
+multiversion! {
+    /// The backward of [`normalise_rows`]: `dx` for these rows, and their contributions to
+    /// `dw` and `db` added into `acc = [dw | db]`.
+    fn normalise_rows_backward(
+        x: &[f32],
+        dy: &[f32],
+        w: &[f32],
+        dx: &mut [f32],
+        acc: &mut [f32],
+        eps: f32,
+    ) {
+        let d = w.len();
+        for ((dx, x), dy) in dx
+            .chunks_exact_mut(d)
+            .zip(x.chunks_exact(d))
+            .zip(dy.chunks_exact(d))
+        {
+            let (mean, rstd) = moments(x, eps);
+            let (mut mean_g, mut mean_gx) = (0f32, 0f32);
+            for i in 0..d {
+                let xhat = (x[i] - mean) * rstd;
+                let g = dy[i] * w[i];
+                acc[i] += dy[i] * xhat;
+                acc[d + i] += dy[i];
+                mean_g += g;
+                mean_gx += g * xhat;
+            }
+            mean_g /= d as f32;
+            mean_gx /= d as f32;
+            for i in 0..d {
+                let xhat = (x[i] - mean) * rstd;
+                dx[i] = rstd * (dy[i] * w[i] - mean_g - xhat * mean_gx);
+            }
+        }
+    }
 }
 
 impl CustomOp3 for LayerNorm {
@@ -46,14 +97,7 @@ impl CustomOp3 for LayerNorm {
         let mut y = vec![0f32; x.len()];
         y.par_chunks_mut(chunk)
             .zip(x.par_chunks(chunk))
-            .for_each(|(y, x)| {
-                for (y, x) in y.chunks_exact_mut(d).zip(x.chunks_exact(d)) {
-                    let (mean, rstd) = moments(x, self.eps);
-                    for i in 0..d {
-                        y[i] = (x[i] - mean) * rstd * w[i] + b[i];
-                    }
-                }
-            });
+            .for_each(|(y, x)| normalise_rows(x, y, w, b, self.eps));
         Ok((CpuStorage::F32(y), l1.shape().clone()))
     }
 
@@ -109,28 +153,7 @@ impl CustomOp3 for LayerNormBackward {
             .zip(x.par_chunks(chunk).zip(dy.par_chunks(chunk)))
             .map(|(dx, (x, dy))| {
                 let mut acc = vec![0f32; 2 * d];
-                for ((dx, x), dy) in dx
-                    .chunks_exact_mut(d)
-                    .zip(x.chunks_exact(d))
-                    .zip(dy.chunks_exact(d))
-                {
-                    let (mean, rstd) = moments(x, self.eps);
-                    let (mut mean_g, mut mean_gx) = (0f32, 0f32);
-                    for i in 0..d {
-                        let xhat = (x[i] - mean) * rstd;
-                        let g = dy[i] * w[i];
-                        acc[i] += dy[i] * xhat;
-                        acc[d + i] += dy[i];
-                        mean_g += g;
-                        mean_gx += g * xhat;
-                    }
-                    mean_g /= d as f32;
-                    mean_gx /= d as f32;
-                    for i in 0..d {
-                        let xhat = (x[i] - mean) * rstd;
-                        dx[i] = rstd * (dy[i] * w[i] - mean_g - xhat * mean_gx);
-                    }
-                }
+                normalise_rows_backward(x, dy, w, dx, &mut acc, self.eps);
                 acc
             })
             .collect();

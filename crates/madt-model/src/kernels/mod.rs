@@ -2,7 +2,8 @@
 //!
 //! candle 0.11's fast fused ops (`ops::softmax_last_dim`, `ops::layer_norm`, `LayerNorm` on
 //! contiguous input, `ops::sdpa`) have no backward: gradients silently stop there. These
-//! kernels are fused *and* differentiable. Each forward is one pass over its data on the
+//! kernels are fused *and* differentiable, and a `Linear` is one op rather than four graph
+//! nodes. Each forward is one pass over its data on the
 //! rayon pool; each backward is one more fused kernel. Every kernel is checked against the
 //! plain composition of differentiable candle ops in [`reference`] (values and gradients) and
 //! by finite differences.
@@ -21,16 +22,18 @@
 //! ```
 
 mod attention;
-mod bias;
 mod gelu;
 mod layer_norm;
+mod linear;
+mod matmul;
 pub mod reference;
+mod simd;
 mod softmax;
 
 pub use attention::{attention_probs, causal_attention};
-pub use bias::bias_add;
 pub use gelu::gelu;
 pub use layer_norm::layer_norm;
+pub use linear::linear;
 pub use softmax::softmax_last_dim;
 
 use candle_core::{CpuStorage, Layout, Result, bail};
@@ -51,7 +54,7 @@ fn f32_slice<'a>(storage: &'a CpuStorage, layout: &Layout, op: &str) -> Result<&
 const LANES: usize = 8;
 
 /// `sum_i a_i b_i`, lane-parallel.
-#[inline]
+#[inline(always)]
 fn dot(a: &[f32], b: &[f32]) -> f32 {
     let (ca, cb) = (a.chunks_exact(LANES), b.chunks_exact(LANES));
     let tail: f32 = ca
@@ -70,7 +73,7 @@ fn dot(a: &[f32], b: &[f32]) -> f32 {
 }
 
 /// `sum_i a_i`, lane-parallel.
-#[inline]
+#[inline(always)]
 fn sum(a: &[f32]) -> f32 {
     let chunks = a.chunks_exact(LANES);
     let tail: f32 = chunks.remainder().iter().sum();
@@ -83,8 +86,27 @@ fn sum(a: &[f32]) -> f32 {
     acc.iter().sum::<f32>() + tail
 }
 
+/// `max_i a_i` (`-inf` for none), lane-parallel: `f32::max` folded in order is a serial chain
+/// of NaN-aware compares.
+#[inline(always)]
+fn max(a: &[f32]) -> f32 {
+    let chunks = a.chunks_exact(LANES);
+    let pick = |m: f32, x: f32| if x > m { x } else { m };
+    let tail = chunks
+        .remainder()
+        .iter()
+        .fold(f32::NEG_INFINITY, |m, &x| pick(m, x));
+    let mut acc = [f32::NEG_INFINITY; LANES];
+    for x in chunks {
+        for i in 0..LANES {
+            acc[i] = pick(acc[i], x[i]);
+        }
+    }
+    acc.iter().fold(tail, |m, &x| pick(m, x))
+}
+
 /// `sum_i (a_i - c)^2`, lane-parallel.
-#[inline]
+#[inline(always)]
 fn sum_sq_dev(a: &[f32], c: f32) -> f32 {
     let chunks = a.chunks_exact(LANES);
     let tail: f32 = chunks.remainder().iter().map(|x| (x - c) * (x - c)).sum();

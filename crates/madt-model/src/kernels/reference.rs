@@ -1,6 +1,6 @@
 //! The plain compositions of differentiable candle ops that the fused kernels must match.
 
-use candle_core::{D, DType, Result, Tensor};
+use candle_core::{D, DType, Module, Result, Tensor};
 
 /// Softmax over the last dimension from differentiable ops.
 pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
@@ -17,6 +17,11 @@ pub fn layer_norm(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> Resul
     xc.broadcast_div(&(var + eps)?.sqrt()?)?
         .broadcast_mul(weight)?
         .broadcast_add(bias)
+}
+
+/// `x W^T + b` from differentiable ops (candle's own `Linear`).
+pub fn linear(x: &Tensor, weight: &Tensor, bias: &Tensor) -> Result<Tensor> {
+    candle_nn::Linear::new(weight.clone(), Some(bias.clone())).forward(x)
 }
 
 /// GELU (erf form) from differentiable ops.
