@@ -16,8 +16,8 @@ use madt_envs::seed::derive_seed;
 use madt_envs::{Actions, VecEnv};
 use madt_model::{AdamW, AdamWConfig, named_params};
 use madt_ppo::{
-    ActionMode, Actor, Critic, PolicyBatch, Rollout, RolloutDims, ValueNorm, approx_kl,
-    clipped_surrogate, clipped_value_loss, lagrangian_advantages, normalise,
+    ActionMode, Actor, Critic, EntropyCoefficient, PolicyBatch, Rollout, RolloutDims, ValueNorm,
+    approx_kl, clipped_surrogate, clipped_value_loss, lagrangian_advantages, normalise,
 };
 use madt_safety::{LagrangeMultiplier, MultiplierConfig};
 use rand::SeedableRng;
@@ -82,8 +82,16 @@ pub struct PpoSection {
     pub clip: f64,
     /// Value clip.
     pub value_clip: f64,
-    /// Entropy bonus coefficient.
+    /// Entropy bonus coefficient (the starting value with `entropy_target`).
     pub entropy_coef: f64,
+    /// Keep the policy's entropy from falling below this many nats (mean over the agent-steps
+    /// that have more than one available action, so that dead agents do not dilute it) by
+    /// raising the entropy coefficient after each rollout ([`madt_ppo::EntropyCoefficient`]:
+    /// `coef *= exp(entropy_coef_lr * (target - entropy))` within `[entropy_coef, 1]`).
+    /// `None`: the coefficient stays `entropy_coef`.
+    pub entropy_target: Option<f64>,
+    /// The rate of `entropy_target`'s rule.
+    pub entropy_coef_lr: f64,
     /// PPO epochs per rollout.
     pub epochs: usize,
     /// Minibatches per epoch.
@@ -106,6 +114,8 @@ impl Default for PpoSection {
             clip: 0.2,
             value_clip: 0.2,
             entropy_coef: 0.05,
+            entropy_target: None,
+            entropy_coef_lr: 0.5,
             epochs: 5,
             minibatches: 1,
             actor_lr: 5e-4,
@@ -175,6 +185,12 @@ pub struct OnlineMetrics {
     pub approx_kl: f64,
     /// Mean policy entropy over the rollout's agent-steps before the update (train lines).
     pub entropy: f64,
+    /// The same over the agent-steps with more than one available action (train lines).
+    #[serde(default)]
+    pub active_entropy: f64,
+    /// The entropy coefficient the update used (train lines).
+    #[serde(default)]
+    pub entropy_coef: f64,
 }
 
 /// Whether an episode kept every constrained kind within its budget.
@@ -204,6 +220,8 @@ fn line(
         lambda,
         approx_kl: kl,
         entropy: 0.0,
+        active_entropy: 0.0,
+        entropy_coef: 0.0,
     }
 }
 
@@ -245,6 +263,9 @@ pub fn train_mappo(
         p.epochs > 0 && p.minibatches > 0,
         "ppo.epochs and ppo.minibatches must be > 0"
     );
+    let mut entropy_coef =
+        EntropyCoefficient::new(p.entropy_coef, p.entropy_target, p.entropy_coef_lr)
+            .context("ppo.entropy_coef, ppo.entropy_target, ppo.entropy_coef_lr")?;
     let mut vec = madt_envs::make_vec_env(&config.env, config.envs, config.seed)?;
     let spec = vec.spec().clone();
     let n_actions = spec
@@ -471,7 +492,7 @@ pub fn train_mappo(
         }
 
         // 3. PPO epochs.
-        let (mut kl, mut entropy) = (0.0, None);
+        let (mut kl, mut entropy, mut active_entropy) = (0.0, None, None);
         'epochs: for _ in 0..p.epochs {
             for idx in rollout.minibatches(p.minibatches, &mut rng)? {
                 let m = idx.len();
@@ -509,9 +530,17 @@ pub fn train_mappo(
                 )?;
                 if entropy.is_none() {
                     entropy = Some(f64::from(ev.entropy.mean_all()?.to_scalar::<f32>()?));
+                    let active = avail
+                        .to_dtype(DType::F32)?
+                        .sum(2)?
+                        .gt(1.5)?
+                        .to_dtype(DType::F32)?;
+                    let count = f64::from(active.sum_all()?.to_scalar::<f32>()?);
+                    let total = f64::from((&ev.entropy * &active)?.sum_all()?.to_scalar::<f32>()?);
+                    active_entropy = Some(if count > 0.0 { total / count } else { 0.0 });
                 }
                 let surrogate = clipped_surrogate(&ev.log_probs, &old_lp, &adv, p.clip, None)?;
-                let loss = (surrogate - (ev.entropy.mean_all()? * p.entropy_coef)?)?;
+                let loss = (surrogate - (ev.entropy.mean_all()? * entropy_coef.value())?)?;
                 check_finite(&loss, "actor", env_steps)?;
                 actor_opt.step(&loss.backward()?, p.actor_lr)?;
                 let state = Tensor::from_vec(gather(&rollout.critic_input, sd), (m, sd), &device)?;
@@ -554,7 +583,12 @@ pub fn train_mappo(
         if finished.episodes() > 0 {
             let mut line = line(&finished, "train", env_steps, seconds, lambdas.clone(), kl);
             line.entropy = entropy.unwrap_or(0.0);
+            line.active_entropy = active_entropy.unwrap_or(0.0);
+            line.entropy_coef = entropy_coef.value();
             writeln!(metrics, "{}", serde_json::to_string(&line)?)?;
+        }
+        if let Some(h) = active_entropy {
+            entropy_coef.update(h);
         }
 
         // 4. Greedy evaluation.
