@@ -1,11 +1,12 @@
-//! Fused kernels against the plain candle composition: attention, layer norm and the linear
-//! layer forward + backward over sizes, and the full training step of `so2-madt bench transformer`.
+//! Fused kernels against the plain candle composition: attention, layer norm, the linear
+//! layer and a whole transformer block forward + backward over sizes, and the full training step of `so2-madt bench transformer`.
 
 use std::time::Duration;
 
 use candle_core::{DType, Device, Var};
 use criterion::{BenchmarkId, Criterion, Throughput, criterion_group};
 use so2_madt::cli::{BenchTransformerArgs, KernelsArg, TrainingStep};
+use so2_madt::model::Kernels;
 use so2_madt::model::kernels::{self, reference};
 
 fn attention(c: &mut Criterion) {
@@ -123,6 +124,31 @@ fn linear(c: &mut Criterion) {
     group.finish();
 }
 
+fn block(c: &mut Criterion) {
+    let dev = Device::Cpu;
+    let mut group = c.benchmark_group("block_fwd_bwd");
+    group
+        .sample_size(10)
+        .measurement_time(Duration::from_secs(2))
+        .warm_up_time(Duration::from_millis(300));
+    for (t, d) in [(16, 32), (60, 64), (120, 32), (256, 128)] {
+        let varmap = candle_nn::VarMap::new();
+        let vb = candle_nn::VarBuilder::from_varmap(&varmap, DType::F32, &dev);
+        let net = so2_madt::model::block(d, 2, 4, vb).expect("block");
+        let x = Var::randn(0f32, 1.0, (8, t, d), &dev).expect("var");
+        group.throughput(Throughput::Elements((8 * t) as u64));
+        for (name, k) in [("fused", Kernels::Fused), ("plain", Kernels::Plain)] {
+            group.bench_with_input(BenchmarkId::new(name, format!("T{t}_D{d}")), &t, |b, _| {
+                b.iter(|| {
+                    let (y, _) = net.forward(x.as_tensor(), k, false).expect("forward");
+                    y.sum_all().expect("sum").backward().expect("backward")
+                })
+            });
+        }
+    }
+    group.finish();
+}
+
 fn training_step(c: &mut Criterion) {
     let mut group = c.benchmark_group("training_step");
     group
@@ -152,4 +178,4 @@ fn training_step(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, attention, layer_norm, linear, training_step);
+criterion_group!(benches, attention, layer_norm, linear, block, training_step);

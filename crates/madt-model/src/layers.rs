@@ -49,6 +49,11 @@ pub fn layer_norm(dim: usize, vb: VarBuilder) -> Result<LayerNorm> {
 }
 
 impl LayerNorm {
+    /// Scale, shift and epsilon.
+    pub(crate) fn parts(&self) -> (&Tensor, &Tensor, f32) {
+        (&self.weight, &self.bias, self.eps)
+    }
+
     /// # Shapes
     /// - `x`: `[..., dim]`; output: same
     pub fn forward(&self, x: &Tensor, k: Kernels) -> Result<Tensor> {

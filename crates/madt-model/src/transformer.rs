@@ -57,24 +57,46 @@ impl Block {
         k: Kernels,
         want_probs: bool,
     ) -> Result<(Tensor, Option<Tensor>)> {
-        let qkv = forward_linear(&self.qkv, &self.ln1.forward(x, k)?, k)?;
+        // The APM reads the attention probabilities; they carry no gradient, so they are
+        // recomputed from this block's input rather than kept inside the fused op.
         let probs = if want_probs {
+            let qkv = forward_linear(&self.qkv, &self.ln1.forward(&x.detach(), k)?, k)?;
             Some(kernels::attention_probs(&qkv, self.n_heads)?)
         } else {
             None
         };
-        let attended = match k {
-            Kernels::Fused => kernels::causal_attention(&qkv, self.n_heads)?,
-            Kernels::Plain => reference::causal_attention(&qkv, self.n_heads)?,
+        let y = match k {
+            Kernels::Fused => {
+                let (ln1, ln2) = (self.ln1.parts(), self.ln2.parts());
+                let w = kernels::BlockWeights {
+                    ln1: (ln1.0, ln1.1),
+                    qkv: weight_and_bias(&self.qkv)?,
+                    proj: weight_and_bias(&self.proj)?,
+                    ln2: (ln2.0, ln2.1),
+                    fc1: weight_and_bias(&self.fc1)?,
+                    fc2: weight_and_bias(&self.fc2)?,
+                };
+                kernels::transformer_block(x, &w, self.n_heads, ln1.2)?
+            }
+            Kernels::Plain => {
+                let qkv = forward_linear(&self.qkv, &self.ln1.forward(x, k)?, k)?;
+                let attended = reference::causal_attention(&qkv, self.n_heads)?;
+                let x = (x + forward_linear(&self.proj, &attended, k)?)?;
+                let hidden = forward_linear(&self.fc1, &self.ln2.forward(&x, k)?, k)?;
+                let hidden = reference::gelu(&hidden)?;
+                (&x + forward_linear(&self.fc2, &hidden, k)?)?
+            }
         };
-        let x = (x + forward_linear(&self.proj, &attended, k)?)?;
-        let hidden = forward_linear(&self.fc1, &self.ln2.forward(&x, k)?, k)?;
-        let hidden = match k {
-            Kernels::Fused => kernels::gelu(&hidden)?,
-            Kernels::Plain => reference::gelu(&hidden)?,
-        };
-        Ok(((&x + forward_linear(&self.fc2, &hidden, k)?)?, probs))
+        Ok((y, probs))
     }
+}
+
+/// A linear layer's weight and bias (every layer [`linear`] builds has one).
+fn weight_and_bias(l: &Linear) -> Result<(&Tensor, &Tensor)> {
+    let bias = l
+        .bias()
+        .ok_or_else(|| candle_core::Error::Msg("a transformer linear layer without bias".into()))?;
+    Ok((l.weight(), bias))
 }
 
 /// `n_layers` blocks and a final layer norm. Tensors under `vb`: `blocks.{i}`, `ln_f`.

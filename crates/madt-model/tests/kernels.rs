@@ -142,8 +142,65 @@ fn var(shape: &[usize], scale: f32) -> Var {
     var_seeded(shape, scale, shape.iter().product::<usize>() as u64)
 }
 
+/// The 13 variables of a block test, `[x, ln1 w, b, qkv w, b, proj w, b, ln2 w, b, fc1 w, b,
+/// fc2 w, b]`, for `x [b, t, d]` and MLP width `h`.
+fn block_vars(b: usize, t: usize, d: usize, h: usize, seed: u64) -> Vec<Var> {
+    let shapes: [&[usize]; 13] = [
+        &[b, t, d],
+        &[d],
+        &[d],
+        &[3 * d, d],
+        &[3 * d],
+        &[d, d],
+        &[d],
+        &[d],
+        &[d],
+        &[h, d],
+        &[h],
+        &[d, h],
+        &[d],
+    ];
+    shapes
+        .iter()
+        .enumerate()
+        .map(|(i, s)| var_seeded(s, if i == 0 { 1.0 } else { 0.5 }, seed ^ i as u64))
+        .collect()
+}
+
+/// The same block composed of the plain reference ops.
+fn reference_block(v: &[Tensor], heads: usize) -> Tensor {
+    let ln1 = reference::layer_norm(&v[0], &v[1], &v[2], 1e-5).unwrap();
+    let qkv = reference::linear(&ln1, &v[3], &v[4]).unwrap();
+    let att = reference::causal_attention(&qkv, heads).unwrap();
+    let x2 = (&v[0] + reference::linear(&att, &v[5], &v[6]).unwrap()).unwrap();
+    let ln2 = reference::layer_norm(&x2, &v[7], &v[8], 1e-5).unwrap();
+    let g = reference::gelu(&reference::linear(&ln2, &v[9], &v[10]).unwrap()).unwrap();
+    (&x2 + reference::linear(&g, &v[11], &v[12]).unwrap()).unwrap()
+}
+
+fn fused_block(v: &[Tensor], heads: usize) -> Tensor {
+    let w = kernels::BlockWeights {
+        ln1: (&v[1], &v[2]),
+        qkv: (&v[3], &v[4]),
+        proj: (&v[5], &v[6]),
+        ln2: (&v[7], &v[8]),
+        fc1: (&v[9], &v[10]),
+        fc2: (&v[11], &v[12]),
+    };
+    kernels::transformer_block(&v[0], &w, heads, 1e-5).unwrap()
+}
+
 proptest! {
     #![proptest_config(ProptestConfig::with_cases(24))]
+
+    #[test]
+    fn block_matches_the_composition(b in 1usize..3, t in 1usize..20, heads in 1usize..3, dh in 1usize..9, h in 1usize..40, seed in any::<u64>()) {
+        check_against_reference(
+            &block_vars(b, t, heads * dh, h, seed),
+            &|v| fused_block(v, heads),
+            &|v| reference_block(v, heads),
+        )?;
+    }
 
     #[test]
     fn attention_matches_the_composition(b in 1usize..4, t in 1usize..70, heads in 1usize..4, dh in 1usize..17, seed in any::<u64>()) {
@@ -214,6 +271,7 @@ fn kernels_match_finite_differences() {
         &[var(&[3, 5, 12], 1.0), var(&[7, 12], 0.5), var(&[7], 1.0)],
         &|v| kernels::linear(&v[0], &v[1], &v[2]).unwrap(),
     );
+    check_finite_differences(&block_vars(2, 7, 8, 12, 3), &|v| fused_block(v, 2));
 }
 
 #[test]
@@ -257,6 +315,35 @@ fn bad_inputs_are_errors() {
     assert!(
         kernels::linear(&x, &w35, &b3).is_err(),
         "12 features, weight expects 5"
+    );
+    let v: Vec<Tensor> = block_vars(1, 3, 4, 8, 1)
+        .iter()
+        .map(|v| v.as_tensor().clone())
+        .collect();
+    let w = kernels::BlockWeights {
+        ln1: (&v[1], &v[2]),
+        qkv: (&v[3], &v[4]),
+        proj: (&v[5], &v[6]),
+        ln2: (&v[7], &v[8]),
+        fc1: (&v[9], &v[10]),
+        fc2: (&v[11], &v[11]),
+    };
+    assert!(
+        kernels::transformer_block(&v[0], &w, 2, 1e-5).is_err(),
+        "fc2's bias of the weight's shape"
+    );
+    assert!(
+        kernels::transformer_block(
+            &v[0],
+            &kernels::BlockWeights {
+                fc2: (&v[11], &v[12]),
+                ..w
+            },
+            3,
+            1e-5
+        )
+        .is_err(),
+        "3 heads for width 4"
     );
     let x5 = Tensor::zeros((4, 5), DType::F32, &dev).unwrap();
     assert!(

@@ -9,10 +9,10 @@ use super::simd::{exp, multiversion, weighted_rows};
 use super::{dot, f32_slice, max, sum};
 
 #[derive(Clone, Copy)]
-struct Dims {
-    b: usize,
-    t: usize,
-    d: usize,
+pub(super) struct Dims {
+    pub(super) b: usize,
+    pub(super) t: usize,
+    pub(super) d: usize,
     h: usize,
     dh: usize,
     /// `t` rounded up to whole vectors: the row length of the per-head scratch, so that every
@@ -38,14 +38,21 @@ fn dims(l: &Layout, n_heads: usize, op: &str) -> Result<Dims> {
     if t == 0 || d == 0 {
         bail!("{op}: qkv {:?} has no tokens or no features", l.dims());
     }
-    Ok(Dims {
-        b,
-        t,
-        d,
-        h: n_heads,
-        dh: d / n_heads,
-        tp: t.next_multiple_of(PAD),
-    })
+    Ok(Dims::new(b, t, d, n_heads))
+}
+
+impl Dims {
+    /// `b` rows of `t` tokens of width `d` in `h` heads (`h` divides `d`, checked by callers).
+    pub(super) fn new(b: usize, t: usize, d: usize, h: usize) -> Self {
+        Self {
+            b,
+            t,
+            d,
+            h,
+            dh: d / h,
+            tp: t.next_multiple_of(PAD),
+        }
+    }
 }
 
 /// Per-(batch, head) scratch: this head's queries `[T, dh]`, keys and values `[Tp, dh]` and
@@ -188,6 +195,26 @@ multiversion! {
     }
 }
 
+/// Causal attention of every batch row of `qkv [B, T, 3d]` into `y [B, T, d]`, one rayon
+/// task per row.
+pub(super) fn forward_into(qkv: &[f32], dm: Dims, y: &mut [f32]) {
+    let (t, d) = (dm.t, dm.d);
+    y.par_chunks_mut(t * d)
+        .zip(qkv.par_chunks(t * 3 * d))
+        .for_each_init(|| Head::new(dm), |head, (y, qkv)| attend(head, y, qkv, dm));
+}
+
+/// The backward of [`forward_into`]: `dqkv [B, T, 3d]` (overwritten) from `dy [B, T, d]`.
+pub(super) fn backward_into(qkv: &[f32], dy: &[f32], dm: Dims, dqkv: &mut [f32]) {
+    let (t, d) = (dm.t, dm.d);
+    dqkv.par_chunks_mut(t * 3 * d)
+        .zip(qkv.par_chunks(t * 3 * d).zip(dy.par_chunks(t * d)))
+        .for_each_init(
+            || Head::new(dm),
+            |head, (dqkv, (qkv, dy))| attend_backward(head, dqkv, qkv, dy, dm),
+        );
+}
+
 struct CausalAttention {
     n_heads: usize,
 }
@@ -202,9 +229,7 @@ impl CustomOp1 for CausalAttention {
         let dm = dims(l, self.n_heads, self.name())?;
         let (t, d) = (dm.t, dm.d);
         let mut y = vec![0f32; dm.b * t * d];
-        y.par_chunks_mut(t * d)
-            .zip(qkv.par_chunks(t * 3 * d))
-            .for_each_init(|| Head::new(dm), |head, (y, qkv)| attend(head, y, qkv, dm));
+        forward_into(qkv, dm, &mut y);
         Ok((CpuStorage::F32(y), Shape::from((dm.b, t, d))))
     }
 
@@ -239,14 +264,8 @@ impl CustomOp2 for CausalAttentionBackward {
         let qkv = f32_slice(s1, l1, self.name())?;
         let dy = f32_slice(s2, l2, self.name())?;
         let dm = dims(l1, self.n_heads, self.name())?;
-        let (t, d) = (dm.t, dm.d);
         let mut dqkv = vec![0f32; qkv.len()];
-        dqkv.par_chunks_mut(t * 3 * d)
-            .zip(qkv.par_chunks(t * 3 * d).zip(dy.par_chunks(t * d)))
-            .for_each_init(
-                || Head::new(dm),
-                |head, (dqkv, (qkv, dy))| attend_backward(head, dqkv, qkv, dy, dm),
-            );
+        backward_into(qkv, dy, dm, &mut dqkv);
         Ok((CpuStorage::F32(dqkv), l1.shape().clone()))
     }
 }

@@ -58,6 +58,23 @@ multiversion! {
     }
 }
 
+/// `y = gelu(x)` on the rayon pool.
+pub(super) fn forward_into(x: &[f32], y: &mut [f32]) {
+    y.par_chunks_mut(MIN_TASK_ELEMS)
+        .zip(x.par_chunks(MIN_TASK_ELEMS))
+        .for_each(|(y, x)| gelu_chunk(x, y));
+}
+
+/// `dx = dy * gelu'(x)` on the rayon pool.
+pub(super) fn backward_into(x: &[f32], dy: &[f32], dx: &mut [f32]) {
+    dx.par_chunks_mut(MIN_TASK_ELEMS)
+        .zip(
+            x.par_chunks(MIN_TASK_ELEMS)
+                .zip(dy.par_chunks(MIN_TASK_ELEMS)),
+        )
+        .for_each(|(dx, (x, dy))| gelu_backward_chunk(x, dy, dx));
+}
+
 struct Gelu;
 
 impl CustomOp1 for Gelu {
@@ -68,9 +85,7 @@ impl CustomOp1 for Gelu {
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let x = f32_slice(s, l, self.name())?;
         let mut y = vec![0f32; x.len()];
-        y.par_chunks_mut(MIN_TASK_ELEMS)
-            .zip(x.par_chunks(MIN_TASK_ELEMS))
-            .for_each(|(y, x)| gelu_chunk(x, y));
+        forward_into(x, &mut y);
         Ok((CpuStorage::F32(y), l.shape().clone()))
     }
 
@@ -97,12 +112,7 @@ impl CustomOp2 for GeluBackward {
         let x = f32_slice(s1, l1, self.name())?;
         let dy = f32_slice(s2, l2, self.name())?;
         let mut dx = vec![0f32; x.len()];
-        dx.par_chunks_mut(MIN_TASK_ELEMS)
-            .zip(
-                x.par_chunks(MIN_TASK_ELEMS)
-                    .zip(dy.par_chunks(MIN_TASK_ELEMS)),
-            )
-            .for_each(|(dx, (x, dy))| gelu_backward_chunk(x, dy, dx));
+        backward_into(x, dy, &mut dx);
         Ok((CpuStorage::F32(dx), l1.shape().clone()))
     }
 }

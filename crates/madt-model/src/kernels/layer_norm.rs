@@ -69,6 +69,44 @@ multiversion! {
     }
 }
 
+/// Layer norm of the `w.len()`-wide rows of `x` into `y`, on the rayon pool.
+pub(super) fn forward_into(x: &[f32], w: &[f32], b: &[f32], eps: f32, y: &mut [f32]) {
+    let chunk = w.len() * rows_per_task(w.len());
+    y.par_chunks_mut(chunk)
+        .zip(x.par_chunks(chunk))
+        .for_each(|(y, x)| normalise_rows(x, y, w, b, eps));
+}
+
+/// The backward of [`forward_into`]: `dx` (overwritten), and `dw`, `db` added into.
+pub(super) fn backward_into(
+    x: &[f32],
+    w: &[f32],
+    dy: &[f32],
+    eps: f32,
+    dx: &mut [f32],
+    dw: &mut [f32],
+    db: &mut [f32],
+) {
+    let d = w.len();
+    let chunk = d * rows_per_task(d);
+    // Each task returns its partial sums of dw and db; they are added up afterwards, in
+    // chunk order, so that the result does not depend on which thread ran what.
+    let partials: Vec<Vec<f32>> = dx
+        .par_chunks_mut(chunk)
+        .zip(x.par_chunks(chunk).zip(dy.par_chunks(chunk)))
+        .map(|(dx, (x, dy))| {
+            let mut acc = vec![0f32; 2 * d];
+            normalise_rows_backward(x, dy, w, dx, &mut acc, eps);
+            acc
+        })
+        .collect();
+    for p in partials {
+        let (pw, pb) = p.split_at(d);
+        dw.iter_mut().zip(pw).for_each(|(t, v)| *t += v);
+        db.iter_mut().zip(pb).for_each(|(t, v)| *t += v);
+    }
+}
+
 impl CustomOp3 for LayerNorm {
     fn name(&self) -> &'static str {
         "madt-layer-norm"
@@ -93,11 +131,8 @@ impl CustomOp3 for LayerNorm {
                 self.name()
             );
         }
-        let chunk = d * rows_per_task(d);
         let mut y = vec![0f32; x.len()];
-        y.par_chunks_mut(chunk)
-            .zip(x.par_chunks(chunk))
-            .for_each(|(y, x)| normalise_rows(x, y, w, b, self.eps));
+        forward_into(x, w, b, self.eps, &mut y);
         Ok((CpuStorage::F32(y), l1.shape().clone()))
     }
 
@@ -142,27 +177,11 @@ impl CustomOp3 for LayerNormBackward {
         let x = f32_slice(s1, l1, self.name())?;
         let w = f32_slice(s2, l2, self.name())?;
         let dy = f32_slice(s3, l3, self.name())?;
-        let d = w.len();
-        let n = x.len();
-        let chunk = d * rows_per_task(d);
+        let (d, n) = (w.len(), x.len());
         let mut out = vec![0f32; n + 2 * d];
-        let (dx, _) = out.split_at_mut(n);
-        // Each task returns its partial sums of dw and db; they are added up afterwards.
-        let partials: Vec<Vec<f32>> = dx
-            .par_chunks_mut(chunk)
-            .zip(x.par_chunks(chunk).zip(dy.par_chunks(chunk)))
-            .map(|(dx, (x, dy))| {
-                let mut acc = vec![0f32; 2 * d];
-                normalise_rows_backward(x, dy, w, dx, &mut acc, self.eps);
-                acc
-            })
-            .collect();
-        let tail = &mut out[n..];
-        for p in partials {
-            for (t, v) in tail.iter_mut().zip(p) {
-                *t += v;
-            }
-        }
+        let (dx, dwb) = out.split_at_mut(n);
+        let (dw, db) = dwb.split_at_mut(d);
+        backward_into(x, w, dy, self.eps, dx, dw, db);
         Ok((CpuStorage::F32(out), Shape::from(n + 2 * d)))
     }
 }

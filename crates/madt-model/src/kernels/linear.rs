@@ -36,6 +36,59 @@ fn dims(op: &str, x: &Layout, w: &Layout, b: Option<&Layout>) -> Result<(usize, 
     Ok((lead.iter().product(), k, n))
 }
 
+/// `y = x W^T + b` for `x [M, K]`, `w [N, K]`, `b [N]`, `y [M, N]` (overwritten).
+pub(super) fn forward_into(x: &[f32], w: &[f32], b: &[f32], y: &mut [f32]) {
+    let n = b.len();
+    for row in y.chunks_exact_mut(n.max(1)) {
+        row.copy_from_slice(b);
+    }
+    accumulate_into(x, w, n, y);
+}
+
+/// `y += x W^T` for `x [M, K]`, `w [N, K]`, `y [M, N]`.
+pub(super) fn accumulate_into(x: &[f32], w: &[f32], n: usize, y: &mut [f32]) {
+    let k = w.len() / n.max(1);
+    let m = y.len() / n.max(1);
+    gemm_into(y, View::new(x, m, k), View::new(w, n, k).t(), true);
+}
+
+/// `dx = dy W` for `dy [M, N]`, `w [N, K]`, `dx [M, K]` (overwritten).
+pub(super) fn input_grad_into(dy: &[f32], w: &[f32], n: usize, dx: &mut [f32]) {
+    let k = w.len() / n.max(1);
+    let m = dx.len() / k.max(1);
+    gemm_into(dx, View::new(dy, m, n), View::new(w, n, k), false);
+}
+
+/// `dW (+)= dy^T x` for `dy [M, N]`, `x [M, K]`, `dw [N, K]`.
+pub(super) fn weight_grad_into(dy: &[f32], x: &[f32], n: usize, dw: &mut [f32], accumulate: bool) {
+    let k = dw.len() / n.max(1);
+    let m = x.len() / k.max(1);
+    gemm_into(dw, View::new(dy, m, n).t(), View::new(x, m, k), accumulate);
+}
+
+/// `out = sum over rows of x [M, out.len()]`, deterministic: partial sums over fixed chunks
+/// added in chunk order, the same bits whichever thread ran which chunk (a rayon `reduce`
+/// would combine in the order of its splits).
+pub(super) fn column_sums_into(x: &[f32], out: &mut [f32]) {
+    let d = out.len();
+    out.fill(0.0);
+    if d == 0 {
+        return;
+    }
+    let chunk = d * rows_per_task(d);
+    let partials: Vec<Vec<f32>> = x
+        .par_chunks(chunk)
+        .map(|rows| {
+            let mut acc = vec![0f32; d];
+            add_rows(rows, &mut acc);
+            acc
+        })
+        .collect();
+    for p in &partials {
+        add_rows(p, out);
+    }
+}
+
 struct LinearOp;
 
 impl CustomOp3 for LinearOp {
@@ -52,17 +105,14 @@ impl CustomOp3 for LinearOp {
         sb: &CpuStorage,
         lb: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let (m, k, n) = dims(self.name(), lx, lw, Some(lb))?;
+        let (m, _, n) = dims(self.name(), lx, lw, Some(lb))?;
         let (x, w, b) = (
             f32_slice(sx, lx, self.name())?,
             f32_slice(sw, lw, self.name())?,
             f32_slice(sb, lb, self.name())?,
         );
-        let mut y: Vec<f32> = Vec::with_capacity(m * n);
-        for _ in 0..m {
-            y.extend_from_slice(b);
-        }
-        gemm_into(&mut y, View::new(x, m, k), View::new(w, n, k).t(), true);
+        let mut y = vec![0f32; m * n];
+        forward_into(x, w, b, &mut y);
         let mut shape = lx.dims().to_vec();
         *shape.last_mut().expect("checked by dims") = n;
         Ok((CpuStorage::F32(y), Shape::from(shape)))
@@ -113,7 +163,7 @@ impl CustomOp2 for InputGrad {
             f32_slice(sw, lw, self.name())?,
         );
         let mut dx = vec![0f32; m * k];
-        gemm_into(&mut dx, View::new(dy, m, n), View::new(w, n, k), false);
+        input_grad_into(dy, w, n, &mut dx);
         let mut shape = ldy.dims().to_vec();
         *shape.last_mut().expect("checked above") = k;
         Ok((CpuStorage::F32(dx), Shape::from(shape)))
@@ -150,7 +200,7 @@ impl CustomOp2 for WeightGrad {
             f32_slice(sx, lx, self.name())?,
         );
         let mut dw = vec![0f32; n * k];
-        gemm_into(&mut dw, View::new(dy, m, n).t(), View::new(x, m, k), false);
+        weight_grad_into(dy, x, n, &mut dw, false);
         Ok((CpuStorage::F32(dw), Shape::from((n, k))))
     }
 }
@@ -179,24 +229,8 @@ impl CustomOp1 for ColumnSum {
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let x = f32_slice(s, l, self.name())?;
         let d = self.cols;
-        if d == 0 {
-            return Ok((CpuStorage::F32(Vec::new()), Shape::from(0)));
-        }
-        // Partial sums over fixed chunks, added in chunk order: the same bits whichever
-        // thread ran which chunk (a rayon `reduce` would combine in the order of its splits).
-        let chunk = d * rows_per_task(d);
-        let partials: Vec<Vec<f32>> = x
-            .par_chunks(chunk)
-            .map(|rows| {
-                let mut acc = vec![0f32; d];
-                add_rows(rows, &mut acc);
-                acc
-            })
-            .collect();
         let mut sums = vec![0f32; d];
-        for p in &partials {
-            add_rows(p, &mut sums);
-        }
+        column_sums_into(x, &mut sums);
         Ok((CpuStorage::F32(sums), Shape::from(d)))
     }
 }

@@ -22,6 +22,7 @@
 //! ```
 
 mod attention;
+mod block;
 mod gelu;
 mod layer_norm;
 mod linear;
@@ -31,6 +32,7 @@ mod simd;
 mod softmax;
 
 pub use attention::{attention_probs, causal_attention};
+pub use block::{BlockWeights, transformer_block};
 pub use gelu::gelu;
 pub use layer_norm::layer_norm;
 pub use linear::linear;

@@ -1,0 +1,331 @@
+//! A whole pre-LN transformer block as one op, forward and backward.
+//!
+//! Through candle's graph a block is ten nodes (two layer norms, four linear layers,
+//! attention, GELU, two residual additions), and candle's backprop allocates, zero-fills and
+//! adds into a gradient buffer for every input of every node: about twenty activation-sized
+//! passes per block that do no arithmetic. As one op the block keeps its activations for its
+//! own backward and writes each gradient once. The parameters enter as one flat tensor (a
+//! concatenation of the block's variables), so that candle still routes each gradient to its
+//! variable.
+
+use std::sync::{Arc, Mutex};
+
+use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor, bail};
+use rayon::prelude::*;
+
+use super::attention::{self, Dims};
+use super::{MIN_TASK_ELEMS, f32_slice, gelu, layer_norm, linear, rows_per_task};
+
+/// The variables of one block, as `transformer::Block` holds them.
+#[derive(Debug, Clone, Copy)]
+pub struct BlockWeights<'a> {
+    /// First layer norm's scale and shift, `[d]` each.
+    pub ln1: (&'a Tensor, &'a Tensor),
+    /// QKV projection `[3d, d]`, `[3d]`.
+    pub qkv: (&'a Tensor, &'a Tensor),
+    /// Output projection `[d, d]`, `[d]`.
+    pub proj: (&'a Tensor, &'a Tensor),
+    /// Second layer norm, `[d]` each.
+    pub ln2: (&'a Tensor, &'a Tensor),
+    /// MLP input `[h, d]`, `[h]`.
+    pub fc1: (&'a Tensor, &'a Tensor),
+    /// MLP output `[d, h]`, `[d]`.
+    pub fc2: (&'a Tensor, &'a Tensor),
+}
+
+/// Where each variable sits in the flat parameter vector, for width `d` and MLP width `h`.
+#[derive(Debug, Clone, Copy)]
+struct Packing {
+    d: usize,
+    h: usize,
+}
+
+impl Packing {
+    /// Lengths in packing order: ln1 w, b; qkv w, b; proj w, b; ln2 w, b; fc1 w, b; fc2 w, b.
+    fn lengths(self) -> [usize; 12] {
+        let (d, h) = (self.d, self.h);
+        [d, d, 3 * d * d, 3 * d, d * d, d, d, d, h * d, h, d * h, d]
+    }
+
+    fn total(self) -> usize {
+        self.lengths().iter().sum()
+    }
+
+    /// The twelve slices of `flat`.
+    fn split(self, flat: &[f32]) -> [&[f32]; 12] {
+        let mut rest = flat;
+        self.lengths().map(|n| {
+            let (head, tail) = rest.split_at(n);
+            rest = tail;
+            head
+        })
+    }
+
+    /// The twelve slices of `flat`, mutably.
+    fn split_mut(self, flat: &mut [f32]) -> [&mut [f32]; 12] {
+        let mut rest = flat;
+        self.lengths().map(|n| {
+            let (head, tail) = std::mem::take(&mut rest).split_at_mut(n);
+            rest = tail;
+            head
+        })
+    }
+}
+
+/// What the forward keeps for the backward, all `[rows, width]` row-major.
+struct Saved {
+    /// `ln1(x)`.
+    h1: Vec<f32>,
+    qkv: Vec<f32>,
+    /// The attention output, before the projection.
+    att: Vec<f32>,
+    /// `x + proj(att)`, the residual stream after attention.
+    x2: Vec<f32>,
+    /// `ln2(x2)`.
+    h2: Vec<f32>,
+    /// `fc1(h2)`, before GELU.
+    z: Vec<f32>,
+    /// `gelu(z)`.
+    g: Vec<f32>,
+}
+
+struct BlockOp {
+    dims: Dims,
+    layout: Packing,
+    eps: f32,
+    saved: Arc<Mutex<Option<Saved>>>,
+}
+
+/// `dst += src`, on the rayon pool.
+fn add_into(dst: &mut [f32], src: &[f32]) {
+    dst.par_chunks_mut(MIN_TASK_ELEMS)
+        .zip(src.par_chunks(MIN_TASK_ELEMS))
+        .for_each(|(d, s)| d.iter_mut().zip(s).for_each(|(d, s)| *d += s));
+}
+
+/// `dst = x + bias` row by row, then `dst += a W^T`: a linear layer added onto a residual
+/// (the GEMM accumulates onto it, so the addition costs no pass of its own).
+fn residual_linear_into(x: &[f32], a: &[f32], w: &[f32], bias: &[f32], dst: &mut [f32]) {
+    let n = bias.len();
+    let chunk = n * rows_per_task(n);
+    dst.par_chunks_mut(chunk)
+        .zip(x.par_chunks(chunk))
+        .for_each(|(d, x)| {
+            for (d, x) in d.chunks_exact_mut(n).zip(x.chunks_exact(n)) {
+                for ((d, x), b) in d.iter_mut().zip(x).zip(bias) {
+                    *d = x + b;
+                }
+            }
+        });
+    linear::accumulate_into(a, w, n, dst);
+}
+
+impl CustomOp2 for BlockOp {
+    fn name(&self) -> &'static str {
+        "madt-transformer-block"
+    }
+
+    fn cpu_fwd(
+        &self,
+        sx: &CpuStorage,
+        lx: &Layout,
+        sp: &CpuStorage,
+        lp: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let x = f32_slice(sx, lx, self.name())?;
+        let flat = f32_slice(sp, lp, self.name())?;
+        let Dims { b, t, d, .. } = self.dims;
+        let h = self.layout.h;
+        if lx.dims() != [b, t, d] || flat.len() != self.layout.total() {
+            bail!("{}: inputs do not match the block's sizes", self.name());
+        }
+        let [
+            ln1_w,
+            ln1_b,
+            qkv_w,
+            qkv_b,
+            proj_w,
+            proj_b,
+            ln2_w,
+            ln2_b,
+            fc1_w,
+            fc1_b,
+            fc2_w,
+            fc2_b,
+        ] = self.layout.split(flat);
+        let m = b * t;
+        let mut s = Saved {
+            h1: vec![0f32; m * d],
+            qkv: vec![0f32; m * 3 * d],
+            att: vec![0f32; m * d],
+            x2: vec![0f32; m * d],
+            h2: vec![0f32; m * d],
+            z: vec![0f32; m * h],
+            g: vec![0f32; m * h],
+        };
+        layer_norm::forward_into(x, ln1_w, ln1_b, self.eps, &mut s.h1);
+        linear::forward_into(&s.h1, qkv_w, qkv_b, &mut s.qkv);
+        attention::forward_into(&s.qkv, self.dims, &mut s.att);
+        residual_linear_into(x, &s.att, proj_w, proj_b, &mut s.x2);
+        layer_norm::forward_into(&s.x2, ln2_w, ln2_b, self.eps, &mut s.h2);
+        linear::forward_into(&s.h2, fc1_w, fc1_b, &mut s.z);
+        gelu::forward_into(&s.z, &mut s.g);
+        let mut y = vec![0f32; m * d];
+        residual_linear_into(&s.x2, &s.g, fc2_w, fc2_b, &mut y);
+        *self.saved.lock().expect("no panic while holding it") = Some(s);
+        Ok((CpuStorage::F32(y), lx.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        params: &Tensor,
+        _y: &Tensor,
+        dy: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let packed = x.apply_op3_no_bwd(
+            params,
+            &dy.contiguous()?,
+            &BlockBackward {
+                dims: self.dims,
+                layout: self.layout,
+                eps: self.eps,
+                saved: self.saved.clone(),
+            },
+        )?;
+        let n = x.elem_count();
+        let dx = packed.narrow(0, 0, n)?.reshape(x.shape())?;
+        let dp = packed.narrow(0, n, params.elem_count())?;
+        Ok((Some(dx), Some(dp)))
+    }
+}
+
+/// `(x, params, dy) -> [dx (flat) | dparams]`.
+struct BlockBackward {
+    dims: Dims,
+    layout: Packing,
+    eps: f32,
+    saved: Arc<Mutex<Option<Saved>>>,
+}
+
+impl CustomOp3 for BlockBackward {
+    fn name(&self) -> &'static str {
+        "madt-transformer-block-bwd"
+    }
+
+    fn cpu_fwd(
+        &self,
+        sx: &CpuStorage,
+        lx: &Layout,
+        sp: &CpuStorage,
+        lp: &Layout,
+        sdy: &CpuStorage,
+        ldy: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let x = f32_slice(sx, lx, self.name())?;
+        let flat = f32_slice(sp, lp, self.name())?;
+        let dy = f32_slice(sdy, ldy, self.name())?;
+        let guard = self.saved.lock().expect("no panic while holding it");
+        let Some(s) = guard.as_ref() else {
+            bail!("{}: the forward's activations are missing", self.name())
+        };
+        let Dims { b, t, d, .. } = self.dims;
+        let (h, m) = (self.layout.h, b * t);
+        let [ln1_w, _, qkv_w, _, proj_w, _, ln2_w, _, fc1_w, _, fc2_w, _] = self.layout.split(flat);
+        let mut out = vec![0f32; m * d + flat.len()];
+        let (dx, dp) = out.split_at_mut(m * d);
+        let [
+            dln1_w,
+            dln1_b,
+            dqkv_w,
+            dqkv_b,
+            dproj_w,
+            dproj_b,
+            dln2_w,
+            dln2_b,
+            dfc1_w,
+            dfc1_b,
+            dfc2_w,
+            dfc2_b,
+        ] = self.layout.split_mut(dp);
+
+        // y = x2 + fc2(gelu(fc1(ln2(x2)))).
+        linear::weight_grad_into(dy, &s.g, d, dfc2_w, false);
+        linear::column_sums_into(dy, dfc2_b);
+        let mut dg = vec![0f32; m * h];
+        linear::input_grad_into(dy, fc2_w, d, &mut dg);
+        let mut dz = vec![0f32; m * h];
+        gelu::backward_into(&s.z, &dg, &mut dz);
+        drop(dg);
+        linear::weight_grad_into(&dz, &s.h2, h, dfc1_w, false);
+        linear::column_sums_into(&dz, dfc1_b);
+        let mut dh = vec![0f32; m * d];
+        linear::input_grad_into(&dz, fc1_w, h, &mut dh);
+        drop(dz);
+        let mut dx2 = vec![0f32; m * d];
+        layer_norm::backward_into(&s.x2, ln2_w, &dh, self.eps, &mut dx2, dln2_w, dln2_b);
+        add_into(&mut dx2, dy);
+
+        // x2 = x + proj(attention(qkv(ln1(x)))).
+        linear::weight_grad_into(&dx2, &s.att, d, dproj_w, false);
+        linear::column_sums_into(&dx2, dproj_b);
+        let mut datt = vec![0f32; m * d];
+        linear::input_grad_into(&dx2, proj_w, d, &mut datt);
+        let mut dqkv = vec![0f32; m * 3 * d];
+        attention::backward_into(&s.qkv, &datt, self.dims, &mut dqkv);
+        drop(datt);
+        linear::weight_grad_into(&dqkv, &s.h1, 3 * d, dqkv_w, false);
+        linear::column_sums_into(&dqkv, dqkv_b);
+        linear::input_grad_into(&dqkv, qkv_w, 3 * d, &mut dh);
+        drop(dqkv);
+        layer_norm::backward_into(x, ln1_w, &dh, self.eps, dx, dln1_w, dln1_b);
+        add_into(dx, &dx2);
+        Ok((CpuStorage::F32(out), Shape::from(m * d + flat.len())))
+    }
+}
+
+/// One pre-LN transformer block `x2 = x + proj(attn(qkv(ln1(x))))`,
+/// `y = x2 + fc2(gelu(fc1(ln2(x2))))` as a single op with a backward for `x` and every
+/// variable in `w`. Matches the same block composed of the separate kernels.
+///
+/// # Shapes
+/// - `x`: `[batch, tokens, d]` f32
+/// - `w`: `ln1`, `ln2` `[d]`; `qkv` `[3d, d]`, `[3d]`; `proj` `[d, d]`, `[d]`;
+///   `fc1` `[h, d]`, `[h]`; `fc2` `[d, h]`, `[d]`
+/// - output: `[batch, tokens, d]`
+pub fn transformer_block(x: &Tensor, w: &BlockWeights, n_heads: usize, eps: f32) -> Result<Tensor> {
+    let (b, t, d) = x.dims3()?;
+    if n_heads == 0 || d % n_heads != 0 || t == 0 {
+        bail!("transformer_block: {n_heads} heads for width {d} over {t} tokens");
+    }
+    let h = w.fc1.0.dim(0)?;
+    let layout = Packing { d, h };
+    let vars = [
+        w.ln1.0, w.ln1.1, w.qkv.0, w.qkv.1, w.proj.0, w.proj.1, w.ln2.0, w.ln2.1, w.fc1.0, w.fc1.1,
+        w.fc2.0, w.fc2.1,
+    ];
+    for (v, n) in vars.iter().zip(layout.lengths()) {
+        if v.elem_count() != n {
+            bail!(
+                "transformer_block: a variable of shape {:?} where {n} values were expected",
+                v.dims()
+            );
+        }
+    }
+    let flat = Tensor::cat(
+        &vars
+            .iter()
+            .map(|v| v.flatten_all())
+            .collect::<Result<Vec<_>>>()?,
+        0,
+    )?;
+    x.contiguous()?.apply_op2(
+        &flat,
+        BlockOp {
+            dims: Dims::new(b, t, d, n_heads),
+            layout,
+            eps,
+            saved: Arc::new(Mutex::new(None)),
+        },
+    )
+}
