@@ -9,6 +9,15 @@ static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 use so2_madt::cli::{Cli, run};
 
 fn main() -> std::process::ExitCode {
+    // candle 0.11 runs its element-wise ops on a pool of its own whose workers spin after
+    // each op, beside the rayon pool that the fused kernels and GEMMs use: on few cores the
+    // spinning takes their time (`bench transformer`'s step at T 120, D 32 ran 15-25 % faster
+    // without it, the same at T 60, D 64). Unless the user chose, candle's pool gets no
+    // extra worker.
+    if std::env::var_os("CANDLE_NUM_THREADS").is_none() {
+        // SAFETY: the first statement of main, before any other thread exists.
+        unsafe { std::env::set_var("CANDLE_NUM_THREADS", "1") };
+    }
     let cli = Cli::parse();
     let mut stdout = std::io::stdout().lock();
     match run(cli, &mut stdout) {
