@@ -68,6 +68,9 @@ impl Block {
         let y = match k {
             Kernels::Fused => {
                 let (ln1, ln2) = (self.ln1.parts(), self.ln2.parts());
+                if ln1.2 != ln2.2 {
+                    candle_core::bail!("the fused block takes one epsilon for both layer norms");
+                }
                 let w = kernels::BlockWeights {
                     ln1: (ln1.0, ln1.1),
                     qkv: weight_and_bias(&self.qkv)?,

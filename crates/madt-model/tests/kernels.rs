@@ -345,6 +345,19 @@ fn bad_inputs_are_errors() {
         .is_err(),
         "3 heads for width 4"
     );
+    let fc2_transposed = kernels::BlockWeights {
+        fc2: (&v[9], &v[12]),
+        ..w
+    };
+    assert!(
+        kernels::transformer_block(&v[0], &fc2_transposed, 2, 1e-5).is_err(),
+        "fc2's weight [h, d] where [d, h] is expected"
+    );
+    let no_width = Tensor::zeros((1, 3, 0), DType::F32, &dev).unwrap();
+    assert!(
+        kernels::transformer_block(&no_width, &w, 1, 1e-5).is_err(),
+        "width 0"
+    );
     let x5 = Tensor::zeros((4, 5), DType::F32, &dev).unwrap();
     assert!(
         kernels::linear(&x5, &w35, &w0).is_err(),

@@ -231,6 +231,9 @@ impl CustomOp3 for BlockBackward {
         };
         let Dims { b, t, d, .. } = self.dims;
         let (h, m) = (self.layout.h, b * t);
+        if x.len() != m * d || dy.len() != m * d || flat.len() != self.layout.total() {
+            bail!("{}: inputs do not match the block's sizes", self.name());
+        }
         let [ln1_w, _, qkv_w, _, proj_w, _, ln2_w, _, fc1_w, _, fc2_w, _] = self.layout.split(flat);
         let mut out = vec![0f32; m * d + flat.len()];
         let (dx, dp) = out.split_at_mut(m * d);
@@ -295,7 +298,7 @@ impl CustomOp3 for BlockBackward {
 /// - output: `[batch, tokens, d]`
 pub fn transformer_block(x: &Tensor, w: &BlockWeights, n_heads: usize, eps: f32) -> Result<Tensor> {
     let (b, t, d) = x.dims3()?;
-    if n_heads == 0 || d % n_heads != 0 || t == 0 {
+    if n_heads == 0 || d == 0 || d % n_heads != 0 || t == 0 {
         bail!("transformer_block: {n_heads} heads for width {d} over {t} tokens");
     }
     let h = w.fc1.0.dim(0)?;
@@ -304,10 +307,24 @@ pub fn transformer_block(x: &Tensor, w: &BlockWeights, n_heads: usize, eps: f32)
         w.ln1.0, w.ln1.1, w.qkv.0, w.qkv.1, w.proj.0, w.proj.1, w.ln2.0, w.ln2.1, w.fc1.0, w.fc1.1,
         w.fc2.0, w.fc2.1,
     ];
-    for (v, n) in vars.iter().zip(layout.lengths()) {
-        if v.elem_count() != n {
+    let shapes: [&[usize]; 12] = [
+        &[d],
+        &[d],
+        &[3 * d, d],
+        &[3 * d],
+        &[d, d],
+        &[d],
+        &[d],
+        &[d],
+        &[h, d],
+        &[h],
+        &[d, h],
+        &[d],
+    ];
+    for (v, shape) in vars.iter().zip(shapes) {
+        if v.dims() != shape {
             bail!(
-                "transformer_block: a variable of shape {:?} where {n} values were expected",
+                "transformer_block: a variable of shape {:?} where {shape:?} was expected",
                 v.dims()
             );
         }

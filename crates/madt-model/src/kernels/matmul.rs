@@ -63,11 +63,19 @@ impl<'a> View<'a> {
     }
 
     /// Whether every element it names lies inside `data`.
+    /// Whether every element it names lies inside `data` (checked arithmetic: a wrapped sum
+    /// would let the unsafe GEMM call reach outside), and its strides fit in `isize`.
     fn in_bounds(&self) -> bool {
-        self.rows == 0
-            || self.cols == 0
-            || (self.rows - 1) * self.row_stride + (self.cols - 1) * self.col_stride
-                < self.data.len()
+        if self.rows == 0 || self.cols == 0 {
+            return true;
+        }
+        let last = (self.rows - 1)
+            .checked_mul(self.row_stride)
+            .zip((self.cols - 1).checked_mul(self.col_stride))
+            .and_then(|(r, c)| r.checked_add(c));
+        last.is_some_and(|last| last < self.data.len())
+            && self.row_stride <= isize::MAX as usize
+            && self.col_stride <= isize::MAX as usize
     }
 }
 
@@ -93,7 +101,13 @@ pub(super) fn gemm_strided(
     assert!(
         b.rows == k
             && n <= dst_row_stride
-            && (m == 0 || n == 0 || (m - 1) * dst_row_stride + n <= dst.len())
+            && (m == 0
+                || n == 0
+                || (m - 1)
+                    .checked_mul(dst_row_stride)
+                    .and_then(|r| r.checked_add(n))
+                    .is_some_and(|end| end <= dst.len()))
+            && dst_row_stride <= isize::MAX as usize
             && a.in_bounds()
             && b.in_bounds(),
         "gemm_strided: operand shapes checked by the callers"
@@ -117,9 +131,9 @@ pub(super) fn gemm_strided(
     } else {
         Parallelism::None
     };
-    // SAFETY: the assert above keeps every element the strides name inside its slice, `dst`
-    // is exclusively borrowed and does not alias `a` or `b`, and all strides fit in `isize`
-    // because they index slices.
+    // SAFETY: the assert above keeps every element the strides name inside its slice and
+    // every stride within `isize`; `dst` is exclusively borrowed and does not alias `a` or
+    // `b`.
     unsafe {
         gemm::gemm(
             m,

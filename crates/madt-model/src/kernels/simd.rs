@@ -32,7 +32,8 @@ pub(super) use multiversion;
 
 /// `e^x` in f32 to about 2 ulp, branch-free so that loops over it vectorise: Cody-Waite
 /// reduction `x = n ln2 + r`, `|r| <= ln2 / 2`, Cephes' degree-6 polynomial for `e^r`, and
-/// `2^n` built in the exponent bits. Underflows to exactly 0 below -87.3 (so `e^-inf = 0`).
+/// `2^n` built in the exponent bits. Underflows to exactly 0 below -87.3 (so `e^-inf = 0`);
+/// inputs above 88.3 are clamped there (the kernels call it on `x <= 0`).
 #[inline(always)]
 pub(super) fn exp(x: f32) -> f32 {
     const LOG2_E: f32 = std::f32::consts::LOG2_E;
@@ -55,7 +56,7 @@ pub(super) fn exp(x: f32) -> f32 {
     let e = p * r * r + r + 1.0;
     // 2^n from the exponent bits. n + 127 is read off the mantissa of 2^23 + n + 127 rather
     // than by `as i32`, whose saturating conversion the compiler does one lane at a time.
-    // n = 128 (x near 88.3) would overflow the exponent field; 2^127 e^r stays finite.
+    // The `min` keeps the exponent field finite at the clamp's upper edge.
     const TWO_23: f32 = 8_388_608.0;
     let biased = (n.min(127.0) + (TWO_23 + 127.0)).to_bits() - TWO_23.to_bits();
     let scale = f32::from_bits(biased << 23);
