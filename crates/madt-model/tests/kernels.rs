@@ -178,16 +178,20 @@ fn reference_block(v: &[Tensor], heads: usize) -> Tensor {
     (&x2 + reference::linear(&g, &v[11], &v[12]).unwrap()).unwrap()
 }
 
-fn fused_block(v: &[Tensor], heads: usize) -> Tensor {
-    let w = kernels::BlockWeights {
+/// The block weights among [`block_vars`]'s tensors.
+fn block_weights(v: &[Tensor]) -> kernels::BlockWeights<'_> {
+    kernels::BlockWeights {
         ln1: (&v[1], &v[2]),
         qkv: (&v[3], &v[4]),
         proj: (&v[5], &v[6]),
         ln2: (&v[7], &v[8]),
         fc1: (&v[9], &v[10]),
         fc2: (&v[11], &v[12]),
-    };
-    kernels::transformer_block(&v[0], &w, heads, 1e-5).unwrap()
+    }
+}
+
+fn fused_block(v: &[Tensor], heads: usize) -> Tensor {
+    kernels::transformer_block(&v[0], &block_weights(v), heads, 1e-5).unwrap()
 }
 
 proptest! {
@@ -321,12 +325,8 @@ fn bad_inputs_are_errors() {
         .map(|v| v.as_tensor().clone())
         .collect();
     let w = kernels::BlockWeights {
-        ln1: (&v[1], &v[2]),
-        qkv: (&v[3], &v[4]),
-        proj: (&v[5], &v[6]),
-        ln2: (&v[7], &v[8]),
-        fc1: (&v[9], &v[10]),
         fc2: (&v[11], &v[11]),
+        ..block_weights(&v)
     };
     assert!(
         kernels::transformer_block(&v[0], &w, 2, 1e-5).is_err(),
