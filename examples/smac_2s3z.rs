@@ -5,7 +5,7 @@
 //! offline (`configs/pretrain-2s3z.toml`, 2 epochs), evaluate it, fine-tune it online
 //! (`configs/finetune-2s3z.toml`, 10 iterations), evaluate again, and write the report
 //! directory `runs/smac_2s3z/` (configs, both stages' metrics, `report.json`, `summary.md`,
-//! learning curves as SVG and PNG). About 8 minutes on 2 cores.
+//! learning curves as SVG and PNG). About 2 minutes on 2 cores once built.
 //!
 //! `-- --out DIR` writes elsewhere; `-- --quick` runs a minute-long version (tiny data, one
 //! short epoch, two iterations) to check the pipeline, not to measure it.
