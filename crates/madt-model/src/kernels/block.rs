@@ -41,10 +41,27 @@ struct Packing {
 }
 
 impl Packing {
-    /// Lengths in packing order: ln1 w, b; qkv w, b; proj w, b; ln2 w, b; fc1 w, b; fc2 w, b.
-    fn lengths(self) -> [usize; 12] {
+    /// Shapes in packing order: ln1 w, b; qkv w, b; proj w, b; ln2 w, b; fc1 w, b; fc2 w, b.
+    fn shapes(self) -> [Vec<usize>; 12] {
         let (d, h) = (self.d, self.h);
-        [d, d, 3 * d * d, 3 * d, d * d, d, d, d, h * d, h, d * h, d]
+        [
+            vec![d],
+            vec![d],
+            vec![3 * d, d],
+            vec![3 * d],
+            vec![d, d],
+            vec![d],
+            vec![d],
+            vec![d],
+            vec![h, d],
+            vec![h],
+            vec![d, h],
+            vec![d],
+        ]
+    }
+
+    fn lengths(self) -> [usize; 12] {
+        self.shapes().map(|s| s.iter().product())
     }
 
     fn total(self) -> usize {
@@ -307,22 +324,8 @@ pub fn transformer_block(x: &Tensor, w: &BlockWeights, n_heads: usize, eps: f32)
         w.ln1.0, w.ln1.1, w.qkv.0, w.qkv.1, w.proj.0, w.proj.1, w.ln2.0, w.ln2.1, w.fc1.0, w.fc1.1,
         w.fc2.0, w.fc2.1,
     ];
-    let shapes: [&[usize]; 12] = [
-        &[d],
-        &[d],
-        &[3 * d, d],
-        &[3 * d],
-        &[d, d],
-        &[d],
-        &[d],
-        &[d],
-        &[h, d],
-        &[h],
-        &[d, h],
-        &[d],
-    ];
-    for (v, shape) in vars.iter().zip(shapes) {
-        if v.dims() != shape {
+    for (v, shape) in vars.iter().zip(layout.shapes()) {
+        if v.dims() != shape.as_slice() {
             bail!(
                 "transformer_block: a variable of shape {:?} where {shape:?} was expected",
                 v.dims()
