@@ -106,11 +106,25 @@ struct Saved {
     g: Vec<f32>,
 }
 
+/// The block's sizes, epsilon and the activations its forward keeps; the backward op holds a
+/// clone (the same `saved`).
+#[derive(Clone)]
 struct BlockOp {
     dims: Dims,
     layout: Packing,
     eps: f32,
     saved: Arc<Mutex<Option<Saved>>>,
+}
+
+impl BlockOp {
+    /// Checks that activations of `x_len` values and `flat_len` parameters fit this block.
+    fn check_sizes(&self, op: &str, x_len: usize, flat_len: usize) -> Result<()> {
+        let Dims { b, t, d, .. } = self.dims;
+        if x_len != b * t * d || flat_len != self.layout.total() {
+            bail!("{op}: inputs do not match the block's sizes");
+        }
+        Ok(())
+    }
 }
 
 /// `dst += src`, on the rayon pool.
@@ -151,11 +165,9 @@ impl CustomOp2 for BlockOp {
     ) -> Result<(CpuStorage, Shape)> {
         let x = f32_slice(sx, lx, self.name())?;
         let flat = f32_slice(sp, lp, self.name())?;
+        self.check_sizes(self.name(), x.len(), flat.len())?;
         let Dims { b, t, d, .. } = self.dims;
         let h = self.layout.h;
-        if lx.dims() != [b, t, d] || flat.len() != self.layout.total() {
-            bail!("{}: inputs do not match the block's sizes", self.name());
-        }
         let [
             ln1_w,
             ln1_b,
@@ -200,16 +212,7 @@ impl CustomOp2 for BlockOp {
         _y: &Tensor,
         dy: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        let packed = x.apply_op3_no_bwd(
-            params,
-            &dy.contiguous()?,
-            &BlockBackward {
-                dims: self.dims,
-                layout: self.layout,
-                eps: self.eps,
-                saved: self.saved.clone(),
-            },
-        )?;
+        let packed = x.apply_op3_no_bwd(params, &dy.contiguous()?, &BlockBackward(self.clone()))?;
         let n = x.elem_count();
         let dx = packed.narrow(0, 0, n)?.reshape(x.shape())?;
         let dp = packed.narrow(0, n, params.elem_count())?;
@@ -218,12 +221,7 @@ impl CustomOp2 for BlockOp {
 }
 
 /// `(x, params, dy) -> [dx (flat) | dparams]`.
-struct BlockBackward {
-    dims: Dims,
-    layout: Packing,
-    eps: f32,
-    saved: Arc<Mutex<Option<Saved>>>,
-}
+struct BlockBackward(BlockOp);
 
 impl CustomOp3 for BlockBackward {
     fn name(&self) -> &'static str {
@@ -242,16 +240,17 @@ impl CustomOp3 for BlockBackward {
         let x = f32_slice(sx, lx, self.name())?;
         let flat = f32_slice(sp, lp, self.name())?;
         let dy = f32_slice(sdy, ldy, self.name())?;
-        let guard = self.saved.lock().expect("no panic while holding it");
+        let block = &self.0;
+        block.check_sizes(self.name(), x.len(), flat.len())?;
+        block.check_sizes(self.name(), dy.len(), flat.len())?;
+        let guard = block.saved.lock().expect("no panic while holding it");
         let Some(s) = guard.as_ref() else {
             bail!("{}: the forward's activations are missing", self.name())
         };
-        let Dims { b, t, d, .. } = self.dims;
-        let (h, m) = (self.layout.h, b * t);
-        if x.len() != m * d || dy.len() != m * d || flat.len() != self.layout.total() {
-            bail!("{}: inputs do not match the block's sizes", self.name());
-        }
-        let [ln1_w, _, qkv_w, _, proj_w, _, ln2_w, _, fc1_w, _, fc2_w, _] = self.layout.split(flat);
+        let Dims { b, t, d, .. } = block.dims;
+        let (h, m) = (block.layout.h, b * t);
+        let [ln1_w, _, qkv_w, _, proj_w, _, ln2_w, _, fc1_w, _, fc2_w, _] =
+            block.layout.split(flat);
         let mut out = vec![0f32; m * d + flat.len()];
         let (dx, dp) = out.split_at_mut(m * d);
         let [
@@ -267,7 +266,7 @@ impl CustomOp3 for BlockBackward {
             dfc1_b,
             dfc2_w,
             dfc2_b,
-        ] = self.layout.split_mut(dp);
+        ] = block.layout.split_mut(dp);
 
         // y = x2 + fc2(gelu(fc1(ln2(x2)))).
         linear::weight_grad_into(dy, &s.g, d, dfc2_w, false);
@@ -283,7 +282,7 @@ impl CustomOp3 for BlockBackward {
         linear::input_grad_into(&dz, fc1_w, h, &mut dh);
         drop(dz);
         let mut dx2 = vec![0f32; m * d];
-        layer_norm::backward_into(&s.x2, ln2_w, &dh, self.eps, &mut dx2, dln2_w, dln2_b);
+        layer_norm::backward_into(&s.x2, ln2_w, &dh, block.eps, &mut dx2, dln2_w, dln2_b);
         add_into(&mut dx2, dy);
 
         // x2 = x + proj(attention(qkv(ln1(x)))).
@@ -292,13 +291,13 @@ impl CustomOp3 for BlockBackward {
         let mut datt = vec![0f32; m * d];
         linear::input_grad_into(&dx2, proj_w, d, &mut datt);
         let mut dqkv = vec![0f32; m * 3 * d];
-        attention::backward_into(&s.qkv, &datt, self.dims, &mut dqkv);
+        attention::backward_into(&s.qkv, &datt, block.dims, &mut dqkv);
         drop(datt);
         linear::weight_grad_into(&dqkv, &s.h1, 3 * d, dqkv_w, false);
         linear::column_sums_into(&dqkv, dqkv_b);
         linear::input_grad_into(&dqkv, qkv_w, 3 * d, &mut dh);
         drop(dqkv);
-        layer_norm::backward_into(x, ln1_w, &dh, self.eps, dx, dln1_w, dln1_b);
+        layer_norm::backward_into(x, ln1_w, &dh, block.eps, dx, dln1_w, dln1_b);
         add_into(dx, &dx2);
         Ok((CpuStorage::F32(out), Shape::from(m * d + flat.len())))
     }
