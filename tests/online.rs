@@ -83,6 +83,19 @@ fn mappo_and_mappo_l_run_through_the_binary() {
         None,
     );
     assert!(!ok && err.contains("fuel"), "{err}");
+
+    // So is an entropy target that is not a positive number of nats.
+    let (ok, _, err) = so2_madt(
+        &[
+            "train-mappo",
+            "--config",
+            c,
+            "--set",
+            "ppo.entropy_target=-1.0",
+        ],
+        None,
+    );
+    assert!(!ok && err.contains("ppo.entropy_target"), "{err}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
