@@ -1,13 +1,14 @@
 //! What lets the kernels' loops use the CPU's vector units: a dispatcher that recompiles a
-//! kernel body for AVX2 and FMA when the CPU has them, and an `exp` the compiler can
-//! vectorise (libm's is a call per element).
+//! kernel body for AVX2 and FMA and for AVX-512 when the CPU has them, and an `exp` the
+//! compiler can vectorise (libm's is a call per element).
 
-/// Defines a function whose body is compiled twice, as built and for AVX2 and FMA, the
-/// second chosen at run time when the CPU has them.
+/// Defines a function whose body is compiled three times, as built, for AVX2 and FMA, and for
+/// AVX-512, the widest the CPU has chosen at run time.
 ///
 /// The build targets baseline x86-64 (SSE2: 4-wide vectors, no fused multiply-add) so that
-/// its binaries run anywhere. Helpers the body calls are `#[inline(always)]` so that they are
-/// compiled with it. (A closure handed to a `#[target_feature]` function is not enough: it is
+/// its binaries run anywhere. AVX-512 doubles the lanes again for the element-wise kernels
+/// (GELU, layer norm, the softmax's `exp`); its target features are stable since Rust 1.89.
+/// Helpers the body calls are `#[inline(always)]` so that they are compiled with it. (A closure handed to a `#[target_feature]` function is not enough: it is
 /// called from both paths, so the compiler keeps one copy, without the features.)
 macro_rules! multiversion {
     ($(#[$meta:meta])* $vis:vis fn $name:ident($($arg:ident: $ty:ty),* $(,)?) $body:block) => {
@@ -15,8 +16,19 @@ macro_rules! multiversion {
         $vis fn $name($($arg: $ty),*) {
             #[cfg(target_arch = "x86_64")]
             {
+                #[target_feature(enable = "avx512f,avx512vl,avx512bw,avx512dq,avx2,fma")]
+                fn avx512($($arg: $ty),*) $body
                 #[target_feature(enable = "avx2,fma")]
                 fn avx2_fma($($arg: $ty),*) $body
+                if std::arch::is_x86_feature_detected!("avx512f")
+                    && std::arch::is_x86_feature_detected!("avx512vl")
+                    && std::arch::is_x86_feature_detected!("avx512bw")
+                    && std::arch::is_x86_feature_detected!("avx512dq")
+                {
+                    // SAFETY: the CPU has the features `avx512` is compiled for (every
+                    // AVX-512 CPU also has AVX2 and FMA).
+                    return unsafe { avx512($($arg),*) };
+                }
                 if std::arch::is_x86_feature_detected!("avx2")
                     && std::arch::is_x86_feature_detected!("fma")
                 {
