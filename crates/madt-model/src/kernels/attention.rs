@@ -5,7 +5,7 @@ use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tenso
 use rayon::prelude::*;
 
 use super::matmul::{View, gemm_strided};
-use super::simd::{exp, multiversion, weighted_rows};
+use super::simd::{exp, multiversion};
 use super::{dot, f32_slice, max, sum};
 
 #[derive(Clone, Copy)]
@@ -13,12 +13,12 @@ pub(super) struct Dims {
     pub(super) b: usize,
     pub(super) t: usize,
     pub(super) d: usize,
-    h: usize,
+    pub(super) h: usize,
     dh: usize,
     /// `t` rounded up to whole vectors: the row length of the per-head scratch, so that every
     /// loop over key positions runs in whole vectors (a scalar tail per query row would cost
     /// as much as the vector body for short rows).
-    tp: usize,
+    pub(super) tp: usize,
 }
 
 /// Floats per vector register the padding rounds to (AVX2).
@@ -55,127 +55,119 @@ impl Dims {
     }
 }
 
-/// Per-(batch, head) scratch: this head's queries `[T, dh]`, keys and values `[Tp, dh]` and
-/// transposed `[dh, Tp]`, and the causal probabilities `[T, Tp]` (rows padded with zeros).
+/// Per-(batch, head) scratch: the causal probabilities `P` and the backward's score
+/// gradients `dS`, `[T, Tp]` each.
 ///
-/// Each product takes the layout in which it is a vector-matrix product over contiguous
-/// rows ([`weighted_rows`]): the scores `q_i K^T` and score gradients `dy_i V^T` of one query
-/// row read the transposed keys and values, the sums over keys `p_i V` and `ds_i K` the
-/// row-major ones. Query row `i` works on its first `round_up(i + 1, 8)` keys; the padding
-/// keys get probability exactly 0, so they add nothing.
+/// The products are GEMMs on strided views of `qkv`, `dy` and these buffers: `S = Q K^T` and
+/// `dP = dY V^T` over every key (a GEMM does the full square faster than a loop does the
+/// causal half), `P V`, `dS K`, `dS^T Q` and `P^T dY` over the first `T` columns. The
+/// row-wise softmax and score gradients of query row `i` run over its first
+/// `round_up(i + 1, 8)` columns, in whole vectors; columns past `i` end up exactly 0, so the
+/// GEMMs that read them add nothing from above the diagonal.
 struct Head {
-    q: Vec<f32>,
-    k: Vec<f32>,
-    v: Vec<f32>,
-    kt: Vec<f32>,
-    vt: Vec<f32>,
     p: Vec<f32>,
-    /// The backward's score gradients `dS`, laid out as `p`.
     ds: Vec<f32>,
 }
 
 impl Head {
     fn new(dm: Dims) -> Self {
-        let n = dm.tp * dm.dh;
         Self {
-            q: vec![0.0; dm.t * dm.dh],
-            k: vec![0.0; n],
-            v: vec![0.0; n],
-            kt: vec![0.0; n],
-            vt: vec![0.0; n],
             p: vec![0.0; dm.t * dm.tp],
             ds: vec![0.0; dm.t * dm.tp],
         }
     }
+}
 
-    /// Keys query row `i` computes with: its `i + 1` causal ones and padding.
-    #[inline(always)]
-    fn span(i: usize) -> usize {
-        (i + 1).next_multiple_of(PAD)
-    }
+/// Columns query row `i` computes with: its `i + 1` causal ones and padding.
+#[inline(always)]
+fn span(i: usize) -> usize {
+    (i + 1).next_multiple_of(PAD)
+}
 
-    /// Loads head `h` of one batch row of qkv and computes the causal softmax probabilities.
-    #[inline(always)]
-    fn load(&mut self, qkv: &[f32], h: usize, dm: Dims) {
-        let (t, tp, d, dh) = (dm.t, dm.tp, dm.d, dm.dh);
-        for i in 0..t {
-            let row = &qkv[i * 3 * d..(i + 1) * 3 * d];
-            let (q, k, v) = (
-                &row[h * dh..(h + 1) * dh],
-                &row[d + h * dh..d + (h + 1) * dh],
-                &row[2 * d + h * dh..2 * d + (h + 1) * dh],
-            );
-            self.q[i * dh..(i + 1) * dh].copy_from_slice(q);
-            self.k[i * dh..(i + 1) * dh].copy_from_slice(k);
-            self.v[i * dh..(i + 1) * dh].copy_from_slice(v);
-            for c in 0..dh {
-                self.kt[c * tp + i] = k[c];
-                self.vt[c * tp + i] = v[c];
-            }
-        }
-        let scale = 1.0 / (dh as f32).sqrt();
-        for i in 0..t {
-            let s = &mut self.p[i * tp..i * tp + Self::span(i)];
-            weighted_rows(&self.q[i * dh..(i + 1) * dh], &self.kt, tp, s);
-            s[i + 1..].fill(f32::NEG_INFINITY);
-            let m = max(s);
-            s.iter_mut().for_each(|x| *x = exp(scale * (*x - m)));
-            let inv = 1.0 / sum(s);
-            s.iter_mut().for_each(|x| *x *= inv);
-        }
+/// Head `h`'s queries, keys and values in one batch row of `qkv [T, 3d]`: `[T, dh]` views.
+fn qkv_views(qkv: &[f32], h: usize, dm: Dims) -> [View<'_>; 3] {
+    let (t, d, dh) = (dm.t, dm.d, dm.dh);
+    [0, d, 2 * d].map(|at| View::strided(qkv, at + h * dh, t, dh, 3 * d))
+}
+
+/// `p [T, Tp]` = the causal softmax probabilities of head `h` of one batch row.
+#[inline(always)]
+fn probabilities(p: &mut [f32], qkv: &[f32], h: usize, dm: Dims) {
+    let tp = dm.tp;
+    let [q, k, _] = qkv_views(qkv, h, dm);
+    gemm_strided(p, tp, q, k.t(), false, false);
+    let scale = 1.0 / (dm.dh as f32).sqrt();
+    for (i, row) in p.chunks_exact_mut(tp).enumerate() {
+        let (s, rest) = row.split_at_mut(span(i));
+        s[i + 1..].fill(f32::NEG_INFINITY);
+        let m = max(s);
+        s.iter_mut().for_each(|x| *x = exp(scale * (*x - m)));
+        let inv = 1.0 / sum(s);
+        s.iter_mut().for_each(|x| *x *= inv);
+        // The GEMM's scores past the span (keys after this query).
+        rest.fill(0.0);
     }
 }
 
 multiversion! {
-    /// One batch row of the forward: `y [T, d]` from `qkv [T, 3d]`.
-    fn attend(head: &mut Head, y: &mut [f32], qkv: &[f32], dm: Dims) {
+    /// One batch row of the forward: `y [T, d]` from `qkv [T, 3d]`; the probabilities of
+    /// every head go to `saved [H, T, Tp]` when given (for the backward), else to scratch.
+    fn attend(head: &mut Head, y: &mut [f32], qkv: &[f32], saved: Option<&mut [f32]>, dm: Dims) {
         let (t, tp, d, dh) = (dm.t, dm.tp, dm.d, dm.dh);
+        let mut saved = saved;
         for h in 0..dm.h {
-            head.load(qkv, h, dm);
-            let p = View::new(&head.p, t, tp);
-            let v = View::new(&head.v, tp, dh);
+            let p = match saved.as_deref_mut() {
+                Some(all) => &mut all[h * t * tp..(h + 1) * t * tp],
+                None => &mut head.p[..],
+            };
+            probabilities(p, qkv, h, dm);
+            let [_, _, v] = qkv_views(qkv, h, dm);
+            let p = View::strided(p, 0, t, t, tp);
             gemm_strided(&mut y[h * dh..], d, p, v, false, false);
         }
     }
 }
 
 multiversion! {
-    /// One batch row of the backward: `dqkv [T, 3d]` from `qkv [T, 3d]` and `dy [T, d]`.
+    /// One batch row of the backward: `dqkv [T, 3d]` from `qkv [T, 3d]` and `dy [T, d]`,
+    /// with the forward's probabilities `saved [H, T, Tp]` or, without them, recomputed.
     fn attend_backward(
         head: &mut Head,
         dqkv: &mut [f32],
         qkv: &[f32],
         dy: &[f32],
+        saved: Option<&[f32]>,
         dm: Dims,
     ) {
         let (t, tp, d, dh) = (dm.t, dm.tp, dm.d, dm.dh);
         let scale = 1.0 / (dh as f32).sqrt();
         for h in 0..dm.h {
-            head.load(qkv, h, dm);
-            for i in 0..t {
-                let dyi = &dy[i * d + h * dh..i * d + (h + 1) * dh];
-                let span = Head::span(i);
-                let p = &head.p[i * tp..i * tp + span];
-                // dP_ij = dy_i . v_j; dS_ij = P_ij (dP_ij - sum_j P_ij dP_ij).
-                let ds = &mut head.ds[i * tp..i * tp + span];
-                weighted_rows(dyi, &head.vt, tp, ds);
+            let p: &[f32] = match saved {
+                Some(all) => &all[h * t * tp..(h + 1) * t * tp],
+                None => {
+                    probabilities(&mut head.p, qkv, h, dm);
+                    &head.p
+                }
+            };
+            let [q, k, v] = qkv_views(qkv, h, dm);
+            let dy_h = View::strided(dy, h * dh, t, dh, d);
+            // dP = dY V^T; dS_ij = P_ij (dP_ij - sum_j P_ij dP_ij) / sqrt(dh).
+            gemm_strided(&mut head.ds, tp, dy_h, v.t(), false, false);
+            for (i, (ds, p)) in head.ds.chunks_exact_mut(tp).zip(p.chunks_exact(tp)).enumerate() {
+                let (ds, rest) = ds.split_at_mut(span(i));
+                let p = &p[..span(i)];
                 let weighted = dot(p, ds);
                 for (s, &pj) in ds.iter_mut().zip(p) {
                     *s = pj * (*s - weighted) * scale;
                 }
+                rest.fill(0.0);
             }
-            // dQ = dS K, dK = dS^T Q and dV = P^T dY (dS and P are zero above the diagonal)
-            // as GEMMs straight into this head's columns of dqkv.
-            let ds_m = View::new(&head.ds, t, tp);
-            let k = View::new(&head.k, tp, dh);
-            gemm_strided(&mut dqkv[h * dh..], 3 * d, ds_m, k, false, false);
-            let p_t = View::new(&head.p, t, tp).t();
-            let ds_t = View::new(&head.ds, t, tp).t();
-            let (p_t, ds_t) = (p_t.first_rows(t), ds_t.first_rows(t));
-            let q = View::new(&head.q, t, dh);
-            let dy_h = View::strided(dy, h * dh, t, dh, d);
-            gemm_strided(&mut dqkv[d + h * dh..], 3 * d, ds_t, q, false, false);
-            gemm_strided(&mut dqkv[2 * d + h * dh..], 3 * d, p_t, dy_h, false, false);
+            // dQ = dS K, dK = dS^T Q and dV = P^T dY straight into this head's columns.
+            let ds = View::strided(&head.ds, 0, t, t, tp);
+            let p = View::strided(p, 0, t, t, tp);
+            gemm_strided(&mut dqkv[h * dh..], 3 * d, ds, k, false, false);
+            gemm_strided(&mut dqkv[d + h * dh..], 3 * d, ds.t(), q, false, false);
+            gemm_strided(&mut dqkv[2 * d + h * dh..], 3 * d, p.t(), dy_h, false, false);
         }
     }
 }
@@ -185,34 +177,66 @@ multiversion! {
     fn probs_of_row(head: &mut Head, out: &mut [f32], qkv: &[f32], dm: Dims) {
         let (t, tp) = (dm.t, dm.tp);
         for h in 0..dm.h {
-            head.load(qkv, h, dm);
-            for i in 0..t {
-                let row = &mut out[(h * t + i) * t..(h * t + i + 1) * t];
-                row[..=i].copy_from_slice(&head.p[i * tp..i * tp + i + 1]);
-                row[i + 1..].fill(0.0);
+            probabilities(&mut head.p, qkv, h, dm);
+            for (row, p) in out[h * t * t..(h + 1) * t * t]
+                .chunks_exact_mut(t)
+                .zip(head.p.chunks_exact(tp))
+            {
+                row.copy_from_slice(&p[..t]);
             }
         }
     }
 }
 
-/// Causal attention of every batch row of `qkv [B, T, 3d]` into `y [B, T, d]`, one rayon
-/// task per row.
-pub(super) fn forward_into(qkv: &[f32], dm: Dims, y: &mut [f32]) {
-    let (t, d) = (dm.t, dm.d);
-    y.par_chunks_mut(t * d)
-        .zip(qkv.par_chunks(t * 3 * d))
-        .for_each_init(|| Head::new(dm), |head, (y, qkv)| attend(head, y, qkv, dm));
+/// Floats of the probabilities [`forward_into`] can keep for [`backward_into`].
+pub(super) fn saved_len(dm: Dims) -> usize {
+    dm.b * dm.h * dm.t * dm.tp
 }
 
-/// The backward of [`forward_into`]: `dqkv [B, T, 3d]` (overwritten) from `dy [B, T, d]`.
-pub(super) fn backward_into(qkv: &[f32], dy: &[f32], dm: Dims, dqkv: &mut [f32]) {
+/// Causal attention of every batch row of `qkv [B, T, 3d]` into `y [B, T, d]`, one rayon
+/// task per row; with `saved` (`saved_len` floats) it keeps the probabilities.
+pub(super) fn forward_into(qkv: &[f32], dm: Dims, y: &mut [f32], saved: Option<&mut [f32]>) {
     let (t, d) = (dm.t, dm.d);
-    dqkv.par_chunks_mut(t * 3 * d)
-        .zip(qkv.par_chunks(t * 3 * d).zip(dy.par_chunks(t * d)))
-        .for_each_init(
+    let rows = y.par_chunks_mut(t * d).zip(qkv.par_chunks(t * 3 * d));
+    match saved {
+        Some(saved) => rows
+            .zip(saved.par_chunks_mut(dm.h * t * dm.tp))
+            .for_each_init(
+                || Head::new(dm),
+                |head, ((y, qkv), saved)| attend(head, y, qkv, Some(saved), dm),
+            ),
+        None => rows.for_each_init(
             || Head::new(dm),
-            |head, (dqkv, (qkv, dy))| attend_backward(head, dqkv, qkv, dy, dm),
-        );
+            |head, (y, qkv)| attend(head, y, qkv, None, dm),
+        ),
+    }
+}
+
+/// The backward of [`forward_into`]: `dqkv [B, T, 3d]` (overwritten) from `dy [B, T, d]`,
+/// with the probabilities the forward kept or, without them, recomputed.
+pub(super) fn backward_into(
+    qkv: &[f32],
+    dy: &[f32],
+    saved: Option<&[f32]>,
+    dm: Dims,
+    dqkv: &mut [f32],
+) {
+    let (t, d) = (dm.t, dm.d);
+    let rows = dqkv
+        .par_chunks_mut(t * 3 * d)
+        .zip(qkv.par_chunks(t * 3 * d).zip(dy.par_chunks(t * d)));
+    match saved {
+        Some(saved) => rows.zip(saved.par_chunks(dm.h * t * dm.tp)).for_each_init(
+            || Head::new(dm),
+            |head, ((dqkv, (qkv, dy)), saved)| {
+                attend_backward(head, dqkv, qkv, dy, Some(saved), dm)
+            },
+        ),
+        None => rows.for_each_init(
+            || Head::new(dm),
+            |head, (dqkv, (qkv, dy))| attend_backward(head, dqkv, qkv, dy, None, dm),
+        ),
+    }
 }
 
 struct CausalAttention {
@@ -229,7 +253,7 @@ impl CustomOp1 for CausalAttention {
         let dm = dims(l, self.n_heads, self.name())?;
         let (t, d) = (dm.t, dm.d);
         let mut y = vec![0f32; dm.b * t * d];
-        forward_into(qkv, dm, &mut y);
+        forward_into(qkv, dm, &mut y, None);
         Ok((CpuStorage::F32(y), Shape::from((dm.b, t, d))))
     }
 
@@ -265,7 +289,7 @@ impl CustomOp2 for CausalAttentionBackward {
         let dy = f32_slice(s2, l2, self.name())?;
         let dm = dims(l1, self.n_heads, self.name())?;
         let mut dqkv = vec![0f32; qkv.len()];
-        backward_into(qkv, dy, dm, &mut dqkv);
+        backward_into(qkv, dy, None, dm, &mut dqkv);
         Ok((CpuStorage::F32(dqkv), l1.shape().clone()))
     }
 }

@@ -104,6 +104,9 @@ struct Saved {
     z: Vec<f32>,
     /// `gelu(z)`.
     g: Vec<f32>,
+    /// The attention probabilities, when they take no more memory than the rest (else the
+    /// backward recomputes them).
+    probs: Option<Vec<f32>>,
 }
 
 /// The block's sizes, epsilon and the activations its forward keeps; the backward op holds a
@@ -191,10 +194,13 @@ impl CustomOp2 for BlockOp {
             h2: vec![0f32; m * d],
             z: vec![0f32; m * h],
             g: vec![0f32; m * h],
+            // Per token `heads x padded tokens` probabilities against `7d + 2h` other floats.
+            probs: (self.dims.h * self.dims.tp <= 7 * d + 2 * h)
+                .then(|| vec![0f32; attention::saved_len(self.dims)]),
         };
         layer_norm::forward_into(x, ln1_w, ln1_b, self.eps, &mut s.h1);
         linear::forward_into(&s.h1, qkv_w, qkv_b, &mut s.qkv);
-        attention::forward_into(&s.qkv, self.dims, &mut s.att);
+        attention::forward_into(&s.qkv, self.dims, &mut s.att, s.probs.as_deref_mut());
         residual_linear_into(x, &s.att, proj_w, proj_b, &mut s.x2);
         layer_norm::forward_into(&s.x2, ln2_w, ln2_b, self.eps, &mut s.h2);
         linear::forward_into(&s.h2, fc1_w, fc1_b, &mut s.z);
@@ -291,7 +297,7 @@ impl CustomOp3 for BlockBackward {
         let mut datt = vec![0f32; m * d];
         linear::input_grad_into(&dx2, proj_w, d, &mut datt);
         let mut dqkv = vec![0f32; m * 3 * d];
-        attention::backward_into(&s.qkv, &datt, block.dims, &mut dqkv);
+        attention::backward_into(&s.qkv, &datt, s.probs.as_deref(), block.dims, &mut dqkv);
         drop(datt);
         linear::weight_grad_into(&dqkv, &s.h1, 3 * d, dqkv_w, false);
         linear::column_sums_into(&dqkv, dqkv_b);

@@ -54,14 +54,6 @@ impl<'a> View<'a> {
         }
     }
 
-    /// Its first `rows` rows.
-    pub(super) fn first_rows(self, rows: usize) -> Self {
-        Self {
-            rows: rows.min(self.rows),
-            ..self
-        }
-    }
-
     /// Whether every element it names lies inside `data`.
     /// Whether every element it names lies inside `data` (checked arithmetic: a wrapped sum
     /// would let the unsafe GEMM call reach outside), and its strides fit in `isize`.

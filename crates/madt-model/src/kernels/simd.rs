@@ -75,58 +75,6 @@ pub(super) fn exp(x: f32) -> f32 {
     if underflow { 0.0 } else { e * scale }
 }
 
-/// `out[c] = sum_r w[r] rows[r * stride + c]`: a vector-matrix product, `w` times the
-/// `w.len() x out.len()` matrix whose rows start `stride` apart.
-///
-/// The columns go in blocks held in registers for the whole sum (an `axpy` per row instead
-/// would store and reload `out` once per row, a chain through memory), with two independent
-/// accumulators per block so that additions overlap.
-#[inline(always)]
-pub(super) fn weighted_rows(w: &[f32], rows: &[f32], stride: usize, out: &mut [f32]) {
-    #[inline(always)]
-    fn block<const B: usize>(w: &[f32], rows: &[f32], stride: usize, c: usize, out: &mut [f32]) {
-        let (mut even, mut odd) = ([0f32; B], [0f32; B]);
-        let pairs = w.len() / 2;
-        for r in 0..pairs {
-            let (a, b) = (
-                &rows[2 * r * stride + c..][..B],
-                &rows[(2 * r + 1) * stride + c..][..B],
-            );
-            for l in 0..B {
-                even[l] += w[2 * r] * a[l];
-                odd[l] += w[2 * r + 1] * b[l];
-            }
-        }
-        if w.len() % 2 == 1 {
-            let r = w.len() - 1;
-            let a = &rows[r * stride + c..][..B];
-            for l in 0..B {
-                even[l] += w[r] * a[l];
-            }
-        }
-        for l in 0..B {
-            out[c + l] = even[l] + odd[l];
-        }
-    }
-    let n = out.len();
-    let mut c = 0;
-    while c + 16 <= n {
-        block::<16>(w, rows, stride, c, out);
-        c += 16;
-    }
-    if c + 8 <= n {
-        block::<8>(w, rows, stride, c, out);
-        c += 8;
-    }
-    for c in c..n {
-        out[c] = w
-            .iter()
-            .enumerate()
-            .map(|(r, &wr)| wr * rows[r * stride + c])
-            .sum();
-    }
-}
-
 #[cfg(test)]
 mod tests {
     #[test]
@@ -141,30 +89,6 @@ mod tests {
         assert_eq!(super::exp(f32::NEG_INFINITY), 0.0);
         assert_eq!(super::exp(-100.0), 0.0);
         assert_eq!(super::exp(0.0), 1.0);
-    }
-
-    #[test]
-    fn weighted_rows_is_a_vector_matrix_product() {
-        for (r, n, stride) in [
-            (1, 1, 1),
-            (3, 7, 9),
-            (4, 16, 16),
-            (5, 25, 30),
-            (8, 40, 40),
-            (0, 5, 5),
-        ] {
-            let w: Vec<f32> = (0..r).map(|i| 0.5 + i as f32).collect();
-            let rows: Vec<f32> = (0..r * stride).map(|i| (i % 13) as f32 - 6.0).collect();
-            let mut out = vec![f32::NAN; n];
-            super::weighted_rows(&w, &rows, stride, &mut out);
-            for (c, &o) in out.iter().enumerate() {
-                let want: f32 = (0..r).map(|i| w[i] * rows[i * stride + c]).sum();
-                assert!(
-                    (o - want).abs() < 1e-4,
-                    "r {r} n {n} column {c}: {o} vs {want}"
-                );
-            }
-        }
     }
 
     super::multiversion! {
