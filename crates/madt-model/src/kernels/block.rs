@@ -14,7 +14,7 @@ use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tenso
 use rayon::prelude::*;
 
 use super::attention::{self, Dims};
-use super::{MIN_TASK_ELEMS, f32_slice, gelu, layer_norm, linear, rows_per_task};
+use super::{MIN_TASK_ELEMS, f32_slice, gelu, layer_norm, linear, rows_per_task, scratch};
 
 /// The variables of one block, as `transformer::Block` holds them.
 #[derive(Debug, Clone, Copy)]
@@ -109,6 +109,24 @@ struct Saved {
     probs: Option<Vec<f32>>,
 }
 
+impl Drop for Saved {
+    fn drop(&mut self) {
+        let probs = self.probs.take();
+        for buf in [
+            &mut self.h1,
+            &mut self.qkv,
+            &mut self.att,
+            &mut self.x2,
+            &mut self.h2,
+            &mut self.z,
+            &mut self.g,
+        ] {
+            scratch::give(std::mem::take(buf));
+        }
+        probs.map(scratch::give);
+    }
+}
+
 /// The block's sizes, epsilon and the activations its forward keeps; the backward op holds a
 /// clone (the same `saved`).
 #[derive(Clone)]
@@ -186,17 +204,18 @@ impl CustomOp2 for BlockOp {
             fc2_b,
         ] = self.layout.split(flat);
         let m = b * t;
+        // Every buffer is written whole before it is read (see `scratch`).
         let mut s = Saved {
-            h1: vec![0f32; m * d],
-            qkv: vec![0f32; m * 3 * d],
-            att: vec![0f32; m * d],
-            x2: vec![0f32; m * d],
-            h2: vec![0f32; m * d],
-            z: vec![0f32; m * h],
-            g: vec![0f32; m * h],
+            h1: scratch::take(m * d),
+            qkv: scratch::take(m * 3 * d),
+            att: scratch::take(m * d),
+            x2: scratch::take(m * d),
+            h2: scratch::take(m * d),
+            z: scratch::take(m * h),
+            g: scratch::take(m * h),
             // Per token `heads x padded tokens` probabilities against `7d + 2h` other floats.
             probs: (self.dims.h * self.dims.tp <= 7 * d + 2 * h)
-                .then(|| vec![0f32; attention::saved_len(self.dims)]),
+                .then(|| scratch::take(attention::saved_len(self.dims))),
         };
         layer_norm::forward_into(x, ln1_w, ln1_b, self.eps, &mut s.h1);
         linear::forward_into(&s.h1, qkv_w, qkv_b, &mut s.qkv);
@@ -277,34 +296,36 @@ impl CustomOp3 for BlockBackward {
         // y = x2 + fc2(gelu(fc1(ln2(x2)))).
         linear::weight_grad_into(dy, &s.g, d, dfc2_w, false);
         linear::column_sums_into(dy, dfc2_b);
-        let mut dg = vec![0f32; m * h];
+        let mut dg = scratch::take(m * h);
         linear::input_grad_into(dy, fc2_w, d, &mut dg);
-        let mut dz = vec![0f32; m * h];
+        let mut dz = scratch::take(m * h);
         gelu::backward_into(&s.z, &dg, &mut dz);
-        drop(dg);
+        scratch::give(dg);
         linear::weight_grad_into(&dz, &s.h2, h, dfc1_w, false);
         linear::column_sums_into(&dz, dfc1_b);
-        let mut dh = vec![0f32; m * d];
+        let mut dh = scratch::take(m * d);
         linear::input_grad_into(&dz, fc1_w, h, &mut dh);
-        drop(dz);
-        let mut dx2 = vec![0f32; m * d];
+        scratch::give(dz);
+        let mut dx2 = scratch::take(m * d);
         layer_norm::backward_into(&s.x2, ln2_w, &dh, block.eps, &mut dx2, dln2_w, dln2_b);
         add_into(&mut dx2, dy);
 
         // x2 = x + proj(attention(qkv(ln1(x)))).
         linear::weight_grad_into(&dx2, &s.att, d, dproj_w, false);
         linear::column_sums_into(&dx2, dproj_b);
-        let mut datt = vec![0f32; m * d];
+        let mut datt = scratch::take(m * d);
         linear::input_grad_into(&dx2, proj_w, d, &mut datt);
-        let mut dqkv = vec![0f32; m * 3 * d];
+        let mut dqkv = scratch::take(m * 3 * d);
         attention::backward_into(&s.qkv, &datt, s.probs.as_deref(), block.dims, &mut dqkv);
-        drop(datt);
+        scratch::give(datt);
         linear::weight_grad_into(&dqkv, &s.h1, 3 * d, dqkv_w, false);
         linear::column_sums_into(&dqkv, dqkv_b);
         linear::input_grad_into(&dqkv, qkv_w, 3 * d, &mut dh);
-        drop(dqkv);
+        scratch::give(dqkv);
         layer_norm::backward_into(x, ln1_w, &dh, block.eps, dx, dln1_w, dln1_b);
         add_into(dx, &dx2);
+        scratch::give(dh);
+        scratch::give(dx2);
         Ok((CpuStorage::F32(out), Shape::from(m * d + flat.len())))
     }
 }

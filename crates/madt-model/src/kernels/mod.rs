@@ -28,6 +28,7 @@ mod layer_norm;
 mod linear;
 mod matmul;
 pub mod reference;
+mod scratch;
 mod simd;
 mod softmax;
 
