@@ -25,11 +25,51 @@ multiversion! {
         let d = w.len();
         for (y, x) in y.chunks_exact_mut(d).zip(x.chunks_exact(d)) {
             let (mean, rstd) = moments(x, eps);
-            for i in 0..d {
-                y[i] = (x[i] - mean) * rstd * w[i] + b[i];
+            // Zipped rather than indexed: no bounds checks, so the loop vectorises.
+            for (((y, &x), &w), &b) in y.iter_mut().zip(x).zip(w).zip(b) {
+                *y = (x - mean) * rstd * w + b;
             }
         }
     }
+}
+
+/// `(sum_i g_i, sum_i g_i xhat_i)` with `g = dy w`, `xhat = (x - mean) rstd`, and each row's
+/// `dw += dy xhat`, `db += dy`: the first pass of the backward, with `LANES` partial sums so
+/// that the two reductions vectorise (one running sum is a chain the compiler must keep).
+#[inline(always)]
+fn backward_sums(
+    x: &[f32],
+    dy: &[f32],
+    w: &[f32],
+    mean: f32,
+    rstd: f32,
+    dw: &mut [f32],
+    db: &mut [f32],
+) -> (f32, f32) {
+    use super::LANES;
+    let (mut sg, mut sgx) = ([0f32; LANES], [0f32; LANES]);
+    // Whole `LANES`-wide blocks as arrays, so that the inner loop has no bounds checks.
+    let (xb, xt) = x.as_chunks::<LANES>();
+    let (dyb, dyt) = dy.as_chunks::<LANES>();
+    let (wb, wt) = w.as_chunks::<LANES>();
+    for ((x, dy), w) in xb.iter().zip(dyb).zip(wb) {
+        for l in 0..LANES {
+            let g = dy[l] * w[l];
+            sg[l] += g;
+            sgx[l] += g * ((x[l] - mean) * rstd);
+        }
+    }
+    let (mut tg, mut tgx) = (0f32, 0f32);
+    for ((&x, &dy), &w) in xt.iter().zip(dyt).zip(wt) {
+        tg += dy * w;
+        tgx += dy * w * ((x - mean) * rstd);
+    }
+    // The parameter gradients in a pass of their own: element-wise, no reduction.
+    for (((dw, db), &x), &dy) in dw.iter_mut().zip(db.iter_mut()).zip(x).zip(dy) {
+        *dw += dy * ((x - mean) * rstd);
+        *db += dy;
+    }
+    (sg.iter().sum::<f32>() + tg, sgx.iter().sum::<f32>() + tgx)
 }
 
 multiversion! {
@@ -44,26 +84,18 @@ multiversion! {
         eps: f32,
     ) {
         let d = w.len();
+        let (dw, db) = acc.split_at_mut(d);
         for ((dx, x), dy) in dx
             .chunks_exact_mut(d)
             .zip(x.chunks_exact(d))
             .zip(dy.chunks_exact(d))
         {
             let (mean, rstd) = moments(x, eps);
-            let (mut mean_g, mut mean_gx) = (0f32, 0f32);
-            for i in 0..d {
-                let xhat = (x[i] - mean) * rstd;
-                let g = dy[i] * w[i];
-                acc[i] += dy[i] * xhat;
-                acc[d + i] += dy[i];
-                mean_g += g;
-                mean_gx += g * xhat;
-            }
-            mean_g /= d as f32;
-            mean_gx /= d as f32;
-            for i in 0..d {
-                let xhat = (x[i] - mean) * rstd;
-                dx[i] = rstd * (dy[i] * w[i] - mean_g - xhat * mean_gx);
+            let (sum_g, sum_gx) = backward_sums(x, dy, w, mean, rstd, dw, db);
+            let (mean_g, mean_gx) = (sum_g / d as f32, sum_gx / d as f32);
+            for (((dx, &x), &dy), &w) in dx.iter_mut().zip(x).zip(dy).zip(w) {
+                let xhat = (x - mean) * rstd;
+                *dx = rstd * (dy * w - mean_g - xhat * mean_gx);
             }
         }
     }
