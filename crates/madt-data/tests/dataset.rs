@@ -39,7 +39,6 @@ fn round_trip_across_shards() {
         madt_data::DatasetWriter::create(&dir, header, 1 << 20),
         Err(DataError::InvalidConfig(_))
     ));
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 fn corrupt_field(result: Result<Dataset, DataError>) -> (String, String) {
@@ -233,6 +232,5 @@ proptest! {
                 prop_assert_eq!(&data.episode(i), e);
             }
         }
-        std::fs::remove_dir_all(&dir).unwrap();
     }
 }

@@ -6,7 +6,7 @@ use madt_data::{Batch, BudgetLabels, DataError, Dataset, SamplerConfig, Weightin
 use madt_envs::seed::SplitMix64;
 use madt_safety::{SafetySpec, relabel};
 
-fn dataset(name: &str) -> (Dataset, std::path::PathBuf) {
+fn dataset(name: &str) -> (Dataset, common::Scratch) {
     let (env, episodes) = common::episodes("3m", 12, 5);
     let dir = common::tempdir(name);
     common::write(&dir, &env, &episodes, 1 << 30);
@@ -25,7 +25,7 @@ fn budget() -> SafetySpec {
 
 #[test]
 fn windows_respect_episodes_and_carry_exact_labels() {
-    let (data, dir) = dataset("labels");
+    let (data, _dir) = dataset("labels");
     let spec = budget();
     let config = SamplerConfig {
         context_len: 8,
@@ -113,12 +113,11 @@ fn windows_respect_episodes_and_carry_exact_labels() {
     }
     assert_eq!(sampler.epoch(3, 0), order, "same seed, same order");
     assert_ne!(sampler.epoch(3, 1), order);
-    std::fs::remove_dir_all(dir).unwrap();
 }
 
 #[test]
 fn budget_weighting_prefers_safe_episodes() {
-    let (data, dir) = dataset("weights");
+    let (data, _dir) = dataset("weights");
     let spec = budget();
     let mean_cost = |weighting| {
         let config = SamplerConfig {
@@ -151,12 +150,11 @@ fn budget_weighting_prefers_safe_episodes() {
         total
     };
     assert!(mean_cost(Weighting::Budget { floor: 0.01 }) < mean_cost(Weighting::Uniform));
-    std::fs::remove_dir_all(dir).unwrap();
 }
 
 #[test]
 fn bad_settings_are_errors() {
-    let (data, dir) = dataset("settings");
+    let (data, _dir) = dataset("settings");
     let zero = SamplerConfig {
         context_len: 0,
         ..SamplerConfig::default()
@@ -178,12 +176,11 @@ fn bad_settings_are_errors() {
         WindowSampler::new(&data, &budget(), floor),
         Err(DataError::InvalidConfig(_))
     ));
-    std::fs::remove_dir_all(dir).unwrap();
 }
 
 #[test]
 fn pareto_relabelling_targets_the_best_safe_episode() {
-    let (data, dir) = dataset("pareto");
+    let (data, _dir) = dataset("pareto");
     let spec = budget();
     let relabel = madt_data::ParetoRelabel {
         fraction: 1.0,
@@ -250,12 +247,11 @@ fn pareto_relabelling_targets_the_best_safe_episode() {
         label_start += data.episode_ranges()[b].len;
     }
     assert_eq!(sampler.windows(), label_start);
-    std::fs::remove_dir_all(dir).unwrap();
 }
 
 #[test]
 fn hindsight_budgets_count_down_from_each_episodes_own_cost() {
-    let (data, dir) = dataset("hindsight");
+    let (data, _dir) = dataset("hindsight");
     let spec = budget();
     let config = SamplerConfig {
         context_len: 1,
@@ -289,5 +285,4 @@ fn hindsight_budgets_count_down_from_each_episodes_own_cost() {
         distinct_first.len() > 1,
         "episodes differ in cost, so do their first tokens"
     );
-    std::fs::remove_dir_all(dir).unwrap();
 }

@@ -58,8 +58,31 @@ pub fn write(dir: &Path, env: &SmacEnv, episodes: &[Episode], shard_bytes: usize
     w.finish().unwrap()
 }
 
-pub fn tempdir(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("madt-data-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    dir
+/// A dataset path inside a fresh temporary directory that is removed when this is dropped,
+/// also when a test fails half-way (the path itself does not exist yet: the writer makes it).
+pub struct Scratch {
+    _root: tempfile::TempDir,
+    path: PathBuf,
+}
+
+impl std::ops::Deref for Scratch {
+    type Target = Path;
+    fn deref(&self) -> &Path {
+        &self.path
+    }
+}
+
+impl AsRef<Path> for Scratch {
+    fn as_ref(&self) -> &Path {
+        &self.path
+    }
+}
+
+pub fn tempdir(name: &str) -> Scratch {
+    let root = tempfile::Builder::new()
+        .prefix(&format!("madt-data-{name}-"))
+        .tempdir()
+        .unwrap();
+    let path = root.path().join("data");
+    Scratch { _root: root, path }
 }
