@@ -78,8 +78,9 @@ pub struct FinetuneConfig {
 }
 
 /// Keeps the fine-tuned policy within the budgets it is conditioned on: a cost critic
-/// `V_c(s, STG)` per constrained kind, cost advantages, and a Lagrange multiplier per kind
-/// updated on the gap between the iteration's mean episode cost and the bound.
+/// `V_c(s, STG)` per constrained kind, cost advantages (standardised, like the reward's), and
+/// a Lagrange multiplier per kind updated on the gap between the iteration's mean episode cost
+/// and the bound, both divided by the kind's budget.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct FinetuneLagrangian {
@@ -97,7 +98,8 @@ impl Default for FinetuneLagrangian {
         Self {
             kinds: Vec::new(),
             bound_scale: 1.0,
-            multiplier: MultiplierConfig::gradient_ascent(0.0, 0.05),
+            // On gaps in units of the budget: 30 % over the bound raises lambda by 0.3.
+            multiplier: MultiplierConfig::gradient_ascent(0.0, 1.0),
         }
     }
 }
@@ -589,17 +591,36 @@ pub fn finetune(
             returns.extend(r);
             samples.extend((0..ep.len()).map(|step| (e, step)));
         }
-        // The multipliers follow the iteration's mean episode cost against the bounds.
+        // The multipliers follow the iteration's mean episode cost against the bounds, both in
+        // units of the kind's budget, so that one multiplier setting suits kinds whose costs
+        // differ by orders of magnitude (a few lost units against tens of hazard steps).
         for (m, &(kind, bound)) in multipliers.iter_mut().zip(&constrained) {
             let cost = played
                 .iter()
                 .map(|ep| ep.info.episode_cost[kind])
                 .sum::<f64>()
                 / played.len() as f64;
-            m.update(cost, bound)?;
+            let budget = f64::from(conditioning.budgets[kind].1);
+            m.update(cost / budget, bound / budget)?;
         }
         let lambda: Vec<f32> = multipliers.iter().map(|m| m.value() as f32).collect();
         if !constrained.is_empty() {
+            // Each kind's advantages standardised like the reward's, so that lambda alone
+            // says how much a kind weighs against the return.
+            let kinds = constrained.len();
+            for j in 0..kinds {
+                let mut column: Vec<f32> = cost_advantages
+                    .iter()
+                    .skip(j)
+                    .step_by(kinds)
+                    .copied()
+                    .collect();
+                normalise(&mut column);
+                for (i, a) in column.into_iter().enumerate() {
+                    cost_advantages[i * kinds + j] = a;
+                }
+            }
+            normalise(&mut advantages);
             advantages = lagrangian_advantages(&advantages, &cost_advantages, &lambda)?;
         }
         normalise(&mut advantages);
