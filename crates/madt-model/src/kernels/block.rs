@@ -123,7 +123,9 @@ impl Drop for Saved {
         ] {
             scratch::give(std::mem::take(buf));
         }
-        probs.map(scratch::give);
+        if let Some(probs) = probs {
+            scratch::give(probs);
+        }
     }
 }
 
