@@ -3,12 +3,14 @@
 
 mod error;
 mod multiplier;
+mod overrun;
 mod penalty;
 mod spec;
 mod stg;
 
 pub use error::{Result, SafetyError};
 pub use multiplier::{LagrangeMultiplier, MultiplierConfig, MultiplierRule};
+pub use overrun::overrun;
 pub use penalty::SafetyPenalty;
 pub use spec::{SafetyKind, SafetySpec};
 pub use stg::{Stg, StgSequence, relabel};
