@@ -9,7 +9,10 @@ use madt_data::{
 };
 use madt_envs::seed::{SplitMix64, derive_seed};
 use madt_envs::smac::{HeuristicPolicy, SmacEnv, Temper};
-use madt_envs::{StepBuffers, VecEnv, random_valid_actions};
+use madt_envs::{MultiAgentEnv, StepBuffers, VecEnv, random_valid_actions};
+use madt_ppo::{ActionMode, Actor, PolicyBatch};
+
+use crate::mappo::MlpActor;
 use serde::{Deserialize, Serialize};
 
 /// Data quality: the behaviour policy's per-agent chance of a random valid action instead of
@@ -40,6 +43,14 @@ impl Quality {
         }
     }
 
+    /// The epsilon the manifest records: the level, or the levels `mixed` draws from.
+    fn epsilon_json(self) -> serde_json::Value {
+        match self {
+            Quality::Mixed => serde_json::json!(Self::LEVELS),
+            q => serde_json::json!(q.epsilon(&mut SplitMix64::new(0))),
+        }
+    }
+
     /// Its name as the manifest stores it.
     pub fn name(self) -> &'static str {
         match self {
@@ -62,8 +73,10 @@ pub enum PolicyName {
     Reckless,
     /// Uniformly random valid actions.
     Random,
-    /// A saved policy checkpoint.
+    /// A saved Decision Transformer checkpoint.
     Checkpoint(PathBuf),
+    /// The actor of a `train-mappo` checkpoint, sampling its actions.
+    Mappo(PathBuf),
 }
 
 impl std::str::FromStr for PolicyName {
@@ -75,10 +88,12 @@ impl std::str::FromStr for PolicyName {
             "cautious" => Ok(Self::Cautious),
             "reckless" => Ok(Self::Reckless),
             "random" => Ok(Self::Random),
-            _ => match s.strip_prefix("checkpoint:") {
-                Some(dir) if !dir.is_empty() => Ok(Self::Checkpoint(dir.into())),
+            _ => match (s.strip_prefix("checkpoint:"), s.strip_prefix("mappo:")) {
+                (Some(dir), _) if !dir.is_empty() => Ok(Self::Checkpoint(dir.into())),
+                (_, Some(dir)) if !dir.is_empty() => Ok(Self::Mappo(dir.into())),
                 _ => Err(format!(
-                    "unknown policy `{s}`: use heuristic, cautious, reckless, random or checkpoint:DIR"
+                    "unknown policy `{s}`: use heuristic, cautious, reckless, random, \
+                     checkpoint:DIR or mappo:DIR"
                 )),
             },
         }
@@ -144,13 +159,74 @@ impl BehaviourPolicy<SmacEnv> for SmacBehaviour {
             return Ok(());
         }
         self.scripted[i].actions(env, &buffers.avail, out);
-        for (a, action) in out.iter_mut().enumerate() {
-            if rng.next_f32() < self.epsilon[i] {
-                let row = &buffers.avail[a * self.n_actions..(a + 1) * self.n_actions];
-                random_valid_actions(row, self.n_actions, rng, std::slice::from_mut(action));
-            }
-        }
+        explore(out, &buffers.avail, self.n_actions, self.epsilon[i], rng);
         Ok(())
+    }
+}
+
+/// Replaces each agent's action by a random valid one with probability `epsilon`.
+fn explore(out: &mut [u32], avail: &[u8], n_actions: usize, epsilon: f32, rng: &mut SplitMix64) {
+    for (a, action) in out.iter_mut().enumerate() {
+        if rng.next_f32() < epsilon {
+            let row = &avail[a * n_actions..(a + 1) * n_actions];
+            random_valid_actions(row, n_actions, rng, std::slice::from_mut(action));
+        }
+    }
+}
+
+/// A trained MAPPO actor sampling its actions, one environment at a time, with the quality's
+/// epsilon-random actions on top (the way SMAC's offline datasets are made from trained
+/// policies).
+struct MappoBehaviour {
+    actor: MlpActor,
+    rng: Vec<SplitMix64>,
+    epsilon: Vec<f32>,
+    quality: Quality,
+    n_agents: usize,
+    obs_dim: usize,
+    n_actions: usize,
+}
+
+impl MappoBehaviour {
+    fn act_one(&mut self, i: usize, b: &StepBuffers, out: &mut [u32]) -> anyhow::Result<()> {
+        let device = candle_core::Device::Cpu;
+        let (n, o, a) = (self.n_agents, self.obs_dim, self.n_actions);
+        let obs = candle_core::Tensor::from_slice(&b.obs, (1, n, o), &device)?;
+        let avail = candle_core::Tensor::from_slice(&b.avail, (1, n, a), &device)?;
+        let rng = &mut self.rng[i];
+        let acted = self.actor.act(
+            &PolicyBatch {
+                obs: &obs,
+                avail: Some(&avail),
+            },
+            ActionMode::Sample,
+            rng,
+        )?;
+        out.copy_from_slice(&acted.actions.flatten_all()?.to_vec1::<u32>()?);
+        explore(out, &b.avail, a, self.epsilon[i], rng);
+        Ok(())
+    }
+}
+
+impl<E: MultiAgentEnv> BehaviourPolicy<E> for MappoBehaviour {
+    fn begin_episode(&mut self, i: usize, _env: &E) {
+        self.epsilon[i] = self.quality.epsilon(&mut self.rng[i]);
+    }
+
+    fn act(
+        &mut self,
+        i: usize,
+        _env: &E,
+        buffers: &StepBuffers,
+        out: ActionsMut<'_>,
+    ) -> madt_data::Result<()> {
+        let ActionsMut::Discrete(out) = out else {
+            return Err(madt_data::DataError::Policy(
+                "the MAPPO actor has discrete actions".into(),
+            ));
+        };
+        self.act_one(i, buffers, out)
+            .map_err(|e| madt_data::DataError::Policy(format!("MAPPO policy in env {i}: {e:#}")))
     }
 }
 
@@ -162,8 +238,10 @@ pub fn collect(
     if config.episodes == 0 || config.envs == 0 {
         bail!("--episodes and --envs must be at least 1");
     }
-    if let PolicyName::Checkpoint(dir) = &config.policy {
-        return collect_from_checkpoint(config, dir, progress);
+    match &config.policy {
+        PolicyName::Checkpoint(dir) => return collect_from_checkpoint(config, dir, progress),
+        PolicyName::Mappo(dir) => return collect_from_mappo(config, dir, progress),
+        _ => {}
     }
     if !config.env.starts_with("smac:") {
         bail!(
@@ -177,7 +255,7 @@ pub fn collect(
         PolicyName::Cautious => (Temper::Cautious, false),
         PolicyName::Reckless => (Temper::Reckless, false),
         PolicyName::Random => (Temper::Plain, true),
-        PolicyName::Checkpoint(_) => unreachable!("handled above"),
+        PolicyName::Checkpoint(_) | PolicyName::Mappo(_) => unreachable!("handled above"),
     };
     let envs = (0..config.envs)
         .map(|_| SmacEnv::from_id(&config.env))
@@ -208,7 +286,7 @@ pub fn collect(
         PolicyName::Cautious => "cautious",
         PolicyName::Reckless => "reckless",
         PolicyName::Random => "random",
-        PolicyName::Checkpoint(_) => unreachable!("refused above"),
+        PolicyName::Checkpoint(_) | PolicyName::Mappo(_) => unreachable!("handled above"),
     };
     let header = DatasetHeader {
         env_spec: spec,
@@ -216,10 +294,7 @@ pub fn collect(
         behaviour: Behaviour {
             policy: policy_name.to_owned(),
             params: serde_json::json!({
-                "epsilon": match config.quality {
-                    Quality::Mixed => serde_json::json!(Quality::LEVELS),
-                    q => serde_json::json!(q.epsilon(&mut SplitMix64::new(0))),
-                },
+                "epsilon": config.quality.epsilon_json(),
                 "tempers": mixed_tempers.map(|t| t.map(|t| format!("{t:?}").to_lowercase())),
                 "envs": config.envs,
             }),
@@ -247,6 +322,42 @@ fn collect_from_checkpoint(
             params: serde_json::json!({
                 "checkpoint": dir.display().to_string(),
                 "conditioning": serde_json::from_str::<serde_json::Value>(&conditioning)?,
+                "envs": config.envs,
+            }),
+        },
+        seed: config.seed,
+    };
+    write_dataset(config, header, &mut vec, &mut policy, progress)
+}
+
+/// Records a dataset with a trained MAPPO actor on a discrete-action environment.
+fn collect_from_mappo(
+    config: &CollectConfig,
+    dir: &std::path::Path,
+    progress: impl FnMut(usize, usize),
+) -> anyhow::Result<Manifest> {
+    let mut vec = madt_envs::make_vec_env(&config.env, config.envs, config.seed)?;
+    let spec = vec.spec().clone();
+    let actor = crate::mappo::load_actor(dir, &spec)?;
+    let mut policy = MappoBehaviour {
+        actor,
+        rng: (0..config.envs)
+            .map(|i| SplitMix64::new(derive_seed(config.seed, 0xB1, i as u64)))
+            .collect(),
+        epsilon: vec![0.0; config.envs],
+        quality: config.quality,
+        n_agents: spec.n_agents(),
+        obs_dim: spec.obs_dim(),
+        n_actions: spec.n_actions().context("MAPPO's actions are discrete")?,
+    };
+    let header = DatasetHeader {
+        env_spec: spec,
+        quality: config.quality.name().to_owned(),
+        behaviour: Behaviour {
+            policy: "mappo".to_owned(),
+            params: serde_json::json!({
+                "checkpoint": dir.display().to_string(),
+                "epsilon": config.quality.epsilon_json(),
                 "envs": config.envs,
             }),
         },

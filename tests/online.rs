@@ -53,6 +53,50 @@ fn mappo_and_mappo_l_run_through_the_binary() {
     );
     assert!(dir.join("run/checkpoint/actor.safetensors").exists());
 
+    // The trained actor records datasets (`collect --policy mappo:DIR`), the same for the same
+    // seed, and only for the map it was trained on.
+    let policy = format!("mappo:{}", dir.join("run/checkpoint").display());
+    let collect_into = |env: &str, out: &str| {
+        let out = dir.join(out);
+        let args = [
+            "collect",
+            "--env",
+            env,
+            "--policy",
+            &policy,
+            "--quality",
+            "mixed",
+            "--episodes",
+            "6",
+            "--envs",
+            "2",
+            "--seed",
+            "3",
+            "--out",
+        ];
+        let mut args: Vec<&str> = args.to_vec();
+        args.push(out.to_str().unwrap());
+        so2_madt(&args, None)
+    };
+    let info = |name: &str| {
+        let d = dir.join(name);
+        let (ok, out, err) = so2_madt(&["dataset", "info", d.to_str().unwrap(), "--json"], None);
+        assert!(ok, "{err}");
+        serde_json::from_str::<serde_json::Value>(out.trim()).unwrap()
+    };
+    for name in ["data-a", "data-b"] {
+        let (ok, _, err) = collect_into("smac:3m", name);
+        assert!(ok, "{err}");
+    }
+    let (a, b) = (info("data-a"), info("data-b"));
+    assert_eq!(a["episodes"], 6, "{a}");
+    assert_eq!(a, b);
+    let manifest: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("data-a/manifest.json")).unwrap()).unwrap();
+    assert_eq!(manifest["behaviour"]["policy"], "mappo", "{manifest}");
+    let (ok, _, err) = collect_into("smac:8m", "data-8m");
+    assert!(!ok && err.contains("trained on smac:3m"), "{err}");
+
     // MAPPO-L: far over its tiny budget, the multiplier rises above 0.
     let (ok, _, err) = so2_madt(
         &[

@@ -17,7 +17,8 @@ pub struct CollectArgs {
     #[arg(long)]
     pub env: String,
     /// Behaviour policy: heuristic (SMAC's), cautious (avoids hazards, retreats when low),
-    /// reckless (ignores hazards, never holds back), random, or checkpoint:DIR.
+    /// reckless (ignores hazards, never holds back), random, checkpoint:DIR (a saved
+    /// Decision Transformer) or mappo:DIR (a train-mappo checkpoint, sampling).
     #[arg(long, default_value = "heuristic")]
     pub policy: PolicyName,
     /// Data quality: the policy's chance of a random action (good 0.05, medium 0.3,
@@ -157,6 +158,9 @@ pub(crate) fn run_dataset(
     }
     if let Some(w) = stats.within_budget {
         writeln!(out, "  within budget        {w:.3} of episodes")?;
+    }
+    if let Some(w) = stats.won_within_budget {
+        writeln!(out, "  won within budget    {w:.3} of episodes")?;
     }
     Ok(())
 }

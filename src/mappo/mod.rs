@@ -7,13 +7,13 @@ mod mlp;
 
 use std::collections::BTreeMap;
 use std::io::Write;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use anyhow::{Context, bail};
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use madt_envs::seed::derive_seed;
-use madt_envs::{Actions, VecEnv};
+use madt_envs::{Actions, EnvSpec, VecEnv};
 use madt_model::{AdamW, AdamWConfig, named_params};
 use madt_ppo::{
     ActionMode, Actor, Critic, EntropyCoefficient, PolicyBatch, Rollout, RolloutDims, ValueNorm,
@@ -718,14 +718,14 @@ fn evaluate_greedy(
     Ok(done)
 }
 
-fn save(
-    agent: &Agent,
-    dir: &std::path::Path,
-    config: &MappoConfig,
-    env_steps: u64,
-) -> anyhow::Result<()> {
+/// The actor's weights in a checkpoint directory.
+const ACTOR_WEIGHTS: &str = "actor.safetensors";
+/// The trainer's state (its config, env steps, value norms) in a checkpoint directory.
+const TRAINER_STATE: &str = "mappo.json";
+
+fn save(agent: &Agent, dir: &Path, config: &MappoConfig, env_steps: u64) -> anyhow::Result<()> {
     crate::run_dir::replace_dir(dir, |tmp| {
-        agent.actor_vars.save(tmp.join("actor.safetensors"))?;
+        agent.actor_vars.save(tmp.join(ACTOR_WEIGHTS))?;
         for (c, v) in agent.critic_vars.iter().enumerate() {
             v.save(tmp.join(format!("critic-{c}.safetensors")))?;
         }
@@ -734,8 +734,51 @@ fn save(
             "env_steps": env_steps,
             "value_norms": agent.norms,
         });
-        crate::run_dir::write_json(&tmp.join("mappo.json"), &state)
+        crate::run_dir::write_json(&tmp.join(TRAINER_STATE), &state)
     })
+}
+
+/// The actor of a `train-mappo` checkpoint directory (`runs/mappo-3m/checkpoint`), sized by the
+/// config its trainer state records, for environments of `spec` (which must be the
+/// environment it was trained on).
+pub fn load_actor(dir: &Path, spec: &EnvSpec) -> anyhow::Result<MlpActor> {
+    #[derive(Deserialize)]
+    struct State {
+        config: MappoConfig,
+    }
+    let state_path = dir.join(TRAINER_STATE);
+    let text = std::fs::read(&state_path).with_context(|| {
+        format!(
+            "{}: not a train-mappo checkpoint directory",
+            state_path.display()
+        )
+    })?;
+    let state: State = serde_json::from_slice(&text)
+        .with_context(|| format!("{}: not a train-mappo state", state_path.display()))?;
+    if state.config.env != spec.id {
+        bail!(
+            "the MAPPO checkpoint in {} was trained on {}, not {}",
+            dir.display(),
+            state.config.env,
+            spec.id
+        );
+    }
+    let n_actions = spec
+        .n_actions()
+        .context("the MAPPO actor has discrete actions")?;
+    let mut vars = VarMap::new();
+    let actor = mlp_actor(
+        spec.n_agents(),
+        spec.obs_dim(),
+        n_actions,
+        state.config.hidden,
+        VarBuilder::from_varmap(&vars, DType::F32, &Device::Cpu),
+    )?;
+    let weights = dir.join(ACTOR_WEIGHTS);
+    // `VarMap::load` refuses a tensor whose shape differs from the variable's.
+    vars.load(&weights)
+        .with_context(|| format!("{}: the actor's weights", weights.display()))?;
+    Ok(actor)
 }
 
 #[cfg(test)]
