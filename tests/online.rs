@@ -241,6 +241,38 @@ fn finetuning_runs_and_resumes_exactly() {
         lambda.iter().any(|l| l.as_f64().unwrap() > 0.0),
         "{lambda:?}"
     );
+    // As a chance constraint each multiplier follows the fraction of episodes over its kind's
+    // budget (rate 0, step 1: after one iteration of two episodes lambda is 0, 0.5 or 1).
+    let mut chance = config("chance", 1);
+    let l = chance.lagrangian.as_mut().unwrap();
+    l.over_budget_rate = Some(1.5);
+    let err = finetune(&chance, false, &bar).unwrap_err().to_string();
+    assert!(err.contains("over_budget_rate"), "{err}");
+    let l = chance.lagrangian.as_mut().unwrap();
+    l.over_budget_rate = Some(0.0);
+    l.multiplier = so2_madt::safety::MultiplierConfig::gradient_ascent(0.0, 1.0);
+    finetune(&chance, false, &bar).unwrap();
+    let line = lines(&dir.join("chance/metrics.jsonl"))
+        .into_iter()
+        .find(|l| l["kind"] == "train")
+        .unwrap();
+    let budgets = [2.0, 1.0, 10.0, 4.0];
+    for (k, v) in budgets.iter().enumerate() {
+        let (lambda, cost) = (
+            line["lambda"][k].as_f64().unwrap(),
+            line["cost_mean"][k].as_f64().unwrap(),
+        );
+        assert!([0.0, 0.5, 1.0].contains(&lambda), "{line}");
+        if cost > *v {
+            assert!(
+                lambda > 0.0,
+                "kind {k}: some episode is over budget: {line}"
+            );
+        }
+        if cost == 0.0 {
+            assert_eq!(lambda, 0.0, "kind {k}: no episode is over budget: {line}");
+        }
+    }
     // The actor moved away from the pre-trained weights (after the critic's warm-up).
     let pre = std::fs::read(ckpt.join("model.safetensors")).unwrap();
     assert!(pre != std::fs::read(dir.join("a/checkpoint/model.safetensors")).unwrap());

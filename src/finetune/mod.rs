@@ -10,7 +10,9 @@
 //! enters the loss as in PPO-Lagrangian: a cost critic `V_c(s_t, STG_t)` per constrained kind,
 //! cost GAE, and the combined advantage `(A_r - sum_k lambda_k A_c,k) / (1 + sum_k lambda_k)`
 //! with multipliers that rise while the iteration's mean episode cost exceeds
-//! `bound_scale * budget` (the budget the checkpoint is conditioned on). The agents' acting order is
+//! `bound_scale * budget` (the budget the checkpoint is conditioned on), or, as a chance
+//! constraint (`over_budget_rate`), while more episodes than the rate exceed the budget, the
+//! cost critics then learning the cost beyond the bound. The agents' acting order is
 //! fixed within an episode (so the training windows see the order the actions were taken in)
 //! and updated between episodes from the running APM contributions.
 //!
@@ -91,6 +93,12 @@ pub struct FinetuneLagrangian {
     pub bound_scale: f64,
     /// The multipliers' rule.
     pub multiplier: MultiplierConfig,
+    /// `None`: constrain the mean episode cost to the bound. `Some(r)`: a chance constraint,
+    /// at most a fraction `r` of episodes over budget: each step's cost counts only for the
+    /// part of it beyond the bound ([`madt_safety::overrun`]: their sum is `(C - bound)+`,
+    /// which bounds the fraction over budget), and each kind's multiplier follows the
+    /// iteration's fraction of episodes over that kind's budget against `r`.
+    pub over_budget_rate: Option<f64>,
 }
 
 impl Default for FinetuneLagrangian {
@@ -100,6 +108,7 @@ impl Default for FinetuneLagrangian {
             bound_scale: 1.0,
             // On gaps in units of the budget: 30 % over the bound raises lambda by 0.3.
             multiplier: MultiplierConfig::gradient_ascent(0.0, 1.0),
+            over_budget_rate: None,
         }
     }
 }
@@ -358,6 +367,11 @@ pub fn finetune(
                 l.bound_scale > 0.0 && l.bound_scale.is_finite(),
                 "lagrangian.bound_scale must be > 0"
             );
+            anyhow::ensure!(
+                l.over_budget_rate.is_none_or(|r| (0.0..1.0).contains(&r)),
+                "lagrangian.over_budget_rate must be in [0, 1), got {:?}",
+                l.over_budget_rate
+            );
             conditioning
                 .budgets
                 .iter()
@@ -373,6 +387,7 @@ pub fn finetune(
         "[lagrangian] constrains no kind: the checkpoint's conditioning has no budget for {:?}",
         config.lagrangian.as_ref().map(|l| &l.kinds)
     );
+    let over_budget_rate = config.lagrangian.as_ref().and_then(|l| l.over_budget_rate);
     let mut multipliers = match &config.lagrangian {
         Some(l) => constrained
             .iter()
@@ -576,9 +591,12 @@ pub fn finetune(
             let per_kind = constrained
                 .iter()
                 .zip(&cost_critics)
-                .map(|(&(kind, _), c)| {
+                .map(|(&(kind, bound), c)| {
                     let costs: Vec<f32> = ep.costs.iter().skip(kind).step_by(s).copied().collect();
-                    episode_gae(c, ep, &costs)
+                    match over_budget_rate {
+                        Some(_) => episode_gae(c, ep, &madt_safety::overrun(&costs, bound as f32)),
+                        None => episode_gae(c, ep, &costs),
+                    }
                 })
                 .collect::<anyhow::Result<Vec<_>>>()?;
             for step in 0..ep.len() {
@@ -593,15 +611,21 @@ pub fn finetune(
         }
         // The multipliers follow the iteration's mean episode cost against the bounds, both in
         // units of the kind's budget, so that one multiplier setting suits kinds whose costs
-        // differ by orders of magnitude (a few lost units against tens of hazard steps).
+        // differ by orders of magnitude (a few lost units against tens of hazard steps); under
+        // a chance constraint, the fraction of episodes over the kind's budget against the rate.
         for (m, &(kind, bound)) in multipliers.iter_mut().zip(&constrained) {
-            let cost = played
-                .iter()
-                .map(|ep| ep.info.episode_cost[kind])
-                .sum::<f64>()
-                / played.len() as f64;
             let budget = f64::from(conditioning.budgets[kind].1);
-            m.update(cost / budget, bound / budget)?;
+            let mean_of = |f: &dyn Fn(f64) -> f64| {
+                played
+                    .iter()
+                    .map(|ep| f(ep.info.episode_cost[kind]))
+                    .sum::<f64>()
+                    / played.len() as f64
+            };
+            match over_budget_rate {
+                Some(rate) => m.update(mean_of(&|c| f64::from(u8::from(c > budget))), rate)?,
+                None => m.update(mean_of(&|c| c / budget), bound / budget)?,
+            };
         }
         let lambda: Vec<f32> = multipliers.iter().map(|m| m.value() as f32).collect();
         if !constrained.is_empty() {
