@@ -57,6 +57,28 @@ fn collect_then_inspect() -> anyhow::Result<()> {
     assert_eq!(v["cost"].as_array().unwrap().len(), 4);
     let within = v["within_budget"].as_f64().unwrap();
     assert!((0.0..=1.0).contains(&within));
+    let won_within = v["won_within_budget"].as_f64().unwrap();
+    assert!(
+        won_within <= within.min(v["win_rate"].as_f64().unwrap()),
+        "{v}"
+    );
+    // Under a budget no episode can exceed, every win is a win within it.
+    let huge = [
+        "unit_lost",
+        "resource_waste",
+        "dangerous_area",
+        "exposed_low_health",
+    ]
+    .map(|k| format!("{k}=1000000"));
+    let mut args = vec!["dataset", "info", d, "--json"];
+    for b in &huge {
+        args.extend(["--budget", b.as_str()]);
+    }
+    let (ok, out, err) = so2_madt(&args, None);
+    assert!(ok, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out)?;
+    assert_eq!(v["within_budget"], 1.0);
+    assert_eq!(v["won_within_budget"], v["win_rate"], "{v}");
     // Collecting into the same directory again is refused.
     let (ok, _, err) = so2_madt(
         &["collect", "--env", "smac:3m", "--episodes", "2", "--out", d],

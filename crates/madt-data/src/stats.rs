@@ -81,6 +81,9 @@ pub struct DatasetStats {
     pub cost: Vec<(String, Summary)>,
     /// Fraction of episodes whose cost stayed within every limit of the given budget.
     pub within_budget: Option<f64>,
+    /// Fraction of episodes won within every limit of the given budget: what a policy that
+    /// must both win and keep the budget can imitate.
+    pub won_within_budget: Option<f64>,
 }
 
 impl DatasetStats {
@@ -93,7 +96,7 @@ impl DatasetStats {
         let c = data.columns();
         let (mut returns, mut lengths) = (Vec::new(), Vec::new());
         let mut costs = vec![Vec::new(); s];
-        let mut within = 0usize;
+        let (mut within, mut won_within) = (0usize, 0usize);
         let mut tracker = budget.map(Stg::new);
         for r in data.episode_ranges() {
             let reward = &c.reward[r.start..r.start + r.len];
@@ -116,6 +119,7 @@ impl DatasetStats {
                     t.update(v)?;
                 }
                 within += usize::from(!t.any_exceeded());
+                won_within += usize::from(!t.any_exceeded() && r.won);
             }
         }
         let n = data.len() as f64;
@@ -134,6 +138,7 @@ impl DatasetStats {
                 .zip(costs.iter().map(|c| Summary::of(c)))
                 .collect(),
             within_budget: budget.map(|_| within as f64 / n),
+            won_within_budget: budget.map(|_| won_within as f64 / n),
         })
     }
 }
