@@ -148,11 +148,7 @@ impl BehaviourPolicy<SmacEnv> for SmacBehaviour {
         buffers: &StepBuffers,
         out: ActionsMut<'_>,
     ) -> madt_data::Result<()> {
-        let ActionsMut::Discrete(out) = out else {
-            return Err(madt_data::DataError::Policy(
-                "SMAC actions are discrete".into(),
-            ));
-        };
+        let out = out.discrete("a SMAC behaviour policy")?;
         let rng = &mut self.rng[i];
         if self.random {
             random_valid_actions(&buffers.avail, self.n_actions, rng, out);
@@ -220,11 +216,7 @@ impl<E: MultiAgentEnv> BehaviourPolicy<E> for MappoBehaviour {
         buffers: &StepBuffers,
         out: ActionsMut<'_>,
     ) -> madt_data::Result<()> {
-        let ActionsMut::Discrete(out) = out else {
-            return Err(madt_data::DataError::Policy(
-                "the MAPPO actor has discrete actions".into(),
-            ));
-        };
+        let out = out.discrete("the MAPPO actor")?;
         self.act_one(i, buffers, out)
             .map_err(|e| madt_data::DataError::Policy(format!("MAPPO policy in env {i}: {e:#}")))
     }

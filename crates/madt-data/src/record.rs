@@ -13,6 +13,19 @@ pub enum ActionsMut<'a> {
     Continuous(&'a mut [f32]),
 }
 
+impl<'a> ActionsMut<'a> {
+    /// The action indices, or a [`DataError::Policy`] naming `policy`, which acts only in
+    /// discrete action spaces.
+    pub fn discrete(self, policy: &str) -> Result<&'a mut [u32]> {
+        match self {
+            ActionsMut::Discrete(out) => Ok(out),
+            ActionsMut::Continuous(_) => Err(DataError::Policy(format!(
+                "{policy} chooses discrete actions; this environment's are continuous"
+            ))),
+        }
+    }
+}
+
 /// A policy that produces the data: it chooses the joint action of environment `env_index`
 /// from what that environment shows.
 pub trait BehaviourPolicy<E: MultiAgentEnv> {
@@ -152,4 +165,26 @@ where
         }
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_discrete_policy_refuses_continuous_actions_by_name() {
+        let mut ints = [0u32; 2];
+        assert_eq!(
+            ActionsMut::Discrete(&mut ints).discrete("p").unwrap().len(),
+            2
+        );
+        let mut floats = [0f32; 2];
+        let err = ActionsMut::Continuous(&mut floats)
+            .discrete("the heuristic")
+            .unwrap_err();
+        assert!(
+            matches!(&err, DataError::Policy(m) if m.contains("the heuristic")),
+            "{err}"
+        );
+    }
 }

@@ -21,9 +21,7 @@ impl BehaviourPolicy<SmacEnv> for Random {
         b: &StepBuffers,
         out: ActionsMut<'_>,
     ) -> madt_data::Result<()> {
-        let ActionsMut::Discrete(out) = out else {
-            unreachable!()
-        };
+        let out = out.discrete("the random test policy")?;
         random_valid_actions(&b.avail, env.spec().n_actions().unwrap(), &mut self.0, out);
         Ok(())
     }
