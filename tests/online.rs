@@ -96,6 +96,19 @@ fn mappo_and_mappo_l_run_through_the_binary() {
     assert_eq!(manifest["behaviour"]["policy"], "mappo", "{manifest}");
     let (ok, _, err) = collect_into("smac:8m", "data-8m");
     assert!(!ok && err.contains("trained on smac:3m"), "{err}");
+    let (ok, _, err) = so2_madt(
+        &[
+            "collect",
+            "--env",
+            "smac:3m",
+            "--policy",
+            &format!("mappo:{}", dir.display()),
+            "--out",
+            dir.join("data-none").to_str().unwrap(),
+        ],
+        None,
+    );
+    assert!(!ok && err.contains("not a train-mappo checkpoint"), "{err}");
 
     // MAPPO-L: far over its tiny budget, the multiplier rises above 0.
     let (ok, _, err) = so2_madt(

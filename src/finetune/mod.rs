@@ -615,16 +615,11 @@ pub fn finetune(
         // a chance constraint, the fraction of episodes over the kind's budget against the rate.
         for (m, &(kind, bound)) in multipliers.iter_mut().zip(&constrained) {
             let budget = f64::from(conditioning.budgets[kind].1);
-            let mean_of = |f: &dyn Fn(f64) -> f64| {
-                played
-                    .iter()
-                    .map(|ep| f(ep.info.episode_cost[kind]))
-                    .sum::<f64>()
-                    / played.len() as f64
-            };
+            let n = played.len() as f64;
+            let costs = played.iter().map(|ep| ep.info.episode_cost[kind]);
             match over_budget_rate {
-                Some(rate) => m.update(mean_of(&|c| f64::from(u8::from(c > budget))), rate)?,
-                None => m.update(mean_of(&|c| c / budget), bound / budget)?,
+                Some(rate) => m.update(costs.filter(|c| *c > budget).count() as f64 / n, rate)?,
+                None => m.update(costs.sum::<f64>() / n / budget, bound / budget)?,
             };
         }
         let lambda: Vec<f32> = multipliers.iter().map(|m| m.value() as f32).collect();
