@@ -11,9 +11,9 @@ use madt_envs::seed::{SplitMix64, derive_seed};
 use madt_envs::smac::{HeuristicPolicy, SmacEnv, Temper};
 use madt_envs::{MultiAgentEnv, StepBuffers, VecEnv, random_valid_actions};
 use madt_ppo::{ActionMode, Actor, PolicyBatch};
+use serde::{Deserialize, Serialize};
 
 use crate::mappo::MlpActor;
-use serde::{Deserialize, Serialize};
 
 /// Data quality: the behaviour policy's per-agent chance of a random valid action instead of
 /// its own (`good` 0.05, `medium` 0.3, `poor` 0.7); `mixed` draws the level, and for scripted
