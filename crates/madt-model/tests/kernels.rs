@@ -51,7 +51,17 @@ fn check_against_reference(
     );
     let r = var_seeded(y0.dims(), 1.0, 7).as_tensor().clone();
     let (yf, gf) = forward_backward(vars, &r, fused);
-    let (yp, gp) = forward_backward(vars, &r, plain);
+    // The composition runs in f64: in f32 its own rounding can exceed the tolerance (a block
+    // with a two-wide layer norm was off by 1e-3 in a weight gradient where the fused kernel
+    // was within 1e-6 of the f64 value).
+    let to_f64 = |t: &Tensor| t.to_dtype(DType::F64).unwrap();
+    let vars64: Vec<Var> = vars
+        .iter()
+        .map(|v| Var::from_tensor(&to_f64(v.as_tensor())).unwrap())
+        .collect();
+    let (yp, gp) = forward_backward(&vars64, &to_f64(&r), plain);
+    let to_f32 = |t: Tensor| t.to_dtype(DType::F32).unwrap();
+    let (yp, gp): (Tensor, Vec<Tensor>) = (to_f32(yp), gp.into_iter().map(to_f32).collect());
     prop_assert!(
         max_rel_err(&yf, &yp) < 1e-4,
         "values differ: {}",

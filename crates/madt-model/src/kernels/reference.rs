@@ -1,6 +1,6 @@
 //! The plain compositions of differentiable candle ops that the fused kernels must match.
 
-use candle_core::{D, DType, Module, Result, Tensor};
+use candle_core::{D, Module, Result, Tensor};
 
 /// Softmax over the last dimension from differentiable ops.
 pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
@@ -45,7 +45,7 @@ pub fn causal_attention(qkv: &Tensor, n_heads: usize) -> Result<Tensor> {
     let mask: Vec<f32> = (0..t)
         .flat_map(|i| (0..t).map(move |j| if j <= i { 0.0 } else { f32::NEG_INFINITY }))
         .collect();
-    let mask = Tensor::from_vec(mask, (t, t), qkv.device())?.to_dtype(DType::F32)?;
+    let mask = Tensor::from_vec(mask, (t, t), qkv.device())?.to_dtype(qkv.dtype())?;
     let p = softmax_last_dim(&scores.broadcast_add(&mask)?)?;
     p.matmul(&v)?
         .transpose(1, 2)?
