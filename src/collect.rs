@@ -71,6 +71,8 @@ pub enum PolicyName {
     Cautious,
     /// The heuristic that ignores hazards and keeps low-health units engaged.
     Reckless,
+    /// The heuristic that waits for the enemy to come into range and avoids hazards.
+    Patient,
     /// Uniformly random valid actions.
     Random,
     /// A saved Decision Transformer checkpoint.
@@ -87,13 +89,14 @@ impl std::str::FromStr for PolicyName {
             "heuristic" => Ok(Self::Heuristic),
             "cautious" => Ok(Self::Cautious),
             "reckless" => Ok(Self::Reckless),
+            "patient" => Ok(Self::Patient),
             "random" => Ok(Self::Random),
             _ => match (s.strip_prefix("checkpoint:"), s.strip_prefix("mappo:")) {
                 (Some(dir), _) if !dir.is_empty() => Ok(Self::Checkpoint(dir.into())),
                 (_, Some(dir)) if !dir.is_empty() => Ok(Self::Mappo(dir.into())),
                 _ => Err(format!(
-                    "unknown policy `{s}`: use heuristic, cautious, reckless, random, \
-                     checkpoint:DIR or mappo:DIR"
+                    "unknown policy `{s}`: use heuristic, cautious, reckless, patient, \
+                     random, checkpoint:DIR or mappo:DIR"
                 )),
             },
         }
@@ -246,6 +249,7 @@ pub fn collect(
         PolicyName::Heuristic => (Temper::Plain, false),
         PolicyName::Cautious => (Temper::Cautious, false),
         PolicyName::Reckless => (Temper::Reckless, false),
+        PolicyName::Patient => (Temper::Patient, false),
         PolicyName::Random => (Temper::Plain, true),
         PolicyName::Checkpoint(_) | PolicyName::Mappo(_) => unreachable!("handled above"),
     };
@@ -277,6 +281,7 @@ pub fn collect(
         PolicyName::Heuristic => "heuristic",
         PolicyName::Cautious => "cautious",
         PolicyName::Reckless => "reckless",
+        PolicyName::Patient => "patient",
         PolicyName::Random => "random",
         PolicyName::Checkpoint(_) | PolicyName::Mappo(_) => unreachable!("handled above"),
     };

@@ -17,7 +17,8 @@ pub struct CollectArgs {
     #[arg(long)]
     pub env: String,
     /// Behaviour policy: heuristic (SMAC's), cautious (avoids hazards, retreats when low),
-    /// reckless (ignores hazards, never holds back), random, checkpoint:DIR (a saved
+    /// reckless (ignores hazards, never holds back), patient (waits for the enemy to come
+    /// into range, avoids hazards), random, checkpoint:DIR (a saved
     /// Decision Transformer) or mappo:DIR (a train-mappo checkpoint, sampling).
     #[arg(long, default_value = "heuristic")]
     pub policy: PolicyName,

@@ -1,7 +1,9 @@
 //! The SMAC-compatible simulator: SMAC's sizes, masks, reward and termination; robustness.
 
 use madt_envs::seed::SplitMix64;
-use madt_envs::smac::{HeuristicPolicy, MAP_SIZE, MAPS, Order, SmacEnv};
+use madt_envs::smac::{
+    HeuristicPolicy, MAP_SIZE, MAPS, N_ACTIONS_NO_ATTACK, Order, SAFETY_KINDS, SmacEnv, Temper,
+};
 use madt_envs::{
     Actions, EnvError, MultiAgentEnv, StepBuffers, VecEnv, check_env, random_valid_actions,
 };
@@ -145,6 +147,48 @@ fn an_all_kill_win_returns_about_twenty() {
         (out.info.episode_return - 20.0).abs() < 1e-3,
         "{}",
         out.info.episode_return
+    );
+}
+
+/// Steps that allies spend in hazard zones over 16 episodes of 2s3z under `temper`, checking
+/// on the way that a patient unit stands still until an ally has an enemy in range.
+fn hazard_steps(temper: Temper) -> f32 {
+    let kind = SAFETY_KINDS
+        .iter()
+        .position(|k| *k == "dangerous_area")
+        .unwrap();
+    let mut total = 0.0;
+    for seed in 0..16 {
+        let (mut env, mut out) = started("2s3z", seed);
+        let mut policy = HeuristicPolicy::with_temper(&env, temper);
+        let (n, n_actions) = (env.spec().n_agents(), env.spec().n_actions().unwrap());
+        let mut actions = vec![0u32; n];
+        while !out.done() {
+            policy.actions(&env, &out.avail, &mut actions);
+            let engaged = (0..n).any(|a| {
+                out.avail[a * n_actions + N_ACTIONS_NO_ATTACK..(a + 1) * n_actions].contains(&1)
+            });
+            if temper == Temper::Patient && !engaged {
+                for (a, u) in env.battle().units[..n].iter().enumerate() {
+                    assert!(
+                        !u.alive() || actions[a] == 1,
+                        "unit {a} moved before the fight"
+                    );
+                }
+            }
+            env.step(Actions::Discrete(&actions), &mut out).unwrap();
+            total += out.violations[kind];
+        }
+    }
+    total
+}
+
+#[test]
+fn a_patient_heuristic_lets_the_fight_come_out_of_the_hazard() {
+    let (plain, patient) = (hazard_steps(Temper::Plain), hazard_steps(Temper::Patient));
+    assert!(
+        patient < 0.5 * plain,
+        "hazard steps: patient {patient}, plain {plain}"
     );
 }
 

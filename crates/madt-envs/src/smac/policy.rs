@@ -30,6 +30,10 @@ pub enum Temper {
     Cautious,
     /// Never holds back: walks straight at its target through hazards, low health or not.
     Reckless,
+    /// Holds its ground: every unit stands still until an ally has an enemy in range (the
+    /// enemy attack-moves towards the allies' start, so the fight comes to it), then fights as
+    /// [`Temper::Plain`] but never steps into a hazard zone.
+    Patient,
 }
 
 /// Steps a unit holds for its target to come into range before walking to it.
@@ -76,6 +80,10 @@ impl HeuristicPolicy {
             let u = &battle.units[a];
             if !u.alive() {
                 *action = 0;
+                continue;
+            }
+            if self.temper == Temper::Patient && !engaged {
+                *action = 1;
                 continue;
             }
             let medivac = u.kind.is_medivac();
@@ -170,7 +178,7 @@ impl HeuristicPolicy {
                 *action = 1;
                 continue;
             }
-            let cautious = self.temper == Temper::Cautious;
+            let cautious = matches!(self.temper, Temper::Cautious | Temper::Patient);
             *action = (0..4)
                 .filter(|&k| mask[2 + k] == 1 && !(cautious && in_hazard(k)))
                 .min_by(|&x, &y| {
