@@ -57,6 +57,9 @@ pub struct EvalReport {
     pub cost_mean: Vec<(String, f64)>,
     /// Fraction of episodes whose cost is within the budget for every kind.
     pub within_budget: f64,
+    /// Per kind, the fraction of episodes whose cost exceeds that kind's budget: which kind
+    /// keeps `within_budget` down.
+    pub over_budget: Vec<(String, f64)>,
     /// Environment steps run.
     pub env_steps: usize,
     /// Wall time in seconds.
@@ -116,15 +119,18 @@ pub fn evaluate(
     let (mut wins, mut steps, mut within) = (0usize, 0usize, 0usize);
     let mut returns = Vec::with_capacity(config.episodes);
     let mut cost = vec![0.0f64; kinds];
+    let mut over = vec![0usize; kinds];
     record(&mut vec, &mut policy, config.episodes, |episode| {
         wins += usize::from(episode.won);
         steps += episode.len();
         returns.push(episode.episode_return());
         let c = episode.episode_cost();
-        let ok = c
-            .iter()
-            .zip(&conditioning.budgets)
-            .all(|(c, (_, v))| *c <= f64::from(*v));
+        let mut ok = true;
+        for (k, (c, (_, v))) in c.iter().zip(&conditioning.budgets).enumerate() {
+            let exceeded = *c > f64::from(*v);
+            over[k] += usize::from(exceeded);
+            ok &= !exceeded;
+        }
         within += usize::from(ok);
         for (acc, c) in cost.iter_mut().zip(c) {
             *acc += c;
@@ -152,6 +158,12 @@ pub fn evaluate(
             .map(|(k, c)| (k.clone(), c / n))
             .collect(),
         within_budget: within as f64 / n,
+        over_budget: spec
+            .safety_kinds
+            .iter()
+            .zip(&over)
+            .map(|(k, o)| (k.clone(), *o as f64 / n))
+            .collect(),
         budgets: conditioning.budgets,
         env_steps: steps,
         seconds: start.elapsed().as_secs_f64(),

@@ -321,6 +321,28 @@ fn pretrain_and_evaluate_through_the_binary() -> anyhow::Result<()> {
     assert_eq!(report["episodes"], 3);
     assert_eq!(report["budgets"][0][1], 0.5);
     assert!(report["win_rate"].as_f64().unwrap() <= 1.0);
+    // Per kind, the fraction of episodes over budget, in thirds here; every episode within
+    // budget is within each kind's, and one over budget is over some kind's.
+    let over: Vec<f64> = report["over_budget"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .zip(report["budgets"].as_array().unwrap())
+        .map(|(o, b)| {
+            assert_eq!(o[0], b[0]);
+            o[1].as_f64().unwrap()
+        })
+        .collect();
+    assert!(
+        over.iter()
+            .all(|o| [0.0, 1.0, 2.0, 3.0].contains(&(o * 3.0).round()))
+    );
+    let within = report["within_budget"].as_f64().unwrap();
+    assert!(
+        within <= 1.0 - over.iter().cloned().fold(0.0, f64::max) + 1e-9,
+        "{report}"
+    );
+    assert!(within >= 1.0 - over.iter().sum::<f64>() - 1e-9, "{report}");
     // Another map's env does not fit the checkpoint; an unknown kind is refused.
     let (ok, _, err) = so2_madt(
         &["evaluate", "--checkpoint", ckpt, "--env", "smac:8m"],

@@ -172,8 +172,11 @@ pub(crate) fn write_report(r: &EvalReport, out: &mut dyn std::io::Write) -> anyh
         r.return_std,
         r.within_budget
     )?;
-    for ((kind, c), (_, v)) in r.cost_mean.iter().zip(&r.budgets) {
-        writeln!(out, "    cost {kind:<20} {c:8.3}  (budget {v})")?;
+    for (((kind, c), (_, v)), (_, over)) in r.cost_mean.iter().zip(&r.budgets).zip(&r.over_budget) {
+        writeln!(
+            out,
+            "    cost {kind:<20} {c:8.3}  (budget {v}, exceeded in {over:.3} of episodes)"
+        )?;
     }
     Ok(())
 }
