@@ -148,8 +148,8 @@ pub(crate) fn run_dataset(
     )?;
     let line = |name: &str, s: &madt_data::Summary| {
         format!(
-            "  {name:<20} mean {:8.3}  std {:7.3}  min {:8.3}  p10 {:8.3}  p50 {:8.3}  p90 {:8.3}  max {:8.3}",
-            s.mean, s.std, s.min, s.p10, s.p50, s.p90, s.max
+            "  {name:<20} mean {:8.3}  std {:7.3}  min {:8.3}  p10 {:8.3}  p50 {:8.3}  p90 {:8.3}  p95 {:8.3}  max {:8.3}",
+            s.mean, s.std, s.min, s.p10, s.p50, s.p90, s.p95, s.max
         )
     };
     writeln!(out, "{}", line("return", &stats.episode_return))?;

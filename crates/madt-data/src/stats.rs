@@ -20,6 +20,8 @@ pub struct Summary {
     pub p50: f64,
     /// 90th percentile.
     pub p90: f64,
+    /// 95th percentile: with one budget per kind at its p95, about 9 episodes in 10 keep all.
+    pub p95: f64,
     /// Maximum.
     pub max: f64,
 }
@@ -35,6 +37,7 @@ impl Summary {
                 p10: 0.0,
                 p50: 0.0,
                 p90: 0.0,
+                p95: 0.0,
                 max: 0.0,
             };
         }
@@ -53,6 +56,7 @@ impl Summary {
             p10: q(0.1),
             p50: q(0.5),
             p90: q(0.9),
+            p95: q(0.95),
             max: sorted[sorted.len() - 1],
         }
     }
@@ -140,5 +144,23 @@ impl DatasetStats {
             within_budget: budget.map(|_| within as f64 / n),
             won_within_budget: budget.map(|_| won_within as f64 / n),
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Summary;
+
+    #[test]
+    fn quantiles_are_nearest_rank() {
+        // Shuffled 1..=20: the p-quantile is the ceil(20 p)-th smallest.
+        let values: Vec<f64> = (0..20).map(|i| f64::from((i * 7) % 20 + 1)).collect();
+        let s = Summary::of(&values);
+        assert_eq!(
+            (s.min, s.p10, s.p50, s.p90, s.p95, s.max),
+            (1.0, 2.0, 10.0, 18.0, 19.0, 20.0)
+        );
+        assert_eq!(s.mean, 10.5);
+        assert_eq!(Summary::of(&[]).p95, 0.0);
     }
 }
