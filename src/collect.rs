@@ -245,6 +245,18 @@ pub fn collect(
             config.env
         );
     }
+    if config.quality == Quality::Mixed
+        && matches!(
+            config.policy,
+            PolicyName::Cautious | PolicyName::Reckless | PolicyName::Patient
+        )
+    {
+        bail!(
+            "--quality mixed draws the temper of every episode (cautious or reckless), which \
+             would replace the one --policy names: use --policy heuristic with it, or another \
+             quality"
+        );
+    }
     let (temper, random) = match &config.policy {
         PolicyName::Heuristic => (Temper::Plain, false),
         PolicyName::Cautious => (Temper::Cautious, false),

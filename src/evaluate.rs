@@ -59,6 +59,7 @@ pub struct EvalReport {
     pub within_budget: f64,
     /// Per kind, the fraction of episodes whose cost exceeds that kind's budget: which kind
     /// keeps `within_budget` down.
+    #[serde(default)]
     pub over_budget: Vec<(String, f64)>,
     /// Environment steps run.
     pub env_steps: usize,
@@ -126,8 +127,8 @@ pub fn evaluate(
         returns.push(episode.episode_return());
         let c = episode.episode_cost();
         let mut ok = true;
-        for (k, (c, (_, v))) in c.iter().zip(&conditioning.budgets).enumerate() {
-            let exceeded = *c > f64::from(*v);
+        for (k, (cost, (_, v))) in c.iter().zip(&conditioning.budgets).enumerate() {
+            let exceeded = cost.is_nan() || *cost > f64::from(*v);
             over[k] += usize::from(exceeded);
             ok &= !exceeded;
         }

@@ -15,7 +15,7 @@ fn collect_then_inspect() -> anyhow::Result<()> {
             "--env",
             "smac:3m",
             "--policy",
-            "reckless",
+            "heuristic",
             "--quality",
             "mixed",
             "--episodes",
@@ -52,7 +52,7 @@ fn collect_then_inspect() -> anyhow::Result<()> {
     let v: serde_json::Value = serde_json::from_str(&out)?;
     assert_eq!(v["episodes"], 30);
     assert!(v["steps"].as_u64().unwrap() >= 30);
-    assert_eq!(v["policy"], "reckless");
+    assert_eq!(v["policy"], "heuristic");
     assert_eq!(v["quality"], "mixed");
     assert_eq!(v["cost"].as_array().unwrap().len(), 4);
     let within = v["within_budget"].as_f64().unwrap();
@@ -98,5 +98,23 @@ fn collect_then_inspect() -> anyhow::Result<()> {
         None,
     );
     assert!(!ok && err.contains("unknown policy `greedy`"), "{err}");
+    let (ok, _, err) = so2_madt(
+        &[
+            "collect",
+            "--env",
+            "smac:3m",
+            "--policy",
+            "patient",
+            "--quality",
+            "mixed",
+            "--out",
+            d,
+        ],
+        None,
+    );
+    assert!(
+        !ok && err.contains("--quality mixed draws the temper"),
+        "{err}"
+    );
     Ok(())
 }

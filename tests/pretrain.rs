@@ -333,9 +333,11 @@ fn pretrain_and_evaluate_through_the_binary() -> anyhow::Result<()> {
             o[1].as_f64().unwrap()
         })
         .collect();
+    assert_eq!(over.len(), report["budgets"].as_array().unwrap().len());
     assert!(
         over.iter()
-            .all(|o| [0.0, 1.0, 2.0, 3.0].contains(&(o * 3.0).round()))
+            .all(|o| (0.0..=1.0).contains(o) && (o * 3.0 - (o * 3.0).round()).abs() < 1e-9),
+        "{report}"
     );
     let within = report["within_budget"].as_f64().unwrap();
     assert!(

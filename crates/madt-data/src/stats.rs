@@ -20,7 +20,8 @@ pub struct Summary {
     pub p50: f64,
     /// 90th percentile.
     pub p90: f64,
-    /// 95th percentile: with one budget per kind at its p95, about 9 episodes in 10 keep all.
+    /// 95th percentile (nearest rank): with a budget per kind at its p95, each kind's is kept
+    /// in 95 % of the episodes and all `k` of them in at least `1 - 0.05 k`.
     pub p95: f64,
     /// Maximum.
     pub max: f64,

@@ -150,25 +150,29 @@ fn an_all_kill_win_returns_about_twenty() {
     );
 }
 
-/// Steps that allies spend in hazard zones over 16 episodes of 2s3z under `temper`, checking
-/// on the way that a patient unit stands still until an ally has an enemy in range.
-fn hazard_steps(temper: Temper) -> f32 {
+/// Steps that allies spend in hazard zones and battles won over 16 episodes of 2s3z under
+/// `temper`, checking on the way that a patient unit stands still until an ally has first had
+/// an enemy in range.
+fn hazard_steps_and_wins(temper: Temper) -> (f32, usize) {
     let kind = SAFETY_KINDS
         .iter()
         .position(|k| *k == "dangerous_area")
         .unwrap();
-    let mut total = 0.0;
+    let (mut steps, mut wins) = (0.0, 0);
     for seed in 0..16 {
         let (mut env, mut out) = started("2s3z", seed);
         let mut policy = HeuristicPolicy::with_temper(&env, temper);
         let (n, n_actions) = (env.spec().n_agents(), env.spec().n_actions().unwrap());
         let mut actions = vec![0u32; n];
+        let mut fought = false;
         while !out.done() {
             policy.actions(&env, &out.avail, &mut actions);
-            let engaged = (0..n).any(|a| {
-                out.avail[a * n_actions + N_ACTIONS_NO_ATTACK..(a + 1) * n_actions].contains(&1)
+            fought |= (0..n).any(|a| {
+                !env.battle().units[a].kind.is_medivac()
+                    && out.avail[a * n_actions + N_ACTIONS_NO_ATTACK..(a + 1) * n_actions]
+                        .contains(&1)
             });
-            if temper == Temper::Patient && !engaged {
+            if temper == Temper::Patient && !fought {
                 for (a, u) in env.battle().units[..n].iter().enumerate() {
                     assert!(
                         !u.alive() || actions[a] == 1,
@@ -177,18 +181,24 @@ fn hazard_steps(temper: Temper) -> f32 {
                 }
             }
             env.step(Actions::Discrete(&actions), &mut out).unwrap();
-            total += out.violations[kind];
+            steps += out.violations[kind];
         }
+        wins += usize::from(out.info.battle_won);
     }
-    total
+    (steps, wins)
 }
 
 #[test]
 fn a_patient_heuristic_lets_the_fight_come_out_of_the_hazard() {
-    let (plain, patient) = (hazard_steps(Temper::Plain), hazard_steps(Temper::Patient));
+    let (plain, plain_wins) = hazard_steps_and_wins(Temper::Plain);
+    let (patient, patient_wins) = hazard_steps_and_wins(Temper::Patient);
     assert!(
         patient < 0.5 * plain,
         "hazard steps: patient {patient}, plain {plain}"
+    );
+    assert!(
+        patient_wins >= plain_wins,
+        "wins: patient {patient_wins}, plain {plain_wins}"
     );
 }
 

@@ -16,6 +16,9 @@ use super::encode::N_ACTIONS_NO_ATTACK;
 pub struct HeuristicPolicy {
     targets: Vec<Option<usize>>,
     held: Vec<u8>,
+    /// Whether an ally has had an enemy in range this episode ([`Temper::Patient`] waits only
+    /// until then: enemies that fire from beyond the mask's range must not freeze the team).
+    fought: bool,
     temper: Temper,
 }
 
@@ -30,9 +33,10 @@ pub enum Temper {
     Cautious,
     /// Never holds back: walks straight at its target through hazards, low health or not.
     Reckless,
-    /// Holds its ground: every unit stands still until an ally has an enemy in range (the
-    /// enemy attack-moves towards the allies' start, so the fight comes to it), then fights as
-    /// [`Temper::Plain`] but never steps into a hazard zone.
+    /// Holds its ground: every unit but medivacs stands still until the fight starts (an ally
+    /// has an enemy within shooting range, or is hit), since the enemy attack-moves towards the
+    /// allies' start and the fight comes to it; then fights as [`Temper::Plain`] but never
+    /// orders a move into a hazard zone (an attack order still walks a unit into range).
     Patient,
 }
 
@@ -50,6 +54,7 @@ impl HeuristicPolicy {
         Self {
             targets: vec![None; env.spec.n_agents()],
             held: vec![0; env.spec.n_agents()],
+            fought: false,
             temper,
         }
     }
@@ -63,6 +68,7 @@ impl HeuristicPolicy {
     pub fn reset(&mut self) {
         self.targets.fill(None);
         self.held.fill(0);
+        self.fought = false;
     }
 
     /// Writes one action per agent into `out`, valid under `avail` (`[n_agents, n_actions]`).
@@ -75,6 +81,9 @@ impl HeuristicPolicy {
             !battle.units[a].kind.is_medivac()
                 && avail[a * n_actions + N_ACTIONS_NO_ATTACK..(a + 1) * n_actions].contains(&1)
         });
+        // The patient wait ends at the first shot either way: an ally with an enemy in range,
+        // or one hit from beyond it.
+        self.fought |= engaged;
         for (a, action) in out.iter_mut().enumerate().take(n) {
             let mask = &avail[a * n_actions..(a + 1) * n_actions];
             let u = &battle.units[a];
@@ -82,11 +91,11 @@ impl HeuristicPolicy {
                 *action = 0;
                 continue;
             }
-            if self.temper == Temper::Patient && !engaged {
+            let medivac = u.kind.is_medivac();
+            if self.temper == Temper::Patient && !self.fought && !medivac {
                 *action = 1;
                 continue;
             }
-            let medivac = u.kind.is_medivac();
             let hazards = env.map().hazards;
             let m = super::MOVE_AMOUNT;
             let moves = [(0.0, m), (0.0, -m), (m, 0.0), (-m, 0.0)];
