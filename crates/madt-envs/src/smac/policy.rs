@@ -1,4 +1,5 @@
-//! Behaviour policies: SMAC's `heuristic_ai` and a uniform random valid policy.
+//! Behaviour policies: SMAC's `heuristic_ai` and its tempers (the uniform random valid
+//! policy is `madt_envs::random_valid_actions`).
 
 use super::SmacEnv;
 use super::encode::N_ACTIONS_NO_ATTACK;
@@ -8,10 +9,11 @@ use super::encode::N_ACTIONS_NO_ATTACK;
 ///
 /// SMAC's heuristic issues the attack even when the target is out of the mask's range (the
 /// unit walks in and fires). Here actions always respect the mask, so a unit whose target is
-/// out of range attacks the weakest enemy in range instead (focus fire); with none in range it holds
-/// while its target is in sight and no ally is fighting yet (for at most three steps an episode) (the enemy AI is attack-moving
-/// towards it), and otherwise takes the available move that brings it closest to its target
-/// (SMAC's `heuristic_rest`).
+/// out of range attacks the weakest enemy in range instead (focus fire); with none in range
+/// it holds while its target is in sight and no ally is fighting yet (for at most three steps
+/// an episode; the enemy AI is attack-moving towards it), and otherwise takes the available
+/// move that brings it closest to its target (SMAC's `heuristic_rest`). A [`Temper`] varies
+/// how it treats the safety signals.
 #[derive(Debug, Clone)]
 pub struct HeuristicPolicy {
     targets: Vec<Option<usize>>,
