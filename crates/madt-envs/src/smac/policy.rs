@@ -35,10 +35,10 @@ pub enum Temper {
     Cautious,
     /// Never holds back: walks straight at its target through hazards, low health or not.
     Reckless,
-    /// Holds its ground: every unit but medivacs stands still until the fight starts (an ally
-    /// has an enemy within shooting range, or is hit), since the enemy attack-moves towards the
-    /// allies' start and the fight comes to it; then fights as [`Temper::Plain`] but never
-    /// orders a move into a hazard zone (an attack order still walks a unit into range).
+    /// Holds its ground: every unit but medivacs stands still until an ally first has an
+    /// enemy within shooting range, since the enemy attack-moves towards the allies' start and
+    /// the fight comes to it; then fights as [`Temper::Plain`] but never orders a move into a
+    /// hazard zone (an attack order still walks a unit into range).
     Patient,
 }
 
@@ -83,8 +83,9 @@ impl HeuristicPolicy {
             !battle.units[a].kind.is_medivac()
                 && avail[a * n_actions + N_ACTIONS_NO_ATTACK..(a + 1) * n_actions].contains(&1)
         });
-        // The patient wait ends at the first shot either way: an ally with an enemy in range,
-        // or one hit from beyond it.
+        // The patient wait ends at the first engagement, not at the first hit: ended by enemy
+        // stalkers' opening shots from beyond the mask's range, it sends the team in piecemeal
+        // (1,000 good 2s3z episodes: win rate 0.01 against 0.40).
         self.fought |= engaged;
         for (a, action) in out.iter_mut().enumerate().take(n) {
             let mask = &avail[a * n_actions..(a + 1) * n_actions];
