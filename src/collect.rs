@@ -257,12 +257,12 @@ pub fn collect(
              quality"
         );
     }
-    let (temper, random) = match &config.policy {
-        PolicyName::Heuristic => (Temper::Plain, false),
-        PolicyName::Cautious => (Temper::Cautious, false),
-        PolicyName::Reckless => (Temper::Reckless, false),
-        PolicyName::Patient => (Temper::Patient, false),
-        PolicyName::Random => (Temper::Plain, true),
+    let (temper, random, policy_name) = match &config.policy {
+        PolicyName::Heuristic => (Temper::Plain, false, "heuristic"),
+        PolicyName::Cautious => (Temper::Cautious, false, "cautious"),
+        PolicyName::Reckless => (Temper::Reckless, false, "reckless"),
+        PolicyName::Patient => (Temper::Patient, false, "patient"),
+        PolicyName::Random => (Temper::Plain, true, "random"),
         PolicyName::Checkpoint(_) | PolicyName::Mappo(_) => unreachable!("handled above"),
     };
     let envs = (0..config.envs)
@@ -288,14 +288,6 @@ pub fn collect(
         quality: config.quality,
         random,
         n_actions,
-    };
-    let policy_name = match &config.policy {
-        PolicyName::Heuristic => "heuristic",
-        PolicyName::Cautious => "cautious",
-        PolicyName::Reckless => "reckless",
-        PolicyName::Patient => "patient",
-        PolicyName::Random => "random",
-        PolicyName::Checkpoint(_) | PolicyName::Mappo(_) => unreachable!("handled above"),
     };
     let header = DatasetHeader {
         env_spec: spec,
