@@ -286,6 +286,37 @@ fn finetuning_runs_and_resumes_exactly() {
             assert_eq!(lambda, 0.0, "kind {k}: no episode is over budget: {line}");
         }
     }
+    // Jointly, one multiplier follows the fraction of episodes over any budget: after one
+    // iteration it is exactly the fraction not within budget.
+    let mut joint = config("joint", 1);
+    joint.lagrangian.as_mut().unwrap().joint = true;
+    let err = finetune(&joint, false, &bar).unwrap_err().to_string();
+    assert!(err.contains("needs over_budget_rate"), "{err}");
+    let l = joint.lagrangian.as_mut().unwrap();
+    l.over_budget_rate = Some(0.0);
+    l.multiplier = so2_madt::safety::MultiplierConfig::gradient_ascent(0.0, 1.0);
+    finetune(&joint, false, &bar).unwrap();
+    let line = lines(&dir.join("joint/metrics.jsonl"))
+        .into_iter()
+        .find(|l| l["kind"] == "train")
+        .unwrap();
+    let lambda = line["lambda"].as_array().unwrap();
+    assert_eq!(lambda.len(), 1, "{line}");
+    let within = line["within_budget"].as_f64().unwrap();
+    assert!(
+        (lambda[0].as_f64().unwrap() - (1.0 - within)).abs() < 1e-12,
+        "{line}"
+    );
+    let critics = candle_core::safetensors::load(
+        dir.join("joint/checkpoint/cost-critics.safetensors"),
+        &candle_core::Device::Cpu,
+    )
+    .unwrap();
+    assert!(
+        critics.keys().all(|n| n.starts_with("over_budget.")),
+        "one critic for the joint constraint: {:?}",
+        critics.keys()
+    );
     // The actor moved away from the pre-trained weights (after the critic's warm-up).
     let pre = std::fs::read(ckpt.join("model.safetensors")).unwrap();
     assert!(pre != std::fs::read(dir.join("a/checkpoint/model.safetensors")).unwrap());

@@ -12,7 +12,8 @@
 //! with multipliers that rise while the iteration's mean episode cost exceeds
 //! `bound_scale * budget` (the budget the checkpoint is conditioned on), or, as a chance
 //! constraint (`over_budget_rate`), while more episodes than the rate exceed the budget, the
-//! cost critics then learning the cost beyond the bound. The agents' acting order is
+//! cost critics then learning the cost beyond the bound (per kind, or with `joint` one
+//! constraint on the episodes over any budget). The agents' acting order is
 //! fixed within an episode (so the training windows see the order the actions were taken in)
 //! and updated between episodes from the running APM contributions.
 //!
@@ -42,8 +43,8 @@ use crate::mappo::{MlpCritic, init_mlp, mlp_critic};
 use crate::policy::{CONDITIONING, Conditioning, task_of};
 use crate::pretrain::BatchTensors;
 
-/// The cost critics' weights in a fine-tuning checkpoint (one MLP per constrained kind,
-/// under the kind's name).
+/// The cost critics' weights in a fine-tuning checkpoint (one MLP per constraint, under the
+/// constrained kind's name, or `over_budget` for the joint one).
 const COST_CRITICS: &str = "cost-critics.safetensors";
 
 /// Fine-tuning settings.
@@ -82,7 +83,8 @@ pub struct FinetuneConfig {
 /// Keeps the fine-tuned policy within the budgets it is conditioned on: a cost critic
 /// `V_c(s, STG)` per constrained kind, cost advantages (standardised, like the reward's), and
 /// a Lagrange multiplier per kind updated on the gap between the iteration's mean episode cost
-/// and the bound, both divided by the kind's budget.
+/// and the bound, both divided by the kind's budget (or, as a chance constraint, on the
+/// fraction of episodes over budget, per kind or `joint`ly).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct FinetuneLagrangian {
@@ -99,6 +101,11 @@ pub struct FinetuneLagrangian {
     /// which bounds the fraction over budget), and each kind's multiplier follows the
     /// iteration's fraction of episodes over that kind's budget against `r`.
     pub over_budget_rate: Option<f64>,
+    /// With `over_budget_rate`: one constraint on the fraction of episodes over *any* budget
+    /// (what `within_budget` counts) instead of one per kind. Its step cost is the sum over the
+    /// kinds of their overrun in units of each kind's budget, with one cost critic and one
+    /// multiplier: per-kind rates of `r` each let the joint rate reach `K r`.
+    pub joint: bool,
 }
 
 impl Default for FinetuneLagrangian {
@@ -109,8 +116,18 @@ impl Default for FinetuneLagrangian {
             // On gaps in units of the budget: 30 % over the bound raises lambda by 0.3.
             multiplier: MultiplierConfig::gradient_ascent(0.0, 1.0),
             over_budget_rate: None,
+            joint: false,
         }
     }
+}
+
+/// One constrained quantity of the cost term, with a cost critic and a multiplier of its own.
+struct Constraint {
+    /// The cost critic's name in `cost-critics.safetensors`.
+    name: String,
+    /// `(kind, bound, weight)`: the constraint's step cost is `sum weight * cost_kind` (or,
+    /// under a chance constraint, of each kind's overrun beyond its bound).
+    kinds: Vec<(usize, f64, f32)>,
 }
 
 fn default_envs() -> usize {
@@ -220,7 +237,7 @@ pub struct FinetuneMetrics {
     pub anchor_coef: f64,
     /// Mean KL to the pre-trained policy over the last epoch (train lines).
     pub kl_to_pretrained: f64,
-    /// The Lagrange multipliers after this iteration's update, per constrained kind.
+    /// The Lagrange multipliers after this iteration's update, per constraint.
     #[serde(default)]
     pub lambda: Vec<f64>,
 }
@@ -235,7 +252,7 @@ struct FinetuneState {
     contributions: Vec<f32>,
     /// Optimiser steps of the actor and the critic.
     steps: (u64, u64),
-    /// The Lagrange multipliers (constrained kinds, in the env's order).
+    /// The Lagrange multipliers (one per constraint, kinds in the env's order).
     #[serde(default)]
     multipliers: Vec<LagrangeMultiplier>,
     config: FinetuneConfig,
@@ -352,8 +369,9 @@ pub fn finetune(
         ..AdamWConfig::default()
     };
     let mut actor_opt = AdamW::new(model.param_groups(&varmap), adam(p.max_grad_norm))?;
-    // The cost term: constrained kinds (env order) with their bounds, a critic and a multiplier each.
-    let constrained: Vec<(usize, f64)> = match &config.lagrangian {
+    // The cost term: constrained kinds (env order) with their bounds, grouped into constraints
+    // (one per kind, or one joint), a critic and a multiplier each.
+    let constraints: Vec<Constraint> = match &config.lagrangian {
         Some(l) => {
             for kind in &l.kinds {
                 anyhow::ensure!(
@@ -372,35 +390,61 @@ pub fn finetune(
                 "lagrangian.over_budget_rate must be in [0, 1), got {:?}",
                 l.over_budget_rate
             );
-            conditioning
+            anyhow::ensure!(
+                !l.joint || l.over_budget_rate.is_some(),
+                "lagrangian.joint is a chance constraint: it needs over_budget_rate"
+            );
+            let kinds = conditioning
                 .budgets
                 .iter()
                 .enumerate()
-                .filter(|(_, (kind, _))| l.kinds.is_empty() || l.kinds.contains(kind))
-                .map(|(i, (_, v))| (i, l.bound_scale * f64::from(*v)))
-                .collect()
+                .filter(|(_, (kind, _))| l.kinds.is_empty() || l.kinds.contains(kind));
+            if l.joint {
+                // Overruns in units of their budget, so that no kind dominates by its scale.
+                let kinds: Vec<_> = kinds
+                    .map(|(i, (_, v))| {
+                        let weight = if *v > 0.0 { 1.0 / v } else { 1.0 };
+                        (i, l.bound_scale * f64::from(*v), weight)
+                    })
+                    .collect();
+                if kinds.is_empty() {
+                    Vec::new()
+                } else {
+                    vec![Constraint {
+                        name: "over_budget".into(),
+                        kinds,
+                    }]
+                }
+            } else {
+                kinds
+                    .map(|(i, (name, v))| Constraint {
+                        name: name.clone(),
+                        kinds: vec![(i, l.bound_scale * f64::from(*v), 1.0)],
+                    })
+                    .collect()
+            }
         }
         None => Vec::new(),
     };
     anyhow::ensure!(
-        config.lagrangian.is_none() || !constrained.is_empty(),
+        config.lagrangian.is_none() || !constraints.is_empty(),
         "[lagrangian] constrains no kind: the checkpoint's conditioning has no budget for {:?}",
         config.lagrangian.as_ref().map(|l| &l.kinds)
     );
     let over_budget_rate = config.lagrangian.as_ref().and_then(|l| l.over_budget_rate);
     let mut multipliers = match &config.lagrangian {
-        Some(l) => constrained
+        Some(l) => constraints
             .iter()
             .map(|_| LagrangeMultiplier::new(l.multiplier))
             .collect::<Result<Vec<_>, _>>()?,
         None => Vec::new(),
     };
     let mut cost_vars = VarMap::new();
-    let cost_critics = constrained
+    let cost_critics = constraints
         .iter()
-        .map(|&(kind, _)| {
+        .map(|c| {
             let vb = VarBuilder::from_varmap(&cost_vars, DType::F32, &device);
-            mlp_critic(critic_dim, config.hidden, vb.pp(&spec.safety_kinds[kind]))
+            mlp_critic(critic_dim, config.hidden, vb.pp(&c.name))
         })
         .collect::<candle_core::Result<Vec<_>>>()?;
     let critic_params = |vars: &VarMap, cost: &VarMap| {
@@ -428,10 +472,10 @@ pub fn finetune(
             );
         }
         critic_vars.load(ckpt.join("critic.safetensors"))?;
-        if !constrained.is_empty() {
+        if !constraints.is_empty() {
             cost_vars.load(ckpt.join(COST_CRITICS))?;
             anyhow::ensure!(
-                state.multipliers.len() == constrained.len(),
+                state.multipliers.len() == constraints.len(),
                 "{}: saved without the cost term's multipliers",
                 ckpt.display()
             );
@@ -588,15 +632,23 @@ pub fn finetune(
         let (mut cost_advantages, mut cost_returns) = (Vec::new(), Vec::new()); // [M, K]
         for (e, ep) in played.iter().enumerate() {
             let (a, r) = episode_gae(&critic, ep, &ep.rewards)?;
-            let per_kind = constrained
+            let per_kind = constraints
                 .iter()
                 .zip(&cost_critics)
-                .map(|(&(kind, bound), c)| {
-                    let costs: Vec<f32> = ep.costs.iter().skip(kind).step_by(s).copied().collect();
-                    match over_budget_rate {
-                        Some(_) => episode_gae(c, ep, &madt_safety::overrun(&costs, bound as f32)),
-                        None => episode_gae(c, ep, &costs),
+                .map(|(constraint, critic)| {
+                    let mut step_costs = vec![0.0f32; ep.len()];
+                    for &(kind, bound, weight) in &constraint.kinds {
+                        let costs: Vec<f32> =
+                            ep.costs.iter().skip(kind).step_by(s).copied().collect();
+                        let costs = match over_budget_rate {
+                            Some(_) => madt_safety::overrun(&costs, bound as f32),
+                            None => costs,
+                        };
+                        for (total, c) in step_costs.iter_mut().zip(costs) {
+                            *total += weight * c;
+                        }
                     }
+                    episode_gae(critic, ep, &step_costs)
                 })
                 .collect::<anyhow::Result<Vec<_>>>()?;
             for step in 0..ep.len() {
@@ -613,20 +665,33 @@ pub fn finetune(
         // units of the kind's budget, so that one multiplier setting suits kinds whose costs
         // differ by orders of magnitude (a few lost units against tens of hazard steps); under
         // a chance constraint, the fraction of episodes over the kind's budget against the rate.
-        for (m, &(kind, bound)) in multipliers.iter_mut().zip(&constrained) {
-            let budget = f64::from(conditioning.budgets[kind].1);
+        let budget_of = |kind: usize| f64::from(conditioning.budgets[kind].1);
+        for (m, constraint) in multipliers.iter_mut().zip(&constraints) {
             let n = played.len() as f64;
-            let costs = played.iter().map(|ep| ep.info.episode_cost[kind]);
             match over_budget_rate {
-                Some(rate) => m.update(costs.filter(|c| *c > budget).count() as f64 / n, rate)?,
-                None => m.update(costs.sum::<f64>() / n / budget, bound / budget)?,
+                Some(rate) => {
+                    let over = played.iter().filter(|ep| {
+                        (constraint.kinds.iter())
+                            .any(|&(kind, _, _)| ep.info.episode_cost[kind] > budget_of(kind))
+                    });
+                    m.update(over.count() as f64 / n, rate)?
+                }
+                None => {
+                    // One kind per constraint: `joint` needs the chance constraint.
+                    let (kind, bound, _) = constraint.kinds[0];
+                    let costs = played.iter().map(|ep| ep.info.episode_cost[kind]);
+                    m.update(
+                        costs.sum::<f64>() / n / budget_of(kind),
+                        bound / budget_of(kind),
+                    )?
+                }
             };
         }
         let lambda: Vec<f32> = multipliers.iter().map(|m| m.value() as f32).collect();
-        if !constrained.is_empty() {
+        if !constraints.is_empty() {
             // Each kind's advantages standardised like the reward's, so that lambda alone
             // says how much a kind weighs against the return.
-            let kinds = constrained.len();
+            let kinds = constraints.len();
             for j in 0..kinds {
                 let mut column: Vec<f32> = cost_advantages
                     .iter()
@@ -671,7 +736,7 @@ pub fn finetune(
                     anyhow::Ok(((critic.values(&states)? - target)?.sqr()?.mean_all()? * 0.5)?)
                 };
                 let mut value_loss = mse(&critic, chunk.iter().map(|&i| returns[i]).collect())?;
-                let kinds = constrained.len();
+                let kinds = constraints.len();
                 for (j, c) in cost_critics.iter().enumerate() {
                     let target = chunk.iter().map(|&i| cost_returns[i * kinds + j]).collect();
                     value_loss = (value_loss + mse(c, target)?)?;
@@ -762,7 +827,7 @@ pub fn finetune(
             &model,
             &varmap,
             &critic_vars,
-            (!constrained.is_empty()).then_some(&cost_vars),
+            (!constraints.is_empty()).then_some(&cost_vars),
             &actor_opt,
             &critic_opt,
             &FinetuneState {
