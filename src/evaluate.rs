@@ -67,10 +67,11 @@ pub struct EvalReport {
     pub seconds: f64,
 }
 
-/// Runs `config.episodes` episodes; `progress(done)` after each.
+/// Runs `config.episodes` episodes; `progress(done, cost)` after each, with the episode's
+/// cost per safety kind.
 pub fn evaluate(
     config: &EvalConfig,
-    mut progress: impl FnMut(usize),
+    mut progress: impl FnMut(usize, &[f64]),
 ) -> anyhow::Result<EvalReport> {
     anyhow::ensure!(
         config.episodes > 0 && config.envs > 0,
@@ -133,10 +134,10 @@ pub fn evaluate(
             ok &= !exceeded;
         }
         within += usize::from(ok);
-        for (acc, c) in cost.iter_mut().zip(c) {
+        for (acc, c) in cost.iter_mut().zip(&c) {
             *acc += c;
         }
-        progress(returns.len());
+        progress(returns.len(), &c);
         Ok(())
     })?;
     let n = returns.len() as f64;

@@ -155,7 +155,7 @@ pub fn run(
             budgets: None,
             sample: Some(false),
         },
-        |_| {},
+        |_, _| {},
     )?;
     let report = PipelineReport {
         env: pretrained.env.clone(),

@@ -317,6 +317,46 @@ fn finetuning_runs_and_resumes_exactly() {
         "one critic for the joint constraint: {:?}",
         critics.keys()
     );
+    // With greedy_episodes, the multipliers follow greedy episodes of the current policy (on
+    // the first iteration, the pre-trained one, with the iteration's own seed), and the anchor
+    // is at least anchor_per_lambda times their sum.
+    let mut greedy = config("greedy", 1);
+    let l = greedy.lagrangian.as_mut().unwrap();
+    (l.greedy_episodes, l.anchor_per_lambda) = (8, 10.0);
+    l.multiplier = so2_madt::safety::MultiplierConfig::gradient_ascent(0.0, 1.0);
+    finetune(&greedy, false, &bar).unwrap();
+    let line = lines(&dir.join("greedy/metrics.jsonl"))
+        .into_iter()
+        .find(|l| l["kind"] == "train")
+        .unwrap();
+    let report = so2_madt::evaluate::evaluate(
+        &so2_madt::evaluate::EvalConfig {
+            checkpoint: ckpt.clone(),
+            env: "smac:3m".into(),
+            episodes: 8,
+            envs: greedy.envs,
+            seed: so2_madt::envs::seed::derive_seed(greedy.seed, 0xE5, 0),
+            target_return: None,
+            budgets: None,
+            sample: Some(false),
+        },
+        |_, _| {},
+    )
+    .unwrap();
+    let mut sum = 0.0;
+    for (k, v) in budgets.iter().enumerate() {
+        // One step of rate 1 from 0 on the mean cost against the bound, in units of the budget.
+        let expected = (report.cost_mean[k].1 / v - 0.001).max(0.0);
+        let lambda = line["lambda"][k].as_f64().unwrap();
+        assert!(
+            (lambda - expected).abs() < 1e-9,
+            "kind {k}: {line} vs {report:?}"
+        );
+        sum += lambda;
+    }
+    assert!(sum > 0.05, "the greedy episodes cost something: {report:?}");
+    let anchor = line["anchor_coef"].as_f64().unwrap();
+    assert!((anchor - (10.0 * sum).max(0.5)).abs() < 1e-9, "{line}");
     // The actor moved away from the pre-trained weights (after the critic's warm-up).
     let pre = std::fs::read(ckpt.join("model.safetensors")).unwrap();
     assert!(pre != std::fs::read(dir.join("a/checkpoint/model.safetensors")).unwrap());

@@ -210,7 +210,7 @@ pub(crate) fn run_evaluate(
         args.episodes as u64,
         "{spinner} {bar:30} {pos}/{len} episodes  ETA {eta}",
     );
-    let report = evaluate(&config, |done| progress.set_position(done as u64))?;
+    let report = evaluate(&config, |done, _| progress.set_position(done as u64))?;
     progress.finish_and_clear();
     if args.json {
         writeln!(out, "{}", serde_json::to_string(&report)?)?;

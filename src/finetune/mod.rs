@@ -106,6 +106,18 @@ pub struct FinetuneLagrangian {
     /// kinds of their overrun in units of each kind's budget, with one cost critic and one
     /// multiplier: per-kind rates of `r` each let the joint rate reach `K r`.
     pub joint: bool,
+    /// `0`: the multipliers follow the iteration's sampled episodes. `N > 0`: they follow `N`
+    /// greedy episodes of the same policy, freshly seeded each iteration and not trained on,
+    /// so that the constraint holds the policy that is deployed: sampling overstates its
+    /// costs (on 2s3z the pre-trained greedy policy keeps the budget in 0.98 of episodes,
+    /// its sampled actions in about 0.8), and a constraint the sampled policy cannot meet
+    /// only winds its multipliers up.
+    pub greedy_episodes: usize,
+    /// The KL anchor's coefficient is at least this times the sum of the multipliers: while
+    /// the constraint is violated the policy is also pulled back toward the pre-trained one,
+    /// whose costs the offline stage fitted to the budget, a dense signal where the cost
+    /// advantages are sparse and noisy (`0`: the anchor follows its schedule only).
+    pub anchor_per_lambda: f64,
 }
 
 impl Default for FinetuneLagrangian {
@@ -117,6 +129,8 @@ impl Default for FinetuneLagrangian {
             multiplier: MultiplierConfig::gradient_ascent(0.0, 1.0),
             over_budget_rate: None,
             joint: false,
+            greedy_episodes: 0,
+            anchor_per_lambda: 0.0,
         }
     }
 }
@@ -391,6 +405,10 @@ pub fn finetune(
                 l.over_budget_rate
             );
             anyhow::ensure!(
+                l.anchor_per_lambda >= 0.0 && l.anchor_per_lambda.is_finite(),
+                "lagrangian.anchor_per_lambda must be >= 0"
+            );
+            anyhow::ensure!(
                 !l.joint || l.over_budget_rate.is_some(),
                 "lagrangian.joint is a chance constraint: it needs over_budget_rate"
             );
@@ -537,7 +555,7 @@ pub fn finetune(
                 budgets: None,
                 sample: Some(false),
             },
-            |_| {},
+            |_, _| {},
         )
     };
     let before = if config.eval.episodes > 0 {
@@ -665,21 +683,50 @@ pub fn finetune(
         // units of the kind's budget, so that one multiplier setting suits kinds whose costs
         // differ by orders of magnitude (a few lost units against tens of hazard steps); under
         // a chance constraint, the fraction of episodes over the kind's budget against the rate.
+        let greedy_episodes = config.lagrangian.as_ref().map_or(0, |l| l.greedy_episodes);
+        let episode_costs: Vec<Vec<f64>> = if greedy_episodes == 0 || constraints.is_empty() {
+            played
+                .iter()
+                .map(|ep| ep.info.episode_cost.clone())
+                .collect()
+        } else {
+            // The current policy is the last checkpoint (the pre-trained one before the first).
+            let policy = if iteration == 0 {
+                &config.checkpoint
+            } else {
+                &ckpt
+            };
+            let mut costs = Vec::with_capacity(greedy_episodes);
+            evaluate(
+                &EvalConfig {
+                    checkpoint: policy.clone(),
+                    env: env_id.clone(),
+                    episodes: greedy_episodes,
+                    envs: config.envs,
+                    seed: derive_seed(config.seed, 0xE5, iteration),
+                    target_return: None,
+                    budgets: None,
+                    sample: Some(false),
+                },
+                |_, c| costs.push(c.to_vec()),
+            )?;
+            costs
+        };
         let budget_of = |kind: usize| f64::from(conditioning.budgets[kind].1);
         for (m, constraint) in multipliers.iter_mut().zip(&constraints) {
-            let n = played.len() as f64;
+            let n = episode_costs.len() as f64;
             match over_budget_rate {
                 Some(rate) => {
-                    let over = played.iter().filter(|ep| {
+                    let over = episode_costs.iter().filter(|c| {
                         (constraint.kinds.iter())
-                            .any(|&(kind, _, _)| ep.info.episode_cost[kind] > budget_of(kind))
+                            .any(|&(kind, _, _)| c[kind].is_nan() || c[kind] > budget_of(kind))
                     });
                     m.update(over.count() as f64 / n, rate)?
                 }
                 None => {
                     // One kind per constraint: `joint` needs the chance constraint.
                     let (kind, bound, _) = constraint.kinds[0];
-                    let costs = played.iter().map(|ep| ep.info.episode_cost[kind]);
+                    let costs = episode_costs.iter().map(|c| c[kind]);
                     m.update(
                         costs.sum::<f64>() / n / budget_of(kind),
                         bound / budget_of(kind),
@@ -688,6 +735,10 @@ pub fn finetune(
             };
         }
         let lambda: Vec<f32> = multipliers.iter().map(|m| m.value() as f32).collect();
+        let anchor = config.lagrangian.as_ref().map_or(anchor, |l| {
+            let pull = l.anchor_per_lambda * multipliers.iter().map(|m| m.value()).sum::<f64>();
+            anchor.max(pull)
+        });
         if !constraints.is_empty() {
             // Each kind's advantages standardised like the reward's, so that lambda alone
             // says how much a kind weighs against the return.

@@ -395,7 +395,7 @@ fn run_eval(cfg: &PretrainConfig, ckpt: &Path, env: &str) -> anyhow::Result<Eval
             budgets: None,
             sample: None,
         },
-        |_| {},
+        |_, _| {},
     )
 }
 
