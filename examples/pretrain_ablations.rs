@@ -156,7 +156,7 @@ fn main() -> anyhow::Result<()> {
                     budgets: budget,
                     sample: None,
                 },
-                |_| {},
+                |_, _| {},
             )?;
             let normalised_cost = report
                 .cost_mean
