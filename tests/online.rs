@@ -303,6 +303,7 @@ fn finetuning_runs_and_resumes_exactly() {
     let lambda = line["lambda"].as_array().unwrap();
     assert_eq!(lambda.len(), 1, "{line}");
     let within = line["within_budget"].as_f64().unwrap();
+    assert!(within < 1.0, "some episode is over budget: {line}");
     assert!(
         (lambda[0].as_f64().unwrap() - (1.0 - within)).abs() < 1e-12,
         "{line}"
@@ -317,46 +318,88 @@ fn finetuning_runs_and_resumes_exactly() {
         "one critic for the joint constraint: {:?}",
         critics.keys()
     );
-    // With greedy_episodes, the multipliers follow greedy episodes of the current policy (on
-    // the first iteration, the pre-trained one, with the iteration's own seed), and the anchor
-    // is at least anchor_per_lambda times their sum.
-    let mut greedy = config("greedy", 1);
-    let l = greedy.lagrangian.as_mut().unwrap();
-    (l.greedy_episodes, l.anchor_per_lambda) = (8, 10.0);
-    l.multiplier = so2_madt::safety::MultiplierConfig::gradient_ascent(0.0, 1.0);
-    finetune(&greedy, false, &bar).unwrap();
-    let line = lines(&dir.join("greedy/metrics.jsonl"))
+    // With greedy_episodes, the multipliers follow greedy episodes of the current policy (the
+    // pre-trained one on the first iteration, the last checkpoint after it, each iteration
+    // with its own seed), and the anchor is at least anchor_per_lambda times their sum.
+    let greedy = |out: &str, iterations: u64| {
+        let mut c = config(out, iterations);
+        let l = c.lagrangian.as_mut().unwrap();
+        (l.greedy_episodes, l.anchor_per_lambda) = (8, 10.0);
+        l.multiplier = so2_madt::safety::MultiplierConfig::gradient_ascent(0.0, 1.0);
+        // No warm-up: the second iteration's policy is not the pre-trained one.
+        c.ppo.critic_warmup_iterations = 0;
+        c
+    };
+    let greedy_costs = |policy: &Path, iteration: u64| {
+        so2_madt::evaluate::evaluate(
+            &so2_madt::evaluate::EvalConfig {
+                checkpoint: policy.to_path_buf(),
+                env: "smac:3m".into(),
+                episodes: 8,
+                envs: 2,
+                seed: so2_madt::envs::seed::derive_seed(0, 0xE5, iteration),
+                target_return: None,
+                budgets: None,
+                sample: Some(false),
+            },
+            |_, _| {},
+        )
+        .unwrap()
+        .cost_mean
+    };
+    let before = greedy_costs(&ckpt, 0);
+    finetune(&greedy("greedy", 1), false, &bar).unwrap();
+    let after_one = greedy_costs(&dir.join("greedy/checkpoint"), 1);
+    assert!(
+        std::fs::read(ckpt.join("model.safetensors")).unwrap()
+            != std::fs::read(dir.join("greedy/checkpoint/model.safetensors")).unwrap()
+    );
+    finetune(&greedy("greedy", 2), true, &bar).unwrap();
+    let train: Vec<_> = lines(&dir.join("greedy/metrics.jsonl"))
         .into_iter()
-        .find(|l| l["kind"] == "train")
-        .unwrap();
-    let report = so2_madt::evaluate::evaluate(
-        &so2_madt::evaluate::EvalConfig {
-            checkpoint: ckpt.clone(),
-            env: "smac:3m".into(),
-            episodes: 8,
-            envs: greedy.envs,
-            seed: so2_madt::envs::seed::derive_seed(greedy.seed, 0xE5, 0),
-            target_return: None,
-            budgets: None,
-            sample: Some(false),
-        },
-        |_, _| {},
-    )
-    .unwrap();
-    let mut sum = 0.0;
-    for (k, v) in budgets.iter().enumerate() {
-        // One step of rate 1 from 0 on the mean cost against the bound, in units of the budget.
-        let expected = (report.cost_mean[k].1 / v - 0.001).max(0.0);
-        let lambda = line["lambda"][k].as_f64().unwrap();
+        .filter(|l| l["kind"] == "train")
+        .collect();
+    assert_eq!(train.len(), 2);
+    let mut previous = [0.0; 4];
+    for (line, costs) in train.iter().zip([&before, &after_one]) {
+        let mut sum = 0.0;
+        for (k, v) in budgets.iter().enumerate() {
+            // Gradient ascent at rate 1 on the mean cost against the bound, in budget units.
+            let measured = costs[k].1 / v;
+            let expected = (previous[k] + measured - 0.001).max(0.0);
+            let lambda = line["lambda"][k].as_f64().unwrap();
+            assert!(
+                (line["constraint"][k].as_f64().unwrap() - measured).abs() < 1e-9,
+                "kind {k}: {line} vs {costs:?}"
+            );
+            assert!(
+                (lambda - expected).abs() < 1e-9,
+                "kind {k}: {line} vs {costs:?}"
+            );
+            previous[k] = lambda;
+            sum += lambda;
+        }
+        let anchor = line["anchor_coef"].as_f64().unwrap();
+        // The schedule: 0.5, decaying by a tenth per actor iteration.
+        let scheduled = if line["iteration"] == 1 { 0.5 } else { 0.45 };
         assert!(
-            (lambda - expected).abs() < 1e-9,
-            "kind {k}: {line} vs {report:?}"
+            (anchor - (10.0 * sum).max(scheduled)).abs() < 1e-9,
+            "{line}"
         );
-        sum += lambda;
     }
-    assert!(sum > 0.05, "the greedy episodes cost something: {report:?}");
-    let anchor = line["anchor_coef"].as_f64().unwrap();
-    assert!((anchor - (10.0 * sum).max(0.5)).abs() < 1e-9, "{line}");
+    assert!(
+        previous.iter().sum::<f64>() > 0.05,
+        "greedy episodes cost: {before:?}"
+    );
+    // ... and the resumed run is the uninterrupted one.
+    finetune(&greedy("greedy-straight", 2), false, &bar).unwrap();
+    for file in ["model.safetensors", "cost-critics.safetensors"] {
+        let read = |run: &str| std::fs::read(dir.join(run).join("checkpoint").join(file)).unwrap();
+        assert!(
+            read("greedy") == read("greedy-straight"),
+            "{file} differs after resuming"
+        );
+    }
     // The actor moved away from the pre-trained weights (after the critic's warm-up).
     let pre = std::fs::read(ckpt.join("model.safetensors")).unwrap();
     assert!(pre != std::fs::read(dir.join("a/checkpoint/model.safetensors")).unwrap());

@@ -7,13 +7,15 @@
 //! PPO surrogate of each agent is weighted by its APM credit `N alpha_t^n` (eq. 5, mean 1);
 //! a KL anchor to the frozen pre-trained policy, decaying linearly, and a critic warm-up with
 //! the actor frozen guard against the offline-to-online dip. With `[lagrangian]`, the cost
-//! enters the loss as in PPO-Lagrangian: a cost critic `V_c(s_t, STG_t)` per constrained kind,
-//! cost GAE, and the combined advantage `(A_r - sum_k lambda_k A_c,k) / (1 + sum_k lambda_k)`
-//! with multipliers that rise while the iteration's mean episode cost exceeds
-//! `bound_scale * budget` (the budget the checkpoint is conditioned on), or, as a chance
-//! constraint (`over_budget_rate`), while more episodes than the rate exceed the budget, the
-//! cost critics then learning the cost beyond the bound (per kind, or with `joint` one
-//! constraint on the episodes over any budget). The agents' acting order is
+//! enters the loss as in PPO-Lagrangian: a cost critic `V_c(s_t, STG_t)` per constraint (per
+//! constrained kind, or one `joint` constraint), cost GAE, and the combined advantage
+//! `(A_r - sum_k lambda_k A_c,k) / (1 + sum_k lambda_k)` with multipliers that rise while the
+//! mean episode cost exceeds `bound_scale * budget` (the budget the checkpoint is conditioned
+//! on), or, as a chance constraint (`over_budget_rate`), while more episodes than the rate
+//! exceed the budget, the cost critics then learning the cost beyond the bound. The
+//! multipliers measure the iteration's sampled episodes or, with `greedy_episodes`, greedy
+//! episodes of the same policy; with `anchor_per_lambda` they also hold the KL anchor up
+//! while the constraint is violated. The agents' acting order is
 //! fixed within an episode (so the training windows see the order the actions were taken in)
 //! and updated between episodes from the running APM contributions.
 //!
@@ -80,11 +82,11 @@ pub struct FinetuneConfig {
     pub lagrangian: Option<FinetuneLagrangian>,
 }
 
-/// Keeps the fine-tuned policy within the budgets it is conditioned on: a cost critic
-/// `V_c(s, STG)` per constrained kind, cost advantages (standardised, like the reward's), and
-/// a Lagrange multiplier per kind updated on the gap between the iteration's mean episode cost
-/// and the bound, both divided by the kind's budget (or, as a chance constraint, on the
-/// fraction of episodes over budget, per kind or `joint`ly).
+/// Keeps the fine-tuned policy within the budgets it is conditioned on: per constraint (each
+/// constrained kind, or one `joint` constraint) a cost critic `V_c(s, STG)`, cost advantages
+/// (standardised, like the reward's), and a Lagrange multiplier updated on the gap between
+/// the mean episode cost and the bound, both divided by the kind's budget (or, as a chance
+/// constraint, on the fraction of episodes over budget).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
 pub struct FinetuneLagrangian {
@@ -101,17 +103,18 @@ pub struct FinetuneLagrangian {
     /// which bounds the fraction over budget), and each kind's multiplier follows the
     /// iteration's fraction of episodes over that kind's budget against `r`.
     pub over_budget_rate: Option<f64>,
-    /// With `over_budget_rate`: one constraint on the fraction of episodes over *any* budget
-    /// (what `within_budget` counts) instead of one per kind. Its step cost is the sum over the
-    /// kinds of their overrun in units of each kind's budget, with one cost critic and one
-    /// multiplier: per-kind rates of `r` each let the joint rate reach `K r`.
+    /// With `over_budget_rate`: one constraint on the fraction of episodes over *any* of the
+    /// constrained kinds' budgets (with every kind constrained, what `within_budget` counts)
+    /// instead of one per kind. Its step cost is the sum over the kinds of their overrun in
+    /// units of each kind's budget (a zero budget: in units of the cost), with one cost critic
+    /// and one multiplier: per-kind rates of `r` each let the joint rate reach `K r`.
     pub joint: bool,
     /// `0`: the multipliers follow the iteration's sampled episodes. `N > 0`: they follow `N`
     /// greedy episodes of the same policy, freshly seeded each iteration and not trained on,
     /// so that the constraint holds the policy that is deployed: sampling overstates its
-    /// costs (on 2s3z the pre-trained greedy policy keeps the budget in 0.98 of episodes,
-    /// its sampled actions in about 0.8), and a constraint the sampled policy cannot meet
-    /// only winds its multipliers up.
+    /// costs (on 2s3z the pre-trained greedy policy keeps the budget in 0.98 of 200 episodes,
+    /// its sampled actions in 0.83 of 96), and a constraint the sampled policy cannot meet
+    /// only winds its multipliers up. Mean and chance constraints alike.
     pub greedy_episodes: usize,
     /// The KL anchor's coefficient is at least this times the sum of the multipliers: while
     /// the constraint is violated the policy is also pulled back toward the pre-trained one,
@@ -136,12 +139,73 @@ impl Default for FinetuneLagrangian {
 }
 
 /// One constrained quantity of the cost term, with a cost critic and a multiplier of its own.
+#[derive(Debug, Clone, PartialEq)]
 struct Constraint {
     /// The cost critic's name in `cost-critics.safetensors`.
     name: String,
-    /// `(kind, bound, weight)`: the constraint's step cost is `sum weight * cost_kind` (or,
-    /// under a chance constraint, of each kind's overrun beyond its bound).
-    kinds: Vec<(usize, f64, f32)>,
+    /// The kinds it covers (one, unless joint).
+    kinds: Vec<ConstrainedKind>,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+struct ConstrainedKind {
+    /// Index among the env's safety kinds.
+    kind: usize,
+    /// The budget `V` the checkpoint is conditioned on.
+    budget: f64,
+    /// `bound_scale * V`.
+    bound: f64,
+    /// The kind's weight in the constraint's step cost.
+    weight: f32,
+}
+
+impl Constraint {
+    /// The constraint's cost at each step of one episode, from its violations `[T, S]`: the
+    /// weighted sum of its kinds' costs, under a chance constraint of their overruns beyond
+    /// the bound.
+    fn step_costs(&self, violations: &[f32], n_safety: usize, chance: bool) -> Vec<f32> {
+        let mut total = vec![0.0f32; violations.len() / n_safety.max(1)];
+        for k in &self.kinds {
+            let costs: Vec<f32> = violations
+                .iter()
+                .skip(k.kind)
+                .step_by(n_safety)
+                .copied()
+                .collect();
+            let costs = if chance {
+                madt_safety::overrun(&costs, k.bound as f32)
+            } else {
+                costs
+            };
+            for (t, c) in total.iter_mut().zip(costs) {
+                *t += k.weight * c;
+            }
+        }
+        total
+    }
+
+    /// What the multiplier follows, and its target, from episodes' costs per kind: under a
+    /// chance constraint with rate `r` the fraction of episodes over any of the kinds' budgets
+    /// (NaN counts as over) against `r`; otherwise the mean cost against the bound, both in
+    /// units of the budget, so that one multiplier setting suits kinds whose costs differ by
+    /// orders of magnitude (a few lost units against tens of hazard steps).
+    fn measure(&self, episode_costs: &[Vec<f64>], rate: Option<f64>) -> (f64, f64) {
+        let n = episode_costs.len().max(1) as f64;
+        match rate {
+            Some(rate) => {
+                let over = episode_costs.iter().filter(|c| {
+                    (self.kinds.iter()).any(|k| c[k.kind].is_nan() || c[k.kind] > k.budget)
+                });
+                (over.count() as f64 / n, rate)
+            }
+            None => {
+                // One kind per constraint: `joint` needs the chance constraint.
+                let k = &self.kinds[0];
+                let mean = episode_costs.iter().map(|c| c[k.kind]).sum::<f64>() / n;
+                (mean / k.budget, k.bound / k.budget)
+            }
+        }
+    }
 }
 
 fn default_envs() -> usize {
@@ -249,11 +313,16 @@ pub struct FinetuneMetrics {
     pub within_budget: f64,
     /// The anchor's coefficient this iteration.
     pub anchor_coef: f64,
-    /// Mean KL to the pre-trained policy over the last epoch (train lines).
+    /// Mean KL to the pre-trained policy over the iteration's actor minibatches (train lines).
     pub kl_to_pretrained: f64,
     /// The Lagrange multipliers after this iteration's update, per constraint.
     #[serde(default)]
     pub lambda: Vec<f64>,
+    /// What each multiplier was updated on (train lines): the fraction of the measured
+    /// episodes over the constraint's budgets, or their mean cost in units of the budget;
+    /// with `greedy_episodes`, of the greedy episodes, which the other fields do not describe.
+    #[serde(default)]
+    pub constraint: Vec<f64>,
 }
 
 /// Where a run stands, saved with its checkpoint.
@@ -420,9 +489,11 @@ pub fn finetune(
             if l.joint {
                 // Overruns in units of their budget, so that no kind dominates by its scale.
                 let kinds: Vec<_> = kinds
-                    .map(|(i, (_, v))| {
-                        let weight = if *v > 0.0 { 1.0 / v } else { 1.0 };
-                        (i, l.bound_scale * f64::from(*v), weight)
+                    .map(|(kind, (_, v))| ConstrainedKind {
+                        kind,
+                        budget: f64::from(*v),
+                        bound: l.bound_scale * f64::from(*v),
+                        weight: if *v > 0.0 { 1.0 / v } else { 1.0 },
                     })
                     .collect();
                 if kinds.is_empty() {
@@ -435,9 +506,14 @@ pub fn finetune(
                 }
             } else {
                 kinds
-                    .map(|(i, (name, v))| Constraint {
+                    .map(|(kind, (name, v))| Constraint {
                         name: name.clone(),
-                        kinds: vec![(i, l.bound_scale * f64::from(*v), 1.0)],
+                        kinds: vec![ConstrainedKind {
+                            kind,
+                            budget: f64::from(*v),
+                            bound: l.bound_scale * f64::from(*v),
+                            weight: 1.0,
+                        }],
                     })
                     .collect()
             }
@@ -654,19 +730,8 @@ pub fn finetune(
                 .iter()
                 .zip(&cost_critics)
                 .map(|(constraint, critic)| {
-                    let mut step_costs = vec![0.0f32; ep.len()];
-                    for &(kind, bound, weight) in &constraint.kinds {
-                        let costs: Vec<f32> =
-                            ep.costs.iter().skip(kind).step_by(s).copied().collect();
-                        let costs = match over_budget_rate {
-                            Some(_) => madt_safety::overrun(&costs, bound as f32),
-                            None => costs,
-                        };
-                        for (total, c) in step_costs.iter_mut().zip(costs) {
-                            *total += weight * c;
-                        }
-                    }
-                    episode_gae(critic, ep, &step_costs)
+                    let costs = constraint.step_costs(&ep.costs, s, over_budget_rate.is_some());
+                    episode_gae(critic, ep, &costs)
                 })
                 .collect::<anyhow::Result<Vec<_>>>()?;
             for step in 0..ep.len() {
@@ -679,12 +744,10 @@ pub fn finetune(
             returns.extend(r);
             samples.extend((0..ep.len()).map(|step| (e, step)));
         }
-        // The multipliers follow the iteration's mean episode cost against the bounds, both in
-        // units of the kind's budget, so that one multiplier setting suits kinds whose costs
-        // differ by orders of magnitude (a few lost units against tens of hazard steps); under
-        // a chance constraint, the fraction of episodes over the kind's budget against the rate.
+        // The multipliers follow the iteration's sampled episodes, or greedy ones of the same
+        // policy.
         let greedy_episodes = config.lagrangian.as_ref().map_or(0, |l| l.greedy_episodes);
-        let episode_costs: Vec<Vec<f64>> = if greedy_episodes == 0 || constraints.is_empty() {
+        let episode_costs: Vec<Vec<f64>> = if greedy_episodes == 0 {
             played
                 .iter()
                 .map(|ep| ep.info.episode_cost.clone())
@@ -712,27 +775,11 @@ pub fn finetune(
             )?;
             costs
         };
-        let budget_of = |kind: usize| f64::from(conditioning.budgets[kind].1);
+        let mut measured = Vec::with_capacity(constraints.len());
         for (m, constraint) in multipliers.iter_mut().zip(&constraints) {
-            let n = episode_costs.len() as f64;
-            match over_budget_rate {
-                Some(rate) => {
-                    let over = episode_costs.iter().filter(|c| {
-                        (constraint.kinds.iter())
-                            .any(|&(kind, _, _)| c[kind].is_nan() || c[kind] > budget_of(kind))
-                    });
-                    m.update(over.count() as f64 / n, rate)?
-                }
-                None => {
-                    // One kind per constraint: `joint` needs the chance constraint.
-                    let (kind, bound, _) = constraint.kinds[0];
-                    let costs = episode_costs.iter().map(|c| c[kind]);
-                    m.update(
-                        costs.sum::<f64>() / n / budget_of(kind),
-                        bound / budget_of(kind),
-                    )?
-                }
-            };
+            let (value, target) = constraint.measure(&episode_costs, over_budget_rate);
+            m.update(value, target)?;
+            measured.push(value);
         }
         let lambda: Vec<f32> = multipliers.iter().map(|m| m.value() as f32).collect();
         let anchor = config.lagrangian.as_ref().map_or(anchor, |l| {
@@ -740,8 +787,8 @@ pub fn finetune(
             anchor.max(pull)
         });
         if !constraints.is_empty() {
-            // Each kind's advantages standardised like the reward's, so that lambda alone
-            // says how much a kind weighs against the return.
+            // Each constraint's advantages standardised like the reward's, so that lambda
+            // alone says how much it weighs against the return.
             let kinds = constraints.len();
             for j in 0..kinds {
                 let mut column: Vec<f32> = cost_advantages
@@ -872,6 +919,7 @@ pub fn finetune(
         let mut line = train_line(&train, iteration, env_steps, anchor);
         line.kl_to_pretrained = kl_mean;
         line.lambda = multipliers.iter().map(LagrangeMultiplier::value).collect();
+        line.constraint = measured;
         writeln!(metrics, "{}", serde_json::to_string(&line)?)?;
         save(
             &ckpt,
@@ -1106,6 +1154,7 @@ fn train_line(t: &EpisodeTally, iteration: u64, env_steps: u64, anchor: f64) -> 
         anchor_coef: anchor,
         kl_to_pretrained: 0.0,
         lambda: Vec::new(),
+        constraint: Vec::new(),
     }
 }
 
@@ -1122,6 +1171,7 @@ fn eval_line(r: &EvalReport, iteration: u64, env_steps: u64, anchor: f64) -> Fin
         anchor_coef: anchor,
         kl_to_pretrained: 0.0,
         lambda: Vec::new(),
+        constraint: Vec::new(),
     }
 }
 
@@ -1168,4 +1218,55 @@ fn save(
         crate::run_dir::write_json(&tmp.join(crate::pretrain::TRAINER_STATE), &env)?;
         crate::run_dir::write_json(&tmp.join("finetune.json"), state)
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn kind(kind: usize, budget: f64, bound: f64, weight: f32) -> ConstrainedKind {
+        ConstrainedKind {
+            kind,
+            budget,
+            bound,
+            weight,
+        }
+    }
+
+    #[test]
+    fn a_joint_constraint_sums_the_kinds_overruns_in_units_of_their_budgets() {
+        // Three steps, two kinds: kind 0 (budget 2, bound 1) costs 1 each step, kind 1
+        // (budget 4, bound 2) costs 0, 2, 2.
+        let violations = [1.0, 0.0, 1.0, 2.0, 1.0, 2.0];
+        let joint = Constraint {
+            name: "over_budget".into(),
+            kinds: vec![kind(0, 2.0, 1.0, 0.5), kind(1, 4.0, 2.0, 0.25)],
+        };
+        // Overruns: kind 0 (0, 1, 1), kind 1 (0, 0, 2).
+        assert_eq!(joint.step_costs(&violations, 2, true), vec![0.0, 0.5, 1.0]);
+        // Without the chance constraint the costs themselves: 0.5 * 1 + 0.25 * (0, 2, 2).
+        assert_eq!(joint.step_costs(&violations, 2, false), vec![0.5, 1.0, 1.0]);
+    }
+
+    #[test]
+    fn the_measure_counts_episodes_over_any_budget_or_the_mean_in_budget_units() {
+        let joint = Constraint {
+            name: "over_budget".into(),
+            kinds: vec![kind(0, 2.0, 1.0, 0.5), kind(1, 4.0, 2.0, 0.25)],
+        };
+        let episodes = vec![
+            vec![1.0, 1.0],      // within both
+            vec![3.0, 1.0],      // over kind 0's budget
+            vec![1.0, 5.0],      // over kind 1's
+            vec![2.0, f64::NAN], // NaN counts as over
+        ];
+        assert_eq!(joint.measure(&episodes, Some(0.05)), (0.75, 0.05));
+        let single = Constraint {
+            name: "unit_lost".into(),
+            kinds: vec![kind(1, 4.0, 2.0, 1.0)],
+        };
+        assert_eq!(single.measure(&episodes[..3], Some(0.1)), (1.0 / 3.0, 0.1));
+        // Mean cost 7/3 against the bound 2, both divided by the budget 4.
+        assert_eq!(single.measure(&episodes[..3], None), (7.0 / 12.0, 0.5));
+    }
 }
