@@ -400,6 +400,52 @@ fn finetuning_runs_and_resumes_exactly() {
             "{file} differs after resuming"
         );
     }
+    // With anchor_to_feasible, the anchor's reference follows the last policy that met every
+    // constraint: with a bound no policy can miss, the policy each iteration measured ...
+    let tensors = |file: PathBuf| {
+        let mut t: Vec<_> = candle_core::safetensors::load(file, &candle_core::Device::Cpu)
+            .unwrap()
+            .into_iter()
+            .map(|(name, t)| (name, t.flatten_all().unwrap().to_vec1::<f32>().unwrap()))
+            .collect();
+        t.sort_by(|a, b| a.0.cmp(&b.0));
+        t
+    };
+    let anchored = |out: &str, iterations: u64, bound_scale: f64| {
+        let mut c = config(out, iterations);
+        c.ppo.critic_warmup_iterations = 0;
+        let l = c.lagrangian.as_mut().unwrap();
+        (l.anchor_to_feasible, l.bound_scale) = (true, bound_scale);
+        c
+    };
+    finetune(&anchored("feasible", 1, 100.0), false, &bar).unwrap();
+    let after_one = tensors(dir.join("feasible/checkpoint/model.safetensors"));
+    finetune(&anchored("feasible", 2, 100.0), true, &bar).unwrap();
+    let reference = tensors(dir.join("feasible/checkpoint/anchor-reference.safetensors"));
+    assert!(
+        reference == after_one,
+        "the reference is the policy after one iteration"
+    );
+    let train: Vec<_> = lines(&dir.join("feasible/metrics.jsonl"))
+        .into_iter()
+        .filter(|l| l["kind"] == "train")
+        .map(|l| l["anchor_reference"].as_u64().unwrap())
+        .collect();
+    assert_eq!(train, [0, 1]);
+    finetune(&anchored("feasible-straight", 2, 100.0), false, &bar).unwrap();
+    for file in ["model.safetensors", "anchor-reference.safetensors"] {
+        let read = |run: &str| std::fs::read(dir.join(run).join("checkpoint").join(file)).unwrap();
+        assert!(
+            read("feasible") == read("feasible-straight"),
+            "{file} differs after resuming"
+        );
+    }
+    // ... and with one every episode misses, the pre-trained policy.
+    finetune(&anchored("infeasible", 2, 0.001), false, &bar).unwrap();
+    assert!(
+        tensors(dir.join("infeasible/checkpoint/anchor-reference.safetensors"))
+            == tensors(ckpt.join("model.safetensors"))
+    );
     // The actor moved away from the pre-trained weights (after the critic's warm-up).
     let pre = std::fs::read(ckpt.join("model.safetensors")).unwrap();
     assert!(pre != std::fs::read(dir.join("a/checkpoint/model.safetensors")).unwrap());

@@ -49,6 +49,9 @@ use crate::pretrain::BatchTensors;
 /// constrained kind's name, or `over_budget` for the joint one).
 const COST_CRITICS: &str = "cost-critics.safetensors";
 
+/// The anchor's reference policy in a fine-tuning checkpoint, with `anchor_to_feasible`.
+const ANCHOR_REFERENCE: &str = "anchor-reference.safetensors";
+
 /// Fine-tuning settings.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -121,6 +124,11 @@ pub struct FinetuneLagrangian {
     /// whose costs the offline stage fitted to the budget, a dense signal where the cost
     /// advantages are sparse and noisy (`0`: the anchor follows its schedule only).
     pub anchor_per_lambda: f64,
+    /// The anchor pulls toward the last policy whose measured constraints all held (the
+    /// pre-trained one until then) instead of the pre-trained one, so that a correction
+    /// returns to the last policy known to keep the budget rather than to where fine-tuning
+    /// started, keeping what was learned since.
+    pub anchor_to_feasible: bool,
 }
 
 impl Default for FinetuneLagrangian {
@@ -134,6 +142,7 @@ impl Default for FinetuneLagrangian {
             joint: false,
             greedy_episodes: 0,
             anchor_per_lambda: 0.0,
+            anchor_to_feasible: false,
         }
     }
 }
@@ -318,6 +327,9 @@ pub struct FinetuneMetrics {
     /// The Lagrange multipliers after this iteration's update, per constraint.
     #[serde(default)]
     pub lambda: Vec<f64>,
+    /// The iteration whose policy the anchor pulls toward (0: the pre-trained one).
+    #[serde(default)]
+    pub anchor_reference: u64,
     /// What each multiplier was updated on (train lines): the fraction of the measured
     /// episodes over the constraint's budgets, or their mean cost in units of the budget;
     /// with `greedy_episodes`, of the greedy episodes, which the other fields do not describe.
@@ -338,6 +350,9 @@ struct FinetuneState {
     /// The Lagrange multipliers (one per constraint, kinds in the env's order).
     #[serde(default)]
     multipliers: Vec<LagrangeMultiplier>,
+    /// The iteration whose policy the anchor pulls toward.
+    #[serde(default)]
+    anchor_reference: u64,
     config: FinetuneConfig,
 }
 
@@ -432,7 +447,13 @@ pub fn finetune(
         .n_actions()
         .context("fine-tuning is implemented for discrete actions")?;
     let (model, varmap) = load_checkpoint(&source, Some(&task), &device)?;
-    let (reference, _) = load_checkpoint(&config.checkpoint, Some(&task), &device)?;
+    let (reference, mut reference_vars) =
+        load_checkpoint(&config.checkpoint, Some(&task), &device)?;
+    let anchor_to_feasible = config
+        .lagrangian
+        .as_ref()
+        .is_some_and(|l| l.anchor_to_feasible);
+    let mut anchor_reference = 0u64;
     anyhow::ensure!(
         model.config().agent_mode == AgentMode::Joint || !p.apm_weights,
         "ppo.apm_weights needs a joint-mode model"
@@ -574,6 +595,10 @@ pub fn finetune(
                 ckpt.display()
             );
             multipliers = state.multipliers.clone();
+        }
+        if anchor_to_feasible {
+            reference_vars.load(ckpt.join(ANCHOR_REFERENCE))?;
+            anchor_reference = state.anchor_reference;
         }
         critic_opt = AdamW::new(
             critic_params(&critic_vars, &cost_vars),
@@ -776,10 +801,17 @@ pub fn finetune(
             costs
         };
         let mut measured = Vec::with_capacity(constraints.len());
+        let mut feasible = true;
         for (m, constraint) in multipliers.iter_mut().zip(&constraints) {
             let (value, target) = constraint.measure(&episode_costs, over_budget_rate);
             m.update(value, target)?;
             measured.push(value);
+            feasible &= value <= target;
+        }
+        if anchor_to_feasible && feasible {
+            // The model is still the measured policy: this iteration's update comes below.
+            copy_vars(&varmap, &reference_vars)?;
+            anchor_reference = iteration;
         }
         let lambda: Vec<f32> = multipliers.iter().map(|m| m.value() as f32).collect();
         let anchor = config.lagrangian.as_ref().map_or(anchor, |l| {
@@ -920,6 +952,7 @@ pub fn finetune(
         line.kl_to_pretrained = kl_mean;
         line.lambda = multipliers.iter().map(LagrangeMultiplier::value).collect();
         line.constraint = measured;
+        line.anchor_reference = anchor_reference;
         writeln!(metrics, "{}", serde_json::to_string(&line)?)?;
         save(
             &ckpt,
@@ -927,6 +960,7 @@ pub fn finetune(
             &varmap,
             &critic_vars,
             (!constraints.is_empty()).then_some(&cost_vars),
+            anchor_to_feasible.then_some(&reference_vars),
             &actor_opt,
             &critic_opt,
             &FinetuneState {
@@ -936,6 +970,7 @@ pub fn finetune(
                 contributions: tracker.contributions().to_vec(),
                 steps: (actor_opt.steps(), critic_opt.steps()),
                 multipliers: multipliers.clone(),
+                anchor_reference,
                 config: config.clone(),
             },
             &config.checkpoint,
@@ -1154,6 +1189,7 @@ fn train_line(t: &EpisodeTally, iteration: u64, env_steps: u64, anchor: f64) -> 
         anchor_coef: anchor,
         kl_to_pretrained: 0.0,
         lambda: Vec::new(),
+        anchor_reference: 0,
         constraint: Vec::new(),
     }
 }
@@ -1171,6 +1207,7 @@ fn eval_line(r: &EvalReport, iteration: u64, env_steps: u64, anchor: f64) -> Fin
         anchor_coef: anchor,
         kl_to_pretrained: 0.0,
         lambda: Vec::new(),
+        anchor_reference: 0,
         constraint: Vec::new(),
     }
 }
@@ -1186,6 +1223,19 @@ fn check_finite(loss: &Tensor, what: &str, iteration: u64) -> anyhow::Result<()>
     Ok(())
 }
 
+/// Sets every variable of `to` to the value of the variable of the same name in `from`.
+fn copy_vars(from: &VarMap, to: &VarMap) -> anyhow::Result<()> {
+    let poisoned = |_| anyhow::anyhow!("a variable map's lock is poisoned");
+    let from = from.data().lock().map_err(poisoned)?;
+    for (name, var) in to.data().lock().map_err(poisoned)?.iter() {
+        let source = from
+            .get(name)
+            .with_context(|| format!("`{name}` is not a variable of the policy"))?;
+        var.set(source.as_tensor())?;
+    }
+    Ok(())
+}
+
 #[allow(clippy::too_many_arguments)]
 fn save(
     dir: &Path,
@@ -1193,6 +1243,7 @@ fn save(
     varmap: &VarMap,
     critic: &VarMap,
     cost_critics: Option<&VarMap>,
+    anchor_reference: Option<&VarMap>,
     actor_opt: &AdamW,
     critic_opt: &AdamW,
     state: &FinetuneState,
@@ -1203,6 +1254,9 @@ fn save(
         critic.save(tmp.join("critic.safetensors"))?;
         if let Some(cost) = cost_critics {
             cost.save(tmp.join(COST_CRITICS))?;
+        }
+        if let Some(reference) = anchor_reference {
+            reference.save(tmp.join(ANCHOR_REFERENCE))?;
         }
         candle_core::safetensors::save(
             &actor_opt.state(),
