@@ -15,7 +15,8 @@
 //! exceed the budget, the cost critics then learning the cost beyond the bound. The
 //! multipliers measure the iteration's sampled episodes or, with `greedy_episodes`, greedy
 //! episodes of the same policy; with `anchor_per_lambda` they also hold the KL anchor up
-//! while the constraint is violated. The agents' acting order is
+//! while the constraint is violated, toward the pre-trained policy or, with
+//! `anchor_to_feasible`, the last policy that met it. The agents' acting order is
 //! fixed within an episode (so the training windows see the order the actions were taken in)
 //! and updated between episodes from the running APM contributions.
 //!
@@ -124,10 +125,11 @@ pub struct FinetuneLagrangian {
     /// whose costs the offline stage fitted to the budget, a dense signal where the cost
     /// advantages are sparse and noisy (`0`: the anchor follows its schedule only).
     pub anchor_per_lambda: f64,
-    /// The anchor pulls toward the last policy whose measured constraints all held (the
-    /// pre-trained one until then) instead of the pre-trained one, so that a correction
-    /// returns to the last policy known to keep the budget rather than to where fine-tuning
-    /// started, keeping what was learned since.
+    /// The anchor pulls toward the last feasible policy (the pre-trained one until then)
+    /// instead of the pre-trained one, so that a correction returns to the last policy known
+    /// to keep the budget rather than to where fine-tuning started, keeping what was learned
+    /// since. Feasible: every constraint met by the measured episodes, and every multiplier
+    /// back at 0 after its update, so that one lucky draw of episodes does not count.
     pub anchor_to_feasible: bool,
 }
 
@@ -806,7 +808,9 @@ pub fn finetune(
             let (value, target) = constraint.measure(&episode_costs, over_budget_rate);
             m.update(value, target)?;
             measured.push(value);
-            feasible &= value <= target;
+            // Met now, and for long enough to have paid off the excess the multiplier had
+            // priced: one lucky draw of episodes does not make a policy feasible.
+            feasible &= value <= target && m.value() == 0.0;
         }
         if anchor_to_feasible && feasible {
             // The model is still the measured policy: this iteration's update comes below.
