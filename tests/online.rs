@@ -288,6 +288,10 @@ fn finetuning_runs_and_resumes_exactly() {
     }
     // Jointly, one multiplier follows the fraction of episodes over any budget: after one
     // iteration it is exactly the fraction not within budget.
+    let mut negative = config("negative", 1);
+    negative.lagrangian.as_mut().unwrap().anchor_per_lambda = -1.0;
+    let err = finetune(&negative, false, &bar).unwrap_err().to_string();
+    assert!(err.contains("anchor_per_lambda must be >= 0"), "{err}");
     let mut joint = config("joint", 1);
     joint.lagrangian.as_mut().unwrap().joint = true;
     let err = finetune(&joint, false, &bar).unwrap_err().to_string();
