@@ -504,41 +504,35 @@ pub fn finetune(
                 !l.joint || l.over_budget_rate.is_some(),
                 "lagrangian.joint is a chance constraint: it needs over_budget_rate"
             );
-            let kinds = conditioning
+            let kinds: Vec<ConstrainedKind> = conditioning
                 .budgets
                 .iter()
                 .enumerate()
-                .filter(|(_, (kind, _))| l.kinds.is_empty() || l.kinds.contains(kind));
-            if l.joint {
-                // Overruns in units of their budget, so that no kind dominates by its scale.
-                let kinds: Vec<_> = kinds
-                    .map(|(kind, (_, v))| ConstrainedKind {
-                        kind,
-                        budget: f64::from(*v),
-                        bound: l.bound_scale * f64::from(*v),
-                        weight: if *v > 0.0 { 1.0 / v } else { 1.0 },
-                    })
-                    .collect();
-                if kinds.is_empty() {
-                    Vec::new()
-                } else {
-                    vec![Constraint {
-                        name: "over_budget".into(),
-                        kinds,
-                    }]
-                }
-            } else {
+                .filter(|(_, (kind, _))| l.kinds.is_empty() || l.kinds.contains(kind))
+                .map(|(kind, (_, v))| ConstrainedKind {
+                    kind,
+                    budget: f64::from(*v),
+                    bound: l.bound_scale * f64::from(*v),
+                    // Jointly, overruns in units of their budget, so that no kind dominates by
+                    // its scale.
+                    weight: if l.joint && *v > 0.0 { 1.0 / v } else { 1.0 },
+                })
+                .collect();
+            if !l.joint {
                 kinds
-                    .map(|(kind, (name, v))| Constraint {
-                        name: name.clone(),
-                        kinds: vec![ConstrainedKind {
-                            kind,
-                            budget: f64::from(*v),
-                            bound: l.bound_scale * f64::from(*v),
-                            weight: 1.0,
-                        }],
+                    .into_iter()
+                    .map(|k| Constraint {
+                        name: conditioning.budgets[k.kind].0.clone(),
+                        kinds: vec![k],
                     })
                     .collect()
+            } else if kinds.is_empty() {
+                Vec::new()
+            } else {
+                vec![Constraint {
+                    name: "over_budget".into(),
+                    kinds,
+                }]
             }
         }
         None => Vec::new(),
@@ -646,21 +640,27 @@ pub fn finetune(
     let mut metrics = std::fs::OpenOptions::new()
         .append(true)
         .open(&metrics_path)?;
-    let eval = |dir: &Path| -> anyhow::Result<EvalReport> {
+    // Greedy episodes of a saved policy, each episode's costs to `on_episode`.
+    let greedy = |dir: &Path,
+                  episodes: usize,
+                  seed: u64,
+                  on_episode: &mut dyn FnMut(usize, &[f64])|
+     -> anyhow::Result<EvalReport> {
         evaluate(
             &EvalConfig {
                 checkpoint: dir.to_path_buf(),
                 env: env_id.clone(),
-                episodes: config.eval.episodes,
+                episodes,
                 envs: config.envs,
-                seed: config.eval.seed,
+                seed,
                 target_return: None,
                 budgets: None,
                 sample: Some(false),
             },
-            |_, _| {},
+            on_episode,
         )
     };
+    let eval = |dir: &Path| greedy(dir, config.eval.episodes, config.eval.seed, &mut |_, _| {});
     let before = if config.eval.episodes > 0 {
         let r = eval(&config.checkpoint)?;
         if !resume {
@@ -787,19 +787,10 @@ pub fn finetune(
                 &ckpt
             };
             let mut costs = Vec::with_capacity(greedy_episodes);
-            evaluate(
-                &EvalConfig {
-                    checkpoint: policy.clone(),
-                    env: env_id.clone(),
-                    episodes: greedy_episodes,
-                    envs: config.envs,
-                    seed: derive_seed(config.seed, 0xE5, iteration),
-                    target_return: None,
-                    budgets: None,
-                    sample: Some(false),
-                },
-                |_, c| costs.push(c.to_vec()),
-            )?;
+            let seed = derive_seed(config.seed, 0xE5, iteration);
+            greedy(policy, greedy_episodes, seed, &mut |_, c| {
+                costs.push(c.to_vec())
+            })?;
             costs
         };
         let mut measured = Vec::with_capacity(constraints.len());
