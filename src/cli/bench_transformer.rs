@@ -77,6 +77,10 @@ pub struct TransformerBenchReport {
     pub tokens_per_s: f64,
     /// Threads candle's CPU backend used.
     pub threads: usize,
+    /// The instruction-set tier the fused kernels ran (`madt_model::kernels::simd_tier`).
+    pub simd_tier: String,
+    /// The tier gemm's matrix products ran.
+    pub gemm_tier: String,
 }
 
 /// The benchmarked model and its optimiser: Linear(in -> D) embedding, L pre-LN blocks,
@@ -181,6 +185,8 @@ pub fn bench_transformer(a: &BenchTransformerArgs) -> anyhow::Result<Transformer
         step_ms: median * 1e3,
         tokens_per_s: (a.batch * a.seq) as f64 / median,
         threads: candle_core::utils::get_num_threads(),
+        simd_tier: madt_model::kernels::simd_tier().name().into(),
+        gemm_tier: madt_model::kernels::gemm_tier().name().into(),
     })
 }
 
@@ -191,7 +197,7 @@ pub(crate) fn run(args: &BenchTransformerArgs, out: &mut dyn std::io::Write) -> 
     } else {
         writeln!(
             out,
-            "{}: {:.1} ms per training step, {:.0} tokens/s (B {} T {} D {} L {} H {}, {} threads)",
+            "{}: {:.1} ms per training step, {:.0} tokens/s (B {} T {} D {} L {} H {}, {} threads, kernels {}, gemm {})",
             r.implementation,
             r.step_ms,
             r.tokens_per_s,
@@ -200,7 +206,9 @@ pub(crate) fn run(args: &BenchTransformerArgs, out: &mut dyn std::io::Write) -> 
             r.d_model,
             r.layers,
             r.heads,
-            r.threads
+            r.threads,
+            r.simd_tier,
+            r.gemm_tier
         )?;
     }
     Ok(())

@@ -37,6 +37,7 @@ pub use block::{BlockWeights, transformer_block};
 pub use gelu::gelu;
 pub use layer_norm::layer_norm;
 pub use linear::linear;
+pub use simd::{SIMD_TIER_VAR, SimdTier, gemm_tier, simd_tier};
 pub use softmax::softmax_last_dim;
 
 use candle_core::{CpuStorage, Layout, Result, bail};

@@ -2,14 +2,114 @@
 //! kernel body for AVX2 and FMA and for AVX-512 when the CPU has them, and an `exp` the
 //! compiler can vectorise (libm's is a call per element).
 
+/// An instruction-set tier a kernel body is compiled for, narrowest first.
+///
+/// The kernels run the widest tier the CPU has unless the environment variable
+/// [`SIMD_TIER_VAR`] names a narrower one (`baseline`, `avx2` or `avx512`), read once per
+/// process: a machine with AVX-512 can then run, and test, the code paths that a machine
+/// without it takes. A request wider than the CPU has falls back to the widest it has.
+/// gemm's own AVX-512 kernels are chosen at build time by the `avx512-gemm` feature (on by
+/// default) and at run time by the CPU; [`gemm_tier`] says which gemm runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash)]
+pub enum SimdTier {
+    /// The build's target (x86-64: SSE2, 4 lanes, no fused multiply-add).
+    Baseline,
+    /// AVX2 with FMA: 8 lanes, fused multiply-add.
+    Avx2Fma,
+    /// AVX-512 (F, VL, BW, DQ): 16 lanes.
+    Avx512,
+}
+
+impl SimdTier {
+    /// Every tier, narrowest first.
+    pub const ALL: [SimdTier; 3] = [SimdTier::Baseline, SimdTier::Avx2Fma, SimdTier::Avx512];
+
+    /// The name [`SIMD_TIER_VAR`] takes for it.
+    pub fn name(self) -> &'static str {
+        match self {
+            SimdTier::Baseline => "baseline",
+            SimdTier::Avx2Fma => "avx2",
+            SimdTier::Avx512 => "avx512",
+        }
+    }
+
+    /// The tier a name of [`SimdTier::name`] stands for.
+    pub fn from_name(name: &str) -> Option<SimdTier> {
+        SimdTier::ALL.into_iter().find(|t| t.name() == name)
+    }
+
+    /// Whether this CPU can run it.
+    pub fn is_supported(self) -> bool {
+        self <= widest_supported()
+    }
+}
+
+/// The environment variable that caps the kernels' tier.
+pub const SIMD_TIER_VAR: &str = "MADT_SIMD";
+
+/// The widest tier this CPU runs.
+fn widest_supported() -> SimdTier {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::is_x86_feature_detected as has;
+        if has!("avx512f") && has!("avx512vl") && has!("avx512bw") && has!("avx512dq") {
+            return SimdTier::Avx512;
+        }
+        if has!("avx2") && has!("fma") {
+            return SimdTier::Avx2Fma;
+        }
+    }
+    SimdTier::Baseline
+}
+
+/// The tier the kernels run: the widest the CPU has, capped by [`SIMD_TIER_VAR`].
+pub fn simd_tier() -> SimdTier {
+    static TIER: std::sync::OnceLock<SimdTier> = std::sync::OnceLock::new();
+    *TIER.get_or_init(|| {
+        let widest = widest_supported();
+        match std::env::var(SIMD_TIER_VAR) {
+            Err(_) => widest,
+            Ok(name) => match SimdTier::from_name(name.trim()) {
+                Some(asked) => asked.min(widest),
+                None => {
+                    // A kernel cannot return an error; say it once and run the default.
+                    eprintln!(
+                        "madt-model: {SIMD_TIER_VAR}={name:?} is not one of baseline, avx2, \
+                         avx512; the kernels run {}",
+                        widest.name()
+                    );
+                    widest
+                }
+            },
+        }
+    })
+}
+
+/// The tier gemm's f32 kernels run (gemm picks its own at run time: AVX-512 where the CPU has
+/// `avx512f` and the `avx512-gemm` feature is on, else FMA where the CPU has it).
+pub fn gemm_tier() -> SimdTier {
+    #[cfg(target_arch = "x86_64")]
+    {
+        use std::arch::is_x86_feature_detected as has;
+        if cfg!(feature = "avx512-gemm") && has!("avx512f") {
+            return SimdTier::Avx512;
+        }
+        if has!("fma") {
+            return SimdTier::Avx2Fma;
+        }
+    }
+    SimdTier::Baseline
+}
+
 /// Defines a function whose body is compiled three times, as built, for AVX2 and FMA, and for
-/// AVX-512, the widest the CPU has chosen at run time.
+/// AVX-512, and runs the one [`simd_tier`] picks.
 ///
 /// The build targets baseline x86-64 (SSE2: 4-wide vectors, no fused multiply-add) so that
 /// its binaries run anywhere. AVX-512 doubles the lanes again for the element-wise kernels
 /// (GELU, layer norm, the softmax's `exp`); its target features are stable since Rust 1.89.
-/// Helpers the body calls are `#[inline(always)]` so that they are compiled with it. (A closure handed to a `#[target_feature]` function is not enough: it is
-/// called from both paths, so the compiler keeps one copy, without the features.)
+/// Helpers the body calls are `#[inline(always)]` so that they are compiled with it. (A
+/// closure handed to a `#[target_feature]` function is not enough: it is called from both
+/// paths, so the compiler keeps one copy, without the features.)
 macro_rules! multiversion {
     ($(#[$meta:meta])* $vis:vis fn $name:ident($($arg:ident: $ty:ty),* $(,)?) $body:block) => {
         $(#[$meta])*
@@ -20,20 +120,13 @@ macro_rules! multiversion {
                 fn avx512($($arg: $ty),*) $body
                 #[target_feature(enable = "avx2,fma")]
                 fn avx2_fma($($arg: $ty),*) $body
-                if std::arch::is_x86_feature_detected!("avx512f")
-                    && std::arch::is_x86_feature_detected!("avx512vl")
-                    && std::arch::is_x86_feature_detected!("avx512bw")
-                    && std::arch::is_x86_feature_detected!("avx512dq")
-                {
-                    // SAFETY: the CPU has the features `avx512` is compiled for (every
-                    // AVX-512 CPU also has AVX2 and FMA).
-                    return unsafe { avx512($($arg),*) };
-                }
-                if std::arch::is_x86_feature_detected!("avx2")
-                    && std::arch::is_x86_feature_detected!("fma")
-                {
-                    // SAFETY: the CPU has the features `avx2_fma` is compiled for.
-                    return unsafe { avx2_fma($($arg),*) };
+                match $crate::kernels::simd_tier() {
+                    // SAFETY: `simd_tier` never exceeds what the CPU has (every AVX-512 CPU
+                    // also has AVX2 and FMA).
+                    $crate::kernels::SimdTier::Avx512 => return unsafe { avx512($($arg),*) },
+                    // SAFETY: as above.
+                    $crate::kernels::SimdTier::Avx2Fma => return unsafe { avx2_fma($($arg),*) },
+                    $crate::kernels::SimdTier::Baseline => {}
                 }
             }
             $body
@@ -95,6 +188,18 @@ mod tests {
         fn scaled_sum(alpha: f32, x: &[f32], out: &mut f32) {
             *out = x.iter().map(|v| alpha * v).sum();
         }
+    }
+
+    #[test]
+    fn tiers_are_named_and_ordered() {
+        use super::SimdTier;
+        for tier in SimdTier::ALL {
+            assert_eq!(SimdTier::from_name(tier.name()), Some(tier));
+        }
+        assert_eq!(SimdTier::from_name("sse4"), None);
+        assert!(SimdTier::Baseline.is_supported());
+        assert!(super::simd_tier().is_supported());
+        assert!(SimdTier::Baseline < SimdTier::Avx2Fma && SimdTier::Avx2Fma < SimdTier::Avx512);
     }
 
     #[test]
