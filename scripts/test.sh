@@ -7,6 +7,11 @@ cd "$(dirname "$0")/.."
 # Two cores: keep candle's thread pool and the test harness from oversubscribing them.
 export RAYON_NUM_THREADS="${RAYON_NUM_THREADS:-2}"
 export PROPTEST_CASES="${PROPTEST_CASES:-256}"
+# In CI the property tests draw the same cases every run (persisted regressions are replayed
+# first either way), so that a red CI means a change broke something, not a new draw.
+if [[ "${CI:-}" == true ]]; then
+    export PROPTEST_RNG_SEED="${PROPTEST_RNG_SEED:-20261217}"
+fi
 
 # Real MuJoCo for the `mujoco` feature, from PyPI (idempotent). SO2_MADT_SKIP_MUJOCO=1 runs
 # everything else on a machine without PyPI.
@@ -15,6 +20,25 @@ if [[ "${SO2_MADT_SKIP_MUJOCO:-0}" != 1 ]]; then
 fi
 
 cargo test --workspace --locked "$@"
+
+# The fused kernels on every instruction-set tier this CPU runs, not only the widest that
+# the run above picked: a CPU without AVX-512 takes the AVX2 + FMA paths (ours and gemm's).
+# Below AVX-512, gemm's AVX-512 kernels are built out too (madt-model without its default
+# `avx512-gemm` feature), so that both halves run the narrower tier.
+flags=$(grep -m1 '^flags' /proc/cpuinfo 2>/dev/null || true)
+has() { [[ " $flags " == *" $1 "* ]]; }
+tiers=(baseline)
+if has avx2 && has fma; then tiers+=(avx2); fi
+if has avx512f && has avx512vl && has avx512bw && has avx512dq; then tiers+=(avx512); fi
+for tier in "${tiers[@]}"; do
+    gemm_features=()
+    if [[ "$tier" != avx512 && " ${tiers[*]} " == *" avx512 "* ]]; then
+        gemm_features=(--no-default-features)
+    fi
+    echo "test.sh: kernel checks on the $tier tier (${KERNEL_CASES:-2000} cases each)" >&2
+    MADT_SIMD=$tier PROPTEST_CASES="${KERNEL_CASES:-2000}" \
+        cargo test -p madt-model --locked "${gemm_features[@]}" --test kernels "$@"
+done
 if [[ "${SO2_MADT_SKIP_MUJOCO:-0}" == 1 ]]; then
     echo "test.sh: SO2_MADT_SKIP_MUJOCO=1: the multi-agent MuJoCo tests were skipped" >&2
     exit 0

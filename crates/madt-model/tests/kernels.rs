@@ -1,19 +1,210 @@
 //! Every fused kernel against the plain candle composition (values and gradients) on random
 //! shapes, and against finite differences.
 
-use candle_core::{DType, Device, Tensor, Var};
+use candle_core::{D, DType, Device, Tensor, Var};
 use madt_model::kernels::{self, reference};
 use proptest::prelude::*;
 
-fn max_rel_err(a: &Tensor, b: &Tensor) -> f32 {
-    let a = a.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-    let b = b.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-    assert_eq!(a.len(), b.len());
-    // The floor: near-zero results (cancelling sums) are compared in absolute terms.
-    let scale = b.iter().fold(1e-2f32, |m, x| m.max(x.abs()));
-    a.iter()
-        .zip(&b)
-        .fold(0.0, |m, (x, y)| m.max((x - y).abs() / scale))
+/// The unit roundoff of f32.
+const U: f64 = f32::EPSILON as f64 / 2.0;
+
+/// The tolerance of a check: how long the chain of reductions behind its results is.
+///
+/// A sum of `n` terms computed in floating point is within `gamma_n * sum |terms|` of the exact
+/// sum, `gamma_n = n u / (1 - n u)` (Higham, *Accuracy and Stability of Numerical Algorithms*,
+/// 2nd ed., 3.1), whatever the order or the vector width. A kernel is a chain of such
+/// reductions whose inputs already carry the errors of the previous ones; `n` is the sum of the
+/// lengths of every reduction in the kernel's forward and backward, so `gamma_n` covers the
+/// whole chain to first order. Each element must lie within `gamma_n` times its magnitude of
+/// the exact (f64) result, the magnitude being the sum of the absolute values of every term
+/// behind it ([`Magnitudes`]), carried through the chain: the error bound's own shape, so that
+/// a sum that cancels is judged by its terms and not by its small result.
+struct Tolerance {
+    n: usize,
+}
+
+impl Tolerance {
+    fn gamma(&self) -> f64 {
+        let nu = self.n as f64 * U;
+        nu / (1.0 - nu)
+    }
+}
+
+/// Per input of a check, the magnitude of the terms behind its gradient (`None`: the tensor's
+/// largest exact value, for element-wise maps), from the f64 reference's inputs and the
+/// upstream gradient `r`.
+type Magnitudes<'a> = &'a dyn Fn(&[Var], &Tensor) -> Vec<Option<Tensor>>;
+
+fn abs(t: &Tensor) -> Tensor {
+    t.abs().unwrap()
+}
+
+/// `sum over rows` of `t [.., n]`: `[n]`.
+fn row_sum(t: &Tensor) -> Tensor {
+    t.flatten_to(t.rank() - 2).unwrap().sum(0).unwrap()
+}
+
+/// A linear layer `y = x W^T + b`'s backward, in magnitudes: `|dy| |W|` for the input and the
+/// sums over rows `|dy|^T |x|` and `sum |dy|` for the weight and the bias, given the upstream
+/// gradient's magnitude `dy`.
+fn linear_magnitudes(x: &Tensor, w: &Tensor, dy: &Tensor) -> [Tensor; 3] {
+    let rows = |t: &Tensor| t.flatten_to(t.rank() - 2).unwrap();
+    [
+        dy.broadcast_matmul(&abs(w)).unwrap(),
+        rows(dy).t().unwrap().matmul(&rows(&abs(x))).unwrap(),
+        row_sum(dy),
+    ]
+}
+
+/// A layer norm's backward in magnitudes, given the upstream gradient's magnitude `dy`:
+/// `dx = (g - mean g - xhat mean(g xhat)) / sigma` with `g = w dy`, and the sums over rows
+/// `sum dy xhat`, `sum dy` for the scale and shift. `xhat`'s own error is relative to
+/// `(|x| + mean |x|) / sigma` (the cancellation in `x - mean`), so that stands for `|xhat|`.
+fn layer_norm_magnitudes(x: &Tensor, w: &Tensor, dy: &Tensor, eps: f64) -> [Tensor; 3] {
+    let (xhat, sigma) = normalised_magnitude(x, eps);
+    let mean = |t: &Tensor| t.mean_keepdim(D::Minus1).unwrap();
+    let g = dy.broadcast_mul(&abs(w)).unwrap();
+    let gx = (&g * &xhat).unwrap();
+    let dx = (g.broadcast_add(&mean(&g)).unwrap() + xhat.broadcast_mul(&mean(&gx)).unwrap())
+        .unwrap()
+        .broadcast_div(&sigma)
+        .unwrap();
+    [dx, row_sum(&(dy * &xhat).unwrap()), row_sum(dy)]
+}
+
+/// `|x - mean| + mean |x|` over `sigma`, the magnitude of a layer norm's normalised input
+/// with its error (the cancellation in `x - mean`), and `sigma = sqrt(var + eps)`.
+fn normalised_magnitude(x: &Tensor, eps: f64) -> (Tensor, Tensor) {
+    let xc = x
+        .broadcast_sub(&x.mean_keepdim(D::Minus1).unwrap())
+        .unwrap();
+    let sigma = (xc.sqr().unwrap().mean_keepdim(D::Minus1).unwrap() + eps)
+        .unwrap()
+        .sqrt()
+        .unwrap();
+    let offset = abs(x).mean_keepdim(D::Minus1).unwrap();
+    let xhat = abs(&xc)
+        .broadcast_add(&offset)
+        .unwrap()
+        .broadcast_div(&sigma)
+        .unwrap();
+    (xhat, sigma)
+}
+
+/// A layer norm's output `w xhat + b` in magnitudes.
+fn layer_norm_forward_magnitude(x: &Tensor, w: &Tensor, b: &Tensor, eps: f64) -> Tensor {
+    normalised_magnitude(x, eps)
+        .0
+        .broadcast_mul(&abs(w))
+        .unwrap()
+        .broadcast_add(&abs(b))
+        .unwrap()
+}
+
+/// A linear layer's output `x W^T + b` in magnitudes, for `x`'s magnitude.
+fn linear_forward_magnitude(x: &Tensor, w: &Tensor, b: &Tensor) -> Tensor {
+    x.broadcast_matmul(&abs(w).t().unwrap())
+        .unwrap()
+        .broadcast_add(&abs(b))
+        .unwrap()
+}
+
+/// A softmax's backward `dx = p (dy - sum p dy)` in magnitudes: `p (|dy| + sum p |dy|)`.
+fn softmax_magnitude(p: &Tensor, dy: &Tensor) -> Tensor {
+    let s = (p * dy).unwrap().sum_keepdim(D::Minus1).unwrap();
+    (p * dy.broadcast_add(&s).unwrap()).unwrap()
+}
+
+/// GELU's backward `dx = dy (cdf(x) + x pdf(x))` in magnitudes. The kernel forms the cdf as
+/// `(1 + erf(x / sqrt 2)) / 2`, a sum whose terms are `1` and `|erf|`: where the cdf is tiny
+/// (large negative x) its error is still `u`, not `u cdf`. So `dy ((1 + |erf|) / 2 + |x| pdf)`.
+fn gelu_magnitude(x: &Tensor, dy: &Tensor) -> Tensor {
+    let pdf = ((x.sqr().unwrap() * -0.5).unwrap().exp().unwrap()
+        / (2.0 * std::f64::consts::PI).sqrt())
+    .unwrap();
+    let cdf_terms = ((x / 2f64.sqrt()).unwrap().erf().unwrap().abs().unwrap() * 0.5).unwrap() + 0.5;
+    (dy * (cdf_terms.unwrap() + (abs(x) * pdf).unwrap()).unwrap()).unwrap()
+}
+
+/// The causal attention probabilities `[b, heads, t, t]` of packed f64 `[q | k | v]`.
+fn attention_probs64(qkv: &Tensor, heads: usize) -> Tensor {
+    let (b, t, d3) = qkv.dims3().unwrap();
+    let (d, dh) = (d3 / 3, d3 / 3 / heads);
+    let split = |i: usize| {
+        qkv.narrow(2, i * d, d)
+            .unwrap()
+            .reshape((b, t, heads, dh))
+            .unwrap()
+            .transpose(1, 2)
+            .unwrap()
+            .contiguous()
+            .unwrap()
+    };
+    let scores = (split(0).matmul(&split(1).t().unwrap()).unwrap() / (dh as f64).sqrt()).unwrap();
+    let mask: Vec<f64> = (0..t)
+        .flat_map(|i| (0..t).map(move |j| if j <= i { 0.0 } else { f64::NEG_INFINITY }))
+        .collect();
+    let mask = Tensor::from_vec(mask, (t, t), qkv.device()).unwrap();
+    reference::softmax_last_dim(&scores.broadcast_add(&mask).unwrap()).unwrap()
+}
+
+/// Causal attention's backward on packed `[q | k | v]` in magnitudes, given the output
+/// gradient's magnitude `dout`: `dv = P^T dO`, `dP = dO |v|^T`, the softmax's, then
+/// `dq = dS |k| / sqrt(dh)` and `dk = dS^T |q| / sqrt(dh)`; `qkv_mag` is the magnitude of
+/// `qkv` (with the error it carries), `qkv` its exact value (for the probabilities).
+fn attention_magnitude(qkv: &Tensor, qkv_mag: &Tensor, heads: usize, dout: &Tensor) -> Tensor {
+    let (b, t, d3) = qkv.dims3().unwrap();
+    let (d, dh) = (d3 / 3, d3 / 3 / heads);
+    let split = |x: &Tensor, i: usize| {
+        x.narrow(2, i * d, d)
+            .unwrap()
+            .reshape((b, t, heads, dh))
+            .unwrap()
+            .transpose(1, 2)
+            .unwrap()
+            .contiguous()
+            .unwrap()
+    };
+    let scale = (dh as f64).sqrt();
+    let p = attention_probs64(qkv, heads);
+    let (q, k, v) = (split(qkv_mag, 0), split(qkv_mag, 1), split(qkv_mag, 2));
+    let dout = split(&Tensor::cat(&[dout, dout, dout], 2).unwrap(), 0);
+    let dv = p.t().unwrap().matmul(&dout).unwrap();
+    let dp = dout.matmul(&v.t().unwrap()).unwrap();
+    let ds = softmax_magnitude(&p, &dp);
+    let dq = (ds.matmul(&k).unwrap() / scale).unwrap();
+    let dk = (ds.t().unwrap().matmul(&q).unwrap() / scale).unwrap();
+    let pack = |x: Tensor| x.transpose(1, 2).unwrap().reshape((b, t, d)).unwrap();
+    Tensor::cat(&[pack(dq), pack(dk), pack(dv)], 2).unwrap()
+}
+
+/// The worst `|fused - exact| / (gamma_n magnitude)` over a tensor's elements: at most 1 holds.
+fn bound_ratio(fused: &Tensor, exact: &Tensor, magnitude: Option<&Tensor>, tol: &Tensor) -> f64 {
+    let f = fused.to_dtype(DType::F64).unwrap();
+    let err = (f - exact).unwrap().abs().unwrap();
+    let magnitude = match magnitude {
+        Some(m) => m.clone(),
+        None => exact
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .broadcast_as(exact.shape())
+            .unwrap(),
+    };
+    // An exactly zero magnitude (nothing summed) leaves no room for any error.
+    let bound = magnitude.broadcast_mul(tol).unwrap();
+    let err = err.flatten_all().unwrap().to_vec1::<f64>().unwrap();
+    let bound = bound.flatten_all().unwrap().to_vec1::<f64>().unwrap();
+    err.iter().zip(&bound).fold(0.0, |m, (e, b)| {
+        m.max(if *b > 0.0 {
+            e / b
+        } else if *e > 0.0 {
+            f64::INFINITY
+        } else {
+            0.0
+        })
+    })
 }
 
 /// Runs `f` on the vars, backpropagates `sum(y * r)` for a fixed random `r`, and returns the
@@ -39,10 +230,14 @@ fn forward_backward(
     (y, g)
 }
 
+/// The fused kernel's output and gradients against the plain composition's in f64, each
+/// element within the tolerance's `gamma_n` times its magnitude.
 fn check_against_reference(
     vars: &[Var],
     fused: &dyn Fn(&[Tensor]) -> Tensor,
     plain: &dyn Fn(&[Tensor]) -> Tensor,
+    tolerance: Tolerance,
+    magnitudes: Magnitudes,
 ) -> Result<(), TestCaseError> {
     let y0 = fused(
         &vars
@@ -52,28 +247,26 @@ fn check_against_reference(
     );
     let r = var_seeded(y0.dims(), 1.0, 7).as_tensor().clone();
     let (yf, gf) = forward_backward(vars, &r, fused);
-    // The composition runs in f64: in f32 its own rounding can exceed the tolerance (a block
-    // with a two-wide layer norm was off by 1e-3 in a weight gradient where the fused kernel
-    // was within 1e-6 of the f64 value).
+    // The composition runs in f64: the exact result, for f32 inputs, to far below f32's
+    // rounding.
     let to_f64 = |t: &Tensor| t.to_dtype(DType::F64).unwrap();
     let vars64: Vec<Var> = vars
         .iter()
         .map(|v| Var::from_tensor(&to_f64(v.as_tensor())).unwrap())
         .collect();
-    let (yp, gp) = forward_backward(&vars64, &to_f64(&r), plain);
-    let to_f32 = |t: Tensor| t.to_dtype(DType::F32).unwrap();
-    let (yp, gp): (Tensor, Vec<Tensor>) = (to_f32(yp), gp.into_iter().map(to_f32).collect());
-    prop_assert!(
-        max_rel_err(&yf, &yp) < 1e-4,
-        "values differ: {}",
-        max_rel_err(&yf, &yp)
-    );
-    for (i, (a, b)) in gf.iter().zip(&gp).enumerate() {
-        prop_assert!(
-            max_rel_err(a, b) < 2e-4,
-            "gradient {i} differs: {}",
-            max_rel_err(a, b)
-        );
+    let r64 = to_f64(&r);
+    let (yp, gp) = forward_backward(&vars64, &r64, plain);
+    let tol = Tensor::new(tolerance.gamma(), &Device::Cpu).unwrap();
+    let ratio = bound_ratio(&yf, &yp, None, &tol);
+    prop_assert!(ratio <= 1.0, "values: {ratio} times the bound");
+    for (i, ((a, b), m)) in gf
+        .iter()
+        .zip(&gp)
+        .zip(magnitudes(&vars64, &r64))
+        .enumerate()
+    {
+        let ratio = bound_ratio(a, b, m.as_ref(), &tol);
+        prop_assert!(ratio <= 1.0, "gradient {i}: {ratio} times the bound");
     }
     Ok(())
 }
@@ -178,15 +371,80 @@ fn block_vars(b: usize, t: usize, d: usize, h: usize, seed: u64) -> Vec<Var> {
         .collect()
 }
 
-/// The same block composed of the plain reference ops.
-fn reference_block(v: &[Tensor], heads: usize) -> Tensor {
-    let ln1 = reference::layer_norm(&v[0], &v[1], &v[2], 1e-5).unwrap();
-    let qkv = reference::linear(&ln1, &v[3], &v[4]).unwrap();
+/// The intermediates of [`reference_block`] that its backward reads.
+struct BlockTrace {
+    qkv: Tensor,
+    x2: Tensor,
+    z: Tensor,
+}
+
+/// The same block composed of the plain reference ops, and its intermediates.
+fn traced_reference_block(v: &[Tensor], heads: usize) -> (Tensor, BlockTrace) {
+    let h1 = reference::layer_norm(&v[0], &v[1], &v[2], 1e-5).unwrap();
+    let qkv = reference::linear(&h1, &v[3], &v[4]).unwrap();
     let att = reference::causal_attention(&qkv, heads).unwrap();
     let x2 = (&v[0] + reference::linear(&att, &v[5], &v[6]).unwrap()).unwrap();
-    let ln2 = reference::layer_norm(&x2, &v[7], &v[8], 1e-5).unwrap();
-    let g = reference::gelu(&reference::linear(&ln2, &v[9], &v[10]).unwrap()).unwrap();
-    (&x2 + reference::linear(&g, &v[11], &v[12]).unwrap()).unwrap()
+    let h2 = reference::layer_norm(&x2, &v[7], &v[8], 1e-5).unwrap();
+    let z = reference::linear(&h2, &v[9], &v[10]).unwrap();
+    let g = reference::gelu(&z).unwrap();
+    let y = (&x2 + reference::linear(&g, &v[11], &v[12]).unwrap()).unwrap();
+    (y, BlockTrace { qkv, x2, z })
+}
+
+fn reference_block(v: &[Tensor], heads: usize) -> Tensor {
+    traced_reference_block(v, heads).0
+}
+
+/// The magnitudes behind a block's input and parameter gradients: its backward in
+/// magnitudes, from the output's upstream gradient through the MLP, the second layer norm,
+/// the attention and the first layer norm, the residual paths adding theirs.
+fn block_magnitudes(vars: &[Var], r: &Tensor, heads: usize) -> Vec<Option<Tensor>> {
+    let v: Vec<Tensor> = vars.iter().map(|v| v.as_tensor().clone()).collect();
+    let (_, t) = traced_reference_block(&v, heads);
+    // Forward, the magnitudes of the intermediates the parameters' gradients multiply.
+    let h1 = layer_norm_forward_magnitude(&v[0], &v[1], &v[2], 1e-5);
+    let qkv = linear_forward_magnitude(&h1, &v[3], &v[4]);
+    let (b, tokens, _) = t.qkv.dims3().unwrap();
+    let probs = attention_probs64(&t.qkv, heads);
+    let att = {
+        let d = v[0].dim(2).unwrap();
+        let vh = qkv
+            .narrow(2, 2 * d, d)
+            .unwrap()
+            .reshape((b, tokens, heads, d / heads))
+            .unwrap()
+            .transpose(1, 2)
+            .unwrap()
+            .contiguous()
+            .unwrap();
+        probs
+            .matmul(&vh)
+            .unwrap()
+            .transpose(1, 2)
+            .unwrap()
+            .reshape((b, tokens, d))
+            .unwrap()
+    };
+    let h2 = layer_norm_forward_magnitude(&t.x2, &v[7], &v[8], 1e-5);
+    let z = linear_forward_magnitude(&h2, &v[9], &v[10]);
+    let g = gelu_magnitude(&t.z, &z);
+    // Backward.
+    let dy = abs(r);
+    let [dg, fc2_w, fc2_b] = linear_magnitudes(&g, &v[11], &dy);
+    let dz = gelu_magnitude(&t.z, &dg);
+    let [dh2, fc1_w, fc1_b] = linear_magnitudes(&h2, &v[9], &dz);
+    let [dx2_ln, ln2_w, ln2_b] = layer_norm_magnitudes(&t.x2, &v[7], &dh2, 1e-5);
+    let dx2 = (&dy + dx2_ln).unwrap();
+    let [datt, proj_w, proj_b] = linear_magnitudes(&att, &v[5], &dx2);
+    let dqkv = attention_magnitude(&t.qkv, &qkv, heads, &datt);
+    let [dh1, qkv_w, qkv_b] = linear_magnitudes(&h1, &v[3], &dqkv);
+    let [dx_ln, ln1_w, ln1_b] = layer_norm_magnitudes(&v[0], &v[1], &dh1, 1e-5);
+    let dx = (dx2 + dx_ln).unwrap();
+    [
+        dx, ln1_w, ln1_b, qkv_w, qkv_b, proj_w, proj_b, ln2_w, ln2_b, fc1_w, fc1_b, fc2_w, fc2_b,
+    ]
+    .map(Some)
+    .into()
 }
 
 /// The block weights among [`block_vars`]'s tensors.
@@ -205,8 +463,32 @@ fn fused_block(v: &[Tensor], heads: usize) -> Tensor {
     kernels::transformer_block(&v[0], &block_weights(v), heads, 1e-5).unwrap()
 }
 
+/// The tolerance of a block of width `d = heads dh` and MLP width `h` over `b x t` tokens.
+/// Forward: the layer norms' mean and variance (2d each), the QKV, projection and fc1 products
+/// (d each), the scores (dh), the softmax's sum and the weighted values (t each), fc2 (h), and
+/// the GELU (`GELU_ROUNDINGS`). Backward, before the sum over rows: fc2's
+/// and fc1's input gradients (d, h), the GELU's derivative (`GELU_ROUNDINGS`), the layer norms' two means
+/// (2d each), the projection's and QKV's input gradients (d, 3d), the attention's
+/// probabilities' gradient (dh) and its four sums over tokens (4t). Then the parameters' sum
+/// over the `b t` rows.
+fn block_tolerance(b: usize, t: usize, heads: usize, dh: usize, h: usize) -> Tolerance {
+    let d = heads * dh;
+    let forward = 7 * d + dh + 2 * t + h + 16;
+    let backward = 9 * d + dh + 4 * t + h + 16;
+    Tolerance {
+        n: forward + backward + b * t,
+    }
+}
+
+/// The GELU's roundings each way: the erf's rational function (Horner steps of 7 and 5
+/// coefficients, one fused or two plain roundings each) and the product and sum around it;
+/// in the derivative also the exponential (2 ulp) and its argument.
+const GELU_ROUNDINGS: usize = 16;
+
 proptest! {
-    #![proptest_config(ProptestConfig::with_cases(24))]
+    // Cases come from PROPTEST_CASES (scripts/test.sh sets them); the seed from
+    // PROPTEST_RNG_SEED, fixed in CI so that a red run means a change broke something.
+    #![proptest_config(ProptestConfig::default())]
 
     #[test]
     fn block_matches_the_composition(b in 1usize..3, t in 1usize..20, heads in 1usize..3, dh in 1usize..9, h in 1usize..40, seed in any::<u64>()) {
@@ -217,27 +499,39 @@ proptest! {
             &block_vars(b, t, heads * dh, h, seed),
             &|v| fused_block(v, heads),
             &|v| reference_block(v, heads),
+            block_tolerance(b, t, heads, dh, h),
+            &|v, r| block_magnitudes(v, r, heads),
         )?;
     }
 
     #[test]
     fn attention_matches_the_composition(b in 1usize..4, t in 1usize..70, heads in 1usize..4, dh in 1usize..17, seed in any::<u64>()) {
         let qkv = var_seeded(&[b, t, 3 * heads * dh], 1.0, seed);
+        // Scores (dh), the softmax's sum and the weighted values (t each), the exponential
+        // (4); backward: the probabilities' gradient (dh) and the sums over tokens behind the
+        // softmax's and q's, k's and v's gradients (3t).
         check_against_reference(
             &[qkv],
             &|x| kernels::causal_attention(&x[0], heads).unwrap(),
             &|x| reference::causal_attention(&x[0], heads).unwrap(),
+            Tolerance { n: 2 * dh + 5 * t + 4 },
+            &|v, r| vec![Some(attention_magnitude(v[0].as_tensor(), &abs(v[0].as_tensor()), heads, &abs(r)))],
         )?;
     }
 
     #[test]
     fn linear_matches_the_composition(lead in proptest::collection::vec(1usize..9, 1..4), k in 1usize..70, n in 1usize..70, seed in any::<u64>()) {
         let x_shape: Vec<usize> = lead.iter().copied().chain([k]).collect();
+        let rows: usize = lead.iter().product();
         let (x, w, bias) = (var_seeded(&x_shape, 1.0, seed), var_seeded(&[n, k], 0.5, seed ^ 1), var_seeded(&[n], 1.0, seed ^ 2));
+        // The product over k and the bias; backward, the products over n (dx) and over rows
+        // (dW, db).
         check_against_reference(
             &[x, w, bias],
             &|v| kernels::linear(&v[0], &v[1], &v[2]).unwrap(),
             &|v| reference::linear(&v[0], &v[1], &v[2]).unwrap(),
+            Tolerance { n: k + 1 + n + rows },
+            &|v, r| linear_magnitudes(v[0].as_tensor(), v[1].as_tensor(), &abs(r)).map(Some).into(),
         )?;
     }
 
@@ -246,19 +540,29 @@ proptest! {
     #[test]
     fn layer_norm_matches_the_composition(rows in 1usize..70, d in 3usize..130, seed in any::<u64>()) {
         let (x, w, bias) = (var_seeded(&[rows, d], 2.0, seed), var_seeded(&[d], 1.0, seed ^ 1), var_seeded(&[d], 1.0, seed ^ 2));
+        // Mean and variance (d each) and the square root and division; backward, two means
+        // over d (dx) or the sum over rows (dw, db).
         check_against_reference(
             &[x, w, bias],
             &|v| kernels::layer_norm(&v[0], &v[1], &v[2], 1e-5).unwrap(),
             &|v| reference::layer_norm(&v[0], &v[1], &v[2], 1e-5).unwrap(),
+            Tolerance { n: 4 * d + rows + 8 },
+            &|v, r| layer_norm_magnitudes(v[0].as_tensor(), v[1].as_tensor(), &abs(r), 1e-5).map(Some).into(),
         )?;
     }
 
     #[test]
     fn softmax_matches_the_composition(rows in 1usize..50, d in 1usize..70, seed in any::<u64>()) {
+        // The sum (d), the exponential (4) and the division; backward, the sum of p dy (d).
         check_against_reference(
             &[var_seeded(&[rows, d], 3.0, seed)],
             &|v| kernels::softmax_last_dim(&v[0]).unwrap(),
             &|v| reference::softmax_last_dim(&v[0]).unwrap(),
+            Tolerance { n: 2 * d + 8 },
+            &|v, r| {
+                let p = reference::softmax_last_dim(v[0].as_tensor()).unwrap();
+                vec![Some(softmax_magnitude(&p, &abs(r)))]
+            },
         )?;
     }
 
@@ -268,6 +572,8 @@ proptest! {
             &[var_seeded(&[n], 3.0, seed)],
             &|v| kernels::gelu(&v[0]).unwrap(),
             &|v| reference::gelu(&v[0]).unwrap(),
+            Tolerance { n: 2 * GELU_ROUNDINGS },
+            &|v, r| vec![Some(gelu_magnitude(v[0].as_tensor(), &abs(r)))],
         )?;
     }
 }
@@ -384,4 +690,60 @@ fn bad_inputs_are_errors() {
     );
     let x64 = Tensor::zeros((2, 3), DType::F64, &dev).unwrap();
     assert!(kernels::softmax_last_dim(&x64).is_err());
+}
+
+/// The bound is tight enough to see a fault far smaller than any bug that matters: a result
+/// off by one part in 10^4 (about 800 f32 ulp) fails it, in the values and in one gradient.
+#[test]
+fn the_bound_catches_a_small_fault() {
+    let vars = [
+        var_seeded(&[4, 5, 12], 1.0, 1),
+        var_seeded(&[7, 12], 0.5, 2),
+        var_seeded(&[7], 1.0, 3),
+    ];
+    let check = |fused: &dyn Fn(&[Tensor]) -> Tensor| {
+        check_against_reference(
+            &vars,
+            fused,
+            &|v| reference::linear(&v[0], &v[1], &v[2]).unwrap(),
+            Tolerance { n: 12 + 1 + 7 + 20 },
+            &|v, r| {
+                linear_magnitudes(v[0].as_tensor(), v[1].as_tensor(), &abs(r))
+                    .map(Some)
+                    .into()
+            },
+        )
+    };
+    assert!(check(&|v| kernels::linear(&v[0], &v[1], &v[2]).unwrap()).is_ok());
+    let off_value =
+        |v: &[Tensor]| (kernels::linear(&v[0], &v[1], &v[2]).unwrap() * 1.0001).unwrap();
+    assert!(check(&off_value).is_err(), "values 1e-4 off");
+    // The same values, the bias gradient scaled by 1 + 1e-4.
+    let off_bias = |v: &[Tensor]| {
+        let nudge = (&v[2] * 1e-4).unwrap();
+        let zero = (&nudge - nudge.detach()).unwrap();
+        kernels::linear(&v[0], &v[1], &v[2])
+            .unwrap()
+            .broadcast_add(&zero)
+            .unwrap()
+    };
+    let err = check(&off_bias).expect_err("the bias gradient 1e-4 off");
+    assert!(err.to_string().contains("gradient 2"), "{err}");
+}
+
+/// A tier forced through `MADT_SIMD` (as scripts/test.sh does for each tier the CPU has) is
+/// the one the kernels run: a misspelt or unsupported request would test the default twice.
+#[test]
+fn the_forced_tier_is_the_one_that_runs() {
+    let tier = kernels::simd_tier();
+    eprintln!(
+        "kernels: {} tier, gemm: {} tier",
+        tier.name(),
+        kernels::gemm_tier().name()
+    );
+    if let Ok(name) = std::env::var(kernels::SIMD_TIER_VAR) {
+        let asked = kernels::SimdTier::from_name(&name).expect("a tier's name");
+        assert!(asked.is_supported(), "{name} is not supported by this CPU");
+        assert_eq!(tier, asked);
+    }
 }
