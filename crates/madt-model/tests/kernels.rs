@@ -126,21 +126,35 @@ fn gelu_magnitude(x: &Tensor, dy: &Tensor) -> Tensor {
     (dy * (cdf_terms.unwrap() + (abs(x) * pdf).unwrap()).unwrap()).unwrap()
 }
 
+/// Part `i` (0: q, 1: k, 2: v) of packed `[b, t, 3d]` as heads `[b, heads, t, dh]`.
+fn heads_of(qkv: &Tensor, i: usize, heads: usize) -> Tensor {
+    let (b, t, d3) = qkv.dims3().unwrap();
+    let d = d3 / 3;
+    qkv.narrow(2, i * d, d)
+        .unwrap()
+        .reshape((b, t, heads, d / heads))
+        .unwrap()
+        .transpose(1, 2)
+        .unwrap()
+        .contiguous()
+        .unwrap()
+}
+
+/// Heads `[b, heads, t, dh]` back as `[b, t, d]`.
+fn merge_heads(x: &Tensor) -> Tensor {
+    let (b, heads, t, dh) = x.dims4().unwrap();
+    x.transpose(1, 2)
+        .unwrap()
+        .reshape((b, t, heads * dh))
+        .unwrap()
+}
+
 /// The causal attention probabilities `[b, heads, t, t]` of packed f64 `[q | k | v]`.
 fn attention_probs64(qkv: &Tensor, heads: usize) -> Tensor {
-    let (b, t, d3) = qkv.dims3().unwrap();
-    let (d, dh) = (d3 / 3, d3 / 3 / heads);
-    let split = |i: usize| {
-        qkv.narrow(2, i * d, d)
-            .unwrap()
-            .reshape((b, t, heads, dh))
-            .unwrap()
-            .transpose(1, 2)
-            .unwrap()
-            .contiguous()
-            .unwrap()
-    };
-    let scores = (split(0).matmul(&split(1).t().unwrap()).unwrap() / (dh as f64).sqrt()).unwrap();
+    let t = qkv.dim(1).unwrap();
+    let dh = qkv.dim(2).unwrap() / 3 / heads;
+    let (q, k) = (heads_of(qkv, 0, heads), heads_of(qkv, 1, heads));
+    let scores = (q.matmul(&k.t().unwrap()).unwrap() / (dh as f64).sqrt()).unwrap();
     let mask: Vec<f64> = (0..t)
         .flat_map(|i| (0..t).map(move |j| if j <= i { 0.0 } else { f64::NEG_INFINITY }))
         .collect();
@@ -153,29 +167,17 @@ fn attention_probs64(qkv: &Tensor, heads: usize) -> Tensor {
 /// `dq = dS |k| / sqrt(dh)` and `dk = dS^T |q| / sqrt(dh)`; `qkv_mag` is the magnitude of
 /// `qkv` (with the error it carries), `qkv` its exact value (for the probabilities).
 fn attention_magnitude(qkv: &Tensor, qkv_mag: &Tensor, heads: usize, dout: &Tensor) -> Tensor {
-    let (b, t, d3) = qkv.dims3().unwrap();
-    let (d, dh) = (d3 / 3, d3 / 3 / heads);
-    let split = |x: &Tensor, i: usize| {
-        x.narrow(2, i * d, d)
-            .unwrap()
-            .reshape((b, t, heads, dh))
-            .unwrap()
-            .transpose(1, 2)
-            .unwrap()
-            .contiguous()
-            .unwrap()
-    };
+    let dh = qkv.dim(2).unwrap() / 3 / heads;
     let scale = (dh as f64).sqrt();
     let p = attention_probs64(qkv, heads);
-    let (q, k, v) = (split(qkv_mag, 0), split(qkv_mag, 1), split(qkv_mag, 2));
-    let dout = split(&Tensor::cat(&[dout, dout, dout], 2).unwrap(), 0);
+    let [q, k, v] = [0, 1, 2].map(|i| heads_of(qkv_mag, i, heads));
+    let dout = heads_of(&Tensor::cat(&[dout, dout, dout], 2).unwrap(), 0, heads);
     let dv = p.t().unwrap().matmul(&dout).unwrap();
     let dp = dout.matmul(&v.t().unwrap()).unwrap();
     let ds = softmax_magnitude(&p, &dp);
     let dq = (ds.matmul(&k).unwrap() / scale).unwrap();
     let dk = (ds.t().unwrap().matmul(&q).unwrap() / scale).unwrap();
-    let pack = |x: Tensor| x.transpose(1, 2).unwrap().reshape((b, t, d)).unwrap();
-    Tensor::cat(&[pack(dq), pack(dk), pack(dv)], 2).unwrap()
+    Tensor::cat(&[merge_heads(&dq), merge_heads(&dk), merge_heads(&dv)], 2).unwrap()
 }
 
 /// The worst `|fused - exact| / (gamma_n magnitude)` over a tensor's elements: at most 1 holds.
@@ -404,27 +406,8 @@ fn block_magnitudes(vars: &[Var], r: &Tensor, heads: usize) -> Vec<Option<Tensor
     // Forward, the magnitudes of the intermediates the parameters' gradients multiply.
     let h1 = layer_norm_forward_magnitude(&v[0], &v[1], &v[2], 1e-5);
     let qkv = linear_forward_magnitude(&h1, &v[3], &v[4]);
-    let (b, tokens, _) = t.qkv.dims3().unwrap();
     let probs = attention_probs64(&t.qkv, heads);
-    let att = {
-        let d = v[0].dim(2).unwrap();
-        let vh = qkv
-            .narrow(2, 2 * d, d)
-            .unwrap()
-            .reshape((b, tokens, heads, d / heads))
-            .unwrap()
-            .transpose(1, 2)
-            .unwrap()
-            .contiguous()
-            .unwrap();
-        probs
-            .matmul(&vh)
-            .unwrap()
-            .transpose(1, 2)
-            .unwrap()
-            .reshape((b, tokens, d))
-            .unwrap()
-    };
+    let att = merge_heads(&probs.matmul(&heads_of(&qkv, 2, heads)).unwrap());
     let h2 = layer_norm_forward_magnitude(&t.x2, &v[7], &v[8], 1e-5);
     let z = linear_forward_magnitude(&h2, &v[9], &v[10]);
     let g = gelu_magnitude(&t.z, &z);
