@@ -30,10 +30,9 @@ impl Tolerance {
     }
 }
 
-/// Per input of a check, the magnitude of the terms behind its gradient (`None`: the tensor's
-/// largest exact value, for element-wise maps), from the f64 reference's inputs and the
-/// upstream gradient `r`.
-type Magnitudes<'a> = &'a dyn Fn(&[Var], &Tensor) -> Vec<Option<Tensor>>;
+/// Per input of a check, the magnitude of the terms behind its gradient, from the f64
+/// reference's inputs and the upstream gradient `r`.
+type Magnitudes<'a> = &'a dyn Fn(&[Var], &Tensor) -> Vec<Tensor>;
 
 fn abs(t: &Tensor) -> Tensor {
     t.abs().unwrap()
@@ -181,21 +180,15 @@ fn attention_magnitude(qkv: &Tensor, qkv_mag: &Tensor, heads: usize, dout: &Tens
 }
 
 /// The worst `|fused - exact| / (gamma_n magnitude)` over a tensor's elements: at most 1 holds.
-fn bound_ratio(fused: &Tensor, exact: &Tensor, magnitude: Option<&Tensor>, tol: &Tensor) -> f64 {
+fn bound_ratio(fused: &Tensor, exact: &Tensor, magnitude: &Tensor, gamma: f64) -> f64 {
     let f = fused.to_dtype(DType::F64).unwrap();
     let err = (f - exact).unwrap().abs().unwrap();
-    let magnitude = match magnitude {
-        Some(m) => m.clone(),
-        None => exact
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .broadcast_as(exact.shape())
-            .unwrap(),
-    };
     // An exactly zero magnitude (nothing summed) leaves no room for any error.
-    let bound = magnitude.broadcast_mul(tol).unwrap();
+    let bound = magnitude
+        .broadcast_as(exact.shape())
+        .unwrap()
+        .affine(gamma, 0.0)
+        .unwrap();
     let err = err.flatten_all().unwrap().to_vec1::<f64>().unwrap();
     let bound = bound.flatten_all().unwrap().to_vec1::<f64>().unwrap();
     err.iter().zip(&bound).fold(0.0, |m, (e, b)| {
@@ -258,16 +251,14 @@ fn check_against_reference(
         .collect();
     let r64 = to_f64(&r);
     let (yp, gp) = forward_backward(&vars64, &r64, plain);
-    let tol = Tensor::new(tolerance.gamma(), &Device::Cpu).unwrap();
-    let ratio = bound_ratio(&yf, &yp, None, &tol);
+    let gamma = tolerance.gamma();
+    // The output's magnitude: its largest exact value (the outputs are not sums over rows).
+    let ratio = bound_ratio(&yf, &yp, &abs(&yp).max_all().unwrap(), gamma);
     prop_assert!(ratio <= 1.0, "values: {ratio} times the bound");
-    for (i, ((a, b), m)) in gf
-        .iter()
-        .zip(&gp)
-        .zip(magnitudes(&vars64, &r64))
-        .enumerate()
-    {
-        let ratio = bound_ratio(a, b, m.as_ref(), &tol);
+    let magnitudes = magnitudes(&vars64, &r64);
+    assert_eq!(magnitudes.len(), vars.len(), "a magnitude per input");
+    for (i, ((a, b), m)) in gf.iter().zip(&gp).zip(&magnitudes).enumerate() {
+        let ratio = bound_ratio(a, b, m, gamma);
         prop_assert!(ratio <= 1.0, "gradient {i}: {ratio} times the bound");
     }
     Ok(())
@@ -400,7 +391,7 @@ fn reference_block(v: &[Tensor], heads: usize) -> Tensor {
 /// The magnitudes behind a block's input and parameter gradients: its backward in
 /// magnitudes, from the output's upstream gradient through the MLP, the second layer norm,
 /// the attention and the first layer norm, the residual paths adding theirs.
-fn block_magnitudes(vars: &[Var], r: &Tensor, heads: usize) -> Vec<Option<Tensor>> {
+fn block_magnitudes(vars: &[Var], r: &Tensor, heads: usize) -> Vec<Tensor> {
     let v: Vec<Tensor> = vars.iter().map(|v| v.as_tensor().clone()).collect();
     let (_, t) = traced_reference_block(&v, heads);
     // Forward, the magnitudes of the intermediates the parameters' gradients multiply.
@@ -426,7 +417,6 @@ fn block_magnitudes(vars: &[Var], r: &Tensor, heads: usize) -> Vec<Option<Tensor
     [
         dx, ln1_w, ln1_b, qkv_w, qkv_b, proj_w, proj_b, ln2_w, ln2_b, fc1_w, fc1_b, fc2_w, fc2_b,
     ]
-    .map(Some)
     .into()
 }
 
@@ -498,7 +488,7 @@ proptest! {
             &|x| kernels::causal_attention(&x[0], heads).unwrap(),
             &|x| reference::causal_attention(&x[0], heads).unwrap(),
             Tolerance { n: 2 * dh + 5 * t + 4 },
-            &|v, r| vec![Some(attention_magnitude(v[0].as_tensor(), &abs(v[0].as_tensor()), heads, &abs(r)))],
+            &|v, r| vec![attention_magnitude(v[0].as_tensor(), &abs(v[0].as_tensor()), heads, &abs(r))],
         )?;
     }
 
@@ -514,7 +504,7 @@ proptest! {
             &|v| kernels::linear(&v[0], &v[1], &v[2]).unwrap(),
             &|v| reference::linear(&v[0], &v[1], &v[2]).unwrap(),
             Tolerance { n: k + 1 + n + rows },
-            &|v, r| linear_magnitudes(v[0].as_tensor(), v[1].as_tensor(), &abs(r)).map(Some).into(),
+            &|v, r| linear_magnitudes(v[0].as_tensor(), v[1].as_tensor(), &abs(r)).into(),
         )?;
     }
 
@@ -530,7 +520,7 @@ proptest! {
             &|v| kernels::layer_norm(&v[0], &v[1], &v[2], 1e-5).unwrap(),
             &|v| reference::layer_norm(&v[0], &v[1], &v[2], 1e-5).unwrap(),
             Tolerance { n: 4 * d + rows + 8 },
-            &|v, r| layer_norm_magnitudes(v[0].as_tensor(), v[1].as_tensor(), &abs(r), 1e-5).map(Some).into(),
+            &|v, r| layer_norm_magnitudes(v[0].as_tensor(), v[1].as_tensor(), &abs(r), 1e-5).into(),
         )?;
     }
 
@@ -544,7 +534,7 @@ proptest! {
             Tolerance { n: 2 * d + 8 },
             &|v, r| {
                 let p = reference::softmax_last_dim(v[0].as_tensor()).unwrap();
-                vec![Some(softmax_magnitude(&p, &abs(r)))]
+                vec![softmax_magnitude(&p, &abs(r))]
             },
         )?;
     }
@@ -556,7 +546,7 @@ proptest! {
             &|v| kernels::gelu(&v[0]).unwrap(),
             &|v| reference::gelu(&v[0]).unwrap(),
             Tolerance { n: 2 * GELU_ROUNDINGS },
-            &|v, r| vec![Some(gelu_magnitude(v[0].as_tensor(), &abs(r)))],
+            &|v, r| vec![gelu_magnitude(v[0].as_tensor(), &abs(r))],
         )?;
     }
 }
@@ -690,11 +680,7 @@ fn the_bound_catches_a_small_fault() {
             fused,
             &|v| reference::linear(&v[0], &v[1], &v[2]).unwrap(),
             Tolerance { n: 12 + 1 + 7 + 20 },
-            &|v, r| {
-                linear_magnitudes(v[0].as_tensor(), v[1].as_tensor(), &abs(r))
-                    .map(Some)
-                    .into()
-            },
+            &|v, r| linear_magnitudes(v[0].as_tensor(), v[1].as_tensor(), &abs(r)).into(),
         )
     };
     assert!(check(&|v| kernels::linear(&v[0], &v[1], &v[2]).unwrap()).is_ok());
