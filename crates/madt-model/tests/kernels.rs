@@ -254,14 +254,25 @@ fn check_against_reference(
     let gamma = tolerance.gamma();
     // The output's magnitude: its largest exact value (the outputs are not sums over rows).
     let ratio = bound_ratio(&yf, &yp, &abs(&yp).max_all().unwrap(), gamma);
+    report_ratio("values", ratio);
     prop_assert!(ratio <= 1.0, "values: {ratio} times the bound");
     let magnitudes = magnitudes(&vars64, &r64);
     assert_eq!(magnitudes.len(), vars.len(), "a magnitude per input");
     for (i, ((a, b), m)) in gf.iter().zip(&gp).zip(&magnitudes).enumerate() {
         let ratio = bound_ratio(a, b, m, gamma);
+        report_ratio(&format!("gradient-{i}"), ratio);
         prop_assert!(ratio <= 1.0, "gradient {i}: {ratio} times the bound");
     }
     Ok(())
+}
+
+/// With `KERNEL_BOUND_REPORT` set, one line per checked tensor, `bound <test> <tensor>
+/// <ratio>`: how much of its bound each case used (scripts/kernel-bounds.sh summarises them).
+fn report_ratio(tensor: &str, ratio: f64) {
+    if std::env::var_os("KERNEL_BOUND_REPORT").is_some() {
+        let test = std::thread::current().name().unwrap_or("?").to_string();
+        eprintln!("bound {test} {tensor} {ratio:e}");
+    }
 }
 
 /// Directional finite difference of `sum(f(x) * r)` along a random direction, against the
