@@ -67,22 +67,29 @@ pub fn simd_tier() -> SimdTier {
     static TIER: std::sync::OnceLock<SimdTier> = std::sync::OnceLock::new();
     *TIER.get_or_init(|| {
         let widest = widest_supported();
-        match std::env::var(SIMD_TIER_VAR) {
-            Err(_) => widest,
-            Ok(name) => match SimdTier::from_name(name.trim()) {
-                Some(asked) => asked.min(widest),
-                None => {
-                    // A kernel cannot return an error; say it once and run the default.
-                    eprintln!(
-                        "madt-model: {SIMD_TIER_VAR}={name:?} is not one of baseline, avx2, \
-                         avx512; the kernels run {}",
-                        widest.name()
-                    );
-                    widest
-                }
-            },
-        }
+        let requested = std::env::var(SIMD_TIER_VAR).ok();
+        resolve_tier(requested.as_deref(), widest).unwrap_or_else(|name| {
+            // A kernel cannot return an error; say it once and run the default.
+            eprintln!(
+                "madt-model: {SIMD_TIER_VAR}={name:?} is not one of baseline, avx2, avx512; \
+                 the kernels run {}",
+                widest.name()
+            );
+            widest
+        })
     })
+}
+
+/// The tier that a request (the value of [`SIMD_TIER_VAR`], if set) gives on a CPU whose
+/// widest tier is `widest`: the request capped at `widest`, or the request itself as the
+/// error when it names no tier.
+fn resolve_tier(requested: Option<&str>, widest: SimdTier) -> Result<SimdTier, String> {
+    match requested {
+        None => Ok(widest),
+        Some(name) => SimdTier::from_name(name.trim())
+            .map(|asked| asked.min(widest))
+            .ok_or_else(|| name.to_string()),
+    }
 }
 
 /// The tier gemm's f32 kernels run (gemm picks its own at run time: AVX-512 where the CPU has
@@ -200,6 +207,21 @@ mod tests {
         assert!(SimdTier::Baseline.is_supported());
         assert!(super::simd_tier().is_supported());
         assert!(SimdTier::Baseline < SimdTier::Avx2Fma && SimdTier::Avx2Fma < SimdTier::Avx512);
+    }
+
+    #[test]
+    fn a_request_is_capped_at_the_cpu_and_a_bad_one_refused() {
+        use super::{SimdTier::*, resolve_tier};
+        assert_eq!(resolve_tier(None, Avx2Fma), Ok(Avx2Fma));
+        assert_eq!(resolve_tier(Some("baseline"), Avx512), Ok(Baseline));
+        assert_eq!(resolve_tier(Some(" avx2\n"), Avx512), Ok(Avx2Fma));
+        assert_eq!(
+            resolve_tier(Some("avx512"), Avx2Fma),
+            Ok(Avx2Fma),
+            "wider than the CPU"
+        );
+        assert_eq!(resolve_tier(Some("AVX2"), Avx512), Err("AVX2".into()));
+        assert_eq!(resolve_tier(Some(""), Baseline), Err("".into()));
     }
 
     #[test]
