@@ -49,9 +49,9 @@ impl Mlp {
     pub fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
         let mut h = x.clone();
         for (i, l) in self.layers.iter().enumerate() {
-            h = h
-                .broadcast_matmul(&l.weight().t()?)?
-                .broadcast_add(l.bias().expect("bias"))?;
+            // One fused op (GEMM from the bias rows, two GEMMs and a column sum back) instead
+            // of a transpose, a broadcast matmul and a broadcast add in candle's graph.
+            h = madt_model::kernels::linear(&h, l.weight(), l.bias().expect("bias"))?;
             if i + 1 < self.layers.len() {
                 h = h.relu()?;
             }
