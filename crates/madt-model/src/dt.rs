@@ -381,7 +381,6 @@ pub fn reinitialise_with(
     seed: u64,
     std: impl Fn(&str, &[usize]) -> f64,
 ) -> Result<()> {
-    use rand::SeedableRng;
     let data = varmap.data().lock().unwrap_or_else(|e| e.into_inner());
     for (name, var) in data.iter() {
         let t = var.as_tensor();
@@ -390,21 +389,29 @@ pub fn reinitialise_with(
             1 if name.ends_with("weight") => vec![1.0; n],
             1 => vec![0.0; n],
             _ => {
-                // FNV-1a of the name, mixed with the seed.
-                let h = name.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
-                    (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3)
-                });
-                let mut rng = rand::rngs::StdRng::seed_from_u64(h ^ seed.rotate_left(17));
-                let sd = std(name, t.dims());
-                (0..n)
-                    .map(|_| (sd * standard_normal(&mut rng)) as f32)
-                    .collect()
+                let mut values = vec![0f32; n];
+                fill_seeded_normal(name, seed, std(name, t.dims()), &mut values);
+                values
             }
         };
         let fresh = Tensor::from_vec(values, t.shape(), t.device())?.to_dtype(t.dtype())?;
         var.set(&fresh)?;
     }
     Ok(())
+}
+
+/// Fills `out` with `N(0, sd^2)` draws from a stream that depends on `seed` and on the
+/// parameter's `name` only (so that adding a parameter does not change the others' draws).
+pub(crate) fn fill_seeded_normal(name: &str, seed: u64, sd: f64, out: &mut [f32]) {
+    use rand::SeedableRng;
+    // FNV-1a of the name, mixed with the seed.
+    let h = name.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
+        (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3)
+    });
+    let mut rng = rand::rngs::StdRng::seed_from_u64(h ^ seed.rotate_left(17));
+    for v in out {
+        *v = (sd * standard_normal(&mut rng)) as f32;
+    }
 }
 
 /// One standard normal draw from two uniforms (Box-Muller).

@@ -20,5 +20,5 @@ pub use dt::{
 };
 pub use error::{ModelError, Result};
 pub use layers::{Kernels, LayerNorm, forward_linear, layer_norm, linear};
-pub use optim::{AdamW, AdamWConfig, LrSchedule, StepStats, named_params};
+pub use optim::{AdamW, AdamWConfig, FlatAdamW, LrSchedule, StepStats, named_params};
 pub use transformer::{Block, KvCache, Transformer, block, transformer};

@@ -233,6 +233,109 @@ impl AdamW {
     }
 }
 
+/// [`AdamW`] on one flat parameter buffer (a [`FusedMlp`](crate::kernels::FusedMlp)'s), the
+/// norm, the clip and the update each one pass over plain slices: the online learners step
+/// after every minibatch, where a graph op per parameter tensor costs more than the update.
+#[derive(Debug, Clone)]
+pub struct FlatAdamW {
+    config: AdamWConfig,
+    /// Per parameter: whether weight decay applies.
+    decays: Vec<bool>,
+    m: Vec<f32>,
+    v: Vec<f32>,
+    steps: u64,
+}
+
+impl FlatAdamW {
+    /// An optimiser over `n_params` parameters, weight decay on the `decay` ranges only (the
+    /// weight matrices; not the biases).
+    pub fn new(
+        n_params: usize,
+        decay: Vec<std::ops::Range<usize>>,
+        config: AdamWConfig,
+    ) -> Result<Self> {
+        config.validate()?;
+        if let Some(r) = decay.iter().find(|r| r.start > r.end || r.end > n_params) {
+            return Err(ModelError::InvalidConfig(format!(
+                "decay range {r:?} is not within the {n_params} parameters"
+            )));
+        }
+        let mut decays = vec![false; n_params];
+        for r in decay {
+            decays[r].fill(true);
+        }
+        Ok(Self {
+            config,
+            decays,
+            m: vec![0.0; n_params],
+            v: vec![0.0; n_params],
+            steps: 0,
+        })
+    }
+
+    /// Steps taken.
+    pub fn steps(&self) -> u64 {
+        self.steps
+    }
+
+    /// One update of `params` with learning rate `lr` from `grads`. A non-finite gradient norm
+    /// is an error and changes nothing.
+    pub fn step(&mut self, params: &mut [f32], grads: &[f32], lr: f64) -> Result<StepStats> {
+        if params.len() != self.m.len() || grads.len() != self.m.len() {
+            return Err(ModelError::Input {
+                name: "grads",
+                message: format!(
+                    "{} parameters and {} gradients for an optimiser of {}",
+                    params.len(),
+                    grads.len(),
+                    self.m.len()
+                ),
+            });
+        }
+        let grad_norm = grads
+            .iter()
+            .map(|g| f64::from(*g) * f64::from(*g))
+            .sum::<f64>()
+            .sqrt();
+        if !grad_norm.is_finite() {
+            return Err(ModelError::Input {
+                name: "grads",
+                message: format!("gradient norm is {grad_norm}"),
+            });
+        }
+        let clip_scale = match self.config.max_grad_norm {
+            Some(max) if grad_norm > max => max / grad_norm,
+            _ => 1.0,
+        };
+        self.steps += 1;
+        let c = &self.config;
+        let t = self.steps as i32;
+        let (bc1, bc2) = (1.0 - c.beta1.powi(t), 1.0 - c.beta2.powi(t));
+        let (b1, b2, eps) = (c.beta1 as f32, c.beta2 as f32, c.eps as f32);
+        let (scale, rate) = (clip_scale as f32, lr as f32);
+        let (inv_bc1, inv_sqrt_bc2) = ((1.0 / bc1) as f32, (1.0 / bc2.sqrt()) as f32);
+        // Decoupled decay scales the parameter before this step's update, as [`AdamW`] does.
+        let keep = [1.0, (1.0 - lr * c.weight_decay) as f32];
+        for ((((p, g), m), v), d) in params
+            .iter_mut()
+            .zip(grads)
+            .zip(&mut self.m)
+            .zip(&mut self.v)
+            .zip(&self.decays)
+        {
+            let g = g * scale;
+            *m = b1 * *m + (1.0 - b1) * g;
+            *v = b2 * *v + (1.0 - b2) * g * g;
+            *p = *p * keep[usize::from(*d)]
+                - rate * (*m * inv_bc1) / (v.sqrt() * inv_sqrt_bc2 + eps);
+        }
+        Ok(StepStats {
+            grad_norm,
+            clip_scale,
+        })
+    }
+}
+
 /// Every variable of `varmap` as `(name, var, decays)` sorted by name (a stable order for the
 /// saved moments), `decays(name, dims)` choosing the ones weight decay applies to.
 pub fn named_params(

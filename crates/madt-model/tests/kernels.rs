@@ -467,6 +467,204 @@ fn block_tolerance(b: usize, t: usize, heads: usize, dh: usize, h: usize) -> Tol
 /// The GELU's roundings each way: the erf's rational function (Horner steps of 7 and 5
 /// coefficients, one fused or two plain roundings each) and the product and sum around it;
 /// in the derivative also the exponential (2 ulp) and its argument.
+/// The fused MLP `[in, h.., out]` on `x` and the layers' `(W, b)`: its output and the
+/// gradients of `sum(y * r)` with respect to every weight and bias, as tensors.
+fn fused_mlp_run(x: &Tensor, layers: &[(Tensor, Tensor)], r: &Tensor) -> (Tensor, Vec<Tensor>) {
+    let (rows, d_in) = x.dims2().unwrap();
+    let mut dims = vec![d_in];
+    dims.extend(layers.iter().map(|(w, _)| w.dim(0).unwrap()));
+    let mut net = kernels::fused_mlp(&dims).unwrap();
+    for (l, (w, b)) in layers.iter().enumerate() {
+        let (wr, br) = net.layer_ranges(l);
+        let flat = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        net.params_mut()[wr].copy_from_slice(&flat(w));
+        net.params_mut()[br].copy_from_slice(&flat(b));
+    }
+    let out = *dims.last().unwrap();
+    let mut tape = kernels::MlpTape::default();
+    let mut y = vec![0f32; rows * out];
+    let x = x.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    net.forward(&x, &mut tape, &mut y).unwrap();
+    let mut grads = vec![0f32; net.n_params()];
+    let r = r.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    net.backward(&tape, &r, &mut grads).unwrap();
+    let dev = Device::Cpu;
+    let mut g = Vec::new();
+    for (l, (w, b)) in layers.iter().enumerate() {
+        let (wr, br) = net.layer_ranges(l);
+        g.push(Tensor::from_slice(&grads[wr], w.dims(), &dev).unwrap());
+        g.push(Tensor::from_slice(&grads[br], b.dims(), &dev).unwrap());
+    }
+    (Tensor::from_vec(y, (rows, out), &dev).unwrap(), g)
+}
+
+/// The fused MLP against the composition `linear -> relu -> .. -> linear` in f64, every
+/// output and parameter gradient within `gamma_n` of its magnitude: forward, the magnitudes of
+/// each layer's output from those of its input (a ReLU only shrinks them); backward, each
+/// layer's [`linear_magnitudes`] with the upstream magnitude masked where the exact ReLU was
+/// off. Cases with a pre-activation within its own bound of 0 are rejected: there f32 and f64
+/// may take different sides of the ReLU's kink, and neither is wrong.
+fn check_mlp_against_reference(
+    x: &Var,
+    layers: &[(Var, Var)],
+    tolerance: Tolerance,
+) -> Result<(), TestCaseError> {
+    let dev = Device::Cpu;
+    let rows = x.dim(0).unwrap();
+    let out = layers.last().unwrap().0.dim(0).unwrap();
+    let r = var_seeded(&[rows, out], 1.0, 7).as_tensor().clone();
+    let f32_layers: Vec<(Tensor, Tensor)> = layers
+        .iter()
+        .map(|(w, b)| (w.as_tensor().clone(), b.as_tensor().clone()))
+        .collect();
+    let (yf, gf) = fused_mlp_run(x.as_tensor(), &f32_layers, &r);
+    let to64 = |t: &Tensor| Var::from_tensor(&t.to_dtype(DType::F64).unwrap()).unwrap();
+    let vars64: Vec<(Var, Var)> = layers
+        .iter()
+        .map(|(w, b)| (to64(w.as_tensor()), to64(b.as_tensor())))
+        .collect();
+    let (x64, r64) = (
+        x.as_tensor().to_dtype(DType::F64).unwrap(),
+        r.to_dtype(DType::F64).unwrap(),
+    );
+    let gamma = tolerance.gamma();
+    // Forward in f64, keeping each layer's input, pre-activation and magnitude.
+    let (mut a, mut mag) = (x64.clone(), abs(&x64));
+    let mut trace = Vec::new();
+    for (l, (w, b)) in vars64.iter().enumerate() {
+        let z = reference::linear(&a, w.as_tensor(), b.as_tensor()).unwrap();
+        let z_mag = linear_forward_magnitude(&mag, w.as_tensor(), b.as_tensor());
+        trace.push((a.clone(), mag.clone(), z.clone()));
+        if l + 1 < vars64.len() {
+            let near: Vec<u8> = (abs(&z) - (&z_mag * gamma).unwrap())
+                .unwrap()
+                .le(0.0)
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<u8>()
+                .unwrap();
+            prop_assume!(near.iter().all(|n| *n == 0), "a pre-activation at the kink");
+            a = z.relu().unwrap();
+            mag = z_mag;
+        } else {
+            a = z;
+        }
+    }
+    let yp = a;
+    let ratio = bound_ratio(&yf, &yp, &abs(&yp).max_all().unwrap(), gamma);
+    report_ratio("values", ratio);
+    prop_assert!(ratio <= 1.0, "values: {ratio} times the bound");
+    let grads = (&yp * &r64).unwrap().sum_all().unwrap().backward().unwrap();
+    let mut d_mag = abs(&r64);
+    let mut bounds = vec![Tensor::zeros(1, DType::F64, &dev).unwrap(); 2 * layers.len()];
+    for (l, (w, _)) in vars64.iter().enumerate().rev() {
+        let (_, input_mag, _) = &trace[l];
+        let [dx, dw, db] = linear_magnitudes(input_mag, w.as_tensor(), &d_mag);
+        bounds[2 * l] = dw;
+        bounds[2 * l + 1] = db;
+        if l > 0 {
+            let on = trace[l - 1]
+                .2
+                .gt(0.0)
+                .unwrap()
+                .to_dtype(DType::F64)
+                .unwrap();
+            d_mag = (dx * on).unwrap();
+        }
+    }
+    for (i, (fused, bound)) in gf.iter().zip(&bounds).enumerate() {
+        let (w, b) = &vars64[i / 2];
+        let exact = grads
+            .get(if i % 2 == 0 {
+                w.as_tensor()
+            } else {
+                b.as_tensor()
+            })
+            .unwrap();
+        let ratio = bound_ratio(fused, exact, bound, gamma);
+        report_ratio(&format!("gradient-{i}"), ratio);
+        prop_assert!(ratio <= 1.0, "gradient {i}: {ratio} times the bound");
+    }
+    Ok(())
+}
+
+/// The variables of an MLP check: `x [rows, dims[0]]` and each layer's weight and bias.
+fn mlp_vars(rows: usize, dims: &[usize], seed: u64) -> (Var, Vec<(Var, Var)>) {
+    let x = var_seeded(&[rows, dims[0]], 1.0, seed);
+    let layers = dims
+        .windows(2)
+        .enumerate()
+        .map(|(l, w)| {
+            let s = seed ^ (l as u64 + 1) << 8;
+            (
+                var_seeded(&[w[1], w[0]], (1.0 / w[0] as f32).sqrt(), s),
+                var_seeded(&[w[1]], 0.5, s ^ 1),
+            )
+        })
+        .collect();
+    (x, layers)
+}
+
+/// Each layer's product and bias forward; backward, the products over the widths above
+/// (input gradients) and over the rows (weight and bias gradients).
+fn mlp_tolerance(rows: usize, dims: &[usize]) -> Tolerance {
+    let forward: usize = dims[..dims.len() - 1].iter().map(|d| d + 1).sum();
+    let backward: usize = dims[1..].iter().sum::<usize>() + rows;
+    Tolerance {
+        n: forward + backward,
+    }
+}
+
+/// Directional finite difference of `sum(MLP(x) * r)` along a random direction of the
+/// parameters, against the backward's gradient.
+fn check_mlp_finite_differences(rows: usize, dims: &[usize]) {
+    let (x, layers) = mlp_vars(rows, dims, 5);
+    let r = var_seeded(&[rows, *dims.last().unwrap()], 1.0, 8)
+        .as_tensor()
+        .clone();
+    let ts: Vec<(Tensor, Tensor)> = layers
+        .iter()
+        .map(|(w, b)| (w.as_tensor().clone(), b.as_tensor().clone()))
+        .collect();
+    let (_, grads) = fused_mlp_run(x.as_tensor(), &ts, &r);
+    let dirs: Vec<Tensor> = grads
+        .iter()
+        .enumerate()
+        .map(|(i, g)| var_seeded(g.dims(), 1.0, 9 + i as u64).as_tensor().clone())
+        .collect();
+    let dot = |a: &Tensor, b: &Tensor| {
+        (a.to_dtype(DType::F64).unwrap() * b.to_dtype(DType::F64).unwrap())
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .to_scalar::<f64>()
+            .unwrap()
+    };
+    let analytic: f64 = grads.iter().zip(&dirs).map(|(g, u)| dot(g, u)).sum();
+    // Small, so that few pre-activations cross the ReLU's kink between the two points (each
+    // crossing is a true change of slope that no gradient sees); the f32 forward's rounding
+    // over the step stays far below the tolerance.
+    let h = 1e-4;
+    let at = |sign: f64| {
+        let shifted: Vec<(Tensor, Tensor)> = ts
+            .iter()
+            .enumerate()
+            .map(|(l, (w, b))| {
+                let step = |t: &Tensor, u: &Tensor| (t + (u * (sign * h)).unwrap()).unwrap();
+                (step(w, &dirs[2 * l]), step(b, &dirs[2 * l + 1]))
+            })
+            .collect();
+        dot(&fused_mlp_run(x.as_tensor(), &shifted, &r).0, &r)
+    };
+    let numeric = (at(1.0) - at(-1.0)) / (2.0 * h);
+    let err = (numeric - analytic).abs() / analytic.abs().max(1.0);
+    assert!(
+        err < 1e-2,
+        "finite differences {numeric} vs backward {analytic}"
+    );
+}
+
 const GELU_ROUNDINGS: usize = 16;
 
 proptest! {
@@ -560,6 +758,13 @@ proptest! {
             &|v, r| vec![gelu_magnitude(v[0].as_tensor(), &abs(r))],
         )?;
     }
+
+    // Row counts across the chunk size, so that the chunked backward's sum is checked.
+    #[test]
+    fn mlp_matches_the_composition(rows in 1usize..1200, dims in proptest::collection::vec(1usize..40, 2..5), seed in any::<u64>()) {
+        let (x, layers) = mlp_vars(rows, &dims, seed);
+        check_mlp_against_reference(&x, &layers, mlp_tolerance(rows, &dims))?;
+    }
 }
 
 #[test]
@@ -580,6 +785,7 @@ fn kernels_match_finite_differences() {
         &|v| kernels::linear(&v[0], &v[1], &v[2]).unwrap(),
     );
     check_finite_differences(&block_vars(2, 7, 8, 12, 3), &|v| fused_block(v, 2));
+    check_mlp_finite_differences(600, &[7, 16, 9, 3]);
 }
 
 #[test]
@@ -674,6 +880,31 @@ fn bad_inputs_are_errors() {
     );
     let x64 = Tensor::zeros((2, 3), DType::F64, &dev).unwrap();
     assert!(kernels::softmax_last_dim(&x64).is_err());
+    assert!(kernels::fused_mlp(&[3]).is_err(), "no layer");
+    assert!(kernels::fused_mlp(&[3, 0, 2]).is_err(), "a width of 0");
+    let net = kernels::fused_mlp(&[3, 4, 2]).unwrap();
+    let mut tape = kernels::MlpTape::default();
+    let mut y = vec![0f32; 4];
+    assert!(
+        net.forward(&[0.0; 5], &mut tape, &mut y).is_err(),
+        "5 inputs of width 3"
+    );
+    assert!(
+        net.forward(&[0.0; 9], &mut tape, &mut y).is_err(),
+        "3 rows, 2 outputs"
+    );
+    net.forward(&[0.0; 6], &mut tape, &mut y).unwrap();
+    let mut g = vec![0f32; net.n_params()];
+    assert!(
+        net.backward(&tape, &[0.0; 6], &mut g).is_err(),
+        "3 rows of dy, 2 forward"
+    );
+    let other = kernels::fused_mlp(&[3, 5, 2]).unwrap();
+    let mut g5 = vec![0f32; other.n_params()];
+    assert!(
+        other.backward(&tape, &[0.0; 4], &mut g5).is_err(),
+        "another MLP's tape"
+    );
 }
 
 /// The bound is tight enough to see a fault far smaller than any bug that matters: a result

@@ -207,7 +207,7 @@ impl CustomOp2 for WeightGrad {
 
 multiversion! {
     /// Adds every `acc.len()`-wide row of `rows` into `acc`.
-    fn add_rows(rows: &[f32], acc: &mut [f32]) {
+    pub(super) fn add_rows(rows: &[f32], acc: &mut [f32]) {
         for row in rows.chunks_exact(acc.len()) {
             for (a, v) in acc.iter_mut().zip(row) {
                 *a += v;

@@ -27,6 +27,7 @@ mod gelu;
 mod layer_norm;
 mod linear;
 mod matmul;
+mod mlp;
 pub mod reference;
 mod scratch;
 mod simd;
@@ -37,6 +38,7 @@ pub use block::{BlockWeights, transformer_block};
 pub use gelu::gelu;
 pub use layer_norm::layer_norm;
 pub use linear::linear;
+pub use mlp::{CHUNK_ROWS, FusedMlp, MlpTape, fused_mlp};
 pub use simd::{SIMD_TIER_VAR, SimdTier, gemm_tier, simd_tier};
 pub use softmax::softmax_last_dim;
 

@@ -1,0 +1,316 @@
+//! A whole MLP, `Linear -> ReLU -> ... -> Linear`, forward and backward on flat buffers:
+//! the actor and critic networks of the online learners.
+//!
+//! The PPO update runs these networks ten times per rollout on a few thousand rows of width
+//! 64, where a graph of candle ops spends most of its time allocating gradient buffers and
+//! dispatching small ops. Here the parameters live in one buffer, a layer is one GEMM from the
+//! bias rows with the ReLU applied while the rows are in cache, and the backward is two GEMMs
+//! and a column sum per layer with the ReLU mask taken from the stored activations.
+//!
+//! Rows are processed in fixed chunks of [`CHUNK_ROWS`], one rayon task each, every GEMM on
+//! its task's thread; the chunks' parameter gradients are added in chunk order. The grouping
+//! depends on the number of rows only, so the result has the same bits on any number of
+//! threads.
+//!
+//! ```
+//! use madt_model::kernels::{MlpTape, fused_mlp};
+//! let mut net = fused_mlp(&[3, 8, 2])?;
+//! net.init(7, |layer, fan_in| if layer == 1 { 0.01 } else { (2.0 / fan_in as f64).sqrt() });
+//! let x = [0.5f32, -1.0, 2.0, 0.0, 1.0, 1.0];
+//! let mut tape = MlpTape::default();
+//! let mut y = vec![0f32; 4];
+//! net.forward(&x, &mut tape, &mut y)?;
+//! let mut grads = vec![0f32; net.n_params()];
+//! net.backward(&tape, &[1.0, 0.0, 0.0, 1.0], &mut grads)?;
+//! assert!(grads.iter().any(|g| *g != 0.0));
+//! # Ok::<(), madt_model::ModelError>(())
+//! ```
+
+use std::ops::Range;
+
+use rayon::prelude::*;
+
+use super::linear::add_rows;
+use super::matmul::{View, gemm_strided};
+use crate::{ModelError, Result};
+
+/// Rows per task of the forward and backward. Large enough that a chunk's GEMMs run near the
+/// core's peak, small enough that a rollout of a few thousand rows gives every core work.
+pub const CHUNK_ROWS: usize = 512;
+
+/// An MLP through `dims = [in, hidden..., out]` with its parameters in one buffer: layer `l`'s
+/// weight `[dims[l + 1], dims[l]]` (row-major) then its bias `[dims[l + 1]]`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FusedMlp {
+    dims: Vec<usize>,
+    params: Vec<f32>,
+}
+
+/// An MLP of zeros through `dims` (`[in, hidden..., out]`, every width at least 1, at least
+/// one layer); set its parameters with [`FusedMlp::init`] or [`FusedMlp::params_mut`].
+pub fn fused_mlp(dims: &[usize]) -> Result<FusedMlp> {
+    if dims.len() < 2 || dims.contains(&0) {
+        return Err(ModelError::InvalidConfig(format!(
+            "an MLP needs at least an input and an output width, none 0: {dims:?}"
+        )));
+    }
+    let n = dims.windows(2).map(|w| w[1] * (w[0] + 1)).sum();
+    Ok(FusedMlp {
+        dims: dims.to_vec(),
+        params: vec![0.0; n],
+    })
+}
+
+/// What the forward keeps for the backward: per chunk of rows, the input and every layer's
+/// output (after the ReLU for the hidden layers).
+#[derive(Debug, Clone, Default)]
+pub struct MlpTape {
+    rows: usize,
+    dims: Vec<usize>,
+    chunks: Vec<Vec<Vec<f32>>>,
+}
+
+impl MlpTape {
+    /// Rows of the last forward.
+    pub fn rows(&self) -> usize {
+        self.rows
+    }
+}
+
+impl FusedMlp {
+    /// `[in, hidden..., out]`.
+    pub fn dims(&self) -> &[usize] {
+        &self.dims
+    }
+
+    /// Linear layers.
+    pub fn n_layers(&self) -> usize {
+        self.dims.len() - 1
+    }
+
+    /// Input width.
+    pub fn in_dim(&self) -> usize {
+        self.dims[0]
+    }
+
+    /// Output width.
+    pub fn out_dim(&self) -> usize {
+        self.dims[self.dims.len() - 1]
+    }
+
+    /// Parameters in all.
+    pub fn n_params(&self) -> usize {
+        self.params.len()
+    }
+
+    /// Every parameter, layer by layer (weight, then bias).
+    pub fn params(&self) -> &[f32] {
+        &self.params
+    }
+
+    /// Every parameter, to update in place (an optimiser's step).
+    pub fn params_mut(&mut self) -> &mut [f32] {
+        &mut self.params
+    }
+
+    /// Where layer `l`'s weight and bias lie in [`params`](Self::params).
+    ///
+    /// # Panics
+    /// If `l >= n_layers()`.
+    pub fn layer_ranges(&self, l: usize) -> (Range<usize>, Range<usize>) {
+        let start: usize = self.dims[..=l].windows(2).map(|w| w[1] * (w[0] + 1)).sum();
+        let (fan_in, out) = (self.dims[l], self.dims[l + 1]);
+        let w = start..start + out * fan_in;
+        (w.clone(), w.end..w.end + out)
+    }
+
+    /// Draws every weight from `N(0, std(layer, fan_in)^2)` and zeroes every bias. The draws of
+    /// a layer depend on `seed` and on the layer's name `l{layer}.weight` only, the same as
+    /// [`reinitialise_with`](crate::reinitialise_with) gives a candle MLP with those names.
+    pub fn init(&mut self, seed: u64, std: impl Fn(usize, usize) -> f64) {
+        for l in 0..self.n_layers() {
+            let (w, b) = self.layer_ranges(l);
+            let sd = std(l, self.dims[l]);
+            crate::dt::fill_seeded_normal(&format!("l{l}.weight"), seed, sd, &mut self.params[w]);
+            self.params[b].fill(0.0);
+        }
+    }
+
+    fn rows_of(&self, name: &'static str, len: usize, width: usize) -> Result<usize> {
+        if !len.is_multiple_of(width) {
+            return Err(ModelError::Input {
+                name,
+                message: format!("{len} values are not rows of {width}"),
+            });
+        }
+        Ok(len / width)
+    }
+
+    /// `y = MLP(x)` for every row of `x`, keeping in `tape` what [`backward`](Self::backward)
+    /// needs.
+    ///
+    /// # Shapes
+    /// - `x`: `[rows, in]`; `y`: `[rows, out]` (overwritten)
+    pub fn forward(&self, x: &[f32], tape: &mut MlpTape, y: &mut [f32]) -> Result<()> {
+        let rows = self.rows_of("x", x.len(), self.in_dim())?;
+        if y.len() != rows * self.out_dim() {
+            return Err(ModelError::Input {
+                name: "y",
+                message: format!("{} values for {rows} rows of {}", y.len(), self.out_dim()),
+            });
+        }
+        let n_chunks = rows.div_ceil(CHUNK_ROWS);
+        tape.rows = rows;
+        tape.dims.clone_from(&self.dims);
+        tape.chunks.resize_with(n_chunks, Vec::new);
+        tape.chunks.truncate(n_chunks);
+        let out = self.out_dim();
+        let work = |(c, (acts, y)): (usize, (&mut Vec<Vec<f32>>, &mut [f32]))| {
+            let r = y.len() / out;
+            let x = &x[c * CHUNK_ROWS * self.in_dim()..][..r * self.in_dim()];
+            self.forward_chunk(x, r, acts);
+            y.copy_from_slice(acts.last().expect("an output"));
+        };
+        if n_chunks > 1 {
+            tape.chunks
+                .par_iter_mut()
+                .zip(y.par_chunks_mut(CHUNK_ROWS * out))
+                .enumerate()
+                .for_each(work);
+        } else {
+            tape.chunks
+                .iter_mut()
+                .zip(y.chunks_mut(CHUNK_ROWS * out))
+                .enumerate()
+                .for_each(work);
+        }
+        Ok(())
+    }
+
+    fn forward_chunk(&self, x: &[f32], rows: usize, acts: &mut Vec<Vec<f32>>) {
+        acts.resize_with(self.dims.len(), Vec::new);
+        for (buf, &d) in acts.iter_mut().zip(&self.dims) {
+            buf.resize(rows * d, 0.0);
+        }
+        acts[0].copy_from_slice(x);
+        for l in 0..self.n_layers() {
+            let (wr, br) = self.layer_ranges(l);
+            let (fan_in, out) = (self.dims[l], self.dims[l + 1]);
+            let (done, rest) = acts.split_at_mut(l + 1);
+            let (input, y) = (&done[l], &mut rest[0]);
+            for row in y.chunks_exact_mut(out) {
+                row.copy_from_slice(&self.params[br.clone()]);
+            }
+            gemm_strided(
+                y,
+                out,
+                View::new(input, rows, fan_in),
+                View::new(&self.params[wr], out, fan_in).t(),
+                true,
+                false,
+            );
+            if l + 1 < self.n_layers() {
+                relu(y);
+            }
+        }
+    }
+
+    /// `grads = d(sum(dy * y)) / d(params)` for the `y` of the last [`forward`](Self::forward)
+    /// into `tape`.
+    ///
+    /// # Shapes
+    /// - `dy`: `[rows, out]`; `grads`: `[n_params]` (overwritten)
+    pub fn backward(&self, tape: &MlpTape, dy: &[f32], grads: &mut [f32]) -> Result<()> {
+        if tape.dims != self.dims {
+            return Err(ModelError::Input {
+                name: "tape",
+                message: format!(
+                    "recorded by an MLP of dims {:?}, this one is {:?}",
+                    tape.dims, self.dims
+                ),
+            });
+        }
+        let rows = self.rows_of("dy", dy.len(), self.out_dim())?;
+        if rows != tape.rows || grads.len() != self.n_params() {
+            return Err(ModelError::Input {
+                name: "dy",
+                message: format!(
+                    "{rows} rows and {} gradients, the forward had {} rows and the MLP {} \
+                     parameters",
+                    grads.len(),
+                    tape.rows,
+                    self.n_params()
+                ),
+            });
+        }
+        let out = self.out_dim();
+        let work = |(acts, dy): (&Vec<Vec<f32>>, &[f32])| {
+            let mut g = vec![0f32; self.n_params()];
+            self.backward_chunk(acts, dy, &mut g);
+            g
+        };
+        grads.fill(0.0);
+        if tape.chunks.len() > 1 {
+            // Collected in chunk order and added in that order: the same bits on any number
+            // of threads.
+            let partials: Vec<Vec<f32>> = tape
+                .chunks
+                .par_iter()
+                .zip(dy.par_chunks(CHUNK_ROWS * out))
+                .map(work)
+                .collect();
+            for g in &partials {
+                add_rows(g, grads);
+            }
+        } else {
+            for pair in tape.chunks.iter().zip(dy.chunks(CHUNK_ROWS * out)) {
+                add_rows(&work(pair), grads);
+            }
+        }
+        Ok(())
+    }
+
+    fn backward_chunk(&self, acts: &[Vec<f32>], dy: &[f32], grads: &mut [f32]) {
+        let rows = dy.len() / self.out_dim();
+        let mut d = dy.to_vec();
+        let mut below = Vec::new();
+        for l in (0..self.n_layers()).rev() {
+            let (wr, br) = self.layer_ranges(l);
+            let (fan_in, out) = (self.dims[l], self.dims[l + 1]);
+            let input = &acts[l];
+            gemm_strided(
+                &mut grads[wr.clone()],
+                fan_in,
+                View::new(&d, rows, out).t(),
+                View::new(input, rows, fan_in),
+                false,
+                false,
+            );
+            add_rows(&d, &mut grads[br]);
+            if l > 0 {
+                below.resize(rows * fan_in, 0.0);
+                gemm_strided(
+                    &mut below,
+                    fan_in,
+                    View::new(&d, rows, out),
+                    View::new(&self.params[wr], out, fan_in),
+                    false,
+                    false,
+                );
+                // The ReLU's mask from its output: positive exactly where its input was.
+                for (g, a) in below.iter_mut().zip(input) {
+                    if *a <= 0.0 {
+                        *g = 0.0;
+                    }
+                }
+                std::mem::swap(&mut d, &mut below);
+            }
+        }
+    }
+}
+
+fn relu(y: &mut [f32]) {
+    for v in y {
+        *v = v.max(0.0);
+    }
+}
