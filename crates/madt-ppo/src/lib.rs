@@ -1,6 +1,7 @@
 #![doc = include_str!("../README.md")]
 #![warn(missing_docs)]
 
+pub mod categorical;
 mod entropy;
 mod error;
 mod gae;
@@ -11,6 +12,9 @@ mod rollout;
 pub use entropy::EntropyCoefficient;
 pub use error::{PpoError, Result};
 pub use gae::{Segment, gae, normalise};
-pub use loss::{approx_kl, clipped_surrogate, clipped_value_loss};
+pub use loss::{
+    approx_kl, approx_kl_of, clipped_surrogate, clipped_surrogate_grad, clipped_value_loss,
+    clipped_value_loss_grad,
+};
 pub use policy::{Acted, ActionMode, Actor, Critic, Evaluated, PolicyBatch};
 pub use rollout::{Rollout, RolloutDims, ValueNorm, lagrangian_advantages};
