@@ -23,6 +23,8 @@
 //! Iterations start from freshly seeded episodes, so a run resumed from its checkpoint (taken
 //! after every iteration) continues exactly as an uninterrupted one.
 
+mod critic;
+
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
@@ -41,8 +43,8 @@ use madt_ppo::{Critic, Segment, clipped_surrogate, gae, lagrangian_advantages, n
 use madt_safety::{LagrangeMultiplier, MultiplierConfig, SafetySpec, Stg};
 use serde::{Deserialize, Serialize};
 
+use self::critic::{ValueMlp, init_value_mlps, value_mlp};
 use crate::evaluate::{EpisodeTally, EvalConfig, EvalReport, evaluate};
-use crate::mappo::{MlpCritic, init_mlp, mlp_critic};
 use crate::policy::{CONDITIONING, Conditioning, task_of};
 use crate::pretrain::BatchTensors;
 
@@ -464,7 +466,7 @@ pub fn finetune(
     let (n, o, s) = (spec.n_agents(), spec.obs_dim(), spec.n_safety());
     let critic_dim = spec.state_dim + s;
     let mut critic_vars = VarMap::new();
-    let critic = mlp_critic(
+    let critic = value_mlp(
         critic_dim,
         config.hidden,
         VarBuilder::from_varmap(&critic_vars, DType::F32, &device),
@@ -555,7 +557,7 @@ pub fn finetune(
         .iter()
         .map(|c| {
             let vb = VarBuilder::from_varmap(&cost_vars, DType::F32, &device);
-            mlp_critic(critic_dim, config.hidden, vb.pp(&c.name))
+            value_mlp(critic_dim, config.hidden, vb.pp(&c.name))
         })
         .collect::<candle_core::Result<Vec<_>>>()?;
     let critic_params = |vars: &VarMap, cost: &VarMap| {
@@ -625,8 +627,8 @@ pub fn finetune(
             .collect();
         std::fs::write(&metrics_path, kept)?;
     } else {
-        init_mlp(&critic_vars, derive_seed(config.seed, 0xC7, 0), 2, 1.0)?;
-        init_mlp(&cost_vars, derive_seed(config.seed, 0xCC, 0), 2, 1.0)?;
+        init_value_mlps(&critic_vars, derive_seed(config.seed, 0xC7, 0))?;
+        init_value_mlps(&cost_vars, derive_seed(config.seed, 0xCC, 0))?;
         critic_opt = AdamW::new(
             critic_params(&critic_vars, &cost_vars),
             adam(p.max_grad_norm),
@@ -726,7 +728,7 @@ pub fn finetune(
         };
 
         // 2. Values and GAE per episode, for the reward and each constrained cost.
-        let episode_gae = |critic: &MlpCritic, ep: &Played, rewards: &[f32]| {
+        let episode_gae = |critic: &ValueMlp, ep: &Played, rewards: &[f32]| {
             let t = ep.len();
             let states = Tensor::from_slice(&ep.state_stg, (t, critic_dim), &device)?;
             let values = critic.values(&states)?.to_vec1::<f32>()?;
@@ -856,7 +858,7 @@ pub fn finetune(
                     })
                     .collect();
                 let states = Tensor::from_vec(states, (chunk.len(), critic_dim), &device)?;
-                let mse = |critic: &MlpCritic, target: Vec<f32>| {
+                let mse = |critic: &ValueMlp, target: Vec<f32>| {
                     let target = Tensor::from_vec(target, chunk.len(), &device)?;
                     anyhow::Ok(((critic.values(&states)? - target)?.sqr()?.mean_all()? * 0.5)?)
                 };

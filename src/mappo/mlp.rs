@@ -1,89 +1,254 @@
-//! MAPPO's networks: a parameter-shared MLP actor on each agent's observation plus a one-hot
-//! agent id, and a centralised MLP critic on the global state.
+//! MAPPO's networks on the fused MLP kernel: a parameter-shared actor on each agent's
+//! observation plus a one-hot agent id, and a centralised critic on the global state.
+//!
+//! The trainer calls the slice methods (`forward_*`, `backward`), which keep their tapes for
+//! the backward; the [`Actor`] and [`Critic`] implementations serve everything else that acts
+//! through the seams (collection, evaluation).
 
-use candle_core::{D, DType, Tensor};
-use candle_nn::{Linear, VarBuilder};
-use madt_model::{linear, masked_logits};
-use madt_ppo::{Acted, ActionMode, Actor, Critic, Evaluated, PolicyBatch, PpoError};
+use std::collections::HashMap;
+use std::path::Path;
 
-/// Linear layers with ReLU between them.
-#[derive(Debug, Clone)]
-pub struct Mlp {
-    layers: Vec<Linear>,
-}
+use candle_core::{Device, Tensor};
+use madt_model::kernels::{FusedMlp, MlpTape, fused_mlp};
+use madt_ppo::{Acted, ActionMode, Actor, Critic, Evaluated, PolicyBatch, PpoError, categorical};
 
-/// An MLP through `dims` (`[in, hidden..., out]`); layers `l0`, `l1`, ... under `vb`.
-pub fn mlp(dims: &[usize], vb: VarBuilder) -> candle_core::Result<Mlp> {
-    let layers = dims
-        .windows(2)
-        .enumerate()
-        .map(|(i, w)| linear(w[0], w[1], vb.pp(format!("l{i}"))))
-        .collect::<candle_core::Result<_>>()?;
-    Ok(Mlp { layers })
-}
-
-/// Seeds every variable of an MLP's `varmap`: He initialisation `N(0, 2 / fan_in)` for the
-/// hidden layers, and `N(0, (gain^2) / fan_in)` for the output layer `l{last}` (a small gain,
-/// 0.01, starts a policy near uniform; 1 for a critic), zero biases.
-pub fn init_mlp(
-    varmap: &candle_nn::VarMap,
-    seed: u64,
-    last: usize,
-    gain: f64,
-) -> candle_core::Result<()> {
-    let out = format!("l{last}.weight");
-    madt_model::reinitialise_with(varmap, seed, |name, dims| {
-        let fan_in = dims.get(1).copied().unwrap_or(1).max(1) as f64;
-        if name.ends_with(&out) {
-            gain / fan_in.sqrt()
+/// He initialisation `N(0, 2 / fan_in)` for the hidden layers and `N(0, gain^2 / fan_in)` for
+/// the output layer (0.01 starts a policy near uniform; 1 for a critic), zero biases.
+fn init(net: &mut FusedMlp, seed: u64, gain: f64) {
+    let last = net.n_layers() - 1;
+    net.init(seed, |l, fan_in| {
+        let f = fan_in.max(1) as f64;
+        if l == last {
+            gain / f.sqrt()
         } else {
-            (2.0 / fan_in).sqrt()
+            (2.0 / f).sqrt()
         }
-    })
-    .map_err(|e| candle_core::Error::Msg(e.to_string()))
+    });
 }
 
-impl Mlp {
-    /// # Shapes
-    /// - `x`: `[..., in]`; output `[..., out]`
-    pub fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
-        let mut h = x.clone();
-        for (i, l) in self.layers.iter().enumerate() {
-            // One fused op (GEMM from the bias rows, two GEMMs and a column sum back) instead
-            // of a transpose, a broadcast matmul and a broadcast add in candle's graph.
-            h = madt_model::kernels::linear(&h, l.weight(), l.bias().expect("bias"))?;
-            if i + 1 < self.layers.len() {
-                h = h.relu()?;
-            }
-        }
-        Ok(h)
+/// Writes `net`'s parameters as `l{i}.weight` `[out, in]` and `l{i}.bias` `[out]` tensors.
+fn save_net(net: &FusedMlp, path: &Path) -> anyhow::Result<()> {
+    let mut tensors = HashMap::new();
+    for l in 0..net.n_layers() {
+        let (w, b) = net.layer_ranges(l);
+        let (fan_in, out) = (net.dims()[l], net.dims()[l + 1]);
+        let p = net.params();
+        tensors.insert(
+            format!("l{l}.weight"),
+            Tensor::from_slice(&p[w], (out, fan_in), &Device::Cpu)?,
+        );
+        tensors.insert(
+            format!("l{l}.bias"),
+            Tensor::from_slice(&p[b], out, &Device::Cpu)?,
+        );
     }
+    candle_core::safetensors::save(&tensors, path)?;
+    Ok(())
 }
 
-/// The shared actor: `obs ++ one_hot(agent) -> hidden -> logits` (discrete actions).
+/// Reads what [`save_net`] wrote into `net`, refusing a missing, extra or mis-shaped tensor.
+fn load_net(net: &mut FusedMlp, path: &Path) -> anyhow::Result<()> {
+    let tensors = candle_core::safetensors::load(path, &Device::Cpu)
+        .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    anyhow::ensure!(
+        tensors.len() == 2 * net.n_layers(),
+        "{}: {} tensors, an MLP of {} layers has {}",
+        path.display(),
+        tensors.len(),
+        net.n_layers(),
+        2 * net.n_layers()
+    );
+    for l in 0..net.n_layers() {
+        let (wr, br) = net.layer_ranges(l);
+        let (fan_in, out) = (net.dims()[l], net.dims()[l + 1]);
+        for (name, range, shape) in [
+            (format!("l{l}.weight"), wr, vec![out, fan_in]),
+            (format!("l{l}.bias"), br, vec![out]),
+        ] {
+            let t = tensors
+                .get(&name)
+                .ok_or_else(|| anyhow::anyhow!("{}: no tensor `{name}`", path.display()))?;
+            anyhow::ensure!(
+                t.dims() == shape.as_slice(),
+                "{}: `{name}` is {:?}, the network needs {shape:?}",
+                path.display(),
+                t.dims()
+            );
+            let values = t
+                .to_dtype(candle_core::DType::F32)?
+                .flatten_all()?
+                .to_vec1::<f32>()?;
+            net.params_mut()[range].copy_from_slice(&values);
+        }
+    }
+    Ok(())
+}
+
+/// The shared actor: `obs ++ one_hot(agent) -> hidden -> hidden -> logits` (discrete actions).
 #[derive(Debug, Clone)]
 pub struct MlpActor {
-    net: Mlp,
+    net: FusedMlp,
     n_agents: usize,
+    obs_dim: usize,
+    n_actions: usize,
 }
 
-/// An actor for `n_agents` agents with `obs_dim` observations and `n_actions` actions.
+/// An actor for `n_agents` agents with `obs_dim` observations and `n_actions` actions, its
+/// weights drawn from `seed`.
 pub fn mlp_actor(
     n_agents: usize,
     obs_dim: usize,
     n_actions: usize,
     hidden: usize,
-    vb: VarBuilder,
-) -> candle_core::Result<MlpActor> {
+    seed: u64,
+) -> anyhow::Result<MlpActor> {
+    let mut net = fused_mlp(&[obs_dim + n_agents, hidden, hidden, n_actions])?;
+    init(&mut net, seed, 0.01);
     Ok(MlpActor {
-        net: mlp(&[obs_dim + n_agents, hidden, hidden, n_actions], vb)?,
+        net,
         n_agents,
+        obs_dim,
+        n_actions,
     })
 }
 
+/// What the actor's forward keeps for its backward, and its buffers.
+#[derive(Debug, Clone, Default)]
+pub struct ActorTape {
+    inputs: Vec<f32>,
+    mlp: MlpTape,
+    /// `[rows, n_actions]` log-probabilities of the last forward.
+    pub log_probs: Vec<f32>,
+    d_logits: Vec<f32>,
+}
+
 impl MlpActor {
-    /// Log-probabilities over actions with the mask applied: `[B, N, n]`.
-    fn log_probs(&self, batch: &PolicyBatch<'_>) -> madt_ppo::Result<Tensor> {
+    /// The network.
+    pub fn net(&self) -> &FusedMlp {
+        &self.net
+    }
+
+    /// The network, for the optimiser.
+    pub fn net_mut(&mut self) -> &mut FusedMlp {
+        &mut self.net
+    }
+
+    /// Agents, observation width and actions.
+    pub fn dims(&self) -> (usize, usize, usize) {
+        (self.n_agents, self.obs_dim, self.n_actions)
+    }
+
+    /// Log-probabilities `[B * N, n_actions]` into `tape.log_probs`, masked by `avail`.
+    ///
+    /// # Shapes
+    /// - `obs`: `[B, N, obs_dim]`; `avail`: `[B, N, n_actions]`
+    pub fn forward(
+        &self,
+        obs: &[f32],
+        avail: Option<&[u8]>,
+        tape: &mut ActorTape,
+    ) -> madt_ppo::Result<()> {
+        let (n, o) = (self.n_agents, self.obs_dim);
+        if n * o == 0 || !obs.len().is_multiple_of(n * o) {
+            return Err(PpoError::Input {
+                name: "obs",
+                message: format!("{} values are not rows of {n} agents x {o}", obs.len()),
+            });
+        }
+        let rows = obs.len() / o;
+        tape.inputs.clear();
+        tape.inputs.reserve(rows * (o + n));
+        for (r, row) in obs.chunks_exact(o).enumerate() {
+            tape.inputs.extend_from_slice(row);
+            tape.inputs
+                .extend((0..n).map(|j| f32::from(u8::from(j == r % n))));
+        }
+        tape.log_probs.resize(rows * self.n_actions, 0.0);
+        self.net
+            .forward(&tape.inputs, &mut tape.mlp, &mut tape.log_probs)
+            .map_err(model_error)?;
+        categorical::log_softmax(&mut tape.log_probs, avail, self.n_actions)
+    }
+
+    /// Chooses an action per row of the last [`forward`](Self::forward), writing the actions
+    /// and their log-probabilities.
+    pub fn choose(
+        &self,
+        tape: &ActorTape,
+        mode: ActionMode,
+        rng: &mut dyn rand::RngCore,
+        actions: &mut [u32],
+        log_probs: &mut [f32],
+    ) -> madt_ppo::Result<()> {
+        for ((row, a), lp) in tape
+            .log_probs
+            .chunks_exact(self.n_actions)
+            .zip(actions.iter_mut())
+            .zip(log_probs.iter_mut())
+        {
+            let pick = match mode {
+                ActionMode::Greedy => categorical::greedy(row),
+                ActionMode::Sample => {
+                    let u = (rng.next_u64() >> 11) as f64 / (1u64 << 53) as f64;
+                    categorical::sample(row, u).ok_or_else(|| PpoError::Input {
+                        name: "avail",
+                        message: "an agent has no available action".into(),
+                    })?
+                }
+            };
+            *a = pick as u32;
+            *lp = row[pick];
+        }
+        Ok(())
+    }
+
+    /// The gradient of `sum d_log_prob log p(action) + d_entropy H` through the last
+    /// [`forward`](Self::forward) into `grads` (overwritten).
+    pub fn backward(
+        &self,
+        tape: &mut ActorTape,
+        actions: &[u32],
+        d_log_prob: &[f32],
+        d_entropy: &[f32],
+        grads: &mut [f32],
+    ) -> madt_ppo::Result<()> {
+        tape.d_logits.resize(tape.log_probs.len(), 0.0);
+        categorical::backward(
+            &tape.log_probs,
+            actions,
+            d_log_prob,
+            d_entropy,
+            &mut tape.d_logits,
+        )?;
+        self.net
+            .backward(&tape.mlp, &tape.d_logits, grads)
+            .map_err(model_error)
+    }
+
+    /// Writes the weights (`l{i}.weight`, `l{i}.bias`).
+    pub fn save(&self, path: &Path) -> anyhow::Result<()> {
+        save_net(&self.net, path)
+    }
+
+    /// Reads weights [`save`](Self::save) wrote (or a candle `VarMap` of the same names).
+    pub fn load(&mut self, path: &Path) -> anyhow::Result<()> {
+        load_net(&mut self.net, path)
+    }
+
+    fn slices(batch: &PolicyBatch<'_>) -> madt_ppo::Result<(Vec<f32>, Option<Vec<u8>>)> {
+        let obs = batch.obs.flatten_all()?.to_vec1::<f32>()?;
+        let avail = match batch.avail {
+            Some(a) => Some(
+                a.to_dtype(candle_core::DType::U8)?
+                    .flatten_all()?
+                    .to_vec1()?,
+            ),
+            None => None,
+        };
+        Ok((obs, avail))
+    }
+
+    fn check_agents(&self, batch: &PolicyBatch<'_>) -> madt_ppo::Result<(usize, usize)> {
         let (b, n, _) = batch.obs.dims3()?;
         if n != self.n_agents {
             return Err(PpoError::Input {
@@ -91,18 +256,14 @@ impl MlpActor {
                 message: format!("{n} agents, the actor has {}", self.n_agents),
             });
         }
-        let ids = Tensor::eye(n, DType::F32, batch.obs.device())?
-            .unsqueeze(0)?
-            .broadcast_as((b, n, n))?;
-        let x = Tensor::cat(&[batch.obs, &ids], 2)?;
-        let mut logits = self.net.forward(&x)?;
-        if let Some(avail) = batch.avail {
-            logits = masked_logits(&logits, avail).map_err(|e| PpoError::Input {
-                name: "avail",
-                message: e.to_string(),
-            })?;
-        }
-        Ok(candle_nn::ops::log_softmax(&logits, D::Minus1)?)
+        Ok((b, n))
+    }
+}
+
+fn model_error(e: madt_model::ModelError) -> PpoError {
+    PpoError::Input {
+        name: "network",
+        message: e.to_string(),
     }
 }
 
@@ -113,123 +274,138 @@ impl Actor for MlpActor {
         mode: ActionMode,
         rng: &mut dyn rand::RngCore,
     ) -> madt_ppo::Result<Acted> {
-        let lp = self.log_probs(batch)?;
-        let (b, n, a) = lp.dims3()?;
-        let rows = lp.flatten_all()?.to_vec1::<f32>()?;
-        let mut actions = Vec::with_capacity(b * n);
-        let mut chosen_lp = Vec::with_capacity(b * n);
-        for row in rows.chunks_exact(a) {
-            let pick = match mode {
-                ActionMode::Greedy => (0..a)
-                    .max_by(|&x, &y| row[x].total_cmp(&row[y]).then(y.cmp(&x)))
-                    .expect("an action"),
-                ActionMode::Sample => {
-                    // Inverse CDF on the probabilities; masked actions have probability 0.
-                    let u = (rng.next_u64() >> 11) as f64 / (1u64 << 53) as f64;
-                    let mut acc = 0.0;
-                    let mut pick = None;
-                    for (i, l) in row.iter().enumerate() {
-                        let p = f64::from(l.exp());
-                        if p > 0.0 {
-                            acc += p;
-                            pick = Some(i);
-                            if u < acc {
-                                break;
-                            }
-                        }
-                    }
-                    pick.ok_or_else(|| PpoError::Input {
-                        name: "avail",
-                        message: "an agent has no available action".into(),
-                    })?
-                }
-            };
-            actions.push(pick as u32);
-            chosen_lp.push(row[pick]);
-        }
+        let (b, n) = self.check_agents(batch)?;
+        let (obs, avail) = Self::slices(batch)?;
+        let mut tape = ActorTape::default();
+        self.forward(&obs, avail.as_deref(), &mut tape)?;
+        let (mut actions, mut log_probs) = (vec![0u32; b * n], vec![0f32; b * n]);
+        self.choose(&tape, mode, rng, &mut actions, &mut log_probs)?;
         let dev = batch.obs.device();
         Ok(Acted {
             actions: Tensor::from_vec(actions, (b, n), dev)?,
-            log_probs: Tensor::from_vec(chosen_lp, (b, n), dev)?,
+            log_probs: Tensor::from_vec(log_probs, (b, n), dev)?,
         })
     }
 
+    /// Values only: the fused network is trained through [`MlpActor::backward`], not through
+    /// candle's graph.
     fn evaluate(&self, batch: &PolicyBatch<'_>, actions: &Tensor) -> madt_ppo::Result<Evaluated> {
-        let lp = self.log_probs(batch)?;
-        let log_probs = lp.gather(&actions.unsqueeze(2)?, 2)?.squeeze(2)?;
-        // p log p with masked actions counted as 0 (their log p is -inf).
-        let finite = lp.ge(f32::MIN)?;
-        let safe = finite.where_cond(&lp, &lp.zeros_like()?)?;
-        let entropy = (safe.exp()? * &safe)?.sum(2)?.neg()?;
-        // exp(0) at masked entries is 1, but they are multiplied by safe = 0.
-        Ok(Evaluated { log_probs, entropy })
+        let (b, n) = self.check_agents(batch)?;
+        let (obs, avail) = Self::slices(batch)?;
+        let mut tape = ActorTape::default();
+        self.forward(&obs, avail.as_deref(), &mut tape)?;
+        let actions = actions.flatten_all()?.to_vec1::<u32>()?;
+        let a = self.n_actions;
+        let mut log_probs = Vec::with_capacity(b * n);
+        let mut entropy = Vec::with_capacity(b * n);
+        for (row, &act) in tape.log_probs.chunks_exact(a).zip(&actions) {
+            log_probs.push(*row.get(act as usize).ok_or_else(|| PpoError::Input {
+                name: "actions",
+                message: format!("action {act} of {a}"),
+            })?);
+            entropy.push(categorical::entropy(row));
+        }
+        let dev = batch.obs.device();
+        Ok(Evaluated {
+            log_probs: Tensor::from_vec(log_probs, (b, n), dev)?,
+            entropy: Tensor::from_vec(entropy, (b, n), dev)?,
+        })
     }
 }
 
 /// A centralised critic on the global state.
 #[derive(Debug, Clone)]
 pub struct MlpCritic {
-    net: Mlp,
+    net: FusedMlp,
 }
 
-/// A critic on `input_dim` inputs.
-pub fn mlp_critic(
-    input_dim: usize,
-    hidden: usize,
-    vb: VarBuilder,
-) -> candle_core::Result<MlpCritic> {
-    Ok(MlpCritic {
-        net: mlp(&[input_dim, hidden, hidden, 1], vb)?,
-    })
+/// A critic on `input_dim` inputs, its weights drawn from `seed`.
+pub fn mlp_critic(input_dim: usize, hidden: usize, seed: u64) -> anyhow::Result<MlpCritic> {
+    let mut net = fused_mlp(&[input_dim, hidden, hidden, 1])?;
+    init(&mut net, seed, 1.0);
+    Ok(MlpCritic { net })
+}
+
+impl MlpCritic {
+    /// The network.
+    pub fn net(&self) -> &FusedMlp {
+        &self.net
+    }
+
+    /// The network, for the optimiser.
+    pub fn net_mut(&mut self) -> &mut FusedMlp {
+        &mut self.net
+    }
+
+    /// `[B]` values of `[B, input_dim]` inputs into `values`, keeping `tape` for the backward.
+    pub fn forward(
+        &self,
+        input: &[f32],
+        tape: &mut MlpTape,
+        values: &mut Vec<f32>,
+    ) -> anyhow::Result<()> {
+        values.resize(input.len() / self.net.in_dim(), 0.0);
+        Ok(self.net.forward(input, tape, values)?)
+    }
+
+    /// Writes the weights.
+    pub fn save(&self, path: &Path) -> anyhow::Result<()> {
+        save_net(&self.net, path)
+    }
+
+    /// Reads weights [`save`](Self::save) wrote.
+    pub fn load(&mut self, path: &Path) -> anyhow::Result<()> {
+        load_net(&mut self.net, path)
+    }
 }
 
 impl Critic for MlpCritic {
     fn values(&self, input: &Tensor) -> madt_ppo::Result<Tensor> {
-        Ok(self.net.forward(input)?.squeeze(D::Minus1)?)
+        let (b, _) = input.dims2()?;
+        let x = input.flatten_all()?.to_vec1::<f32>()?;
+        let mut values = vec![0f32; b];
+        self.net
+            .forward(&x, &mut MlpTape::default(), &mut values)
+            .map_err(model_error)?;
+        Ok(Tensor::from_vec(values, b, input.device())?)
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use candle_core::Device;
-    use candle_nn::VarMap;
     use rand::SeedableRng;
+
+    fn batch(b: usize, n: usize, o: usize, a: usize) -> (Vec<f32>, Vec<u8>) {
+        let obs = (0..b * n * o)
+            .map(|i| ((i * 7 % 13) as f32 - 6.0) / 4.0)
+            .collect();
+        let mask = (0..b * n * a)
+            .map(|i| u8::from(i % a == 0 || (i % 4 != 1 && i % 3 != 0)))
+            .collect();
+        (obs, mask)
+    }
 
     #[test]
     fn unavailable_actions_are_never_sampled_and_have_probability_zero() {
-        let dev = Device::Cpu;
-        let varmap = VarMap::new();
-        let actor = mlp_actor(
-            2,
-            3,
-            4,
-            8,
-            VarBuilder::from_varmap(&varmap, DType::F32, &dev),
-        )
-        .unwrap();
-        init_mlp(&varmap, 1, 2, 0.01).unwrap();
-        let obs = Tensor::randn(0f32, 1.0, (5, 2, 3), &dev).unwrap();
-        let mask: Vec<u8> = (0..5 * 2 * 4)
-            .map(|i| u8::from(i % 4 != 1 && i % 3 != 0))
-            .collect();
-        let avail = Tensor::from_vec(mask.clone(), (5, 2, 4), &dev).unwrap();
-        let batch = PolicyBatch {
-            obs: &obs,
-            avail: Some(&avail),
-        };
+        let actor = mlp_actor(2, 3, 4, 8, 1).unwrap();
+        let (obs, mask) = batch(5, 2, 3, 4);
+        let mut tape = ActorTape::default();
+        actor.forward(&obs, Some(&mask), &mut tape).unwrap();
+        for (l, m) in tape.log_probs.iter().zip(&mask) {
+            assert_eq!(
+                l.exp() == 0.0,
+                *m == 0,
+                "probability zero exactly when masked"
+            );
+        }
         let mut rng = rand::rngs::StdRng::seed_from_u64(0);
+        let (mut acts, mut lps) = (vec![0u32; 10], vec![0f32; 10]);
         for _ in 0..50 {
-            let acted = actor.act(&batch, ActionMode::Sample, &mut rng).unwrap();
-            for (row, a) in acted
-                .actions
-                .flatten_all()
-                .unwrap()
-                .to_vec1::<u32>()
-                .unwrap()
-                .iter()
-                .enumerate()
-            {
+            actor
+                .choose(&tape, ActionMode::Sample, &mut rng, &mut acts, &mut lps)
+                .unwrap();
+            for (row, a) in acts.iter().enumerate() {
                 assert_eq!(
                     mask[row * 4 + *a as usize],
                     1,
@@ -237,94 +413,82 @@ mod tests {
                 );
             }
         }
-        let lp = actor
-            .log_probs(&batch)
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .to_vec1::<f32>()
-            .unwrap();
-        for (l, m) in lp.iter().zip(&mask) {
-            assert_eq!(
-                l.exp() == 0.0,
-                *m == 0,
-                "probability zero exactly when masked"
-            );
-        }
-        let acted = actor.act(&batch, ActionMode::Greedy, &mut rng).unwrap();
-        let ev = actor.evaluate(&batch, &acted.actions).unwrap();
-        let diff = (ev.log_probs - acted.log_probs)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap();
-        assert!(diff.to_scalar::<f32>().unwrap() < 1e-6);
-        let ent = ev.entropy.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-        assert!(ent.iter().all(|e| e.is_finite() && *e >= 0.0), "{ent:?}");
-        // Entropy's gradient exists and is finite despite the masked -inf entries.
-        let g = ev.entropy.sum_all().unwrap().backward().unwrap();
-        for var in varmap.all_vars() {
-            let norm = g
-                .get(var.as_tensor())
-                .unwrap()
-                .sqr()
-                .unwrap()
-                .sum_all()
-                .unwrap();
-            assert!(norm.to_scalar::<f32>().unwrap().is_finite());
-        }
     }
-}
 
-#[cfg(test)]
-mod learning {
-    use super::*;
-    use candle_core::Device;
-    use candle_nn::VarMap;
+    /// The fused actor's gradient of `sum log p(a) + c H` against finite differences of the
+    /// same function, masked actions included, along the output layer's parameters: the
+    /// function is smooth there (no ReLU after them), so that the difference is exact to
+    /// second order; the hidden layers' gradients are the fused MLP's, checked in madt-model.
+    #[test]
+    fn actor_backward_matches_finite_differences() {
+        let mut actor = mlp_actor(2, 3, 4, 8, 3).unwrap();
+        // A larger output gain than acting uses, so that the entropy term has a gradient.
+        init(&mut actor.net, 3, 1.0);
+        let (obs, mask) = batch(6, 2, 3, 4);
+        let mut tape = ActorTape::default();
+        actor.forward(&obs, Some(&mask), &mut tape).unwrap();
+        let mut rng = rand::rngs::StdRng::seed_from_u64(5);
+        let (mut acts, mut lps) = (vec![0u32; 12], vec![0f32; 12]);
+        actor
+            .choose(&tape, ActionMode::Sample, &mut rng, &mut acts, &mut lps)
+            .unwrap();
+        let (d_lp, d_h) = (vec![1.0f32; 12], vec![0.3f32; 12]);
+        let mut grads = vec![0f32; actor.net.n_params()];
+        actor
+            .backward(&mut tape, &acts, &d_lp, &d_h, &mut grads)
+            .unwrap();
+        let objective = |actor: &MlpActor| -> f64 {
+            let mut t = ActorTape::default();
+            actor.forward(&obs, Some(&mask), &mut t).unwrap();
+            t.log_probs
+                .chunks_exact(4)
+                .zip(&acts)
+                .map(|(row, &a)| {
+                    f64::from(row[a as usize]) + 0.3 * f64::from(categorical::entropy(row))
+                })
+                .sum()
+        };
+        let (w, b) = actor.net.layer_ranges(actor.net.n_layers() - 1);
+        let dir: Vec<f32> = (0..grads.len())
+            .map(|i| {
+                if w.contains(&i) || b.contains(&i) {
+                    ((i * 31 % 17) as f32 - 8.0) / 8.0
+                } else {
+                    0.0
+                }
+            })
+            .collect();
+        let h = 1e-2f32;
+        let shifted = |sign: f32| {
+            let mut a = actor.clone();
+            for (p, d) in a.net.params_mut().iter_mut().zip(&dir) {
+                *p += sign * h * d;
+            }
+            objective(&a)
+        };
+        let numeric = (shifted(1.0) - shifted(-1.0)) / (2.0 * f64::from(h));
+        let analytic: f64 = grads.iter().zip(&dir).map(|(g, d)| f64::from(g * d)).sum();
+        assert!(
+            (numeric - analytic).abs() < 1e-3 * analytic.abs().max(1.0),
+            "finite differences {numeric} vs backward {analytic}"
+        );
+    }
 
     #[test]
-    fn a_positive_advantage_raises_the_actions_probability() {
-        let dev = Device::Cpu;
-        let varmap = VarMap::new();
-        let actor = mlp_actor(
-            2,
-            3,
-            4,
-            16,
-            VarBuilder::from_varmap(&varmap, DType::F32, &dev),
-        )
-        .unwrap();
-        init_mlp(&varmap, 2, 2, 0.01).unwrap();
-        let obs = Tensor::randn(0f32, 1.0, (8, 2, 3), &dev).unwrap();
-        let avail = Tensor::ones((8, 2, 4), DType::U8, &dev).unwrap();
-        let batch = PolicyBatch {
-            obs: &obs,
-            avail: Some(&avail),
-        };
-        let actions = Tensor::full(2u32, (8, 2), &dev).unwrap();
-        let before = actor.evaluate(&batch, &actions).unwrap().log_probs;
-        let vars: Vec<_> = {
-            let d = varmap.data().lock().unwrap();
-            d.iter()
-                .map(|(n, v)| (n.clone(), v.clone(), false))
-                .collect()
-        };
-        let mut opt = madt_model::AdamW::new(vars, madt_model::AdamWConfig::default()).unwrap();
-        let adv = Tensor::ones((8, 2), DType::F32, &dev).unwrap();
-        for _ in 0..20 {
-            let ev = actor.evaluate(&batch, &actions).unwrap();
-            let loss =
-                madt_ppo::clipped_surrogate(&ev.log_probs, &before, &adv, 0.2, None).unwrap();
-            opt.step(&loss.backward().unwrap(), 1e-3).unwrap();
-        }
-        let after = actor.evaluate(&batch, &actions).unwrap().log_probs;
-        let gain = (after - &before)
-            .unwrap()
-            .mean_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
-        assert!(gain > 0.05, "log-prob rose by {gain}");
+    fn weights_round_trip_and_a_wrong_shape_is_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("actor.safetensors");
+        let actor = mlp_actor(2, 3, 4, 8, 1).unwrap();
+        actor.save(&path).unwrap();
+        let mut other = mlp_actor(2, 3, 4, 8, 2).unwrap();
+        assert_ne!(other.net.params(), actor.net.params());
+        other.load(&path).unwrap();
+        assert_eq!(other.net.params(), actor.net.params());
+        let mut wider = mlp_actor(2, 3, 4, 16, 2).unwrap();
+        let err = wider.load(&path).unwrap_err().to_string();
+        assert!(
+            err.contains("l0.weight") || err.contains("the network needs"),
+            "{err}"
+        );
     }
 }

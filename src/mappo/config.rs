@@ -1,0 +1,160 @@
+//! MAPPO's settings, under the names of the MAPPO paper (Yu et al., 2022).
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+
+use madt_safety::MultiplierConfig;
+use serde::{Deserialize, Serialize};
+
+/// MAPPO's settings (the defaults are the MAPPO paper's SMAC values where CPU allows).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MappoConfig {
+    /// Environment id.
+    pub env: String,
+    /// Run directory: `config.json`, `metrics.jsonl`, `checkpoint/`.
+    pub out: PathBuf,
+    /// Seed of the weights, the episodes and the sampled actions.
+    #[serde(default)]
+    pub seed: u64,
+    /// Environment steps to train for (summed over environments).
+    pub total_env_steps: u64,
+    /// Environments rolled out together.
+    #[serde(default = "default_envs")]
+    pub envs: usize,
+    /// Steps per environment per rollout.
+    #[serde(default = "default_rollout")]
+    pub rollout_steps: usize,
+    /// Hidden width of the actor and critic MLPs.
+    #[serde(default = "default_hidden")]
+    pub hidden: usize,
+    /// PPO's hyperparameters.
+    #[serde(default)]
+    pub ppo: PpoSection,
+    /// With a cost constraint (MAPPO-L): the episode-cost budget per safety kind `d_k`.
+    #[serde(default)]
+    pub lagrangian: Option<LagrangianSection>,
+    /// Greedy evaluation.
+    #[serde(default)]
+    pub eval: OnlineEvalSection,
+}
+
+fn default_envs() -> usize {
+    8
+}
+fn default_rollout() -> usize {
+    100
+}
+fn default_hidden() -> usize {
+    64
+}
+
+/// PPO's hyperparameters, under the names of the MAPPO paper.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct PpoSection {
+    /// Discount `gamma`.
+    pub gamma: f32,
+    /// GAE's `lambda`.
+    pub gae_lambda: f32,
+    /// Surrogate clip `epsilon`.
+    pub clip: f64,
+    /// Value clip.
+    pub value_clip: f64,
+    /// Entropy bonus coefficient (the starting value with `entropy_target`).
+    pub entropy_coef: f64,
+    /// Keep the policy's entropy from falling below this many nats (mean over the agent-steps
+    /// that have more than one available action, so that dead agents do not dilute it) by
+    /// raising the entropy coefficient after each rollout ([`madt_ppo::EntropyCoefficient`]:
+    /// `coef *= exp(entropy_coef_lr * (target - entropy))` within `[entropy_coef, 1]`).
+    /// `None`: the coefficient stays `entropy_coef`.
+    pub entropy_target: Option<f64>,
+    /// The rate of `entropy_target`'s rule.
+    pub entropy_coef_lr: f64,
+    /// PPO epochs per rollout.
+    pub epochs: usize,
+    /// Minibatches per epoch.
+    pub minibatches: usize,
+    /// Actor learning rate.
+    pub actor_lr: f64,
+    /// Critic learning rate.
+    pub critic_lr: f64,
+    /// Global gradient-norm clip of each network.
+    pub max_grad_norm: f64,
+    /// Stop an update's epochs early once the approximate KL exceeds this.
+    pub target_kl: Option<f64>,
+}
+
+impl Default for PpoSection {
+    fn default() -> Self {
+        Self {
+            gamma: 0.99,
+            gae_lambda: 0.95,
+            clip: 0.2,
+            value_clip: 0.2,
+            entropy_coef: 0.05,
+            entropy_target: None,
+            entropy_coef_lr: 0.5,
+            epochs: 5,
+            minibatches: 1,
+            actor_lr: 5e-4,
+            critic_lr: 5e-4,
+            max_grad_norm: 10.0,
+            target_kl: None,
+        }
+    }
+}
+
+/// MAPPO-L's constraint.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LagrangianSection {
+    /// Episode-cost budget per constrained safety kind (others are unconstrained).
+    pub budget: BTreeMap<String, f32>,
+    /// The multipliers' rule.
+    #[serde(default = "default_multiplier")]
+    pub multiplier: MultiplierConfig,
+}
+
+fn default_multiplier() -> MultiplierConfig {
+    MultiplierConfig::gradient_ascent(0.0, 0.05)
+}
+
+/// Greedy evaluation during training.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct OnlineEvalSection {
+    /// Evaluate every this many environment steps (and at the end).
+    pub every_steps: u64,
+    /// Episodes per evaluation.
+    pub episodes: usize,
+}
+
+impl Default for OnlineEvalSection {
+    fn default() -> Self {
+        Self {
+            every_steps: 50_000,
+            episodes: 32,
+        }
+    }
+}
+
+impl MappoConfig {
+    /// Checks the values a run cannot start with.
+    pub fn validate(&self) -> anyhow::Result<()> {
+        let p = &self.ppo;
+        anyhow::ensure!(
+            self.envs > 0 && self.rollout_steps > 0 && self.hidden > 0,
+            "envs, rollout_steps and hidden must be > 0"
+        );
+        anyhow::ensure!(
+            p.epochs > 0 && p.minibatches > 0,
+            "ppo.epochs and ppo.minibatches must be > 0"
+        );
+        anyhow::ensure!(
+            p.clip > 0.0 && p.value_clip > 0.0 && p.actor_lr > 0.0 && p.critic_lr > 0.0,
+            "ppo.clip, ppo.value_clip, ppo.actor_lr and ppo.critic_lr must be > 0"
+        );
+        Ok(())
+    }
+}

@@ -1,0 +1,206 @@
+//! PPO's epochs over one rollout: per minibatch, the clipped surrogate with the entropy bonus
+//! for the actor and the clipped value loss for every critic, each network's gradient from
+//! its fused backward and one AdamW step.
+
+use anyhow::bail;
+use madt_ppo::{
+    Rollout, approx_kl_of, categorical, clipped_surrogate_grad, clipped_value_loss_grad,
+};
+use rand::RngCore;
+
+use super::{Learner, PpoSection};
+
+/// What an update measured.
+#[derive(Debug, Clone, Copy, Default)]
+pub(super) struct UpdateStats {
+    /// `KL(rollout policy || policy)` at the last minibatch, before its step.
+    pub kl: f64,
+    /// Mean entropy over the rollout's agent-steps, before the update.
+    pub entropy: f64,
+    /// The same over the agent-steps with more than one available action.
+    pub active_entropy: f64,
+    /// `max |rho - 1|` on the first minibatch, before any step: 0 to rounding when the
+    /// update recomputes the log-probabilities the rollout recorded.
+    pub first_ratio_error: f64,
+}
+
+/// Minibatch buffers, kept across updates.
+#[derive(Debug, Default)]
+pub(super) struct Minibatch {
+    obs: Vec<f32>,
+    avail: Vec<u8>,
+    actions: Vec<u32>,
+    old_log_probs: Vec<f32>,
+    advantages: Vec<f32>,
+    states: Vec<f32>,
+    log_probs: Vec<f32>,
+    entropy: Vec<f32>,
+    d_log_probs: Vec<f32>,
+    d_entropy: Vec<f32>,
+    old_values: Vec<f32>,
+    targets: Vec<f32>,
+    values: Vec<f32>,
+    d_values: Vec<f32>,
+}
+
+fn gather<T: Copy>(out: &mut Vec<T>, src: &[T], idx: &[usize], width: usize) {
+    out.clear();
+    for &i in idx {
+        out.extend_from_slice(&src[i * width..(i + 1) * width]);
+    }
+}
+
+/// `p.epochs` epochs of `p.minibatches` minibatches over `rollout` with the (combined,
+/// standardised) `advantages`; `entropy_coef` weighs the entropy bonus.
+#[allow(clippy::too_many_arguments)]
+pub(super) fn update(
+    learner: &mut Learner,
+    rollout: &Rollout,
+    advantages: &[f32],
+    p: &PpoSection,
+    entropy_coef: f64,
+    rng: &mut dyn RngCore,
+    mb: &mut Minibatch,
+    env_steps: u64,
+) -> anyhow::Result<UpdateStats> {
+    let d = rollout.dims;
+    let (n, o, sd, na, k) = (d.n_agents, d.obs_dim, d.critic_dim, d.n_actions, d.n_costs);
+    // Critic `c`'s old values and targets, in its normalised units (`c = 0`: the reward's).
+    let raw = |c: usize, i: usize| {
+        if c == 0 {
+            (rollout.values[i], rollout.returns[i])
+        } else {
+            (
+                rollout.cost_values[i * k + c - 1],
+                rollout.cost_returns[i * k + c - 1],
+            )
+        }
+    };
+    let old_norms = learner.norms.clone();
+    for (c, norm) in learner.norms.iter_mut().enumerate() {
+        let targets: Vec<f32> = (0..rollout.len()).map(|i| raw(c, i).1).collect();
+        norm.update(&targets);
+    }
+    let mut stats = UpdateStats::default();
+    let mut first = true;
+    'epochs: for _ in 0..p.epochs {
+        for idx in rollout.minibatches(p.minibatches, rng)? {
+            let m = idx.len();
+            gather(&mut mb.obs, &rollout.obs, &idx, n * o);
+            gather(&mut mb.avail, &rollout.avail, &idx, n * na);
+            gather(&mut mb.actions, &rollout.actions, &idx, n);
+            gather(&mut mb.old_log_probs, &rollout.log_probs, &idx, n);
+            gather(&mut mb.states, &rollout.critic_input, &idx, sd);
+            mb.advantages.clear();
+            mb.advantages.extend(
+                idx.iter()
+                    .flat_map(|&i| std::iter::repeat_n(advantages[i], n)),
+            );
+
+            // Actor.
+            learner
+                .actor
+                .forward(&mb.obs, Some(&mb.avail), &mut learner.actor_tape)?;
+            let lp = &learner.actor_tape.log_probs;
+            mb.log_probs.clear();
+            mb.entropy.clear();
+            for (row, &a) in lp.chunks_exact(na).zip(&mb.actions) {
+                mb.log_probs.push(row[a as usize]);
+                mb.entropy.push(categorical::entropy(row));
+            }
+            if first {
+                first = false;
+                let rows = mb.entropy.len().max(1) as f64;
+                stats.entropy = mb.entropy.iter().map(|h| f64::from(*h)).sum::<f64>() / rows;
+                let (mut sum, mut count) = (0.0, 0usize);
+                for (h, flags) in mb.entropy.iter().zip(mb.avail.chunks_exact(na)) {
+                    if flags.iter().filter(|f| **f != 0).count() > 1 {
+                        sum += f64::from(*h);
+                        count += 1;
+                    }
+                }
+                stats.active_entropy = if count > 0 { sum / count as f64 } else { 0.0 };
+                stats.first_ratio_error = mb
+                    .log_probs
+                    .iter()
+                    .zip(&mb.old_log_probs)
+                    .map(|(l, o)| (f64::from(l - o).exp() - 1.0).abs())
+                    .fold(0.0, f64::max);
+            }
+            stats.kl = approx_kl_of(&mb.log_probs, &mb.old_log_probs)?;
+            if p.target_kl.is_some_and(|t| stats.kl > t) {
+                break 'epochs;
+            }
+            mb.d_log_probs.resize(m * n, 0.0);
+            let surrogate = clipped_surrogate_grad(
+                &mb.log_probs,
+                &mb.old_log_probs,
+                &mb.advantages,
+                p.clip,
+                None,
+                &mut mb.d_log_probs,
+            )?;
+            // loss = surrogate - coef * mean(H).
+            let rows = (m * n).max(1);
+            let mean_h = mb.entropy.iter().map(|h| f64::from(*h)).sum::<f64>() / rows as f64;
+            check_finite(surrogate - entropy_coef * mean_h, "actor", env_steps)?;
+            mb.d_entropy.clear();
+            mb.d_entropy
+                .resize(m * n, (-entropy_coef / rows as f64) as f32);
+            learner.actor.backward(
+                &mut learner.actor_tape,
+                &mb.actions,
+                &mb.d_log_probs,
+                &mb.d_entropy,
+                &mut learner.actor_grads,
+            )?;
+            learner.actor_opt.step(
+                learner.actor.net_mut().params_mut(),
+                &learner.actor_grads,
+                p.actor_lr,
+            )?;
+
+            // Critics.
+            let critics = learner
+                .critics
+                .iter_mut()
+                .zip(&mut learner.critic_opts)
+                .zip(&mut learner.critic_grads)
+                .zip(old_norms.iter().zip(&learner.norms));
+            for (c, (((critic, opt), grads), (old_norm, norm))) in critics.enumerate() {
+                mb.old_values.clear();
+                mb.targets.clear();
+                for &i in &idx {
+                    let (v, t) = raw(c, i);
+                    mb.old_values.push(old_norm.normalise(v));
+                    mb.targets.push(norm.normalise(t));
+                }
+                critic.forward(&mb.states, &mut learner.critic_tape, &mut mb.values)?;
+                mb.d_values.resize(m, 0.0);
+                let loss = clipped_value_loss_grad(
+                    &mb.values,
+                    &mb.old_values,
+                    &mb.targets,
+                    p.value_clip,
+                    &mut mb.d_values,
+                )?;
+                check_finite(loss, "critic", env_steps)?;
+                critic
+                    .net()
+                    .backward(&learner.critic_tape, &mb.d_values, grads)?;
+                opt.step(critic.net_mut().params_mut(), grads, p.critic_lr)?;
+            }
+        }
+    }
+    Ok(stats)
+}
+
+fn check_finite(loss: f64, what: &str, env_steps: u64) -> anyhow::Result<()> {
+    if !loss.is_finite() {
+        bail!(
+            "the {what} loss is {loss} after {env_steps} env steps; the last checkpoint is kept; \
+             lower ppo.actor_lr / ppo.critic_lr"
+        );
+    }
+    Ok(())
+}
