@@ -14,12 +14,21 @@ use serde::de::DeserializeOwned;
 pub fn load<T: DeserializeOwned>(path: &Path, sets: &[String]) -> anyhow::Result<T> {
     let text = std::fs::read_to_string(path)
         .with_context(|| format!("{}: cannot read the config file", path.display()))?;
-    let mut table: toml::Table = toml::from_str(&text)
-        .with_context(|| format!("{}: not a valid TOML file", path.display()))?;
+    from_text(&text, &path.display().to_string(), sets)
+}
+
+/// [`load`] for a config embedded in the binary (`name` says which, in errors).
+pub fn from_text<T: DeserializeOwned>(
+    text: &str,
+    name: &str,
+    sets: &[String],
+) -> anyhow::Result<T> {
+    let mut table: toml::Table =
+        toml::from_str(text).with_context(|| format!("{name}: not a valid TOML file"))?;
     for set in sets {
         apply(&mut table, set)?;
     }
-    from_table(table).with_context(|| format!("{}: bad config", path.display()))
+    from_table(table).with_context(|| format!("{name}: bad config"))
 }
 
 /// Deserialises a table into a config (unknown keys are errors if `T` denies them).

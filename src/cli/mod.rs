@@ -4,6 +4,7 @@
 mod bench_transformer;
 mod data;
 mod env;
+mod online;
 mod stg;
 mod train;
 
@@ -14,6 +15,9 @@ pub use bench_transformer::{
 };
 pub use data::{CollectArgs, DatasetCommand};
 pub use env::{BenchEnvArgs, EnvBenchReport, EnvCommand, bench_env};
+pub use online::{
+    Algo, BenchTrainArgs, MAPPO_2S3Z, TrainArgs, TrainBenchReport, bench_train, online_config,
+};
 pub use stg::StgArgs;
 pub use train::{EvaluateArgs, FinetuneArgs, PretrainArgs, TrainMappoArgs};
 
@@ -47,8 +51,11 @@ pub enum Command {
     /// Fine-tune a pre-trained SO2-MADT checkpoint online with PPO (`finetune --checkpoint
     /// runs/pretrain-2s3z/checkpoint --config configs/finetune-2s3z.toml`).
     Finetune(FinetuneArgs),
-    /// Train the MAPPO baseline online from scratch (`train-mappo --config configs/mappo-3m.toml`;
-    /// with --lagrangian, MAPPO-L under the config's cost budgets).
+    /// Train an online learner from scratch (`train --algo mappo-l --env smac:3m`; embedded
+    /// defaults: configs/mappo-2s3z.toml).
+    Train(TrainArgs),
+    /// MAPPO from a config (`train-mappo --config configs/mappo-3m.toml`; with --lagrangian,
+    /// MAPPO-L under the config's cost budgets): `train --algo mappo --config FILE`.
     TrainMappo(TrainMappoArgs),
     /// Evaluate a checkpoint in its environment: win rate, return, episode cost per safety
     /// kind, fraction within budget (`evaluate --checkpoint DIR --budget unit_lost=2`).
@@ -80,6 +87,9 @@ pub enum BenchCommand {
     Env(BenchEnvArgs),
     /// Median training-step time of a small causal transformer (fwd + bwd + AdamW).
     Transformer(BenchTransformerArgs),
+    /// An online learner's whole training loop, rollouts and updates (`bench train --algo
+    /// mappo --env smac:2s3z --steps 32000`).
+    Train(BenchTrainArgs),
 }
 
 /// Runs a parsed command line, writing its report to `out`.
@@ -92,6 +102,8 @@ pub fn run(cli: Cli, out: &mut dyn std::io::Write) -> anyhow::Result<()> {
         Command::Bench(BenchCommand::Transformer(args)) => bench_transformer::run(&args, out),
         Command::Pretrain(args) => train::run_pretrain(&args, out),
         Command::Evaluate(args) => train::run_evaluate(&args, out),
+        Command::Bench(BenchCommand::Train(args)) => online::run_bench(&args, out),
+        Command::Train(args) => online::run_train(&args, out),
         Command::TrainMappo(args) => train::run_train_mappo(&args, out),
         Command::Finetune(args) => train::run_finetune(&args, out),
         Command::Report(args) => {

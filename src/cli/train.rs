@@ -8,7 +8,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 
 use crate::evaluate::{EvalConfig, EvalReport, env_of_checkpoint, evaluate};
 use crate::finetune::{FinetuneConfig, finetune};
-use crate::mappo::{MappoConfig, train_mappo};
+use crate::mappo::MappoConfig;
 use crate::pretrain::{PretrainConfig, pretrain};
 
 /// Arguments of `so2-madt pretrain`.
@@ -234,33 +234,12 @@ pub(crate) fn run_train_mappo(
     } else {
         config.lagrangian = None;
     }
-    let progress = bar(
-        0,
-        "{spinner} {bar:30} {pos}/{len} env steps  {msg}  ETA {eta}",
-    );
-    let summary = train_mappo(&config, &progress)?;
-    progress.finish_and_clear();
-    if args.json {
-        writeln!(out, "{}", serde_json::to_string(&summary)?)?;
-        return Ok(());
-    }
-    writeln!(
-        out,
-        "{} on {}: {} env steps in {:.0} s; run directory {}",
-        if args.lagrangian { "MAPPO-L" } else { "MAPPO" },
-        config.env,
-        summary.env_steps,
-        summary.seconds,
-        summary.out.display()
-    )?;
-    if let Some(e) = &summary.eval {
-        writeln!(
-            out,
-            "  greedy: win rate {:.3}, return {:.2}, cost {:?}, within budget {:.3}",
-            e.win_rate, e.return_mean, e.cost_mean, e.within_budget
-        )?;
-    }
-    Ok(())
+    let algo = if args.lagrangian {
+        super::Algo::MappoL
+    } else {
+        super::Algo::Mappo
+    };
+    super::online::train_and_report(&config, algo, args.json, out)
 }
 
 pub(crate) fn run_finetune(

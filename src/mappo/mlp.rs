@@ -115,7 +115,6 @@ pub fn mlp_actor(
 /// What the actor's forward keeps for its backward, and its buffers.
 #[derive(Debug, Clone, Default)]
 pub struct ActorTape {
-    inputs: Vec<f32>,
     mlp: MlpTape,
     /// `[rows, n_actions]` log-probabilities of the last forward.
     pub log_probs: Vec<f32>,
@@ -156,16 +155,16 @@ impl MlpActor {
             });
         }
         let rows = obs.len() / o;
-        tape.inputs.clear();
-        tape.inputs.reserve(rows * (o + n));
+        let inputs = tape.mlp.input_mut();
+        inputs.clear();
+        inputs.reserve(rows * (o + n));
         for (r, row) in obs.chunks_exact(o).enumerate() {
-            tape.inputs.extend_from_slice(row);
-            tape.inputs
-                .extend((0..n).map(|j| f32::from(u8::from(j == r % n))));
+            inputs.extend_from_slice(row);
+            inputs.extend((0..n).map(|j| f32::from(u8::from(j == r % n))));
         }
         tape.log_probs.resize(rows * self.n_actions, 0.0);
         self.net
-            .forward(&tape.inputs, &mut tape.mlp, &mut tape.log_probs)
+            .forward_tape(&mut tape.mlp, &mut tape.log_probs)
             .map_err(model_error)?;
         categorical::log_softmax(&mut tape.log_probs, avail, self.n_actions)
     }
@@ -221,7 +220,7 @@ impl MlpActor {
             &mut tape.d_logits,
         )?;
         self.net
-            .backward(&tape.mlp, &tape.d_logits, grads)
+            .backward(&mut tape.mlp, &tape.d_logits, grads)
             .map_err(model_error)
     }
 

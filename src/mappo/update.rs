@@ -187,7 +187,7 @@ pub(super) fn update(
                 check_finite(loss, "critic", env_steps)?;
                 critic
                     .net()
-                    .backward(&learner.critic_tape, &mb.d_values, grads)?;
+                    .backward(&mut learner.critic_tape, &mb.d_values, grads)?;
                 opt.step(critic.net_mut().params_mut(), grads, p.critic_lr)?;
             }
         }

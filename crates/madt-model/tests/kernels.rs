@@ -487,7 +487,7 @@ fn fused_mlp_run(x: &Tensor, layers: &[(Tensor, Tensor)], r: &Tensor) -> (Tensor
     net.forward(&x, &mut tape, &mut y).unwrap();
     let mut grads = vec![0f32; net.n_params()];
     let r = r.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-    net.backward(&tape, &r, &mut grads).unwrap();
+    net.backward(&mut tape, &r, &mut grads).unwrap();
     let dev = Device::Cpu;
     let mut g = Vec::new();
     for (l, (w, b)) in layers.iter().enumerate() {
@@ -896,13 +896,13 @@ fn bad_inputs_are_errors() {
     net.forward(&[0.0; 6], &mut tape, &mut y).unwrap();
     let mut g = vec![0f32; net.n_params()];
     assert!(
-        net.backward(&tape, &[0.0; 6], &mut g).is_err(),
+        net.backward(&mut tape, &[0.0; 6], &mut g).is_err(),
         "3 rows of dy, 2 forward"
     );
     let other = kernels::fused_mlp(&[3, 5, 2]).unwrap();
     let mut g5 = vec![0f32; other.n_params()];
     assert!(
-        other.backward(&tape, &[0.0; 4], &mut g5).is_err(),
+        other.backward(&mut tape, &[0.0; 4], &mut g5).is_err(),
         "another MLP's tape"
     );
 }

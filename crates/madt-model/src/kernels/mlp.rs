@@ -21,7 +21,7 @@
 //! let mut y = vec![0f32; 4];
 //! net.forward(&x, &mut tape, &mut y)?;
 //! let mut grads = vec![0f32; net.n_params()];
-//! net.backward(&tape, &[1.0, 0.0, 0.0, 1.0], &mut grads)?;
+//! net.backward(&mut tape, &[1.0, 0.0, 0.0, 1.0], &mut grads)?;
 //! assert!(grads.iter().any(|g| *g != 0.0));
 //! # Ok::<(), madt_model::ModelError>(())
 //! ```
@@ -61,19 +61,39 @@ pub fn fused_mlp(dims: &[usize]) -> Result<FusedMlp> {
     })
 }
 
-/// What the forward keeps for the backward: per chunk of rows, the input and every layer's
-/// output (after the ReLU for the hidden layers).
+/// What the forward keeps for the backward: the input, and per chunk of rows every hidden
+/// layer's output (after the ReLU).
 #[derive(Debug, Clone, Default)]
 pub struct MlpTape {
     rows: usize,
     dims: Vec<usize>,
+    input: Vec<f32>,
     chunks: Vec<Vec<Vec<f32>>>,
+    scratch: Vec<Scratch>,
+}
+
+/// A backward task: its chunk's index, hidden outputs, buffers and upstream gradient.
+type BackwardTask<'a> = (usize, ((&'a Vec<Vec<f32>>, &'a mut Scratch), &'a [f32]));
+
+/// A backward task's buffers, kept between calls: its chunk's parameter gradients and the
+/// gradients flowing down through the layers.
+#[derive(Debug, Clone, Default)]
+struct Scratch {
+    grads: Vec<f32>,
+    d: Vec<f32>,
+    below: Vec<f32>,
 }
 
 impl MlpTape {
     /// Rows of the last forward.
     pub fn rows(&self) -> usize {
         self.rows
+    }
+
+    /// The input buffer, for a caller to build the next input in place and run
+    /// [`FusedMlp::forward_tape`] on it without a copy.
+    pub fn input_mut(&mut self) -> &mut Vec<f32> {
+        &mut self.input
     }
 }
 
@@ -152,7 +172,14 @@ impl FusedMlp {
     /// # Shapes
     /// - `x`: `[rows, in]`; `y`: `[rows, out]` (overwritten)
     pub fn forward(&self, x: &[f32], tape: &mut MlpTape, y: &mut [f32]) -> Result<()> {
-        let rows = self.rows_of("x", x.len(), self.in_dim())?;
+        tape.input.clear();
+        tape.input.extend_from_slice(x);
+        self.forward_tape(tape, y)
+    }
+
+    /// [`forward`](Self::forward) on the input already in [`MlpTape::input_mut`].
+    pub fn forward_tape(&self, tape: &mut MlpTape, y: &mut [f32]) -> Result<()> {
+        let rows = self.rows_of("x", tape.input.len(), self.in_dim())?;
         if y.len() != rows * self.out_dim() {
             return Err(ModelError::Input {
                 name: "y",
@@ -164,12 +191,11 @@ impl FusedMlp {
         tape.dims.clone_from(&self.dims);
         tape.chunks.resize_with(n_chunks, Vec::new);
         tape.chunks.truncate(n_chunks);
-        let out = self.out_dim();
+        let (d_in, out) = (self.in_dim(), self.out_dim());
+        let x = &tape.input;
         let work = |(c, (acts, y)): (usize, (&mut Vec<Vec<f32>>, &mut [f32]))| {
             let r = y.len() / out;
-            let x = &x[c * CHUNK_ROWS * self.in_dim()..][..r * self.in_dim()];
-            self.forward_chunk(x, r, acts);
-            y.copy_from_slice(acts.last().expect("an output"));
+            self.forward_chunk(&x[c * CHUNK_ROWS * d_in..][..r * d_in], r, acts, y);
         };
         if n_chunks > 1 {
             tape.chunks
@@ -187,30 +213,32 @@ impl FusedMlp {
         Ok(())
     }
 
-    fn forward_chunk(&self, x: &[f32], rows: usize, acts: &mut Vec<Vec<f32>>) {
-        acts.resize_with(self.dims.len(), Vec::new);
-        for (buf, &d) in acts.iter_mut().zip(&self.dims) {
+    /// One chunk: the hidden layers' outputs into `acts`, the last layer's into `y`.
+    fn forward_chunk(&self, x: &[f32], rows: usize, acts: &mut Vec<Vec<f32>>, y: &mut [f32]) {
+        let hidden = self.n_layers() - 1;
+        acts.resize_with(hidden, Vec::new);
+        for (buf, &d) in acts.iter_mut().zip(&self.dims[1..]) {
             buf.resize(rows * d, 0.0);
         }
-        acts[0].copy_from_slice(x);
         for l in 0..self.n_layers() {
             let (wr, br) = self.layer_ranges(l);
             let (fan_in, out) = (self.dims[l], self.dims[l + 1]);
-            let (done, rest) = acts.split_at_mut(l + 1);
-            let (input, y) = (&done[l], &mut rest[0]);
-            for row in y.chunks_exact_mut(out) {
+            let (done, rest) = acts.split_at_mut(l);
+            let input: &[f32] = if l == 0 { x } else { &done[l - 1] };
+            let z: &mut [f32] = if l < hidden { &mut rest[0] } else { &mut *y };
+            for row in z.chunks_exact_mut(out) {
                 row.copy_from_slice(&self.params[br.clone()]);
             }
             gemm_strided(
-                y,
+                z,
                 out,
                 View::new(input, rows, fan_in),
                 View::new(&self.params[wr], out, fan_in).t(),
                 true,
                 false,
             );
-            if l + 1 < self.n_layers() {
-                relu(y);
+            if l < hidden {
+                relu(z);
             }
         }
     }
@@ -220,7 +248,7 @@ impl FusedMlp {
     ///
     /// # Shapes
     /// - `dy`: `[rows, out]`; `grads`: `[n_params]` (overwritten)
-    pub fn backward(&self, tape: &MlpTape, dy: &[f32], grads: &mut [f32]) -> Result<()> {
+    pub fn backward(&self, tape: &mut MlpTape, dy: &[f32], grads: &mut [f32]) -> Result<()> {
         if tape.dims != self.dims {
             return Err(ModelError::Input {
                 name: "tape",
@@ -243,67 +271,71 @@ impl FusedMlp {
                 ),
             });
         }
-        let out = self.out_dim();
-        let work = |(acts, dy): (&Vec<Vec<f32>>, &[f32])| {
-            let mut g = vec![0f32; self.n_params()];
-            self.backward_chunk(acts, dy, &mut g);
-            g
+        let (d_in, out) = (self.in_dim(), self.out_dim());
+        let n = self.n_params();
+        let x = &tape.input;
+        tape.scratch
+            .resize_with(tape.chunks.len(), Scratch::default);
+        let work = |(c, ((acts, scratch), dy)): BackwardTask<'_>| {
+            let r = dy.len() / out;
+            scratch.grads.resize(n, 0.0);
+            self.backward_chunk(&x[c * CHUNK_ROWS * d_in..][..r * d_in], acts, dy, scratch);
         };
-        grads.fill(0.0);
         if tape.chunks.len() > 1 {
-            // Collected in chunk order and added in that order: the same bits on any number
-            // of threads.
-            let partials: Vec<Vec<f32>> = tape
-                .chunks
+            tape.chunks
                 .par_iter()
+                .zip(tape.scratch.par_iter_mut())
                 .zip(dy.par_chunks(CHUNK_ROWS * out))
-                .map(work)
-                .collect();
-            for g in &partials {
-                add_rows(g, grads);
-            }
+                .enumerate()
+                .for_each(work);
         } else {
-            for pair in tape.chunks.iter().zip(dy.chunks(CHUNK_ROWS * out)) {
-                add_rows(&work(pair), grads);
-            }
+            tape.chunks
+                .iter()
+                .zip(tape.scratch.iter_mut())
+                .zip(dy.chunks(CHUNK_ROWS * out))
+                .enumerate()
+                .for_each(work);
+        }
+        // Added in chunk order: the same bits on any number of threads.
+        grads.fill(0.0);
+        for s in &tape.scratch[..tape.chunks.len()] {
+            add_rows(&s.grads, grads);
         }
         Ok(())
     }
 
-    fn backward_chunk(&self, acts: &[Vec<f32>], dy: &[f32], grads: &mut [f32]) {
+    fn backward_chunk(&self, x: &[f32], acts: &[Vec<f32>], dy: &[f32], scratch: &mut Scratch) {
         let rows = dy.len() / self.out_dim();
-        let mut d = dy.to_vec();
-        let mut below = Vec::new();
+        let Scratch { grads, d, below } = scratch;
+        d.clear();
+        d.extend_from_slice(dy);
         for l in (0..self.n_layers()).rev() {
             let (wr, br) = self.layer_ranges(l);
             let (fan_in, out) = (self.dims[l], self.dims[l + 1]);
-            let input = &acts[l];
+            let input: &[f32] = if l == 0 { x } else { &acts[l - 1] };
             gemm_strided(
                 &mut grads[wr.clone()],
                 fan_in,
-                View::new(&d, rows, out).t(),
+                View::new(d, rows, out).t(),
                 View::new(input, rows, fan_in),
                 false,
                 false,
             );
-            add_rows(&d, &mut grads[br]);
+            grads[br.clone()].fill(0.0);
+            add_rows(d, &mut grads[br]);
             if l > 0 {
                 below.resize(rows * fan_in, 0.0);
                 gemm_strided(
-                    &mut below,
+                    below,
                     fan_in,
-                    View::new(&d, rows, out),
+                    View::new(d, rows, out),
                     View::new(&self.params[wr], out, fan_in),
                     false,
                     false,
                 );
                 // The ReLU's mask from its output: positive exactly where its input was.
-                for (g, a) in below.iter_mut().zip(input) {
-                    if *a <= 0.0 {
-                        *g = 0.0;
-                    }
-                }
-                std::mem::swap(&mut d, &mut below);
+                relu_mask(below, input);
+                std::mem::swap(d, below);
             }
         }
     }
@@ -312,5 +344,13 @@ impl FusedMlp {
 fn relu(y: &mut [f32]) {
     for v in y {
         *v = v.max(0.0);
+    }
+}
+
+/// Zeroes `g` where the ReLU's output `a` is not positive (exactly where its input was not),
+/// branch-free so that it vectorises.
+fn relu_mask(g: &mut [f32], a: &[f32]) {
+    for (g, a) in g.iter_mut().zip(a) {
+        *g = if *a > 0.0 { *g } else { 0.0 };
     }
 }

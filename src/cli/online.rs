@@ -1,0 +1,263 @@
+//! `so2-madt train --algo ...` (the online learners from scratch) and `so2-madt bench train`
+//! (their whole training loop's throughput).
+
+use std::path::PathBuf;
+
+use clap::{Args, ValueEnum};
+use serde::Serialize;
+
+use crate::mappo::{MappoConfig, MappoSummary, train_mappo};
+
+/// The embedded default of every online learner: MAPPO's 2s3z recipe, whose `[lagrangian]`
+/// section MAPPO-L uses.
+pub const MAPPO_2S3Z: &str = include_str!("../../configs/mappo-2s3z.toml");
+
+/// An online learner.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Algo {
+    /// MAPPO (Yu et al., 2022).
+    Mappo,
+    /// MAPPO-L: MAPPO with the PPO-Lagrangian cost term under the config's budgets.
+    MappoL,
+}
+
+/// Arguments of `so2-madt train`.
+#[derive(Debug, Args)]
+pub struct TrainArgs {
+    /// The learner.
+    #[arg(long, value_enum)]
+    pub algo: Algo,
+    /// Environment id (overrides the config's `env`).
+    #[arg(long)]
+    pub env: Option<String>,
+    /// TOML config; without it the embedded configs/mappo-2s3z.toml.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Override a config key, e.g. --set total_env_steps=200000 (repeatable).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub set: Vec<String>,
+    /// Print the summary as one JSON object.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Arguments of `so2-madt bench train`.
+#[derive(Debug, Args)]
+pub struct BenchTrainArgs {
+    /// The learner.
+    #[arg(long, value_enum)]
+    pub algo: Algo,
+    /// Environment id (overrides the config's `env`).
+    #[arg(long)]
+    pub env: Option<String>,
+    /// TOML config; without it the embedded configs/mappo-2s3z.toml.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Override a config key, e.g. --set ppo.epochs=4 (repeatable).
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub set: Vec<String>,
+    /// Environment steps to train for (rollouts and updates; no evaluation).
+    #[arg(long, default_value_t = 32_000)]
+    pub steps: u64,
+    /// One JSON line instead of text.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// The config of `algo` from `config` (or the embedded default), `env` and the overrides.
+pub fn online_config(
+    algo: Algo,
+    env: Option<&str>,
+    config: Option<&std::path::Path>,
+    sets: &[String],
+) -> anyhow::Result<MappoConfig> {
+    let mut all = Vec::new();
+    if let Some(env) = env {
+        all.push(format!("env=\"{env}\""));
+    }
+    all.extend_from_slice(sets);
+    let mut c: MappoConfig = match config {
+        Some(path) => crate::config::load(path, &all)?,
+        None => crate::config::from_text(MAPPO_2S3Z, "configs/mappo-2s3z.toml", &all)?,
+    };
+    match algo {
+        Algo::Mappo => c.lagrangian = None,
+        Algo::MappoL => anyhow::ensure!(
+            c.lagrangian.is_some(),
+            "--algo mappo-l needs a [lagrangian.budget] section (e.g. dangerous_area = 40.0)"
+        ),
+    }
+    Ok(c)
+}
+
+pub(crate) fn run_train(args: &TrainArgs, out: &mut dyn std::io::Write) -> anyhow::Result<()> {
+    let config = online_config(
+        args.algo,
+        args.env.as_deref(),
+        args.config.as_deref(),
+        &args.set,
+    )?;
+    train_and_report(&config, args.algo, args.json, out)
+}
+
+/// Trains MAPPO or MAPPO-L (the `lagrangian` section decides) and prints the summary.
+pub(crate) fn train_and_report(
+    config: &MappoConfig,
+    algo: Algo,
+    json: bool,
+    out: &mut dyn std::io::Write,
+) -> anyhow::Result<()> {
+    let progress = indicatif::ProgressBar::new(0);
+    progress.set_style(
+        indicatif::ProgressStyle::with_template(
+            "{spinner} {bar:30} {pos}/{len} env steps  {msg}  ETA {eta}",
+        )
+        .expect("a valid template"),
+    );
+    let summary = train_mappo(config, &progress)?;
+    progress.finish_and_clear();
+    if json {
+        writeln!(out, "{}", serde_json::to_string(&summary)?)?;
+        return Ok(());
+    }
+    writeln!(
+        out,
+        "{} on {}: {} env steps in {:.0} s; run directory {}",
+        match algo {
+            Algo::Mappo => "MAPPO",
+            Algo::MappoL => "MAPPO-L",
+        },
+        config.env,
+        summary.env_steps,
+        summary.seconds,
+        summary.out.display()
+    )?;
+    if let Some(e) = &summary.eval {
+        writeln!(
+            out,
+            "  greedy: win rate {:.3}, return {:.2}, cost {:?}, within budget {:.3}",
+            e.win_rate, e.return_mean, e.cost_mean, e.within_budget
+        )?;
+    }
+    Ok(())
+}
+
+/// What `bench train` measured.
+#[derive(Debug, Clone, Serialize)]
+pub struct TrainBenchReport {
+    /// The learner.
+    pub algo: Algo,
+    /// Environment id.
+    pub env: String,
+    /// Environment steps trained.
+    pub env_steps: u64,
+    /// The whole loop: rollouts and updates.
+    pub env_steps_per_s: f64,
+    /// Rollouts alone (acting, stepping, the critics' values).
+    pub rollout_env_steps_per_s: f64,
+    /// Mean wall time of one update (GAE, multipliers and every PPO epoch).
+    pub update_ms: f64,
+    /// The networks' multiply-adds in one update, times two, over its wall time: how near the
+    /// FMA peak the update runs.
+    pub update_gflop_per_s: f64,
+    /// Threads of the pool the update's chunks run on.
+    pub threads: usize,
+    /// SIMD tier of the element-wise kernels.
+    pub simd_tier: &'static str,
+    /// SIMD tier of the GEMM.
+    pub gemm_tier: &'static str,
+}
+
+/// FLOPs of one update of `config` on an env with these sizes: per PPO epoch, every row of
+/// the actor (an agent-step) and of each critic (a step) through the forward (`2 in out` a
+/// layer), the weight gradient (the same) and the input gradient (the same, but not for the
+/// first layer).
+fn update_flops(config: &MappoConfig, spec: &madt_envs::EnvSpec) -> f64 {
+    let net = |dims: &[usize]| -> f64 {
+        dims.windows(2)
+            .enumerate()
+            .map(|(l, w)| {
+                let f = 2.0 * (w[0] * w[1]) as f64;
+                if l == 0 { 2.0 * f } else { 3.0 * f }
+            })
+            .sum()
+    };
+    let h = config.hidden;
+    let (n, o) = (spec.n_agents(), spec.obs_dim());
+    let actor = net(&[o + n, h, h, spec.n_actions().unwrap_or(0)]);
+    let critic = net(&[spec.state_dim, h, h, 1]);
+    let critics = 1 + config.lagrangian.as_ref().map_or(0, |l| l.budget.len());
+    let steps = (config.envs * config.rollout_steps) as f64;
+    config.ppo.epochs as f64 * steps * (n as f64 * actor + critics as f64 * critic)
+}
+
+/// Trains `args.steps` env steps in a scratch run directory (removed after) and reports the
+/// loop's throughput.
+pub fn bench_train(args: &BenchTrainArgs) -> anyhow::Result<TrainBenchReport> {
+    let mut config = online_config(
+        args.algo,
+        args.env.as_deref(),
+        args.config.as_deref(),
+        &args.set,
+    )?;
+    anyhow::ensure!(args.steps > 0, "--steps must be at least 1");
+    let scratch = std::env::temp_dir().join(format!(
+        "so2-madt-bench-train-{}-{}",
+        std::process::id(),
+        std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or(0, |d| d.as_nanos())
+    ));
+    anyhow::ensure!(
+        !scratch.exists(),
+        "{}: the scratch directory exists",
+        scratch.display()
+    );
+    config.out = scratch.clone();
+    config.total_env_steps = args.steps;
+    config.eval.episodes = 0;
+    config.eval.every_steps = u64::MAX;
+    let spec = madt_envs::make_env(&config.env)?.spec().clone();
+    let result = train_mappo(&config, &indicatif::ProgressBar::hidden());
+    // The directory is this command's own: nothing else is in it.
+    let _ = std::fs::remove_dir_all(&scratch);
+    let s: MappoSummary = result?;
+    let updates = s.iterations.max(1) as f64;
+    Ok(TrainBenchReport {
+        algo: args.algo,
+        env: config.env.clone(),
+        env_steps: s.env_steps,
+        env_steps_per_s: s.env_steps as f64 / s.seconds,
+        rollout_env_steps_per_s: s.env_steps as f64 / s.rollout_seconds,
+        update_ms: 1e3 * s.update_seconds / updates,
+        update_gflop_per_s: update_flops(&config, &spec) * updates / s.update_seconds / 1e9,
+        threads: rayon::current_num_threads(),
+        simd_tier: madt_model::kernels::simd_tier().name(),
+        gemm_tier: madt_model::kernels::gemm_tier().name(),
+    })
+}
+
+pub(crate) fn run_bench(args: &BenchTrainArgs, out: &mut dyn std::io::Write) -> anyhow::Result<()> {
+    let r = bench_train(args)?;
+    if args.json {
+        writeln!(out, "{}", serde_json::to_string(&r)?)?;
+    } else {
+        writeln!(
+            out,
+            "{:?} on {}: {:.0} env-steps/s (rollouts {:.0}/s), {:.1} ms an update at {:.1} \
+             GFLOP/s ({} env steps, {} threads, kernels {}, gemm {})",
+            r.algo,
+            r.env,
+            r.env_steps_per_s,
+            r.rollout_env_steps_per_s,
+            r.update_ms,
+            r.update_gflop_per_s,
+            r.env_steps,
+            r.threads,
+            r.simd_tier,
+            r.gemm_tier
+        )?;
+    }
+    Ok(())
+}
