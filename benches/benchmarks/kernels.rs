@@ -1,5 +1,6 @@
 //! Fused kernels against the plain candle composition: attention, layer norm, the linear
-//! layer and a whole transformer block forward + backward over sizes, and the full training step of `so2-madt bench transformer`.
+//! layer and a whole transformer block forward + backward over sizes, the full training step
+//! of `so2-madt bench transformer`, and an online learner's MLP optimiser step.
 
 use std::time::Duration;
 
@@ -178,4 +179,90 @@ fn training_step(c: &mut Criterion) {
     group.finish();
 }
 
-criterion_group!(benches, attention, layer_norm, linear, block, training_step);
+/// One optimiser step of MAPPO's actor at its 2s3z shape (1,600 steps x 5 agents through
+/// `[85, 64, 64, 11]`): the fused MLP kernel and flat AdamW against the same network as
+/// candle graph ops (the fused linear op per layer, ReLU, autograd, the tensor AdamW).
+fn mlp_step(c: &mut Criterion) {
+    use so2_madt::model::kernels::{MlpTape, fused_mlp};
+    use so2_madt::model::{AdamW, AdamWConfig, FlatAdamW};
+    let mut group = c.benchmark_group("mlp_step");
+    group
+        .sample_size(10)
+        .measurement_time(Duration::from_secs(3))
+        .warm_up_time(Duration::from_millis(300));
+    let dims = [85, 64, 64, 11];
+    for rows in [40, 8000] {
+        group.throughput(Throughput::Elements(rows as u64));
+        let x: Vec<f32> = (0..rows * dims[0])
+            .map(|i| ((i * 7 % 13) as f32 - 6.0) / 6.0)
+            .collect();
+        let dy: Vec<f32> = (0..rows * dims[3])
+            .map(|i| ((i * 5 % 11) as f32 - 5.0) / 50.0)
+            .collect();
+        let mut net = fused_mlp(&dims).expect("mlp");
+        net.init(1, |_, fan_in| (2.0 / fan_in as f64).sqrt());
+        let mut opt =
+            FlatAdamW::new(net.n_params(), Vec::new(), AdamWConfig::default()).expect("opt");
+        let (mut tape, mut y, mut g) = (
+            MlpTape::default(),
+            vec![0f32; rows * dims[3]],
+            vec![0f32; net.n_params()],
+        );
+        group.bench_with_input(BenchmarkId::new("fused", rows), &rows, |b, _| {
+            b.iter(|| {
+                net.forward(&x, &mut tape, &mut y).expect("forward");
+                net.backward(&mut tape, &dy, &mut g).expect("backward");
+                opt.step(net.params_mut(), &g, 1e-4).expect("step")
+            })
+        });
+        let dev = Device::Cpu;
+        let layers: Vec<(Var, Var)> = dims
+            .windows(2)
+            .map(|w| {
+                (
+                    Var::randn(0f32, (2.0 / w[0] as f32).sqrt(), (w[1], w[0]), &dev).expect("w"),
+                    Var::zeros(w[1], DType::F32, &dev).expect("b"),
+                )
+            })
+            .collect();
+        let params = layers
+            .iter()
+            .enumerate()
+            .flat_map(|(l, (w, b))| {
+                [
+                    (format!("l{l}.weight"), w.clone(), false),
+                    (format!("l{l}.bias"), b.clone(), false),
+                ]
+            })
+            .collect();
+        let mut graph_opt = AdamW::new(params, AdamWConfig::default()).expect("opt");
+        let xt = candle_core::Tensor::from_slice(&x, (rows, dims[0]), &dev).expect("x");
+        let dyt = candle_core::Tensor::from_slice(&dy, (rows, dims[3]), &dev).expect("dy");
+        group.bench_with_input(BenchmarkId::new("graph", rows), &rows, |b, _| {
+            b.iter(|| {
+                let mut h = xt.clone();
+                for (l, (w, bias)) in layers.iter().enumerate() {
+                    h = kernels::linear(&h, w.as_tensor(), bias.as_tensor()).expect("linear");
+                    if l + 1 < layers.len() {
+                        h = h.relu().expect("relu");
+                    }
+                }
+                let loss = (h * &dyt).expect("mul").sum_all().expect("sum");
+                graph_opt
+                    .step(&loss.backward().expect("backward"), 1e-4)
+                    .expect("step")
+            })
+        });
+    }
+    group.finish();
+}
+
+criterion_group!(
+    benches,
+    attention,
+    layer_norm,
+    linear,
+    block,
+    training_step,
+    mlp_step
+);

@@ -16,7 +16,8 @@ pub use bench_transformer::{
 pub use data::{CollectArgs, DatasetCommand};
 pub use env::{BenchEnvArgs, EnvBenchReport, EnvCommand, bench_env};
 pub use online::{
-    Algo, BenchTrainArgs, MAPPO_2S3Z, TrainArgs, TrainBenchReport, bench_train, online_config,
+    Algo, BenchTrainArgs, LearnerArgs, MAPPO_2S3Z, TrainArgs, TrainBenchReport, bench_train,
+    online_config,
 };
 pub use stg::StgArgs;
 pub use train::{EvaluateArgs, FinetuneArgs, PretrainArgs, TrainMappoArgs};

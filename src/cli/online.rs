@@ -22,9 +22,9 @@ pub enum Algo {
     MappoL,
 }
 
-/// Arguments of `so2-madt train`.
+/// What selects and configures an online learner, shared by `train` and `bench train`.
 #[derive(Debug, Args)]
-pub struct TrainArgs {
+pub struct LearnerArgs {
     /// The learner.
     #[arg(long, value_enum)]
     pub algo: Algo,
@@ -37,6 +37,26 @@ pub struct TrainArgs {
     /// Override a config key, e.g. --set total_env_steps=200000 (repeatable).
     #[arg(long = "set", value_name = "KEY=VALUE")]
     pub set: Vec<String>,
+}
+
+impl LearnerArgs {
+    /// The learner's config: the file (or the embedded default), `--env`, then the overrides.
+    pub fn config(&self) -> anyhow::Result<MappoConfig> {
+        online_config(
+            self.algo,
+            self.env.as_deref(),
+            self.config.as_deref(),
+            &self.set,
+        )
+    }
+}
+
+/// Arguments of `so2-madt train`.
+#[derive(Debug, Args)]
+pub struct TrainArgs {
+    /// The learner and its config.
+    #[command(flatten)]
+    pub learner: LearnerArgs,
     /// Print the summary as one JSON object.
     #[arg(long)]
     pub json: bool,
@@ -45,18 +65,9 @@ pub struct TrainArgs {
 /// Arguments of `so2-madt bench train`.
 #[derive(Debug, Args)]
 pub struct BenchTrainArgs {
-    /// The learner.
-    #[arg(long, value_enum)]
-    pub algo: Algo,
-    /// Environment id (overrides the config's `env`).
-    #[arg(long)]
-    pub env: Option<String>,
-    /// TOML config; without it the embedded configs/mappo-2s3z.toml.
-    #[arg(long)]
-    pub config: Option<PathBuf>,
-    /// Override a config key, e.g. --set ppo.epochs=4 (repeatable).
-    #[arg(long = "set", value_name = "KEY=VALUE")]
-    pub set: Vec<String>,
+    /// The learner and its config.
+    #[command(flatten)]
+    pub learner: LearnerArgs,
     /// Environment steps to train for (rollouts and updates; no evaluation).
     #[arg(long, default_value_t = 32_000)]
     pub steps: u64,
@@ -92,13 +103,7 @@ pub fn online_config(
 }
 
 pub(crate) fn run_train(args: &TrainArgs, out: &mut dyn std::io::Write) -> anyhow::Result<()> {
-    let config = online_config(
-        args.algo,
-        args.env.as_deref(),
-        args.config.as_deref(),
-        &args.set,
-    )?;
-    train_and_report(&config, args.algo, args.json, out)
+    train_and_report(&args.learner.config()?, args.learner.algo, args.json, out)
 }
 
 /// Trains MAPPO or MAPPO-L (the `lagrangian` section decides) and prints the summary.
@@ -195,12 +200,7 @@ fn update_flops(config: &MappoConfig, spec: &madt_envs::EnvSpec) -> f64 {
 /// Trains `args.steps` env steps in a scratch run directory (removed after) and reports the
 /// loop's throughput.
 pub fn bench_train(args: &BenchTrainArgs) -> anyhow::Result<TrainBenchReport> {
-    let mut config = online_config(
-        args.algo,
-        args.env.as_deref(),
-        args.config.as_deref(),
-        &args.set,
-    )?;
+    let mut config = args.learner.config()?;
     anyhow::ensure!(args.steps > 0, "--steps must be at least 1");
     let scratch = std::env::temp_dir().join(format!(
         "so2-madt-bench-train-{}-{}",
@@ -225,7 +225,7 @@ pub fn bench_train(args: &BenchTrainArgs) -> anyhow::Result<TrainBenchReport> {
     let s: MappoSummary = result?;
     let updates = s.iterations.max(1) as f64;
     Ok(TrainBenchReport {
-        algo: args.algo,
+        algo: args.learner.algo,
         env: config.env.clone(),
         env_steps: s.env_steps,
         env_steps_per_s: s.env_steps as f64 / s.seconds,

@@ -39,8 +39,8 @@ use madt_model::{
     ActionInput, AdamW, AdamWConfig, AgentMode, DecisionTransformer, Kernels, load_checkpoint,
     masked_logits, save_checkpoint,
 };
-use madt_ppo::{Critic, Segment, clipped_surrogate, gae, lagrangian_advantages, normalise};
-use madt_safety::{LagrangeMultiplier, MultiplierConfig, SafetySpec, Stg};
+use madt_ppo::{Critic, Segment, clipped_surrogate, constrained_advantages, gae};
+use madt_safety::{LagrangeMultiplier, MultiplierConfig, SafetySpec, Stg, in_budget_units};
 use serde::{Deserialize, Serialize};
 
 use self::critic::{ValueMlp, init_value_mlps, value_mlp};
@@ -215,7 +215,10 @@ impl Constraint {
                 // One kind per constraint: `joint` needs the chance constraint.
                 let k = &self.kinds[0];
                 let mean = episode_costs.iter().map(|c| c[k.kind]).sum::<f64>() / n;
-                (mean / k.budget, k.bound / k.budget)
+                (
+                    in_budget_units(mean, k.budget),
+                    in_budget_units(k.bound, k.budget),
+                )
             }
         }
     }
@@ -815,26 +818,7 @@ pub fn finetune(
             let pull = l.anchor_per_lambda * multipliers.iter().map(|m| m.value()).sum::<f64>();
             anchor.max(pull)
         });
-        if !constraints.is_empty() {
-            // Each constraint's advantages standardised like the reward's, so that lambda
-            // alone says how much it weighs against the return.
-            let kinds = constraints.len();
-            for j in 0..kinds {
-                let mut column: Vec<f32> = cost_advantages
-                    .iter()
-                    .skip(j)
-                    .step_by(kinds)
-                    .copied()
-                    .collect();
-                normalise(&mut column);
-                for (i, a) in column.into_iter().enumerate() {
-                    cost_advantages[i * kinds + j] = a;
-                }
-            }
-            normalise(&mut advantages);
-            advantages = lagrangian_advantages(&advantages, &cost_advantages, &lambda)?;
-        }
-        normalise(&mut advantages);
+        let advantages = constrained_advantages(&advantages, &cost_advantages, &lambda)?;
 
         // 3. PPO epochs over minibatches of windows.
         let train_actor = iteration >= p.critic_warmup_iterations;

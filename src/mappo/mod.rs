@@ -19,10 +19,9 @@ use madt_envs::{Actions, MultiAgentEnv, VecEnv};
 use madt_model::kernels::MlpTape;
 use madt_model::{AdamWConfig, FlatAdamW};
 use madt_ppo::{
-    ActionMode, EntropyCoefficient, Rollout, RolloutDims, ValueNorm, lagrangian_advantages,
-    normalise,
+    ActionMode, EntropyCoefficient, Rollout, RolloutDims, ValueNorm, constrained_advantages,
 };
-use madt_safety::LagrangeMultiplier;
+use madt_safety::{LagrangeMultiplier, in_budget_units};
 use rand::SeedableRng;
 use serde::{Deserialize, Serialize};
 
@@ -297,18 +296,17 @@ pub fn train_mappo_on(
         rollout.compute_advantages(p.gamma, p.gae_lambda)?;
         if finished.episodes() > 0 {
             let cost = finished.cost_mean();
-            for (j, m) in multipliers.iter_mut().enumerate() {
-                let (kind, budget) = constrained[j];
-                m.update(cost[kind], f64::from(budget))?;
+            for (m, &(kind, budget)) in multipliers.iter_mut().zip(&constrained) {
+                let budget = f64::from(budget);
+                m.update(
+                    in_budget_units(cost[kind], budget),
+                    in_budget_units(budget, budget),
+                )?;
             }
         }
         let lambda: Vec<f32> = multipliers.iter().map(|m| m.value() as f32).collect();
-        let mut advantages = if k > 0 {
-            lagrangian_advantages(&rollout.advantages, &rollout.cost_advantages, &lambda)?
-        } else {
-            rollout.advantages.clone()
-        };
-        normalise(&mut advantages);
+        let advantages =
+            constrained_advantages(&rollout.advantages, &rollout.cost_advantages, &lambda)?;
 
         // 3. PPO epochs.
         let stats = update::update(
@@ -495,8 +493,12 @@ mod tests {
             vec.reset().unwrap();
             rollout::collect(&mut vec, &mut learner, &mut rollout, &constrained, &mut rng).unwrap();
             rollout.compute_advantages(0.99, 0.95).unwrap();
-            let mut adv = rollout.advantages.clone();
-            normalise(&mut adv);
+            let adv = constrained_advantages(
+                &rollout.advantages,
+                &rollout.cost_advantages,
+                &vec![0.5; k],
+            )
+            .unwrap();
             let stats = update::update(
                 &mut learner,
                 &rollout,

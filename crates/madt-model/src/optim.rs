@@ -73,6 +73,29 @@ impl AdamWConfig {
     }
 }
 
+impl AdamWConfig {
+    /// The factor gradients of global norm `grad_norm` are scaled by; a non-finite norm is an
+    /// error (the step must change nothing).
+    fn clip_scale(&self, grad_norm: f64) -> Result<f64> {
+        if !grad_norm.is_finite() {
+            return Err(ModelError::Input {
+                name: "grads",
+                message: format!("gradient norm is {grad_norm}"),
+            });
+        }
+        Ok(match self.max_grad_norm {
+            Some(max) if grad_norm > max => max / grad_norm,
+            _ => 1.0,
+        })
+    }
+
+    /// Adam's bias corrections `(1 - beta_1^t, 1 - beta_2^t)` at step `t` (from 1).
+    fn bias_corrections(&self, t: u64) -> (f64, f64) {
+        let t = t.min(i32::MAX as u64) as i32;
+        (1.0 - self.beta1.powi(t), 1.0 - self.beta2.powi(t))
+    }
+}
+
 struct Param {
     name: String,
     var: Var,
@@ -155,20 +178,10 @@ impl AdamW {
             }
         }
         let grad_norm = sq.sqrt();
-        if !grad_norm.is_finite() {
-            return Err(ModelError::Input {
-                name: "grads",
-                message: format!("gradient norm is {grad_norm}"),
-            });
-        }
-        let clip_scale = match self.config.max_grad_norm {
-            Some(max) if grad_norm > max => max / grad_norm,
-            _ => 1.0,
-        };
+        let clip_scale = self.config.clip_scale(grad_norm)?;
         self.steps += 1;
         let c = &self.config;
-        let t = self.steps as i32;
-        let (bc1, bc2) = (1.0 - c.beta1.powi(t), 1.0 - c.beta2.powi(t));
+        let (bc1, bc2) = c.bias_corrections(self.steps);
         for p in &mut self.params {
             let Some(g) = grads.get(p.var.as_tensor()) else {
                 continue;
@@ -297,20 +310,10 @@ impl FlatAdamW {
             .map(|g| f64::from(*g) * f64::from(*g))
             .sum::<f64>()
             .sqrt();
-        if !grad_norm.is_finite() {
-            return Err(ModelError::Input {
-                name: "grads",
-                message: format!("gradient norm is {grad_norm}"),
-            });
-        }
-        let clip_scale = match self.config.max_grad_norm {
-            Some(max) if grad_norm > max => max / grad_norm,
-            _ => 1.0,
-        };
+        let clip_scale = self.config.clip_scale(grad_norm)?;
         self.steps += 1;
         let c = &self.config;
-        let t = self.steps as i32;
-        let (bc1, bc2) = (1.0 - c.beta1.powi(t), 1.0 - c.beta2.powi(t));
+        let (bc1, bc2) = c.bias_corrections(self.steps);
         let (b1, b2, eps) = (c.beta1 as f32, c.beta2 as f32, c.eps as f32);
         let (scale, rate) = (clip_scale as f32, lr as f32);
         let (inv_bc1, inv_sqrt_bc2) = ((1.0 / bc1) as f32, (1.0 / bc2.sqrt()) as f32);

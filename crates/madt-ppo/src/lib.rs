@@ -17,4 +17,4 @@ pub use loss::{
     clipped_value_loss_grad,
 };
 pub use policy::{Acted, ActionMode, Actor, Critic, Evaluated, PolicyBatch};
-pub use rollout::{Rollout, RolloutDims, ValueNorm, lagrangian_advantages};
+pub use rollout::{Rollout, RolloutDims, ValueNorm, constrained_advantages, lagrangian_advantages};

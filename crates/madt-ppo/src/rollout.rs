@@ -3,7 +3,7 @@
 //! masks, actions and their log-probabilities, reward and cost values, rewards, per-kind
 //! costs, terminated vs truncated, and the bootstrap values of the states after each step.
 
-use crate::gae::{Segment, gae};
+use crate::gae::{Segment, gae, normalise};
 use crate::{PpoError, Result};
 
 /// Sizes of a rollout.
@@ -184,16 +184,7 @@ impl Rollout {
 /// - `reward`: `[M]`; `costs`: `[M, K]` row-major; `lambda`: `[K]`; output `[M]`
 pub fn lagrangian_advantages(reward: &[f32], costs: &[f32], lambda: &[f32]) -> Result<Vec<f32>> {
     let k = lambda.len();
-    if costs.len() != reward.len() * k {
-        return Err(PpoError::Input {
-            name: "costs",
-            message: format!(
-                "{} values for {} samples x {k} kinds",
-                costs.len(),
-                reward.len()
-            ),
-        });
-    }
+    check_costs(reward, costs, k)?;
     let scale = 1.0 + lambda.iter().sum::<f32>();
     Ok(reward
         .iter()
@@ -203,6 +194,48 @@ pub fn lagrangian_advantages(reward: &[f32], costs: &[f32], lambda: &[f32]) -> R
             (r - c) / scale
         })
         .collect())
+}
+
+/// PPO-Lagrangian's advantages as every learner here forms them: the reward's advantages and
+/// each cost's (`costs [M, K]`) standardised over the batch, so that `lambda` alone says how
+/// much a constraint weighs against the return whatever the scales of reward and cost; then
+/// [`lagrangian_advantages`], and the result standardised. Without costs (`K = 0`), the
+/// standardised reward advantages.
+///
+/// # Shapes
+/// - `reward`: `[M]`; `costs`: `[M, K]` row-major; `lambda`: `[K]`; output `[M]`
+pub fn constrained_advantages(reward: &[f32], costs: &[f32], lambda: &[f32]) -> Result<Vec<f32>> {
+    let k = lambda.len();
+    let mut advantages = reward.to_vec();
+    normalise(&mut advantages);
+    if k > 0 {
+        check_costs(reward, costs, k)?;
+        let mut costs = costs.to_vec();
+        for j in 0..k {
+            let mut column: Vec<f32> = costs.iter().skip(j).step_by(k).copied().collect();
+            normalise(&mut column);
+            for (i, a) in column.into_iter().enumerate() {
+                costs[i * k + j] = a;
+            }
+        }
+        advantages = lagrangian_advantages(&advantages, &costs, lambda)?;
+        normalise(&mut advantages);
+    }
+    Ok(advantages)
+}
+
+fn check_costs(reward: &[f32], costs: &[f32], k: usize) -> Result<()> {
+    if costs.len() == reward.len() * k {
+        return Ok(());
+    }
+    Err(PpoError::Input {
+        name: "costs",
+        message: format!(
+            "{} values for {} samples x {k} kinds",
+            costs.len(),
+            reward.len()
+        ),
+    })
 }
 
 /// Running mean and variance of value targets (MAPPO's value normalisation): the critic

@@ -9,7 +9,7 @@ mod spec;
 mod stg;
 
 pub use error::{Result, SafetyError};
-pub use multiplier::{LagrangeMultiplier, MultiplierConfig, MultiplierRule};
+pub use multiplier::{LagrangeMultiplier, MultiplierConfig, MultiplierRule, in_budget_units};
 pub use overrun::overrun;
 pub use penalty::SafetyPenalty;
 pub use spec::{SafetyKind, SafetySpec};

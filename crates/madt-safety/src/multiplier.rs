@@ -185,6 +185,9 @@ impl LagrangeMultiplier {
 
     /// One update from a measured cost `J_c` (e.g. the mean episode cost of the last
     /// iteration) against the bound `d`. Returns the new lambda.
+    ///
+    /// The learners here pass both in units of the kind's budget ([`in_budget_units`]), so
+    /// that one multiplier setting suits kinds whose costs differ by orders of magnitude.
     pub fn update(&mut self, cost: f64, bound: f64) -> Result<f64> {
         if !cost.is_finite() || !bound.is_finite() {
             return Err(SafetyError::InvalidMultiplier(format!(
@@ -206,6 +209,12 @@ impl LagrangeMultiplier {
         self.value = raw.clamp(0.0, self.config.max);
         Ok(self.value)
     }
+}
+
+/// `cost` in units of `budget` (`cost / budget`; a zero budget: in units of the cost), the
+/// scale every constraint's multiplier works in.
+pub fn in_budget_units(cost: f64, budget: f64) -> f64 {
+    if budget > 0.0 { cost / budget } else { cost }
 }
 
 #[cfg(test)]
