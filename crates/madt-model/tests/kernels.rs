@@ -464,12 +464,16 @@ fn block_tolerance(b: usize, t: usize, heads: usize, dh: usize, h: usize) -> Tol
     }
 }
 
-/// The GELU's roundings each way: the erf's rational function (Horner steps of 7 and 5
-/// coefficients, one fused or two plain roundings each) and the product and sum around it;
-/// in the derivative also the exponential (2 ulp) and its argument.
-/// The fused MLP `[in, h.., out]` on `x` and the layers' `(W, b)`: its output and the
-/// gradients of `sum(y * r)` with respect to every weight and bias, as tensors.
-fn fused_mlp_run(x: &Tensor, layers: &[(Tensor, Tensor)], r: &Tensor) -> (Tensor, Vec<Tensor>) {
+/// What the fused MLP computed: the output, the gradients of `sum(y * r)` with respect to
+/// every weight and bias, and per hidden layer where its ReLU was on (f64 0/1).
+struct FusedMlpRun {
+    y: Tensor,
+    grads: Vec<Tensor>,
+    on: Vec<Tensor>,
+}
+
+/// The fused MLP `[in, h.., out]` on `x` and the layers' `(W, b)`.
+fn fused_mlp_run(x: &Tensor, layers: &[(Tensor, Tensor)], r: &Tensor) -> FusedMlpRun {
     let (rows, d_in) = x.dims2().unwrap();
     let mut dims = vec![d_in];
     dims.extend(layers.iter().map(|(w, _)| w.dim(0).unwrap()));
@@ -495,15 +499,33 @@ fn fused_mlp_run(x: &Tensor, layers: &[(Tensor, Tensor)], r: &Tensor) -> (Tensor
         g.push(Tensor::from_slice(&grads[wr], w.dims(), &dev).unwrap());
         g.push(Tensor::from_slice(&grads[br], b.dims(), &dev).unwrap());
     }
-    (Tensor::from_vec(y, (rows, out), &dev).unwrap(), g)
+    let on = (0..layers.len() - 1)
+        .map(|l| {
+            let h: Vec<f64> = tape
+                .hidden(l)
+                .iter()
+                .map(|a| f64::from(u8::from(*a > 0.0)))
+                .collect();
+            Tensor::from_vec(h, (rows, dims[l + 1]), &dev).unwrap()
+        })
+        .collect();
+    FusedMlpRun {
+        y: Tensor::from_vec(y, (rows, out), &dev).unwrap(),
+        grads: g,
+        on,
+    }
 }
 
 /// The fused MLP against the composition `linear -> relu -> .. -> linear` in f64, every
 /// output and parameter gradient within `gamma_n` of its magnitude: forward, the magnitudes of
 /// each layer's output from those of its input (a ReLU only shrinks them); backward, each
-/// layer's [`linear_magnitudes`] with the upstream magnitude masked where the exact ReLU was
-/// off. Cases with a pre-activation within its own bound of 0 are rejected: there f32 and f64
-/// may take different sides of the ReLU's kink, and neither is wrong.
+/// layer's [`linear_magnitudes`] with the upstream magnitude masked where the ReLU was off.
+///
+/// The reference takes each ReLU's on/off from the fused run: a pre-activation within its
+/// rounding of 0 may fall on either side of the kink in f32 and in f64, and neither is wrong.
+/// Where they differ the reference passes (or stops) a value that is itself within the bound
+/// of 0, so the bound still holds; everywhere else this is the exact ReLU. The test checks
+/// that the masks agree with the exact ReLU except at such elements.
 fn check_mlp_against_reference(
     x: &Var,
     layers: &[(Var, Var)],
@@ -517,7 +539,8 @@ fn check_mlp_against_reference(
         .iter()
         .map(|(w, b)| (w.as_tensor().clone(), b.as_tensor().clone()))
         .collect();
-    let (yf, gf) = fused_mlp_run(x.as_tensor(), &f32_layers, &r);
+    let fused = fused_mlp_run(x.as_tensor(), &f32_layers, &r);
+    let (yf, gf) = (&fused.y, &fused.grads);
     let to64 = |t: &Tensor| Var::from_tensor(&t.to_dtype(DType::F64).unwrap()).unwrap();
     let vars64: Vec<(Var, Var)> = layers
         .iter()
@@ -528,49 +551,52 @@ fn check_mlp_against_reference(
         r.to_dtype(DType::F64).unwrap(),
     );
     let gamma = tolerance.gamma();
-    // Forward in f64, keeping each layer's input, pre-activation and magnitude.
+    // Forward in f64, keeping each layer's input magnitude.
     let (mut a, mut mag) = (x64.clone(), abs(&x64));
-    let mut trace = Vec::new();
+    let mut input_mags = Vec::new();
     for (l, (w, b)) in vars64.iter().enumerate() {
         let z = reference::linear(&a, w.as_tensor(), b.as_tensor()).unwrap();
         let z_mag = linear_forward_magnitude(&mag, w.as_tensor(), b.as_tensor());
-        trace.push((a.clone(), mag.clone(), z.clone()));
+        input_mags.push(mag.clone());
         if l + 1 < vars64.len() {
-            let near: Vec<u8> = (abs(&z) - (&z_mag * gamma).unwrap())
-                .unwrap()
-                .le(0.0)
-                .unwrap()
-                .flatten_all()
-                .unwrap()
-                .to_vec1::<u8>()
-                .unwrap();
-            prop_assume!(near.iter().all(|n| *n == 0), "a pre-activation at the kink");
-            a = z.relu().unwrap();
+            let on = &fused.on[l];
+            // Where the fused ReLU and the exact one disagree, the pre-activation is within
+            // its bound of 0.
+            let exact_on = z.gt(0.0).unwrap().to_dtype(DType::F64).unwrap();
+            let differ = (on - &exact_on).unwrap().abs().unwrap();
+            let outside = (differ
+                * (abs(&z) - (&z_mag * gamma).unwrap())
+                    .unwrap()
+                    .relu()
+                    .unwrap())
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .to_scalar::<f64>()
+            .unwrap();
+            prop_assert!(
+                outside == 0.0,
+                "layer {l}: a ReLU off the exact one beyond rounding"
+            );
+            a = (z * on).unwrap();
             mag = z_mag;
         } else {
             a = z;
         }
     }
     let yp = a;
-    let ratio = bound_ratio(&yf, &yp, &abs(&yp).max_all().unwrap(), gamma);
+    let ratio = bound_ratio(yf, &yp, &abs(&yp).max_all().unwrap(), gamma);
     report_ratio("values", ratio);
     prop_assert!(ratio <= 1.0, "values: {ratio} times the bound");
     let grads = (&yp * &r64).unwrap().sum_all().unwrap().backward().unwrap();
     let mut d_mag = abs(&r64);
     let mut bounds = vec![Tensor::zeros(1, DType::F64, &dev).unwrap(); 2 * layers.len()];
     for (l, (w, _)) in vars64.iter().enumerate().rev() {
-        let (_, input_mag, _) = &trace[l];
-        let [dx, dw, db] = linear_magnitudes(input_mag, w.as_tensor(), &d_mag);
+        let [dx, dw, db] = linear_magnitudes(&input_mags[l], w.as_tensor(), &d_mag);
         bounds[2 * l] = dw;
         bounds[2 * l + 1] = db;
         if l > 0 {
-            let on = trace[l - 1]
-                .2
-                .gt(0.0)
-                .unwrap()
-                .to_dtype(DType::F64)
-                .unwrap();
-            d_mag = (dx * on).unwrap();
+            d_mag = (dx * &fused.on[l - 1]).unwrap();
         }
     }
     for (i, (fused, bound)) in gf.iter().zip(&bounds).enumerate() {
@@ -627,7 +653,7 @@ fn check_mlp_finite_differences(rows: usize, dims: &[usize]) {
         .iter()
         .map(|(w, b)| (w.as_tensor().clone(), b.as_tensor().clone()))
         .collect();
-    let (_, grads) = fused_mlp_run(x.as_tensor(), &ts, &r);
+    let grads = fused_mlp_run(x.as_tensor(), &ts, &r).grads;
     let dirs: Vec<Tensor> = grads
         .iter()
         .enumerate()
@@ -655,7 +681,7 @@ fn check_mlp_finite_differences(rows: usize, dims: &[usize]) {
                 (step(w, &dirs[2 * l]), step(b, &dirs[2 * l + 1]))
             })
             .collect();
-        dot(&fused_mlp_run(x.as_tensor(), &shifted, &r).0, &r)
+        dot(&fused_mlp_run(x.as_tensor(), &shifted, &r).y, &r)
     };
     let numeric = (at(1.0) - at(-1.0)) / (2.0 * h);
     let err = (numeric - analytic).abs() / analytic.abs().max(1.0);
@@ -665,6 +691,9 @@ fn check_mlp_finite_differences(rows: usize, dims: &[usize]) {
     );
 }
 
+/// The GELU's roundings each way: the erf's rational function (Horner steps of 7 and 5
+/// coefficients, one fused or two plain roundings each) and the product and sum around it;
+/// in the derivative also the exponential (2 ulp) and its argument.
 const GELU_ROUNDINGS: usize = 16;
 
 proptest! {
@@ -898,6 +927,21 @@ fn bad_inputs_are_errors() {
     assert!(
         net.backward(&mut tape, &[0.0; 6], &mut g).is_err(),
         "3 rows of dy, 2 forward"
+    );
+    // A forward that fails leaves no forward to go back through, nor does a rewritten input.
+    assert!(
+        net.forward(&[0.0; 3], &mut tape, &mut y).is_err(),
+        "one row, two outputs' room"
+    );
+    assert!(
+        net.backward(&mut tape, &[0.0; 4], &mut g).is_err(),
+        "after a failed forward"
+    );
+    net.forward(&[0.0; 6], &mut tape, &mut y).unwrap();
+    tape.input_mut().push(1.0);
+    assert!(
+        net.backward(&mut tape, &[0.0; 4], &mut g).is_err(),
+        "after the input changed"
     );
     let other = kernels::fused_mlp(&[3, 5, 2]).unwrap();
     let mut g5 = vec![0f32; other.n_params()];

@@ -46,6 +46,18 @@ pub struct FusedMlp {
     params: Vec<f32>,
 }
 
+/// The standard deviation of He initialisation for a ReLU MLP's weights: `sqrt(2 / fan_in)`
+/// for a hidden layer, `gain / sqrt(fan_in)` for the output layer (a small gain starts a policy
+/// near uniform; 1 for a value function).
+pub fn he_std(output_layer: bool, fan_in: usize, gain: f64) -> f64 {
+    let f = fan_in.max(1) as f64;
+    if output_layer {
+        gain / f.sqrt()
+    } else {
+        (2.0 / f).sqrt()
+    }
+}
+
 /// An MLP of zeros through `dims` (`[in, hidden..., out]`, every width at least 1, at least
 /// one layer); set its parameters with [`FusedMlp::init`] or [`FusedMlp::params_mut`].
 pub fn fused_mlp(dims: &[usize]) -> Result<FusedMlp> {
@@ -91,9 +103,28 @@ impl MlpTape {
     }
 
     /// The input buffer, for a caller to build the next input in place and run
-    /// [`FusedMlp::forward_tape`] on it without a copy.
+    /// [`FusedMlp::forward_tape`] on it without a copy. Writing it invalidates the last
+    /// forward: [`FusedMlp::backward`] refuses the tape until the next forward.
     pub fn input_mut(&mut self) -> &mut Vec<f32> {
+        self.forget();
         &mut self.input
+    }
+
+    /// Hidden layer `layer`'s outputs (after the ReLU) of the last forward, `[rows, width]`
+    /// (empty for a layer the network does not have).
+    pub fn hidden(&self, layer: usize) -> Vec<f32> {
+        self.chunks
+            .iter()
+            .filter_map(|c| c.get(layer))
+            .flatten()
+            .copied()
+            .collect()
+    }
+
+    /// No forward to go back through.
+    fn forget(&mut self) {
+        self.rows = 0;
+        self.dims.clear();
     }
 }
 
@@ -172,13 +203,16 @@ impl FusedMlp {
     /// # Shapes
     /// - `x`: `[rows, in]`; `y`: `[rows, out]` (overwritten)
     pub fn forward(&self, x: &[f32], tape: &mut MlpTape, y: &mut [f32]) -> Result<()> {
-        tape.input.clear();
-        tape.input.extend_from_slice(x);
+        let input = tape.input_mut();
+        input.clear();
+        input.extend_from_slice(x);
         self.forward_tape(tape, y)
     }
 
     /// [`forward`](Self::forward) on the input already in [`MlpTape::input_mut`].
     pub fn forward_tape(&self, tape: &mut MlpTape, y: &mut [f32]) -> Result<()> {
+        // Until this forward has run, the tape holds none to go back through.
+        tape.forget();
         let rows = self.rows_of("x", tape.input.len(), self.in_dim())?;
         if y.len() != rows * self.out_dim() {
             return Err(ModelError::Input {
@@ -187,10 +221,7 @@ impl FusedMlp {
             });
         }
         let n_chunks = rows.div_ceil(CHUNK_ROWS);
-        tape.rows = rows;
-        tape.dims.clone_from(&self.dims);
         tape.chunks.resize_with(n_chunks, Vec::new);
-        tape.chunks.truncate(n_chunks);
         let (d_in, out) = (self.in_dim(), self.out_dim());
         let x = &tape.input;
         let work = |(c, (acts, y)): (usize, (&mut Vec<Vec<f32>>, &mut [f32]))| {
@@ -210,6 +241,8 @@ impl FusedMlp {
                 .enumerate()
                 .for_each(work);
         }
+        tape.rows = rows;
+        tape.dims.clone_from(&self.dims);
         Ok(())
     }
 
@@ -249,12 +282,13 @@ impl FusedMlp {
     /// # Shapes
     /// - `dy`: `[rows, out]`; `grads`: `[n_params]` (overwritten)
     pub fn backward(&self, tape: &mut MlpTape, dy: &[f32], grads: &mut [f32]) -> Result<()> {
-        if tape.dims != self.dims {
+        if tape.dims != self.dims || tape.input.len() != tape.rows * self.in_dim() {
             return Err(ModelError::Input {
                 name: "tape",
                 message: format!(
-                    "recorded by an MLP of dims {:?}, this one is {:?}",
-                    tape.dims, self.dims
+                    "not a forward of this MLP (dims {:?}): recorded by dims {:?}, or its input \
+                     was rewritten, or its forward failed",
+                    self.dims, tape.dims
                 ),
             });
         }

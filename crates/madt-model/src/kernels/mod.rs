@@ -38,7 +38,7 @@ pub use block::{BlockWeights, transformer_block};
 pub use gelu::gelu;
 pub use layer_norm::layer_norm;
 pub use linear::linear;
-pub use mlp::{CHUNK_ROWS, FusedMlp, MlpTape, fused_mlp};
+pub use mlp::{CHUNK_ROWS, FusedMlp, MlpTape, fused_mlp, he_std};
 pub use simd::{SIMD_TIER_VAR, SimdTier, gemm_tier, simd_tier};
 pub use softmax::softmax_last_dim;
 
