@@ -52,8 +52,8 @@ pub enum Command {
     /// Fine-tune a pre-trained SO2-MADT checkpoint online with PPO (`finetune --checkpoint
     /// runs/pretrain-2s3z/checkpoint --config configs/finetune-2s3z.toml`).
     Finetune(FinetuneArgs),
-    /// Train an online learner from scratch (`train --algo mappo-l --env smac:3m`; embedded
-    /// defaults: configs/mappo-2s3z.toml).
+    /// Train an online learner from scratch (`train --algo mappo-l --config
+    /// configs/mappo-3m.toml`; without --config the embedded configs/mappo-2s3z.toml).
     Train(TrainArgs),
     /// MAPPO from a config (`train-mappo --config configs/mappo-3m.toml`; with --lagrangian,
     /// MAPPO-L under the config's cost budgets): `train --algo mappo --config FILE`.

@@ -28,10 +28,12 @@ pub struct LearnerArgs {
     /// The learner.
     #[arg(long, value_enum)]
     pub algo: Algo,
-    /// Environment id (overrides the config's `env`).
+    /// Environment id (overrides the config's `env`; unless `--set out=...`, the run goes to
+    /// runs/<algo>-<env>).
     #[arg(long)]
     pub env: Option<String>,
-    /// TOML config; without it the embedded configs/mappo-2s3z.toml.
+    /// TOML config; without it the embedded configs/mappo-2s3z.toml (its budgets are 2s3z's:
+    /// give another map's config, or `--set lagrangian.budget...`, for MAPPO-L elsewhere).
     #[arg(long)]
     pub config: Option<PathBuf>,
     /// Override a config key, e.g. --set total_env_steps=200000 (repeatable).
@@ -83,15 +85,28 @@ pub fn online_config(
     config: Option<&std::path::Path>,
     sets: &[String],
 ) -> anyhow::Result<MappoConfig> {
-    let mut all = Vec::new();
-    if let Some(env) = env {
-        all.push(format!("env=\"{env}\""));
-    }
-    all.extend_from_slice(sets);
     let mut c: MappoConfig = match config {
-        Some(path) => crate::config::load(path, &all)?,
-        None => crate::config::from_text(MAPPO_2S3Z, "configs/mappo-2s3z.toml", &all)?,
+        Some(path) => crate::config::load(path, sets)?,
+        None => crate::config::from_text(MAPPO_2S3Z, "configs/mappo-2s3z.toml", sets)?,
     };
+    if let Some(env) = env {
+        anyhow::ensure!(
+            !sets
+                .iter()
+                .any(|s| s.trim_start().starts_with("env=") || s.trim_start().starts_with("env ")),
+            "--env and --set env=... name the environment twice"
+        );
+        c.env = env.to_owned();
+        // Another map's run directory is not this run's: unless `out` is set, the run goes
+        // to runs/<algo>-<env>.
+        if !sets.iter().any(|s| s.trim_start().starts_with("out")) {
+            let algo = match algo {
+                Algo::Mappo => "mappo",
+                Algo::MappoL => "mappo-l",
+            };
+            c.out = PathBuf::from("runs").join(format!("{algo}-{}", env.replace(':', "-")));
+        }
+    }
     match algo {
         Algo::Mappo => c.lagrangian = None,
         Algo::MappoL => anyhow::ensure!(
@@ -260,4 +275,51 @@ pub(crate) fn run_bench(args: &BenchTrainArgs, out: &mut dyn std::io::Write) -> 
         )?;
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn env_names_the_run_and_cannot_be_given_twice() {
+        let c = online_config(Algo::MappoL, Some("smac:3m"), None, &[]).unwrap();
+        assert_eq!(c.env, "smac:3m");
+        assert_eq!(c.out, PathBuf::from("runs/mappo-l-smac-3m"));
+        assert!(c.lagrangian.is_some());
+        let plain = online_config(Algo::Mappo, None, None, &["out=\"x\"".into()]).unwrap();
+        assert_eq!((plain.env.as_str(), plain.lagrangian), ("smac:2s3z", None));
+        assert_eq!(plain.out, PathBuf::from("x"));
+        assert!(
+            online_config(
+                Algo::Mappo,
+                Some("smac:3m"),
+                None,
+                &["env=\"smac:8m\"".into()]
+            )
+            .is_err()
+        );
+    }
+
+    /// The whole loop, a few iterations, in the test profile (with overflow checks on).
+    #[test]
+    fn bench_train_reports_the_loop() {
+        let args = BenchTrainArgs {
+            learner: LearnerArgs {
+                algo: Algo::MappoL,
+                env: Some("smac:3m".into()),
+                config: None,
+                set: vec![
+                    "envs=2".into(),
+                    "rollout_steps=50".into(),
+                    "hidden=16".into(),
+                ],
+            },
+            steps: 200,
+            json: true,
+        };
+        let r = bench_train(&args).unwrap();
+        assert_eq!((r.env_steps, r.env.as_str()), (200, "smac:3m"));
+        assert!(r.env_steps_per_s > 0.0 && r.update_ms > 0.0 && r.update_gflop_per_s > 0.0);
+    }
 }

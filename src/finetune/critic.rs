@@ -29,12 +29,8 @@ pub fn value_mlp(input_dim: usize, hidden: usize, vb: VarBuilder) -> candle_core
 /// hidden layers, `N(0, 1 / fan_in)` for the output layer `l2`, zero biases.
 pub fn init_value_mlps(varmap: &candle_nn::VarMap, seed: u64) -> candle_core::Result<()> {
     madt_model::reinitialise_with(varmap, seed, |name, dims| {
-        let fan_in = dims.get(1).copied().unwrap_or(1).max(1) as f64;
-        if name.ends_with("l2.weight") {
-            1.0 / fan_in.sqrt()
-        } else {
-            (2.0 / fan_in).sqrt()
-        }
+        let fan_in = dims.get(1).copied().unwrap_or(1);
+        madt_model::kernels::he_std(name.ends_with("l2.weight"), fan_in, 1.0)
     })
     .map_err(|e| candle_core::Error::Msg(e.to_string()))
 }

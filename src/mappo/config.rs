@@ -81,7 +81,8 @@ pub struct PpoSection {
     pub critic_lr: f64,
     /// Global gradient-norm clip of each network.
     pub max_grad_norm: f64,
-    /// Stop an update's epochs early once the approximate KL exceeds this.
+    /// Stop an update early once the approximate KL, measured on each minibatch before its
+    /// step, exceeds this: that minibatch trains the critics but not the actor.
     pub target_kl: Option<f64>,
 }
 
@@ -140,21 +141,38 @@ impl Default for OnlineEvalSection {
 }
 
 impl MappoConfig {
-    /// Checks the values a run cannot start with.
+    /// Checks the values a run cannot start with, before it writes anything.
     pub fn validate(&self) -> anyhow::Result<()> {
         let p = &self.ppo;
+        let unit = |x: f32| (0.0..=1.0).contains(&x);
         anyhow::ensure!(
             self.envs > 0 && self.rollout_steps > 0 && self.hidden > 0,
             "envs, rollout_steps and hidden must be > 0"
         );
         anyhow::ensure!(
-            p.epochs > 0 && p.minibatches > 0,
-            "ppo.epochs and ppo.minibatches must be > 0"
+            p.epochs > 0 && p.minibatches > 0 && p.minibatches <= self.envs * self.rollout_steps,
+            "ppo.epochs must be > 0 and ppo.minibatches in 1..=envs * rollout_steps ({})",
+            self.envs * self.rollout_steps
         );
         anyhow::ensure!(
             p.clip > 0.0 && p.value_clip > 0.0 && p.actor_lr > 0.0 && p.critic_lr > 0.0,
             "ppo.clip, ppo.value_clip, ppo.actor_lr and ppo.critic_lr must be > 0"
         );
+        anyhow::ensure!(
+            unit(p.gamma) && unit(p.gae_lambda),
+            "ppo.gamma and ppo.gae_lambda must be in [0, 1]"
+        );
+        anyhow::ensure!(
+            p.max_grad_norm > 0.0 && p.target_kl.is_none_or(|t| t > 0.0),
+            "ppo.max_grad_norm and ppo.target_kl must be > 0"
+        );
+        let budgets = self.lagrangian.iter().flat_map(|l| l.budget.iter());
+        if let Some((k, v)) = budgets
+            .into_iter()
+            .find(|(_, v)| !(v.is_finite() && **v >= 0.0))
+        {
+            anyhow::bail!("lagrangian.budget.{k} = {v}: a budget must be finite and >= 0");
+        }
         Ok(())
     }
 }

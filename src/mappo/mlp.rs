@@ -9,21 +9,14 @@ use std::collections::HashMap;
 use std::path::Path;
 
 use candle_core::{Device, Tensor};
-use madt_model::kernels::{FusedMlp, MlpTape, fused_mlp};
+use madt_model::kernels::{FusedMlp, MlpTape, fused_mlp, he_std};
 use madt_ppo::{Acted, ActionMode, Actor, Critic, Evaluated, PolicyBatch, PpoError, categorical};
 
 /// He initialisation `N(0, 2 / fan_in)` for the hidden layers and `N(0, gain^2 / fan_in)` for
 /// the output layer (0.01 starts a policy near uniform; 1 for a critic), zero biases.
 fn init(net: &mut FusedMlp, seed: u64, gain: f64) {
     let last = net.n_layers() - 1;
-    net.init(seed, |l, fan_in| {
-        let f = fan_in.max(1) as f64;
-        if l == last {
-            gain / f.sqrt()
-        } else {
-            (2.0 / f).sqrt()
-        }
-    });
+    net.init(seed, |l, fan_in| he_std(l == last, fan_in, gain));
 }
 
 /// Writes `net`'s parameters as `l{i}.weight` `[out, in]` and `l{i}.bias` `[out]` tensors.
@@ -179,6 +172,17 @@ impl MlpActor {
         actions: &mut [u32],
         log_probs: &mut [f32],
     ) -> madt_ppo::Result<()> {
+        let rows = tape.log_probs.len() / self.n_actions;
+        if actions.len() != rows || log_probs.len() != rows {
+            return Err(PpoError::Input {
+                name: "actions",
+                message: format!(
+                    "{} actions and {} log-probabilities for {rows} rows",
+                    actions.len(),
+                    log_probs.len()
+                ),
+            });
+        }
         for ((row, a), lp) in tape
             .log_probs
             .chunks_exact(self.n_actions)

@@ -56,9 +56,11 @@ pub struct OnlineMetrics {
     pub within_budget: f64,
     /// Lagrange multipliers (constrained kinds, in the env's order).
     pub lambda: Vec<f64>,
-    /// Approximate KL of the last update (train lines).
+    /// Approximate KL of the policy before the update's last minibatch step against the
+    /// rollout's (train lines; 0 when that is the first minibatch, as with one epoch of one).
     pub approx_kl: f64,
-    /// Mean policy entropy over the rollout's agent-steps before the update (train lines).
+    /// Mean policy entropy over the agent-steps of the update's first minibatch, before any
+    /// step (train lines; with one minibatch, the whole rollout).
     pub entropy: f64,
     /// The same over the agent-steps with more than one available action (train lines).
     #[serde(default)]
@@ -340,7 +342,7 @@ pub fn train_mappo_on(
 
         // 4. Greedy evaluation.
         if env_steps >= next_eval || env_steps >= config.total_env_steps {
-            next_eval += config.eval.every_steps.max(1);
+            next_eval = next_eval.saturating_add(config.eval.every_steps.max(1));
             // `eval.episodes = 0` turns evaluation off; the checkpoint is still saved.
             if config.eval.episodes > 0 {
                 let eval = evaluate_greedy(&learner.actor, config, make_env, &constrained)?;

@@ -15,7 +15,7 @@ use super::{Learner, PpoSection};
 pub(super) struct UpdateStats {
     /// `KL(rollout policy || policy)` at the last minibatch, before its step.
     pub kl: f64,
-    /// Mean entropy over the rollout's agent-steps, before the update.
+    /// Mean entropy over the first minibatch's agent-steps, before any step.
     pub entropy: f64,
     /// The same over the agent-steps with more than one available action.
     pub active_entropy: f64,
@@ -128,37 +128,12 @@ pub(super) fn update(
                     .fold(0.0, f64::max);
             }
             stats.kl = approx_kl_of(&mb.log_probs, &mb.old_log_probs)?;
-            if p.target_kl.is_some_and(|t| stats.kl > t) {
-                break 'epochs;
+            // Past the KL target the actor takes no more steps; this minibatch still trains
+            // the critics, then the update ends.
+            let stop = p.target_kl.is_some_and(|t| stats.kl > t);
+            if !stop {
+                actor_step(learner, mb, p, entropy_coef, env_steps)?;
             }
-            mb.d_log_probs.resize(m * n, 0.0);
-            let surrogate = clipped_surrogate_grad(
-                &mb.log_probs,
-                &mb.old_log_probs,
-                &mb.advantages,
-                p.clip,
-                None,
-                &mut mb.d_log_probs,
-            )?;
-            // loss = surrogate - coef * mean(H).
-            let rows = (m * n).max(1);
-            let mean_h = mb.entropy.iter().map(|h| f64::from(*h)).sum::<f64>() / rows as f64;
-            check_finite(surrogate - entropy_coef * mean_h, "actor", env_steps)?;
-            mb.d_entropy.clear();
-            mb.d_entropy
-                .resize(m * n, (-entropy_coef / rows as f64) as f32);
-            learner.actor.backward(
-                &mut learner.actor_tape,
-                &mb.actions,
-                &mb.d_log_probs,
-                &mb.d_entropy,
-                &mut learner.actor_grads,
-            )?;
-            learner.actor_opt.step(
-                learner.actor.net_mut().params_mut(),
-                &learner.actor_grads,
-                p.actor_lr,
-            )?;
 
             // Critics.
             let critics = learner
@@ -190,9 +165,51 @@ pub(super) fn update(
                     .backward(&mut learner.critic_tape, &mb.d_values, grads)?;
                 opt.step(critic.net_mut().params_mut(), grads, p.critic_lr)?;
             }
+            if stop {
+                break 'epochs;
+            }
         }
     }
     Ok(stats)
+}
+
+/// One actor step on the minibatch `mb` holds (its log-probabilities and entropies already
+/// computed by the forward in `learner.actor_tape`): `loss = surrogate - coef * mean(H)`.
+fn actor_step(
+    learner: &mut Learner,
+    mb: &mut Minibatch,
+    p: &PpoSection,
+    entropy_coef: f64,
+    env_steps: u64,
+) -> anyhow::Result<()> {
+    let rows = mb.log_probs.len();
+    mb.d_log_probs.resize(rows, 0.0);
+    let surrogate = clipped_surrogate_grad(
+        &mb.log_probs,
+        &mb.old_log_probs,
+        &mb.advantages,
+        p.clip,
+        None,
+        &mut mb.d_log_probs,
+    )?;
+    let mean_h = mb.entropy.iter().map(|h| f64::from(*h)).sum::<f64>() / rows.max(1) as f64;
+    check_finite(surrogate - entropy_coef * mean_h, "actor", env_steps)?;
+    mb.d_entropy.clear();
+    mb.d_entropy
+        .resize(rows, (-entropy_coef / rows.max(1) as f64) as f32);
+    learner.actor.backward(
+        &mut learner.actor_tape,
+        &mb.actions,
+        &mb.d_log_probs,
+        &mb.d_entropy,
+        &mut learner.actor_grads,
+    )?;
+    learner.actor_opt.step(
+        learner.actor.net_mut().params_mut(),
+        &learner.actor_grads,
+        p.actor_lr,
+    )?;
+    Ok(())
 }
 
 fn check_finite(loss: f64, what: &str, env_steps: u64) -> anyhow::Result<()> {

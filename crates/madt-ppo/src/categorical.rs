@@ -50,6 +50,12 @@ pub fn log_softmax(logits: &mut [f32], avail: Option<&[u8]>, n_actions: usize) -
                 }
             }
         }
+        if row.iter().any(|l| l.is_nan() || *l == f32::INFINITY) {
+            return Err(PpoError::Input {
+                name: "logits",
+                message: format!("row {r} has a NaN or infinite logit (a diverged network?)"),
+            });
+        }
         let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
         if max == f32::NEG_INFINITY {
             return Err(PpoError::Input {
@@ -125,6 +131,12 @@ pub fn backward(
         });
     }
     let n = log_probs.len() / rows;
+    if n == 0 {
+        return Err(PpoError::Input {
+            name: "log_probs",
+            message: format!("no actions for {rows} rows"),
+        });
+    }
     if d_logits.len() != log_probs.len() || d_log_prob.len() != rows || d_entropy.len() != rows {
         return Err(PpoError::Input {
             name: "d_logits",
@@ -247,6 +259,12 @@ mod tests {
             "6 logits in rows of 4"
         );
         assert!(log_softmax(&mut z, Some(&[1; 5]), 3).is_err(), "5 flags");
+        let mut nan = [0.0f32, f32::NAN, 1.0];
+        assert!(log_softmax(&mut nan, None, 3).is_err(), "a NaN logit");
+        assert!(
+            backward(&[], &[0], &[1.0], &[0.0], &mut []).is_err(),
+            "no actions"
+        );
         let lp = [0.0f32, f32::NEG_INFINITY];
         let mut dz = [0.0f32; 2];
         assert!(

@@ -74,6 +74,7 @@ pub fn clipped_surrogate_grad(
     if let Some(w) = weights {
         same_len("clipped_surrogate_grad", n, &[w.len()])?;
     }
+    check_clip("clipped_surrogate_grad", clip)?;
     let (lo, hi) = ((1.0 - clip) as f32, (1.0 + clip) as f32);
     let scale = 1.0 / n.max(1) as f32;
     let mut total = 0.0f64;
@@ -109,6 +110,7 @@ pub fn clipped_value_loss_grad(
         n,
         &[old_value.len(), target.len(), d_value.len()],
     )?;
+    check_clip("clipped_value_loss_grad", clip)?;
     let c = clip as f32;
     let scale = 1.0 / n.max(1) as f32;
     let mut total = 0.0f64;
@@ -140,6 +142,17 @@ pub fn approx_kl_of(log_prob: &[f32], old_log_prob: &[f32]) -> Result<f64> {
         })
         .sum();
     Ok(sum / log_prob.len().max(1) as f64)
+}
+
+fn check_clip(op: &'static str, clip: f64) -> Result<()> {
+    if clip.is_finite() && clip >= 0.0 {
+        Ok(())
+    } else {
+        Err(PpoError::Input {
+            name: op,
+            message: format!("the clip range must be finite and >= 0, got {clip}"),
+        })
+    }
 }
 
 fn same_len(op: &'static str, n: usize, others: &[usize]) -> Result<()> {
