@@ -5,6 +5,7 @@ pub mod categorical;
 mod entropy;
 mod error;
 mod gae;
+pub mod gaussian;
 mod loss;
 mod policy;
 mod rollout;
