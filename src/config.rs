@@ -12,9 +12,7 @@ use serde::de::DeserializeOwned;
 /// Reads `path`, applies `sets` (`a.b.c=value`, the value in TOML syntax or else a bare
 /// string) in order, and deserialises the result.
 pub fn load<T: DeserializeOwned>(path: &Path, sets: &[String]) -> anyhow::Result<T> {
-    let text = std::fs::read_to_string(path)
-        .with_context(|| format!("{}: cannot read the config file", path.display()))?;
-    from_text(&text, &path.display().to_string(), sets)
+    with_sets(read_table(path)?, sets, &path.display().to_string())
 }
 
 /// [`load`] for a config embedded in the binary (`name` says which, in errors).
@@ -23,12 +21,36 @@ pub fn from_text<T: DeserializeOwned>(
     name: &str,
     sets: &[String],
 ) -> anyhow::Result<T> {
-    let mut table: toml::Table =
-        toml::from_str(text).with_context(|| format!("{name}: not a valid TOML file"))?;
+    with_sets(parse_table(text, name)?, sets, name)
+}
+
+/// The TOML table of the file at `path`.
+pub fn read_table(path: &Path) -> anyhow::Result<toml::Table> {
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("{}: cannot read the config file", path.display()))?;
+    parse_table(&text, &path.display().to_string())
+}
+
+/// The TOML table of `text` (`name` says where it came from, in errors).
+pub fn parse_table(text: &str, name: &str) -> anyhow::Result<toml::Table> {
+    toml::from_str(text).with_context(|| format!("{name}: not a valid TOML file"))
+}
+
+/// Applies `sets` to `table` in order and deserialises the result.
+pub fn with_sets<T: DeserializeOwned>(
+    mut table: toml::Table,
+    sets: &[String],
+    name: &str,
+) -> anyhow::Result<T> {
     for set in sets {
         apply(&mut table, set)?;
     }
     from_table(table).with_context(|| format!("{name}: bad config"))
+}
+
+/// The (dotted) key a `key=value` override sets, as [`apply`] reads it.
+pub fn set_key(set: &str) -> Option<&str> {
+    set.split_once('=').map(|(k, _)| k.trim())
 }
 
 /// Deserialises a table into a config (unknown keys are errors if `T` denies them).
@@ -38,10 +60,9 @@ pub fn from_table<T: DeserializeOwned>(table: toml::Table) -> anyhow::Result<T> 
 
 /// Applies one `key=value` override to `table`, creating intermediate tables as needed.
 pub fn apply(table: &mut toml::Table, set: &str) -> anyhow::Result<()> {
-    let Some((key, raw)) = set.split_once('=') else {
+    let (Some(key), Some((_, raw))) = (set_key(set), set.split_once('=')) else {
         bail!("`--set {set}`: expected key=value, e.g. `--set train.epochs=3`");
     };
-    let key = key.trim();
     let path: Vec<&str> = key.split('.').collect();
     if path.iter().any(|p| p.is_empty()) {
         bail!("`--set {set}`: empty key segment in `{key}`");

@@ -22,6 +22,16 @@ pub enum Algo {
     MappoL,
 }
 
+impl Algo {
+    /// The name `--algo` takes.
+    pub fn name(self) -> &'static str {
+        match self {
+            Algo::Mappo => "mappo",
+            Algo::MappoL => "mappo-l",
+        }
+    }
+}
+
 /// What selects and configures an online learner, shared by `train` and `bench train`.
 #[derive(Debug, Args)]
 pub struct LearnerArgs {
@@ -85,28 +95,29 @@ pub fn online_config(
     config: Option<&std::path::Path>,
     sets: &[String],
 ) -> anyhow::Result<MappoConfig> {
-    let mut c: MappoConfig = match config {
-        Some(path) => crate::config::load(path, sets)?,
-        None => crate::config::from_text(MAPPO_2S3Z, "configs/mappo-2s3z.toml", sets)?,
+    let name = config.map_or("configs/mappo-2s3z.toml".to_owned(), |p| {
+        p.display().to_string()
+    });
+    let mut table = match config {
+        Some(path) => crate::config::read_table(path)?,
+        None => crate::config::parse_table(MAPPO_2S3Z, &name)?,
     };
+    let sets_key = |key: &str| sets.iter().any(|s| crate::config::set_key(s) == Some(key));
     if let Some(env) = env {
         anyhow::ensure!(
-            !sets
-                .iter()
-                .any(|s| s.trim_start().starts_with("env=") || s.trim_start().starts_with("env ")),
+            !sets_key("env"),
             "--env and --set env=... name the environment twice"
         );
-        c.env = env.to_owned();
-        // Another map's run directory is not this run's: unless `out` is set, the run goes
-        // to runs/<algo>-<env>.
-        if !sets.iter().any(|s| s.trim_start().starts_with("out")) {
-            let algo = match algo {
-                Algo::Mappo => "mappo",
-                Algo::MappoL => "mappo-l",
-            };
-            c.out = PathBuf::from("runs").join(format!("{algo}-{}", env.replace(':', "-")));
+        // Another map's run directory is not this run's: unless `out` is set, a run on
+        // another env than the config's goes to runs/<algo>-<env>.
+        let other = table.get("env").and_then(|v| v.as_str()) != Some(env);
+        if other && !sets_key("out") {
+            let out = format!("runs/{}-{}", algo.name(), env.replace(':', "-"));
+            table.insert("out".into(), toml::Value::String(out));
         }
+        table.insert("env".into(), toml::Value::String(env.to_owned()));
     }
+    let mut c: MappoConfig = crate::config::with_sets(table, sets, &name)?;
     match algo {
         Algo::Mappo => c.lagrangian = None,
         Algo::MappoL => anyhow::ensure!(

@@ -149,22 +149,29 @@ impl MappoConfig {
             self.envs > 0 && self.rollout_steps > 0 && self.hidden > 0,
             "envs, rollout_steps and hidden must be > 0"
         );
+        let steps = self
+            .envs
+            .checked_mul(self.rollout_steps)
+            .ok_or_else(|| anyhow::anyhow!("envs * rollout_steps overflows"))?;
         anyhow::ensure!(
-            p.epochs > 0 && p.minibatches > 0 && p.minibatches <= self.envs * self.rollout_steps,
-            "ppo.epochs must be > 0 and ppo.minibatches in 1..=envs * rollout_steps ({})",
-            self.envs * self.rollout_steps
+            p.epochs > 0 && p.minibatches > 0 && p.minibatches <= steps,
+            "ppo.epochs must be > 0 and ppo.minibatches in 1..=envs * rollout_steps ({steps})"
         );
+        let positive = |x: f64| x.is_finite() && x > 0.0;
         anyhow::ensure!(
-            p.clip > 0.0 && p.value_clip > 0.0 && p.actor_lr > 0.0 && p.critic_lr > 0.0,
-            "ppo.clip, ppo.value_clip, ppo.actor_lr and ppo.critic_lr must be > 0"
+            positive(p.clip)
+                && positive(p.value_clip)
+                && positive(p.actor_lr)
+                && positive(p.critic_lr),
+            "ppo.clip, ppo.value_clip, ppo.actor_lr and ppo.critic_lr must be finite and > 0"
         );
         anyhow::ensure!(
             unit(p.gamma) && unit(p.gae_lambda),
             "ppo.gamma and ppo.gae_lambda must be in [0, 1]"
         );
         anyhow::ensure!(
-            p.max_grad_norm > 0.0 && p.target_kl.is_none_or(|t| t > 0.0),
-            "ppo.max_grad_norm and ppo.target_kl must be > 0"
+            positive(p.max_grad_norm) && p.target_kl.is_none_or(positive),
+            "ppo.max_grad_norm and ppo.target_kl must be finite and > 0"
         );
         let budgets = self.lagrangian.iter().flat_map(|l| l.budget.iter());
         if let Some((k, v)) = budgets

@@ -159,7 +159,13 @@ impl MlpActor {
         self.net
             .forward_tape(&mut tape.mlp, &mut tape.log_probs)
             .map_err(model_error)?;
-        categorical::log_softmax(&mut tape.log_probs, avail, self.n_actions)
+        let softmax = categorical::log_softmax(&mut tape.log_probs, avail, self.n_actions);
+        if softmax.is_err() {
+            // Half-normalised rows are nothing to choose from or go back through.
+            tape.mlp.forget();
+            tape.log_probs.clear();
+        }
+        softmax
     }
 
     /// Chooses an action per row of the last [`forward`](Self::forward), writing the actions

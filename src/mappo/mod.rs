@@ -342,7 +342,9 @@ pub fn train_mappo_on(
 
         // 4. Greedy evaluation.
         if env_steps >= next_eval || env_steps >= config.total_env_steps {
-            next_eval = next_eval.saturating_add(config.eval.every_steps.max(1));
+            // The next multiple of `every_steps` after now (a rollout may span several).
+            let every = config.eval.every_steps.max(1);
+            next_eval = (env_steps / every).saturating_add(1).saturating_mul(every);
             // `eval.episodes = 0` turns evaluation off; the checkpoint is still saved.
             if config.eval.episodes > 0 {
                 let eval = evaluate_greedy(&learner.actor, config, make_env, &constrained)?;

@@ -554,18 +554,22 @@ fn check_mlp_against_reference(
     // Forward in f64, keeping each layer's input magnitude.
     let (mut a, mut mag) = (x64.clone(), abs(&x64));
     let mut input_mags = Vec::new();
+    // The forward's own chain so far: each layer's product and bias.
+    let mut forward_n = 0;
     for (l, (w, b)) in vars64.iter().enumerate() {
         let z = reference::linear(&a, w.as_tensor(), b.as_tensor()).unwrap();
         let z_mag = linear_forward_magnitude(&mag, w.as_tensor(), b.as_tensor());
         input_mags.push(mag.clone());
+        forward_n += w.dim(1).unwrap() + 1;
         if l + 1 < vars64.len() {
             let on = &fused.on[l];
             // Where the fused ReLU and the exact one disagree, the pre-activation is within
-            // its bound of 0.
+            // the forward's bound of 0.
+            let gamma_z = Tolerance { n: forward_n }.gamma();
             let exact_on = z.gt(0.0).unwrap().to_dtype(DType::F64).unwrap();
             let differ = (on - &exact_on).unwrap().abs().unwrap();
             let outside = (differ
-                * (abs(&z) - (&z_mag * gamma).unwrap())
+                * (abs(&z) - (&z_mag * gamma_z).unwrap())
                     .unwrap()
                     .relu()
                     .unwrap())
@@ -579,13 +583,14 @@ fn check_mlp_against_reference(
                 "layer {l}: a ReLU off the exact one beyond rounding"
             );
             a = (z * on).unwrap();
-            mag = z_mag;
         } else {
             a = z;
         }
+        mag = z_mag;
     }
     let yp = a;
-    let ratio = bound_ratio(yf, &yp, &abs(&yp).max_all().unwrap(), gamma);
+    // Each output against its own magnitude (the last layer's, from its inputs').
+    let ratio = bound_ratio(yf, &yp, &mag, gamma);
     report_ratio("values", ratio);
     prop_assert!(ratio <= 1.0, "values: {ratio} times the bound");
     let grads = (&yp * &r64).unwrap().sum_all().unwrap().backward().unwrap();

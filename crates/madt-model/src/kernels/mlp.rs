@@ -113,6 +113,9 @@ impl MlpTape {
     /// Hidden layer `layer`'s outputs (after the ReLU) of the last forward, `[rows, width]`
     /// (empty for a layer the network does not have).
     pub fn hidden(&self, layer: usize) -> Vec<f32> {
+        if self.dims.is_empty() {
+            return Vec::new();
+        }
         self.chunks
             .iter()
             .filter_map(|c| c.get(layer))
@@ -121,8 +124,9 @@ impl MlpTape {
             .collect()
     }
 
-    /// No forward to go back through.
-    fn forget(&mut self) {
+    /// No forward to go back through: [`FusedMlp::backward`] refuses the tape until the next
+    /// forward (for a caller whose own step after the forward failed).
+    pub fn forget(&mut self) {
         self.rows = 0;
         self.dims.clear();
     }
@@ -375,9 +379,10 @@ impl FusedMlp {
     }
 }
 
+/// `max(0, y)` that keeps a NaN (`f32::max` would turn it into 0 and hide a diverged layer).
 fn relu(y: &mut [f32]) {
     for v in y {
-        *v = v.max(0.0);
+        *v = if *v < 0.0 { 0.0 } else { *v };
     }
 }
 
