@@ -1,5 +1,6 @@
-//! MAPPO on an environment defined here, through the trainer's env factory: it learns a game
-//! with a known optimum, and the same seed gives the same run on one and on two threads.
+//! MAPPO on environments defined here, through the trainer's env factory: it learns a
+//! discrete and a continuous game with known optima, PPO's ratio starts at 1 on every update,
+//! and the same seed gives the same run on one and on two threads.
 
 use madt_envs::seed::SplitMix64;
 use madt_envs::{
@@ -92,8 +93,12 @@ impl MultiAgentEnv for CueGame {
 }
 
 fn config(out: &std::path::Path, extra: &str) -> MappoConfig {
+    config_for("test:cue-game", out, extra)
+}
+
+fn config_for(env: &str, out: &std::path::Path, extra: &str) -> MappoConfig {
     let text = format!(
-        "env = \"test:cue-game\"\nout = \"{}\"\nseed = 3\ntotal_env_steps = 12800\nenvs = 8\n\
+        "env = \"{env}\"\nout = \"{}\"\nseed = 3\ntotal_env_steps = 12800\nenvs = 8\n\
          rollout_steps = 32\nhidden = 32\n[ppo]\nepochs = 4\nminibatches = 2\n\
          entropy_coef = 0.01\nactor_lr = 0.003\ncritic_lr = 0.003\n\
          [eval]\nevery_steps = 6400\nepisodes = 16\n{extra}",
@@ -126,6 +131,128 @@ fn mappo_learns_a_cue_game_defined_here() {
     let actor =
         so2_madt::mappo::load_actor(&dir.path().join("checkpoint"), CueGame::new().spec()).unwrap();
     assert_eq!(actor.dims(), (2, 3, 4));
+    assert_ratio_one(dir.path());
+}
+
+/// Every update's first minibatch recomputes the log-probabilities the rollout recorded.
+fn assert_ratio_one(run: &std::path::Path) {
+    let text = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
+    let mut updates = 0;
+    for line in text.lines() {
+        let v: serde_json::Value = serde_json::from_str(line).unwrap();
+        if v["kind"] == "train" {
+            let e = v["first_ratio_error"].as_f64().unwrap();
+            assert!(
+                e < 1e-5,
+                "PPO's ratio is off 1 by {e} at {}",
+                v["env_steps"]
+            );
+            updates += 1;
+        }
+    }
+    assert!(updates > 0);
+}
+
+/// A continuous game: a cue `c` in `{-0.5, 0.5}` is shown to both agents; agent 0 should
+/// play `c` and agent 1 `-c` (one action dimension each, box `[-1, 1]`); the team gets
+/// `1 - (a0 - c)^2 - (a1 + c)^2` a step, 1 at the optimum, about -1.6 for the starting
+/// policy (means 0, std 1, clipped). Episodes are truncated after 8 steps.
+struct MirrorGame {
+    spec: EnvSpec,
+    stats: EpisodeStats,
+    rng: SplitMix64,
+    cue: f32,
+    t: usize,
+}
+
+impl MirrorGame {
+    fn new() -> Self {
+        let space = ActionSpace::Continuous {
+            dim: 1,
+            low: -1.0,
+            high: 1.0,
+        };
+        Self {
+            spec: EnvSpec {
+                id: "test:mirror-game".into(),
+                obs_dims: vec![1, 1],
+                state_dim: 1,
+                action_spaces: vec![space; 2],
+                safety_kinds: vec!["miss".into()],
+                episode_limit: STEPS,
+            },
+            stats: EpisodeStats::new(1),
+            rng: SplitMix64::new(0),
+            cue: 0.0,
+            t: 0,
+        }
+    }
+
+    fn observe(&mut self, out: &mut StepBuffers) {
+        self.cue = if self.rng.below(2) == 0 { -0.5 } else { 0.5 };
+        out.obs.fill(self.cue);
+        out.state.fill(self.cue);
+        self.stats.write(&mut out.info);
+    }
+}
+
+impl MultiAgentEnv for MirrorGame {
+    fn spec(&self) -> &EnvSpec {
+        &self.spec
+    }
+
+    fn reset(&mut self, seed: u64, out: &mut StepBuffers) -> madt_envs::Result<()> {
+        out.check(&self.spec)?;
+        self.rng = SplitMix64::new(seed);
+        self.t = 0;
+        self.stats.reset();
+        out.reward = 0.0;
+        out.violations.fill(0.0);
+        out.terminated = false;
+        out.truncated = false;
+        self.observe(out);
+        Ok(())
+    }
+
+    fn step(&mut self, actions: Actions<'_>, out: &mut StepBuffers) -> madt_envs::Result<()> {
+        madt_envs::check_continuous_actions(&self.spec, actions)?;
+        let Actions::Continuous(a) = actions else {
+            unreachable!("checked above")
+        };
+        let miss = (a[0] - self.cue).powi(2) + (a[1] + self.cue).powi(2);
+        self.t += 1;
+        out.reward = 1.0 - miss;
+        out.violations[0] = miss;
+        out.terminated = false;
+        out.truncated = self.t >= STEPS;
+        self.stats.record(out.reward, &out.violations);
+        self.observe(out);
+        Ok(())
+    }
+}
+
+#[test]
+fn mappo_learns_a_continuous_game_defined_here() {
+    let dir = tempfile::tempdir().unwrap();
+    let c = MappoConfig {
+        total_env_steps: 25_600,
+        ..config_for("test:mirror-game", dir.path(), "")
+    };
+    let make = || -> anyhow::Result<Box<dyn MultiAgentEnv>> { Ok(Box::new(MirrorGame::new())) };
+    let summary = train_mappo_on(&c, &make, &indicatif::ProgressBar::hidden()).unwrap();
+    let eval = summary.eval.expect("a final evaluation");
+    assert!(
+        eval.return_mean >= 0.9 * STEPS as f64,
+        "greedy return {} after {} env steps",
+        eval.return_mean,
+        summary.env_steps
+    );
+    assert_ratio_one(dir.path());
+    // The checkpoint's actor is a Gaussian one: not a categorical actor for `collect`.
+    assert!(
+        so2_madt::mappo::load_actor(&dir.path().join("checkpoint"), MirrorGame::new().spec())
+            .is_err()
+    );
 }
 
 /// Everything a run writes but its wall times and its directory: the metrics lines without

@@ -27,7 +27,7 @@ pub(super) fn save(
     env_steps: u64,
 ) -> anyhow::Result<()> {
     crate::run_dir::replace_dir(dir, |tmp| {
-        learner.actor.save(&tmp.join(ACTOR_WEIGHTS))?;
+        learner.policy.save(&tmp.join(ACTOR_WEIGHTS))?;
         for (c, critic) in learner.critics.iter().enumerate() {
             critic.save(&tmp.join(critic_weights(c)))?;
         }

@@ -14,14 +14,25 @@ use madt_ppo::{Acted, ActionMode, Actor, Critic, Evaluated, PolicyBatch, PpoErro
 
 /// He initialisation `N(0, 2 / fan_in)` for the hidden layers and `N(0, gain^2 / fan_in)` for
 /// the output layer (0.01 starts a policy near uniform; 1 for a critic), zero biases.
-fn init(net: &mut FusedMlp, seed: u64, gain: f64) {
+pub(super) fn init(net: &mut FusedMlp, seed: u64, gain: f64) {
     let last = net.n_layers() - 1;
     net.init(seed, |l, fan_in| he_std(l == last, fan_in, gain));
 }
 
-/// Writes `net`'s parameters as `l{i}.weight` `[out, in]` and `l{i}.bias` `[out]` tensors.
-fn save_net(net: &FusedMlp, path: &Path) -> anyhow::Result<()> {
+/// Writes `net`'s parameters as `l{i}.weight` `[out, in]` and `l{i}.bias` `[out]` tensors, and
+/// each of `extras` (a named vector) beside them.
+pub(super) fn save_net(
+    net: &FusedMlp,
+    extras: &[(&str, &[f32])],
+    path: &Path,
+) -> anyhow::Result<()> {
     let mut tensors = HashMap::new();
+    for (name, values) in extras {
+        tensors.insert(
+            (*name).to_owned(),
+            Tensor::from_slice(values, values.len(), &Device::Cpu)?,
+        );
+    }
     for l in 0..net.n_layers() {
         let (w, b) = net.layer_ranges(l);
         let (fan_in, out) = (net.dims()[l], net.dims()[l + 1]);
@@ -39,18 +50,35 @@ fn save_net(net: &FusedMlp, path: &Path) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Reads what [`save_net`] wrote into `net`, refusing a missing, extra or mis-shaped tensor.
-fn load_net(net: &mut FusedMlp, path: &Path) -> anyhow::Result<()> {
+/// Reads what [`save_net`] wrote into `net` and `extras` (each sized as it must be), refusing
+/// a missing, extra or mis-shaped tensor.
+pub(super) fn load_net(
+    net: &mut FusedMlp,
+    extras: &mut [(&str, &mut [f32])],
+    path: &Path,
+) -> anyhow::Result<()> {
     let tensors = candle_core::safetensors::load(path, &Device::Cpu)
         .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
     anyhow::ensure!(
-        tensors.len() == 2 * net.n_layers(),
-        "{}: {} tensors, an MLP of {} layers has {}",
+        tensors.len() == 2 * net.n_layers() + extras.len(),
+        "{}: {} tensors, the network has {}",
         path.display(),
         tensors.len(),
-        net.n_layers(),
-        2 * net.n_layers()
+        2 * net.n_layers() + extras.len()
     );
+    for (name, slot) in extras.iter_mut() {
+        let t = tensors
+            .get(*name)
+            .ok_or_else(|| anyhow::anyhow!("{}: no tensor `{name}`", path.display()))?;
+        anyhow::ensure!(
+            t.dims() == [slot.len()],
+            "{}: `{name}` is {:?}, the network needs [{}]",
+            path.display(),
+            t.dims(),
+            slot.len()
+        );
+        slot.copy_from_slice(&t.to_dtype(candle_core::DType::F32)?.to_vec1::<f32>()?);
+    }
     for l in 0..net.n_layers() {
         let (wr, br) = net.layer_ranges(l);
         let (fan_in, out) = (net.dims()[l], net.dims()[l + 1]);
@@ -75,6 +103,30 @@ fn load_net(net: &mut FusedMlp, path: &Path) -> anyhow::Result<()> {
         }
     }
     Ok(())
+}
+
+/// The shared actors' input rows, each agent's observation then its one-hot id, from `obs`
+/// `[B, N, obs_dim]`; returns the rows (`B N`).
+pub(super) fn agent_inputs(
+    obs: &[f32],
+    n: usize,
+    o: usize,
+    inputs: &mut Vec<f32>,
+) -> madt_ppo::Result<usize> {
+    if n * o == 0 || !obs.len().is_multiple_of(n * o) {
+        return Err(PpoError::Input {
+            name: "obs",
+            message: format!("{} values are not rows of {n} agents x {o}", obs.len()),
+        });
+    }
+    let rows = obs.len() / o;
+    inputs.clear();
+    inputs.reserve(rows * (o + n));
+    for (r, row) in obs.chunks_exact(o).enumerate() {
+        inputs.extend_from_slice(row);
+        inputs.extend((0..n).map(|j| f32::from(u8::from(j == r % n))));
+    }
+    Ok(rows)
 }
 
 /// The shared actor: `obs ++ one_hot(agent) -> hidden -> hidden -> logits` (discrete actions).
@@ -141,20 +193,7 @@ impl MlpActor {
         tape: &mut ActorTape,
     ) -> madt_ppo::Result<()> {
         let (n, o) = (self.n_agents, self.obs_dim);
-        if n * o == 0 || !obs.len().is_multiple_of(n * o) {
-            return Err(PpoError::Input {
-                name: "obs",
-                message: format!("{} values are not rows of {n} agents x {o}", obs.len()),
-            });
-        }
-        let rows = obs.len() / o;
-        let inputs = tape.mlp.input_mut();
-        inputs.clear();
-        inputs.reserve(rows * (o + n));
-        for (r, row) in obs.chunks_exact(o).enumerate() {
-            inputs.extend_from_slice(row);
-            inputs.extend((0..n).map(|j| f32::from(u8::from(j == r % n))));
-        }
+        let rows = agent_inputs(obs, n, o, tape.mlp.input_mut())?;
         tape.log_probs.resize(rows * self.n_actions, 0.0);
         self.net
             .forward_tape(&mut tape.mlp, &mut tape.log_probs)
@@ -236,12 +275,12 @@ impl MlpActor {
 
     /// Writes the weights (`l{i}.weight`, `l{i}.bias`).
     pub fn save(&self, path: &Path) -> anyhow::Result<()> {
-        save_net(&self.net, path)
+        save_net(&self.net, &[], path)
     }
 
     /// Reads weights [`save`](Self::save) wrote (or a candle `VarMap` of the same names).
     pub fn load(&mut self, path: &Path) -> anyhow::Result<()> {
-        load_net(&mut self.net, path)
+        load_net(&mut self.net, &mut [], path)
     }
 
     fn slices(batch: &PolicyBatch<'_>) -> madt_ppo::Result<(Vec<f32>, Option<Vec<u8>>)> {
@@ -269,7 +308,7 @@ impl MlpActor {
     }
 }
 
-fn model_error(e: madt_model::ModelError) -> PpoError {
+pub(super) fn model_error(e: madt_model::ModelError) -> PpoError {
     PpoError::Input {
         name: "network",
         message: e.to_string(),
@@ -359,12 +398,12 @@ impl MlpCritic {
 
     /// Writes the weights.
     pub fn save(&self, path: &Path) -> anyhow::Result<()> {
-        save_net(&self.net, path)
+        save_net(&self.net, &[], path)
     }
 
     /// Reads weights [`save`](Self::save) wrote.
     pub fn load(&mut self, path: &Path) -> anyhow::Result<()> {
-        load_net(&mut self.net, path)
+        load_net(&mut self.net, &mut [], path)
     }
 }
 

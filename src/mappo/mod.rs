@@ -6,6 +6,7 @@
 
 mod checkpoint;
 mod config;
+mod gaussian;
 mod mlp;
 mod rollout;
 mod update;
@@ -15,7 +16,7 @@ use std::time::Instant;
 
 use anyhow::{Context, bail};
 use madt_envs::seed::derive_seed;
-use madt_envs::{Actions, MultiAgentEnv, VecEnv};
+use madt_envs::{ActionSpace, Actions, EnvSpec, MultiAgentEnv, VecEnv};
 use madt_model::kernels::MlpTape;
 use madt_model::{AdamWConfig, FlatAdamW};
 use madt_ppo::{
@@ -30,6 +31,7 @@ use rollout::within;
 
 pub use checkpoint::load_actor;
 pub use config::{LagrangianSection, MappoConfig, OnlineEvalSection, PpoSection};
+pub use gaussian::{GaussianActor, GaussianTape, gaussian_actor};
 pub use mlp::{ActorTape, MlpActor, MlpCritic, mlp_actor, mlp_critic};
 
 /// An environment maker: the trainers run on any [`MultiAgentEnv`] through one.
@@ -68,6 +70,10 @@ pub struct OnlineMetrics {
     /// The entropy coefficient the update used (train lines).
     #[serde(default)]
     pub entropy_coef: f64,
+    /// `max |rho - 1|` on the update's first minibatch before any step (train lines): 0 to
+    /// rounding when the update recomputes the log-probabilities the rollout recorded.
+    #[serde(default)]
+    pub first_ratio_error: f64,
 }
 
 fn line(
@@ -92,15 +98,85 @@ fn line(
         entropy: 0.0,
         active_entropy: 0.0,
         entropy_coef: 0.0,
+        first_ratio_error: 0.0,
+    }
+}
+
+/// MAPPO's actor: categorical on discrete action spaces, Gaussian on continuous ones.
+#[derive(Debug, Clone)]
+pub enum Policy {
+    /// Masked categorical over `n_actions`.
+    Categorical(MlpActor),
+    /// Diagonal Gaussian, actions clipped to the box for the environment.
+    Gaussian(GaussianActor),
+}
+
+impl Policy {
+    /// The actor for `spec`'s action spaces: every agent's the same (discrete with one `n`, or
+    /// one box of one size).
+    pub fn for_spec(spec: &EnvSpec, hidden: usize, seed: u64) -> anyhow::Result<Self> {
+        let (n, o) = (spec.n_agents(), spec.obs_dim());
+        if let Some(n_actions) = spec.n_actions() {
+            return Ok(Policy::Categorical(mlp_actor(
+                n, o, n_actions, hidden, seed,
+            )?));
+        }
+        let ActionSpace::Continuous { dim, low, high } = spec.action_spaces[0] else {
+            bail!(
+                "{}: agent 0's action space is neither discrete nor a box",
+                spec.id
+            );
+        };
+        anyhow::ensure!(
+            spec.action_spaces
+                .iter()
+                .all(|a| *a == ActionSpace::Continuous { dim, low, high }),
+            "{}: the shared actor needs every agent's action box to be the same ({:?})",
+            spec.id,
+            spec.action_spaces
+        );
+        Ok(Policy::Gaussian(gaussian_actor(
+            n,
+            o,
+            dim,
+            (low, high),
+            hidden,
+            seed,
+        )?))
+    }
+
+    /// Parameters in all.
+    fn n_params(&self) -> usize {
+        match self {
+            Policy::Categorical(a) => a.net().n_params(),
+            Policy::Gaussian(a) => a.n_params(),
+        }
+    }
+
+    /// Continuous action dimensions per agent (0 for discrete).
+    fn act_dim(&self) -> usize {
+        match self {
+            Policy::Categorical(_) => 0,
+            Policy::Gaussian(a) => a.dims().2,
+        }
+    }
+
+    fn save(&self, path: &std::path::Path) -> anyhow::Result<()> {
+        match self {
+            Policy::Categorical(a) => a.save(path),
+            Policy::Gaussian(a) => a.save(path),
+        }
     }
 }
 
 /// The networks, their optimisers and the buffers their forward and backward reuse.
 pub(crate) struct Learner {
-    actor: MlpActor,
+    policy: Policy,
     actor_opt: FlatAdamW,
     actor_tape: ActorTape,
+    gaussian_tape: GaussianTape,
     actor_grads: Vec<f32>,
+    log_std_grads: Vec<f32>,
     /// The reward critic, then one cost critic per constrained kind.
     critics: Vec<MlpCritic>,
     critic_opts: Vec<FlatAdamW>,
@@ -111,14 +187,7 @@ pub(crate) struct Learner {
 }
 
 impl Learner {
-    fn new(
-        config: &MappoConfig,
-        n: usize,
-        o: usize,
-        n_actions: usize,
-        sd: usize,
-        k: usize,
-    ) -> anyhow::Result<Self> {
+    fn new(config: &MappoConfig, spec: &EnvSpec, k: usize) -> anyhow::Result<Self> {
         let adam = AdamWConfig {
             weight_decay: 0.0,
             max_grad_norm: Some(config.ppo.max_grad_norm),
@@ -126,26 +195,27 @@ impl Learner {
             eps: 1e-5,
             ..AdamWConfig::default()
         };
-        let actor = mlp_actor(
-            n,
-            o,
-            n_actions,
-            config.hidden,
-            derive_seed(config.seed, 0xAC, 0),
-        )?;
+        let policy = Policy::for_spec(spec, config.hidden, derive_seed(config.seed, 0xAC, 0))?;
         let critics = (0..=k)
-            .map(|c| mlp_critic(sd, config.hidden, derive_seed(config.seed, 0xC1, c as u64)))
+            .map(|c| {
+                mlp_critic(
+                    spec.state_dim,
+                    config.hidden,
+                    derive_seed(config.seed, 0xC1, c as u64),
+                )
+            })
             .collect::<anyhow::Result<Vec<_>>>()?;
-        let opt = |net: &madt_model::kernels::FusedMlp| {
-            FlatAdamW::new(net.n_params(), Vec::new(), adam.clone())
-        };
+        let opt = |n: usize| FlatAdamW::new(n, Vec::new(), adam.clone());
+        let net_params = policy.n_params() - policy.act_dim();
         Ok(Self {
-            actor_opt: opt(actor.net())?,
-            actor_grads: vec![0.0; actor.net().n_params()],
+            actor_opt: opt(policy.n_params())?,
+            actor_grads: vec![0.0; net_params],
+            log_std_grads: vec![0.0; policy.act_dim()],
             actor_tape: ActorTape::default(),
+            gaussian_tape: GaussianTape::default(),
             critic_opts: critics
                 .iter()
-                .map(|c| opt(c.net()))
+                .map(|c| opt(c.net().n_params()))
                 .collect::<Result<_, _>>()?,
             critic_grads: critics
                 .iter()
@@ -154,7 +224,7 @@ impl Learner {
             critic_tape: MlpTape::default(),
             critic_out: Vec::new(),
             norms: vec![ValueNorm::default(); k + 1],
-            actor,
+            policy,
             critics,
         })
     }
@@ -225,9 +295,7 @@ pub fn train_mappo_on(
         spec.id,
         config.env
     );
-    let n_actions = spec
-        .n_actions()
-        .context("MAPPO's actor here is categorical: the env needs discrete actions")?;
+    let n_actions = spec.n_actions().unwrap_or(0);
     let (n, o, sd) = (spec.n_agents(), spec.obs_dim(), spec.state_dim);
     // Constrained kinds, in the env's order.
     let constrained: Vec<(usize, f32)> = match &config.lagrangian {
@@ -257,7 +325,7 @@ pub fn train_mappo_on(
         None => Vec::new(),
     };
     let k = constrained.len();
-    let mut learner = Learner::new(config, n, o, n_actions, sd, k)?;
+    let mut learner = Learner::new(config, &spec, k)?;
 
     std::fs::create_dir_all(&config.out)?;
     std::fs::write(
@@ -272,6 +340,7 @@ pub fn train_mappo_on(
         obs_dim: o,
         critic_dim: sd,
         n_actions,
+        act_dim: learner.policy.act_dim(),
         n_costs: k,
     });
     let mut minibatch = update::Minibatch::default();
@@ -336,6 +405,7 @@ pub fn train_mappo_on(
             line.entropy = stats.entropy;
             line.active_entropy = stats.active_entropy;
             line.entropy_coef = entropy_coef.value();
+            line.first_ratio_error = stats.first_ratio_error;
             writeln!(metrics, "{}", serde_json::to_string(&line)?)?;
         }
         entropy_coef.update(stats.active_entropy);
@@ -347,7 +417,7 @@ pub fn train_mappo_on(
             next_eval = (env_steps / every).saturating_add(1).saturating_mul(every);
             // `eval.episodes = 0` turns evaluation off; the checkpoint is still saved.
             if config.eval.episodes > 0 {
-                let eval = evaluate_greedy(&learner.actor, config, make_env, &constrained)?;
+                let eval = evaluate_greedy(&learner.policy, config, make_env, &constrained)?;
                 let line = line(
                     &eval,
                     "eval",
@@ -383,7 +453,7 @@ pub fn train_mappo_on(
 }
 
 fn evaluate_greedy(
-    actor: &MlpActor,
+    policy: &Policy,
     config: &MappoConfig,
     make_env: EnvFactory<'_>,
     constrained: &[(usize, f32)],
@@ -409,9 +479,11 @@ fn evaluate_greedy(
     let mut count = vec![0usize; e];
     let mut done = EpisodeTally::default();
     let mut rng = rand::rngs::StdRng::seed_from_u64(0);
-    let mut tape = ActorTape::default();
+    let (mut tape, mut gaussian_tape) = (ActorTape::default(), GaussianTape::default());
     let (mut obs, mut avail) = (Vec::with_capacity(e * n * o), Vec::with_capacity(e * n * a));
+    let d = policy.act_dim();
     let (mut actions, mut log_probs) = (vec![0u32; e * n], vec![0f32; e * n]);
+    let (mut means, mut clipped) = (vec![0f32; e * n * d], vec![0f32; e * n * d]);
     while count.iter().zip(&quota).any(|(c, q)| c < q) {
         obs.clear();
         avail.clear();
@@ -419,15 +491,31 @@ fn evaluate_greedy(
             obs.extend_from_slice(&vec.buffers(i).obs);
             avail.extend_from_slice(&vec.buffers(i).avail);
         }
-        actor.forward(&obs, Some(&avail), &mut tape)?;
-        actor.choose(
-            &tape,
-            ActionMode::Greedy,
-            &mut rng,
-            &mut actions,
-            &mut log_probs,
-        )?;
-        vec.step(Actions::Discrete(&actions))?;
+        match policy {
+            Policy::Categorical(actor) => {
+                actor.forward(&obs, Some(&avail), &mut tape)?;
+                actor.choose(
+                    &tape,
+                    ActionMode::Greedy,
+                    &mut rng,
+                    &mut actions,
+                    &mut log_probs,
+                )?;
+                vec.step(Actions::Discrete(&actions))?;
+            }
+            Policy::Gaussian(actor) => {
+                actor.forward(&obs, &mut gaussian_tape)?;
+                actor.choose(
+                    &gaussian_tape,
+                    ActionMode::Greedy,
+                    &mut rng,
+                    &mut means,
+                    &mut log_probs,
+                )?;
+                actor.clip(&means, &mut clipped);
+                vec.step(Actions::Continuous(&clipped))?;
+            }
+        }
         for i in 0..e {
             if let Some(t) = vec.terminal(i)
                 && count[i] < quota[i]
@@ -455,7 +543,7 @@ mod tests {
         .unwrap();
         let mut results = Vec::new();
         for seed in [1, 2] {
-            let actor = mlp_actor(3, 30, 9, 16, seed).unwrap();
+            let actor = Policy::Categorical(mlp_actor(3, 30, 9, 16, seed).unwrap());
             let make = || Ok(madt_envs::make_env("smac:3m")?);
             let e = evaluate_greedy(&actor, &config, &make, &[]).unwrap();
             results.push((e.episodes(), e.return_mean()));
@@ -482,7 +570,7 @@ mod tests {
             let spec = vec.spec().clone();
             let k = usize::from(lagrangian);
             let (n, o, a, sd) = (3, spec.obs_dim(), spec.n_actions().unwrap(), spec.state_dim);
-            let mut learner = Learner::new(&config, n, o, a, sd, k).unwrap();
+            let mut learner = Learner::new(&config, &spec, k).unwrap();
             let mut rollout = Rollout::new(RolloutDims {
                 steps: 40,
                 envs: 3,
@@ -490,6 +578,7 @@ mod tests {
                 obs_dim: o,
                 critic_dim: sd,
                 n_actions: a,
+                act_dim: 0,
                 n_costs: k,
             });
             let constrained: Vec<(usize, f32)> = (0..k).map(|j| (j, 1.0)).collect();

@@ -5,7 +5,7 @@
 use madt_envs::{Actions, MultiAgentEnv, VecEnv};
 use madt_ppo::{ActionMode, Rollout};
 
-use super::Learner;
+use super::{Learner, Policy};
 use crate::evaluate::EpisodeTally;
 
 /// The constrained safety kinds, in the env's order, with their episode-cost budgets.
@@ -38,7 +38,7 @@ pub(super) fn collect<E: MultiAgentEnv>(
     );
     let mut finished = EpisodeTally::default();
     let mut next_state = vec![0f32; e * sd];
-    let (mut values, mut next) = (Vec::new(), Vec::new());
+    let (mut values, mut next, mut clipped) = (Vec::new(), Vec::new(), Vec::new());
     for t in 0..d.steps {
         let base = t * e;
         for i in 0..e {
@@ -48,23 +48,55 @@ pub(super) fn collect<E: MultiAgentEnv>(
             rollout.avail[(base + i) * n * na..(base + i + 1) * n * na].copy_from_slice(&b.avail);
         }
         let agents = base * n..(base + e) * n;
-        learner.actor.forward(
-            &rollout.obs[agents.start * o..agents.end * o],
-            Some(&rollout.avail[agents.start * na..agents.end * na]),
-            &mut learner.actor_tape,
-        )?;
-        learner.actor.choose(
-            &learner.actor_tape,
-            ActionMode::Sample,
-            rng,
-            &mut rollout.actions[agents.clone()],
-            &mut rollout.log_probs[agents.clone()],
-        )?;
+        let ad = d.act_dim;
+        let Learner {
+            policy,
+            actor_tape,
+            gaussian_tape,
+            ..
+        } = &mut *learner;
+        match policy {
+            Policy::Categorical(actor) => {
+                actor.forward(
+                    &rollout.obs[agents.start * o..agents.end * o],
+                    Some(&rollout.avail[agents.start * na..agents.end * na]),
+                    actor_tape,
+                )?;
+                actor.choose(
+                    actor_tape,
+                    ActionMode::Sample,
+                    rng,
+                    &mut rollout.actions[agents.clone()],
+                    &mut rollout.log_probs[agents.clone()],
+                )?;
+            }
+            Policy::Gaussian(actor) => {
+                actor.forward(
+                    &rollout.obs[agents.start * o..agents.end * o],
+                    gaussian_tape,
+                )?;
+                actor.choose(
+                    gaussian_tape,
+                    ActionMode::Sample,
+                    rng,
+                    &mut rollout.continuous_actions[agents.start * ad..agents.end * ad],
+                    &mut rollout.log_probs[agents.clone()],
+                )?;
+                clipped.resize(e * n * ad, 0.0);
+                actor.clip(
+                    &rollout.continuous_actions[agents.start * ad..agents.end * ad],
+                    &mut clipped,
+                );
+            }
+        }
         learner.values(
             &rollout.critic_input[base * sd..(base + e) * sd],
             &mut values,
         )?;
-        vec.step(Actions::Discrete(&rollout.actions[agents]))?;
+        match learner.policy {
+            Policy::Categorical(_) => vec.step(Actions::Discrete(&rollout.actions[agents]))?,
+            Policy::Gaussian(_) => vec.step(Actions::Continuous(&clipped))?,
+        }
         // The state after each step: the final state when the episode ended (bootstrap on
         // truncation), else the next one.
         for i in 0..e {

@@ -8,7 +8,7 @@ use madt_ppo::{
 };
 use rand::RngCore;
 
-use super::{Learner, PpoSection};
+use super::{Learner, Policy, PpoSection};
 
 /// What an update measured.
 #[derive(Debug, Clone, Copy, Default)]
@@ -30,6 +30,7 @@ pub(super) struct Minibatch {
     obs: Vec<f32>,
     avail: Vec<u8>,
     actions: Vec<u32>,
+    continuous_actions: Vec<f32>,
     old_log_probs: Vec<f32>,
     advantages: Vec<f32>,
     states: Vec<f32>,
@@ -88,7 +89,17 @@ pub(super) fn update(
             let m = idx.len();
             gather(&mut mb.obs, &rollout.obs, &idx, n * o);
             gather(&mut mb.avail, &rollout.avail, &idx, n * na);
-            gather(&mut mb.actions, &rollout.actions, &idx, n);
+            let ad = d.act_dim;
+            if ad == 0 {
+                gather(&mut mb.actions, &rollout.actions, &idx, n);
+            } else {
+                gather(
+                    &mut mb.continuous_actions,
+                    &rollout.continuous_actions,
+                    &idx,
+                    n * ad,
+                );
+            }
             gather(&mut mb.old_log_probs, &rollout.log_probs, &idx, n);
             gather(&mut mb.states, &rollout.critic_input, &idx, sd);
             mb.advantages.clear();
@@ -98,28 +109,45 @@ pub(super) fn update(
             );
 
             // Actor.
-            learner
-                .actor
-                .forward(&mb.obs, Some(&mb.avail), &mut learner.actor_tape)?;
-            let lp = &learner.actor_tape.log_probs;
             mb.log_probs.clear();
             mb.entropy.clear();
-            for (row, &a) in lp.chunks_exact(na).zip(&mb.actions) {
-                mb.log_probs.push(row[a as usize]);
-                mb.entropy.push(categorical::entropy(row));
+            match &learner.policy {
+                Policy::Categorical(actor) => {
+                    actor.forward(&mb.obs, Some(&mb.avail), &mut learner.actor_tape)?;
+                    let lp = &learner.actor_tape.log_probs;
+                    for (row, &a) in lp.chunks_exact(na).zip(&mb.actions) {
+                        mb.log_probs.push(row[a as usize]);
+                        mb.entropy.push(categorical::entropy(row));
+                    }
+                }
+                Policy::Gaussian(actor) => {
+                    actor.forward(&mb.obs, &mut learner.gaussian_tape)?;
+                    let h = actor.log_probs(
+                        &learner.gaussian_tape,
+                        &mb.continuous_actions,
+                        &mut mb.log_probs,
+                    );
+                    mb.entropy.resize(mb.log_probs.len(), h);
+                }
             }
             if first {
                 first = false;
                 let rows = mb.entropy.len().max(1) as f64;
                 stats.entropy = mb.entropy.iter().map(|h| f64::from(*h)).sum::<f64>() / rows;
-                let (mut sum, mut count) = (0.0, 0usize);
-                for (h, flags) in mb.entropy.iter().zip(mb.avail.chunks_exact(na)) {
-                    if flags.iter().filter(|f| **f != 0).count() > 1 {
-                        sum += f64::from(*h);
-                        count += 1;
+                // Continuous actors always have a choice; discrete agents with one available
+                // action (the dead) have none.
+                stats.active_entropy = if na == 0 {
+                    stats.entropy
+                } else {
+                    let (mut sum, mut count) = (0.0, 0usize);
+                    for (h, flags) in mb.entropy.iter().zip(mb.avail.chunks_exact(na)) {
+                        if flags.iter().filter(|f| **f != 0).count() > 1 {
+                            sum += f64::from(*h);
+                            count += 1;
+                        }
                     }
-                }
-                stats.active_entropy = if count > 0 { sum / count as f64 } else { 0.0 };
+                    if count > 0 { sum / count as f64 } else { 0.0 }
+                };
                 stats.first_ratio_error = mb
                     .log_probs
                     .iter()
@@ -174,7 +202,7 @@ pub(super) fn update(
 }
 
 /// One actor step on the minibatch `mb` holds (its log-probabilities and entropies already
-/// computed by the forward in `learner.actor_tape`): `loss = surrogate - coef * mean(H)`.
+/// computed by the policy's forward): `loss = surrogate - coef * mean(H)`.
 fn actor_step(
     learner: &mut Learner,
     mb: &mut Minibatch,
@@ -197,18 +225,43 @@ fn actor_step(
     mb.d_entropy.clear();
     mb.d_entropy
         .resize(rows, (-entropy_coef / rows.max(1) as f64) as f32);
-    learner.actor.backward(
-        &mut learner.actor_tape,
-        &mb.actions,
-        &mb.d_log_probs,
-        &mb.d_entropy,
-        &mut learner.actor_grads,
-    )?;
-    learner.actor_opt.step(
-        learner.actor.net_mut().params_mut(),
-        &learner.actor_grads,
-        p.actor_lr,
-    )?;
+    let Learner {
+        policy,
+        actor_opt,
+        actor_tape,
+        gaussian_tape,
+        actor_grads,
+        log_std_grads,
+        ..
+    } = learner;
+    match policy {
+        Policy::Categorical(actor) => {
+            actor.backward(
+                actor_tape,
+                &mb.actions,
+                &mb.d_log_probs,
+                &mb.d_entropy,
+                actor_grads,
+            )?;
+            actor_opt.step(actor.net_mut().params_mut(), actor_grads, p.actor_lr)?;
+        }
+        Policy::Gaussian(actor) => {
+            actor.backward(
+                gaussian_tape,
+                &mb.continuous_actions,
+                &mb.d_log_probs,
+                &mb.d_entropy,
+                actor_grads,
+                log_std_grads,
+            )?;
+            let [net, log_std] = actor.params_mut();
+            actor_opt.step_parts(
+                &mut [net, log_std],
+                &[actor_grads, log_std_grads],
+                p.actor_lr,
+            )?;
+        }
+    }
     Ok(())
 }
 

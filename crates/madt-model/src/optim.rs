@@ -294,19 +294,32 @@ impl FlatAdamW {
     /// One update of `params` with learning rate `lr` from `grads`. A non-finite gradient norm
     /// is an error and changes nothing.
     pub fn step(&mut self, params: &mut [f32], grads: &[f32], lr: f64) -> Result<StepStats> {
-        if params.len() != self.m.len() || grads.len() != self.m.len() {
+        self.step_parts(&mut [params], &[grads], lr)
+    }
+
+    /// [`step`](Self::step) on parameters kept in several buffers (a network's and a
+    /// log-std's), taken in order as one: one gradient norm, one clip.
+    pub fn step_parts(
+        &mut self,
+        params: &mut [&mut [f32]],
+        grads: &[&[f32]],
+        lr: f64,
+    ) -> Result<StepStats> {
+        let lens: Vec<usize> = params.iter().map(|p| p.len()).collect();
+        let grad_lens: Vec<usize> = grads.iter().map(|g| g.len()).collect();
+        if lens != grad_lens || lens.iter().sum::<usize>() != self.m.len() {
             return Err(ModelError::Input {
                 name: "grads",
                 message: format!(
-                    "{} parameters and {} gradients for an optimiser of {}",
-                    params.len(),
-                    grads.len(),
+                    "parameter parts {lens:?} and gradient parts {grad_lens:?} for an optimiser \
+                     of {}",
                     self.m.len()
                 ),
             });
         }
         let grad_norm = grads
             .iter()
+            .flat_map(|g| g.iter())
             .map(|g| f64::from(*g) * f64::from(*g))
             .sum::<f64>()
             .sqrt();
@@ -319,18 +332,23 @@ impl FlatAdamW {
         let (inv_bc1, inv_sqrt_bc2) = ((1.0 / bc1) as f32, (1.0 / bc2.sqrt()) as f32);
         // Decoupled decay scales the parameter before this step's update, as [`AdamW`] does.
         let keep = [1.0, (1.0 - lr * c.weight_decay) as f32];
-        for ((((p, g), m), v), d) in params
-            .iter_mut()
-            .zip(grads)
-            .zip(&mut self.m)
-            .zip(&mut self.v)
-            .zip(&self.decays)
-        {
-            let g = g * scale;
-            *m = b1 * *m + (1.0 - b1) * g;
-            *v = b2 * *v + (1.0 - b2) * g * g;
-            *p = *p * keep[usize::from(*d)]
-                - rate * (*m * inv_bc1) / (v.sqrt() * inv_sqrt_bc2 + eps);
+        let mut at = 0;
+        for (params, grads) in params.iter_mut().zip(grads) {
+            let end = at + params.len();
+            for ((((p, g), m), v), d) in params
+                .iter_mut()
+                .zip(grads.iter())
+                .zip(&mut self.m[at..end])
+                .zip(&mut self.v[at..end])
+                .zip(&self.decays[at..end])
+            {
+                let g = g * scale;
+                *m = b1 * *m + (1.0 - b1) * g;
+                *v = b2 * *v + (1.0 - b2) * g * g;
+                *p = *p * keep[usize::from(*d)]
+                    - rate * (*m * inv_bc1) / (v.sqrt() * inv_sqrt_bc2 + eps);
+            }
+            at = end;
         }
         Ok(StepStats {
             grad_norm,

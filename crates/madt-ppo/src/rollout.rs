@@ -21,6 +21,8 @@ pub struct RolloutDims {
     pub critic_dim: usize,
     /// Discrete actions per agent (0 for continuous).
     pub n_actions: usize,
+    /// Continuous action dimensions per agent (0 for discrete).
+    pub act_dim: usize,
     /// Cost signals (safety kinds) with a cost critic each (0 for plain PPO).
     pub n_costs: usize,
 }
@@ -38,6 +40,9 @@ pub struct Rollout {
     pub avail: Vec<u8>,
     /// `[T, E, N]` discrete actions.
     pub actions: Vec<u32>,
+    /// `[T, E, N, act_dim]` continuous actions as drawn (before any clipping to the box, so
+    /// that their log-probabilities are the ones recorded).
+    pub continuous_actions: Vec<f32>,
     /// `[T, E, N]`.
     pub log_probs: Vec<f32>,
     /// `[T, E]` `V(s_t)`.
@@ -78,6 +83,7 @@ impl Rollout {
             critic_input: vec![0.0; s * dims.critic_dim],
             avail: vec![0; a * dims.n_actions],
             actions: vec![0; a],
+            continuous_actions: vec![0.0; a * dims.act_dim],
             log_probs: vec![0.0; a],
             values: vec![0.0; s],
             next_values: vec![0.0; s],
@@ -305,6 +311,7 @@ mod tests {
             obs_dim: 3,
             critic_dim: 4,
             n_actions: 5,
+            act_dim: 0,
             n_costs,
         }
     }
