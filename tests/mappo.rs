@@ -15,13 +15,49 @@ use so2_madt::mappo::{MappoConfig, train_mappo_on};
 /// for the joint action. Action 3 is never available. Episodes are truncated after 8 steps.
 struct CueGame {
     spec: EnvSpec,
-    stats: EpisodeStats,
-    rng: SplitMix64,
+    episode: Episode,
     cue: usize,
-    t: usize,
 }
 
 const STEPS: usize = 8;
+
+/// What both games keep of an episode: its statistics, the cues' stream and the step count.
+struct Episode {
+    stats: EpisodeStats,
+    rng: SplitMix64,
+    t: usize,
+}
+
+impl Episode {
+    fn new() -> Self {
+        Self {
+            stats: EpisodeStats::new(1),
+            rng: SplitMix64::new(0),
+            t: 0,
+        }
+    }
+
+    /// A fresh episode from `seed`, the buffers' step results cleared.
+    fn reset(&mut self, seed: u64, out: &mut StepBuffers) {
+        self.rng = SplitMix64::new(seed);
+        self.t = 0;
+        self.stats.reset();
+        out.reward = 0.0;
+        out.violations.fill(0.0);
+        out.terminated = false;
+        out.truncated = false;
+    }
+
+    /// Records a step's reward and violation; the episode is truncated after `STEPS`.
+    fn step(&mut self, reward: f32, violation: f32, out: &mut StepBuffers) {
+        self.t += 1;
+        out.reward = reward;
+        out.violations[0] = violation;
+        out.terminated = false;
+        out.truncated = self.t >= STEPS;
+        self.stats.record(out.reward, &out.violations);
+    }
+}
 
 impl CueGame {
     fn new() -> Self {
@@ -34,15 +70,13 @@ impl CueGame {
                 safety_kinds: vec!["miss".into()],
                 episode_limit: STEPS,
             },
-            stats: EpisodeStats::new(1),
-            rng: SplitMix64::new(0),
+            episode: Episode::new(),
             cue: 0,
-            t: 0,
         }
     }
 
     fn observe(&mut self, out: &mut StepBuffers) {
-        self.cue = self.rng.below(3);
+        self.cue = self.episode.rng.below(3);
         for a in 0..2 {
             let obs = out.obs_of_mut(a);
             obs.fill(0.0);
@@ -53,7 +87,7 @@ impl CueGame {
         }
         out.state.fill(0.0);
         out.state[self.cue] = 1.0;
-        self.stats.write(&mut out.info);
+        self.episode.stats.write(&mut out.info);
     }
 }
 
@@ -64,13 +98,7 @@ impl MultiAgentEnv for CueGame {
 
     fn reset(&mut self, seed: u64, out: &mut StepBuffers) -> madt_envs::Result<()> {
         out.check(&self.spec)?;
-        self.rng = SplitMix64::new(seed);
-        self.t = 0;
-        self.stats.reset();
-        out.reward = 0.0;
-        out.violations.fill(0.0);
-        out.terminated = false;
-        out.truncated = false;
+        self.episode.reset(seed, out);
         self.observe(out);
         Ok(())
     }
@@ -81,12 +109,8 @@ impl MultiAgentEnv for CueGame {
             unreachable!("checked above")
         };
         let hit = a[0] as usize == self.cue && a[1] as usize == (self.cue + 1) % 3;
-        self.t += 1;
-        out.reward = f32::from(u8::from(hit));
-        out.violations[0] = f32::from(u8::from(!hit));
-        out.terminated = false;
-        out.truncated = self.t >= STEPS;
-        self.stats.record(out.reward, &out.violations);
+        self.episode
+            .step(f32::from(u8::from(hit)), f32::from(u8::from(!hit)), out);
         self.observe(out);
         Ok(())
     }
@@ -159,10 +183,8 @@ fn assert_ratio_one(run: &std::path::Path) {
 /// policy (means 0, std 1, clipped). Episodes are truncated after 8 steps.
 struct MirrorGame {
     spec: EnvSpec,
-    stats: EpisodeStats,
-    rng: SplitMix64,
+    episode: Episode,
     cue: f32,
-    t: usize,
 }
 
 impl MirrorGame {
@@ -181,18 +203,20 @@ impl MirrorGame {
                 safety_kinds: vec!["miss".into()],
                 episode_limit: STEPS,
             },
-            stats: EpisodeStats::new(1),
-            rng: SplitMix64::new(0),
+            episode: Episode::new(),
             cue: 0.0,
-            t: 0,
         }
     }
 
     fn observe(&mut self, out: &mut StepBuffers) {
-        self.cue = if self.rng.below(2) == 0 { -0.5 } else { 0.5 };
+        self.cue = if self.episode.rng.below(2) == 0 {
+            -0.5
+        } else {
+            0.5
+        };
         out.obs.fill(self.cue);
         out.state.fill(self.cue);
-        self.stats.write(&mut out.info);
+        self.episode.stats.write(&mut out.info);
     }
 }
 
@@ -203,13 +227,7 @@ impl MultiAgentEnv for MirrorGame {
 
     fn reset(&mut self, seed: u64, out: &mut StepBuffers) -> madt_envs::Result<()> {
         out.check(&self.spec)?;
-        self.rng = SplitMix64::new(seed);
-        self.t = 0;
-        self.stats.reset();
-        out.reward = 0.0;
-        out.violations.fill(0.0);
-        out.terminated = false;
-        out.truncated = false;
+        self.episode.reset(seed, out);
         self.observe(out);
         Ok(())
     }
@@ -220,12 +238,7 @@ impl MultiAgentEnv for MirrorGame {
             unreachable!("checked above")
         };
         let miss = (a[0] - self.cue).powi(2) + (a[1] + self.cue).powi(2);
-        self.t += 1;
-        out.reward = 1.0 - miss;
-        out.violations[0] = miss;
-        out.terminated = false;
-        out.truncated = self.t >= STEPS;
-        self.stats.record(out.reward, &out.violations);
+        self.episode.step(1.0 - miss, miss, out);
         self.observe(out);
         Ok(())
     }
