@@ -11,6 +11,7 @@ use std::path::Path;
 use candle_core::{Device, Tensor};
 use madt_model::kernels::{FusedMlp, MlpTape, fused_mlp, he_std};
 use madt_ppo::{Acted, ActionMode, Actor, Critic, Evaluated, PolicyBatch, PpoError, categorical};
+use rayon::prelude::*;
 
 /// He initialisation `N(0, 2 / fan_in)` for the hidden layers and `N(0, gain^2 / fan_in)` for
 /// the output layer (0.01 starts a policy near uniform; 1 for a critic), zero biases.
@@ -103,6 +104,45 @@ pub(super) fn load_net(
         }
     }
     Ok(())
+}
+
+/// Rows per task of the categorical's row-wise work (log-softmax, its backward).
+const ROW_BLOCK: usize = 1024;
+
+/// [`categorical::log_softmax`] over blocks of rows on the rayon pool.
+fn log_softmax_rows(
+    logits: &mut [f32],
+    avail: Option<&[u8]>,
+    n_actions: usize,
+) -> madt_ppo::Result<()> {
+    if n_actions == 0 || avail.is_some_and(|m| m.len() != logits.len()) {
+        // The serial call reports the shape error.
+        return categorical::log_softmax(logits, avail, n_actions);
+    }
+    let block = ROW_BLOCK * n_actions;
+    // A row's error names it within its block: say where the block starts.
+    let located = |b: usize, e: PpoError| match e {
+        PpoError::Input { name, message } => PpoError::Input {
+            name,
+            message: format!("{message} (of the rows from {})", b * ROW_BLOCK),
+        },
+        other => other,
+    };
+    match avail {
+        Some(m) => logits
+            .par_chunks_mut(block)
+            .zip(m.par_chunks(block))
+            .enumerate()
+            .try_for_each(|(b, (z, m))| {
+                categorical::log_softmax(z, Some(m), n_actions).map_err(|e| located(b, e))
+            }),
+        None => logits
+            .par_chunks_mut(block)
+            .enumerate()
+            .try_for_each(|(b, z)| {
+                categorical::log_softmax(z, None, n_actions).map_err(|e| located(b, e))
+            }),
+    }
 }
 
 /// The shared actors' input rows, each agent's observation then its one-hot id, from `obs`
@@ -198,7 +238,7 @@ impl MlpActor {
         self.net
             .forward_tape(&mut tape.mlp, &mut tape.log_probs)
             .map_err(model_error)?;
-        let softmax = categorical::log_softmax(&mut tape.log_probs, avail, self.n_actions);
+        let softmax = log_softmax_rows(&mut tape.log_probs, avail, self.n_actions);
         if softmax.is_err() {
             // Half-normalised rows are nothing to choose from or go back through.
             tape.mlp.forget();
@@ -261,13 +301,36 @@ impl MlpActor {
         grads: &mut [f32],
     ) -> madt_ppo::Result<()> {
         tape.d_logits.resize(tape.log_probs.len(), 0.0);
-        categorical::backward(
-            &tape.log_probs,
-            actions,
-            d_log_prob,
-            d_entropy,
-            &mut tape.d_logits,
-        )?;
+        // Rows are independent: blocks of them on the pool give the same bits on any number
+        // of threads.
+        let a = self.n_actions;
+        if actions.len() * a != tape.log_probs.len()
+            || d_log_prob.len() != actions.len()
+            || d_entropy.len() != actions.len()
+        {
+            return Err(PpoError::Input {
+                name: "actions",
+                message: format!(
+                    "{} actions, {} and {} upstream gradients for {} rows",
+                    actions.len(),
+                    d_log_prob.len(),
+                    d_entropy.len(),
+                    tape.log_probs.len() / a
+                ),
+            });
+        }
+        tape.log_probs
+            .par_chunks(ROW_BLOCK * a)
+            .zip(tape.d_logits.par_chunks_mut(ROW_BLOCK * a))
+            .zip(actions.par_chunks(ROW_BLOCK))
+            .zip(
+                d_log_prob
+                    .par_chunks(ROW_BLOCK)
+                    .zip(d_entropy.par_chunks(ROW_BLOCK)),
+            )
+            .try_for_each(|(((lp, dz), acts), (dl, de))| {
+                categorical::backward(lp, acts, dl, de, dz)
+            })?;
         self.net
             .backward(&mut tape.mlp, &tape.d_logits, grads)
             .map_err(model_error)
