@@ -310,6 +310,19 @@ mod tests {
             )
             .is_err()
         );
+        // Values a run cannot start with are refused before it writes anything.
+        for bad in [
+            "ppo.gamma=1.5",
+            "ppo.minibatches=100000",
+            "ppo.actor_lr=inf",
+            "envs=0",
+        ] {
+            let c = online_config(Algo::MappoL, None, None, &[bad.into()]).unwrap();
+            assert!(c.validate().is_err(), "{bad}");
+        }
+        let negative = "lagrangian.budget.dangerous_area=-1.0".to_owned();
+        let c = online_config(Algo::MappoL, None, None, &[negative]).unwrap();
+        assert!(c.validate().is_err(), "a negative budget");
     }
 
     /// The whole loop, a few iterations, in the test profile (with overflow checks on).

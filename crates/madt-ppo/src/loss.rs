@@ -278,5 +278,7 @@ mod tests {
         let kl = approx_kl(&t(&lp), &t(&old)).unwrap();
         assert!((approx_kl_of(&lp, &old).unwrap() - kl).abs() < 1e-6);
         assert!(clipped_value_loss_grad(&val, &old_v[..3], &target, 0.2, &mut d).is_err());
+        assert!(clipped_value_loss_grad(&val, &old_v, &target, f64::NAN, &mut d).is_err());
+        assert!(clipped_surrogate_grad(&lp, &old, &adv, -0.1, None, &mut d).is_err());
     }
 }
