@@ -1,5 +1,9 @@
-//! A saved Decision Transformer as a behaviour policy (`collect --policy checkpoint:DIR`), so
-//! datasets can be made from trained policies.
+//! The one acting loop of the Decision Transformer: [`DtActor`] plays a batch of episodes
+//! side by side (one batched decoder pass per token for all of them), with the STG counted
+//! down from the observed violations every step and the agents in the order of the one
+//! [`OrderRule`]. Fine-tuning's rollouts, evaluation, collection (`collect --policy
+//! checkpoint:DIR`, through [`CheckpointPolicy`]) and the constraint's greedy episodes all act
+//! through it, so the policy that is measured is the policy that is trained.
 
 use std::path::Path;
 
@@ -8,8 +12,11 @@ use candle_core::Device;
 use madt_credit::{AgentOrder, ContributionTracker};
 use madt_data::{ActionsMut, BehaviourPolicy};
 use madt_envs::seed::SplitMix64;
-use madt_envs::{EnvSpec, MultiAgentEnv, StepBuffers};
-use madt_model::{ActionInput, ActionKind, DtDecoder, DtTask, load_checkpoint};
+use madt_envs::{EnvSpec, MultiAgentEnv, StepBuffers, VecEnv};
+use madt_model::{
+    ActionInput, ActionKind, DecisionTransformer, DtDecoder, DtTask, load_checkpoint,
+};
+use madt_ppo::{ActionMode, categorical, gaussian};
 use madt_safety::{SafetySpec, Stg};
 use serde::{Deserialize, Serialize};
 
@@ -97,31 +104,315 @@ pub fn task_of(spec: &EnvSpec) -> anyhow::Result<DtTask> {
     })
 }
 
-/// A checkpointed Decision Transformer acting in each environment of a `VecEnv`, with the
-/// STG counted down from the observed violations every step and, for a model trained with
-/// the APM, the agents acting in the order of their running contributions
-/// `c^n = sum_t alpha_t^n (Q_t^n - V_t)` over the episode so far.
-pub struct CheckpointPolicy {
-    envs: Vec<EnvState>,
-    conditioning: Conditioning,
-    normalised: Vec<f32>,
-    n_actions: usize,
+/// How the agents' acting order is chosen: one rule for every episode a DT plays.
+///
+/// An episode's order is fixed when it starts: the model sees one order per window (the
+/// token layout holds the agents in one order, `DtInput::agent_ids`), so an order that
+/// changed within an episode would show the model windows it was never trained on, and the
+/// PPO update could not recompute the probabilities the actions were taken with.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum OrderRule {
+    /// Agents by id.
+    ById,
+    /// Agents by descending running APM contribution `c^n = sum_t alpha_t^n (Q_t^n - V_t)`,
+    /// summed over every step this actor has played so far (all its episodes and rows, in
+    /// row order each step), as it stands when the episode starts.
+    ByContribution,
 }
 
-/// One environment's episode as the policy sees it.
-struct EnvState {
-    decoder: DtDecoder,
+impl OrderRule {
+    /// The rule a checkpoint was trained for: by contribution with the APM order.
+    pub fn of(conditioning: &Conditioning) -> Self {
+        if conditioning.apm_order {
+            OrderRule::ByContribution
+        } else {
+            OrderRule::ById
+        }
+    }
+}
+
+/// One row's episode as the actor sees it.
+#[derive(Debug, Clone)]
+struct ActorRow {
     stg: Stg,
     rtg: f32,
     t: u32,
-    rng: SplitMix64,
-    credit: ContributionTracker,
-    order: AgentOrder,
+    order: Vec<usize>,
     /// Q of each agent's last action (by agent id) and the value of its step.
     last_q: Vec<f32>,
     last_value: f32,
-    /// Why the episode's first window could not be padded, reported at the first action.
-    pad_error: Option<String>,
+    rng: SplitMix64,
+}
+
+/// What one [`DtActor::act`] chose and saw, rows in the order they were given.
+#[derive(Debug, Clone, Default)]
+pub struct ActStep {
+    /// `[R, N]` discrete actions by agent id (empty for continuous).
+    pub actions: Vec<u32>,
+    /// `[R, N * dim]` continuous actions by agent id, clamped to `[-1, 1]` (empty for discrete).
+    pub continuous: Vec<f32>,
+    /// `[R, N]` log-probability of each agent's action under the policy it was drawn from
+    /// (continuous: of the action before the clamp), by agent id.
+    pub log_probs: Vec<f32>,
+    /// `[R]` the model's value of the step.
+    pub values: Vec<f32>,
+    /// `[R]` the scaled return-to-go the step was conditioned on.
+    pub rtg: Vec<f32>,
+    /// `[R, S]` the normalised STG the step was conditioned on.
+    pub stg: Vec<f32>,
+}
+
+/// A Decision Transformer playing `batch` episodes side by side.
+pub struct DtActor {
+    decoder: DtDecoder,
+    conditioning: Conditioning,
+    task: DtTask,
+    rule: OrderRule,
+    mode: ActionMode,
+    tracker: ContributionTracker,
+    rows: Vec<ActorRow>,
+    step: ActStep,
+}
+
+impl DtActor {
+    /// An actor for `batch` episodes of `model` conditioned by `conditioning` (its budgets in
+    /// the env's safety-kind order), sampling or greedy as `conditioning.sample` says; row
+    /// `i` draws from its own stream of `seed`.
+    pub fn new(
+        model: &DecisionTransformer,
+        conditioning: Conditioning,
+        batch: usize,
+        seed: u64,
+    ) -> anyhow::Result<Self> {
+        let budget = SafetySpec::new(conditioning.budgets.iter().cloned())?;
+        let task = *model.task();
+        anyhow::ensure!(
+            budget.len() == task.n_safety,
+            "{} budgets for a model of {} safety kinds",
+            budget.len(),
+            task.n_safety
+        );
+        let n = task.n_agents;
+        Ok(Self {
+            decoder: model.decoder(batch)?,
+            rule: OrderRule::of(&conditioning),
+            mode: if conditioning.sample {
+                ActionMode::Sample
+            } else {
+                ActionMode::Greedy
+            },
+            tracker: ContributionTracker::new(n),
+            rows: (0..batch)
+                .map(|i| ActorRow {
+                    stg: Stg::new(&budget),
+                    rtg: conditioning.target_return,
+                    t: 0,
+                    order: (0..n).collect(),
+                    last_q: vec![0.0; n],
+                    last_value: 0.0,
+                    rng: SplitMix64::new(madt_envs::seed::derive_seed(seed, 0xC4, i as u64)),
+                })
+                .collect(),
+            conditioning,
+            task,
+            step: ActStep::default(),
+        })
+    }
+
+    /// Takes `model`'s current weights (after an optimiser step); call between episodes.
+    pub fn refresh(&mut self, model: &DecisionTransformer) -> anyhow::Result<()> {
+        Ok(self.decoder.refresh(model)?)
+    }
+
+    /// Row `row` draws from the stream of `seed` from now on.
+    pub fn reseed(&mut self, row: usize, seed: u64) {
+        self.rows[row].rng = SplitMix64::new(seed);
+    }
+
+    /// The running APM contributions behind [`OrderRule::ByContribution`], by agent id.
+    pub fn contributions(&self) -> &[f32] {
+        self.tracker.contributions()
+    }
+
+    /// Continues from saved contributions (a fine-tuning run's).
+    pub fn set_contributions(&mut self, contributions: &[f32]) -> anyhow::Result<()> {
+        self.tracker.reset();
+        Ok(self.tracker.update(contributions)?)
+    }
+
+    /// The agents' order in `row`'s current episode.
+    pub fn order(&self, row: usize) -> &[usize] {
+        &self.rows[row].order
+    }
+
+    /// Starts an episode in `row`: the order by the rule, the window left-padded as in
+    /// training, the RTG and STG at the conditioning's target and budgets.
+    pub fn begin_episode(&mut self, row: usize) -> anyhow::Result<()> {
+        let order = match self.rule {
+            OrderRule::ById => AgentOrder::identity(self.task.n_agents),
+            OrderRule::ByContribution => self.tracker.order()?,
+        };
+        self.decoder.reset(row)?;
+        self.decoder.pad(&[row], order.as_slice())?;
+        let r = &mut self.rows[row];
+        r.order = order.as_slice().to_vec();
+        r.stg.reset();
+        r.rtg = self.conditioning.target_return;
+        r.t = 0;
+        r.last_q.fill(0.0);
+        r.last_value = 0.0;
+        Ok(())
+    }
+
+    /// The conditioning tokens of `row` now: the scaled RTG and the normalised STG.
+    fn tokens(&self, row: usize, stg: &mut Vec<f32>) -> f32 {
+        let c = &self.conditioning;
+        let r = &self.rows[row];
+        stg.extend(
+            r.stg
+                .remaining()
+                .iter()
+                .zip(&c.stg_scale)
+                .map(|(x, v)| x / v),
+        );
+        r.rtg * c.rtg_scale
+    }
+
+    /// Counts `row`'s last step's reward and violations down from its RTG and STG.
+    fn observe_outcome(&mut self, row: usize, b: &StepBuffers) -> anyhow::Result<()> {
+        let r = &mut self.rows[row];
+        r.rtg -= b.reward;
+        r.stg.update(&b.violations)?;
+        Ok(())
+    }
+
+    /// One step of each of `rows` (distinct) from `buffers[i]`, row `rows[i]`'s env: its
+    /// observations and masks and, after the episode's first step, the previous step's reward
+    /// and violations. One decoder pass per token serves every row.
+    pub fn act(&mut self, rows: &[usize], buffers: &[&StepBuffers]) -> anyhow::Result<&ActStep> {
+        anyhow::ensure!(
+            rows.len() == buffers.len(),
+            "{} rows and {} buffers",
+            rows.len(),
+            buffers.len()
+        );
+        let (n, o) = (self.task.n_agents, self.task.obs_dim);
+        let mut step = std::mem::take(&mut self.step);
+        step.rtg.clear();
+        step.stg.clear();
+        let mut timesteps = Vec::with_capacity(rows.len());
+        for (&row, b) in rows.iter().zip(buffers) {
+            if self.rows[row].t > 0 {
+                self.observe_outcome(row, b)?;
+            }
+            let rtg = self.tokens(row, &mut step.stg);
+            step.rtg.push(rtg);
+            timesteps.push(self.rows[row].t);
+        }
+        step.values.clear();
+        step.values.extend_from_slice(
+            self.decoder
+                .begin_step(rows, &step.rtg, &step.stg, &timesteps)?,
+        );
+        for (i, &row) in rows.iter().enumerate() {
+            if self.rule == OrderRule::ByContribution
+                && let Some(alpha) = self.decoder.credit(row)
+            {
+                // alpha is in the previous step's acting order; the tracker wants agent ids.
+                let r = &self.rows[row];
+                let mut advantage = vec![0.0; n];
+                for (pos, &agent) in r.order.iter().enumerate() {
+                    advantage[agent] = alpha[pos] * (r.last_q[agent] - r.last_value);
+                }
+                self.tracker.update(&advantage)?;
+            }
+            self.rows[row].last_value = step.values[i];
+        }
+        let (discrete, dim) = match self.task.action {
+            ActionKind::Discrete { n: na } => (true, na),
+            ActionKind::Continuous { dim } => (false, dim),
+        };
+        step.log_probs.clear();
+        step.log_probs.resize(rows.len() * n, 0.0);
+        step.actions.clear();
+        step.continuous.clear();
+        if discrete {
+            step.actions.resize(rows.len() * n, 0);
+        } else {
+            step.continuous.resize(rows.len() * n * dim, 0.0);
+        }
+        let mut agents = vec![0usize; rows.len()];
+        let mut obs = vec![0f32; rows.len() * o];
+        let mut chosen_u32 = vec![0u32; rows.len()];
+        let mut chosen_f32 = vec![0f32; rows.len() * dim];
+        let mut row_buf = vec![0f32; dim];
+        for pos in 0..n {
+            for (i, (&row, b)) in rows.iter().zip(buffers).enumerate() {
+                let a = self.rows[row].order[pos];
+                agents[i] = a;
+                obs[i * o..(i + 1) * o].copy_from_slice(b.obs_of(a));
+            }
+            let heads = self.decoder.observe(rows, &agents, &obs)?;
+            for (i, (&row, b)) in rows.iter().zip(buffers).enumerate() {
+                let a = agents[i];
+                let mode = self.mode;
+                let rng = &mut self.rows[row].rng;
+                if discrete {
+                    row_buf.copy_from_slice(&heads.action[i * dim..(i + 1) * dim]);
+                    let mask = &b.avail[a * dim..(a + 1) * dim];
+                    categorical::log_softmax(&mut row_buf, Some(mask), dim)?;
+                    let pick = categorical::choose(&row_buf, mode, rng)?;
+                    chosen_u32[i] = pick as u32;
+                    step.actions[i * n + a] = pick as u32;
+                    step.log_probs[i * n + a] = row_buf[pick];
+                } else {
+                    let mean = &heads.action[i * dim..(i + 1) * dim];
+                    let log_std = heads.log_std.context("a continuous head has a log-std")?;
+                    let log_std = &log_std[i * dim..(i + 1) * dim];
+                    step.log_probs[i * n + a] =
+                        gaussian::choose(mean, log_std, mode, rng, &mut row_buf);
+                    let slot = &mut chosen_f32[i * dim..(i + 1) * dim];
+                    for (x, v) in slot.iter_mut().zip(&row_buf) {
+                        *x = v.clamp(-1.0, 1.0);
+                    }
+                    step.continuous[(i * n + a) * dim..(i * n + a + 1) * dim].copy_from_slice(slot);
+                }
+            }
+            let taken = if discrete {
+                ActionInput::Discrete(&chosen_u32)
+            } else {
+                ActionInput::Continuous(&chosen_f32)
+            };
+            let q = self.decoder.act(rows, &agents, taken)?.q;
+            for (i, &row) in rows.iter().enumerate() {
+                self.rows[row].last_q[agents[i]] = q[i];
+            }
+        }
+        for &row in rows {
+            self.rows[row].t += 1;
+        }
+        self.step = step;
+        Ok(&self.step)
+    }
+
+    /// Ends `row`'s episode with its last step's outcome in `b`; returns the conditioning
+    /// after it (scaled RTG, normalised STG), the query the last window's value needs.
+    pub fn end_episode(&mut self, row: usize, b: &StepBuffers) -> anyhow::Result<(f32, Vec<f32>)> {
+        self.observe_outcome(row, b)?;
+        let mut stg = Vec::with_capacity(self.task.n_safety);
+        let rtg = self.tokens(row, &mut stg);
+        Ok((rtg, stg))
+    }
+}
+
+/// A checkpointed Decision Transformer acting in every environment of a `VecEnv` through one
+/// [`DtActor`] (a behaviour policy for [`madt_data::record`]: evaluation and `collect`).
+pub struct CheckpointPolicy {
+    actor: DtActor,
+    per_env: usize,
+    /// Why an env's episode could not start, reported at its first action.
+    start_errors: Vec<Option<String>>,
 }
 
 impl CheckpointPolicy {
@@ -131,7 +422,8 @@ impl CheckpointPolicy {
         Self::with_conditioning(dir, Conditioning::load(dir)?, spec, envs, seed)
     }
 
-    /// Loads the checkpoint in `dir` with the given conditioning.
+    /// Loads the checkpoint in `dir` with the given conditioning. A fine-tuning checkpoint's
+    /// running APM contributions carry on, so that its agents act in the order it trained in.
     pub fn with_conditioning(
         dir: &Path,
         conditioning: Conditioning,
@@ -157,7 +449,6 @@ impl CheckpointPolicy {
                 spec.safety_kinds
             );
         }
-        let budget = SafetySpec::new(conditioning.budgets.iter().cloned())?;
         let task = task_of(spec)?;
         let (model, _) = load_checkpoint(dir, Some(&task), &Device::Cpu).with_context(|| {
             format!(
@@ -166,114 +457,21 @@ impl CheckpointPolicy {
                 spec.id
             )
         })?;
-        let n = spec.n_agents();
+        let mut actor = DtActor::new(&model, conditioning, envs, seed)?;
+        if let Some(c) = crate::finetune::saved_contributions(dir)? {
+            actor.set_contributions(&c)?;
+        }
         Ok(Self {
-            envs: (0..envs)
-                .map(|i| EnvState {
-                    decoder: model.decoder(&Device::Cpu),
-                    stg: Stg::new(&budget),
-                    rtg: conditioning.target_return,
-                    t: 0,
-                    rng: SplitMix64::new(madt_envs::seed::derive_seed(seed, 0xC4, i as u64)),
-                    credit: ContributionTracker::new(n),
-                    order: AgentOrder::identity(n),
-                    last_q: vec![0.0; n],
-                    last_value: 0.0,
-                    pad_error: None,
-                })
-                .collect(),
-            normalised: vec![0.0; budget.len()],
-            n_actions: spec.n_actions().unwrap_or(0),
-            conditioning,
+            actor,
+            per_env: spec.joint_action_len(),
+            start_errors: vec![None; envs],
         })
-    }
-
-    fn act_one(&mut self, i: usize, b: &StepBuffers, out: ActionsMut<'_>) -> anyhow::Result<()> {
-        let c = &self.conditioning;
-        let e = &mut self.envs[i];
-        if let Some(err) = e.pad_error.take() {
-            bail!("padding the first window: {err}");
-        }
-        if e.t > 0 {
-            // The buffers hold the outcome of the previous step.
-            e.rtg -= b.reward;
-            e.stg.update(&b.violations)?;
-        }
-        for ((n, r), v) in self
-            .normalised
-            .iter_mut()
-            .zip(e.stg.remaining())
-            .zip(&c.stg_scale)
-        {
-            *n = r / v;
-        }
-        let value = e
-            .decoder
-            .begin_step(e.rtg * c.rtg_scale, &self.normalised, e.t)?
-            .to_scalar::<f32>()?;
-        if c.apm_order
-            && let Some(alpha) = e.decoder.credit()
-        {
-            // alpha is in the previous step's acting order; the tracker wants agent ids.
-            let mut advantage = vec![0.0; alpha.len()];
-            for (pos, &agent) in e.order.as_slice().iter().enumerate() {
-                advantage[agent] = alpha[pos] * (e.last_q[agent] - e.last_value);
-            }
-            e.credit.update(&advantage)?;
-            e.order = e.credit.order()?;
-        }
-        e.last_value = value;
-        let n_actions = self.n_actions;
-        match out {
-            ActionsMut::Discrete(out) => {
-                for &a in e.order.as_slice() {
-                    let dist = e.decoder.observe(a, b.obs_of(a))?;
-                    let mask = &b.avail[a * n_actions..(a + 1) * n_actions];
-                    let chosen = if c.sample {
-                        dist.sample(Some(mask), &mut e.rng)?
-                    } else {
-                        dist.greedy(Some(mask))?
-                    };
-                    out[a] = chosen[0] as u32;
-                    let q = e.decoder.act(a, ActionInput::Discrete(out[a]))?.q;
-                    e.last_q[a] = q.to_scalar::<f32>()?;
-                }
-            }
-            ActionsMut::Continuous(out) => {
-                let dim = out.len() / e.decoder.n_agents().max(1);
-                for &a in e.order.as_slice() {
-                    let slot = &mut out[a * dim..(a + 1) * dim];
-                    let dist = e.decoder.observe(a, b.obs_of(a))?;
-                    let chosen = if c.sample {
-                        dist.sample(None, &mut e.rng)?
-                    } else {
-                        dist.greedy(None)?
-                    };
-                    for (s, v) in slot.iter_mut().zip(&chosen) {
-                        *s = v.clamp(-1.0, 1.0);
-                    }
-                    let q = e.decoder.act(a, ActionInput::Continuous(slot))?.q;
-                    e.last_q[a] = q.to_scalar::<f32>()?;
-                }
-            }
-        }
-        e.t += 1;
-        Ok(())
     }
 }
 
 impl<E: MultiAgentEnv> BehaviourPolicy<E> for CheckpointPolicy {
     fn begin_episode(&mut self, i: usize, _env: &E) {
-        let e = &mut self.envs[i];
-        e.decoder.reset();
-        // The window starts left-padded, as in training (a fresh decoder cannot fail this).
-        let identity: Vec<usize> = (0..e.last_q.len()).collect();
-        e.pad_error = e.decoder.pad(&identity).err().map(|err| err.to_string());
-        e.stg.reset();
-        e.rtg = self.conditioning.target_return;
-        e.t = 0;
-        e.credit.reset();
-        e.order = AgentOrder::identity(e.last_q.len());
+        self.start_errors[i] = self.actor.begin_episode(i).err().map(|e| format!("{e:#}"));
     }
 
     fn act(
@@ -283,8 +481,58 @@ impl<E: MultiAgentEnv> BehaviourPolicy<E> for CheckpointPolicy {
         buffers: &StepBuffers,
         out: ActionsMut<'_>,
     ) -> madt_data::Result<()> {
-        self.act_one(i, buffers, out).map_err(|e| {
-            madt_data::DataError::Policy(format!("checkpoint policy in env {i}: {e:#}"))
-        })
+        let policy_error =
+            |e: String| madt_data::DataError::Policy(format!("checkpoint policy in env {i}: {e}"));
+        if let Some(e) = self.start_errors[i].take() {
+            return Err(policy_error(format!("starting the episode: {e}")));
+        }
+        let step =
+            (self.actor.act(&[i], &[buffers])).map_err(|e| policy_error(format!("{e:#}")))?;
+        write_actions(step, 0, out);
+        Ok(())
+    }
+
+    fn act_all(&mut self, envs: &VecEnv<E>, out: ActionsMut<'_>) -> madt_data::Result<()> {
+        if let Some((i, e)) =
+            (self.start_errors.iter_mut().enumerate()).find_map(|(i, e)| e.take().map(|e| (i, e)))
+        {
+            return Err(madt_data::DataError::Policy(format!(
+                "checkpoint policy in env {i}: starting the episode: {e}"
+            )));
+        }
+        let rows: Vec<usize> = (0..envs.len()).collect();
+        let buffers: Vec<&StepBuffers> = rows.iter().map(|&i| envs.buffers(i)).collect();
+        let step = self
+            .actor
+            .act(&rows, &buffers)
+            .map_err(|e| madt_data::DataError::Policy(format!("checkpoint policy: {e:#}")))?;
+        let per_env = self.per_env;
+        match out {
+            ActionsMut::Discrete(all) => {
+                for (i, out) in all.chunks_exact_mut(per_env).enumerate() {
+                    write_actions(step, i, ActionsMut::Discrete(out));
+                }
+            }
+            ActionsMut::Continuous(all) => {
+                for (i, out) in all.chunks_exact_mut(per_env).enumerate() {
+                    write_actions(step, i, ActionsMut::Continuous(out));
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Row `i`'s joint action of `step` into `out`.
+fn write_actions(step: &ActStep, i: usize, out: ActionsMut<'_>) {
+    match out {
+        ActionsMut::Discrete(out) => {
+            let n = out.len();
+            out.copy_from_slice(&step.actions[i * n..(i + 1) * n]);
+        }
+        ActionsMut::Continuous(out) => {
+            let n = out.len();
+            out.copy_from_slice(&step.continuous[i * n..(i + 1) * n]);
+        }
     }
 }

@@ -212,6 +212,16 @@ fn finetuning_runs_and_resumes_exactly() {
     finetune(&config("b", 2), false, &bar).unwrap();
     let resumed = finetune(&config("b", 3), true, &bar).unwrap();
     assert_eq!(resumed.env_steps, straight.env_steps);
+    // The update's windows recompute the log-probabilities the decoder acted with: the
+    // RTG/STG/window alignment of the training windows is the decoder's.
+    let mut checked = 0;
+    for line in lines(&dir.join("a/metrics.jsonl")) {
+        if let Some(e) = line["first_ratio_error"].as_f64() {
+            assert!(e < 1e-5, "PPO's ratio is off 1 by {e}: {line}");
+            checked += 1;
+        }
+    }
+    assert_eq!(checked, 2, "the two iterations after the critic's warm-up");
     for file in [
         "model.safetensors",
         "critic.safetensors",

@@ -3,6 +3,7 @@
 
 use std::path::PathBuf;
 
+use anyhow::Context;
 use clap::{Args, ValueEnum};
 use serde::Serialize;
 
@@ -12,6 +13,9 @@ use crate::mappo::{MappoConfig, MappoSummary, train_mappo};
 /// section MAPPO-L uses.
 pub const MAPPO_2S3Z: &str = include_str!("../../configs/mappo-2s3z.toml");
 
+/// The embedded default of `bench train --algo finetune`.
+pub const FINETUNE_2S3Z: &str = include_str!("../../configs/finetune-2s3z.toml");
+
 /// An online learner.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum, Serialize)]
 #[serde(rename_all = "kebab-case")]
@@ -20,6 +24,9 @@ pub enum Algo {
     Mappo,
     /// MAPPO-L: MAPPO with the PPO-Lagrangian cost term under the config's budgets.
     MappoL,
+    /// SO2-MADT's online stage: PPO fine-tuning of a pre-trained checkpoint (`bench train`
+    /// only; runs are `so2-madt finetune`).
+    Finetune,
 }
 
 impl Algo {
@@ -28,6 +35,7 @@ impl Algo {
         match self {
             Algo::Mappo => "mappo",
             Algo::MappoL => "mappo-l",
+            Algo::Finetune => "finetune",
         }
     }
 }
@@ -83,6 +91,9 @@ pub struct BenchTrainArgs {
     /// Environment steps to train for (rollouts and updates; no evaluation).
     #[arg(long, default_value_t = 32_000)]
     pub steps: u64,
+    /// The pre-trained checkpoint `--algo finetune` starts from (default: the config's).
+    #[arg(long)]
+    pub checkpoint: Option<PathBuf>,
     /// One JSON line instead of text.
     #[arg(long)]
     pub json: bool,
@@ -124,6 +135,10 @@ pub fn online_config(
             c.lagrangian.is_some(),
             "--algo mappo-l needs a [lagrangian.budget] section (e.g. dangerous_area = 40.0)"
         ),
+        Algo::Finetune => anyhow::bail!(
+            "fine-tuning starts from a pre-trained checkpoint: run `so2-madt finetune \
+             --checkpoint DIR` (or `bench train --algo finetune --checkpoint DIR`)"
+        ),
     }
     Ok(c)
 }
@@ -158,6 +173,7 @@ pub(crate) fn train_and_report(
         match algo {
             Algo::Mappo => "MAPPO",
             Algo::MappoL => "MAPPO-L",
+            Algo::Finetune => "SO2-MADT fine-tuning",
         },
         config.env,
         summary.env_steps,
@@ -190,8 +206,8 @@ pub struct TrainBenchReport {
     /// Mean wall time of one update (GAE, multipliers and every PPO epoch).
     pub update_ms: f64,
     /// The networks' multiply-adds in one update, times two, over its wall time: how near the
-    /// FMA peak the update runs.
-    pub update_gflop_per_s: f64,
+    /// FMA peak the update runs (the MLP learners).
+    pub update_gflop_per_s: Option<f64>,
     /// Threads of the pool the update's chunks run on.
     pub threads: usize,
     /// SIMD tier of the element-wise kernels.
@@ -223,11 +239,8 @@ fn update_flops(config: &MappoConfig, spec: &madt_envs::EnvSpec) -> f64 {
     config.ppo.epochs as f64 * steps * (n as f64 * actor + critics as f64 * critic)
 }
 
-/// Trains `args.steps` env steps in a scratch run directory (removed after) and reports the
-/// loop's throughput.
-pub fn bench_train(args: &BenchTrainArgs) -> anyhow::Result<TrainBenchReport> {
-    let mut config = args.learner.config()?;
-    anyhow::ensure!(args.steps > 0, "--steps must be at least 1");
+/// A fresh scratch run directory's path under the system's temporary directory.
+fn scratch_dir() -> anyhow::Result<PathBuf> {
     let scratch = std::env::temp_dir().join(format!(
         "so2-madt-bench-train-{}-{}",
         std::process::id(),
@@ -240,6 +253,22 @@ pub fn bench_train(args: &BenchTrainArgs) -> anyhow::Result<TrainBenchReport> {
         "{}: the scratch directory exists",
         scratch.display()
     );
+    Ok(scratch)
+}
+
+/// Trains `args.steps` env steps in a scratch run directory (removed after) and reports the
+/// loop's throughput.
+pub fn bench_train(args: &BenchTrainArgs) -> anyhow::Result<TrainBenchReport> {
+    anyhow::ensure!(args.steps > 0, "--steps must be at least 1");
+    if args.learner.algo == Algo::Finetune {
+        return bench_finetune(args);
+    }
+    anyhow::ensure!(
+        args.checkpoint.is_none(),
+        "--checkpoint is for --algo finetune"
+    );
+    let mut config = args.learner.config()?;
+    let scratch = scratch_dir()?;
     config.out = scratch.clone();
     config.total_env_steps = args.steps;
     config.eval.episodes = 0;
@@ -257,7 +286,68 @@ pub fn bench_train(args: &BenchTrainArgs) -> anyhow::Result<TrainBenchReport> {
         env_steps_per_s: s.env_steps as f64 / s.seconds,
         rollout_env_steps_per_s: s.env_steps as f64 / s.rollout_seconds,
         update_ms: 1e3 * s.update_seconds / updates,
-        update_gflop_per_s: update_flops(&config, &spec) * updates / s.update_seconds / 1e9,
+        update_gflop_per_s: Some(update_flops(&config, &spec) * updates / s.update_seconds / 1e9),
+        threads: rayon::current_num_threads(),
+        simd_tier: madt_model::kernels::simd_tier().name(),
+        gemm_tier: madt_model::kernels::gemm_tier().name(),
+    })
+}
+
+/// `bench train --algo finetune`: fine-tunes the checkpoint for `args.steps` env steps (the
+/// critic warm-up included, no evaluation) in a scratch run directory.
+fn bench_finetune(args: &BenchTrainArgs) -> anyhow::Result<TrainBenchReport> {
+    let l = &args.learner;
+    let name = l
+        .config
+        .as_ref()
+        .map_or("configs/finetune-2s3z.toml".to_owned(), |p| {
+            p.display().to_string()
+        });
+    let mut table = match &l.config {
+        Some(path) => crate::config::read_table(path)?,
+        None => crate::config::parse_table(FINETUNE_2S3Z, &name)?,
+    };
+    if let Some(c) = &args.checkpoint {
+        table.insert(
+            "checkpoint".into(),
+            toml::Value::String(c.display().to_string()),
+        );
+    }
+    let mut config: crate::finetune::FinetuneConfig =
+        crate::config::with_sets(table, &l.set, &name)?;
+    let env = crate::evaluate::env_of_checkpoint(&config.checkpoint).with_context(|| {
+        format!(
+            "{}: not a pre-training checkpoint",
+            config.checkpoint.display()
+        )
+    })?;
+    if let Some(e) = &l.env {
+        anyhow::ensure!(
+            *e == env,
+            "--env {e}: the checkpoint was trained on {env}; fine-tuning runs there"
+        );
+    }
+    let scratch = scratch_dir()?;
+    config.out = scratch.clone();
+    config.iterations = u64::MAX;
+    config.eval.episodes = 0;
+    let result = crate::finetune::finetune_until(
+        &config,
+        false,
+        &indicatif::ProgressBar::hidden(),
+        args.steps,
+    );
+    // The directory is this command's own: nothing else is in it.
+    let _ = std::fs::remove_dir_all(&scratch);
+    let s = result?;
+    Ok(TrainBenchReport {
+        algo: Algo::Finetune,
+        env,
+        env_steps: s.env_steps,
+        env_steps_per_s: s.env_steps as f64 / s.seconds,
+        rollout_env_steps_per_s: s.env_steps as f64 / s.rollout_seconds,
+        update_ms: 1e3 * s.update_seconds / s.iterations.max(1) as f64,
+        update_gflop_per_s: None,
         threads: rayon::current_num_threads(),
         simd_tier: madt_model::kernels::simd_tier().name(),
         gemm_tier: madt_model::kernels::gemm_tier().name(),
@@ -271,14 +361,15 @@ pub(crate) fn run_bench(args: &BenchTrainArgs, out: &mut dyn std::io::Write) -> 
     } else {
         writeln!(
             out,
-            "{:?} on {}: {:.0} env-steps/s (rollouts {:.0}/s), {:.1} ms an update at {:.1} \
-             GFLOP/s ({} env steps, {} threads, kernels {}, gemm {})",
-            r.algo,
+            "{} on {}: {:.0} env-steps/s (rollouts {:.0}/s), {:.1} ms an update{} ({} env \
+             steps, {} threads, kernels {}, gemm {})",
+            r.algo.name(),
             r.env,
             r.env_steps_per_s,
             r.rollout_env_steps_per_s,
             r.update_ms,
-            r.update_gflop_per_s,
+            r.update_gflop_per_s
+                .map_or(String::new(), |g| format!(" at {g:.1} GFLOP/s")),
             r.env_steps,
             r.threads,
             r.simd_tier,
@@ -340,10 +431,12 @@ mod tests {
                 ],
             },
             steps: 200,
+            checkpoint: None,
             json: true,
         };
         let r = bench_train(&args).unwrap();
         assert_eq!((r.env_steps, r.env.as_str()), (200, "smac:3m"));
-        assert!(r.env_steps_per_s > 0.0 && r.update_ms > 0.0 && r.update_gflop_per_s > 0.0);
+        assert!(r.env_steps_per_s > 0.0 && r.update_ms > 0.0);
+        assert!(r.update_gflop_per_s.is_some_and(|g| g > 0.0));
     }
 }

@@ -31,21 +31,21 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, bail};
 use candle_core::{D, DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
-use madt_credit::{AgentOrder, ContributionTracker, JointLayout, alpha};
+use madt_credit::{AgentOrder, JointLayout, alpha};
 use madt_data::{Batch, EpisodeDims};
 use madt_envs::seed::{SplitMix64, derive_seed};
 use madt_envs::{Actions, MultiAgentEnv, StepBuffers};
 use madt_model::{
-    ActionInput, AdamW, AdamWConfig, AgentMode, DecisionTransformer, Kernels, load_checkpoint,
-    masked_logits, save_checkpoint,
+    AdamW, AdamWConfig, AgentMode, DecisionTransformer, Kernels, load_checkpoint, masked_logits,
+    save_checkpoint,
 };
 use madt_ppo::{Critic, Segment, clipped_surrogate, constrained_advantages, gae};
-use madt_safety::{LagrangeMultiplier, MultiplierConfig, SafetySpec, Stg, in_budget_units};
+use madt_safety::{LagrangeMultiplier, MultiplierConfig, SafetySpec, in_budget_units};
 use serde::{Deserialize, Serialize};
 
 use self::critic::{ValueMlp, init_value_mlps, value_mlp};
 use crate::evaluate::{EpisodeTally, EvalConfig, EvalReport, evaluate};
-use crate::policy::{CONDITIONING, Conditioning, task_of};
+use crate::policy::{CONDITIONING, Conditioning, DtActor, task_of};
 use crate::pretrain::BatchTensors;
 
 /// The cost critics' weights in a fine-tuning checkpoint (one MLP per constraint, under the
@@ -342,6 +342,11 @@ pub struct FinetuneMetrics {
     /// with `greedy_episodes`, of the greedy episodes, which the other fields do not describe.
     #[serde(default)]
     pub constraint: Vec<f64>,
+    /// `max |rho - 1|` of PPO's ratio on the iteration's first actor minibatch, before any
+    /// step (train lines that train the actor): 0 to rounding when the update's windows
+    /// recompute the log-probabilities the decoder acted with.
+    #[serde(default)]
+    pub first_ratio_error: Option<f64>,
 }
 
 /// Where a run stands, saved with its checkpoint.
@@ -378,6 +383,13 @@ pub struct FinetuneSummary {
     pub after: Option<EvalReport>,
     /// Wall time, seconds.
     pub seconds: f64,
+    /// Of which playing the iterations' episodes (acting and stepping).
+    #[serde(default)]
+    pub rollout_seconds: f64,
+    /// Of which the updates (values, GAE, multipliers, every PPO epoch), without saving and
+    /// evaluating.
+    #[serde(default)]
+    pub update_seconds: f64,
 }
 
 /// One recorded episode, steps in time order, agents by id.
@@ -405,11 +417,37 @@ impl Played {
     }
 }
 
+/// The trainer state of a fine-tuning checkpoint.
+const FINETUNE_STATE: &str = "finetune.json";
+
+/// The running APM contributions a fine-tuning checkpoint in `dir` acted with (`None` for
+/// another kind of checkpoint), so that evaluating it orders its agents as training did.
+pub fn saved_contributions(dir: &Path) -> anyhow::Result<Option<Vec<f32>>> {
+    let path = dir.join(FINETUNE_STATE);
+    if !path.exists() {
+        return Ok(None);
+    }
+    let state: FinetuneState = serde_json::from_slice(&std::fs::read(&path)?)
+        .with_context(|| format!("{}: not a fine-tuning state", path.display()))?;
+    Ok(Some(state.contributions))
+}
+
 /// Runs (or with `resume`, continues) fine-tuning.
 pub fn finetune(
     config: &FinetuneConfig,
     resume: bool,
     progress: &indicatif::ProgressBar,
+) -> anyhow::Result<FinetuneSummary> {
+    finetune_until(config, resume, progress, u64::MAX)
+}
+
+/// [`finetune`], stopping after the first iteration that reaches `max_env_steps` (for
+/// benchmarks: their iteration count is not known before the episodes are played).
+pub(crate) fn finetune_until(
+    config: &FinetuneConfig,
+    resume: bool,
+    progress: &indicatif::ProgressBar,
+    max_env_steps: u64,
 ) -> anyhow::Result<FinetuneSummary> {
     let started = std::time::Instant::now();
     let device = Device::Cpu;
@@ -569,12 +607,17 @@ pub fn finetune(
         params
     };
     let mut critic_opt;
-    let mut tracker = ContributionTracker::new(n);
+    // The rollouts' actor: the current policy, sampling.
+    let sampling = Conditioning {
+        sample: true,
+        ..conditioning.clone()
+    };
+    let mut actor = DtActor::new(&model, sampling, config.envs, config.seed)?;
     let (mut iteration, mut env_steps) = (0u64, 0u64);
     let metrics_path = config.out.join("metrics.jsonl");
     if resume {
         let state: FinetuneState =
-            serde_json::from_slice(&std::fs::read(ckpt.join("finetune.json"))?)?;
+            serde_json::from_slice(&std::fs::read(ckpt.join(FINETUNE_STATE))?)?;
         // Iterations may be raised to extend a run: nothing before them depends on the total.
         let same = FinetuneConfig {
             iterations: config.iterations,
@@ -615,7 +658,7 @@ pub fn finetune(
             )?;
             opt.load_state(&moments, steps)?;
         }
-        tracker.update(&state.contributions)?;
+        actor.set_contributions(&state.contributions)?;
         (iteration, env_steps) = (state.iteration, state.env_steps);
         let kept: String = std::fs::read_to_string(&metrics_path)
             .unwrap_or_default()
@@ -691,38 +734,16 @@ pub fn finetune(
     };
     let k = model.config().context_len;
     let mut after = None;
+    let (mut rollout_seconds, mut update_seconds) = (0.0, 0.0);
 
-    while iteration < config.iterations {
-        // 1. Play whole episodes with the current DT (sampled actions).
-        let mut played = Vec::new();
-        let mut rng = SplitMix64::new(derive_seed(config.seed, 0xF1, iteration));
-        for (i, env) in envs.iter_mut().enumerate() {
-            for ep in 0..config.episodes_per_env {
-                // Re-ranked between episodes (by id for a model trained without the APM order).
-                let order = if conditioning.apm_order {
-                    tracker.order()?
-                } else {
-                    AgentOrder::identity(n)
-                };
-                let seed = derive_seed(
-                    config.seed,
-                    iteration,
-                    (i * config.episodes_per_env + ep) as u64,
-                );
-                let episode = play(
-                    env.as_mut(),
-                    &model,
-                    &conditioning,
-                    &budget,
-                    order.as_slice(),
-                    seed,
-                    &mut rng,
-                    &mut tracker,
-                )?;
-                env_steps += episode.len() as u64;
-                played.push(episode);
-            }
-        }
+    while iteration < config.iterations && env_steps < max_env_steps {
+        // 1. Play whole episodes with the current DT (sampled actions), every env at once.
+        let t0 = std::time::Instant::now();
+        actor.refresh(&model)?;
+        let played = play(&mut actor, &mut envs, config, iteration, critic_dim)?;
+        env_steps += played.iter().map(|ep| ep.len() as u64).sum::<u64>();
+        rollout_seconds += t0.elapsed().as_secs_f64();
+        let t1 = std::time::Instant::now();
         let anchor = if iteration < p.critic_warmup_iterations {
             p.anchor_coef
         } else {
@@ -823,6 +844,28 @@ pub fn finetune(
         // 3. PPO epochs over minibatches of windows.
         let train_actor = iteration >= p.critic_warmup_iterations;
         let mut kl_sum = (0.0, 0usize);
+        let mut first_ratio_error = None;
+        // The frozen pre-trained policy's log-probabilities at every sample's step, once per
+        // iteration rather than once per epoch: `[M, N, A]`.
+        let reference_lp = if train_actor {
+            let all: Vec<usize> = (0..samples.len()).collect();
+            let mut lp = Vec::with_capacity(samples.len() * n * n_actions);
+            for chunk in all.chunks(p.minibatch_size) {
+                let (batch, orders, _) = windows(&played, &samples, chunk, k, &dims);
+                let x = BatchTensors::new(&batch, &dims, budget.limits(), &orders, &device)?;
+                let out = reference.forward(&x.input(), Kernels::Fused, false)?;
+                let last = |t: &Tensor| t.narrow(1, k - 1, 1)?.squeeze(1)?.contiguous();
+                let avail = last(x.avail.as_ref().expect("discrete"))?;
+                let ref_lp = candle_nn::ops::log_softmax(
+                    &masked_logits(&last(&out.action)?, &avail)?,
+                    D::Minus1,
+                )?;
+                lp.extend(ref_lp.flatten_all()?.to_vec1::<f32>()?);
+            }
+            lp
+        } else {
+            Vec::new()
+        };
         for epoch in 0..p.epochs {
             let mut idx: Vec<usize> = (0..samples.len()).collect();
             let mut shuffle =
@@ -872,6 +915,15 @@ pub fn finetune(
                 let actions = last(&x.actions)?;
                 let lp = lp_all.gather(&actions.unsqueeze(2)?, 2)?.squeeze(2)?; // [B, N]
                 let old = Tensor::from_vec(old_lp, (b, n), &device)?;
+                if first_ratio_error.is_none() {
+                    let ratio = (&lp - &old)?.exp()?.flatten_all()?.to_vec1::<f32>()?;
+                    first_ratio_error = Some(
+                        ratio
+                            .iter()
+                            .map(|r| f64::from(r - 1.0).abs())
+                            .fold(0.0, f64::max),
+                    );
+                }
                 let adv: Vec<f32> = chunk.iter().map(|&i| advantages[i]).collect();
                 let adv = Tensor::from_vec(adv, (b, 1), &device)?
                     .broadcast_as((b, n))?
@@ -889,12 +941,16 @@ pub fn finetune(
                 };
                 let surrogate = clipped_surrogate(&lp, &old, &adv, p.clip, weights.as_ref())?;
                 // KL(pi || pi_pretrained) at the step, masked actions contributing 0.
-                let ref_out = reference.forward(&input, Kernels::Fused, false)?;
-                let ref_lp = candle_nn::ops::log_softmax(
-                    &masked_logits(&last(&ref_out.action)?, &avail)?,
-                    D::Minus1,
-                )?
-                .detach();
+                let per_sample = n * n_actions;
+                let ref_lp: Vec<f32> = chunk
+                    .iter()
+                    .flat_map(|&i| {
+                        reference_lp[i * per_sample..(i + 1) * per_sample]
+                            .iter()
+                            .copied()
+                    })
+                    .collect();
+                let ref_lp = Tensor::from_vec(ref_lp, (b, n, n_actions), &device)?;
                 let finite = lp_all.ge(f32::MIN)?;
                 let zero = lp_all.zeros_like()?;
                 let (safe, safe_ref) = (
@@ -912,6 +968,7 @@ pub fn finetune(
             }
         }
         iteration += 1;
+        update_seconds += t1.elapsed().as_secs_f64();
 
         // 4. Log, save, evaluate.
         let mut train = EpisodeTally::default();
@@ -934,6 +991,7 @@ pub fn finetune(
         line.lambda = multipliers.iter().map(LagrangeMultiplier::value).collect();
         line.constraint = measured;
         line.anchor_reference = anchor_reference;
+        line.first_ratio_error = first_ratio_error;
         writeln!(metrics, "{}", serde_json::to_string(&line)?)?;
         save(
             &ckpt,
@@ -948,7 +1006,7 @@ pub fn finetune(
                 env: env_id.clone(),
                 iteration,
                 env_steps,
-                contributions: tracker.contributions().to_vec(),
+                contributions: actor.contributions().to_vec(),
                 steps: (actor_opt.steps(), critic_opt.steps()),
                 multipliers: multipliers.clone(),
                 anchor_reference,
@@ -979,123 +1037,106 @@ pub fn finetune(
         before,
         after,
         seconds: started.elapsed().as_secs_f64(),
+        rollout_seconds,
+        update_seconds,
     })
 }
 
-/// Plays one episode with sampled actions; agents act in `order` throughout, and the running
-/// APM contributions in `tracker` are updated from the decoder's credit.
-#[allow(clippy::too_many_arguments)]
+/// Plays `episodes_per_env` whole episodes in every env with sampled actions, the envs side
+/// by side through one actor (agents in the order the actor's rule gives each episode);
+/// episodes in env-major order. Env `i`'s episode `e` starts from the seed
+/// `derive_seed(seed, iteration, i * episodes_per_env + e)`, and its row draws actions from
+/// the iteration's stream for `i`, so a resumed run plays the same episodes.
 fn play(
-    env: &mut dyn MultiAgentEnv,
-    model: &DecisionTransformer,
-    conditioning: &Conditioning,
-    budget: &SafetySpec,
-    order: &[usize],
-    seed: u64,
-    rng: &mut SplitMix64,
-    tracker: &mut ContributionTracker,
-) -> anyhow::Result<Played> {
-    let spec = env.spec().clone();
-    let (n, na, s) = (
-        spec.n_agents(),
-        spec.n_actions().unwrap_or(0),
-        spec.n_safety(),
-    );
-    let mut b = StepBuffers::new(&spec);
-    env.reset(seed, &mut b)?;
-    let mut decoder = model.decoder(&Device::Cpu);
-    // Left-padded like the training windows (and like the update's windows below).
-    decoder.pad(order)?;
-    let mut stg = Stg::new(budget);
-    let mut rtg = conditioning.target_return;
-    let mut ep = Played {
-        order: order.to_vec(),
-        ..Played::default()
+    actor: &mut DtActor,
+    envs: &mut [Box<dyn MultiAgentEnv>],
+    config: &FinetuneConfig,
+    iteration: u64,
+    critic_dim: usize,
+) -> anyhow::Result<Vec<Played>> {
+    let per_env = config.episodes_per_env;
+    let spec = envs[0].spec().clone();
+    let n = spec.n_agents();
+    let mut buffers: Vec<StepBuffers> = envs.iter().map(|_| StepBuffers::new(&spec)).collect();
+    let mut played: Vec<Option<Played>> = vec![None; envs.len() * per_env];
+    let mut current: Vec<Played> = vec![Played::default(); envs.len()];
+    let mut started = vec![0usize; envs.len()];
+    let start = |i: usize,
+                 episode: usize,
+                 env: &mut dyn MultiAgentEnv,
+                 b: &mut StepBuffers,
+                 actor: &mut DtActor|
+     -> anyhow::Result<Played> {
+        env.reset(
+            derive_seed(config.seed, iteration, (i * per_env + episode) as u64),
+            b,
+        )?;
+        actor.begin_episode(i)?;
+        Ok(Played {
+            order: actor.order(i).to_vec(),
+            ..Played::default()
+        })
     };
-    let mut actions = vec![0u32; n];
-    let mut token = vec![0f32; s];
-    let (mut last_q, mut last_value) = (vec![0f32; n], 0f32);
-    let mut t = 0u32;
-    loop {
-        for ((x, r), v) in token
-            .iter_mut()
-            .zip(stg.remaining())
-            .zip(&conditioning.stg_scale)
-        {
-            *x = r / v;
+    let streams = derive_seed(config.seed, 0xF1, iteration);
+    for (i, env) in envs.iter_mut().enumerate() {
+        actor.reseed(i, derive_seed(streams, 0, i as u64));
+        current[i] = start(i, 0, env.as_mut(), &mut buffers[i], actor)?;
+        started[i] = 1;
+    }
+    let mut active: Vec<usize> = (0..envs.len()).collect();
+    while !active.is_empty() {
+        let views: Vec<&StepBuffers> = active.iter().map(|&i| &buffers[i]).collect();
+        let step = actor.act(&active, &views)?;
+        let s = step.stg.len() / active.len();
+        for (r, &i) in active.iter().enumerate() {
+            let (b, ep) = (&buffers[i], &mut current[i]);
+            let stg = &step.stg[r * s..(r + 1) * s];
+            ep.obs.extend_from_slice(&b.obs);
+            ep.state_stg.extend_from_slice(&b.state);
+            ep.state_stg.extend_from_slice(stg);
+            ep.avail.extend_from_slice(&b.avail);
+            ep.rtg.push(step.rtg[r]);
+            ep.stg.extend_from_slice(stg);
+            ep.actions
+                .extend_from_slice(&step.actions[r * n..(r + 1) * n]);
+            ep.log_probs
+                .extend_from_slice(&step.log_probs[r * n..(r + 1) * n]);
         }
-        let value = decoder
-            .begin_step(rtg * conditioning.rtg_scale, &token, t)?
-            .to_scalar::<f32>()?;
-        if let Some(credit) = decoder.credit() {
-            let mut adv = vec![0f32; n];
-            for (pos, &agent) in order.iter().enumerate() {
-                adv[agent] = credit[pos] * (last_q[agent] - last_value);
+        let actions = step.actions.clone();
+        let mut still = Vec::with_capacity(active.len());
+        for (r, &i) in active.iter().enumerate() {
+            let b = &mut buffers[i];
+            envs[i].step(Actions::Discrete(&actions[r * n..(r + 1) * n]), b)?;
+            let ep = &mut current[i];
+            ep.rewards.push(b.reward);
+            ep.costs.extend_from_slice(&b.violations);
+            if !b.done() {
+                still.push(i);
+                continue;
             }
-            tracker.update(&adv)?;
-        }
-        last_value = value;
-        ep.obs.extend_from_slice(&b.obs);
-        ep.state_stg.extend_from_slice(&b.state);
-        ep.state_stg.extend_from_slice(&token);
-        ep.avail.extend_from_slice(&b.avail);
-        ep.rtg.push(rtg * conditioning.rtg_scale);
-        ep.stg.extend_from_slice(&token);
-        let mut log_probs = vec![0f32; n];
-        for &a in order {
-            let dist = decoder.observe(a, b.obs_of(a))?;
-            let mask = &b.avail[a * na..(a + 1) * na];
-            let chosen = dist.sample(Some(mask), rng)?[0] as u32;
-            log_probs[a] = masked_log_prob(&dist.action.to_vec1::<f32>()?, mask, chosen as usize);
-            actions[a] = chosen;
-            last_q[a] = decoder
-                .act(a, ActionInput::Discrete(chosen))?
-                .q
-                .to_scalar::<f32>()?;
-        }
-        ep.actions.extend_from_slice(&actions);
-        ep.log_probs.extend_from_slice(&log_probs);
-        env.step(Actions::Discrete(&actions), &mut b)?;
-        ep.rewards.push(b.reward);
-        ep.costs.extend_from_slice(&b.violations);
-        rtg -= b.reward;
-        stg.update(&b.violations)?;
-        t += 1;
-        if b.done() {
+            let (rtg, stg) = actor.end_episode(i, b)?;
             ep.terminated = b.terminated;
             ep.final_state_stg.extend_from_slice(&b.state);
-            for ((x, r), v) in token
-                .iter_mut()
-                .zip(stg.remaining())
-                .zip(&conditioning.stg_scale)
-            {
-                *x = r / v;
-            }
-            ep.final_state_stg.extend_from_slice(&token);
+            ep.final_state_stg.extend_from_slice(&stg);
+            debug_assert_eq!(ep.final_state_stg.len(), critic_dim);
             ep.info = b.info.clone();
             // The conditioning after the last step, for the last window's value query.
-            ep.rtg.push(rtg * conditioning.rtg_scale);
-            ep.stg.extend_from_slice(&token);
-            return Ok(ep);
+            ep.rtg.push(rtg);
+            ep.stg.extend_from_slice(&stg);
+            let done = started[i] - 1;
+            played[i * per_env + done] = Some(std::mem::take(ep));
+            if started[i] < per_env {
+                current[i] = start(i, started[i], envs[i].as_mut(), b, actor)?;
+                started[i] += 1;
+                still.push(i);
+            }
         }
+        active = still;
     }
-}
-
-/// `log softmax(logits)[chosen]` over the available actions.
-fn masked_log_prob(logits: &[f32], mask: &[u8], chosen: usize) -> f32 {
-    let max = logits
-        .iter()
-        .zip(mask)
-        .filter(|(_, m)| **m != 0)
-        .map(|(l, _)| *l)
-        .fold(f32::NEG_INFINITY, f32::max);
-    let sum: f32 = logits
-        .iter()
-        .zip(mask)
-        .filter(|(_, m)| **m != 0)
-        .map(|(l, _)| (l - max).exp())
-        .sum();
-    logits[chosen] - max - sum.ln()
+    Ok(played
+        .into_iter()
+        .map(|p| p.expect("every episode played"))
+        .collect())
 }
 
 /// The windows of `K` steps ending at each sample of `chunk`, as a sampler batch; with the
@@ -1172,6 +1213,7 @@ fn train_line(t: &EpisodeTally, iteration: u64, env_steps: u64, anchor: f64) -> 
         lambda: Vec::new(),
         anchor_reference: 0,
         constraint: Vec::new(),
+        first_ratio_error: None,
     }
 }
 
@@ -1190,6 +1232,7 @@ fn eval_line(r: &EvalReport, iteration: u64, env_steps: u64, anchor: f64) -> Fin
         lambda: Vec::new(),
         anchor_reference: 0,
         constraint: Vec::new(),
+        first_ratio_error: None,
     }
 }
 
@@ -1251,7 +1294,7 @@ fn save(
         // The trainer state names the env, as a pre-training checkpoint's does.
         let env = serde_json::json!({ "env": state.env });
         crate::run_dir::write_json(&tmp.join(crate::pretrain::TRAINER_STATE), &env)?;
-        crate::run_dir::write_json(&tmp.join("finetune.json"), state)
+        crate::run_dir::write_json(&tmp.join(FINETUNE_STATE), state)
     })
 }
 

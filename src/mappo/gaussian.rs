@@ -131,26 +131,13 @@ impl GaussianActor {
                 ),
             });
         }
-        let mut normal = || {
-            // Box-Muller from two uniforms in (0, 1].
-            let u =
-                |r: &mut dyn rand::RngCore| ((r.next_u64() >> 11) + 1) as f64 / (1u64 << 53) as f64;
-            let (u1, u2) = (u(rng), u(rng));
-            ((-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()) as f32
-        };
         for ((mean, a), lp) in tape
             .means
             .chunks_exact(d)
             .zip(actions.chunks_exact_mut(d))
             .zip(log_probs.iter_mut())
         {
-            *lp = match mode {
-                ActionMode::Sample => gaussian::sample(mean, &self.log_std, &mut normal, a),
-                ActionMode::Greedy => {
-                    a.copy_from_slice(mean);
-                    gaussian::log_prob(mean, &self.log_std, a)
-                }
-            };
+            *lp = gaussian::choose(mean, &self.log_std, mode, rng, a);
         }
         Ok(())
     }

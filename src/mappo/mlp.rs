@@ -274,16 +274,7 @@ impl MlpActor {
             .zip(actions.iter_mut())
             .zip(log_probs.iter_mut())
         {
-            let pick = match mode {
-                ActionMode::Greedy => categorical::greedy(row),
-                ActionMode::Sample => {
-                    let u = (rng.next_u64() >> 11) as f64 / (1u64 << 53) as f64;
-                    categorical::sample(row, u).ok_or_else(|| PpoError::Input {
-                        name: "avail",
-                        message: "an agent has no available action".into(),
-                    })?
-                }
-            };
+            let pick = categorical::choose(row, mode, rng)?;
             *a = pick as u32;
             *lp = row[pick];
         }

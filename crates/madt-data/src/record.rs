@@ -43,6 +43,37 @@ pub trait BehaviourPolicy<E: MultiAgentEnv> {
         buffers: &StepBuffers,
         out: ActionsMut<'_>,
     ) -> Result<()>;
+
+    /// Writes the joint actions of every environment of `envs` at once into `out` (env `i`'s
+    /// in the `i`-th of `envs.len()` equal parts), each env's buffers holding what
+    /// [`act`](Self::act)'s do. A policy that serves all environments with one batched
+    /// inference overrides this; the default calls `act` for each env in turn.
+    fn act_all(&mut self, envs: &VecEnv<E>, out: ActionsMut<'_>) -> Result<()> {
+        let n = envs.len().max(1);
+        match out {
+            ActionsMut::Discrete(all) => {
+                let per_env = all.len() / n;
+                for (i, out) in all
+                    .chunks_exact_mut(per_env.max(1))
+                    .enumerate()
+                    .take(envs.len())
+                {
+                    self.act(i, envs.env(i), envs.buffers(i), ActionsMut::Discrete(out))?;
+                }
+            }
+            ActionsMut::Continuous(all) => {
+                let per_env = all.len() / n;
+                for (i, out) in all
+                    .chunks_exact_mut(per_env.max(1))
+                    .enumerate()
+                    .take(envs.len())
+                {
+                    self.act(i, envs.env(i), envs.buffers(i), ActionsMut::Continuous(out))?;
+                }
+            }
+        }
+        Ok(())
+    }
 }
 
 struct Recording {
@@ -102,12 +133,11 @@ where
             rec.obs.extend_from_slice(&b.obs);
             rec.state.extend_from_slice(&b.state);
             rec.avail.extend_from_slice(&b.avail);
-            let out = if dims.discrete {
-                ActionsMut::Discrete(&mut discrete[i * per_env..(i + 1) * per_env])
-            } else {
-                ActionsMut::Continuous(&mut continuous[i * per_env..(i + 1) * per_env])
-            };
-            policy.act(i, envs.env(i), b, out)?;
+        }
+        if dims.discrete {
+            policy.act_all(envs, ActionsMut::Discrete(&mut discrete))?;
+        } else {
+            policy.act_all(envs, ActionsMut::Continuous(&mut continuous))?;
         }
         if dims.discrete {
             envs.step(Actions::Discrete(&discrete))?;

@@ -1,345 +1,693 @@
-//! Incremental decoding with a KV cache: choosing the `N` actions of a step one agent after
-//! another costs one token's pass each, not a re-run of the window.
+//! Incremental decoding of many episodes at once, with one KV cache per episode: choosing the
+//! `N` actions of a step one agent after another costs one token's pass each, not a re-run of
+//! the window, and every pass serves all the episodes (the rows) that take it.
 //!
 //! Per step: [`DtDecoder::begin_step`] (the RTG and STG tokens; returns the step's value),
-//! then for each agent in acting order [`DtDecoder::observe`] (returns its action
-//! distribution) and [`DtDecoder::act`] (the chosen action; returns its Q and expected cost).
-//! When a step would exceed the context `K`, the oldest step leaves the window and the cache
-//! is rebuilt from the remaining tokens, so decoding always equals the uncached forward on the
-//! last `K` steps.
+//! then for each acting position [`DtDecoder::observe`] (an agent's observation; returns its
+//! action distribution) and [`DtDecoder::act`] (the action taken; returns its Q and expected
+//! cost). When a step would exceed the context `K`, the oldest step leaves the window and the
+//! caches are rebuilt from the remaining tokens, so decoding equals the uncached forward on the
+//! last `K` steps. The decoder runs on plain copies of the weights ([`DtDecoder::refresh`]
+//! after an optimiser step) with the fused kernels' arithmetic.
+//!
+//! ```
+//! use candle_core::{DType, Device};
+//! use candle_nn::{VarBuilder, VarMap};
+//! use madt_model::{ActionInput, ActionKind, DtConfig, DtTask, decision_transformer};
+//! let task = DtTask { n_agents: 2, obs_dim: 3, action: ActionKind::Discrete { n: 4 }, n_safety: 1 };
+//! let config = DtConfig { d_model: 16, n_heads: 2, context_len: 3, max_timestep: 10, ..DtConfig::so2_base() };
+//! let varmap = VarMap::new();
+//! let model = decision_transformer(&config, &task, VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu))?;
+//! let mut decoder = model.decoder(2)?; // two episodes side by side
+//! let rows = [0, 1];
+//! decoder.pad(&rows, &[0, 1, 1, 0])?; // each row's acting order
+//! let values = decoder.begin_step(&rows, &[1.0, 1.0], &[1.0, 1.0], &[0, 0])?.to_vec();
+//! assert_eq!(values.len(), 2);
+//! let heads = decoder.observe(&rows, &[0, 1], &[0.0; 6])?; // row 0's agent 0, row 1's agent 1
+//! assert_eq!(heads.action.len(), 2 * 4); // logits per row
+//! let taken = decoder.act(&rows, &[0, 1], ActionInput::Discrete(&[3, 2]))?;
+//! assert_eq!(taken.q.len(), 2);
+//! # Ok::<(), madt_model::ModelError>(())
+//! ```
 
-use candle_core::{Device, Tensor};
+use candle_nn::Linear;
 
-use crate::config::AgentMode;
-use crate::transformer::KvCache;
+use crate::config::{ActionKind, AgentMode, DtConfig, DtTask};
+use crate::kernels::{self, FlatBlock, LayerCache};
 use crate::{DecisionTransformer, ModelError, Result};
 
-/// One agent's action as the decoder takes it.
-#[derive(Debug, Clone, Copy)]
-pub enum ActionInput<'a> {
-    /// A discrete action index.
-    Discrete(u32),
-    /// A continuous action vector.
-    Continuous(&'a [f32]),
-}
-
-/// The action head's output for one agent.
+/// A linear layer's weight `[out, in]` and bias `[out]`, as plain buffers.
 #[derive(Debug, Clone)]
-pub struct ActionDistribution {
-    /// `[n]` logits (discrete, unmasked) or `[dim]` Gaussian mean.
-    pub action: Tensor,
-    /// `[dim]` bounded log standard deviation (continuous only).
-    pub log_std: Option<Tensor>,
+pub(crate) struct Dense {
+    w: Vec<f32>,
+    b: Vec<f32>,
 }
 
-/// What the model says about an action once taken.
-#[derive(Debug, Clone)]
-pub struct ActionValue {
-    /// `[]` Q of the action.
-    pub q: Tensor,
-    /// `[S]` expected cost from the action on.
-    pub cost: Tensor,
-}
-
-#[derive(Debug, Clone)]
-struct Sequence {
-    caches: Vec<KvCache>,
-    /// Embedded tokens of the window, `[1, 1, d]` each, to rebuild the cache after a slide.
-    tokens: Vec<Tensor>,
-}
-
-/// Incremental decoder for one episode (one environment). It holds its own handle on the
-/// model (cloning a model shares its weights).
-#[derive(Debug, Clone)]
-pub struct DtDecoder {
-    model: DecisionTransformer,
-    seqs: Vec<Sequence>,
-    steps: usize,
-    timestep: u32,
-    device: Device,
-}
-
-impl DecisionTransformer {
-    /// A decoder at the start of an episode.
-    pub fn decoder(&self, device: &Device) -> DtDecoder {
-        let n = match self.config().agent_mode {
-            AgentMode::Joint => 1,
-            AgentMode::Independent => self.task().n_agents,
+impl Dense {
+    pub(crate) fn of(l: &Linear) -> Result<Self> {
+        let w = l.weight();
+        let out = w.dim(0)?;
+        let b = match l.bias() {
+            Some(b) => b.to_vec1::<f32>()?,
+            None => vec![0.0; out],
         };
-        DtDecoder {
-            model: self.clone(),
-            seqs: (0..n)
-                .map(|_| Sequence {
-                    caches: self.transformer_ref().new_caches(),
-                    tokens: Vec::new(),
-                })
-                .collect(),
-            steps: 0,
-            timestep: 0,
-            device: device.clone(),
-        }
-    }
-}
-
-impl DtDecoder {
-    fn tokens_per_step(&self) -> usize {
-        self.model
-            .config()
-            .tokens_per_step(self.model.task().n_agents)
-    }
-
-    /// Runs `token` (`[1, 1, d]`, embedded) through sequence `s`; returns its output `[d]`.
-    fn push(&mut self, s: usize, token: Tensor) -> Result<Tensor> {
-        let t = self.model.embed_norm(&token)?;
-        let seq = &mut self.seqs[s];
-        seq.tokens.push(t.clone());
-        Ok(self
-            .model
-            .transformer_ref()
-            .forward_cached(&t, &mut seq.caches)?
-            .flatten_all()?)
-    }
-
-    fn sequence_of(&self, agent: usize) -> Result<usize> {
-        if agent >= self.model.task().n_agents {
-            return Err(ModelError::Input {
-                name: "agent",
-                message: format!("agent {agent} of {}", self.model.task().n_agents),
-            });
-        }
-        Ok(match self.model.config().agent_mode {
-            AgentMode::Joint => 0,
-            AgentMode::Independent => agent,
+        Ok(Self {
+            w: w.flatten_all()?.to_vec1::<f32>()?,
+            b,
         })
     }
 
-    /// Starts step `timestep` with its scaled return-to-go and normalised STG; returns the
-    /// step's value `V(tau_t)` (averaged over agents' sequences in independent mode).
-    pub fn begin_step(&mut self, rtg: f32, stg: &[f32], timestep: u32) -> Result<Tensor> {
-        if stg.len() != self.model.task().n_safety {
-            return Err(ModelError::Input {
-                name: "stg",
-                message: format!(
-                    "{} values, expected {}",
-                    stg.len(),
-                    self.model.task().n_safety
-                ),
-            });
-        }
-        if self.steps == self.model.config().context_len {
-            self.slide()?;
-        }
-        self.timestep = timestep;
-        self.steps += 1;
-        let cond = self
-            .model
-            .embed_conditioning(rtg, stg, timestep, &self.device)?;
-        let mut values = Vec::with_capacity(self.seqs.len());
-        for s in 0..self.seqs.len() {
-            let mut last = None;
-            for token in &cond {
-                last = Some(self.push(s, token.clone())?);
-            }
-            values.push(self.model.value_of(&last.expect("RTG is always a token"))?);
-        }
-        Ok(Tensor::stack(&values, 0)?.mean(0)?)
+    /// `y = x W^T + b` over the rows of `x`.
+    fn forward(&self, x: &[f32], y: &mut [f32]) {
+        kernels::linear_into(x, &self.w, &self.b, y);
     }
+}
 
-    /// The APM's credit `alpha_{t-1}` of the previous step's actions, in the order they were
-    /// taken, right after [`begin_step`](Self::begin_step): the last layer's attention of this
-    /// step's value query onto each action token, averaged over heads and renormalised over
-    /// the agents. `None` in independent mode (no agent sees another) or when the previous
-    /// step is not in the window (the first step, or `K = 1`).
-    pub fn credit(&self) -> Option<Vec<f32>> {
-        if self.model.config().agent_mode != AgentMode::Joint || self.steps < 2 {
-            return None;
-        }
-        let seq = &self.seqs[0];
-        let probs = seq.caches.last()?.last_attention();
-        let per_step = self.tokens_per_step();
-        let cond = self.model.config().conditioning_tokens();
-        // The query is the last token pushed; the previous step starts one step before the
-        // current one, which is the last `cond` tokens.
-        let prev = seq.tokens.len().checked_sub(cond + per_step)?;
-        let raw: Vec<f32> = (0..self.n_agents())
-            .map(|k| probs[prev + cond + 2 * k + 1])
-            .collect();
-        let total: f32 = raw.iter().sum::<f32>() + 1e-12;
-        Some(raw.iter().map(|r| r / total).collect())
-    }
+/// Every weight the decoder reads, copied out of the model.
+#[derive(Debug, Clone)]
+pub(crate) struct Weights {
+    pub(crate) rtg: Dense,
+    pub(crate) stg: Option<Dense>,
+    pub(crate) obs: Dense,
+    pub(crate) action_table: Option<Vec<f32>>,
+    pub(crate) action_linear: Option<Dense>,
+    pub(crate) time: Vec<f32>,
+    pub(crate) agent: Vec<f32>,
+    pub(crate) embed_ln: [Vec<f32>; 2],
+    pub(crate) embed_ln_eps: f32,
+    pub(crate) blocks: Vec<FlatBlock>,
+    pub(crate) ln_f: [Vec<f32>; 2],
+    pub(crate) ln_f_eps: f32,
+    pub(crate) action_head: Dense,
+    pub(crate) log_std_head: Option<Dense>,
+    pub(crate) q_head: Dense,
+    pub(crate) value_head: Dense,
+    pub(crate) cost_head: Dense,
+}
 
-    /// Agent `agent`'s observation; returns its action distribution.
-    pub fn observe(&mut self, agent: usize, obs: &[f32]) -> Result<ActionDistribution> {
-        let s = self.sequence_of(agent)?;
-        let token = self
-            .model
-            .embed_observation(agent, obs, self.timestep, &self.device)?;
-        let out = self.push(s, token)?;
-        self.model.action_of(&out)
-    }
+/// The actions one acting position takes, one per row.
+#[derive(Debug, Clone, Copy)]
+pub enum ActionInput<'a> {
+    /// Discrete action indices, `[R]`.
+    Discrete(&'a [u32]),
+    /// Continuous action vectors, `[R, dim]`.
+    Continuous(&'a [f32]),
+}
 
-    /// The action agent `agent` took; returns its Q and expected cost.
-    pub fn act(&mut self, agent: usize, action: ActionInput<'_>) -> Result<ActionValue> {
-        let s = self.sequence_of(agent)?;
-        let token = self
-            .model
-            .embed_action(agent, action, self.timestep, &self.device)?;
-        let out = self.push(s, token)?;
-        self.model.action_value_of(&out)
-    }
+/// The action head's output for the rows of one [`DtDecoder::observe`].
+#[derive(Debug, Clone, Copy)]
+pub struct ActionHeads<'a> {
+    /// `[R, n]` logits (discrete, unmasked) or `[R, dim]` Gaussian means.
+    pub action: &'a [f32],
+    /// `[R, dim]` bounded log standard deviations (continuous only).
+    pub log_std: Option<&'a [f32]>,
+}
 
-    /// Fills the window with the `K - 1` padding steps training puts before an episode's
-    /// first steps (zero RTG, STG, observations and action 0 or the zero vector, timestep 0,
-    /// agents in `order`), so that the first `K - 1` steps are decoded exactly as the training
-    /// windows that contain them were seen: the sampler left-pads, and the model's attention
-    /// does see padded tokens. Call right after [`reset`](Self::reset).
-    pub fn pad(&mut self, order: &[usize]) -> Result<()> {
-        let task = *self.model.task();
-        if self.steps != 0 || order.len() != task.n_agents {
-            return Err(ModelError::Input {
-                name: "order",
-                message: format!(
-                    "pad() needs a fresh episode and an order of {} agents (got {} agents, {} steps in)",
-                    task.n_agents,
-                    order.len(),
-                    self.steps
-                ),
-            });
-        }
-        let zeros_obs = vec![0f32; task.obs_dim];
-        let zeros_stg = vec![0f32; task.n_safety];
-        let zero_action = match task.action {
-            crate::ActionKind::Discrete { .. } => Vec::new(),
-            crate::ActionKind::Continuous { dim } => vec![0f32; dim],
+/// What the model says about the actions of one [`DtDecoder::act`].
+#[derive(Debug, Clone, Copy)]
+pub struct ActionValues<'a> {
+    /// `[R]` Q of each action.
+    pub q: &'a [f32],
+    /// `[R, S]` expected cost from each action on.
+    pub cost: &'a [f32],
+}
+
+/// Where one row's episode stands.
+#[derive(Debug, Clone, Copy, Default)]
+struct Row {
+    /// Steps in the window (begun, padding included).
+    steps: usize,
+    /// The current step's index in the episode.
+    timestep: u32,
+}
+
+/// Incremental decoder for `batch` episodes side by side (rows), each with its own KV cache:
+/// one sequence per row (joint mode) or one per row and agent (independent mode).
+#[derive(Debug, Clone)]
+pub struct DtDecoder {
+    config: DtConfig,
+    task: DtTask,
+    w: Weights,
+    rows: Vec<Row>,
+    /// Embedded (and normalised) tokens of each sequence's window, `[tokens, d]`, to rebuild
+    /// the caches after a slide.
+    tokens: Vec<Vec<f32>>,
+    /// `[layer][sequence]`.
+    caches: Vec<Vec<LayerCache>>,
+    /// Each sequence's newest token's last-layer attention over its window, mean over heads.
+    probs: Vec<Vec<f32>>,
+    // Reused buffers.
+    x: Vec<f32>,
+    h: Vec<f32>,
+    seqs: Vec<usize>,
+    values: Vec<f32>,
+    action: Vec<f32>,
+    log_std: Vec<f32>,
+    q: Vec<f32>,
+    cost: Vec<f32>,
+}
+
+impl DecisionTransformer {
+    /// A decoder for `batch` episodes at once, each at its start (see [`DtDecoder::pad`]).
+    pub fn decoder(&self, batch: usize) -> Result<DtDecoder> {
+        let per_row = match self.config().agent_mode {
+            AgentMode::Joint => 1,
+            AgentMode::Independent => self.task().n_agents,
         };
-        for _ in 1..self.model.config().context_len {
-            self.begin_step(0.0, &zeros_stg, 0)?;
-            for &a in order {
-                self.observe(a, &zeros_obs)?;
-                let action = if zero_action.is_empty() {
-                    ActionInput::Discrete(0)
-                } else {
-                    ActionInput::Continuous(&zero_action)
-                };
-                self.act(a, action)?;
-            }
-        }
-        Ok(())
+        let seqs = batch * per_row;
+        Ok(DtDecoder {
+            config: self.config().clone(),
+            task: *self.task(),
+            w: self.decoder_weights()?,
+            rows: vec![Row::default(); batch],
+            tokens: vec![Vec::new(); seqs],
+            caches: vec![vec![LayerCache::default(); seqs]; self.config().n_layers],
+            probs: vec![Vec::new(); seqs],
+            x: Vec::new(),
+            h: Vec::new(),
+            seqs: Vec::new(),
+            values: Vec::new(),
+            action: Vec::new(),
+            log_std: Vec::new(),
+            q: Vec::new(),
+            cost: Vec::new(),
+        })
+    }
+}
+
+fn input(name: &'static str, message: String) -> ModelError {
+    ModelError::Input { name, message }
+}
+
+impl DtDecoder {
+    /// Episodes decoded side by side.
+    pub fn batch(&self) -> usize {
+        self.rows.len()
     }
 
     /// Agents of the model's task.
     pub fn n_agents(&self) -> usize {
-        self.model.task().n_agents
+        self.task.n_agents
     }
 
-    /// Back to the start of an episode (the caches keep their memory).
-    pub fn reset(&mut self) {
-        for seq in &mut self.seqs {
-            seq.tokens.clear();
-            seq.caches.iter_mut().for_each(KvCache::clear);
+    /// Takes `model`'s current weights (the same architecture and task). The caches keep what
+    /// the old weights computed: call between episodes, then [`reset`](Self::reset) each row.
+    pub fn refresh(&mut self, model: &DecisionTransformer) -> Result<()> {
+        if model.config() != &self.config || model.task() != &self.task {
+            return Err(input(
+                "model",
+                "refresh() takes a model of the decoder's architecture and task".into(),
+            ));
         }
-        self.steps = 0;
-        self.timestep = 0;
-    }
-
-    /// Drops the oldest step from the window and rebuilds the caches.
-    fn slide(&mut self) -> Result<()> {
-        let per_step = self.tokens_per_step();
-        for seq in &mut self.seqs {
-            let keep = seq.tokens.split_off(per_step.min(seq.tokens.len()));
-            seq.tokens = keep;
-            seq.caches.iter_mut().for_each(KvCache::clear);
-            if !seq.tokens.is_empty() {
-                let all = Tensor::cat(&seq.tokens, 1)?;
-                self.model
-                    .transformer_ref()
-                    .forward_cached(&all, &mut seq.caches)?;
-            }
-        }
-        self.steps -= 1;
+        self.w = model.decoder_weights()?;
         Ok(())
     }
-}
 
-impl ActionDistribution {
-    /// The most likely action: the available action of highest logit (`avail` is `[n]`,
-    /// nonzero = available; `None` means all), or the Gaussian mean.
-    pub fn greedy(&self, avail: Option<&[u8]>) -> Result<Vec<f32>> {
-        let values = self.action.to_vec1::<f32>()?;
-        Ok(match self.log_std {
-            None => vec![masked_argmax(&values, avail)? as f32],
-            Some(_) => values,
+    fn d(&self) -> usize {
+        self.config.d_model
+    }
+
+    fn seqs_per_row(&self) -> usize {
+        match self.config.agent_mode {
+            AgentMode::Joint => 1,
+            AgentMode::Independent => self.task.n_agents,
+        }
+    }
+
+    fn per_step(&self) -> usize {
+        self.config.tokens_per_step(self.task.n_agents)
+    }
+
+    /// Sequence of `agent`'s tokens in `row`.
+    fn seq(&self, row: usize, agent: usize) -> usize {
+        match self.config.agent_mode {
+            AgentMode::Joint => row,
+            AgentMode::Independent => row * self.task.n_agents + agent,
+        }
+    }
+
+    /// Checks that `rows` are distinct rows of the batch and `lens` (name, given, per row)
+    /// fit them.
+    fn check_rows(&self, rows: &[usize], lens: &[(&'static str, usize, usize)]) -> Result<()> {
+        let mut seen = vec![false; self.rows.len()];
+        for &r in rows {
+            if r >= seen.len() || std::mem::replace(&mut seen[r], true) {
+                return Err(input(
+                    "rows",
+                    format!("{rows:?}: distinct rows below {} expected", seen.len()),
+                ));
+            }
+        }
+        for &(name, given, per_row) in lens {
+            if given != rows.len() * per_row {
+                return Err(input(
+                    name,
+                    format!("{given} values for {} rows of {per_row}", rows.len()),
+                ));
+            }
+        }
+        Ok(())
+    }
+
+    fn check_agents(&self, agents: &[usize]) -> Result<()> {
+        match agents.iter().find(|&&a| a >= self.task.n_agents) {
+            Some(a) => Err(input(
+                "agent",
+                format!("agent {a} of {}", self.task.n_agents),
+            )),
+            None => Ok(()),
+        }
+    }
+
+    /// The timestep embedding of step `t` (steps past the table share its last row, as in
+    /// the uncached forward).
+    fn time_of(&self, t: u32) -> &[f32] {
+        let d = self.d();
+        let t = (t as usize).min(self.config.max_timestep - 1);
+        &self.w.time[t * d..(t + 1) * d]
+    }
+
+    fn agent_of(&self, agent: usize) -> &[f32] {
+        let d = self.d();
+        &self.w.agent[agent * d..(agent + 1) * d]
+    }
+
+    /// Adds each row's timestep (and agent) embedding to `out [R, d]`.
+    fn add_position(&self, out: &mut [f32], timesteps: &[u32], agents: Option<&[usize]>) {
+        let d = self.d();
+        for (r, row) in out.chunks_exact_mut(d).enumerate() {
+            for (x, t) in row.iter_mut().zip(self.time_of(timesteps[r])) {
+                *x += t;
+            }
+            if let Some(agents) = agents {
+                for (x, a) in row.iter_mut().zip(self.agent_of(agents[r])) {
+                    *x += a;
+                }
+            }
+        }
+    }
+
+    /// The RTG tokens `[R, d]` of `rtg [R]` and, with STG, the STG tokens of `stg [R, S]`.
+    fn embed_conditioning(
+        &self,
+        rtg: &[f32],
+        stg: &[f32],
+        timesteps: &[u32],
+    ) -> (Vec<f32>, Option<Vec<f32>>) {
+        let d = self.d();
+        let mut rtg_tokens = vec![0f32; rtg.len() * d];
+        // A linear layer from one input: its weight is a column.
+        for (row, &g) in rtg_tokens.chunks_exact_mut(d).zip(rtg) {
+            for ((x, w), b) in row.iter_mut().zip(&self.w.rtg.w).zip(&self.w.rtg.b) {
+                *x = w * g + b;
+            }
+        }
+        self.add_position(&mut rtg_tokens, timesteps, None);
+        let stg_tokens = self.w.stg.as_ref().map(|l| {
+            let mut out = vec![0f32; rtg.len() * d];
+            l.forward(stg, &mut out);
+            self.add_position(&mut out, timesteps, None);
+            out
+        });
+        (rtg_tokens, stg_tokens)
+    }
+
+    fn embed_observations(&self, agents: &[usize], obs: &[f32], timesteps: &[u32]) -> Vec<f32> {
+        let mut out = vec![0f32; agents.len() * self.d()];
+        self.w.obs.forward(obs, &mut out);
+        self.add_position(&mut out, timesteps, Some(agents));
+        out
+    }
+
+    fn embed_actions(
+        &self,
+        agents: &[usize],
+        actions: ActionInput<'_>,
+        timesteps: &[u32],
+    ) -> Result<Vec<f32>> {
+        let d = self.d();
+        let r = agents.len();
+        let mut out = vec![0f32; r * d];
+        match (
+            actions,
+            self.task.action,
+            &self.w.action_table,
+            &self.w.action_linear,
+        ) {
+            (ActionInput::Discrete(a), ActionKind::Discrete { n }, Some(table), _) => {
+                if a.len() != r || a.iter().any(|&x| x as usize >= n) {
+                    return Err(input(
+                        "action",
+                        format!("{a:?}: one action below {n} per row expected"),
+                    ));
+                }
+                for (row, &a) in out.chunks_exact_mut(d).zip(a) {
+                    row.copy_from_slice(&table[a as usize * d..(a as usize + 1) * d]);
+                }
+            }
+            (ActionInput::Continuous(v), ActionKind::Continuous { dim }, _, Some(l)) => {
+                if v.len() != r * dim {
+                    return Err(input(
+                        "action",
+                        format!("{} values for {r} rows of {dim}", v.len()),
+                    ));
+                }
+                l.forward(v, &mut out);
+            }
+            (a, kind, _, _) => {
+                return Err(input("action", format!("{a:?} does not fit {kind:?}")));
+            }
+        }
+        self.add_position(&mut out, timesteps, Some(agents));
+        Ok(out)
+    }
+
+    /// Runs one raw token per sequence (`x [R, d]`, row `r` for sequence `seqs[r]`) through
+    /// the model; leaves the final layer norm's outputs in `self.h`.
+    fn push(&mut self, seqs: &[usize], x: &[f32]) {
+        let d = self.d();
+        let Self {
+            w,
+            tokens,
+            caches,
+            probs,
+            h,
+            x: next,
+            ..
+        } = self;
+        let mut cur = vec![0f32; x.len()];
+        kernels::layer_norm_into(x, &w.embed_ln[0], &w.embed_ln[1], w.embed_ln_eps, &mut cur);
+        for (row, &s) in cur.chunks_exact(d).zip(seqs) {
+            tokens[s].extend_from_slice(row);
+        }
+        next.resize(x.len(), 0.0);
+        let last = w.blocks.len().saturating_sub(1);
+        for (l, (block, layer)) in w.blocks.iter().zip(caches.iter_mut()).enumerate() {
+            let p = (l == last).then_some(&mut probs[..]);
+            block.forward_tokens(&cur, layer, seqs, p, next);
+            std::mem::swap(&mut cur, next);
+        }
+        h.resize(x.len(), 0.0);
+        kernels::layer_norm_into(&cur, &w.ln_f[0], &w.ln_f[1], w.ln_f_eps, h);
+    }
+
+    /// Rebuilds the caches of `seqs` from their tokens (grouped by window length).
+    fn rebuild(&mut self, seqs: &[usize]) {
+        let d = self.d();
+        let mut lengths: Vec<usize> = seqs.iter().map(|&s| self.tokens[s].len() / d).collect();
+        lengths.sort_unstable();
+        lengths.dedup();
+        for t in lengths {
+            let group: Vec<usize> = (seqs.iter().copied())
+                .filter(|&s| self.tokens[s].len() / d == t)
+                .collect();
+            if t == 0 {
+                for l in &mut self.caches {
+                    for &s in &group {
+                        l[s].k.clear();
+                        l[s].v.clear();
+                    }
+                }
+                continue;
+            }
+            let mut x: Vec<f32> = group
+                .iter()
+                .flat_map(|&s| self.tokens[s].iter().copied())
+                .collect();
+            let mut y = vec![0f32; x.len()];
+            for (block, layer) in self.w.blocks.iter().zip(self.caches.iter_mut()) {
+                block.forward_windows(&x, t, layer, &group, &mut y);
+                std::mem::swap(&mut x, &mut y);
+            }
+        }
+    }
+
+    /// Back to the start of an episode in `row` (its buffers keep their memory).
+    pub fn reset(&mut self, row: usize) -> Result<()> {
+        self.check_rows(&[row], &[])?;
+        for a in 0..self.seqs_per_row() {
+            let s = self.seq(row, a);
+            self.tokens[s].clear();
+            self.probs[s].clear();
+            for l in &mut self.caches {
+                l[s].k.clear();
+                l[s].v.clear();
+            }
+        }
+        self.rows[row] = Row::default();
+        Ok(())
+    }
+
+    /// Fills the windows of `rows`, fresh episodes, with the `K - 1` padding steps training
+    /// puts before an episode's first steps (zero RTG, STG, observations and action 0 or the
+    /// zero vector, timestep 0, agents in each row's order: `orders [R, N]`), so that the
+    /// first `K - 1` steps are decoded exactly as the training windows that contain them were
+    /// seen: the sampler left-pads, and the model's attention does see padded tokens.
+    pub fn pad(&mut self, rows: &[usize], orders: &[usize]) -> Result<()> {
+        let n = self.task.n_agents;
+        self.check_rows(rows, &[("orders", orders.len(), n)])?;
+        for (&r, order) in rows.iter().zip(orders.chunks_exact(n)) {
+            let mut seen = vec![false; n];
+            if order
+                .iter()
+                .any(|&a| a >= n || std::mem::replace(&mut seen[a], true))
+            {
+                return Err(input(
+                    "orders",
+                    format!("{order:?} is not an order of {n} agents"),
+                ));
+            }
+            if self.rows[r].steps != 0 {
+                return Err(input(
+                    "rows",
+                    format!(
+                        "row {r} is {} steps in: pad() needs a fresh episode",
+                        self.rows[r].steps
+                    ),
+                ));
+            }
+        }
+        let k = self.config.context_len;
+        if k == 1 {
+            return Ok(());
+        }
+        let (d, s) = (self.d(), self.task.n_safety);
+        let zero_action = match self.task.action {
+            ActionKind::Discrete { .. } => None,
+            ActionKind::Continuous { dim } => Some(vec![0f32; n * dim]),
+        };
+        let discrete = vec![0u32; n];
+        let actions = match &zero_action {
+            None => ActionInput::Discrete(&discrete),
+            Some(v) => ActionInput::Continuous(v),
+        };
+        let zeros_t = vec![0u32; n];
+        let (rtg, stg) = self.embed_conditioning(&[0.0], &vec![0.0; s], &[0]);
+        let mut cond = rtg;
+        cond.extend(stg.unwrap_or_default());
+        let mut all_seqs = Vec::new();
+        for (&r, order) in rows.iter().zip(orders.chunks_exact(n)) {
+            // The padding step, agents in `order`: the same tokens every padding step.
+            let obs = self.embed_observations(order, &vec![0.0; n * self.task.obs_dim], &zeros_t);
+            let act = self.embed_actions(order, actions, &zeros_t)?;
+            let mut raw: Vec<Vec<f32>> = vec![Vec::new(); self.seqs_per_row()];
+            for (pos, &a) in order.iter().enumerate() {
+                let step = &mut raw[self.seq(r, a) - self.seq(r, 0)];
+                if step.is_empty() || self.config.agent_mode == AgentMode::Independent {
+                    step.extend_from_slice(&cond);
+                }
+                step.extend_from_slice(&obs[pos * d..(pos + 1) * d]);
+                step.extend_from_slice(&act[pos * d..(pos + 1) * d]);
+            }
+            for (i, step) in raw.iter().enumerate() {
+                let mut normed = vec![0f32; step.len()];
+                let w = &self.w;
+                kernels::layer_norm_into(
+                    step,
+                    &w.embed_ln[0],
+                    &w.embed_ln[1],
+                    w.embed_ln_eps,
+                    &mut normed,
+                );
+                let seq = self.seq(r, 0) + i;
+                for _ in 1..k {
+                    self.tokens[seq].extend_from_slice(&normed);
+                }
+                all_seqs.push(seq);
+            }
+            self.rows[r] = Row {
+                steps: k - 1,
+                timestep: 0,
+            };
+        }
+        self.rebuild(&all_seqs);
+        Ok(())
+    }
+
+    /// Starts a step in each of `rows` with its scaled return-to-go (`rtg [R]`), normalised
+    /// STG (`stg [R, S]`) and step index; returns each row's value `V(tau_t)` (averaged over
+    /// the agents' sequences in independent mode), `[R]`.
+    pub fn begin_step(
+        &mut self,
+        rows: &[usize],
+        rtg: &[f32],
+        stg: &[f32],
+        timesteps: &[u32],
+    ) -> Result<&[f32]> {
+        let s = self.task.n_safety;
+        self.check_rows(
+            rows,
+            &[
+                ("rtg", rtg.len(), 1),
+                ("stg", stg.len(), s),
+                ("timesteps", timesteps.len(), 1),
+            ],
+        )?;
+        let (d, k, per_row) = (self.d(), self.config.context_len, self.seqs_per_row());
+        // Rows whose window is full drop their oldest step.
+        let per_step = self.per_step();
+        let mut sliding = Vec::new();
+        for &r in rows {
+            if self.rows[r].steps == k {
+                for a in 0..per_row {
+                    let seq = self.seq(r, 0) + a;
+                    let drop = (per_step * d).min(self.tokens[seq].len());
+                    self.tokens[seq].drain(..drop);
+                    sliding.push(seq);
+                }
+                self.rows[r].steps -= 1;
+            }
+        }
+        if !sliding.is_empty() {
+            self.rebuild(&sliding);
+        }
+        for (&r, &t) in rows.iter().zip(timesteps) {
+            self.rows[r].steps += 1;
+            self.rows[r].timestep = t;
+        }
+        let (rtg_tokens, stg_tokens) = self.embed_conditioning(rtg, stg, timesteps);
+        // Every sequence of a row takes the row's conditioning.
+        let mut seqs = std::mem::take(&mut self.seqs);
+        seqs.clear();
+        seqs.extend(
+            rows.iter()
+                .flat_map(|&r| (0..per_row).map(move |a| r * per_row + a)),
+        );
+        let spread = |tokens: &[f32]| -> Vec<f32> {
+            tokens
+                .chunks_exact(d)
+                .flat_map(|row| (0..per_row).flat_map(move |_| row.iter().copied()))
+                .collect()
+        };
+        self.push(&seqs, &spread(&rtg_tokens));
+        if let Some(stg_tokens) = stg_tokens {
+            self.push(&seqs, &spread(&stg_tokens));
+        }
+        self.seqs = seqs;
+        let mut per_seq = vec![0f32; rows.len() * per_row];
+        self.w.value_head.forward(&self.h, &mut per_seq);
+        self.values.clear();
+        self.values.extend(
+            per_seq
+                .chunks_exact(per_row)
+                .map(|v| v.iter().sum::<f32>() / per_row as f32),
+        );
+        Ok(&self.values)
+    }
+
+    /// The APM's credit `alpha_{t-1}` of `row`'s previous step's actions, in the order they
+    /// were taken, right after [`begin_step`](Self::begin_step): the last layer's attention of
+    /// this step's value query onto each action token, averaged over heads and renormalised
+    /// over the agents. `None` in independent mode (no agent sees another), when the previous
+    /// step is not in the window (the first step, or `K = 1`), or for a row out of range.
+    pub fn credit(&self, row: usize) -> Option<Vec<f32>> {
+        if self.config.agent_mode != AgentMode::Joint || self.rows.get(row)?.steps < 2 {
+            return None;
+        }
+        let seq = self.seq(row, 0);
+        let probs = &self.probs[seq];
+        let cond = self.config.conditioning_tokens();
+        // The query is the last token pushed; the previous step starts one step before the
+        // current one, which is the last `cond` tokens.
+        let prev = (self.tokens[seq].len() / self.d()).checked_sub(cond + self.per_step())?;
+        let raw: Vec<f32> = (0..self.task.n_agents)
+            .map(|k| probs.get(prev + cond + 2 * k + 1).copied())
+            .collect::<Option<_>>()?;
+        let total: f32 = raw.iter().sum::<f32>() + 1e-12;
+        Some(raw.iter().map(|r| r / total).collect())
+    }
+
+    /// Each row's acting agent (`agents [R]`) observes `obs [R, obs_dim]`; returns the rows'
+    /// action distributions.
+    pub fn observe(
+        &mut self,
+        rows: &[usize],
+        agents: &[usize],
+        obs: &[f32],
+    ) -> Result<ActionHeads<'_>> {
+        self.check_rows(
+            rows,
+            &[
+                ("agents", agents.len(), 1),
+                ("obs", obs.len(), self.task.obs_dim),
+            ],
+        )?;
+        self.check_agents(agents)?;
+        let timesteps: Vec<u32> = rows.iter().map(|&r| self.rows[r].timestep).collect();
+        let x = self.embed_observations(agents, obs, &timesteps);
+        let seqs: Vec<usize> = rows
+            .iter()
+            .zip(agents)
+            .map(|(&r, &a)| self.seq(r, a))
+            .collect();
+        self.push(&seqs, &x);
+        let out = self.w.action_head.b.len();
+        self.action.resize(rows.len() * out, 0.0);
+        self.w.action_head.forward(&self.h, &mut self.action);
+        let log_std = match &self.w.log_std_head {
+            Some(head) => {
+                self.log_std.resize(rows.len() * out, 0.0);
+                head.forward(&self.h, &mut self.log_std);
+                // tanh into [log_std_min, log_std_max] (ODT's bounded log-std).
+                let (lo, hi) = (self.config.log_std_min, self.config.log_std_max);
+                for x in &mut self.log_std {
+                    *x = (x.tanh() + 1.0) * (0.5 * (hi - lo)) + lo;
+                }
+                Some(&self.log_std[..])
+            }
+            None => None,
+        };
+        Ok(ActionHeads {
+            action: &self.action,
+            log_std,
         })
     }
 
-    /// An action drawn with `rng`: from the softmax over available actions, or from the
-    /// Gaussian. Unavailable actions have probability exactly 0.
-    pub fn sample<R: rand::Rng + ?Sized>(
-        &self,
-        avail: Option<&[u8]>,
-        rng: &mut R,
-    ) -> Result<Vec<f32>> {
-        let values = self.action.to_vec1::<f32>()?;
-        match &self.log_std {
-            None => {
-                check_avail(&values, avail)?;
-                let usable = |i: usize| avail.is_none_or(|m| m[i] != 0);
-                let max = (0..values.len())
-                    .filter(|&i| usable(i))
-                    .map(|i| values[i])
-                    .fold(f32::NEG_INFINITY, f32::max);
-                let weights: Vec<f64> = (0..values.len())
-                    .map(|i| {
-                        if usable(i) {
-                            f64::from(values[i] - max).exp()
-                        } else {
-                            0.0
-                        }
-                    })
-                    .collect();
-                let mut u = rng.random::<f64>() * weights.iter().sum::<f64>();
-                let last = (0..values.len())
-                    .rev()
-                    .find(|&i| usable(i))
-                    .expect("checked: one is available");
-                for (i, w) in weights.iter().enumerate() {
-                    if *w > 0.0 && u < *w {
-                        return Ok(vec![i as f32]);
-                    }
-                    u -= w;
-                }
-                Ok(vec![last as f32])
-            }
-            Some(log_std) => {
-                let log_std = log_std.to_vec1::<f32>()?;
-                Ok(values
-                    .iter()
-                    .zip(log_std)
-                    .map(|(m, s)| m + s.exp() * crate::dt::standard_normal(rng) as f32)
-                    .collect())
-            }
-        }
+    /// Each row's acting agent (`agents [R]`) takes its action; returns the actions' Q and
+    /// expected cost.
+    pub fn act(
+        &mut self,
+        rows: &[usize],
+        agents: &[usize],
+        actions: ActionInput<'_>,
+    ) -> Result<ActionValues<'_>> {
+        self.check_rows(rows, &[("agents", agents.len(), 1)])?;
+        self.check_agents(agents)?;
+        let timesteps: Vec<u32> = rows.iter().map(|&r| self.rows[r].timestep).collect();
+        let x = self.embed_actions(agents, actions, &timesteps)?;
+        let seqs: Vec<usize> = rows
+            .iter()
+            .zip(agents)
+            .map(|(&r, &a)| self.seq(r, a))
+            .collect();
+        self.push(&seqs, &x);
+        self.q.resize(rows.len(), 0.0);
+        self.w.q_head.forward(&self.h, &mut self.q);
+        self.cost.resize(rows.len() * self.task.n_safety, 0.0);
+        self.w.cost_head.forward(&self.h, &mut self.cost);
+        Ok(ActionValues {
+            q: &self.q,
+            cost: &self.cost,
+        })
     }
-}
-
-fn check_avail(values: &[f32], avail: Option<&[u8]>) -> Result<()> {
-    match avail {
-        Some(m) if m.len() != values.len() || m.iter().all(|&x| x == 0) => Err(ModelError::Input {
-            name: "avail",
-            message: format!(
-                "{} entries for {} actions, at least one available",
-                m.len(),
-                values.len()
-            ),
-        }),
-        _ => Ok(()),
-    }
-}
-
-fn masked_argmax(values: &[f32], avail: Option<&[u8]>) -> Result<usize> {
-    check_avail(values, avail)?;
-    Ok((0..values.len())
-        .filter(|&i| avail.is_none_or(|m| m[i] != 0))
-        .max_by(|&a, &b| values[a].total_cmp(&values[b]).then(b.cmp(&a)))
-        .expect("checked: one is available"))
 }

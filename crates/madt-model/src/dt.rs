@@ -16,11 +16,10 @@
 //! In [`AgentMode::Independent`] (MADT) every agent has its own sequence `[RTG, STG, o, a]`
 //! per step and sees no other agent.
 
-use candle_core::{D, DType, Device, Module, Result as CResult, Tensor};
+use candle_core::{D, DType, Module, Result as CResult, Tensor};
 use candle_nn::{Embedding, Init, Linear, VarBuilder};
 
 use crate::config::{ActionKind, AgentMode, DtConfig, DtTask};
-use crate::decode::{ActionDistribution, ActionInput, ActionValue};
 use crate::layers::{Kernels, LayerNorm, forward_linear, layer_norm, linear};
 use crate::transformer::{Transformer, transformer};
 use crate::{ModelError, Result};
@@ -162,12 +161,6 @@ fn check(name: &'static str, t: &Tensor, dims: &[usize]) -> Result<()> {
         });
     }
     Ok(())
-}
-
-impl DecisionTransformer {
-    pub(crate) fn transformer_ref(&self) -> &Transformer {
-        &self.transformer
-    }
 }
 
 impl DecisionTransformer {
@@ -420,130 +413,33 @@ pub(crate) fn standard_normal<R: rand::Rng + ?Sized>(rng: &mut R) -> f64 {
     (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
 }
 
-/// Single-token pieces of the forward, for the incremental decoder.
+/// The weights as plain buffers, for the incremental decoder.
 impl DecisionTransformer {
-    pub(crate) fn embed_norm(&self, token: &Tensor) -> Result<Tensor> {
-        Ok(self.embed_ln.forward(token, Kernels::Fused)?)
-    }
-
-    pub(crate) fn time_of(&self, timestep: u32, device: &Device) -> Result<Tensor> {
-        let t = timestep.min(self.config().max_timestep as u32 - 1);
-        Ok(self.time.forward(&Tensor::new(&[[t]], device)?)?) // [1, 1, d]
-    }
-
-    pub(crate) fn embed_conditioning(
-        &self,
-        rtg: f32,
-        stg: &[f32],
-        timestep: u32,
-        device: &Device,
-    ) -> Result<Vec<Tensor>> {
-        let time = self.time_of(timestep, device)?;
-        let mut tokens = vec![
-            (forward_linear(&self.rtg, &Tensor::new(&[[[rtg]]], device)?, Kernels::Fused)?
-                + &time)?,
-        ];
-        if let Some(l) = &self.stg {
-            let stg = Tensor::from_vec(stg.to_vec(), (1, 1, stg.len()), device)?;
-            tokens.push((forward_linear(l, &stg, Kernels::Fused)? + &time)?);
-        }
-        Ok(tokens)
-    }
-
-    pub(crate) fn agent_of(&self, agent: usize, device: &Device) -> Result<Tensor> {
-        Ok(self
-            .agent
-            .forward(&Tensor::new(&[[agent as u32]], device)?)?)
-    }
-
-    pub(crate) fn embed_observation(
-        &self,
-        agent: usize,
-        obs: &[f32],
-        timestep: u32,
-        device: &Device,
-    ) -> Result<Tensor> {
-        if obs.len() != self.task().obs_dim {
-            return Err(ModelError::Input {
-                name: "obs",
-                message: format!("{} values, expected {}", obs.len(), self.task().obs_dim),
-            });
-        }
-        let o = Tensor::from_vec(obs.to_vec(), (1, 1, obs.len()), device)?;
-        Ok(
-            ((forward_linear(&self.obs, &o, Kernels::Fused)? + self.agent_of(agent, device)?)?
-                + self.time_of(timestep, device)?)?,
-        )
-    }
-
-    pub(crate) fn embed_action(
-        &self,
-        agent: usize,
-        action: ActionInput<'_>,
-        timestep: u32,
-        device: &Device,
-    ) -> Result<Tensor> {
-        let e = match (action, self.task().action) {
-            (ActionInput::Discrete(a), ActionKind::Discrete { n }) if (a as usize) < n => self
-                .action_discrete
-                .as_ref()
-                .expect("discrete")
-                .forward(&Tensor::new(&[[a]], device)?)?,
-            (ActionInput::Continuous(v), ActionKind::Continuous { dim }) if v.len() == dim => {
-                let v = Tensor::from_vec(v.to_vec(), (1, 1, dim), device)?;
-                forward_linear(
-                    self.action_continuous.as_ref().expect("continuous"),
-                    &v,
-                    Kernels::Fused,
-                )?
-            }
-            (a, kind) => {
-                return Err(ModelError::Input {
-                    name: "action",
-                    message: format!("{a:?} does not fit {kind:?}"),
-                });
-            }
+    pub(crate) fn decoder_weights(&self) -> Result<crate::decode::Weights> {
+        use crate::decode::Dense;
+        let table = |e: &Embedding| -> Result<Vec<f32>> {
+            Ok(e.embeddings().flatten_all()?.to_vec1::<f32>()?)
         };
-        Ok(((e + self.agent_of(agent, device)?)? + self.time_of(timestep, device)?)?)
-    }
-
-    pub(crate) fn value_of(&self, out: &Tensor) -> Result<Tensor> {
-        Ok(self
-            .value_head
-            .forward(&out.unsqueeze(0)?)?
-            .flatten_all()?
-            .squeeze(0)?)
-    }
-
-    pub(crate) fn action_of(&self, out: &Tensor) -> Result<ActionDistribution> {
-        let x = out.unsqueeze(0)?;
-        let action = self.action_head.forward(&x)?.squeeze(0)?;
-        let log_std = match &self.log_std_head {
-            Some(h) => {
-                let (lo, hi) = (
-                    f64::from(self.config().log_std_min),
-                    f64::from(self.config().log_std_max),
-                );
-                Some(
-                    ((h.forward(&x)?.tanh()? + 1.0)? * (0.5 * (hi - lo)))?
-                        .affine(1.0, lo)?
-                        .squeeze(0)?,
-                )
-            }
-            None => None,
-        };
-        Ok(ActionDistribution { action, log_std })
-    }
-
-    pub(crate) fn action_value_of(&self, out: &Tensor) -> Result<ActionValue> {
-        let x = out.unsqueeze(0)?;
-        Ok(ActionValue {
-            q: self.q_head.forward(&x)?.flatten_all()?.squeeze(0)?,
-            cost: self
-                .cost_head
-                .forward(&x)?
-                .squeeze(0)?
-                .to_dtype(DType::F32)?,
+        let (ln_w, ln_b, ln_eps) = self.embed_ln.parts();
+        let (blocks, ln_f, ln_f_eps) = self.transformer.flat()?;
+        Ok(crate::decode::Weights {
+            rtg: Dense::of(&self.rtg)?,
+            stg: self.stg.as_ref().map(Dense::of).transpose()?,
+            obs: Dense::of(&self.obs)?,
+            action_table: self.action_discrete.as_ref().map(table).transpose()?,
+            action_linear: self.action_continuous.as_ref().map(Dense::of).transpose()?,
+            time: table(&self.time)?,
+            agent: table(&self.agent)?,
+            embed_ln: [ln_w.to_vec1()?, ln_b.to_vec1()?],
+            embed_ln_eps: ln_eps,
+            blocks,
+            ln_f,
+            ln_f_eps,
+            action_head: Dense::of(&self.action_head)?,
+            log_std_head: self.log_std_head.as_ref().map(Dense::of).transpose()?,
+            q_head: Dense::of(&self.q_head)?,
+            value_head: Dense::of(&self.value_head)?,
+            cost_head: Dense::of(&self.cost_head)?,
         })
     }
 }

@@ -13,7 +13,7 @@ mod transformer;
 
 pub use checkpoint::{load_checkpoint, save_checkpoint};
 pub use config::{ActionKind, AgentMode, DtConfig, DtTask};
-pub use decode::{ActionDistribution, ActionInput, ActionValue, DtDecoder};
+pub use decode::{ActionHeads, ActionInput, ActionValues, DtDecoder};
 pub use dt::{
     DecisionTransformer, DtInput, DtOutput, decision_transformer, masked_logits, reinitialise,
     reinitialise_with,
@@ -21,4 +21,4 @@ pub use dt::{
 pub use error::{ModelError, Result};
 pub use layers::{Kernels, LayerNorm, forward_linear, layer_norm, linear};
 pub use optim::{AdamW, AdamWConfig, FlatAdamW, LrSchedule, StepStats, named_params};
-pub use transformer::{Block, KvCache, Transformer, block, transformer};
+pub use transformer::{Block, Transformer, block, transformer};

@@ -67,19 +67,8 @@ impl Block {
         };
         let y = match k {
             Kernels::Fused => {
-                let (ln1, ln2) = (self.ln1.parts(), self.ln2.parts());
-                if ln1.2 != ln2.2 {
-                    candle_core::bail!("the fused block takes one epsilon for both layer norms");
-                }
-                let w = kernels::BlockWeights {
-                    ln1: (ln1.0, ln1.1),
-                    qkv: weight_and_bias(&self.qkv)?,
-                    proj: weight_and_bias(&self.proj)?,
-                    ln2: (ln2.0, ln2.1),
-                    fc1: weight_and_bias(&self.fc1)?,
-                    fc2: weight_and_bias(&self.fc2)?,
-                };
-                kernels::transformer_block(x, &w, self.n_heads, ln1.2)?
+                let (w, eps) = self.weights()?;
+                kernels::transformer_block(x, &w, self.n_heads, eps)?
             }
             Kernels::Plain => {
                 let qkv = forward_linear(&self.qkv, &self.ln1.forward(x, k)?, k)?;
@@ -91,6 +80,25 @@ impl Block {
             }
         };
         Ok((y, probs))
+    }
+}
+
+impl Block {
+    /// The variables as the fused kernels take them, and the layer norms' one epsilon.
+    fn weights(&self) -> Result<(kernels::BlockWeights<'_>, f32)> {
+        let (ln1, ln2) = (self.ln1.parts(), self.ln2.parts());
+        if ln1.2 != ln2.2 {
+            candle_core::bail!("the fused block takes one epsilon for both layer norms");
+        }
+        let w = kernels::BlockWeights {
+            ln1: (ln1.0, ln1.1),
+            qkv: weight_and_bias(&self.qkv)?,
+            proj: weight_and_bias(&self.proj)?,
+            ln2: (ln2.0, ln2.1),
+            fc1: weight_and_bias(&self.fc1)?,
+            fc2: weight_and_bias(&self.fc2)?,
+        };
+        Ok((w, ln1.2))
     }
 }
 
@@ -149,125 +157,19 @@ impl Transformer {
     }
 }
 
-/// The keys and values one block has seen, for incremental decoding: `[tokens, d]` each,
-/// heads as contiguous `dh`-column blocks (the layout of the fused attention).
-#[derive(Debug, Clone, Default)]
-pub struct KvCache {
-    k: Vec<f32>,
-    v: Vec<f32>,
-    tokens: usize,
-    /// The newest token's attention over every cached token, averaged over heads.
-    last_probs: Vec<f32>,
-}
-
-impl KvCache {
-    /// Tokens cached.
-    pub fn len(&self) -> usize {
-        self.tokens
-    }
-
-    /// Whether nothing is cached.
-    pub fn is_empty(&self) -> bool {
-        self.tokens == 0
-    }
-
-    /// Forgets every token.
-    pub fn clear(&mut self) {
-        self.k.clear();
-        self.v.clear();
-        self.last_probs.clear();
-        self.tokens = 0;
-    }
-
-    /// The newest token's attention probabilities over all cached tokens (itself included),
-    /// averaged over heads: `[tokens]`.
-    pub fn last_attention(&self) -> &[f32] {
-        &self.last_probs
-    }
-}
-
-impl Block {
-    /// The block on `m` new tokens that follow the cached ones; appends their keys and values.
-    ///
-    /// # Shapes
-    /// - `x`: `[1, m, d]`; output: `[1, m, d]`
-    pub fn forward_cached(&self, x: &Tensor, cache: &mut KvCache) -> Result<Tensor> {
-        let (_, m, d) = x.dims3()?;
-        let qkv = forward_linear(
-            &self.qkv,
-            &self.ln1.forward(x, Kernels::Fused)?,
-            Kernels::Fused,
-        )?;
-        let qkv = qkv.flatten_all()?.to_vec1::<f32>()?;
-        for i in 0..m {
-            let row = &qkv[i * 3 * d..(i + 1) * 3 * d];
-            cache.k.extend_from_slice(&row[d..2 * d]);
-            cache.v.extend_from_slice(&row[2 * d..]);
-        }
-        cache.tokens += m;
-        let (h, dh) = (self.n_heads, d / self.n_heads);
-        let scale = 1.0 / (dh as f32).sqrt();
-        let total = cache.tokens;
-        let mut out = vec![0f32; m * d];
-        let mut p = vec![0f32; total];
-        cache.last_probs.clear();
-        cache.last_probs.resize(total, 0.0);
-        for i in 0..m {
-            let visible = total - m + i + 1;
-            for head in 0..h {
-                let q = &qkv[i * 3 * d + head * dh..i * 3 * d + (head + 1) * dh];
-                let mut max = f32::NEG_INFINITY;
-                for (j, pj) in p[..visible].iter_mut().enumerate() {
-                    let k = &cache.k[j * d + head * dh..j * d + (head + 1) * dh];
-                    *pj = scale * q.iter().zip(k).map(|(a, b)| a * b).sum::<f32>();
-                    max = max.max(*pj);
-                }
-                let mut sum = 0.0;
-                for pj in &mut p[..visible] {
-                    *pj = (*pj - max).exp();
-                    sum += *pj;
-                }
-                if i + 1 == m {
-                    for (acc, pj) in cache.last_probs.iter_mut().zip(&p[..visible]) {
-                        *acc += pj / (sum * h as f32);
-                    }
-                }
-                let o = &mut out[i * d + head * dh..i * d + (head + 1) * dh];
-                for (j, pj) in p[..visible].iter().enumerate() {
-                    let v = &cache.v[j * d + head * dh..j * d + (head + 1) * dh];
-                    for (o, v) in o.iter_mut().zip(v) {
-                        *o += pj / sum * v;
-                    }
-                }
-            }
-        }
-        let attended = Tensor::from_vec(out, (1, m, d), x.device())?;
-        let x = (x + forward_linear(&self.proj, &attended, Kernels::Fused)?)?;
-        let hidden = kernels::gelu(&forward_linear(
-            &self.fc1,
-            &self.ln2.forward(&x, Kernels::Fused)?,
-            Kernels::Fused,
-        )?)?;
-        &x + forward_linear(&self.fc2, &hidden, Kernels::Fused)?
-    }
-}
-
 impl Transformer {
-    /// Caches for incremental decoding, one per block.
-    pub fn new_caches(&self) -> Vec<KvCache> {
-        vec![KvCache::default(); self.blocks.len()]
-    }
-
-    /// The transformer on `m` new tokens that follow the cached ones (equal to the uncached
-    /// forward on the whole sequence, restricted to the new tokens).
-    ///
-    /// # Shapes
-    /// - `x`: `[1, m, d]`; output: `[1, m, d]`
-    pub fn forward_cached(&self, x: &Tensor, caches: &mut [KvCache]) -> Result<Tensor> {
-        let mut h = x.clone();
-        for (b, cache) in self.blocks.iter().zip(caches.iter_mut()) {
-            h = b.forward_cached(&h, cache)?;
-        }
-        self.ln_f.forward(&h, Kernels::Fused)
+    /// Copies of the blocks' variables and of the final layer norm's scale, shift and
+    /// epsilon, for decoding on plain buffers.
+    pub(crate) fn flat(&self) -> Result<(Vec<kernels::FlatBlock>, [Vec<f32>; 2], f32)> {
+        let blocks = self
+            .blocks
+            .iter()
+            .map(|b| {
+                let (w, eps) = b.weights()?;
+                kernels::FlatBlock::of(&w, b.n_heads, eps)
+            })
+            .collect::<Result<_>>()?;
+        let (w, b, eps) = self.ln_f.parts();
+        Ok((blocks, [w.to_vec1()?, b.to_vec1()?], eps))
     }
 }

@@ -90,6 +90,25 @@ pub fn sample(log_probs: &[f32], u: f64) -> Option<usize> {
     pick
 }
 
+/// The action `mode` picks from one row of log-probabilities: drawn with a uniform from `rng`
+/// (53 bits), or the greedy one. A row with no available action is an error.
+pub fn choose(
+    log_probs: &[f32],
+    mode: crate::ActionMode,
+    rng: &mut dyn rand::RngCore,
+) -> Result<usize> {
+    match mode {
+        crate::ActionMode::Greedy => Ok(greedy(log_probs)),
+        crate::ActionMode::Sample => {
+            let u = (rng.next_u64() >> 11) as f64 / (1u64 << 53) as f64;
+            sample(log_probs, u).ok_or_else(|| PpoError::Input {
+                name: "avail",
+                message: "an agent has no available action".into(),
+            })
+        }
+    }
+}
+
 /// The most likely action (the lowest index among ties).
 pub fn greedy(log_probs: &[f32]) -> usize {
     (0..log_probs.len())

@@ -53,6 +53,31 @@ pub fn sample(
     log_prob(mean, log_std, action)
 }
 
+/// One standard normal draw from `rng` (Box-Muller from two uniforms in `(0, 1]`).
+pub fn standard_normal(rng: &mut dyn rand::RngCore) -> f32 {
+    let mut u = || ((rng.next_u64() >> 11) + 1) as f64 / (1u64 << 53) as f64;
+    let (u1, u2) = (u(), u());
+    ((-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()) as f32
+}
+
+/// The action `mode` picks into `action`: drawn with `rng`, or the mean; returns its
+/// log-probability.
+pub fn choose(
+    mean: &[f32],
+    log_std: &[f32],
+    mode: crate::ActionMode,
+    rng: &mut dyn rand::RngCore,
+    action: &mut [f32],
+) -> f32 {
+    match mode {
+        crate::ActionMode::Sample => sample(mean, log_std, &mut || standard_normal(rng), action),
+        crate::ActionMode::Greedy => {
+            action.copy_from_slice(mean);
+            log_prob(mean, log_std, action)
+        }
+    }
+}
+
 /// The gradients of `d_log_prob * log p(action) + d_entropy * H` with respect to the mean and
 /// the log-std (added into `d_log_std`, so that a state-independent log-std sums them over
 /// rows): `d mean = d_log_prob (a - mean) / sigma^2`, `d log_std = d_log_prob (z^2 - 1) +

@@ -9,7 +9,7 @@ use super::simd::{exp, multiversion};
 use super::{dot, f32_slice, max, sum};
 
 #[derive(Clone, Copy)]
-pub(super) struct Dims {
+pub(crate) struct Dims {
     pub(super) b: usize,
     pub(super) t: usize,
     pub(super) d: usize,
@@ -43,7 +43,7 @@ fn dims(l: &Layout, n_heads: usize, op: &str) -> Result<Dims> {
 
 impl Dims {
     /// `b` rows of `t` tokens of width `d` in `h` heads (`h` divides `d`, checked by callers).
-    pub(super) fn new(b: usize, t: usize, d: usize, h: usize) -> Self {
+    pub(crate) fn new(b: usize, t: usize, d: usize, h: usize) -> Self {
         Self {
             b,
             t,
@@ -183,6 +183,52 @@ multiversion! {
                 .zip(head.p.chunks_exact(tp))
             {
                 row.copy_from_slice(&p[..t]);
+            }
+        }
+    }
+}
+
+multiversion! {
+    /// The newest token's attention over a cache: `y [d]` from its query `q [d]` and the
+    /// cached keys and values `k`, `v` (`[tokens, d]` each, the token's own last), the same
+    /// arithmetic as a row of [`forward_into`]; with `mean_probs` (`[tokens]`) its
+    /// probabilities averaged over heads. `p` is scratch of `tokens` floats.
+    pub(crate) fn attend_cached(
+        q: &[f32],
+        k: &[f32],
+        v: &[f32],
+        heads: usize,
+        p: &mut [f32],
+        y: &mut [f32],
+        mean_probs: Option<&mut [f32]>,
+    ) {
+        let d = q.len();
+        let dh = d / heads;
+        let scale = 1.0 / (dh as f32).sqrt();
+        let mut mean_probs = mean_probs;
+        if let Some(m) = mean_probs.as_deref_mut() {
+            m.fill(0.0);
+        }
+        y.fill(0.0);
+        for h in 0..heads {
+            let cols = h * dh..(h + 1) * dh;
+            let qh = &q[cols.clone()];
+            for (pj, kj) in p.iter_mut().zip(k.chunks_exact(d)) {
+                *pj = dot(qh, &kj[cols.clone()]);
+            }
+            let m = max(p);
+            p.iter_mut().for_each(|x| *x = exp(scale * (*x - m)));
+            let inv = 1.0 / sum(p);
+            let yh = &mut y[cols.clone()];
+            for (pj, vj) in p.iter().zip(v.chunks_exact(d)) {
+                let w = pj * inv;
+                for (o, x) in yh.iter_mut().zip(&vj[cols.clone()]) {
+                    *o += w * x;
+                }
+            }
+            if let Some(m) = mean_probs.as_deref_mut() {
+                let share = inv / heads as f32;
+                m.iter_mut().zip(p.iter()).for_each(|(m, pj)| *m += pj * share);
             }
         }
     }

@@ -129,6 +129,61 @@ impl Drop for Saved {
     }
 }
 
+impl Saved {
+    /// Buffers for windows of `dims` with MLP width `h`; with `keep_probs`, the attention
+    /// probabilities too when they take no more memory than the rest (else the backward
+    /// recomputes them). Every buffer is written whole before it is read (see `scratch`).
+    fn take(dims: Dims, h: usize, keep_probs: bool) -> Self {
+        let (m, d) = (dims.b * dims.t, dims.d);
+        Saved {
+            h1: scratch::take(m * d),
+            qkv: scratch::take(m * 3 * d),
+            att: scratch::take(m * d),
+            x2: scratch::take(m * d),
+            h2: scratch::take(m * d),
+            z: scratch::take(m * h),
+            g: scratch::take(m * h),
+            // Per token `heads x padded tokens` probabilities against `7d + 2h` other floats.
+            probs: (keep_probs && dims.h * dims.tp <= 7 * d + 2 * h)
+                .then(|| scratch::take(attention::saved_len(dims))),
+        }
+    }
+}
+
+/// The block on whole windows: `y` from `x` (`[B, T, d]` each), the activations into `s`.
+fn forward_into(
+    x: &[f32],
+    flat: &[f32],
+    layout: Packing,
+    dims: Dims,
+    eps: f32,
+    s: &mut Saved,
+    y: &mut [f32],
+) {
+    let [
+        ln1_w,
+        ln1_b,
+        qkv_w,
+        qkv_b,
+        proj_w,
+        proj_b,
+        ln2_w,
+        ln2_b,
+        fc1_w,
+        fc1_b,
+        fc2_w,
+        fc2_b,
+    ] = layout.split(flat);
+    layer_norm::forward_into(x, ln1_w, ln1_b, eps, &mut s.h1);
+    linear::forward_into(&s.h1, qkv_w, qkv_b, &mut s.qkv);
+    attention::forward_into(&s.qkv, dims, &mut s.att, s.probs.as_deref_mut());
+    residual_linear_into(x, &s.att, proj_w, proj_b, &mut s.x2);
+    layer_norm::forward_into(&s.x2, ln2_w, ln2_b, eps, &mut s.h2);
+    linear::forward_into(&s.h2, fc1_w, fc1_b, &mut s.z);
+    gelu::forward_into(&s.z, &mut s.g);
+    residual_linear_into(&s.x2, &s.g, fc2_w, fc2_b, y);
+}
+
 /// The block's sizes, epsilon and the activations its forward keeps; the backward op holds a
 /// clone (the same `saved`).
 #[derive(Clone)]
@@ -189,45 +244,9 @@ impl CustomOp2 for BlockOp {
         let x = f32_slice(sx, lx, self.name())?;
         let flat = f32_slice(sp, lp, self.name())?;
         self.check_sizes(self.name(), x.len(), flat.len())?;
-        let Dims { b, t, d, .. } = self.dims;
-        let h = self.layout.h;
-        let [
-            ln1_w,
-            ln1_b,
-            qkv_w,
-            qkv_b,
-            proj_w,
-            proj_b,
-            ln2_w,
-            ln2_b,
-            fc1_w,
-            fc1_b,
-            fc2_w,
-            fc2_b,
-        ] = self.layout.split(flat);
-        let m = b * t;
-        // Every buffer is written whole before it is read (see `scratch`).
-        let mut s = Saved {
-            h1: scratch::take(m * d),
-            qkv: scratch::take(m * 3 * d),
-            att: scratch::take(m * d),
-            x2: scratch::take(m * d),
-            h2: scratch::take(m * d),
-            z: scratch::take(m * h),
-            g: scratch::take(m * h),
-            // Per token `heads x padded tokens` probabilities against `7d + 2h` other floats.
-            probs: (self.dims.h * self.dims.tp <= 7 * d + 2 * h)
-                .then(|| scratch::take(attention::saved_len(self.dims))),
-        };
-        layer_norm::forward_into(x, ln1_w, ln1_b, self.eps, &mut s.h1);
-        linear::forward_into(&s.h1, qkv_w, qkv_b, &mut s.qkv);
-        attention::forward_into(&s.qkv, self.dims, &mut s.att, s.probs.as_deref_mut());
-        residual_linear_into(x, &s.att, proj_w, proj_b, &mut s.x2);
-        layer_norm::forward_into(&s.x2, ln2_w, ln2_b, self.eps, &mut s.h2);
-        linear::forward_into(&s.h2, fc1_w, fc1_b, &mut s.z);
-        gelu::forward_into(&s.z, &mut s.g);
-        let mut y = vec![0f32; m * d];
-        residual_linear_into(&s.x2, &s.g, fc2_w, fc2_b, &mut y);
+        let mut s = Saved::take(self.dims, self.layout.h, true);
+        let mut y = vec![0f32; x.len()];
+        forward_into(x, flat, self.layout, self.dims, self.eps, &mut s, &mut y);
         *self.saved.lock().expect("no panic while holding it") = Some(s);
         Ok((CpuStorage::F32(y), lx.shape().clone()))
     }
@@ -376,4 +395,142 @@ pub fn transformer_block(x: &Tensor, w: &BlockWeights, n_heads: usize, eps: f32)
             saved: Arc::new(Mutex::new(None)),
         },
     )
+}
+
+/// The keys and values one block has seen in one sequence, `[tokens, d]` each (heads as
+/// contiguous `d / heads`-column blocks, the layout of the fused attention).
+#[derive(Debug, Clone, Default)]
+pub(crate) struct LayerCache {
+    pub(crate) k: Vec<f32>,
+    pub(crate) v: Vec<f32>,
+}
+
+/// A block's variables as one flat buffer in the fused op's packing, for decoding on plain
+/// buffers: whole windows at once, or one new token per sequence over its cached keys and
+/// values. Both run the arithmetic of the fused op's forward.
+#[derive(Debug, Clone)]
+pub(crate) struct FlatBlock {
+    flat: Vec<f32>,
+    layout: Packing,
+    heads: usize,
+    eps: f32,
+}
+
+impl FlatBlock {
+    /// A copy of the block's variables (see [`transformer_block`] for their shapes).
+    pub(crate) fn of(w: &BlockWeights, heads: usize, eps: f32) -> Result<Self> {
+        let (h, d) = w.fc1.0.dims2()?;
+        if heads == 0 || d % heads != 0 {
+            bail!("a block of width {d} cannot have {heads} heads");
+        }
+        let layout = Packing { d, h };
+        let vars = [
+            w.ln1.0, w.ln1.1, w.qkv.0, w.qkv.1, w.proj.0, w.proj.1, w.ln2.0, w.ln2.1, w.fc1.0,
+            w.fc1.1, w.fc2.0, w.fc2.1,
+        ];
+        let mut flat = Vec::with_capacity(layout.total());
+        for (v, shape) in vars.iter().zip(layout.shapes()) {
+            if v.dims() != shape.as_slice() {
+                bail!(
+                    "a block variable of shape {:?} where {shape:?} was expected",
+                    v.dims()
+                );
+            }
+            flat.extend(v.flatten_all()?.to_vec1::<f32>()?);
+        }
+        Ok(Self {
+            flat,
+            layout,
+            heads,
+            eps,
+        })
+    }
+
+    /// `y` from whole windows `x` (`[B, T, d]`, window `w` of sequence `seqs[w]`); each
+    /// window's keys and values replace its sequence's cache.
+    pub(crate) fn forward_windows(
+        &self,
+        x: &[f32],
+        t: usize,
+        caches: &mut [LayerCache],
+        seqs: &[usize],
+        y: &mut [f32],
+    ) {
+        let d = self.layout.d;
+        let dims = Dims::new(seqs.len(), t, d, self.heads);
+        let mut s = Saved::take(dims, self.layout.h, false);
+        forward_into(x, &self.flat, self.layout, dims, self.eps, &mut s, y);
+        for (window, &seq) in s.qkv.chunks_exact(t * 3 * d).zip(seqs) {
+            let c = &mut caches[seq];
+            c.k.clear();
+            c.v.clear();
+            for row in window.chunks_exact(3 * d) {
+                c.k.extend_from_slice(&row[d..2 * d]);
+                c.v.extend_from_slice(&row[2 * d..]);
+            }
+        }
+    }
+
+    /// `y` from one new token per sequence `x` (`[R, d]`, row `r` of sequence `seqs[r]`,
+    /// distinct), which attends to its sequence's cache and is appended to it; with `probs`,
+    /// the token's attention over its sequence averaged over heads into `probs[seqs[r]]`.
+    pub(crate) fn forward_tokens(
+        &self,
+        x: &[f32],
+        caches: &mut [LayerCache],
+        seqs: &[usize],
+        mut probs: Option<&mut [Vec<f32>]>,
+        y: &mut [f32],
+    ) {
+        let (d, h, r) = (self.layout.d, self.layout.h, seqs.len());
+        let [
+            ln1_w,
+            ln1_b,
+            qkv_w,
+            qkv_b,
+            proj_w,
+            proj_b,
+            ln2_w,
+            ln2_b,
+            fc1_w,
+            fc1_b,
+            fc2_w,
+            fc2_b,
+        ] = self.layout.split(&self.flat);
+        let mut h1 = scratch::take(r * d);
+        let mut qkv = scratch::take(r * 3 * d);
+        layer_norm::forward_into(x, ln1_w, ln1_b, self.eps, &mut h1);
+        linear::forward_into(&h1, qkv_w, qkv_b, &mut qkv);
+        let mut att = h1;
+        let mut p = Vec::new();
+        for ((row, out), &seq) in qkv
+            .chunks_exact(3 * d)
+            .zip(att.chunks_exact_mut(d))
+            .zip(seqs)
+        {
+            let c = &mut caches[seq];
+            c.k.extend_from_slice(&row[d..2 * d]);
+            c.v.extend_from_slice(&row[2 * d..]);
+            let tokens = c.k.len() / d;
+            p.resize(tokens, 0.0);
+            let mean = probs.as_deref_mut().map(|all| {
+                all[seq].resize(tokens, 0.0);
+                all[seq].as_mut_slice()
+            });
+            attention::attend_cached(&row[..d], &c.k, &c.v, self.heads, &mut p, out, mean);
+        }
+        scratch::give(qkv);
+        let mut x2 = scratch::take(r * d);
+        residual_linear_into(x, &att, proj_w, proj_b, &mut x2);
+        let mut h2 = att;
+        layer_norm::forward_into(&x2, ln2_w, ln2_b, self.eps, &mut h2);
+        let mut z = scratch::take(r * h);
+        linear::forward_into(&h2, fc1_w, fc1_b, &mut z);
+        let mut g = scratch::take(r * h);
+        gelu::forward_into(&z, &mut g);
+        residual_linear_into(&x2, &g, fc2_w, fc2_b, y);
+        for buf in [h2, x2, z, g] {
+            scratch::give(buf);
+        }
+    }
 }

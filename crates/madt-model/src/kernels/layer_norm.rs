@@ -102,7 +102,7 @@ multiversion! {
 }
 
 /// Layer norm of the `w.len()`-wide rows of `x` into `y`, on the rayon pool.
-pub(super) fn forward_into(x: &[f32], w: &[f32], b: &[f32], eps: f32, y: &mut [f32]) {
+pub(crate) fn forward_into(x: &[f32], w: &[f32], b: &[f32], eps: f32, y: &mut [f32]) {
     let chunk = w.len() * rows_per_task(w.len());
     y.par_chunks_mut(chunk)
         .zip(x.par_chunks(chunk))

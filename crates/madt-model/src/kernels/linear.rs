@@ -37,7 +37,7 @@ fn dims(op: &str, x: &Layout, w: &Layout, b: Option<&Layout>) -> Result<(usize, 
 }
 
 /// `y = x W^T + b` for `x [M, K]`, `w [N, K]`, `b [N]`, `y [M, N]` (overwritten).
-pub(super) fn forward_into(x: &[f32], w: &[f32], b: &[f32], y: &mut [f32]) {
+pub(crate) fn forward_into(x: &[f32], w: &[f32], b: &[f32], y: &mut [f32]) {
     let n = b.len();
     for row in y.chunks_exact_mut(n.max(1)) {
         row.copy_from_slice(b);

@@ -35,8 +35,11 @@ mod softmax;
 
 pub use attention::{attention_probs, causal_attention};
 pub use block::{BlockWeights, transformer_block};
+pub(crate) use block::{FlatBlock, LayerCache};
 pub use gelu::gelu;
+pub(crate) use layer_norm::forward_into as layer_norm_into;
 pub use layer_norm::layer_norm;
+pub(crate) use linear::forward_into as linear_into;
 pub use linear::linear;
 pub use mlp::{CHUNK_ROWS, FusedMlp, MlpTape, fused_mlp, he_std};
 pub use simd::{SIMD_TIER_VAR, SimdTier, gemm_tier, simd_tier};
