@@ -6,6 +6,7 @@ use std::path::{Path, PathBuf};
 use madt_data::record;
 use serde::{Deserialize, Serialize};
 
+use crate::env_factory::EnvFactory;
 use crate::policy::{CheckpointPolicy, Conditioning};
 
 /// What to evaluate.
@@ -67,10 +68,19 @@ pub struct EvalReport {
     pub seconds: f64,
 }
 
-/// Runs `config.episodes` episodes; `progress(done, cost)` after each, with the episode's
-/// cost per safety kind.
+/// Runs `config.episodes` episodes of the registry's `config.env`; `progress(done, cost)`
+/// after each, with the episode's cost per safety kind.
 pub fn evaluate(
     config: &EvalConfig,
+    progress: impl FnMut(usize, &[f64]),
+) -> anyhow::Result<EvalReport> {
+    evaluate_on(config, &crate::env_factory::registry(&config.env), progress)
+}
+
+/// [`evaluate`] on the environments `make_env` makes (their spec's id must be `config.env`).
+pub fn evaluate_on(
+    config: &EvalConfig,
+    make_env: EnvFactory<'_>,
     mut progress: impl FnMut(usize, &[f64]),
 ) -> anyhow::Result<EvalReport> {
     anyhow::ensure!(
@@ -108,8 +118,14 @@ pub fn evaluate(
     if let Some(s) = config.sample {
         conditioning.sample = s;
     }
-    let mut vec = madt_envs::make_vec_env(&config.env, config.envs, config.seed)?;
+    let mut vec = crate::env_factory::vec_env(make_env, config.envs, config.seed)?;
     let spec = vec.spec().clone();
+    anyhow::ensure!(
+        spec.id == config.env,
+        "evaluating on {}, but the environments made are {}",
+        config.env,
+        spec.id
+    );
     let mut policy = CheckpointPolicy::with_conditioning(
         &config.checkpoint,
         conditioning.clone(),

@@ -23,6 +23,7 @@ pub use madt_safety as safety;
 pub mod cli;
 pub mod collect;
 pub mod config;
+pub mod env_factory;
 pub mod evaluate;
 pub mod finetune;
 pub mod mappo;

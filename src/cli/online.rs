@@ -335,6 +335,7 @@ fn bench_finetune(args: &BenchTrainArgs) -> anyhow::Result<TrainBenchReport> {
         &config,
         false,
         &indicatif::ProgressBar::hidden(),
+        &crate::env_factory::registry(&env),
         args.steps,
     );
     // The directory is this command's own: nothing else is in it.

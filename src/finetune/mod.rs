@@ -44,7 +44,8 @@ use madt_safety::{LagrangeMultiplier, MultiplierConfig, SafetySpec, in_budget_un
 use serde::{Deserialize, Serialize};
 
 use self::critic::{ValueMlp, init_value_mlps, value_mlp};
-use crate::evaluate::{EpisodeTally, EvalConfig, EvalReport, evaluate};
+use crate::env_factory::EnvFactory;
+use crate::evaluate::{EpisodeTally, EvalConfig, EvalReport, evaluate_on};
 use crate::policy::{CONDITIONING, Conditioning, DtActor, task_of};
 use crate::pretrain::BatchTensors;
 
@@ -438,15 +439,38 @@ pub fn finetune(
     resume: bool,
     progress: &indicatif::ProgressBar,
 ) -> anyhow::Result<FinetuneSummary> {
-    finetune_until(config, resume, progress, u64::MAX)
+    let env = crate::evaluate::env_of_checkpoint(&config.checkpoint).with_context(|| {
+        format!(
+            "{}: not a pre-training checkpoint (no trainer state)",
+            config.checkpoint.display()
+        )
+    })?;
+    finetune_on(
+        config,
+        resume,
+        progress,
+        &crate::env_factory::registry(&env),
+    )
 }
 
-/// [`finetune`], stopping after the first iteration that reaches `max_env_steps` (for
+/// [`finetune`] on the environments `make_env` makes (their spec's id must be the one the
+/// checkpoint was pre-trained for).
+pub fn finetune_on(
+    config: &FinetuneConfig,
+    resume: bool,
+    progress: &indicatif::ProgressBar,
+    make_env: EnvFactory<'_>,
+) -> anyhow::Result<FinetuneSummary> {
+    finetune_until(config, resume, progress, make_env, u64::MAX)
+}
+
+/// [`finetune_on`], stopping after the first iteration that reaches `max_env_steps` (for
 /// benchmarks: their iteration count is not known before the episodes are played).
 pub(crate) fn finetune_until(
     config: &FinetuneConfig,
     resume: bool,
     progress: &indicatif::ProgressBar,
+    make_env: EnvFactory<'_>,
     max_env_steps: u64,
 ) -> anyhow::Result<FinetuneSummary> {
     let started = std::time::Instant::now();
@@ -484,9 +508,15 @@ pub(crate) fn finetune_until(
         )
     })?;
     let mut envs: Vec<Box<dyn MultiAgentEnv>> = (0..config.envs)
-        .map(|_| madt_envs::make_env(&env_id))
-        .collect::<Result<_, _>>()?;
+        .map(|_| make_env())
+        .collect::<anyhow::Result<_>>()?;
     let spec = envs[0].spec().clone();
+    anyhow::ensure!(
+        spec.id == env_id,
+        "{} was pre-trained on {env_id}, but the environments made are {}",
+        config.checkpoint.display(),
+        spec.id
+    );
     let task = task_of(&spec)?;
     let n_actions = spec
         .n_actions()
@@ -694,7 +724,7 @@ pub(crate) fn finetune_until(
                   seed: u64,
                   on_episode: &mut dyn FnMut(usize, &[f64])|
      -> anyhow::Result<EvalReport> {
-        evaluate(
+        evaluate_on(
             &EvalConfig {
                 checkpoint: dir.to_path_buf(),
                 env: env_id.clone(),
@@ -705,6 +735,7 @@ pub(crate) fn finetune_until(
                 budgets: None,
                 sample: Some(false),
             },
+            make_env,
             on_episode,
         )
     };

@@ -16,7 +16,7 @@ use std::time::Instant;
 
 use anyhow::{Context, bail};
 use madt_envs::seed::derive_seed;
-use madt_envs::{ActionSpace, Actions, EnvSpec, MultiAgentEnv, VecEnv};
+use madt_envs::{ActionSpace, Actions, EnvSpec, VecEnv};
 use madt_model::kernels::MlpTape;
 use madt_model::{AdamWConfig, FlatAdamW};
 use madt_ppo::{
@@ -34,8 +34,7 @@ pub use config::{LagrangianSection, MappoConfig, OnlineEvalSection, PpoSection};
 pub use gaussian::{GaussianActor, GaussianTape, gaussian_actor};
 pub use mlp::{ActorTape, MlpActor, MlpCritic, mlp_actor, mlp_critic};
 
-/// An environment maker: the trainers run on any [`MultiAgentEnv`] through one.
-pub type EnvFactory<'a> = &'a (dyn Fn() -> anyhow::Result<Box<dyn MultiAgentEnv>> + Sync);
+pub use crate::env_factory::EnvFactory;
 
 /// One line of `metrics.jsonl`.
 #[derive(Debug, Clone, Serialize, Deserialize)]
@@ -265,7 +264,7 @@ pub fn train_mappo(
     progress: &indicatif::ProgressBar,
 ) -> anyhow::Result<MappoSummary> {
     let id = config.env.clone();
-    train_mappo_on(config, &move || Ok(madt_envs::make_env(&id)?), progress)
+    train_mappo_on(config, &crate::env_factory::registry(&id), progress)
 }
 
 /// Trains MAPPO (MAPPO-L with `config.lagrangian`) on the environments `make_env` makes (a
@@ -281,13 +280,7 @@ pub fn train_mappo_on(
     let mut entropy_coef =
         EntropyCoefficient::new(p.entropy_coef, p.entropy_target, p.entropy_coef_lr)
             .context("ppo.entropy_coef, ppo.entropy_target, ppo.entropy_coef_lr")?;
-    let envs = (0..config.envs)
-        .map(|_| make_env())
-        .collect::<anyhow::Result<Vec<_>>>()?;
-    let threads = config
-        .envs
-        .min(std::thread::available_parallelism().map_or(1, |n| n.get()));
-    let mut vec = VecEnv::new(envs, config.seed, threads)?;
+    let mut vec = crate::env_factory::vec_env(make_env, config.envs, config.seed)?;
     let spec = vec.spec().clone();
     anyhow::ensure!(
         spec.id == config.env,

@@ -1,0 +1,29 @@
+//! Where the pipelines get their environments: any [`MultiAgentEnv`] through a factory. The id
+//! registry of `madt_envs` ([`registry`]) is the command line's factory, not the only one: a
+//! user's own environment trains, fine-tunes and evaluates through `*_on` functions
+//! ([`crate::mappo::train_mappo_on`], [`crate::finetune::finetune_on`],
+//! [`crate::evaluate::evaluate_on`]) without a fork.
+
+use madt_envs::{MultiAgentEnv, VecEnv};
+
+/// An environment maker: each call builds one fresh environment.
+pub type EnvFactory<'a> = &'a (dyn Fn() -> anyhow::Result<Box<dyn MultiAgentEnv>> + Sync);
+
+/// The registry's maker for `id` (`smac:2s3z`, `mamujoco:HalfCheetah-2x3`, ...).
+pub fn registry(id: &str) -> impl Fn() -> anyhow::Result<Box<dyn MultiAgentEnv>> + Sync + '_ {
+    move || Ok(madt_envs::make_env(id)?)
+}
+
+/// `envs` environments from `make` on a [`VecEnv`] seeded with `seed`, on as many threads as
+/// there are environments or cores, whichever is fewer.
+pub fn vec_env(
+    make: EnvFactory<'_>,
+    envs: usize,
+    seed: u64,
+) -> anyhow::Result<VecEnv<Box<dyn MultiAgentEnv>>> {
+    let boxed = (0..envs)
+        .map(|_| make())
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    let threads = envs.min(std::thread::available_parallelism().map_or(1, |n| n.get()));
+    Ok(VecEnv::new(boxed, seed, threads)?)
+}

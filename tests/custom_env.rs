@@ -1,0 +1,146 @@
+//! The Decision Transformer's pipeline on an environment defined in the tests, through the
+//! env factories and never the id registry: record a dataset, pre-train on it, fine-tune and
+//! evaluate. PPO's ratio starts at 1 on the custom env too.
+
+mod games;
+
+use games::{CueGame, STEPS};
+use madt_data::{ActionsMut, Behaviour, BehaviourPolicy, DatasetHeader, DatasetWriter, record};
+use madt_envs::seed::SplitMix64;
+use madt_envs::{MultiAgentEnv, StepBuffers};
+use so2_madt::evaluate::{EvalConfig, evaluate_on};
+use so2_madt::finetune::{FinetuneConfig, finetune_on};
+use so2_madt::pretrain::{PretrainConfig, pretrain};
+
+fn make() -> anyhow::Result<Box<dyn MultiAgentEnv>> {
+    Ok(Box::new(CueGame::new()))
+}
+
+/// The cue game's behaviour data: each agent plays its part of the optimum (agent 0 the cue,
+/// agent 1 the next) with probability 0.7, else one of the three available actions.
+struct Noisy {
+    rng: SplitMix64,
+}
+
+impl BehaviourPolicy<Box<dyn MultiAgentEnv>> for Noisy {
+    fn begin_episode(&mut self, _: usize, _: &Box<dyn MultiAgentEnv>) {}
+
+    fn act(
+        &mut self,
+        _: usize,
+        _: &Box<dyn MultiAgentEnv>,
+        b: &StepBuffers,
+        out: ActionsMut<'_>,
+    ) -> madt_data::Result<()> {
+        let out = out.discrete("noisy")?;
+        let cue = b.obs_of(0).iter().position(|&x| x == 1.0).unwrap_or(0);
+        for (a, slot) in out.iter_mut().enumerate() {
+            *slot = if self.rng.below(10) < 7 {
+                ((cue + a) % 3) as u32
+            } else {
+                self.rng.below(3) as u32
+            };
+        }
+        Ok(())
+    }
+}
+
+#[test]
+fn the_dt_pipeline_runs_on_an_env_defined_here() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    let mut vec = so2_madt::env_factory::vec_env(&make, 2, 1).unwrap();
+    let header = DatasetHeader {
+        env_spec: vec.spec().clone(),
+        quality: "good".into(),
+        behaviour: Behaviour {
+            policy: "noisy".into(),
+            params: serde_json::json!({ "p": 0.7 }),
+        },
+        seed: 1,
+    };
+    let mut writer = DatasetWriter::create(&data, header, 1 << 20).unwrap();
+    let mut policy = Noisy {
+        rng: SplitMix64::new(7),
+    };
+    record(&mut vec, &mut policy, 64, |episode| writer.push(&episode)).unwrap();
+    writer.finish().unwrap();
+
+    let text = format!(
+        "dataset = \"{}\"\nout = \"{}\"\n[budget]\nmiss = 4.0\n[model]\nd_model = 16\n\
+         n_layers = 1\nn_heads = 2\ncontext_len = 3\nmax_timestep = 16\n[sampler]\n\
+         rtg_scale = 0.125\n[train]\nepochs = 8\nbatch_size = 16\nlr = 3e-3\nwarmup_steps = 10\n[eval]\nepisodes = 0\n",
+        data.display(),
+        dir.path().join("pre").display()
+    );
+    let config: PretrainConfig =
+        so2_madt::config::from_table(toml::from_str(&text).unwrap()).unwrap();
+    let bar = indicatif::ProgressBar::hidden();
+    pretrain(&config, false, None, &bar).unwrap();
+    let pretrained = dir.path().join("pre/checkpoint");
+
+    let text = format!(
+        "checkpoint = \"{}\"\nout = \"{}\"\niterations = 3\nenvs = 2\nepisodes_per_env = 2\n\
+         hidden = 16\n[ppo]\ncritic_warmup_iterations = 1\nminibatch_size = 16\n\
+         actor_lr = 1e-4\n[eval]\nepisodes = 4\nevery_iterations = 3\n",
+        pretrained.display(),
+        dir.path().join("ft").display()
+    );
+    let config: FinetuneConfig =
+        so2_madt::config::from_table(toml::from_str(&text).unwrap()).unwrap();
+    let summary = finetune_on(&config, false, &bar, &make).unwrap();
+    assert_eq!(summary.env_steps, 3 * 4 * STEPS as u64);
+    let after = summary.after.expect("a final evaluation");
+    assert!(after.return_mean.is_finite() && after.episodes == 4);
+    let metrics = std::fs::read_to_string(dir.path().join("ft/metrics.jsonl")).unwrap();
+    let ratios: Vec<f64> = metrics
+        .lines()
+        .filter_map(|l| {
+            let v: serde_json::Value = serde_json::from_str(l).unwrap();
+            v["first_ratio_error"].as_f64()
+        })
+        .collect();
+    assert_eq!(ratios.len(), 2, "the iterations after the critic's warm-up");
+    assert!(ratios.iter().all(|e| *e < 1e-5), "{ratios:?}");
+
+    let eval = |checkpoint: std::path::PathBuf| {
+        evaluate_on(
+            &EvalConfig {
+                checkpoint,
+                env: "test:cue-game".into(),
+                episodes: 8,
+                envs: 2,
+                seed: 9,
+                target_return: None,
+                budgets: None,
+                sample: Some(false),
+            },
+            &make,
+            |_, _| {},
+        )
+        .unwrap()
+    };
+    let before = eval(pretrained);
+    let tuned = eval(dir.path().join("ft/checkpoint"));
+    assert_eq!((before.episodes, tuned.episodes), (8, 8));
+    // The data plays the optimum's part with probability 0.7 per agent (about 5.1 of the
+    // optimum's 8 an episode, uniform play 8/9): conditioned on a high return, the model
+    // plays better than its data.
+    assert!(
+        before.return_mean >= 6.0,
+        "pre-trained return {}",
+        before.return_mean
+    );
+    // Another registry-free env id than the checkpoint's is refused.
+    let other = EvalConfig {
+        env: "smac:3m".into(),
+        checkpoint: dir.path().join("ft/checkpoint"),
+        episodes: 1,
+        envs: 1,
+        seed: 0,
+        target_return: None,
+        budgets: None,
+        sample: None,
+    };
+    assert!(evaluate_on(&other, &make, |_, _| {}).is_err());
+}
