@@ -182,6 +182,51 @@ fn training_step(c: &mut Criterion) {
 /// One optimiser step of MAPPO's actor at its 2s3z shape (1,600 steps x 5 agents through
 /// `[85, 64, 64, 11]`): the fused MLP kernel and flat AdamW against the same network as
 /// candle graph ops (the fused linear op per layer, ReLU, autograd, the tensor AdamW).
+/// A GRU layer's forward and backward through time at rMAPPO's training shape with
+/// JaxMARL's width 128: a rollout of 8 envs x 5 agents x 200 steps cut into 10-step chunks
+/// (160 sequences), and 128 envs x 5 agents in 16-step chunks (5,120 sequences). Throughput
+/// in multiply-adds: per step and row `3H (in + H)` forward, twice that backward.
+fn gru_step(c: &mut Criterion) {
+    use so2_madt::model::kernels::{GruTape, fused_gru};
+    let mut group = c.benchmark_group("gru_fwd_bwd");
+    group
+        .sample_size(10)
+        .measurement_time(Duration::from_secs(3))
+        .warm_up_time(Duration::from_millis(300));
+    let (input, hidden) = (128, 128);
+    for (steps, rows) in [(10, 160), (16, 640)] {
+        group.throughput(Throughput::Elements(
+            (3 * steps * rows * 3 * hidden * (input + hidden)) as u64,
+        ));
+        let mut gru = fused_gru(input, hidden).expect("gru");
+        gru.init(1);
+        let x: Vec<f32> = (0..steps * rows * input)
+            .map(|i| ((i * 7 % 13) as f32 - 6.0) / 6.0)
+            .collect();
+        let h0 = vec![0f32; rows * hidden];
+        let starts: Vec<bool> = (0..steps * rows).map(|i| i % 97 == 0).collect();
+        let dh: Vec<f32> = (0..steps * rows * hidden)
+            .map(|i| ((i * 5 % 11) as f32 - 5.0) / 50.0)
+            .collect();
+        let mut tape = GruTape::default();
+        let mut h = vec![0f32; steps * rows * hidden];
+        let mut grads = vec![0f32; gru.n_params()];
+        let (mut dx, mut dh0) = (vec![0f32; x.len()], vec![0f32; h0.len()]);
+        group.bench_function(
+            BenchmarkId::new("fused", format!("T{steps}_R{rows}")),
+            |b| {
+                b.iter(|| {
+                    gru.forward(&x, &h0, &starts, &mut tape, &mut h)
+                        .expect("forward");
+                    gru.backward(&tape, &dh, &mut grads, &mut dx, &mut dh0)
+                        .expect("backward")
+                })
+            },
+        );
+    }
+    group.finish();
+}
+
 fn mlp_step(c: &mut Criterion) {
     use so2_madt::model::kernels::{MlpTape, fused_mlp};
     use so2_madt::model::{AdamW, AdamWConfig, FlatAdamW};
@@ -264,5 +309,6 @@ criterion_group!(
     linear,
     block,
     training_step,
-    mlp_step
+    mlp_step,
+    gru_step
 );

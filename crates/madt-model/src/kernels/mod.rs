@@ -24,6 +24,7 @@
 mod attention;
 mod block;
 mod gelu;
+mod gru;
 mod layer_norm;
 mod linear;
 mod matmul;
@@ -37,6 +38,7 @@ pub use attention::{attention_probs, causal_attention};
 pub use block::{BlockWeights, transformer_block};
 pub(crate) use block::{FlatBlock, LayerCache};
 pub use gelu::gelu;
+pub use gru::{FusedGru, GRU_CHUNK_ROWS, GruTape, fused_gru};
 pub(crate) use layer_norm::forward_into as layer_norm_into;
 pub use layer_norm::layer_norm;
 pub(crate) use linear::forward_into as linear_into;
