@@ -40,6 +40,41 @@ struct Run {
     x_label: &'static str,
 }
 
+/// Every `metrics.jsonl` line names its kind (`train`, `eval`).
+#[derive(Debug, serde::Deserialize)]
+struct LineKind {
+    kind: String,
+}
+
+/// What `report` reads of an evaluation line: the fields every learner's `eval` lines share
+/// (pre-training's `EvalReport` with its optimiser `step`, fine-tuning's `FinetuneMetrics`,
+/// MAPPO's `OnlineMetrics`). JSON has no NaN: a NaN was written as `null`.
+#[derive(Debug, serde::Deserialize)]
+struct EvalLine {
+    #[serde(default)]
+    step: Option<u64>,
+    #[serde(default)]
+    env_steps: Option<u64>,
+    win_rate: Option<f64>,
+    return_mean: Option<f64>,
+    #[serde(default)]
+    cost_mean: CostMean,
+}
+
+/// Mean episode cost per kind: named (an `EvalReport`'s) or in the env's kind order.
+#[derive(Debug, serde::Deserialize)]
+#[serde(untagged)]
+enum CostMean {
+    Named(Vec<(String, Option<f64>)>),
+    Plain(Vec<Option<f64>>),
+}
+
+impl Default for CostMean {
+    fn default() -> Self {
+        CostMean::Plain(Vec::new())
+    }
+}
+
 fn read_run(dir: &Path) -> anyhow::Result<Run> {
     let path = dir.join("metrics.jsonl");
     let text = std::fs::read_to_string(&path)
@@ -53,43 +88,37 @@ fn read_run(dir: &Path) -> anyhow::Result<Run> {
     let mut x_label = "environment steps";
     let mut kinds = Vec::new();
     for (i, line) in text.lines().enumerate() {
-        let v: serde_json::Value = serde_json::from_str(line)
-            .with_context(|| format!("{} line {}: not JSON", path.display(), i + 1))?;
-        if v["kind"] != "eval" {
+        let at = || format!("{} line {}", path.display(), i + 1);
+        let kind: LineKind = serde_json::from_str(line).with_context(at)?;
+        if kind.kind != "eval" {
             continue;
         }
-        let x = match v
-            .get("env_steps")
-            .and_then(|s| s.as_f64())
-            .filter(|_| v.get("step").is_none())
-        {
-            Some(x) => x,
-            None => {
+        let v: EvalLine = serde_json::from_str(line).with_context(at)?;
+        // Pre-training evaluates between optimiser steps; its lines' `env_steps` count the
+        // evaluation's own steps.
+        let x = match v.step {
+            Some(step) => {
                 x_label = "optimiser steps";
-                v["step"].as_f64().unwrap_or(0.0)
+                step as f64
             }
+            None => v
+                .env_steps
+                .with_context(|| format!("{}: no step count", at()))? as f64,
         };
-        let costs: Vec<f64> = match &v["cost_mean"] {
-            serde_json::Value::Array(a) => a
-                .iter()
-                .map(|c| c.as_f64().or_else(|| c[1].as_f64()).unwrap_or(f64::NAN))
-                .collect(),
-            _ => Vec::new(),
+        let nan = |c: Option<f64>| c.unwrap_or(f64::NAN);
+        let costs: Vec<f64> = match &v.cost_mean {
+            CostMean::Named(c) => c.iter().map(|(_, c)| nan(*c)).collect(),
+            CostMean::Plain(c) => c.iter().map(|c| nan(*c)).collect(),
         };
         if kinds.is_empty() {
-            kinds = match &v["cost_mean"] {
-                serde_json::Value::Array(a) if a.first().is_some_and(|c| c.is_array()) => a
-                    .iter()
-                    .map(|c| c[0].as_str().unwrap_or("?").to_owned())
-                    .collect(),
-                _ => (0..costs.len()).map(|k| format!("kind {k}")).collect(),
+            kinds = match &v.cost_mean {
+                CostMean::Named(c) => c.iter().map(|(k, _)| k.clone()).collect(),
+                CostMean::Plain(_) => (0..costs.len()).map(|k| format!("kind {k}")).collect(),
             };
         }
         curve.x.push(x);
-        curve.win.push(v["win_rate"].as_f64().unwrap_or(f64::NAN));
-        curve
-            .ret
-            .push(v["return_mean"].as_f64().unwrap_or(f64::NAN));
+        curve.win.push(nan(v.win_rate));
+        curve.ret.push(nan(v.return_mean));
         curve.cost.push(costs);
     }
     anyhow::ensure!(

@@ -249,16 +249,23 @@ impl DtDecoder {
         Ok(())
     }
 
-    fn check_agents(&self, agents: &[usize]) -> Result<()> {
-        match agents.iter().find(|&&a| a >= self.task.n_agents) {
-            Some(a) => Err(input(
+    /// The current step of each row and the sequence each row's acting agent (`agents [R]`,
+    /// checked) pushes to.
+    fn positions(&self, rows: &[usize], agents: &[usize]) -> Result<(Vec<u32>, Vec<usize>)> {
+        if let Some(a) = agents.iter().find(|&&a| a >= self.task.n_agents) {
+            return Err(input(
                 "agent",
                 format!("agent {a} of {}", self.task.n_agents),
-            )),
-            None => Ok(()),
+            ));
         }
+        let timesteps = rows.iter().map(|&r| self.rows[r].timestep).collect();
+        let seqs = rows
+            .iter()
+            .zip(agents)
+            .map(|(&r, &a)| self.seq(r, a))
+            .collect();
+        Ok((timesteps, seqs))
     }
-
     /// The timestep embedding of step `t` (steps past the table share its last row, as in
     /// the uncached forward).
     fn time_of(&self, t: u32) -> &[f32] {
@@ -632,14 +639,8 @@ impl DtDecoder {
                 ("obs", obs.len(), self.task.obs_dim),
             ],
         )?;
-        self.check_agents(agents)?;
-        let timesteps: Vec<u32> = rows.iter().map(|&r| self.rows[r].timestep).collect();
+        let (timesteps, seqs) = self.positions(rows, agents)?;
         let x = self.embed_observations(agents, obs, &timesteps);
-        let seqs: Vec<usize> = rows
-            .iter()
-            .zip(agents)
-            .map(|(&r, &a)| self.seq(r, a))
-            .collect();
         self.push(&seqs, &x);
         let out = self.w.action_head.b.len();
         self.action.resize(rows.len() * out, 0.0);
@@ -672,14 +673,8 @@ impl DtDecoder {
         actions: ActionInput<'_>,
     ) -> Result<ActionValues<'_>> {
         self.check_rows(rows, &[("agents", agents.len(), 1)])?;
-        self.check_agents(agents)?;
-        let timesteps: Vec<u32> = rows.iter().map(|&r| self.rows[r].timestep).collect();
+        let (timesteps, seqs) = self.positions(rows, agents)?;
         let x = self.embed_actions(agents, actions, &timesteps)?;
-        let seqs: Vec<usize> = rows
-            .iter()
-            .zip(agents)
-            .map(|(&r, &a)| self.seq(r, a))
-            .collect();
         self.push(&seqs, &x);
         self.q.resize(rows.len(), 0.0);
         self.w.q_head.forward(&self.h, &mut self.q);

@@ -109,6 +109,55 @@ struct Saved {
     probs: Option<Vec<f32>>,
 }
 
+/// A block's twelve variables (or their gradients) by name, in packing order.
+struct Parts<T> {
+    ln1_w: T,
+    ln1_b: T,
+    qkv_w: T,
+    qkv_b: T,
+    proj_w: T,
+    proj_b: T,
+    ln2_w: T,
+    ln2_b: T,
+    fc1_w: T,
+    fc1_b: T,
+    fc2_w: T,
+    fc2_b: T,
+}
+
+impl<T> From<[T; 12]> for Parts<T> {
+    fn from(a: [T; 12]) -> Self {
+        let [
+            ln1_w,
+            ln1_b,
+            qkv_w,
+            qkv_b,
+            proj_w,
+            proj_b,
+            ln2_w,
+            ln2_b,
+            fc1_w,
+            fc1_b,
+            fc2_w,
+            fc2_b,
+        ] = a;
+        Parts {
+            ln1_w,
+            ln1_b,
+            qkv_w,
+            qkv_b,
+            proj_w,
+            proj_b,
+            ln2_w,
+            ln2_b,
+            fc1_w,
+            fc1_b,
+            fc2_w,
+            fc2_b,
+        }
+    }
+}
+
 impl Drop for Saved {
     fn drop(&mut self) {
         let probs = self.probs.take();
@@ -160,7 +209,7 @@ fn forward_into(
     s: &mut Saved,
     y: &mut [f32],
 ) {
-    let [
+    let Parts {
         ln1_w,
         ln1_b,
         qkv_w,
@@ -173,7 +222,7 @@ fn forward_into(
         fc1_b,
         fc2_w,
         fc2_b,
-    ] = layout.split(flat);
+    } = layout.split(flat).into();
     layer_norm::forward_into(x, ln1_w, ln1_b, eps, &mut s.h1);
     linear::forward_into(&s.h1, qkv_w, qkv_b, &mut s.qkv);
     attention::forward_into(&s.qkv, dims, &mut s.att, s.probs.as_deref_mut());
@@ -299,51 +348,38 @@ impl CustomOp3 for BlockBackward {
             block.layout.split(flat);
         let mut out = vec![0f32; m * d + flat.len()];
         let (dx, dp) = out.split_at_mut(m * d);
-        let [
-            dln1_w,
-            dln1_b,
-            dqkv_w,
-            dqkv_b,
-            dproj_w,
-            dproj_b,
-            dln2_w,
-            dln2_b,
-            dfc1_w,
-            dfc1_b,
-            dfc2_w,
-            dfc2_b,
-        ] = block.layout.split_mut(dp);
+        let dw: Parts<&mut [f32]> = block.layout.split_mut(dp).into();
 
         // y = x2 + fc2(gelu(fc1(ln2(x2)))).
-        linear::weight_grad_into(dy, &s.g, d, dfc2_w, false);
-        linear::column_sums_into(dy, dfc2_b);
+        linear::weight_grad_into(dy, &s.g, d, dw.fc2_w, false);
+        linear::column_sums_into(dy, dw.fc2_b);
         let mut dg = scratch::take(m * h);
         linear::input_grad_into(dy, fc2_w, d, &mut dg);
         let mut dz = scratch::take(m * h);
         gelu::backward_into(&s.z, &dg, &mut dz);
         scratch::give(dg);
-        linear::weight_grad_into(&dz, &s.h2, h, dfc1_w, false);
-        linear::column_sums_into(&dz, dfc1_b);
+        linear::weight_grad_into(&dz, &s.h2, h, dw.fc1_w, false);
+        linear::column_sums_into(&dz, dw.fc1_b);
         let mut dh = scratch::take(m * d);
         linear::input_grad_into(&dz, fc1_w, h, &mut dh);
         scratch::give(dz);
         let mut dx2 = scratch::take(m * d);
-        layer_norm::backward_into(&s.x2, ln2_w, &dh, block.eps, &mut dx2, dln2_w, dln2_b);
+        layer_norm::backward_into(&s.x2, ln2_w, &dh, block.eps, &mut dx2, dw.ln2_w, dw.ln2_b);
         add_into(&mut dx2, dy);
 
         // x2 = x + proj(attention(qkv(ln1(x)))).
-        linear::weight_grad_into(&dx2, &s.att, d, dproj_w, false);
-        linear::column_sums_into(&dx2, dproj_b);
+        linear::weight_grad_into(&dx2, &s.att, d, dw.proj_w, false);
+        linear::column_sums_into(&dx2, dw.proj_b);
         let mut datt = scratch::take(m * d);
         linear::input_grad_into(&dx2, proj_w, d, &mut datt);
         let mut dqkv = scratch::take(m * 3 * d);
         attention::backward_into(&s.qkv, &datt, s.probs.as_deref(), block.dims, &mut dqkv);
         scratch::give(datt);
-        linear::weight_grad_into(&dqkv, &s.h1, 3 * d, dqkv_w, false);
-        linear::column_sums_into(&dqkv, dqkv_b);
+        linear::weight_grad_into(&dqkv, &s.h1, 3 * d, dw.qkv_w, false);
+        linear::column_sums_into(&dqkv, dw.qkv_b);
         linear::input_grad_into(&dqkv, qkv_w, 3 * d, &mut dh);
         scratch::give(dqkv);
-        layer_norm::backward_into(x, ln1_w, &dh, block.eps, dx, dln1_w, dln1_b);
+        layer_norm::backward_into(x, ln1_w, &dh, block.eps, dx, dw.ln1_w, dw.ln1_b);
         add_into(dx, &dx2);
         scratch::give(dh);
         scratch::give(dx2);
@@ -483,24 +519,11 @@ impl FlatBlock {
         y: &mut [f32],
     ) {
         let (d, h, r) = (self.layout.d, self.layout.h, seqs.len());
-        let [
-            ln1_w,
-            ln1_b,
-            qkv_w,
-            qkv_b,
-            proj_w,
-            proj_b,
-            ln2_w,
-            ln2_b,
-            fc1_w,
-            fc1_b,
-            fc2_w,
-            fc2_b,
-        ] = self.layout.split(&self.flat);
+        let w: Parts<&[f32]> = self.layout.split(&self.flat).into();
         let mut h1 = scratch::take(r * d);
         let mut qkv = scratch::take(r * 3 * d);
-        layer_norm::forward_into(x, ln1_w, ln1_b, self.eps, &mut h1);
-        linear::forward_into(&h1, qkv_w, qkv_b, &mut qkv);
+        layer_norm::forward_into(x, w.ln1_w, w.ln1_b, self.eps, &mut h1);
+        linear::forward_into(&h1, w.qkv_w, w.qkv_b, &mut qkv);
         let mut att = h1;
         let mut p = Vec::new();
         for ((row, out), &seq) in qkv
@@ -521,14 +544,14 @@ impl FlatBlock {
         }
         scratch::give(qkv);
         let mut x2 = scratch::take(r * d);
-        residual_linear_into(x, &att, proj_w, proj_b, &mut x2);
+        residual_linear_into(x, &att, w.proj_w, w.proj_b, &mut x2);
         let mut h2 = att;
-        layer_norm::forward_into(&x2, ln2_w, ln2_b, self.eps, &mut h2);
+        layer_norm::forward_into(&x2, w.ln2_w, w.ln2_b, self.eps, &mut h2);
         let mut z = scratch::take(r * h);
-        linear::forward_into(&h2, fc1_w, fc1_b, &mut z);
+        linear::forward_into(&h2, w.fc1_w, w.fc1_b, &mut z);
         let mut g = scratch::take(r * h);
         gelu::forward_into(&z, &mut g);
-        residual_linear_into(&x2, &g, fc2_w, fc2_b, y);
+        residual_linear_into(&x2, &g, w.fc2_w, w.fc2_b, y);
         for buf in [h2, x2, z, g] {
             scratch::give(buf);
         }
