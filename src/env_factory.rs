@@ -14,8 +14,7 @@ pub fn registry(id: &str) -> impl Fn() -> anyhow::Result<Box<dyn MultiAgentEnv>>
     move || Ok(madt_envs::make_env(id)?)
 }
 
-/// `envs` environments from `make` on a [`VecEnv`] seeded with `seed`, on as many threads as
-/// there are environments or cores, whichever is fewer.
+/// `envs` environments from `make` on a [`VecEnv`] seeded with `seed` ([`VecEnv::on_cores`]).
 pub fn vec_env(
     make: EnvFactory<'_>,
     envs: usize,
@@ -24,6 +23,5 @@ pub fn vec_env(
     let boxed = (0..envs)
         .map(|_| make())
         .collect::<anyhow::Result<Vec<_>>>()?;
-    let threads = envs.min(std::thread::available_parallelism().map_or(1, |n| n.get()));
-    Ok(VecEnv::new(boxed, seed, threads)?)
+    Ok(VecEnv::on_cores(boxed, seed)?)
 }

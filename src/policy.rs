@@ -226,8 +226,23 @@ impl DtActor {
     }
 
     /// Row `row` draws from the stream of `seed` from now on.
-    pub fn reseed(&mut self, row: usize, seed: u64) {
+    pub fn reseed(&mut self, row: usize, seed: u64) -> anyhow::Result<()> {
+        self.check_rows(&[row])?;
         self.rows[row].rng = SplitMix64::new(seed);
+        Ok(())
+    }
+
+    /// Checks that `rows` are distinct rows of the batch.
+    fn check_rows(&self, rows: &[usize]) -> anyhow::Result<()> {
+        let mut seen = vec![false; self.rows.len()];
+        for &r in rows {
+            anyhow::ensure!(
+                r < seen.len() && !std::mem::replace(&mut seen[r], true),
+                "rows {rows:?}: distinct rows below {} expected",
+                seen.len()
+            );
+        }
+        Ok(())
     }
 
     /// The running APM contributions behind [`OrderRule::ByContribution`], by agent id.
@@ -242,13 +257,15 @@ impl DtActor {
     }
 
     /// The agents' order in `row`'s current episode.
-    pub fn order(&self, row: usize) -> &[usize] {
-        &self.rows[row].order
+    pub fn order(&self, row: usize) -> anyhow::Result<&[usize]> {
+        self.check_rows(&[row])?;
+        Ok(&self.rows[row].order)
     }
 
     /// Starts an episode in `row`: the order by the rule, the window left-padded as in
     /// training, the RTG and STG at the conditioning's target and budgets.
     pub fn begin_episode(&mut self, row: usize) -> anyhow::Result<()> {
+        self.check_rows(&[row])?;
         let order = match self.rule {
             OrderRule::ById => AgentOrder::identity(self.task.n_agents),
             OrderRule::ByContribution => self.tracker.order()?,
@@ -289,8 +306,11 @@ impl DtActor {
 
     /// One step of each of `rows` (distinct) from `buffers[i]`, row `rows[i]`'s env: its
     /// observations and masks and, after the episode's first step, the previous step's reward
-    /// and violations. One decoder pass per token serves every row.
+    /// and violations. One decoder pass per token serves every row. Bad rows are refused before
+    /// anything changes; after an error later in the step (an agent with no available action)
+    /// the rows' episodes are not in a state to continue: start them again.
     pub fn act(&mut self, rows: &[usize], buffers: &[&StepBuffers]) -> anyhow::Result<&ActStep> {
+        self.check_rows(rows)?;
         anyhow::ensure!(
             rows.len() == buffers.len(),
             "{} rows and {} buffers",
@@ -345,7 +365,7 @@ impl DtActor {
         let mut agents = vec![0usize; rows.len()];
         let mut obs = vec![0f32; rows.len() * o];
         let mut chosen_u32 = vec![0u32; rows.len()];
-        let mut chosen_f32 = vec![0f32; rows.len() * dim];
+        let mut chosen_f32 = vec![0f32; if discrete { 0 } else { rows.len() * dim }];
         let mut row_buf = vec![0f32; dim];
         for pos in 0..n {
             for (i, (&row, b)) in rows.iter().zip(buffers).enumerate() {
@@ -399,6 +419,7 @@ impl DtActor {
     /// Ends `row`'s episode with its last step's outcome in `b`; returns the conditioning
     /// after it (scaled RTG, normalised STG), the query the last window's value needs.
     pub fn end_episode(&mut self, row: usize, b: &StepBuffers) -> anyhow::Result<(f32, Vec<f32>)> {
+        self.check_rows(&[row])?;
         self.observe_outcome(row, b)?;
         let mut stg = Vec::with_capacity(self.task.n_safety);
         let rtg = self.tokens(row, &mut stg);

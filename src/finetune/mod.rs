@@ -765,7 +765,7 @@ pub(crate) fn finetune_until(
     };
     let k = model.config().context_len;
     let mut after = None;
-    let (mut rollout_seconds, mut update_seconds) = (0.0, 0.0);
+    let (mut rollout_seconds, mut update_seconds, mut greedy_seconds) = (0.0, 0.0, 0.0);
 
     while iteration < config.iterations && env_steps < max_env_steps {
         // 1. Play whole episodes with the current DT (sampled actions), every env at once.
@@ -845,9 +845,12 @@ pub(crate) fn finetune_until(
             };
             let mut costs = Vec::with_capacity(greedy_episodes);
             let seed = derive_seed(config.seed, 0xE5, iteration);
+            let played_at = std::time::Instant::now();
             greedy(policy, greedy_episodes, seed, &mut |_, c| {
                 costs.push(c.to_vec())
             })?;
+            // Episodes played for the measure, not for the update.
+            greedy_seconds += played_at.elapsed().as_secs_f64();
             costs
         };
         let mut measured = Vec::with_capacity(constraints.len());
@@ -999,7 +1002,7 @@ pub(crate) fn finetune_until(
             }
         }
         iteration += 1;
-        update_seconds += t1.elapsed().as_secs_f64();
+        update_seconds += t1.elapsed().as_secs_f64() - std::mem::take(&mut greedy_seconds);
 
         // 4. Log, save, evaluate.
         let mut train = EpisodeTally::default();
@@ -1104,13 +1107,13 @@ fn play(
         )?;
         actor.begin_episode(i)?;
         Ok(Played {
-            order: actor.order(i).to_vec(),
+            order: actor.order(i)?.to_vec(),
             ..Played::default()
         })
     };
     let streams = derive_seed(config.seed, 0xF1, iteration);
     for (i, env) in envs.iter_mut().enumerate() {
-        actor.reseed(i, derive_seed(streams, 0, i as u64));
+        actor.reseed(i, derive_seed(streams, 0, i as u64))?;
         current[i] = start(i, 0, env.as_mut(), &mut buffers[i], actor)?;
         started[i] = 1;
     }

@@ -34,12 +34,10 @@ pub fn make_env(id: &str) -> Result<Box<dyn MultiAgentEnv>> {
     })
 }
 
-/// `envs` environments with id `id` on a [`VecEnv`] seeded with `seed`, on as many threads as
-/// there are environments or cores, whichever is fewer.
+/// `envs` environments with id `id` on a [`VecEnv`] seeded with `seed` ([`VecEnv::on_cores`]).
 pub fn make_vec_env(id: &str, envs: usize, seed: u64) -> Result<VecEnv<Box<dyn MultiAgentEnv>>> {
     let boxed = (0..envs)
         .map(|_| make_env(id))
         .collect::<Result<Vec<_>>>()?;
-    let threads = envs.min(std::thread::available_parallelism().map_or(1, |n| n.get()));
-    VecEnv::new(boxed, seed, threads)
+    VecEnv::on_cores(boxed, seed)
 }

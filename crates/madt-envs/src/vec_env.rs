@@ -35,6 +35,16 @@ pub struct VecEnv<E: MultiAgentEnv> {
 }
 
 impl<E: MultiAgentEnv> VecEnv<E> {
+    /// A batch stepped on as many threads as there are environments or cores, whichever is
+    /// fewer.
+    pub fn on_cores(envs: Vec<E>, seed: u64) -> Result<Self> {
+        let threads = envs
+            .len()
+            .min(std::thread::available_parallelism().map_or(1, |n| n.get()))
+            .max(1);
+        Self::new(envs, seed, threads)
+    }
+
     /// A batch stepped on `threads` threads (`1`: inline on the calling thread, no pool).
     pub fn new(envs: Vec<E>, seed: u64, threads: usize) -> Result<Self> {
         let spec = envs

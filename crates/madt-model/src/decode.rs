@@ -218,6 +218,12 @@ impl DtDecoder {
         self.config.tokens_per_step(self.task.n_agents)
     }
 
+    /// The sequences of `row` (one in joint mode, one per agent in independent mode).
+    fn row_seqs(&self, row: usize) -> std::ops::Range<usize> {
+        let p = self.seqs_per_row();
+        row * p..(row + 1) * p
+    }
+
     /// Sequence of `agent`'s tokens in `row`.
     fn seq(&self, row: usize, agent: usize) -> usize {
         match self.config.agent_mode {
@@ -432,8 +438,7 @@ impl DtDecoder {
     /// Back to the start of an episode in `row` (its buffers keep their memory).
     pub fn reset(&mut self, row: usize) -> Result<()> {
         self.check_rows(&[row], &[])?;
-        for a in 0..self.seqs_per_row() {
-            let s = self.seq(row, a);
+        for s in self.row_seqs(row) {
             self.tokens[s].clear();
             self.probs[s].clear();
             for l in &mut self.caches {
@@ -499,7 +504,7 @@ impl DtDecoder {
             let act = self.embed_actions(order, actions, &zeros_t)?;
             let mut raw: Vec<Vec<f32>> = vec![Vec::new(); self.seqs_per_row()];
             for (pos, &a) in order.iter().enumerate() {
-                let step = &mut raw[self.seq(r, a) - self.seq(r, 0)];
+                let step = &mut raw[self.seq(r, a) - self.row_seqs(r).start];
                 if step.is_empty() || self.config.agent_mode == AgentMode::Independent {
                     step.extend_from_slice(&cond);
                 }
@@ -516,7 +521,7 @@ impl DtDecoder {
                     w.embed_ln_eps,
                     &mut normed,
                 );
-                let seq = self.seq(r, 0) + i;
+                let seq = self.row_seqs(r).start + i;
                 for _ in 1..k {
                     self.tokens[seq].extend_from_slice(&normed);
                 }
@@ -556,8 +561,7 @@ impl DtDecoder {
         let mut sliding = Vec::new();
         for &r in rows {
             if self.rows[r].steps == k {
-                for a in 0..per_row {
-                    let seq = self.seq(r, 0) + a;
+                for seq in self.row_seqs(r) {
                     let drop = (per_step * d).min(self.tokens[seq].len());
                     self.tokens[seq].drain(..drop);
                     sliding.push(seq);
@@ -576,10 +580,7 @@ impl DtDecoder {
         // Every sequence of a row takes the row's conditioning.
         let mut seqs = std::mem::take(&mut self.seqs);
         seqs.clear();
-        seqs.extend(
-            rows.iter()
-                .flat_map(|&r| (0..per_row).map(move |a| r * per_row + a)),
-        );
+        seqs.extend(rows.iter().flat_map(|&r| self.row_seqs(r)));
         let spread = |tokens: &[f32]| -> Vec<f32> {
             tokens
                 .chunks_exact(d)
@@ -605,8 +606,10 @@ impl DtDecoder {
     /// The APM's credit `alpha_{t-1}` of `row`'s previous step's actions, in the order they
     /// were taken, right after [`begin_step`](Self::begin_step): the last layer's attention of
     /// this step's value query onto each action token, averaged over heads and renormalised
-    /// over the agents. `None` in independent mode (no agent sees another), when the previous
-    /// step is not in the window (the first step, or `K = 1`), or for a row out of range.
+    /// over the agents. `None` in independent mode (no agent sees another), when no step is
+    /// in the window before this one (an episode's first step without [`pad`](Self::pad), or
+    /// `K = 1`), or for a row out of range. After `pad`, the first step's credit is over the
+    /// padding step's actions.
     pub fn credit(&self, row: usize) -> Option<Vec<f32>> {
         if self.config.agent_mode != AgentMode::Joint || self.rows.get(row)?.steps < 2 {
             return None;

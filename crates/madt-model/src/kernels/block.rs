@@ -344,8 +344,9 @@ impl CustomOp3 for BlockBackward {
         };
         let Dims { b, t, d, .. } = block.dims;
         let (h, m) = (block.layout.h, b * t);
-        let [ln1_w, _, qkv_w, _, proj_w, _, ln2_w, _, fc1_w, _, fc2_w, _] =
-            block.layout.split(flat);
+        let w: Parts<&[f32]> = block.layout.split(flat).into();
+        let (ln1_w, qkv_w, proj_w, ln2_w, fc1_w, fc2_w) =
+            (w.ln1_w, w.qkv_w, w.proj_w, w.ln2_w, w.fc1_w, w.fc2_w);
         let mut out = vec![0f32; m * d + flat.len()];
         let (dx, dp) = out.split_at_mut(m * d);
         let dw: Parts<&mut [f32]> = block.layout.split_mut(dp).into();

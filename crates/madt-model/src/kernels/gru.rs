@@ -311,7 +311,9 @@ impl FusedGru {
         if tape.sizes != (i, hd) || steps == 0 {
             return Err(input(
                 "tape",
-                format!("not a forward of this GRU ({i} -> {hd})"),
+                format!(
+                    "no forward of this GRU ({i} -> {hd}) of at least one step to go back through"
+                ),
             ));
         }
         if dh.len() != steps * rows * hd
