@@ -431,7 +431,6 @@ impl DtActor {
 /// [`DtActor`] (a behaviour policy for [`madt_data::record`]: evaluation and `collect`).
 pub struct CheckpointPolicy {
     actor: DtActor,
-    per_env: usize,
     /// Why an env's episode could not start, reported at its first action.
     start_errors: Vec<Option<String>>,
 }
@@ -484,7 +483,6 @@ impl CheckpointPolicy {
         }
         Ok(Self {
             actor,
-            per_env: spec.joint_action_len(),
             start_errors: vec![None; envs],
         })
     }
@@ -527,18 +525,8 @@ impl<E: MultiAgentEnv> BehaviourPolicy<E> for CheckpointPolicy {
             .actor
             .act(&rows, &buffers)
             .map_err(|e| madt_data::DataError::Policy(format!("checkpoint policy: {e:#}")))?;
-        let per_env = self.per_env;
-        match out {
-            ActionsMut::Discrete(all) => {
-                for (i, out) in all.chunks_exact_mut(per_env).enumerate() {
-                    write_actions(step, i, ActionsMut::Discrete(out));
-                }
-            }
-            ActionsMut::Continuous(all) => {
-                for (i, out) in all.chunks_exact_mut(per_env).enumerate() {
-                    write_actions(step, i, ActionsMut::Continuous(out));
-                }
-            }
+        for (i, out) in out.per_env(envs.len()).into_iter().enumerate() {
+            write_actions(step, i, out);
         }
         Ok(())
     }

@@ -14,6 +14,27 @@ pub enum ActionsMut<'a> {
 }
 
 impl<'a> ActionsMut<'a> {
+    /// The `n` equal parts of a batch's joint actions, env by env.
+    pub fn per_env(self, n: usize) -> Vec<ActionsMut<'a>> {
+        let width = |len: usize| (len / n.max(1)).max(1);
+        match self {
+            ActionsMut::Discrete(all) => {
+                let w = width(all.len());
+                all.chunks_exact_mut(w)
+                    .take(n)
+                    .map(ActionsMut::Discrete)
+                    .collect()
+            }
+            ActionsMut::Continuous(all) => {
+                let w = width(all.len());
+                all.chunks_exact_mut(w)
+                    .take(n)
+                    .map(ActionsMut::Continuous)
+                    .collect()
+            }
+        }
+    }
+
     /// The action indices, or a [`DataError::Policy`] naming `policy`, which acts only in
     /// discrete action spaces.
     pub fn discrete(self, policy: &str) -> Result<&'a mut [u32]> {
@@ -49,28 +70,8 @@ pub trait BehaviourPolicy<E: MultiAgentEnv> {
     /// [`act`](Self::act)'s do. A policy that serves all environments with one batched
     /// inference overrides this; the default calls `act` for each env in turn.
     fn act_all(&mut self, envs: &VecEnv<E>, out: ActionsMut<'_>) -> Result<()> {
-        let n = envs.len().max(1);
-        match out {
-            ActionsMut::Discrete(all) => {
-                let per_env = all.len() / n;
-                for (i, out) in all
-                    .chunks_exact_mut(per_env.max(1))
-                    .enumerate()
-                    .take(envs.len())
-                {
-                    self.act(i, envs.env(i), envs.buffers(i), ActionsMut::Discrete(out))?;
-                }
-            }
-            ActionsMut::Continuous(all) => {
-                let per_env = all.len() / n;
-                for (i, out) in all
-                    .chunks_exact_mut(per_env.max(1))
-                    .enumerate()
-                    .take(envs.len())
-                {
-                    self.act(i, envs.env(i), envs.buffers(i), ActionsMut::Continuous(out))?;
-                }
-            }
+        for (i, out) in out.per_env(envs.len()).into_iter().enumerate() {
+            self.act(i, envs.env(i), envs.buffers(i), out)?;
         }
         Ok(())
     }
@@ -200,6 +201,27 @@ where
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_batch_of_joint_actions_splits_env_by_env() {
+        let mut all = [0u32; 6];
+        for (i, part) in ActionsMut::Discrete(&mut all)
+            .per_env(3)
+            .into_iter()
+            .enumerate()
+        {
+            part.discrete("test").unwrap().fill(i as u32);
+        }
+        assert_eq!(all, [0, 0, 1, 1, 2, 2]);
+        let mut values = [0f32; 4];
+        let parts = ActionsMut::Continuous(&mut values).per_env(2);
+        assert_eq!(parts.len(), 2);
+        assert!(
+            parts
+                .into_iter()
+                .all(|p| matches!(p, ActionsMut::Continuous(v) if v.len() == 2))
+        );
+    }
 
     #[test]
     fn a_discrete_policy_refuses_continuous_actions_by_name() {
