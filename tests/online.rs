@@ -186,6 +186,43 @@ fn pretrained(dir: &Path) -> PathBuf {
     dir.join("pre/checkpoint")
 }
 
+/// `bench train --algo finetune`: the loop's throughput from a pre-trained checkpoint, and the
+/// arguments it refuses.
+#[test]
+fn bench_train_measures_finetuning() {
+    use so2_madt::cli::{Algo, BenchTrainArgs, LearnerArgs, bench_train};
+    let dir = root("bench-finetune");
+    let ckpt = pretrained(&dir);
+    let args = |algo: Algo, env: Option<&str>, checkpoint: Option<PathBuf>| BenchTrainArgs {
+        learner: LearnerArgs {
+            algo,
+            env: env.map(str::to_owned),
+            config: None,
+            set: vec![
+                "envs=2".into(),
+                "episodes_per_env=1".into(),
+                "hidden=16".into(),
+                "ppo.critic_warmup_iterations=1".into(),
+                "ppo.minibatch_size=16".into(),
+            ],
+        },
+        steps: 60,
+        checkpoint,
+        json: true,
+    };
+    let r = bench_train(&args(Algo::Finetune, None, Some(ckpt.clone()))).unwrap();
+    assert_eq!(r.env, "smac:3m");
+    assert!(r.env_steps >= 60 && r.env_steps_per_s > 0.0 && r.rollout_env_steps_per_s > 0.0);
+    assert!(r.update_ms > 0.0 && r.update_gflop_per_s.is_none());
+    let err = |a: BenchTrainArgs| bench_train(&a).unwrap_err().to_string();
+    let e = err(args(Algo::Finetune, Some("smac:2s3z"), Some(ckpt.clone())));
+    assert!(e.contains("trained on smac:3m"), "{e}");
+    let e = err(args(Algo::Finetune, None, Some(dir.clone())));
+    assert!(e.contains("not a pre-training checkpoint"), "{e}");
+    let e = err(args(Algo::Mappo, None, Some(ckpt)));
+    assert!(e.contains("--checkpoint is for --algo finetune"), "{e}");
+}
+
 #[test]
 fn finetuning_runs_and_resumes_exactly() {
     let dir = root("finetune");

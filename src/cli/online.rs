@@ -3,7 +3,6 @@
 
 use std::path::PathBuf;
 
-use anyhow::Context;
 use clap::{Args, ValueEnum};
 use serde::Serialize;
 
@@ -315,12 +314,7 @@ fn bench_finetune(args: &BenchTrainArgs) -> anyhow::Result<TrainBenchReport> {
     }
     let mut config: crate::finetune::FinetuneConfig =
         crate::config::with_sets(table, &l.set, &name)?;
-    let env = crate::evaluate::env_of_checkpoint(&config.checkpoint).with_context(|| {
-        format!(
-            "{}: not a pre-training checkpoint",
-            config.checkpoint.display()
-        )
-    })?;
+    let env = crate::finetune::pretrained_env(&config.checkpoint)?;
     if let Some(e) = &l.env {
         anyhow::ensure!(
             *e == env,
@@ -415,6 +409,14 @@ mod tests {
         let negative = "lagrangian.budget.dangerous_area=-1.0".to_owned();
         let c = online_config(Algo::MappoL, None, None, &[negative]).unwrap();
         assert!(c.validate().is_err(), "a negative budget");
+    }
+
+    #[test]
+    fn train_sends_finetuning_to_its_own_command() {
+        let e = online_config(Algo::Finetune, None, None, &[])
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("so2-madt finetune"), "{e}");
     }
 
     /// The whole loop, a few iterations, in the test profile (with overflow checks on).

@@ -433,18 +433,23 @@ pub fn saved_contributions(dir: &Path) -> anyhow::Result<Option<Vec<f32>>> {
     Ok(Some(state.contributions))
 }
 
+/// The env id the pre-trained checkpoint in `dir` was trained for.
+pub(crate) fn pretrained_env(dir: &Path) -> anyhow::Result<String> {
+    crate::evaluate::env_of_checkpoint(dir).with_context(|| {
+        format!(
+            "{}: not a pre-training checkpoint (no trainer state)",
+            dir.display()
+        )
+    })
+}
+
 /// Runs (or with `resume`, continues) fine-tuning.
 pub fn finetune(
     config: &FinetuneConfig,
     resume: bool,
     progress: &indicatif::ProgressBar,
 ) -> anyhow::Result<FinetuneSummary> {
-    let env = crate::evaluate::env_of_checkpoint(&config.checkpoint).with_context(|| {
-        format!(
-            "{}: not a pre-training checkpoint (no trainer state)",
-            config.checkpoint.display()
-        )
-    })?;
+    let env = pretrained_env(&config.checkpoint)?;
     finetune_on(
         config,
         resume,
@@ -501,12 +506,7 @@ pub(crate) fn finetune_until(
         );
     }
     let conditioning = Conditioning::load(&config.checkpoint)?;
-    let env_id = crate::evaluate::env_of_checkpoint(&config.checkpoint).with_context(|| {
-        format!(
-            "{}: not a pre-training checkpoint (no trainer state)",
-            config.checkpoint.display()
-        )
-    })?;
+    let env_id = pretrained_env(&config.checkpoint)?;
     let mut envs: Vec<Box<dyn MultiAgentEnv>> = (0..config.envs)
         .map(|_| make_env())
         .collect::<anyhow::Result<_>>()?;
