@@ -88,6 +88,12 @@ fn the_dt_pipeline_runs_on_an_env_defined_here() {
     );
     let config: FinetuneConfig =
         so2_madt::config::from_table(toml::from_str(&text).unwrap()).unwrap();
+    // Environments other than the one pre-trained on are refused.
+    let smac = so2_madt::env_factory::registry("smac:3m");
+    let e = finetune_on(&config, false, &bar, &smac)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("pre-trained on test:cue-game"), "{e}");
     let summary = finetune_on(&config, false, &bar, &make).unwrap();
     assert_eq!(summary.env_steps, 3 * 4 * STEPS as u64);
     let after = summary.after.expect("a final evaluation");
@@ -120,6 +126,20 @@ fn the_dt_pipeline_runs_on_an_env_defined_here() {
         )
         .unwrap()
     };
+    // The acting loop refuses rows out of range or given twice, and buffers that do not match.
+    let spec = CueGame::new().spec().clone();
+    let task = so2_madt::policy::task_of(&spec).unwrap();
+    let (model, _) =
+        so2_madt::model::load_checkpoint(&pretrained, Some(&task), &candle_core::Device::Cpu)
+            .unwrap();
+    let conditioning = so2_madt::policy::Conditioning::load(&pretrained).unwrap();
+    let mut actor = so2_madt::policy::DtActor::new(&model, conditioning, 2, 0).unwrap();
+    let b = StepBuffers::new(&spec);
+    assert!(actor.begin_episode(2).is_err() && actor.order(2).is_err());
+    actor.begin_episode(0).unwrap();
+    assert!(actor.act(&[0, 0], &[&b, &b]).is_err());
+    assert!(actor.act(&[3], &[&b]).is_err());
+    assert!(actor.act(&[0], &[&b, &b]).is_err());
     let before = eval(pretrained);
     let tuned = eval(dir.path().join("ft/checkpoint"));
     assert_eq!((before.episodes, tuned.episodes), (8, 8));
