@@ -37,7 +37,7 @@ for tier in "${tiers[@]}"; do
     fi
     echo "test.sh: kernel checks on the $tier tier (${KERNEL_CASES:-2000} cases each)" >&2
     MADT_SIMD=$tier PROPTEST_CASES="${KERNEL_CASES:-2000}" \
-        cargo test -p madt-model --locked "${gemm_features[@]}" --test kernels --test gru "$@"
+        cargo test -p madt-model --locked "${gemm_features[@]}" --test kernels --test gru --test gru_net "$@"
 done
 if [[ "${SO2_MADT_SKIP_MUJOCO:-0}" == 1 ]]; then
     echo "test.sh: SO2_MADT_SKIP_MUJOCO=1: the multi-agent MuJoCo tests were skipped" >&2

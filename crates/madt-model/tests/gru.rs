@@ -57,21 +57,22 @@ impl Bounded {
             e: self.v.abs() * o.e + o.v.abs() * self.e + self.e * o.e + U * v.abs(),
         }
     }
-    /// `1 / (1 + exp(-x))`: the exponential (1 ulp), the sum and the division, and the
-    /// input's error times the derivative's bound 1/4.
+    /// `1 / (1 + exp(-x))`: the kernel's own (6 unit roundoffs: its exponential's 4, the sum
+    /// and the division), and the input's error times the derivative's bound 1/4.
     fn sigmoid(self) -> Bounded {
         let v = 1.0 / (1.0 + (-self.v).exp());
         Bounded {
             v,
-            e: 0.25 * self.e + 4.0 * U * v,
+            e: 0.25 * self.e + 6.0 * U * v,
         }
     }
-    /// `tanh` (a few ulps), the input's error times the derivative's bound 1.
+    /// `tanh`: the kernel's own (6 unit roundoffs), the input's error times the derivative's
+    /// bound 1.
     fn tanh(self) -> Bounded {
         let v = self.v.tanh();
         Bounded {
             v,
-            e: self.e + 4.0 * U * v.abs(),
+            e: self.e + 6.0 * U * v.abs(),
         }
     }
 }

@@ -36,6 +36,7 @@ use rayon::prelude::*;
 
 use super::linear::add_rows;
 use super::matmul::{View, gemm_strided};
+use super::simd::{multiversion, sigmoid, tanh};
 use crate::{ModelError, Result};
 
 /// Sequences per task: enough rows that each step's GEMM is not all overhead, few enough that
@@ -98,8 +99,32 @@ impl GruTape {
     }
 }
 
-fn sigmoid(x: f32) -> f32 {
-    1.0 / (1.0 + (-x).exp())
+multiversion! {
+    /// One step's gates for its rows from their input projections `xi` and state projections
+    /// `hh` (`[rows, 3H]` each): `r` and `z` and `n` into `gates`, `W_hn h + b_hn` into `hn`.
+    fn gates(xi: &[f32], hh: &[f32], gates: &mut [f32], hn: &mut [f32], hd: usize) {
+        let g = 3 * hd;
+        for (((xr, hr), gate), hn) in xi
+            .chunks_exact(g)
+            .zip(hh.chunks_exact(g))
+            .zip(gates.chunks_exact_mut(g))
+            .zip(hn.chunks_exact_mut(hd))
+        {
+            let (x_r, rest) = xr.split_at(hd);
+            let (x_z, x_n) = rest.split_at(hd);
+            let (h_r, rest) = hr.split_at(hd);
+            let (h_z, h_n) = rest.split_at(hd);
+            let (g_r, rest) = gate.split_at_mut(hd);
+            let (g_z, g_n) = rest.split_at_mut(hd);
+            for k in 0..hd {
+                let r = sigmoid(x_r[k] + h_r[k]);
+                g_r[k] = r;
+                g_z[k] = sigmoid(x_z[k] + h_z[k]);
+                hn[k] = h_n[k];
+                g_n[k] = tanh(x_n[k] + r * h_n[k]);
+            }
+        }
+    }
 }
 
 fn input(name: &'static str, message: String) -> ModelError {
@@ -256,20 +281,13 @@ impl FusedGru {
                         true,
                         false,
                     );
-                    for j in 0..m {
-                        let s = t * m + j;
-                        let (xr, hr) = (&xi[s * g..(s + 1) * g], &hh[j * g..(j + 1) * g]);
-                        let gate = &mut chunk.gates[s * g..(s + 1) * g];
-                        let hn = &mut chunk.hn[s * hd..(s + 1) * hd];
-                        for k in 0..hd {
-                            let r = sigmoid(xr[k] + hr[k]);
-                            let z = sigmoid(xr[hd + k] + hr[hd + k]);
-                            hn[k] = hr[2 * hd + k];
-                            gate[k] = r;
-                            gate[hd + k] = z;
-                            gate[2 * hd + k] = (xr[2 * hd + k] + r * hn[k]).tanh();
-                        }
-                    }
+                    gates(
+                        &xi[t * m * g..(t + 1) * m * g],
+                        &hh[..m * g],
+                        &mut chunk.gates[t * m * g..(t + 1) * m * g],
+                        &mut chunk.hn[t * m * hd..(t + 1) * m * hd],
+                        hd,
+                    );
                 }
             });
         // Outputs, time-major across the chunks: h_t = (1 - z) n + z h_{t-1}.

@@ -110,6 +110,11 @@ impl MlpTape {
         &mut self.input
     }
 
+    /// The input of the last forward (or the one being built in [`input_mut`](Self::input_mut)).
+    pub(crate) fn input(&self) -> &[f32] {
+        &self.input
+    }
+
     /// Hidden layer `layer`'s outputs (after the ReLU) of the last forward, `[rows, width]`
     /// (empty for a layer the network does not have).
     pub fn hidden(&self, layer: usize) -> Vec<f32> {
@@ -286,6 +291,42 @@ impl FusedMlp {
     /// # Shapes
     /// - `dy`: `[rows, out]`; `grads`: `[n_params]` (overwritten)
     pub fn backward(&self, tape: &mut MlpTape, dy: &[f32], grads: &mut [f32]) -> Result<()> {
+        self.backward_impl(tape, dy, grads, None)
+    }
+
+    /// [`backward`](Self::backward), and the gradient with respect to the input into `dx`
+    /// (for a layer below the MLP, such as a recurrent cell).
+    ///
+    /// # Shapes
+    /// - `dy`: `[rows, out]`; `grads`: `[n_params]`; `dx`: `[rows, in]` (both overwritten)
+    pub fn backward_input(
+        &self,
+        tape: &mut MlpTape,
+        dy: &[f32],
+        grads: &mut [f32],
+        dx: &mut [f32],
+    ) -> Result<()> {
+        if dx.len() != tape.rows * self.in_dim() {
+            return Err(ModelError::Input {
+                name: "dx",
+                message: format!(
+                    "{} values for the {} input rows of {} of the last forward",
+                    dx.len(),
+                    tape.rows,
+                    self.in_dim()
+                ),
+            });
+        }
+        self.backward_impl(tape, dy, grads, Some(dx))
+    }
+
+    fn backward_impl(
+        &self,
+        tape: &mut MlpTape,
+        dy: &[f32],
+        grads: &mut [f32],
+        dx: Option<&mut [f32]>,
+    ) -> Result<()> {
         if tape.dims != self.dims || tape.input.len() != tape.rows * self.in_dim() {
             return Err(ModelError::Input {
                 name: "tape",
@@ -314,25 +355,44 @@ impl FusedMlp {
         let x = &tape.input;
         tape.scratch
             .resize_with(tape.chunks.len(), Scratch::default);
-        let work = |(c, ((acts, scratch), dy)): BackwardTask<'_>| {
+        let work = |(c, ((acts, scratch), dy)): BackwardTask<'_>, dx: Option<&mut [f32]>| {
             let r = dy.len() / out;
             scratch.grads.resize(n, 0.0);
-            self.backward_chunk(&x[c * CHUNK_ROWS * d_in..][..r * d_in], acts, dy, scratch);
+            let x = &x[c * CHUNK_ROWS * d_in..][..r * d_in];
+            self.backward_chunk(x, acts, dy, scratch, dx);
         };
-        if tape.chunks.len() > 1 {
-            tape.chunks
+        let tasks = tape.chunks.len();
+        match dx {
+            Some(dx) if tasks > 1 => tape
+                .chunks
                 .par_iter()
                 .zip(tape.scratch.par_iter_mut())
                 .zip(dy.par_chunks(CHUNK_ROWS * out))
                 .enumerate()
-                .for_each(work);
-        } else {
-            tape.chunks
+                .zip(dx.par_chunks_mut(CHUNK_ROWS * d_in))
+                .for_each(|(task, dx)| work(task, Some(dx))),
+            Some(dx) => tape
+                .chunks
                 .iter()
                 .zip(tape.scratch.iter_mut())
                 .zip(dy.chunks(CHUNK_ROWS * out))
                 .enumerate()
-                .for_each(work);
+                .zip(dx.chunks_mut(CHUNK_ROWS * d_in))
+                .for_each(|(task, dx)| work(task, Some(dx))),
+            None if tasks > 1 => tape
+                .chunks
+                .par_iter()
+                .zip(tape.scratch.par_iter_mut())
+                .zip(dy.par_chunks(CHUNK_ROWS * out))
+                .enumerate()
+                .for_each(|task| work(task, None)),
+            None => tape
+                .chunks
+                .iter()
+                .zip(tape.scratch.iter_mut())
+                .zip(dy.chunks(CHUNK_ROWS * out))
+                .enumerate()
+                .for_each(|task| work(task, None)),
         }
         // Added in chunk order: the same bits on any number of threads.
         grads.fill(0.0);
@@ -342,7 +402,14 @@ impl FusedMlp {
         Ok(())
     }
 
-    fn backward_chunk(&self, x: &[f32], acts: &[Vec<f32>], dy: &[f32], scratch: &mut Scratch) {
+    fn backward_chunk(
+        &self,
+        x: &[f32],
+        acts: &[Vec<f32>],
+        dy: &[f32],
+        scratch: &mut Scratch,
+        dx: Option<&mut [f32]>,
+    ) {
         let rows = dy.len() / self.out_dim();
         let Scratch { grads, d, below } = scratch;
         d.clear();
@@ -376,11 +443,22 @@ impl FusedMlp {
                 std::mem::swap(d, below);
             }
         }
+        if let Some(dx) = dx {
+            let (wr, _) = self.layer_ranges(0);
+            gemm_strided(
+                dx,
+                self.in_dim(),
+                View::new(d, rows, self.dims[1]),
+                View::new(&self.params[wr], self.dims[1], self.in_dim()),
+                false,
+                false,
+            );
+        }
     }
 }
 
 /// `max(0, y)` that keeps a NaN (`f32::max` would turn it into 0 and hide a diverged layer).
-fn relu(y: &mut [f32]) {
+pub(crate) fn relu(y: &mut [f32]) {
     for v in y {
         *v = if *v < 0.0 { 0.0 } else { *v };
     }
@@ -388,7 +466,7 @@ fn relu(y: &mut [f32]) {
 
 /// Zeroes `g` where the ReLU's output `a` is not positive (exactly where its input was not),
 /// branch-free so that it vectorises.
-fn relu_mask(g: &mut [f32], a: &[f32]) {
+pub(crate) fn relu_mask(g: &mut [f32], a: &[f32]) {
     for (g, a) in g.iter_mut().zip(a) {
         *g = if *a > 0.0 { *g } else { 0.0 };
     }

@@ -175,8 +175,59 @@ pub(super) fn exp(x: f32) -> f32 {
     if underflow { 0.0 } else { e * scale }
 }
 
+/// The logistic function `1 / (1 + e^-x)` on [`exp`]: about 6 unit roundoffs of relative
+/// error (the exponential's 4, the sum's and the division's), exactly 1 above 87.3 and
+/// vanishing (through the subnormals) below -88.3.
+#[inline(always)]
+pub(super) fn sigmoid(x: f32) -> f32 {
+    1.0 / (1.0 + exp(-x))
+}
+
+/// `tanh x` to about 6 unit roundoffs of relative error, branch-free so that loops over it
+/// vectorise: Cephes' `tanhf`, an odd polynomial below `|x| = 0.625` (where `1 - 2 / (e^2x +
+/// 1)` would cancel) and the exponential form above it.
+#[inline(always)]
+pub(super) fn tanh(x: f32) -> f32 {
+    let a = x.abs();
+    let z = x * x;
+    let small = ((((-5.704_988_7e-3 * z + 2.063_909e-2) * z - 5.373_971_6e-2) * z + 0.133_314_42)
+        * z
+        - 0.333_332_8)
+        * z
+        * x
+        + x;
+    let large = (1.0 - 2.0 / (exp(2.0 * a) + 1.0)).copysign(x);
+    if a < 0.625 { small } else { large }
+}
+
 #[cfg(test)]
 mod tests {
+    /// [`super::sigmoid`] and [`super::tanh`] against f64 over a grid of their whole range,
+    /// in units of the result's roundoff.
+    #[test]
+    fn sigmoid_and_tanh_match_f64() {
+        let u = f64::from(f32::EPSILON) / 2.0;
+        let mut x = -30.0f32;
+        while x <= 30.0 {
+            let (s, t) = (super::sigmoid(x), super::tanh(x));
+            let xs = f64::from(x);
+            let (s64, t64) = (1.0 / (1.0 + (-xs).exp()), xs.tanh());
+            assert!(
+                (f64::from(s) - s64).abs() <= 6.0 * u * s64,
+                "sigmoid({x}) = {s}, not {s64}"
+            );
+            assert!(
+                (f64::from(t) - t64).abs() <= 6.0 * u * t64.abs(),
+                "tanh({x}) = {t}, not {t64}"
+            );
+            x += 0.001_37;
+        }
+        assert_eq!(super::tanh(0.0), 0.0);
+        assert_eq!(super::tanh(100.0), 1.0);
+        assert_eq!(super::tanh(-100.0), -1.0);
+        assert_eq!(super::sigmoid(100.0), 1.0);
+    }
+
     #[test]
     fn exp_matches_libm() {
         let mut worst = 0f32;
