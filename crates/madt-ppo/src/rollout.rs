@@ -166,21 +166,68 @@ impl Rollout {
                 message: format!("{n} minibatches of {} samples", self.len()),
             });
         }
-        let mut order: Vec<usize> = (0..self.len()).collect();
-        for i in (1..order.len()).rev() {
-            order.swap(i, (rng.next_u64() % (i as u64 + 1)) as usize);
+        Ok(shuffled_split(self.len(), n, rng))
+    }
+}
+
+impl Rollout {
+    /// The rollout cut into sequences of `chunk_length` steps of one environment (MAPPO's
+    /// `data_chunk_length`), split into `n` minibatches of whole sequences in an order shuffled
+    /// by `rng`. Each minibatch lists its samples time-major: with `M` sequences, entry
+    /// `s * M + m` is step `s` of sequence `m`, so its first `M` entries are the sequences'
+    /// first steps (where a recurrent network starts from the state recorded while acting).
+    pub fn sequence_minibatches(
+        &self,
+        chunk_length: usize,
+        n: usize,
+        rng: &mut dyn rand::RngCore,
+    ) -> Result<Vec<Vec<usize>>> {
+        let (t, e) = (self.dims.steps, self.dims.envs);
+        if chunk_length == 0 || !t.is_multiple_of(chunk_length) {
+            return Err(PpoError::Input {
+                name: "chunk_length",
+                message: format!("{chunk_length} does not divide the rollout's {t} steps"),
+            });
         }
-        // Exactly `n` minibatches whose sizes differ by at most one.
-        let (base, extra) = (order.len() / n, order.len() % n);
-        let mut start = 0;
-        Ok((0..n)
-            .map(|i| {
-                let len = base + usize::from(i < extra);
-                start += len;
-                order[start - len..start].to_vec()
+        let sequences = e * (t / chunk_length);
+        if n == 0 || n > sequences {
+            return Err(PpoError::Input {
+                name: "minibatches",
+                message: format!("{n} minibatches of {sequences} sequences"),
+            });
+        }
+        // Sequence `q` is environment `q % E` from step `(q / E) * chunk_length`.
+        Ok(shuffled_split(sequences, n, rng)
+            .into_iter()
+            .map(|batch| {
+                (0..chunk_length)
+                    .flat_map(|s| {
+                        batch
+                            .iter()
+                            .map(move |q| ((q / e) * chunk_length + s) * e + q % e)
+                    })
+                    .collect()
             })
             .collect())
     }
+}
+
+/// `0..len` shuffled by `rng` (Fisher-Yates) and cut into exactly `n` parts whose sizes differ
+/// by at most one.
+fn shuffled_split(len: usize, n: usize, rng: &mut dyn rand::RngCore) -> Vec<Vec<usize>> {
+    let mut order: Vec<usize> = (0..len).collect();
+    for i in (1..order.len()).rev() {
+        order.swap(i, (rng.next_u64() % (i as u64 + 1)) as usize);
+    }
+    let (base, extra) = (len / n, len % n);
+    let mut start = 0;
+    (0..n)
+        .map(|i| {
+            let part = base + usize::from(i < extra);
+            start += part;
+            order[start - part..start].to_vec()
+        })
+        .collect()
 }
 
 /// PPO-Lagrangian's combined advantage `(A_r - sum_k lambda_k A_c,k) / (1 + sum_k lambda_k)`
@@ -352,6 +399,29 @@ mod tests {
             assert_eq!(col(&r.returns), ret);
             assert_eq!(col(&r.cost_advantages), a, "costs equal rewards here");
         }
+    }
+
+    #[test]
+    fn sequence_minibatches_partition_the_samples_into_whole_sequences() {
+        use rand::SeedableRng;
+        let r = Rollout::new(dims(6, 3, 0));
+        let mut rng = rand::rngs::StdRng::seed_from_u64(3);
+        let batches = r.sequence_minibatches(2, 4, &mut rng).unwrap();
+        assert_eq!(batches.len(), 4);
+        let mut seen: Vec<usize> = batches.iter().flatten().copied().collect();
+        seen.sort_unstable();
+        assert_eq!(seen, (0..18).collect::<Vec<_>>());
+        for b in &batches {
+            let m = b.len() / 2;
+            for q in 0..m {
+                // Step 1 of a sequence is the same env one step after its step 0.
+                assert_eq!(b[m + q], b[q] + 3, "{b:?}");
+                assert_eq!((b[q] / 3) % 2, 0, "a sequence starts at a chunk boundary");
+            }
+        }
+        assert!(r.sequence_minibatches(4, 1, &mut rng).is_err());
+        assert!(r.sequence_minibatches(0, 1, &mut rng).is_err());
+        assert!(r.sequence_minibatches(2, 10, &mut rng).is_err());
     }
 
     #[test]
