@@ -13,7 +13,7 @@ use madt_envs::{MultiAgentEnv, StepBuffers, VecEnv, random_valid_actions};
 use madt_ppo::{ActionMode, Actor, PolicyBatch};
 use serde::{Deserialize, Serialize};
 
-use crate::mappo::MlpActor;
+use crate::mappo::CategoricalActor;
 
 /// Data quality: the behaviour policy's per-agent chance of a random valid action instead of
 /// its own (`good` 0.05, `medium` 0.3, `poor` 0.7); `mixed` draws the level, and for scripted
@@ -177,7 +177,7 @@ fn explore(out: &mut [u32], avail: &[u8], n_actions: usize, epsilon: f32, rng: &
 /// epsilon-random actions on top (the way SMAC's offline datasets are made from trained
 /// policies).
 struct MappoBehaviour {
-    actor: MlpActor,
+    actor: CategoricalActor,
     rng: Vec<SplitMix64>,
     epsilon: Vec<f32>,
     quality: Quality,

@@ -1,10 +1,11 @@
 //! MAPPO on environments defined here, through the trainer's env factory: it learns a
-//! discrete and a continuous game with known optima, PPO's ratio starts at 1 on every update,
-//! and the same seed gives the same run on one and on two threads.
+//! discrete and a continuous game with known optima, rMAPPO a game only a memory solves, PPO's
+//! ratio starts at 1 on every update, and the same seed gives the same run on one and on two
+//! threads.
 
 mod games;
 
-use games::{CueGame, MirrorGame, STEPS};
+use games::{CueGame, MirrorGame, RecallGame, STEPS};
 use madt_envs::MultiAgentEnv;
 use so2_madt::mappo::{MappoConfig, train_mappo_on};
 
@@ -93,6 +94,70 @@ fn mappo_learns_a_continuous_game_defined_here() {
     );
 }
 
+/// rMAPPO's recurrent actor remembers the cue shown at an episode's first step: its greedy
+/// return is above what any policy without memory can reach (3.3 of 8), and its PPO ratio
+/// starts at 1 (the states recorded while acting are the ones the update's sequences start
+/// from). The same run with MLPs stays at the memoryless ceiling.
+#[test]
+fn rmappo_learns_a_game_only_a_memory_solves() {
+    let make = || -> anyhow::Result<Box<dyn MultiAgentEnv>> { Ok(Box::new(RecallGame::new())) };
+    let mut returns = Vec::new();
+    for recurrent in ["[recurrent]\nchunk_length = 8\n", ""] {
+        let dir = tempfile::tempdir().unwrap();
+        let c = MappoConfig {
+            total_env_steps: 25_600,
+            ..config_for("test:recall-game", dir.path(), recurrent)
+        };
+        let summary = train_mappo_on(&c, &make, &indicatif::ProgressBar::hidden()).unwrap();
+        returns.push(summary.eval.expect("a final evaluation").return_mean);
+        assert_ratio_one(dir.path());
+        if !recurrent.is_empty() {
+            // A recurrent actor cannot act one stateless step at a time through the seam.
+            let e = so2_madt::mappo::load_actor(
+                &dir.path().join("checkpoint"),
+                RecallGame::new().spec(),
+            )
+            .unwrap_err();
+            assert!(e.to_string().contains("recurrent"), "{e}");
+        }
+    }
+    assert!(
+        returns[0] >= 0.9 * STEPS as f64,
+        "rMAPPO's greedy return {} of {STEPS}",
+        returns[0]
+    );
+    // 1 + 7/3 in expectation; 16 episodes' mean has a standard deviation of about 0.3.
+    assert!(
+        returns[1] < 4.5,
+        "an MLP without memory returned {} (the ceiling is 3.3): the game leaks its cue",
+        returns[1]
+    );
+}
+
+/// rMAPPO's Gaussian actor learns the continuous game.
+#[test]
+fn rmappo_learns_the_continuous_game() {
+    let dir = tempfile::tempdir().unwrap();
+    let c = MappoConfig {
+        total_env_steps: 25_600,
+        ..config_for(
+            "test:mirror-game",
+            dir.path(),
+            "[recurrent]\nchunk_length = 8\n",
+        )
+    };
+    let make = || -> anyhow::Result<Box<dyn MultiAgentEnv>> { Ok(Box::new(MirrorGame::new())) };
+    let summary = train_mappo_on(&c, &make, &indicatif::ProgressBar::hidden()).unwrap();
+    let eval = summary.eval.expect("a final evaluation");
+    assert!(
+        eval.return_mean >= 0.9 * STEPS as f64,
+        "greedy return {} after {} env steps",
+        eval.return_mean,
+        summary.env_steps
+    );
+    assert_ratio_one(dir.path());
+}
+
 /// Everything a run writes but its wall times and its directory: the metrics lines without
 /// `seconds`, and the checkpoint's weights.
 fn outcome(dir: &std::path::Path) -> (Vec<serde_json::Value>, Vec<Vec<u8>>) {
@@ -117,15 +182,23 @@ fn outcome(dir: &std::path::Path) -> (Vec<serde_json::Value>, Vec<Vec<u8>>) {
     )
 }
 
-/// The update's rows span several chunks of the fused MLP (2,048 agent-rows a minibatch), so
-/// that the chunks run on both threads.
+/// The update's rows span several chunks of the fused MLP (2,048 agent-rows a minibatch), and
+/// with `[recurrent]` several chunks of the GRU (256 sequences), so that the chunks run on both
+/// threads.
 #[test]
 fn the_same_seed_gives_the_same_run_on_one_and_two_threads() {
+    for network in ["", "[recurrent]\nchunk_length = 8\n"] {
+        same_run_on_one_and_two_threads(network);
+    }
+}
+
+fn same_run_on_one_and_two_threads(network: &str) {
     let runs: Vec<_> = [1, 2]
         .iter()
         .map(|&threads| {
             let dir = tempfile::tempdir().unwrap();
-            let c = config(dir.path(), "[lagrangian]\nbudget = { miss = 2.0 }\n");
+            let extra = format!("{network}[lagrangian]\nbudget = {{ miss = 2.0 }}\n");
+            let c = config(dir.path(), &extra);
             let c = MappoConfig {
                 total_env_steps: 2048,
                 rollout_steps: 128,
@@ -136,6 +209,7 @@ fn the_same_seed_gives_the_same_run_on_one_and_two_threads() {
                 ..c
             };
             assert!(c.envs * c.rollout_steps * 2 > 2 * madt_model::kernels::CHUNK_ROWS);
+            assert!(c.envs * c.rollout_steps * 2 / 8 > 2 * madt_model::kernels::GRU_CHUNK_ROWS);
             rayon::ThreadPoolBuilder::new()
                 .num_threads(threads)
                 .build()

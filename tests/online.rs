@@ -153,6 +153,44 @@ fn mappo_and_mappo_l_run_through_the_binary() {
         None,
     );
     assert!(!ok && err.contains("ppo.entropy_target"), "{err}");
+
+    // rMAPPO from the same config: recurrent networks, their weights under their names, and a
+    // checkpoint `collect` refuses (its actor keeps a state per episode).
+    let rnn = dir.join("rnn");
+    let (ok, out, err) = so2_madt(
+        &[
+            "train",
+            "--algo",
+            "rmappo",
+            "--config",
+            c,
+            "--set",
+            &format!("out=\"{}\"", rnn.display()),
+            "--json",
+        ],
+        None,
+    );
+    assert!(ok, "{err}");
+    let summary: serde_json::Value = serde_json::from_str(out.trim()).unwrap();
+    assert_eq!(summary["env_steps"], 1600);
+    let state: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(rnn.join("checkpoint/mappo.json")).unwrap()).unwrap();
+    assert_eq!(state["config"]["recurrent"]["chunk_length"], 10, "{state}");
+    let m = lines(&rnn.join("metrics.jsonl"));
+    assert!(m.iter().any(|l| l["kind"] == "eval"));
+    let (ok, _, err) = so2_madt(
+        &[
+            "collect",
+            "--env",
+            "smac:3m",
+            "--policy",
+            &format!("mappo:{}", rnn.join("checkpoint").display()),
+            "--out",
+            dir.join("data-rnn").to_str().unwrap(),
+        ],
+        None,
+    );
+    assert!(!ok && err.contains("recurrent"), "{err}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
 

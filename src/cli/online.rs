@@ -6,11 +6,17 @@ use std::path::PathBuf;
 use clap::{Args, ValueEnum};
 use serde::Serialize;
 
+#[cfg(test)]
+use crate::mappo::RecurrentSection;
 use crate::mappo::{MappoConfig, MappoSummary, train_mappo};
 
 /// The embedded default of every online learner: MAPPO's 2s3z recipe, whose `[lagrangian]`
 /// section MAPPO-L uses.
 pub const MAPPO_2S3Z: &str = include_str!("../../configs/mappo-2s3z.toml");
+
+/// The embedded default of `--algo rmappo`: the same recipe on the recurrent network of
+/// JaxMARL's MAPPO (128 wide) with MAPPO's 10-step training sequences.
+pub const RMAPPO_2S3Z: &str = include_str!("../../configs/rmappo-2s3z.toml");
 
 /// The embedded default of `bench train --algo finetune`.
 pub const FINETUNE_2S3Z: &str = include_str!("../../configs/finetune-2s3z.toml");
@@ -23,6 +29,9 @@ pub enum Algo {
     Mappo,
     /// MAPPO-L: MAPPO with the PPO-Lagrangian cost term under the config's budgets.
     MappoL,
+    /// rMAPPO: MAPPO with recurrent (GRU) actor and critics (the config's `[recurrent]`
+    /// section, or its defaults); no cost term.
+    Rmappo,
     /// SO2-MADT's online stage: PPO fine-tuning of a pre-trained checkpoint (`bench train`
     /// only; runs are `so2-madt finetune`).
     Finetune,
@@ -34,6 +43,7 @@ impl Algo {
         match self {
             Algo::Mappo => "mappo",
             Algo::MappoL => "mappo-l",
+            Algo::Rmappo => "rmappo",
             Algo::Finetune => "finetune",
         }
     }
@@ -49,8 +59,9 @@ pub struct LearnerArgs {
     /// runs/<algo>-<env>).
     #[arg(long)]
     pub env: Option<String>,
-    /// TOML config; without it the embedded configs/mappo-2s3z.toml (its budgets are 2s3z's:
-    /// give another map's config, or `--set lagrangian.budget...`, for MAPPO-L elsewhere).
+    /// TOML config; without it the embedded configs/mappo-2s3z.toml (configs/rmappo-2s3z.toml
+    /// for rmappo; its budgets are 2s3z's: give another map's config, or `--set
+    /// lagrangian.budget...`, for MAPPO-L elsewhere).
     #[arg(long)]
     pub config: Option<PathBuf>,
     /// Override a config key, e.g. --set total_env_steps=200000 (repeatable).
@@ -105,12 +116,14 @@ pub fn online_config(
     config: Option<&std::path::Path>,
     sets: &[String],
 ) -> anyhow::Result<MappoConfig> {
-    let name = config.map_or("configs/mappo-2s3z.toml".to_owned(), |p| {
-        p.display().to_string()
-    });
+    let (default_name, default_text) = match algo {
+        Algo::Rmappo => ("configs/rmappo-2s3z.toml", RMAPPO_2S3Z),
+        _ => ("configs/mappo-2s3z.toml", MAPPO_2S3Z),
+    };
+    let name = config.map_or(default_name.to_owned(), |p| p.display().to_string());
     let mut table = match config {
         Some(path) => crate::config::read_table(path)?,
-        None => crate::config::parse_table(MAPPO_2S3Z, &name)?,
+        None => crate::config::parse_table(default_text, &name)?,
     };
     let sets_key = |key: &str| sets.iter().any(|s| crate::config::set_key(s) == Some(key));
     if let Some(env) = env {
@@ -130,6 +143,11 @@ pub fn online_config(
     let mut c: MappoConfig = crate::config::with_sets(table, sets, &name)?;
     match algo {
         Algo::Mappo => c.lagrangian = None,
+        Algo::Rmappo => {
+            c.lagrangian = None;
+            c.recurrent.get_or_insert_with(Default::default);
+            c.validate()?;
+        }
         Algo::MappoL => anyhow::ensure!(
             c.lagrangian.is_some(),
             "--algo mappo-l needs a [lagrangian.budget] section (e.g. dangerous_area = 40.0)"
@@ -172,6 +190,7 @@ pub(crate) fn train_and_report(
         match algo {
             Algo::Mappo => "MAPPO",
             Algo::MappoL => "MAPPO-L",
+            Algo::Rmappo => "rMAPPO",
             Algo::Finetune => "SO2-MADT fine-tuning",
         },
         config.env,
@@ -217,22 +236,33 @@ pub struct TrainBenchReport {
 
 /// FLOPs of one update of `config` on an env with these sizes: per PPO epoch, every row of
 /// the actor (an agent-step) and of each critic (a step) through the forward (`2 in out` a
-/// layer), the weight gradient (the same) and the input gradient (the same, but not for the
-/// first layer).
+/// matrix), the weight gradient (the same) and the input gradient (the same, but not for the
+/// first layer). The recurrent network's matrices are its encoder's `[in, H]`, the GRU's two
+/// `[H, 3H]` and its head's `[H, H]` and `[H, out]`.
 fn update_flops(config: &MappoConfig, spec: &madt_envs::EnvSpec) -> f64 {
-    let net = |dims: &[usize]| -> f64 {
-        dims.windows(2)
+    let h = config.hidden;
+    let net = |i: usize, out: usize| -> f64 {
+        let matrices = if config.recurrent.is_some() {
+            vec![(i, h), (h, 3 * h), (h, 3 * h), (h, h), (h, out)]
+        } else {
+            vec![(i, h), (h, h), (h, out)]
+        };
+        matrices
+            .iter()
             .enumerate()
-            .map(|(l, w)| {
-                let f = 2.0 * (w[0] * w[1]) as f64;
+            .map(|(l, (a, b))| {
+                let f = 2.0 * (a * b) as f64;
                 if l == 0 { 2.0 * f } else { 3.0 * f }
             })
             .sum()
     };
-    let h = config.hidden;
     let (n, o) = (spec.n_agents(), spec.obs_dim());
-    let actor = net(&[o + n, h, h, spec.n_actions().unwrap_or(0)]);
-    let critic = net(&[spec.state_dim, h, h, 1]);
+    // Logits for discrete actions, means for continuous ones.
+    let out = spec
+        .n_actions()
+        .unwrap_or_else(|| spec.action_dims().first().copied().unwrap_or(0));
+    let actor = net(o + n, out);
+    let critic = net(spec.state_dim, 1);
     let critics = 1 + config.lagrangian.as_ref().map_or(0, |l| l.budget.len());
     let steps = (config.envs * config.rollout_steps) as f64;
     config.ppo.epochs as f64 * steps * (n as f64 * actor + critics as f64 * critic)
@@ -409,6 +439,28 @@ mod tests {
         let negative = "lagrangian.budget.dangerous_area=-1.0".to_owned();
         let c = online_config(Algo::MappoL, None, None, &[negative]).unwrap();
         assert!(c.validate().is_err(), "a negative budget");
+    }
+
+    #[test]
+    fn rmappo_runs_recurrent_networks_without_a_cost_term() {
+        let c = online_config(Algo::Rmappo, None, None, &[]).unwrap();
+        assert_eq!((c.env.as_str(), c.hidden), ("smac:2s3z", 128));
+        assert_eq!(c.recurrent.map(|r| r.chunk_length), Some(10));
+        assert!(c.lagrangian.is_none());
+        // Another learner's config gets the recurrent defaults.
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/mappo-3m.toml");
+        let c = online_config(Algo::Rmappo, None, Some(&path), &[]).unwrap();
+        assert_eq!(c.recurrent, Some(RecurrentSection::default()));
+        // Sequences must tile the rollout.
+        let e = online_config(
+            Algo::Rmappo,
+            None,
+            None,
+            &["recurrent.chunk_length=7".into()],
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("recurrent.chunk_length"), "{e}");
     }
 
     #[test]

@@ -1,110 +1,17 @@
-//! MAPPO's networks on the fused MLP kernel: a parameter-shared actor on each agent's
-//! observation plus a one-hot agent id, and a centralised critic on the global state.
+//! MAPPO's actor on discrete action spaces: the parameter-shared [`Trunk`] on each agent's
+//! observation plus a one-hot agent id, a masked categorical over its logits.
 //!
-//! The trainer calls the slice methods (`forward_*`, `backward`), which keep their tapes for
-//! the backward; the [`Actor`] and [`Critic`] implementations serve everything else that acts
-//! through the seams (collection, evaluation).
+//! The trainer calls the slice methods (`forward`, `choose`, `backward`), which keep their
+//! tapes for the backward; the [`Actor`] implementation serves what acts through the seams
+//! (collection) with a feed-forward trunk.
 
-use std::collections::HashMap;
 use std::path::Path;
 
-use candle_core::{Device, Tensor};
-use madt_model::kernels::{FusedMlp, MlpTape, fused_mlp, he_std};
-use madt_ppo::{Acted, ActionMode, Actor, Critic, Evaluated, PolicyBatch, PpoError, categorical};
+use candle_core::Tensor;
+use madt_ppo::{Acted, ActionMode, Actor, Evaluated, PolicyBatch, PpoError, categorical};
 use rayon::prelude::*;
 
-/// He initialisation `N(0, 2 / fan_in)` for the hidden layers and `N(0, gain^2 / fan_in)` for
-/// the output layer (0.01 starts a policy near uniform; 1 for a critic), zero biases.
-pub(super) fn init(net: &mut FusedMlp, seed: u64, gain: f64) {
-    let last = net.n_layers() - 1;
-    net.init(seed, |l, fan_in| he_std(l == last, fan_in, gain));
-}
-
-/// Writes `net`'s parameters as `l{i}.weight` `[out, in]` and `l{i}.bias` `[out]` tensors, and
-/// each of `extras` (a named vector) beside them.
-pub(super) fn save_net(
-    net: &FusedMlp,
-    extras: &[(&str, &[f32])],
-    path: &Path,
-) -> anyhow::Result<()> {
-    let mut tensors = HashMap::new();
-    for (name, values) in extras {
-        tensors.insert(
-            (*name).to_owned(),
-            Tensor::from_slice(values, values.len(), &Device::Cpu)?,
-        );
-    }
-    for l in 0..net.n_layers() {
-        let (w, b) = net.layer_ranges(l);
-        let (fan_in, out) = (net.dims()[l], net.dims()[l + 1]);
-        let p = net.params();
-        tensors.insert(
-            format!("l{l}.weight"),
-            Tensor::from_slice(&p[w], (out, fan_in), &Device::Cpu)?,
-        );
-        tensors.insert(
-            format!("l{l}.bias"),
-            Tensor::from_slice(&p[b], out, &Device::Cpu)?,
-        );
-    }
-    candle_core::safetensors::save(&tensors, path)?;
-    Ok(())
-}
-
-/// Reads what [`save_net`] wrote into `net` and `extras` (each sized as it must be), refusing
-/// a missing, extra or mis-shaped tensor.
-pub(super) fn load_net(
-    net: &mut FusedMlp,
-    extras: &mut [(&str, &mut [f32])],
-    path: &Path,
-) -> anyhow::Result<()> {
-    let tensors = candle_core::safetensors::load(path, &Device::Cpu)
-        .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
-    anyhow::ensure!(
-        tensors.len() == 2 * net.n_layers() + extras.len(),
-        "{}: {} tensors, the network has {}",
-        path.display(),
-        tensors.len(),
-        2 * net.n_layers() + extras.len()
-    );
-    for (name, slot) in extras.iter_mut() {
-        let t = tensors
-            .get(*name)
-            .ok_or_else(|| anyhow::anyhow!("{}: no tensor `{name}`", path.display()))?;
-        anyhow::ensure!(
-            t.dims() == [slot.len()],
-            "{}: `{name}` is {:?}, the network needs [{}]",
-            path.display(),
-            t.dims(),
-            slot.len()
-        );
-        slot.copy_from_slice(&t.to_dtype(candle_core::DType::F32)?.to_vec1::<f32>()?);
-    }
-    for l in 0..net.n_layers() {
-        let (wr, br) = net.layer_ranges(l);
-        let (fan_in, out) = (net.dims()[l], net.dims()[l + 1]);
-        for (name, range, shape) in [
-            (format!("l{l}.weight"), wr, vec![out, fan_in]),
-            (format!("l{l}.bias"), br, vec![out]),
-        ] {
-            let t = tensors
-                .get(&name)
-                .ok_or_else(|| anyhow::anyhow!("{}: no tensor `{name}`", path.display()))?;
-            anyhow::ensure!(
-                t.dims() == shape.as_slice(),
-                "{}: `{name}` is {:?}, the network needs {shape:?}",
-                path.display(),
-                t.dims()
-            );
-            let values = t
-                .to_dtype(candle_core::DType::F32)?
-                .flatten_all()?
-                .to_vec1::<f32>()?;
-            net.params_mut()[range].copy_from_slice(&values);
-        }
-    }
-    Ok(())
-}
+use super::trunk::{Sequences, Trunk, TrunkTape};
 
 /// Rows per task of the categorical's row-wise work (log-softmax, its backward).
 const ROW_BLOCK: usize = 1024;
@@ -169,27 +76,28 @@ pub(super) fn agent_inputs(
     Ok(rows)
 }
 
-/// The shared actor: `obs ++ one_hot(agent) -> hidden -> hidden -> logits` (discrete actions).
+/// The shared actor: `obs ++ one_hot(agent) -> trunk -> logits` (discrete actions).
 #[derive(Debug, Clone)]
-pub struct MlpActor {
-    net: FusedMlp,
+pub struct CategoricalActor {
+    net: Trunk,
     n_agents: usize,
     obs_dim: usize,
     n_actions: usize,
 }
 
-/// An actor for `n_agents` agents with `obs_dim` observations and `n_actions` actions, its
-/// weights drawn from `seed`.
-pub fn mlp_actor(
+/// An actor for `n_agents` agents with `obs_dim` observations and `n_actions` actions on a
+/// trunk `hidden` wide (recurrent or not), its weights drawn from `seed` (output gain 0.01:
+/// the policy starts near uniform).
+pub fn categorical_actor(
     n_agents: usize,
     obs_dim: usize,
     n_actions: usize,
     hidden: usize,
+    recurrent: bool,
     seed: u64,
-) -> anyhow::Result<MlpActor> {
-    let mut net = fused_mlp(&[obs_dim + n_agents, hidden, hidden, n_actions])?;
-    init(&mut net, seed, 0.01);
-    Ok(MlpActor {
+) -> anyhow::Result<CategoricalActor> {
+    let net = Trunk::new(obs_dim + n_agents, hidden, n_actions, recurrent, seed, 0.01)?;
+    Ok(CategoricalActor {
         net,
         n_agents,
         obs_dim,
@@ -200,20 +108,27 @@ pub fn mlp_actor(
 /// What the actor's forward keeps for its backward, and its buffers.
 #[derive(Debug, Clone, Default)]
 pub struct ActorTape {
-    mlp: MlpTape,
+    trunk: TrunkTape,
     /// `[rows, n_actions]` log-probabilities of the last forward.
     pub log_probs: Vec<f32>,
     d_logits: Vec<f32>,
 }
 
-impl MlpActor {
+impl ActorTape {
+    /// Every sequence's state after the last forward (empty for a feed-forward trunk).
+    pub fn last_state(&self) -> &[f32] {
+        self.trunk.last_state()
+    }
+}
+
+impl CategoricalActor {
     /// The network.
-    pub fn net(&self) -> &FusedMlp {
+    pub fn net(&self) -> &Trunk {
         &self.net
     }
 
     /// The network, for the optimiser.
-    pub fn net_mut(&mut self) -> &mut FusedMlp {
+    pub fn net_mut(&mut self) -> &mut Trunk {
         &mut self.net
     }
 
@@ -222,7 +137,8 @@ impl MlpActor {
         (self.n_agents, self.obs_dim, self.n_actions)
     }
 
-    /// Log-probabilities `[B * N, n_actions]` into `tape.log_probs`, masked by `avail`.
+    /// Log-probabilities `[B * N, n_actions]` into `tape.log_probs`, masked by `avail`; a
+    /// recurrent trunk reads the `B * N` agent rows as `[steps, sequences]` of `seq`.
     ///
     /// # Shapes
     /// - `obs`: `[B, N, obs_dim]`; `avail`: `[B, N, n_actions]`
@@ -230,18 +146,18 @@ impl MlpActor {
         &self,
         obs: &[f32],
         avail: Option<&[u8]>,
+        seq: Option<Sequences<'_>>,
         tape: &mut ActorTape,
     ) -> madt_ppo::Result<()> {
         let (n, o) = (self.n_agents, self.obs_dim);
-        let rows = agent_inputs(obs, n, o, tape.mlp.input_mut())?;
+        let rows = agent_inputs(obs, n, o, self.net.input_mut(&mut tape.trunk))?;
         tape.log_probs.resize(rows * self.n_actions, 0.0);
         self.net
-            .forward_tape(&mut tape.mlp, &mut tape.log_probs)
-            .map_err(model_error)?;
+            .forward_tape(&mut tape.trunk, seq, &mut tape.log_probs)?;
         let softmax = log_softmax_rows(&mut tape.log_probs, avail, self.n_actions);
         if softmax.is_err() {
             // Half-normalised rows are nothing to choose from or go back through.
-            tape.mlp.forget();
+            tape.trunk.forget();
             tape.log_probs.clear();
         }
         softmax
@@ -322,19 +238,17 @@ impl MlpActor {
             .try_for_each(|(((lp, dz), acts), (dl, de))| {
                 categorical::backward(lp, acts, dl, de, dz)
             })?;
-        self.net
-            .backward(&mut tape.mlp, &tape.d_logits, grads)
-            .map_err(model_error)
+        self.net.backward(&mut tape.trunk, &tape.d_logits, grads)
     }
 
     /// Writes the weights (`l{i}.weight`, `l{i}.bias`).
     pub fn save(&self, path: &Path) -> anyhow::Result<()> {
-        save_net(&self.net, &[], path)
+        self.net.save(&[], path)
     }
 
     /// Reads weights [`save`](Self::save) wrote (or a candle `VarMap` of the same names).
     pub fn load(&mut self, path: &Path) -> anyhow::Result<()> {
-        load_net(&mut self.net, &mut [], path)
+        self.net.load(&mut [], path)
     }
 
     fn slices(batch: &PolicyBatch<'_>) -> madt_ppo::Result<(Vec<f32>, Option<Vec<u8>>)> {
@@ -362,14 +276,9 @@ impl MlpActor {
     }
 }
 
-pub(super) fn model_error(e: madt_model::ModelError) -> PpoError {
-    PpoError::Input {
-        name: "network",
-        message: e.to_string(),
-    }
-}
-
-impl Actor for MlpActor {
+/// Acting through the seam is stateless: an actor on a recurrent trunk refuses it (its state
+/// lives in the trainer's rollout).
+impl Actor for CategoricalActor {
     fn act(
         &self,
         batch: &PolicyBatch<'_>,
@@ -379,7 +288,7 @@ impl Actor for MlpActor {
         let (b, n) = self.check_agents(batch)?;
         let (obs, avail) = Self::slices(batch)?;
         let mut tape = ActorTape::default();
-        self.forward(&obs, avail.as_deref(), &mut tape)?;
+        self.forward(&obs, avail.as_deref(), None, &mut tape)?;
         let (mut actions, mut log_probs) = (vec![0u32; b * n], vec![0f32; b * n]);
         self.choose(&tape, mode, rng, &mut actions, &mut log_probs)?;
         let dev = batch.obs.device();
@@ -389,13 +298,13 @@ impl Actor for MlpActor {
         })
     }
 
-    /// Values only: the fused network is trained through [`MlpActor::backward`], not through
+    /// Values only: the fused network is trained through [`CategoricalActor::backward`], not through
     /// candle's graph.
     fn evaluate(&self, batch: &PolicyBatch<'_>, actions: &Tensor) -> madt_ppo::Result<Evaluated> {
         let (b, n) = self.check_agents(batch)?;
         let (obs, avail) = Self::slices(batch)?;
         let mut tape = ActorTape::default();
-        self.forward(&obs, avail.as_deref(), &mut tape)?;
+        self.forward(&obs, avail.as_deref(), None, &mut tape)?;
         let actions = actions.flatten_all()?.to_vec1::<u32>()?;
         let a = self.n_actions;
         let mut log_probs = Vec::with_capacity(b * n);
@@ -412,64 +321,6 @@ impl Actor for MlpActor {
             log_probs: Tensor::from_vec(log_probs, (b, n), dev)?,
             entropy: Tensor::from_vec(entropy, (b, n), dev)?,
         })
-    }
-}
-
-/// A centralised critic on the global state.
-#[derive(Debug, Clone)]
-pub struct MlpCritic {
-    net: FusedMlp,
-}
-
-/// A critic on `input_dim` inputs, its weights drawn from `seed`.
-pub fn mlp_critic(input_dim: usize, hidden: usize, seed: u64) -> anyhow::Result<MlpCritic> {
-    let mut net = fused_mlp(&[input_dim, hidden, hidden, 1])?;
-    init(&mut net, seed, 1.0);
-    Ok(MlpCritic { net })
-}
-
-impl MlpCritic {
-    /// The network.
-    pub fn net(&self) -> &FusedMlp {
-        &self.net
-    }
-
-    /// The network, for the optimiser.
-    pub fn net_mut(&mut self) -> &mut FusedMlp {
-        &mut self.net
-    }
-
-    /// `[B]` values of `[B, input_dim]` inputs into `values`, keeping `tape` for the backward.
-    pub fn forward(
-        &self,
-        input: &[f32],
-        tape: &mut MlpTape,
-        values: &mut Vec<f32>,
-    ) -> anyhow::Result<()> {
-        values.resize(input.len() / self.net.in_dim(), 0.0);
-        Ok(self.net.forward(input, tape, values)?)
-    }
-
-    /// Writes the weights.
-    pub fn save(&self, path: &Path) -> anyhow::Result<()> {
-        save_net(&self.net, &[], path)
-    }
-
-    /// Reads weights [`save`](Self::save) wrote.
-    pub fn load(&mut self, path: &Path) -> anyhow::Result<()> {
-        load_net(&mut self.net, &mut [], path)
-    }
-}
-
-impl Critic for MlpCritic {
-    fn values(&self, input: &Tensor) -> madt_ppo::Result<Tensor> {
-        let (b, _) = input.dims2()?;
-        let x = input.flatten_all()?.to_vec1::<f32>()?;
-        let mut values = vec![0f32; b];
-        self.net
-            .forward(&x, &mut MlpTape::default(), &mut values)
-            .map_err(model_error)?;
-        Ok(Tensor::from_vec(values, b, input.device())?)
     }
 }
 
@@ -490,10 +341,10 @@ mod tests {
 
     #[test]
     fn unavailable_actions_are_never_sampled_and_have_probability_zero() {
-        let actor = mlp_actor(2, 3, 4, 8, 1).unwrap();
+        let actor = categorical_actor(2, 3, 4, 8, false, 1).unwrap();
         let (obs, mask) = batch(5, 2, 3, 4);
         let mut tape = ActorTape::default();
-        actor.forward(&obs, Some(&mask), &mut tape).unwrap();
+        actor.forward(&obs, Some(&mask), None, &mut tape).unwrap();
         for (l, m) in tape.log_probs.iter().zip(&mask) {
             assert_eq!(
                 l.exp() == 0.0,
@@ -523,12 +374,12 @@ mod tests {
     /// second order; the hidden layers' gradients are the fused MLP's, checked in madt-model.
     #[test]
     fn actor_backward_matches_finite_differences() {
-        let mut actor = mlp_actor(2, 3, 4, 8, 3).unwrap();
+        let mut actor = categorical_actor(2, 3, 4, 8, false, 3).unwrap();
         // A larger output gain than acting uses, so that the entropy term has a gradient.
-        init(&mut actor.net, 3, 1.0);
+        actor.net = Trunk::new(5, 8, 4, false, 3, 1.0).unwrap();
         let (obs, mask) = batch(6, 2, 3, 4);
         let mut tape = ActorTape::default();
-        actor.forward(&obs, Some(&mask), &mut tape).unwrap();
+        actor.forward(&obs, Some(&mask), None, &mut tape).unwrap();
         let mut rng = rand::rngs::StdRng::seed_from_u64(5);
         let (mut acts, mut lps) = (vec![0u32; 12], vec![0f32; 12]);
         actor
@@ -536,12 +387,15 @@ mod tests {
             .unwrap();
         let (d_lp, d_h) = (vec![1.0f32; 12], vec![0.3f32; 12]);
         let mut grads = vec![0f32; actor.net.n_params()];
+        let Trunk::Mlp(mlp) = actor.net.clone() else {
+            unreachable!("a feed-forward trunk")
+        };
         actor
             .backward(&mut tape, &acts, &d_lp, &d_h, &mut grads)
             .unwrap();
-        let objective = |actor: &MlpActor| -> f64 {
+        let objective = |actor: &CategoricalActor| -> f64 {
             let mut t = ActorTape::default();
-            actor.forward(&obs, Some(&mask), &mut t).unwrap();
+            actor.forward(&obs, Some(&mask), None, &mut t).unwrap();
             t.log_probs
                 .chunks_exact(4)
                 .zip(&acts)
@@ -550,7 +404,7 @@ mod tests {
                 })
                 .sum()
         };
-        let (w, b) = actor.net.layer_ranges(actor.net.n_layers() - 1);
+        let (w, b) = mlp.layer_ranges(mlp.n_layers() - 1);
         let dir: Vec<f32> = (0..grads.len())
             .map(|i| {
                 if w.contains(&i) || b.contains(&i) {
@@ -563,7 +417,7 @@ mod tests {
         let h = 1e-2f32;
         let shifted = |sign: f32| {
             let mut a = actor.clone();
-            for (p, d) in a.net.params_mut().iter_mut().zip(&dir) {
+            for (p, d) in a.net.params_mut()[0].iter_mut().zip(&dir) {
                 *p += sign * h * d;
             }
             objective(&a)
@@ -580,13 +434,13 @@ mod tests {
     fn weights_round_trip_and_a_wrong_shape_is_refused() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("actor.safetensors");
-        let actor = mlp_actor(2, 3, 4, 8, 1).unwrap();
+        let actor = categorical_actor(2, 3, 4, 8, false, 1).unwrap();
         actor.save(&path).unwrap();
-        let mut other = mlp_actor(2, 3, 4, 8, 2).unwrap();
-        assert_ne!(other.net.params(), actor.net.params());
+        let mut other = categorical_actor(2, 3, 4, 8, false, 2).unwrap();
+        assert_ne!(other.net, actor.net);
         other.load(&path).unwrap();
-        assert_eq!(other.net.params(), actor.net.params());
-        let mut wider = mlp_actor(2, 3, 4, 16, 2).unwrap();
+        assert_eq!(other.net, actor.net);
+        let mut wider = categorical_actor(2, 3, 4, 16, false, 2).unwrap();
         let err = wider.load(&path).unwrap_err().to_string();
         assert!(
             err.contains("l0.weight") || err.contains("the network needs"),

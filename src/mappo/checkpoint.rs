@@ -7,7 +7,7 @@ use anyhow::{Context, bail};
 use madt_envs::EnvSpec;
 use serde::Deserialize;
 
-use super::{Learner, MappoConfig, MlpActor, mlp_actor};
+use super::{CategoricalActor, Learner, MappoConfig, categorical_actor};
 
 /// The actor's weights.
 const ACTOR_WEIGHTS: &str = "actor.safetensors";
@@ -43,7 +43,7 @@ pub(super) fn save(
 /// The actor of a `train-mappo` checkpoint directory (`runs/mappo-3m/checkpoint`), sized by the
 /// config its trainer state records, for environments of `spec` (which must be the
 /// environment it was trained on).
-pub fn load_actor(dir: &Path, spec: &EnvSpec) -> anyhow::Result<MlpActor> {
+pub fn load_actor(dir: &Path, spec: &EnvSpec) -> anyhow::Result<CategoricalActor> {
     #[derive(Deserialize)]
     struct State {
         config: MappoConfig,
@@ -65,14 +65,22 @@ pub fn load_actor(dir: &Path, spec: &EnvSpec) -> anyhow::Result<MlpActor> {
             spec.id
         );
     }
+    if state.config.recurrent.is_some() {
+        bail!(
+            "the MAPPO checkpoint in {} is recurrent (rMAPPO): its actor keeps a state per \
+             episode, which acting one step at a time through the Actor seam has not",
+            dir.display()
+        );
+    }
     let n_actions = spec
         .n_actions()
         .context("the MAPPO actor has discrete actions")?;
-    let mut actor = mlp_actor(
+    let mut actor = categorical_actor(
         spec.n_agents(),
         spec.obs_dim(),
         n_actions,
         state.config.hidden,
+        false,
         0,
     )?;
     let weights = dir.join(ACTOR_WEIGHTS);

@@ -28,6 +28,10 @@ pub struct MappoConfig {
     /// Hidden width of the actor and critic MLPs.
     #[serde(default = "default_hidden")]
     pub hidden: usize,
+    /// rMAPPO: the actor and the critics recurrent (`Dense -> ReLU -> GRU -> Dense -> ReLU ->
+    /// Dense`, all `hidden` wide), trained on chunks of the rollout. `None`: MLPs.
+    #[serde(default)]
+    pub recurrent: Option<RecurrentSection>,
     /// PPO's hyperparameters.
     #[serde(default)]
     pub ppo: PpoSection,
@@ -106,6 +110,24 @@ impl Default for PpoSection {
     }
 }
 
+/// rMAPPO's recurrence.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RecurrentSection {
+    /// Steps per training sequence (MAPPO's `data_chunk_length`): the update cuts the rollout
+    /// into sequences this long, each starting from the state recorded while acting, and
+    /// backpropagates through each; `ppo.minibatches` splits the sequences. `rollout_steps`
+    /// backpropagates through the whole rollout (JaxMARL's choice). Must divide
+    /// `rollout_steps`.
+    pub chunk_length: usize,
+}
+
+impl Default for RecurrentSection {
+    fn default() -> Self {
+        Self { chunk_length: 10 }
+    }
+}
+
 /// MAPPO-L's constraint.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -157,6 +179,21 @@ impl MappoConfig {
             p.epochs > 0 && p.minibatches > 0 && p.minibatches <= steps,
             "ppo.epochs must be > 0 and ppo.minibatches in 1..=envs * rollout_steps ({steps})"
         );
+        if let Some(r) = &self.recurrent {
+            let l = r.chunk_length;
+            anyhow::ensure!(
+                l > 0 && self.rollout_steps.is_multiple_of(l),
+                "recurrent.chunk_length = {l} must divide rollout_steps = {}",
+                self.rollout_steps
+            );
+            let sequences = steps / l;
+            anyhow::ensure!(
+                p.minibatches <= sequences,
+                "ppo.minibatches = {} with recurrent.chunk_length = {l}: only {sequences} \
+                 sequences to split",
+                p.minibatches
+            );
+        }
         let positive = |x: f64| x.is_finite() && x > 0.0;
         anyhow::ensure!(
             positive(p.clip)

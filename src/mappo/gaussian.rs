@@ -1,20 +1,20 @@
-//! MAPPO's actor on continuous action spaces: the shared fused MLP `obs ++ one_hot(agent) ->
-//! hidden -> hidden -> mean` and a state-independent log-std per action dimension (MAPPO's and
+//! MAPPO's actor on continuous action spaces: the shared [`Trunk`] `obs ++ one_hot(agent) ->
+//! mean` (feed-forward or recurrent) and a state-independent log-std per action dimension (MAPPO's and
 //! CleanRL's choice), a diagonal Gaussian ([`madt_ppo::gaussian`]). Actions are drawn unbounded
 //! and clipped to the box only for the environment, so the update recomputes exactly the
 //! log-probabilities recorded while acting.
 
 use std::path::Path;
 
-use madt_model::kernels::{FusedMlp, MlpTape, fused_mlp};
 use madt_ppo::{ActionMode, PpoError, gaussian};
 
-use super::mlp::{agent_inputs, init, load_net, model_error, save_net};
+use super::categorical::agent_inputs;
+use super::trunk::{Sequences, Trunk, TrunkTape};
 
 /// The continuous actor.
 #[derive(Debug, Clone)]
 pub struct GaussianActor {
-    net: FusedMlp,
+    net: Trunk,
     log_std: Vec<f32>,
     n_agents: usize,
     obs_dim: usize,
@@ -24,22 +24,22 @@ pub struct GaussianActor {
 }
 
 /// A Gaussian actor for `n_agents` agents with `obs_dim` observations and `act_dim` action
-/// dimensions in the box `[low, high]`, its mean's weights drawn from `seed` (output gain 0.01:
-/// the means start near 0), its log-std 0.
+/// dimensions in the box `[low, high]` on a trunk `hidden` wide (recurrent or not), its mean's
+/// weights drawn from `seed` (output gain 0.01: the means start near 0), its log-std 0.
 pub fn gaussian_actor(
     n_agents: usize,
     obs_dim: usize,
     act_dim: usize,
     (low, high): (f32, f32),
     hidden: usize,
+    recurrent: bool,
     seed: u64,
 ) -> anyhow::Result<GaussianActor> {
     anyhow::ensure!(
         low.is_finite() && high.is_finite() && low < high,
         "the action box [{low}, {high}] is empty or unbounded"
     );
-    let mut net = fused_mlp(&[obs_dim + n_agents, hidden, hidden, act_dim])?;
-    init(&mut net, seed, 0.01);
+    let net = Trunk::new(obs_dim + n_agents, hidden, act_dim, recurrent, seed, 0.01)?;
     Ok(GaussianActor {
         net,
         log_std: vec![0.0; act_dim],
@@ -54,18 +54,25 @@ pub fn gaussian_actor(
 /// What the Gaussian actor's forward keeps for its backward, and its buffers.
 #[derive(Debug, Clone, Default)]
 pub struct GaussianTape {
-    mlp: MlpTape,
+    trunk: TrunkTape,
     /// `[rows, act_dim]` means of the last forward.
     pub means: Vec<f32>,
     d_means: Vec<f32>,
 }
 
-/// The log-std's name in the actor's safetensors file (beside the network's `l{i}.*`).
+impl GaussianTape {
+    /// Every sequence's state after the last forward (empty for a feed-forward trunk).
+    pub fn last_state(&self) -> &[f32] {
+        self.trunk.last_state()
+    }
+}
+
+/// The log-std's name in the actor's safetensors file (beside the trunk's tensors).
 const LOG_STD: &str = "log_std";
 
 impl GaussianActor {
     /// The network.
-    pub fn net(&self) -> &FusedMlp {
+    pub fn net(&self) -> &Trunk {
         &self.net
     }
 
@@ -84,23 +91,31 @@ impl GaussianActor {
         &self.log_std
     }
 
-    /// The network's parameters and the log-std, for the optimiser.
-    pub fn params_mut(&mut self) -> [&mut [f32]; 2] {
-        [self.net.params_mut(), &mut self.log_std]
+    /// The network's parameters (in its parts) and the log-std last, for the optimiser.
+    pub fn params_mut(&mut self) -> Vec<&mut [f32]> {
+        let mut parts = self.net.params_mut();
+        parts.push(&mut self.log_std);
+        parts
     }
 
-    /// Means `[B * N, act_dim]` into `tape.means`.
+    /// Means `[B * N, act_dim]` into `tape.means`; a recurrent trunk reads the `B * N` agent
+    /// rows as `[steps, sequences]` of `seq`.
     ///
     /// # Shapes
     /// - `obs`: `[B, N, obs_dim]`
-    pub fn forward(&self, obs: &[f32], tape: &mut GaussianTape) -> madt_ppo::Result<()> {
-        let rows = agent_inputs(obs, self.n_agents, self.obs_dim, tape.mlp.input_mut())?;
+    pub fn forward(
+        &self,
+        obs: &[f32],
+        seq: Option<Sequences<'_>>,
+        tape: &mut GaussianTape,
+    ) -> madt_ppo::Result<()> {
+        let input = self.net.input_mut(&mut tape.trunk);
+        let rows = agent_inputs(obs, self.n_agents, self.obs_dim, input)?;
         tape.means.resize(rows * self.act_dim, 0.0);
         self.net
-            .forward_tape(&mut tape.mlp, &mut tape.means)
-            .map_err(model_error)?;
+            .forward_tape(&mut tape.trunk, seq, &mut tape.means)?;
         if tape.means.iter().any(|m| !m.is_finite()) {
-            tape.mlp.forget();
+            tape.trunk.forget();
             return Err(PpoError::Input {
                 name: "means",
                 message: "a non-finite action mean (a diverged network?)".into(),
@@ -199,18 +214,16 @@ impl GaussianActor {
         {
             gaussian::backward(mean, &self.log_std, a, *gl, *ge, dm, log_std_grads);
         }
-        self.net
-            .backward(&mut tape.mlp, &tape.d_means, grads)
-            .map_err(model_error)
+        self.net.backward(&mut tape.trunk, &tape.d_means, grads)
     }
 
-    /// Writes the weights (`l{i}.weight`, `l{i}.bias`, `log_std`).
+    /// Writes the weights (the trunk's and `log_std`).
     pub fn save(&self, path: &Path) -> anyhow::Result<()> {
-        save_net(&self.net, &[(LOG_STD, &self.log_std)], path)
+        self.net.save(&[(LOG_STD, &self.log_std)], path)
     }
 
     /// Reads weights [`save`](Self::save) wrote.
     pub fn load(&mut self, path: &Path) -> anyhow::Result<()> {
-        load_net(&mut self.net, &mut [(LOG_STD, &mut self.log_std)], path)
+        self.net.load(&mut [(LOG_STD, &mut self.log_std)], path)
     }
 }

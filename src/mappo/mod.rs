@@ -2,13 +2,17 @@
 //! baselines of the paper, written top to bottom: roll out a `VecEnv` (`rollout`), GAE for the
 //! reward and every cost, Lagrange multipliers from the measured episode costs, PPO epochs
 //! over minibatches (`update`), greedy evaluation every `eval.every_steps` environment steps
-//! and a checkpoint (`checkpoint`). The networks are fused MLPs (`mlp`).
+//! and a checkpoint (`checkpoint`). The networks (`trunk`) are fused MLPs, or with
+//! `[recurrent]` the GRU networks of rMAPPO, whose states the rollout carries from step to
+//! step and records for the update's sequences.
 
+mod categorical;
 mod checkpoint;
 mod config;
+mod critic;
 mod gaussian;
-mod mlp;
 mod rollout;
+mod trunk;
 mod update;
 
 use std::io::Write;
@@ -17,7 +21,6 @@ use std::time::Instant;
 use anyhow::{Context, bail};
 use madt_envs::seed::derive_seed;
 use madt_envs::{ActionSpace, Actions, EnvSpec, VecEnv};
-use madt_model::kernels::MlpTape;
 use madt_model::{AdamWConfig, FlatAdamW};
 use madt_ppo::{
     ActionMode, EntropyCoefficient, Rollout, RolloutDims, ValueNorm, constrained_advantages,
@@ -27,12 +30,14 @@ use rand::SeedableRng;
 use serde::{Deserialize, Serialize};
 
 use crate::evaluate::EpisodeTally;
-use rollout::within;
+use rollout::{Memory, within};
 
+pub use categorical::{ActorTape, CategoricalActor, categorical_actor};
 pub use checkpoint::load_actor;
-pub use config::{LagrangianSection, MappoConfig, OnlineEvalSection, PpoSection};
+pub use config::{LagrangianSection, MappoConfig, OnlineEvalSection, PpoSection, RecurrentSection};
+pub use critic::{StateCritic, state_critic};
 pub use gaussian::{GaussianActor, GaussianTape, gaussian_actor};
-pub use mlp::{ActorTape, MlpActor, MlpCritic, mlp_actor, mlp_critic};
+pub use trunk::{Sequences, Trunk, TrunkTape};
 
 pub use crate::env_factory::EnvFactory;
 
@@ -105,19 +110,24 @@ fn line(
 #[derive(Debug, Clone)]
 pub enum Policy {
     /// Masked categorical over `n_actions`.
-    Categorical(MlpActor),
+    Categorical(CategoricalActor),
     /// Diagonal Gaussian, actions clipped to the box for the environment.
     Gaussian(GaussianActor),
 }
 
 impl Policy {
-    /// The actor for `spec`'s action spaces: every agent's the same (discrete with one `n`, or
-    /// one box of one size).
-    pub fn for_spec(spec: &EnvSpec, hidden: usize, seed: u64) -> anyhow::Result<Self> {
+    /// The actor for `spec`'s action spaces (every agent's the same: discrete with one `n`,
+    /// or one box of one size) on a trunk `hidden` wide, recurrent or not.
+    pub fn for_spec(
+        spec: &EnvSpec,
+        hidden: usize,
+        recurrent: bool,
+        seed: u64,
+    ) -> anyhow::Result<Self> {
         let (n, o) = (spec.n_agents(), spec.obs_dim());
         if let Some(n_actions) = spec.n_actions() {
-            return Ok(Policy::Categorical(mlp_actor(
-                n, o, n_actions, hidden, seed,
+            return Ok(Policy::Categorical(categorical_actor(
+                n, o, n_actions, hidden, recurrent, seed,
             )?));
         }
         let ActionSpace::Continuous { dim, low, high } = spec.action_spaces[0] else {
@@ -140,8 +150,17 @@ impl Policy {
             dim,
             (low, high),
             hidden,
+            recurrent,
             seed,
         )?))
+    }
+
+    /// The actor's network.
+    fn net(&self) -> &Trunk {
+        match self {
+            Policy::Categorical(a) => a.net(),
+            Policy::Gaussian(a) => a.net(),
+        }
     }
 
     /// Parameters in all.
@@ -168,6 +187,10 @@ impl Policy {
     }
 }
 
+/// Recurrent critics' step: each one's state before it, the envs' episode starts, and where
+/// each one's state after it goes.
+type CriticSteps<'a> = (&'a [Vec<f32>], &'a [bool], &'a mut [Vec<f32>]);
+
 /// The networks, their optimisers and the buffers their forward and backward reuse.
 pub(crate) struct Learner {
     policy: Policy,
@@ -177,9 +200,9 @@ pub(crate) struct Learner {
     actor_grads: Vec<f32>,
     log_std_grads: Vec<f32>,
     /// The reward critic, then one cost critic per constrained kind.
-    critics: Vec<MlpCritic>,
+    critics: Vec<StateCritic>,
     critic_opts: Vec<FlatAdamW>,
-    critic_tape: MlpTape,
+    critic_tape: TrunkTape,
     critic_grads: Vec<Vec<f32>>,
     critic_out: Vec<f32>,
     norms: Vec<ValueNorm>,
@@ -194,18 +217,25 @@ impl Learner {
             eps: 1e-5,
             ..AdamWConfig::default()
         };
-        let policy = Policy::for_spec(spec, config.hidden, derive_seed(config.seed, 0xAC, 0))?;
+        let recurrent = config.recurrent.is_some();
+        let policy = Policy::for_spec(
+            spec,
+            config.hidden,
+            recurrent,
+            derive_seed(config.seed, 0xAC, 0),
+        )?;
         let critics = (0..=k)
             .map(|c| {
-                mlp_critic(
+                state_critic(
                     spec.state_dim,
                     config.hidden,
+                    recurrent,
                     derive_seed(config.seed, 0xC1, c as u64),
                 )
             })
             .collect::<anyhow::Result<Vec<_>>>()?;
         let opt = |n: usize| FlatAdamW::new(n, Vec::new(), adam.clone());
-        let net_params = policy.n_params() - policy.act_dim();
+        let net_params = policy.net().n_params();
         Ok(Self {
             actor_opt: opt(policy.n_params())?,
             actor_grads: vec![0.0; net_params],
@@ -220,7 +250,7 @@ impl Learner {
                 .iter()
                 .map(|c| vec![0.0; c.net().n_params()])
                 .collect(),
-            critic_tape: MlpTape::default(),
+            critic_tape: TrunkTape::default(),
             critic_out: Vec::new(),
             norms: vec![ValueNorm::default(); k + 1],
             policy,
@@ -229,10 +259,25 @@ impl Learner {
     }
 
     /// Every critic's denormalised values of `states [E, state_dim]` into `out [1 + K, E]`.
-    fn values(&mut self, states: &[f32], out: &mut Vec<f32>) -> anyhow::Result<()> {
+    /// Recurrent critics step from `(h0[c], starts)`, each one's state after the step into
+    /// `after[c]`.
+    fn values(
+        &mut self,
+        states: &[f32],
+        recurrent: Option<CriticSteps<'_>>,
+        out: &mut Vec<f32>,
+    ) -> anyhow::Result<()> {
         out.clear();
-        for (critic, norm) in self.critics.iter().zip(&self.norms) {
-            critic.forward(states, &mut self.critic_tape, &mut self.critic_out)?;
+        let mut recurrent = recurrent;
+        for (c, (critic, norm)) in self.critics.iter().zip(&self.norms).enumerate() {
+            let seq = recurrent
+                .as_ref()
+                .map(|(h0, starts, _)| Sequences { h0: &h0[c], starts });
+            critic.forward(states, seq, &mut self.critic_tape, &mut self.critic_out)?;
+            if let Some((_, _, after)) = recurrent.as_mut() {
+                after[c].clear();
+                after[c].extend_from_slice(self.critic_tape.last_state());
+            }
             out.extend(self.critic_out.iter().map(|v| norm.denormalise(*v)));
         }
         Ok(())
@@ -336,6 +381,10 @@ pub fn train_mappo_on(
         act_dim: learner.policy.act_dim(),
         n_costs: k,
     });
+    let mut memory = config
+        .recurrent
+        .as_ref()
+        .map(|r| (Memory::new(&learner, &rollout.dims), r.chunk_length));
     let mut minibatch = update::Minibatch::default();
     let mut rng = rand::rngs::StdRng::seed_from_u64(derive_seed(config.seed, 0x5A, 0));
     vec.reset()?;
@@ -348,8 +397,14 @@ pub fn train_mappo_on(
     while env_steps < config.total_env_steps {
         // 1. Roll out.
         let t0 = Instant::now();
-        let finished =
-            rollout::collect(&mut vec, &mut learner, &mut rollout, &constrained, &mut rng)?;
+        let finished = rollout::collect(
+            &mut vec,
+            &mut learner,
+            &mut rollout,
+            memory.as_mut().map(|(m, _)| m),
+            &constrained,
+            &mut rng,
+        )?;
         rollout_seconds += t0.elapsed().as_secs_f64();
         env_steps += per_iteration;
         iterations += 1;
@@ -376,6 +431,7 @@ pub fn train_mappo_on(
         let stats = update::update(
             &mut learner,
             &rollout,
+            memory.as_ref().map(|(m, chunk)| (m, *chunk)),
             &advantages,
             p,
             entropy_coef.value(),
@@ -474,6 +530,9 @@ fn evaluate_greedy(
     let mut rng = rand::rngs::StdRng::seed_from_u64(0);
     let (mut tape, mut gaussian_tape) = (ActorTape::default(), GaussianTape::default());
     let (mut obs, mut avail) = (Vec::with_capacity(e * n * o), Vec::with_capacity(e * n * a));
+    // A recurrent actor's state per agent and whether its episode starts at the next step.
+    let mut state = vec![0f32; e * n * policy.net().state_dim()];
+    let mut starts = vec![true; e * n];
     let d = policy.act_dim();
     let (mut actions, mut log_probs) = (vec![0u32; e * n], vec![0f32; e * n]);
     let (mut means, mut clipped) = (vec![0f32; e * n * d], vec![0f32; e * n * d]);
@@ -484,9 +543,13 @@ fn evaluate_greedy(
             obs.extend_from_slice(&vec.buffers(i).obs);
             avail.extend_from_slice(&vec.buffers(i).avail);
         }
+        let seq = policy.net().is_recurrent().then_some(Sequences {
+            h0: &state,
+            starts: &starts,
+        });
         match policy {
             Policy::Categorical(actor) => {
-                actor.forward(&obs, Some(&avail), &mut tape)?;
+                actor.forward(&obs, Some(&avail), seq, &mut tape)?;
                 actor.choose(
                     &tape,
                     ActionMode::Greedy,
@@ -497,7 +560,7 @@ fn evaluate_greedy(
                 vec.step(Actions::Discrete(&actions))?;
             }
             Policy::Gaussian(actor) => {
-                actor.forward(&obs, &mut gaussian_tape)?;
+                actor.forward(&obs, seq, &mut gaussian_tape)?;
                 actor.choose(
                     &gaussian_tape,
                     ActionMode::Greedy,
@@ -509,8 +572,16 @@ fn evaluate_greedy(
                 vec.step(Actions::Continuous(&clipped))?;
             }
         }
+        if policy.net().is_recurrent() {
+            state.copy_from_slice(match policy {
+                Policy::Categorical(_) => tape.last_state(),
+                Policy::Gaussian(_) => gaussian_tape.last_state(),
+            });
+        }
         for i in 0..e {
-            if let Some(t) = vec.terminal(i)
+            let ended = vec.terminal(i);
+            starts[i * n..(i + 1) * n].fill(ended.is_some());
+            if let Some(t) = ended
                 && count[i] < quota[i]
             {
                 done.add(&t.info, within(&t.info, constrained));
@@ -536,12 +607,76 @@ mod tests {
         .unwrap();
         let mut results = Vec::new();
         for seed in [1, 2] {
-            let actor = Policy::Categorical(mlp_actor(3, 30, 9, 16, seed).unwrap());
+            let actor = Policy::Categorical(categorical_actor(3, 30, 9, 16, false, seed).unwrap());
             let make = || Ok(madt_envs::make_env("smac:3m")?);
             let e = evaluate_greedy(&actor, &config, &make, &[]).unwrap();
             results.push((e.episodes(), e.return_mean()));
         }
         assert_ne!(results[0], results[1]);
+    }
+
+    /// A recurrent update's sequences start from the states the rollout recorded: with them
+    /// its ratio starts at 1; from zero states instead (as if the states were misaligned or
+    /// lost) it does not, so the ratio check sees the states' alignment.
+    #[test]
+    fn recurrent_sequences_start_from_the_recorded_states() {
+        let text = "env = \"smac:3m\"\nout = \"unused\"\ntotal_env_steps = 1\nenvs = 3\n\
+                    rollout_steps = 40\nhidden = 16\n[recurrent]\nchunk_length = 8\n\
+                    [ppo]\nepochs = 1\nminibatches = 3\n";
+        let config: MappoConfig = crate::config::from_table(toml::from_str(text).unwrap()).unwrap();
+        let mut vec = madt_envs::make_vec_env("smac:3m", 3, 4).unwrap();
+        let spec = vec.spec().clone();
+        let mut learner = Learner::new(&config, &spec, 0).unwrap();
+        let mut rollout = Rollout::new(RolloutDims {
+            steps: 40,
+            envs: 3,
+            n_agents: 3,
+            obs_dim: spec.obs_dim(),
+            critic_dim: spec.state_dim,
+            n_actions: spec.n_actions().unwrap(),
+            act_dim: 0,
+            n_costs: 0,
+        });
+        let mut memory = Memory::new(&learner, &rollout.dims);
+        let mut rng = rand::rngs::StdRng::seed_from_u64(9);
+        vec.reset().unwrap();
+        // A second rollout: its first steps start from states the first one left.
+        for _ in 0..2 {
+            rollout::collect(
+                &mut vec,
+                &mut learner,
+                &mut rollout,
+                Some(&mut memory),
+                &[],
+                &mut rng,
+            )
+            .unwrap();
+        }
+        rollout.compute_advantages(0.99, 0.95).unwrap();
+        let adv = constrained_advantages(&rollout.advantages, &[], &[]).unwrap();
+        let ratio_error = |memory: &Memory| {
+            let mut learner = Learner::new(&config, &spec, 0).unwrap();
+            let mut rng = rand::rngs::StdRng::seed_from_u64(1);
+            update::update(
+                &mut learner,
+                &rollout,
+                Some((memory, 8)),
+                &adv,
+                &config.ppo,
+                0.01,
+                &mut rng,
+                &mut update::Minibatch::default(),
+                0,
+            )
+            .unwrap()
+            .first_ratio_error
+        };
+        let recorded = ratio_error(&memory);
+        assert!(recorded < 1e-5, "ratio off 1 by {recorded}");
+        let mut zeroed = memory.clone();
+        zeroed.actor_h0.fill(0.0);
+        let lost = ratio_error(&zeroed);
+        assert!(lost > 1e-3, "zero states give the same ratio: {lost}");
     }
 
     /// The log-probabilities the update recomputes on its first minibatch are the ones the
@@ -577,7 +712,15 @@ mod tests {
             let constrained: Vec<(usize, f32)> = (0..k).map(|j| (j, 1.0)).collect();
             let mut rng = rand::rngs::StdRng::seed_from_u64(9);
             vec.reset().unwrap();
-            rollout::collect(&mut vec, &mut learner, &mut rollout, &constrained, &mut rng).unwrap();
+            rollout::collect(
+                &mut vec,
+                &mut learner,
+                &mut rollout,
+                None,
+                &constrained,
+                &mut rng,
+            )
+            .unwrap();
             rollout.compute_advantages(0.99, 0.95).unwrap();
             let adv = constrained_advantages(
                 &rollout.advantages,
@@ -588,6 +731,7 @@ mod tests {
             let stats = update::update(
                 &mut learner,
                 &rollout,
+                None,
                 &adv,
                 &config.ppo,
                 0.01,

@@ -1,11 +1,13 @@
 //! One rollout: `rollout_steps` steps of every environment, the actor's sampled actions and
 //! log-probabilities, and the reward and cost values of each state and of the state after it
-//! (the final state where an episode was truncated, for the bootstrap).
+//! (the final state where an episode was truncated, for the bootstrap). Recurrent networks
+//! carry their states from step to step and from one rollout to the next ([`Memory`]), which
+//! records each step's for the update.
 
 use madt_envs::{Actions, MultiAgentEnv, VecEnv};
-use madt_ppo::{ActionMode, Rollout};
+use madt_ppo::{ActionMode, Rollout, RolloutDims};
 
-use super::{Learner, Policy};
+use super::{Learner, Policy, Sequences};
 use crate::evaluate::EpisodeTally;
 
 /// The constrained safety kinds, in the env's order, with their episode-cost budgets.
@@ -18,12 +20,58 @@ pub(super) fn within(info: &madt_envs::StepInfo, budget: &Constrained) -> bool {
         .all(|(k, v)| info.episode_cost[*k] <= f64::from(*v))
 }
 
+/// The recurrent networks' states: where the envs' episodes are now, and where they were at
+/// each step of the last rollout (each update sequence starts from the state recorded at its
+/// first step, as MAPPO's recurrent generator does).
+#[derive(Debug, Clone)]
+pub(super) struct Memory {
+    /// The actor's state per agent `[E * N, H]`, before the next step.
+    actor: Vec<f32>,
+    /// Each critic's state per env `[E, H]`, before the next step.
+    critics: Vec<Vec<f32>>,
+    /// Scratch for the critics' states after a step.
+    after: Vec<Vec<f32>>,
+    /// `[E]`: the next step starts an episode (the state is zeroed before it).
+    starts: Vec<bool>,
+    /// `starts` once per agent, `[E * N]`.
+    agent_starts: Vec<bool>,
+    /// The actor's state before each step of the rollout, `[T, E, N, H]`.
+    pub actor_h0: Vec<f32>,
+    /// Each critic's state before each step, `[T, E, H]`.
+    pub critic_h0: Vec<Vec<f32>>,
+    /// `[T, E]`: the step started an episode.
+    pub step_starts: Vec<bool>,
+    /// The state width.
+    pub hidden: usize,
+}
+
+impl Memory {
+    /// Zero states, every env at an episode's start, for `learner`'s recurrent networks.
+    pub(super) fn new(learner: &Learner, d: &RolloutDims) -> Self {
+        let h = learner.policy.net().state_dim();
+        let (t, e, n) = (d.steps, d.envs, d.n_agents);
+        let critics = learner.critics.len();
+        Memory {
+            actor: vec![0.0; e * n * h],
+            critics: vec![vec![0.0; e * h]; critics],
+            after: vec![Vec::new(); critics],
+            starts: vec![true; e],
+            agent_starts: vec![true; e * n],
+            actor_h0: vec![0.0; t * e * n * h],
+            critic_h0: vec![vec![0.0; t * e * h]; critics],
+            step_starts: vec![true; t * e],
+            hidden: h,
+        }
+    }
+}
+
 /// Fills `rollout` from `vec` (already reset, left where the rollout ends) and returns the
-/// episodes that ended in it.
+/// episodes that ended in it; with recurrent networks, `memory` carries their states.
 pub(super) fn collect<E: MultiAgentEnv>(
     vec: &mut VecEnv<E>,
     learner: &mut Learner,
     rollout: &mut Rollout,
+    mut memory: Option<&mut Memory>,
     constrained: &Constrained,
     rng: &mut dyn rand::RngCore,
 ) -> anyhow::Result<EpisodeTally> {
@@ -39,6 +87,7 @@ pub(super) fn collect<E: MultiAgentEnv>(
     let mut finished = EpisodeTally::default();
     let mut next_state = vec![0f32; e * sd];
     let (mut values, mut next, mut clipped) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut discard, going_on) = (vec![Vec::new(); learner.critics.len()], vec![false; e]);
     for t in 0..d.steps {
         let base = t * e;
         for i in 0..e {
@@ -49,6 +98,21 @@ pub(super) fn collect<E: MultiAgentEnv>(
         }
         let agents = base * n..(base + e) * n;
         let ad = d.act_dim;
+        if let Some(m) = memory.as_deref_mut() {
+            let h = m.hidden;
+            m.actor_h0[base * n * h..(base + e) * n * h].copy_from_slice(&m.actor);
+            m.step_starts[base..base + e].copy_from_slice(&m.starts);
+            for (stored, now) in m.critic_h0.iter_mut().zip(&m.critics) {
+                stored[base * h..(base + e) * h].copy_from_slice(now);
+            }
+            for (i, s) in m.starts.iter().enumerate() {
+                m.agent_starts[i * n..(i + 1) * n].fill(*s);
+            }
+        }
+        let seq = memory.as_deref().map(|m| Sequences {
+            h0: &m.actor,
+            starts: &m.agent_starts,
+        });
         let Learner {
             policy,
             actor_tape,
@@ -60,6 +124,7 @@ pub(super) fn collect<E: MultiAgentEnv>(
                 actor.forward(
                     &rollout.obs[agents.start * o..agents.end * o],
                     Some(&rollout.avail[agents.start * na..agents.end * na]),
+                    seq,
                     actor_tape,
                 )?;
                 actor.choose(
@@ -73,6 +138,7 @@ pub(super) fn collect<E: MultiAgentEnv>(
             Policy::Gaussian(actor) => {
                 actor.forward(
                     &rollout.obs[agents.start * o..agents.end * o],
+                    seq,
                     gaussian_tape,
                 )?;
                 actor.choose(
@@ -89,10 +155,25 @@ pub(super) fn collect<E: MultiAgentEnv>(
                 );
             }
         }
-        learner.values(
-            &rollout.critic_input[base * sd..(base + e) * sd],
-            &mut values,
-        )?;
+        if let Some(m) = memory.as_deref_mut() {
+            let after = match &learner.policy {
+                Policy::Categorical(_) => learner.actor_tape.last_state(),
+                Policy::Gaussian(_) => learner.gaussian_tape.last_state(),
+            };
+            m.actor.copy_from_slice(after);
+        }
+        let states = &rollout.critic_input[base * sd..(base + e) * sd];
+        match memory.as_deref_mut() {
+            Some(m) => {
+                learner.values(
+                    states,
+                    Some((&m.critics, &m.starts, &mut m.after)),
+                    &mut values,
+                )?;
+                std::mem::swap(&mut m.critics, &mut m.after);
+            }
+            None => learner.values(states, None, &mut values)?,
+        }
         match learner.policy {
             Policy::Categorical(_) => vec.step(Actions::Discrete(&rollout.actions[agents]))?,
             Policy::Gaussian(_) => vec.step(Actions::Continuous(&clipped))?,
@@ -114,8 +195,20 @@ pub(super) fn collect<E: MultiAgentEnv>(
             if ended {
                 finished.add(&b.info, within(&b.info, constrained));
             }
+            if let Some(m) = memory.as_deref_mut() {
+                m.starts[i] = ended;
+            }
         }
-        learner.values(&next_state, &mut next)?;
+        // The next state's values go on from the states after this step: the same episode,
+        // to its final state when this step truncated it.
+        let recurrent = memory.as_deref().map(|m| {
+            (
+                m.critics.as_slice(),
+                going_on.as_slice(),
+                discard.as_mut_slice(),
+            )
+        });
+        learner.values(&next_state, recurrent, &mut next)?;
         // `values[c * e + i]`: critic `c` (0 the reward's, then one per cost) on env `i`.
         for i in 0..e {
             rollout.values[base + i] = values[i];

@@ -1,6 +1,7 @@
 //! PPO's epochs over one rollout: per minibatch, the clipped surrogate with the entropy bonus
 //! for the actor and the clipped value loss for every critic, each network's gradient from
-//! its fused backward and one AdamW step.
+//! its fused backward and one AdamW step. Recurrent networks train on minibatches of whole
+//! sequences, each from the state the rollout recorded at its first step.
 
 use anyhow::bail;
 use madt_ppo::{
@@ -8,7 +9,7 @@ use madt_ppo::{
 };
 use rand::RngCore;
 
-use super::{Learner, Policy, PpoSection};
+use super::{Learner, Memory, Policy, PpoSection, Sequences};
 
 /// What an update measured.
 #[derive(Debug, Clone, Copy, Default)]
@@ -42,6 +43,10 @@ pub(super) struct Minibatch {
     targets: Vec<f32>,
     values: Vec<f32>,
     d_values: Vec<f32>,
+    actor_h0: Vec<f32>,
+    actor_starts: Vec<bool>,
+    critic_h0: Vec<f32>,
+    critic_starts: Vec<bool>,
 }
 
 fn gather<T: Copy>(out: &mut Vec<T>, src: &[T], idx: &[usize], width: usize) {
@@ -52,11 +57,13 @@ fn gather<T: Copy>(out: &mut Vec<T>, src: &[T], idx: &[usize], width: usize) {
 }
 
 /// `p.epochs` epochs of `p.minibatches` minibatches over `rollout` with the (combined,
-/// standardised) `advantages`; `entropy_coef` weighs the entropy bonus.
+/// standardised) `advantages`; `entropy_coef` weighs the entropy bonus. Recurrent networks
+/// get `(memory, chunk_length)`: the rollout's states and the length of their sequences.
 #[allow(clippy::too_many_arguments)]
 pub(super) fn update(
     learner: &mut Learner,
     rollout: &Rollout,
+    recurrent: Option<(&Memory, usize)>,
     advantages: &[f32],
     p: &PpoSection,
     entropy_coef: f64,
@@ -85,8 +92,28 @@ pub(super) fn update(
     let mut stats = UpdateStats::default();
     let mut first = true;
     'epochs: for _ in 0..p.epochs {
-        for idx in rollout.minibatches(p.minibatches, rng)? {
+        let batches = match recurrent {
+            Some((_, chunk)) => rollout.sequence_minibatches(chunk, p.minibatches, rng)?,
+            None => rollout.minibatches(p.minibatches, rng)?,
+        };
+        for idx in batches {
             let m = idx.len();
+            // Time-major sequences: the first `idx.len() / chunk` samples are their starts.
+            if let Some((memory, chunk)) = recurrent {
+                let first = &idx[..m / chunk];
+                gather(&mut mb.actor_h0, &memory.actor_h0, first, n * memory.hidden);
+                mb.actor_starts.clear();
+                mb.critic_starts.clear();
+                for &i in &idx {
+                    let s = memory.step_starts[i];
+                    mb.actor_starts.extend(std::iter::repeat_n(s, n));
+                    mb.critic_starts.push(s);
+                }
+            }
+            let actor_seq = recurrent.map(|_| Sequences {
+                h0: &mb.actor_h0,
+                starts: &mb.actor_starts,
+            });
             gather(&mut mb.obs, &rollout.obs, &idx, n * o);
             gather(&mut mb.avail, &rollout.avail, &idx, n * na);
             let ad = d.act_dim;
@@ -113,7 +140,7 @@ pub(super) fn update(
             mb.entropy.clear();
             match &learner.policy {
                 Policy::Categorical(actor) => {
-                    actor.forward(&mb.obs, Some(&mb.avail), &mut learner.actor_tape)?;
+                    actor.forward(&mb.obs, Some(&mb.avail), actor_seq, &mut learner.actor_tape)?;
                     let lp = &learner.actor_tape.log_probs;
                     for (row, &a) in lp.chunks_exact(na).zip(&mb.actions) {
                         mb.log_probs.push(row[a as usize]);
@@ -121,7 +148,7 @@ pub(super) fn update(
                     }
                 }
                 Policy::Gaussian(actor) => {
-                    actor.forward(&mb.obs, &mut learner.gaussian_tape)?;
+                    actor.forward(&mb.obs, actor_seq, &mut learner.gaussian_tape)?;
                     let h = actor.log_probs(
                         &learner.gaussian_tape,
                         &mb.continuous_actions,
@@ -178,7 +205,23 @@ pub(super) fn update(
                     mb.old_values.push(old_norm.normalise(v));
                     mb.targets.push(norm.normalise(t));
                 }
-                critic.forward(&mb.states, &mut learner.critic_tape, &mut mb.values)?;
+                let seq = match recurrent {
+                    Some((memory, chunk)) => {
+                        let h = memory.hidden;
+                        gather(
+                            &mut mb.critic_h0,
+                            &memory.critic_h0[c],
+                            &idx[..m / chunk],
+                            h,
+                        );
+                        Some(Sequences {
+                            h0: &mb.critic_h0,
+                            starts: &mb.critic_starts,
+                        })
+                    }
+                    None => None,
+                };
+                critic.forward(&mb.states, seq, &mut learner.critic_tape, &mut mb.values)?;
                 mb.d_values.resize(m, 0.0);
                 let loss = clipped_value_loss_grad(
                     &mb.values,
@@ -191,7 +234,9 @@ pub(super) fn update(
                 critic
                     .net()
                     .backward(&mut learner.critic_tape, &mb.d_values, grads)?;
-                opt.step(critic.net_mut().params_mut(), grads, p.critic_lr)?;
+                let net = critic.net_mut();
+                let parts = net.grad_parts(grads);
+                opt.step_parts(&mut net.params_mut(), &parts, p.critic_lr)?;
             }
             if stop {
                 break 'epochs;
@@ -243,7 +288,9 @@ fn actor_step(
                 &mb.d_entropy,
                 actor_grads,
             )?;
-            actor_opt.step(actor.net_mut().params_mut(), actor_grads, p.actor_lr)?;
+            let net = actor.net_mut();
+            let parts = net.grad_parts(actor_grads);
+            actor_opt.step_parts(&mut net.params_mut(), &parts, p.actor_lr)?;
         }
         Policy::Gaussian(actor) => {
             actor.backward(
@@ -254,12 +301,9 @@ fn actor_step(
                 actor_grads,
                 log_std_grads,
             )?;
-            let [net, log_std] = actor.params_mut();
-            actor_opt.step_parts(
-                &mut [net, log_std],
-                &[actor_grads, log_std_grads],
-                p.actor_lr,
-            )?;
+            let mut parts = actor.net().grad_parts(actor_grads);
+            parts.push(log_std_grads);
+            actor_opt.step_parts(&mut actor.params_mut(), &parts, p.actor_lr)?;
         }
     }
     Ok(())
