@@ -19,6 +19,12 @@ fn shipped_configs_parse() -> anyhow::Result<()> {
             load::<FinetuneConfig>(&path, &[])?;
         } else if name.starts_with("mappo-") {
             load::<MappoConfig>(&path, &[])?;
+        } else if name.starts_with("rmappo-") {
+            let config = load::<MappoConfig>(&path, &[])?;
+            assert!(
+                config.recurrent.is_some(),
+                "{name}: rMAPPO without [recurrent]"
+            );
         } else {
             panic!("{name}: no run config named like that");
         }
