@@ -13,6 +13,7 @@ use madt_envs::{MultiAgentEnv, StepBuffers, VecEnv, random_valid_actions};
 use madt_ppo::{ActionMode, Actor, PolicyBatch};
 use serde::{Deserialize, Serialize};
 
+use crate::env_factory::EnvFactory;
 use crate::mappo::CategoricalActor;
 
 /// Data quality: the behaviour policy's per-agent chance of a random valid action instead of
@@ -233,10 +234,11 @@ pub fn collect(
     if config.episodes == 0 || config.envs == 0 {
         bail!("--episodes and --envs must be at least 1");
     }
-    match &config.policy {
-        PolicyName::Checkpoint(dir) => return collect_from_checkpoint(config, dir, progress),
-        PolicyName::Mappo(dir) => return collect_from_mappo(config, dir, progress),
-        _ => {}
+    if matches!(
+        config.policy,
+        PolicyName::Checkpoint(_) | PolicyName::Mappo(_)
+    ) {
+        return collect_on(config, &crate::env_factory::registry(&config.env), progress);
     }
     if !config.env.starts_with("smac:") {
         bail!(
@@ -305,13 +307,42 @@ pub fn collect(
     write_dataset(config, header, &mut vec, &mut policy, progress)
 }
 
+/// [`collect`] with a learned policy (`checkpoint:DIR` or `mappo:DIR`) on the environments
+/// `make_env` makes (their spec's id must be `config.env`): a user's own environment records
+/// datasets without the id registry. The scripted policies are the simulator's own and need
+/// [`collect`].
+pub fn collect_on(
+    config: &CollectConfig,
+    make_env: EnvFactory<'_>,
+    progress: impl FnMut(usize, usize),
+) -> anyhow::Result<Manifest> {
+    if config.episodes == 0 || config.envs == 0 {
+        bail!("--episodes and --envs must be at least 1");
+    }
+    let mut vec = crate::env_factory::vec_env(make_env, config.envs, config.seed)?;
+    anyhow::ensure!(
+        vec.spec().id == config.env,
+        "collecting on {}, but the environments made are {}",
+        config.env,
+        vec.spec().id
+    );
+    match &config.policy {
+        PolicyName::Checkpoint(dir) => collect_from_checkpoint(config, dir, &mut vec, progress),
+        PolicyName::Mappo(dir) => collect_from_mappo(config, dir, &mut vec, progress),
+        scripted => bail!(
+            "--policy {scripted:?} is one of the SMAC-compatible simulator's scripted policies: \
+             collect_on takes checkpoint:DIR or mappo:DIR"
+        ),
+    }
+}
+
 /// Records a dataset with a saved Decision Transformer on any environment.
 fn collect_from_checkpoint(
     config: &CollectConfig,
     dir: &std::path::Path,
+    vec: &mut VecEnv<Box<dyn MultiAgentEnv>>,
     progress: impl FnMut(usize, usize),
 ) -> anyhow::Result<Manifest> {
-    let mut vec = madt_envs::make_vec_env(&config.env, config.envs, config.seed)?;
     let spec = vec.spec().clone();
     let mut policy = crate::policy::CheckpointPolicy::load(dir, &spec, config.envs, config.seed)?;
     let conditioning = std::fs::read_to_string(dir.join(crate::policy::CONDITIONING))?;
@@ -328,16 +359,16 @@ fn collect_from_checkpoint(
         },
         seed: config.seed,
     };
-    write_dataset(config, header, &mut vec, &mut policy, progress)
+    write_dataset(config, header, vec, &mut policy, progress)
 }
 
 /// Records a dataset with a trained MAPPO actor on a discrete-action environment.
 fn collect_from_mappo(
     config: &CollectConfig,
     dir: &std::path::Path,
+    vec: &mut VecEnv<Box<dyn MultiAgentEnv>>,
     progress: impl FnMut(usize, usize),
 ) -> anyhow::Result<Manifest> {
-    let mut vec = madt_envs::make_vec_env(&config.env, config.envs, config.seed)?;
     let spec = vec.spec().clone();
     let actor = crate::mappo::load_actor(dir, &spec)?;
     let mut policy = MappoBehaviour {
@@ -364,7 +395,7 @@ fn collect_from_mappo(
         },
         seed: config.seed,
     };
-    write_dataset(config, header, &mut vec, &mut policy, progress)
+    write_dataset(config, header, vec, &mut policy, progress)
 }
 
 /// Records `config.episodes` episodes with `policy` into a new dataset.

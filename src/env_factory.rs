@@ -1,8 +1,8 @@
 //! Where the pipelines get their environments: any [`MultiAgentEnv`] through a factory. The id
 //! registry of `madt_envs` ([`registry`]) is the command line's factory, not the only one: a
-//! user's own environment trains, fine-tunes and evaluates through `*_on` functions
-//! ([`crate::mappo::train_mappo_on`], [`crate::finetune::finetune_on`],
-//! [`crate::evaluate::evaluate_on`]) without a fork.
+//! user's own environment trains, fine-tunes, evaluates and records datasets through `*_on`
+//! functions ([`crate::mappo::train_mappo_on`], [`crate::finetune::finetune_on`],
+//! [`crate::evaluate::evaluate_on`], [`crate::collect::collect_on`]) without a fork.
 
 use madt_envs::{MultiAgentEnv, VecEnv};
 

@@ -8,6 +8,7 @@ use games::{CueGame, STEPS};
 use madt_data::{ActionsMut, Behaviour, BehaviourPolicy, DatasetHeader, DatasetWriter, record};
 use madt_envs::seed::SplitMix64;
 use madt_envs::{MultiAgentEnv, StepBuffers};
+use so2_madt::collect::{CollectConfig, Quality, collect_on};
 use so2_madt::evaluate::{EvalConfig, evaluate_on};
 use so2_madt::finetune::{FinetuneConfig, finetune_on};
 use so2_madt::pretrain::{PretrainConfig, pretrain};
@@ -163,4 +164,39 @@ fn the_dt_pipeline_runs_on_an_env_defined_here() {
         sample: None,
     };
     assert!(evaluate_on(&other, &make, |_, _| {}).is_err());
+
+    // The fine-tuned policy records a dataset on the same env, read back whole.
+    let collect = |policy: &str, env: &str, out: &str| CollectConfig {
+        env: env.into(),
+        policy: policy.parse().unwrap(),
+        quality: Quality::Good,
+        episodes: 6,
+        seed: 3,
+        envs: 2,
+        shard_bytes: 1 << 20,
+        out: dir.path().join(out),
+    };
+    let checkpoint = format!("checkpoint:{}", dir.path().join("ft/checkpoint").display());
+    let manifest = collect_on(
+        &collect(&checkpoint, "test:cue-game", "own"),
+        &make,
+        |_, _| {},
+    )
+    .unwrap();
+    assert_eq!(manifest.episodes, 6);
+    let read = madt_data::Dataset::open(dir.path().join("own")).unwrap();
+    assert_eq!(
+        (read.len(), read.manifest().env_id.as_str()),
+        (6, "test:cue-game")
+    );
+    assert_eq!(read.manifest().behaviour.policy, "checkpoint");
+    // Another id than the env's, and the simulator's scripted policies, are refused.
+    let wrong = collect_on(&collect(&checkpoint, "smac:3m", "wrong"), &make, |_, _| {});
+    assert!(wrong.unwrap_err().to_string().contains("test:cue-game"));
+    let scripted = collect_on(
+        &collect("heuristic", "test:cue-game", "s"),
+        &make,
+        |_, _| {},
+    );
+    assert!(scripted.unwrap_err().to_string().contains("scripted"));
 }
