@@ -39,9 +39,10 @@ use super::matmul::{View, gemm_strided};
 use super::simd::{multiversion, sigmoid, tanh};
 use crate::{ModelError, Result};
 
-/// Sequences per task: enough rows that each step's GEMM is not all overhead, few enough that
-/// a minibatch of a few hundred sequences gives every core work.
-pub const GRU_CHUNK_ROWS: usize = 64;
+/// Sequences per task: enough rows that each step's GEMM is not all overhead (packing `W_h`
+/// costs about a sixteenth of a 16-row step), few enough that the tens of sequences of a
+/// backprop-through-the-whole-rollout minibatch (8 envs x 5 agents) give every core work.
+pub const GRU_CHUNK_ROWS: usize = 16;
 
 /// A GRU from `in_dim` inputs to a state of `hidden`, its parameters in one buffer:
 /// `W_i [3H, in]`, `b_i [3H]`, `W_h [3H, H]`, `b_h [3H]` (gate rows in the order r, z, n).
