@@ -1,4 +1,4 @@
-//! `so2-madt env info` and `so2-madt bench env` through the binary.
+//! `so2-madt env info`, `so2-madt bench env` and `so2-madt bench peak` through the binary.
 
 mod common;
 
@@ -46,6 +46,37 @@ fn bench_env_prints_one_json_line() -> anyhow::Result<()> {
     assert!(v["env_steps_per_s"].as_f64().unwrap() > 0.0);
     let (ok, _, err) = so2_madt(&["bench", "env", "--env", "smac:3m", "--envs", "0"], None);
     assert!(!ok && err.contains("at least 1"), "{err}");
+    Ok(())
+}
+
+#[test]
+fn bench_peak_reports_one_and_all_threads() -> anyhow::Result<()> {
+    let args = [
+        "bench",
+        "peak",
+        "--rounds",
+        "3",
+        "--iterations",
+        "20000",
+        "--json",
+    ];
+    let (ok, out, err) = so2_madt(&args, None);
+    assert!(ok, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out)?;
+    let rate = |k: &str| v[k].as_f64().unwrap_or(f64::NAN);
+    for k in ["one_thread_gflop_per_s", "all_threads_gflop_per_s"] {
+        assert!(rate(k) > 0.0 && rate(k).is_finite(), "{k}: {out}");
+    }
+    assert!(
+        rate("one_thread_median") <= rate("one_thread_gflop_per_s"),
+        "{out}"
+    );
+    assert!(
+        v["threads"].as_u64() >= Some(1) && v["simd_tier"].is_string(),
+        "{out}"
+    );
+    let (ok, _, err) = so2_madt(&["bench", "peak", "--rounds", "0"], None);
+    assert!(!ok && err.contains("--rounds"), "{err}");
     Ok(())
 }
 

@@ -1,6 +1,7 @@
 //! The `so2-madt` command line: argument types and the commands behind them, so the binary
 //! stays a thin `main` and every command is testable as a function.
 
+mod bench_peak;
 mod bench_transformer;
 mod data;
 mod env;
@@ -10,6 +11,7 @@ mod train;
 
 use clap::{Parser, Subcommand};
 
+pub use bench_peak::{BenchPeakArgs, PeakReport};
 pub use bench_transformer::{
     BenchTransformerArgs, KernelsArg, TrainingStep, TransformerBenchReport, bench_transformer,
 };
@@ -91,6 +93,9 @@ pub enum BenchCommand {
     /// An online learner's whole training loop, rollouts and updates (`bench train --algo
     /// mappo --env smac:2s3z --steps 32000`).
     Train(BenchTrainArgs),
+    /// The machine's fused multiply-add peak, on one thread and on all: what the GFLOP/s of
+    /// the other benches are measured against.
+    Peak(BenchPeakArgs),
 }
 
 /// Runs a parsed command line, writing its report to `out`.
@@ -104,6 +109,7 @@ pub fn run(cli: Cli, out: &mut dyn std::io::Write) -> anyhow::Result<()> {
         Command::Pretrain(args) => train::run_pretrain(&args, out),
         Command::Evaluate(args) => train::run_evaluate(&args, out),
         Command::Bench(BenchCommand::Train(args)) => online::run_bench(&args, out),
+        Command::Bench(BenchCommand::Peak(args)) => bench_peak::run(&args, out),
         Command::Train(args) => online::run_train(&args, out),
         Command::TrainMappo(args) => train::run_train_mappo(&args, out),
         Command::Finetune(args) => train::run_finetune(&args, out),

@@ -30,6 +30,7 @@ mod layer_norm;
 mod linear;
 mod matmul;
 mod mlp;
+mod peak;
 pub mod reference;
 mod scratch;
 mod simd;
@@ -46,6 +47,7 @@ pub use layer_norm::layer_norm;
 pub(crate) use linear::forward_into as linear_into;
 pub use linear::linear;
 pub use mlp::{CHUNK_ROWS, FusedMlp, MlpTape, fused_mlp, he_std};
+pub use peak::{FmaPeak, fma_peak};
 pub use simd::{SIMD_TIER_VAR, SimdTier, gemm_tier, simd_tier};
 pub use softmax::softmax_last_dim;
 
