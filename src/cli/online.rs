@@ -224,7 +224,7 @@ pub struct TrainBenchReport {
     /// Mean wall time of one update (GAE, multipliers and every PPO epoch).
     pub update_ms: f64,
     /// The networks' multiply-adds in one update, times two, over its wall time: how near the
-    /// FMA peak the update runs (the MLP learners).
+    /// FMA peak (`bench peak`) the update runs (the MLP and recurrent learners).
     pub update_gflop_per_s: Option<f64>,
     /// Threads of the pool the update's chunks run on.
     pub threads: usize,
