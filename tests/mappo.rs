@@ -5,7 +5,7 @@
 
 mod games;
 
-use games::{CueGame, MirrorGame, RecallGame, STEPS};
+use games::{CueGame, MirrorGame, STEPS};
 use madt_envs::MultiAgentEnv;
 use so2_madt::mappo::{MappoConfig, train_mappo_on};
 
@@ -70,12 +70,13 @@ fn assert_ratio_one(run: &std::path::Path) {
     assert!(updates > 0);
 }
 
-#[test]
-fn mappo_learns_a_continuous_game_defined_here() {
+/// Trains MAPPO (or, with a `[recurrent]` section, rMAPPO) on the continuous game: its greedy
+/// return reaches 90 % of the optimum and PPO's ratio starts at 1. Returns the run directory.
+fn learns_the_continuous_game(recurrent: &str) -> tempfile::TempDir {
     let dir = tempfile::tempdir().unwrap();
     let c = MappoConfig {
         total_env_steps: 25_600,
-        ..config_for("test:mirror-game", dir.path(), "")
+        ..config_for("test:mirror-game", dir.path(), recurrent)
     };
     let make = || -> anyhow::Result<Box<dyn MultiAgentEnv>> { Ok(Box::new(MirrorGame::new())) };
     let summary = train_mappo_on(&c, &make, &indicatif::ProgressBar::hidden()).unwrap();
@@ -87,6 +88,12 @@ fn mappo_learns_a_continuous_game_defined_here() {
         summary.env_steps
     );
     assert_ratio_one(dir.path());
+    dir
+}
+
+#[test]
+fn mappo_learns_a_continuous_game_defined_here() {
+    let dir = learns_the_continuous_game("");
     // The checkpoint's actor is a Gaussian one: not a categorical actor for `collect`.
     assert!(
         so2_madt::mappo::load_actor(&dir.path().join("checkpoint"), MirrorGame::new().spec())
@@ -100,7 +107,7 @@ fn mappo_learns_a_continuous_game_defined_here() {
 /// from). The same run with MLPs stays at the memoryless ceiling.
 #[test]
 fn rmappo_learns_a_game_only_a_memory_solves() {
-    let make = || -> anyhow::Result<Box<dyn MultiAgentEnv>> { Ok(Box::new(RecallGame::new())) };
+    let make = || -> anyhow::Result<Box<dyn MultiAgentEnv>> { Ok(Box::new(CueGame::recall())) };
     let mut returns = Vec::new();
     for recurrent in ["[recurrent]\nchunk_length = 8\n", ""] {
         let dir = tempfile::tempdir().unwrap();
@@ -115,7 +122,7 @@ fn rmappo_learns_a_game_only_a_memory_solves() {
             // A recurrent actor cannot act one stateless step at a time through the seam.
             let e = so2_madt::mappo::load_actor(
                 &dir.path().join("checkpoint"),
-                RecallGame::new().spec(),
+                CueGame::recall().spec(),
             )
             .unwrap_err();
             assert!(e.to_string().contains("recurrent"), "{e}");
@@ -137,25 +144,7 @@ fn rmappo_learns_a_game_only_a_memory_solves() {
 /// rMAPPO's Gaussian actor learns the continuous game.
 #[test]
 fn rmappo_learns_the_continuous_game() {
-    let dir = tempfile::tempdir().unwrap();
-    let c = MappoConfig {
-        total_env_steps: 25_600,
-        ..config_for(
-            "test:mirror-game",
-            dir.path(),
-            "[recurrent]\nchunk_length = 8\n",
-        )
-    };
-    let make = || -> anyhow::Result<Box<dyn MultiAgentEnv>> { Ok(Box::new(MirrorGame::new())) };
-    let summary = train_mappo_on(&c, &make, &indicatif::ProgressBar::hidden()).unwrap();
-    let eval = summary.eval.expect("a final evaluation");
-    assert!(
-        eval.return_mean >= 0.9 * STEPS as f64,
-        "greedy return {} after {} env steps",
-        eval.return_mean,
-        summary.env_steps
-    );
-    assert_ratio_one(dir.path());
+    learns_the_continuous_game("[recurrent]\nchunk_length = 8\n");
 }
 
 /// Everything a run writes but its wall times and its directory: the metrics lines without

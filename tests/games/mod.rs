@@ -13,10 +13,16 @@ use madt_envs::{
 /// 1 a step, a uniform policy gets 1/9, and the agents must act differently on the same
 /// observation (the shared actor tells them apart by their one-hot ids) with a reward only
 /// for the joint action. Action 3 is never available. Episodes are truncated after 8 steps.
+///
+/// [`CueGame::recall`] is the game of memory: one cue an episode, shown (one-hot, with a flag
+/// saying it is shown) at the first step only. A recurrent policy can score 1 a step (8 an
+/// episode); one that sees only the current observation can do no better than guessing after
+/// the first step: `1 + 7 / 3 = 3.3` an episode.
 pub struct CueGame {
     spec: EnvSpec,
     episode: Episode,
     cue: usize,
+    recall: bool,
 }
 
 pub const STEPS: usize = 8;
@@ -61,32 +67,59 @@ impl Episode {
 
 impl CueGame {
     pub fn new() -> Self {
+        Self::with(false)
+    }
+
+    /// The game of memory (`test:recall-game`).
+    pub fn recall() -> Self {
+        Self::with(true)
+    }
+
+    fn with(recall: bool) -> Self {
+        let (id, dim) = if recall {
+            ("test:recall-game", 4)
+        } else {
+            ("test:cue-game", 3)
+        };
         Self {
             spec: EnvSpec {
-                id: "test:cue-game".into(),
-                obs_dims: vec![3, 3],
-                state_dim: 3,
+                id: id.into(),
+                obs_dims: vec![dim, dim],
+                state_dim: dim,
                 action_spaces: vec![ActionSpace::Discrete { n: 4 }; 2],
                 safety_kinds: vec!["miss".into()],
                 episode_limit: STEPS,
             },
             episode: Episode::new(),
             cue: 0,
+            recall,
         }
     }
 
     fn observe(&mut self, out: &mut StepBuffers) {
-        self.cue = self.episode.rng.below(3);
+        let shown = !self.recall || self.episode.t == 0;
+        if !self.recall {
+            self.cue = self.episode.rng.below(3);
+        }
         for a in 0..2 {
             let obs = out.obs_of_mut(a);
             obs.fill(0.0);
-            obs[self.cue] = 1.0;
+            if shown {
+                obs[self.cue] = 1.0;
+            }
+            if self.recall {
+                obs[3] = f32::from(u8::from(shown));
+            }
             let avail = out.avail_of_mut(a);
             avail.fill(1);
             avail[3] = 0;
         }
+        // The critic sees the cue throughout: the state is the team's, the memory the actor's.
         out.state.fill(0.0);
         out.state[self.cue] = 1.0;
+        if self.recall {
+            out.state[3] = f32::from(u8::from(shown));
+        }
         self.episode.stats.write(&mut out.info);
     }
 }
@@ -99,6 +132,9 @@ impl MultiAgentEnv for CueGame {
     fn reset(&mut self, seed: u64, out: &mut StepBuffers) -> madt_envs::Result<()> {
         out.check(&self.spec)?;
         self.episode.reset(seed, out);
+        if self.recall {
+            self.cue = self.episode.rng.below(3);
+        }
         self.observe(out);
         Ok(())
     }
@@ -178,80 +214,6 @@ impl MultiAgentEnv for MirrorGame {
         };
         let miss = (a[0] - self.cue).powi(2) + (a[1] + self.cue).powi(2);
         self.episode.step(1.0 - miss, miss, out);
-        self.observe(out);
-        Ok(())
-    }
-}
-
-/// A game of memory: a cue `c` in `0..3` is shown to both agents (one-hot, with a flag saying
-/// it is shown) at an episode's first step only; every step, the team gets 1 when agent 0
-/// plays `c` and agent 1 plays `c + 1 mod 3`. A recurrent policy can score 1 a step (8 an
-/// episode); one that sees only the current observation can do no better than guessing after
-/// the first step: `1 + 7 / 3 = 3.3` an episode. Action 3 is never available.
-pub struct RecallGame {
-    spec: EnvSpec,
-    episode: Episode,
-    cue: usize,
-}
-
-impl RecallGame {
-    pub fn new() -> Self {
-        Self {
-            spec: EnvSpec {
-                id: "test:recall-game".into(),
-                obs_dims: vec![4, 4],
-                state_dim: 4,
-                action_spaces: vec![ActionSpace::Discrete { n: 4 }; 2],
-                safety_kinds: vec!["miss".into()],
-                episode_limit: STEPS,
-            },
-            episode: Episode::new(),
-            cue: 0,
-        }
-    }
-
-    fn observe(&mut self, out: &mut StepBuffers) {
-        let shown = self.episode.t == 0;
-        for a in 0..2 {
-            let obs = out.obs_of_mut(a);
-            obs.fill(0.0);
-            if shown {
-                obs[self.cue] = 1.0;
-                obs[3] = 1.0;
-            }
-            let avail = out.avail_of_mut(a);
-            avail.fill(1);
-            avail[3] = 0;
-        }
-        // The critic sees the cue throughout: the state is the team's, the memory the actor's.
-        out.state.fill(0.0);
-        out.state[self.cue] = 1.0;
-        out.state[3] = f32::from(u8::from(shown));
-        self.episode.stats.write(&mut out.info);
-    }
-}
-
-impl MultiAgentEnv for RecallGame {
-    fn spec(&self) -> &EnvSpec {
-        &self.spec
-    }
-
-    fn reset(&mut self, seed: u64, out: &mut StepBuffers) -> madt_envs::Result<()> {
-        out.check(&self.spec)?;
-        self.episode.reset(seed, out);
-        self.cue = self.episode.rng.below(3);
-        self.observe(out);
-        Ok(())
-    }
-
-    fn step(&mut self, actions: Actions<'_>, out: &mut StepBuffers) -> madt_envs::Result<()> {
-        check_discrete_actions(&self.spec, actions, &out.avail)?;
-        let Actions::Discrete(a) = actions else {
-            unreachable!("checked above")
-        };
-        let hit = a[0] as usize == self.cue && a[1] as usize == (self.cue + 1) % 3;
-        self.episode
-            .step(f32::from(u8::from(hit)), f32::from(u8::from(!hit)), out);
         self.observe(out);
         Ok(())
     }
