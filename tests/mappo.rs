@@ -72,12 +72,13 @@ fn assert_ratio_one(run: &std::path::Path) {
 
 /// Trains MAPPO (or, with a `[recurrent]` section, rMAPPO) on the continuous game: its greedy
 /// return reaches 90 % of the optimum and PPO's ratio starts at 1. Returns the run directory.
-fn learns_the_continuous_game(recurrent: &str) -> tempfile::TempDir {
+fn learns_the_continuous_game(recurrent: &str, reward_scaling: bool) -> tempfile::TempDir {
     let dir = tempfile::tempdir().unwrap();
-    let c = MappoConfig {
+    let mut c = MappoConfig {
         total_env_steps: 25_600,
         ..config_for("test:mirror-game", dir.path(), recurrent)
     };
+    c.ppo.reward_scaling = reward_scaling;
     let make = || -> anyhow::Result<Box<dyn MultiAgentEnv>> { Ok(Box::new(MirrorGame::new())) };
     let summary = train_mappo_on(&c, &make, &indicatif::ProgressBar::hidden()).unwrap();
     let eval = summary.eval.expect("a final evaluation");
@@ -93,7 +94,7 @@ fn learns_the_continuous_game(recurrent: &str) -> tempfile::TempDir {
 
 #[test]
 fn mappo_learns_a_continuous_game_defined_here() {
-    let dir = learns_the_continuous_game("");
+    let dir = learns_the_continuous_game("", false);
     // The checkpoint's actor is a Gaussian one: not a categorical actor for `collect`.
     assert!(
         so2_madt::mappo::load_actor(&dir.path().join("checkpoint"), MirrorGame::new().spec())
@@ -144,7 +145,17 @@ fn rmappo_learns_a_game_only_a_memory_solves() {
 /// rMAPPO's Gaussian actor learns the continuous game.
 #[test]
 fn rmappo_learns_the_continuous_game() {
-    learns_the_continuous_game("[recurrent]\nchunk_length = 8\n");
+    learns_the_continuous_game("[recurrent]\nchunk_length = 8\n", false);
+}
+
+/// MAPPO learns the continuous game on scaled rewards too, and what it reports (the greedy
+/// return the helper checks against the game's optimum of 8) is the game's own return.
+#[test]
+fn mappo_learns_the_continuous_game_on_scaled_rewards() {
+    let scaled = learns_the_continuous_game("", true);
+    // The same seed without the scaling trains other weights: the setting is not ignored.
+    let plain = learns_the_continuous_game("", false);
+    assert_ne!(outcome(scaled.path()).1, outcome(plain.path()).1);
 }
 
 /// Everything a run writes but its wall times and its directory: the metrics lines without

@@ -88,6 +88,10 @@ pub struct PpoSection {
     /// Stop an update early once the approximate KL, measured on each minibatch before its
     /// step, exceeds this: that minibatch trains the critics but not the actor.
     pub target_kl: Option<f64>,
+    /// Train on rewards divided by the running standard deviation of the discounted return
+    /// (`madt_ppo::RewardScale`, Gymnasium's `NormalizeReward`, as CleanRL's PPO on MuJoCo),
+    /// clipped to +-10. Returns and costs are reported unscaled.
+    pub reward_scaling: bool,
 }
 
 impl Default for PpoSection {
@@ -106,6 +110,7 @@ impl Default for PpoSection {
             critic_lr: 5e-4,
             max_grad_norm: 10.0,
             target_kl: None,
+            reward_scaling: false,
         }
     }
 }

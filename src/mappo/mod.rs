@@ -23,7 +23,8 @@ use madt_envs::seed::derive_seed;
 use madt_envs::{ActionSpace, Actions, EnvSpec, VecEnv};
 use madt_model::{AdamWConfig, FlatAdamW};
 use madt_ppo::{
-    ActionMode, EntropyCoefficient, Rollout, RolloutDims, ValueNorm, constrained_advantages,
+    ActionMode, EntropyCoefficient, RewardScale, Rollout, RolloutDims, ValueNorm,
+    constrained_advantages,
 };
 use madt_safety::{LagrangeMultiplier, in_budget_units};
 use rand::SeedableRng;
@@ -206,6 +207,8 @@ pub(crate) struct Learner {
     critic_grads: Vec<Vec<f32>>,
     critic_out: Vec<f32>,
     norms: Vec<ValueNorm>,
+    /// The rewards' scale (`ppo.reward_scaling`), carried from rollout to rollout.
+    reward_scale: Option<RewardScale>,
 }
 
 impl Learner {
@@ -253,6 +256,11 @@ impl Learner {
             critic_tape: TrunkTape::default(),
             critic_out: Vec::new(),
             norms: vec![ValueNorm::default(); k + 1],
+            reward_scale: config
+                .ppo
+                .reward_scaling
+                .then(|| RewardScale::new(config.envs, config.ppo.gamma, 10.0))
+                .transpose()?,
             policy,
             critics,
         })

@@ -8,6 +8,7 @@ mod gae;
 pub mod gaussian;
 mod loss;
 mod policy;
+mod reward_scale;
 mod rollout;
 
 pub use entropy::EntropyCoefficient;
@@ -18,4 +19,5 @@ pub use loss::{
     clipped_value_loss_grad,
 };
 pub use policy::{Acted, ActionMode, Actor, Critic, Evaluated, PolicyBatch};
+pub use reward_scale::RewardScale;
 pub use rollout::{Rollout, RolloutDims, ValueNorm, constrained_advantages, lagrangian_advantages};

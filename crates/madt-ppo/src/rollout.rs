@@ -341,7 +341,8 @@ impl ValueNorm {
         (f64::from(x) * self.std() + self.mean) as f32
     }
 
-    fn std(&self) -> f64 {
+    /// The running standard deviation (at least 1e-4).
+    pub fn std(&self) -> f64 {
         self.var.max(1e-8).sqrt()
     }
 }

@@ -1,0 +1,112 @@
+//! Reward scaling: each env's rewards divided by the running standard deviation of its
+//! discounted return, as Gymnasium's `NormalizeReward` wrapper does (CleanRL's PPO on MuJoCo
+//! uses it), so that the critic's targets and the advantages have about unit scale whatever
+//! the task's reward scale. The learner trains on the scaled rewards; what a run reports is
+//! the environment's own.
+//!
+//! ```
+//! use madt_ppo::RewardScale;
+//! let mut scale = RewardScale::new(2, 0.99, 10.0)?;
+//! let mut rewards = [100.0f32, -50.0];
+//! scale.apply(&mut rewards, &[false, true]);
+//! assert!(rewards.iter().all(|r| r.abs() <= 10.0));
+//! # Ok::<(), madt_ppo::PpoError>(())
+//! ```
+
+use crate::{PpoError, Result, ValueNorm};
+
+/// The running discounted returns of a batch of envs and their variance.
+#[derive(Debug, Clone)]
+pub struct RewardScale {
+    gamma: f64,
+    clip: f32,
+    returns: Vec<f64>,
+    stats: ValueNorm,
+}
+
+impl RewardScale {
+    /// For `envs` envs, discount `gamma` in `[0, 1]`, scaled rewards clipped to `[-clip, clip]`
+    /// (`clip > 0`; CleanRL clips at 10).
+    pub fn new(envs: usize, gamma: f32, clip: f32) -> Result<Self> {
+        if !(0.0..=1.0).contains(&gamma) || clip.is_nan() || clip <= 0.0 {
+            return Err(PpoError::Input {
+                name: "RewardScale",
+                message: format!("gamma {gamma} must be in [0, 1] and clip {clip} above 0"),
+            });
+        }
+        Ok(Self {
+            gamma: f64::from(gamma),
+            clip,
+            returns: vec![0.0; envs],
+            stats: ValueNorm::default(),
+        })
+    }
+
+    /// Scales one step's rewards of every env in place: the discounted returns take the raw
+    /// rewards, their statistics take the returns, and each reward is divided by their
+    /// standard deviation. `ended[i]`: env `i`'s episode ended at this step (its return starts
+    /// again from 0 at the next). Rewards beyond the first `envs` are scaled without entering
+    /// any return.
+    pub fn apply(&mut self, rewards: &mut [f32], ended: &[bool]) {
+        for (ret, r) in self.returns.iter_mut().zip(rewards.iter()) {
+            *ret = *ret * self.gamma + f64::from(*r);
+        }
+        let returns: Vec<f32> = self.returns.iter().map(|r| *r as f32).collect();
+        self.stats.update(&returns);
+        let std = self.stats.std();
+        for r in rewards.iter_mut() {
+            *r = ((f64::from(*r) / std) as f32).clamp(-self.clip, self.clip);
+        }
+        for (ret, end) in self.returns.iter_mut().zip(ended) {
+            if *end {
+                *ret = 0.0;
+            }
+        }
+    }
+
+    /// The standard deviation the rewards are divided by now.
+    pub fn std(&self) -> f64 {
+        self.stats.std()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn rewards_are_divided_by_the_returns_std() {
+        // One env, constant reward 2, gamma 0.5: returns 2, 3, 3.5; each step's reward is
+        // divided by the std of the returns seen so far, and the return restarts after an end.
+        let mut s = RewardScale::new(1, 0.5, 100.0).unwrap();
+        let mut seen: Vec<f64> = Vec::new();
+        for (t, ret) in [2.0, 3.0, 3.5, 2.0].into_iter().enumerate() {
+            let mut r = [2.0f32];
+            s.apply(&mut r, &[t == 2]);
+            seen.push(ret);
+            // The statistics start from a prior of mean 0 and variance 1 at weight 1e-4
+            // (Gymnasium's `RunningMeanStd`): the variance of the returns and the prior.
+            let (w, n) = (1e-4, seen.len() as f64);
+            let mean = seen.iter().sum::<f64>() / (n + w);
+            let spread = seen.iter().map(|x| (x - mean).powi(2)).sum::<f64>();
+            let var = (w * (1.0 + mean * mean) + spread) / (n + w);
+            let expected = 2.0 / var.max(1e-8).sqrt();
+            assert!(
+                (f64::from(r[0]) - expected).abs() < 1e-5 * expected,
+                "step {t}: {} against {expected}",
+                r[0]
+            );
+        }
+    }
+
+    #[test]
+    fn scaled_rewards_are_clipped_and_bad_settings_refused() {
+        let mut s = RewardScale::new(1, 0.99, 5.0).unwrap();
+        let mut r = [1e6f32];
+        s.apply(&mut r, &[false]);
+        assert!(r[0] <= 5.0);
+        assert!(RewardScale::new(1, 1.5, 5.0).is_err());
+        assert!(RewardScale::new(1, 0.9, 0.0).is_err());
+        assert!(RewardScale::new(1, 0.9, f32::NAN).is_err());
+    }
+}
