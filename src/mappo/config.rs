@@ -89,8 +89,9 @@ pub struct PpoSection {
     /// step, exceeds this: that minibatch trains the critics but not the actor.
     pub target_kl: Option<f64>,
     /// Train on rewards divided by the running standard deviation of the discounted return
-    /// (`madt_ppo::RewardScale`, Gymnasium's `NormalizeReward`, as CleanRL's PPO on MuJoCo),
-    /// clipped to +-10. Returns and costs are reported unscaled.
+    /// (`madt_ppo::RewardScale`: Gymnasium's `NormalizeReward`, as CleanRL's PPO on MuJoCo
+    /// uses it, the return cut at terminations only), clipped to +-10. Returns and costs are
+    /// reported unscaled.
     pub reward_scaling: bool,
 }
 

@@ -88,7 +88,6 @@ pub(super) fn collect<E: MultiAgentEnv>(
     let mut next_state = vec![0f32; e * sd];
     let (mut values, mut next, mut clipped) = (Vec::new(), Vec::new(), Vec::new());
     let (mut discard, going_on) = (vec![Vec::new(); learner.critics.len()], vec![false; e]);
-    let mut ended_now = vec![false; e];
     for t in 0..d.steps {
         let base = t * e;
         for i in 0..e {
@@ -196,13 +195,13 @@ pub(super) fn collect<E: MultiAgentEnv>(
             if ended {
                 finished.add(&b.info, within(&b.info, constrained));
             }
-            ended_now[i] = ended;
             if let Some(m) = memory.as_deref_mut() {
                 m.starts[i] = ended;
             }
         }
         if let Some(scale) = learner.reward_scale.as_mut() {
-            scale.apply(&mut rollout.rewards[base..base + e], &ended_now);
+            let (rewards, terminated) = (&mut rollout.rewards, &rollout.terminated);
+            scale.apply(&mut rewards[base..base + e], &terminated[base..base + e]);
         }
         // The next state's values go on from the states after this step: the same episode,
         // to its final state when this step truncated it.

@@ -1,6 +1,7 @@
 //! Reward scaling: each env's rewards divided by the running standard deviation of its
 //! discounted return, as Gymnasium's `NormalizeReward` wrapper does (CleanRL's PPO on MuJoCo
-//! uses it), so that the critic's targets and the advantages have about unit scale whatever
+//! uses it; its return is cut where an episode terminates, not where it is truncated, so on a
+//! task that only truncates it runs on across episodes), so that the critic's targets and the advantages have about unit scale whatever
 //! the task's reward scale. The learner trains on the scaled rewards; what a run reports is
 //! the environment's own.
 //!
@@ -43,24 +44,20 @@ impl RewardScale {
     }
 
     /// Scales one step's rewards of every env in place: the discounted returns take the raw
-    /// rewards, their statistics take the returns, and each reward is divided by their
-    /// standard deviation. `ended[i]`: env `i`'s episode ended at this step (its return starts
-    /// again from 0 at the next). Rewards beyond the first `envs` are scaled without entering
-    /// any return.
-    pub fn apply(&mut self, rewards: &mut [f32], ended: &[bool]) {
-        for (ret, r) in self.returns.iter_mut().zip(rewards.iter()) {
-            *ret = *ret * self.gamma + f64::from(*r);
+    /// rewards (`G = G gamma (1 - terminated) + r`, Gymnasium's rule), their statistics take
+    /// the returns, and each reward is divided by their standard deviation. `terminated[i]`:
+    /// env `i`'s episode terminated at this step. Rewards beyond the first `envs` are scaled
+    /// without entering any return.
+    pub fn apply(&mut self, rewards: &mut [f32], terminated: &[bool]) {
+        for ((ret, r), end) in self.returns.iter_mut().zip(rewards.iter()).zip(terminated) {
+            let carried = if *end { 0.0 } else { self.gamma };
+            *ret = *ret * carried + f64::from(*r);
         }
         let returns: Vec<f32> = self.returns.iter().map(|r| *r as f32).collect();
         self.stats.update(&returns);
         let std = self.stats.std();
         for r in rewards.iter_mut() {
             *r = ((f64::from(*r) / std) as f32).clamp(-self.clip, self.clip);
-        }
-        for (ret, end) in self.returns.iter_mut().zip(ended) {
-            if *end {
-                *ret = 0.0;
-            }
         }
     }
 
@@ -76,13 +73,14 @@ mod tests {
 
     #[test]
     fn rewards_are_divided_by_the_returns_std() {
-        // One env, constant reward 2, gamma 0.5: returns 2, 3, 3.5; each step's reward is
-        // divided by the std of the returns seen so far, and the return restarts after an end.
+        // One env, constant reward 2, gamma 0.5: returns 2, 3, 3.5, then 2 at a terminating
+        // step (the carried return dropped before its reward), then 3; each step's reward is
+        // divided by the std of the returns seen so far.
         let mut s = RewardScale::new(1, 0.5, 100.0).unwrap();
         let mut seen: Vec<f64> = Vec::new();
-        for (t, ret) in [2.0, 3.0, 3.5, 2.0].into_iter().enumerate() {
+        for (t, ret) in [2.0, 3.0, 3.5, 2.0, 3.0].into_iter().enumerate() {
             let mut r = [2.0f32];
-            s.apply(&mut r, &[t == 2]);
+            s.apply(&mut r, &[t == 3]);
             seen.push(ret);
             // The statistics start from a prior of mean 0 and variance 1 at weight 1e-4
             // (Gymnasium's `RunningMeanStd`): the variance of the returns and the prior.
