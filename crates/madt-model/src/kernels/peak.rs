@@ -1,6 +1,6 @@
 //! The machine's fused multiply-add peak: the rate the kernels' GFLOP/s are measured against.
 //!
-//! Twelve independent FMA chains on the widest registers the dispatch picks ([`simd_tier`]):
+//! Twelve independent FMA chains on the widest registers gemm's kernels use ([`gemm_tier`]):
 //! more chains than an FMA unit's latency times the units per core (4-5 cycles x 2 units on
 //! current x86 cores), so the loop is bound by throughput, not by any chain's latency. The
 //! baseline tier has no FMA: its chains are a multiply and an add on SSE registers.
@@ -13,7 +13,7 @@
 
 use std::time::Instant;
 
-use super::simd::{SimdTier, simd_tier};
+use super::simd::{SimdTier, gemm_tier};
 
 /// Chains of the loop: enough for two FMA units of latency 5 or one of 12 (see the module).
 const CHAINS: usize = 12;
@@ -32,11 +32,13 @@ pub struct FmaPeak {
 }
 
 /// Runs `iterations` rounds of the chains on one thread, then on every thread of the current
-/// rayon pool at once ([`rayon::broadcast`]), and returns the rates.
+/// rayon pool at once ([`rayon::broadcast`]), and returns the rates. The chains run on the
+/// tier gemm's kernels run ([`gemm_tier`]): the matrix products are where the kernels' FLOPs
+/// are, whatever tier the element-wise kernels are capped at.
 pub fn fma_peak(iterations: u64) -> FmaPeak {
-    let tier = simd_tier();
+    let tier = gemm_tier();
     let flops =
-        |threads: usize| (threads as u64 * iterations * CHAINS as u64) as f64 * lane_flops(tier);
+        |threads: usize| threads as f64 * iterations as f64 * CHAINS as f64 * lane_flops(tier);
     let start = Instant::now();
     std::hint::black_box(chains(tier, iterations));
     let one = flops(1) / start.elapsed().as_secs_f64() / 1e9;
@@ -65,7 +67,8 @@ fn lane_flops(tier: SimdTier) -> f64 {
 fn chains(tier: SimdTier, iterations: u64) -> f32 {
     #[cfg(target_arch = "x86_64")]
     match tier {
-        // SAFETY: `simd_tier` never exceeds what the CPU has.
+        // SAFETY: the callers pass `gemm_tier` or a tier at most `simd_tier`'s, and neither
+        // exceeds what the CPU has.
         SimdTier::Avx512 => return unsafe { x86::avx512(iterations) },
         // SAFETY: as above.
         SimdTier::Avx2Fma => return unsafe { x86::avx2(iterations) },
@@ -132,6 +135,7 @@ mod x86 {
 
 #[cfg(test)]
 mod tests {
+    use super::super::simd::simd_tier;
     use super::*;
 
     #[test]
@@ -143,7 +147,7 @@ mod tests {
         let n = 1000;
         let lane = (0..n).fold(0f64, |x, _| x * b + c);
         for tier in [SimdTier::Baseline, SimdTier::Avx2Fma, SimdTier::Avx512] {
-            if tier > simd_tier() {
+            if tier > simd_tier().max(gemm_tier()) {
                 continue;
             }
             let lanes = lane_flops(tier) / 2.0;
