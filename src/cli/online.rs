@@ -25,9 +25,11 @@ pub const FINETUNE_2S3Z: &str = include_str!("../../configs/finetune-2s3z.toml")
 #[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum, Serialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Algo {
-    /// MAPPO (Yu et al., 2022).
+    /// MAPPO (Yu et al., 2022), MLP actor and critics (a config's `[recurrent]` and
+    /// `[lagrangian]` sections are left out).
     Mappo,
-    /// MAPPO-L: MAPPO with the PPO-Lagrangian cost term under the config's budgets.
+    /// MAPPO-L: MAPPO with the PPO-Lagrangian cost term under the config's budgets, MLP
+    /// networks (a `[recurrent]` section is left out).
     MappoL,
     /// rMAPPO: MAPPO with recurrent (GRU) actor and critics (the config's `[recurrent]`
     /// section, or its defaults); no cost term.
@@ -142,16 +144,22 @@ pub fn online_config(
     }
     let mut c: MappoConfig = crate::config::with_sets(table, sets, &name)?;
     match algo {
-        Algo::Mappo => c.lagrangian = None,
+        Algo::Mappo => {
+            c.lagrangian = None;
+            c.recurrent = None;
+        }
         Algo::Rmappo => {
             c.lagrangian = None;
             c.recurrent.get_or_insert_with(Default::default);
             c.validate()?;
         }
-        Algo::MappoL => anyhow::ensure!(
-            c.lagrangian.is_some(),
-            "--algo mappo-l needs a [lagrangian.budget] section (e.g. dangerous_area = 40.0)"
-        ),
+        Algo::MappoL => {
+            c.recurrent = None;
+            anyhow::ensure!(
+                c.lagrangian.is_some(),
+                "--algo mappo-l needs a [lagrangian.budget] section (e.g. dangerous_area = 40.0)"
+            );
+        }
         Algo::Finetune => anyhow::bail!(
             "fine-tuning starts from a pre-trained checkpoint: run `so2-madt finetune \
              --checkpoint DIR` (or `bench train --algo finetune --checkpoint DIR`)"
@@ -461,6 +469,14 @@ mod tests {
         .unwrap_err()
         .to_string();
         assert!(e.contains("recurrent.chunk_length"), "{e}");
+        // MAPPO and MAPPO-L run MLPs on rMAPPO's config.
+        let path =
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("configs/rmappo-2s3z.toml");
+        let budget = ["lagrangian.budget.dangerous_area=40.0".to_string()];
+        for (algo, sets) in [(Algo::Mappo, &[][..]), (Algo::MappoL, &budget[..])] {
+            let c = online_config(algo, None, Some(&path), sets).unwrap();
+            assert!(c.recurrent.is_none(), "{algo:?}");
+        }
     }
 
     #[test]
