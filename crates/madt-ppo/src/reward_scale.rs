@@ -22,6 +22,8 @@ pub struct RewardScale {
     gamma: f64,
     clip: f32,
     returns: Vec<f64>,
+    /// The returns as the statistics take them (kept to not allocate every step).
+    scratch: Vec<f32>,
     stats: ValueNorm,
 }
 
@@ -39,6 +41,7 @@ impl RewardScale {
             gamma: f64::from(gamma),
             clip,
             returns: vec![0.0; envs],
+            scratch: Vec::with_capacity(envs),
             stats: ValueNorm::default(),
         })
     }
@@ -53,8 +56,9 @@ impl RewardScale {
             let carried = if *end { 0.0 } else { self.gamma };
             *ret = *ret * carried + f64::from(*r);
         }
-        let returns: Vec<f32> = self.returns.iter().map(|r| *r as f32).collect();
-        self.stats.update(&returns);
+        self.scratch.clear();
+        self.scratch.extend(self.returns.iter().map(|r| *r as f32));
+        self.stats.update(&self.scratch);
         let std = self.stats.std();
         for r in rewards.iter_mut() {
             *r = ((f64::from(*r) / std) as f32).clamp(-self.clip, self.clip);
