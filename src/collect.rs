@@ -226,20 +226,26 @@ impl<E: MultiAgentEnv> BehaviourPolicy<E> for MappoBehaviour {
     }
 }
 
+/// A collection needs at least one episode and one env.
+fn check_counts(config: &CollectConfig) -> anyhow::Result<()> {
+    if config.episodes == 0 || config.envs == 0 {
+        bail!("--episodes and --envs must be at least 1");
+    }
+    Ok(())
+}
+
 /// Records a dataset; `progress(episodes_done, env_steps)` is called after each episode.
 pub fn collect(
     config: &CollectConfig,
     progress: impl FnMut(usize, usize),
 ) -> anyhow::Result<Manifest> {
-    if config.episodes == 0 || config.envs == 0 {
-        bail!("--episodes and --envs must be at least 1");
-    }
     if matches!(
         config.policy,
         PolicyName::Checkpoint(_) | PolicyName::Mappo(_)
     ) {
         return collect_on(config, &crate::env_factory::registry(&config.env), progress);
     }
+    check_counts(config)?;
     if !config.env.starts_with("smac:") {
         bail!(
             "the scripted policies are written for the SMAC-compatible simulator (`smac:<map>`); \
@@ -316,9 +322,7 @@ pub fn collect_on(
     make_env: EnvFactory<'_>,
     progress: impl FnMut(usize, usize),
 ) -> anyhow::Result<Manifest> {
-    if config.episodes == 0 || config.envs == 0 {
-        bail!("--episodes and --envs must be at least 1");
-    }
+    check_counts(config)?;
     let mut vec = crate::env_factory::vec_env(make_env, config.envs, config.seed)?;
     anyhow::ensure!(
         vec.spec().id == config.env,

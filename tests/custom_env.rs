@@ -199,4 +199,10 @@ fn the_dt_pipeline_runs_on_an_env_defined_here() {
         |_, _| {},
     );
     assert!(scripted.unwrap_err().to_string().contains("scripted"));
+    let none = CollectConfig {
+        episodes: 0,
+        ..collect(&checkpoint, "test:cue-game", "none")
+    };
+    let e = collect_on(&none, &make, |_, _| {}).unwrap_err().to_string();
+    assert!(e.contains("at least 1"), "{e}");
 }
