@@ -17,12 +17,25 @@ fn attention(c: &mut Criterion) {
         .sample_size(10)
         .measurement_time(Duration::from_secs(2))
         .warm_up_time(Duration::from_millis(300));
-    for (t, d) in [(16, 32), (60, 64), (120, 32), (256, 128), (512, 256)] {
+    // B64_T62_D32: a fine-tuning minibatch of `pretrain-2s3z` windows (K 5, 12 tokens a step).
+    for (batch, t, d) in [
+        (8, 16, 32),
+        (8, 60, 64),
+        (8, 120, 32),
+        (8, 256, 128),
+        (8, 512, 256),
+        (64, 62, 32),
+    ] {
         let heads = 2;
-        let qkv = Var::randn(0f32, 1.0, (8, t, 3 * d), &dev).expect("var");
-        group.throughput(Throughput::Elements((8 * t) as u64));
+        let qkv = Var::randn(0f32, 1.0, (batch, t, 3 * d), &dev).expect("var");
+        group.throughput(Throughput::Elements((batch * t) as u64));
+        let id = if batch == 8 {
+            format!("T{t}_D{d}")
+        } else {
+            format!("B{batch}_T{t}_D{d}")
+        };
         for (name, fused) in [("fused", true), ("plain", false)] {
-            group.bench_with_input(BenchmarkId::new(name, format!("T{t}_D{d}")), &t, |b, _| {
+            group.bench_with_input(BenchmarkId::new(name, &id), &t, |b, _| {
                 b.iter(|| {
                     let y = if fused {
                         kernels::causal_attention(qkv.as_tensor(), heads)
@@ -132,14 +145,25 @@ fn block(c: &mut Criterion) {
         .sample_size(10)
         .measurement_time(Duration::from_secs(2))
         .warm_up_time(Duration::from_millis(300));
-    for (t, d) in [(16, 32), (60, 64), (120, 32), (256, 128)] {
+    for (batch, t, d) in [
+        (8, 16, 32),
+        (8, 60, 64),
+        (8, 120, 32),
+        (8, 256, 128),
+        (64, 62, 32),
+    ] {
         let varmap = candle_nn::VarMap::new();
         let vb = candle_nn::VarBuilder::from_varmap(&varmap, DType::F32, &dev);
         let net = so2_madt::model::block(d, 2, 4, vb).expect("block");
-        let x = Var::randn(0f32, 1.0, (8, t, d), &dev).expect("var");
-        group.throughput(Throughput::Elements((8 * t) as u64));
+        let x = Var::randn(0f32, 1.0, (batch, t, d), &dev).expect("var");
+        group.throughput(Throughput::Elements((batch * t) as u64));
+        let id = if batch == 8 {
+            format!("T{t}_D{d}")
+        } else {
+            format!("B{batch}_T{t}_D{d}")
+        };
         for (name, k) in [("fused", Kernels::Fused), ("plain", Kernels::Plain)] {
-            group.bench_with_input(BenchmarkId::new(name, format!("T{t}_D{d}")), &t, |b, _| {
+            group.bench_with_input(BenchmarkId::new(name, &id), &t, |b, _| {
                 b.iter(|| {
                     let (y, _) = net.forward(x.as_tensor(), k, false).expect("forward");
                     y.sum_all().expect("sum").backward().expect("backward")

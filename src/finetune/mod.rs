@@ -31,7 +31,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, bail};
 use candle_core::{D, DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
-use madt_credit::{AgentOrder, JointLayout, alpha};
+use madt_credit::{AgentOrder, JointLayout, alpha_last_step};
 use madt_data::{Batch, EpisodeDims};
 use madt_envs::seed::{SplitMix64, derive_seed};
 use madt_envs::{Actions, MultiAgentEnv, StepBuffers};
@@ -879,6 +879,9 @@ pub(crate) fn finetune_until(
         let train_actor = iteration >= p.critic_warmup_iterations;
         let mut kl_sum = (0.0, 0usize);
         let mut first_ratio_error = None;
+        // The loss reads each window's last step only: the model computes that step's
+        // predictions alone (`forward_last_step`), `[B, 1, ...]`.
+        let step = |t: &Tensor| t.squeeze(1)?.contiguous();
         // The frozen pre-trained policy's log-probabilities at every sample's step, once per
         // iteration rather than once per epoch: `[M, N, A]`.
         let reference_lp = if train_actor {
@@ -887,11 +890,11 @@ pub(crate) fn finetune_until(
             for chunk in all.chunks(p.minibatch_size) {
                 let (batch, orders, _) = windows(&played, &samples, chunk, k, &dims);
                 let x = BatchTensors::new(&batch, &dims, budget.limits(), &orders, &device)?;
-                let out = reference.forward(&x.input(), Kernels::Fused, false)?;
+                let out = reference.forward_last_step(&x.input(), Kernels::Fused, false)?;
                 let last = |t: &Tensor| t.narrow(1, k - 1, 1)?.squeeze(1)?.contiguous();
                 let avail = last(x.avail.as_ref().expect("discrete"))?;
                 let ref_lp = candle_nn::ops::log_softmax(
-                    &masked_logits(&last(&out.action)?, &avail)?,
+                    &masked_logits(&step(&out.action)?, &avail)?,
                     D::Minus1,
                 )?;
                 lp.extend(ref_lp.flatten_all()?.to_vec1::<f32>()?);
@@ -938,12 +941,12 @@ pub(crate) fn finetune_until(
                 let (batch, orders, old_lp) = windows(&played, &samples, chunk, k, &dims);
                 let x = BatchTensors::new(&batch, &dims, budget.limits(), &orders, &device)?;
                 let input = x.input();
-                let out = model.forward(&input, Kernels::Fused, p.apm_weights)?;
+                let out = model.forward_last_step(&input, Kernels::Fused, p.apm_weights)?;
                 let b = chunk.len();
                 let last = |t: &Tensor| t.narrow(1, k - 1, 1)?.squeeze(1)?.contiguous();
                 let avail = last(x.avail.as_ref().expect("discrete"))?;
                 let lp_all = candle_nn::ops::log_softmax(
-                    &masked_logits(&last(&out.action)?, &avail)?,
+                    &masked_logits(&step(&out.action)?, &avail)?,
                     D::Minus1,
                 )?;
                 let actions = last(&x.actions)?;
@@ -968,8 +971,8 @@ pub(crate) fn finetune_until(
                         n_agents: n,
                         steps: k,
                     };
-                    let a = alpha(out.attention.as_ref().expect("asked for"), &layout)?;
-                    Some((last(&a)? * n as f64)?.detach())
+                    let a = alpha_last_step(out.attention.as_ref().expect("asked for"), &layout)?;
+                    Some((a * n as f64)?.detach())
                 } else {
                     None
                 };

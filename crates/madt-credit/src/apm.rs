@@ -74,6 +74,32 @@ pub fn alpha(attention: &Tensor, layout: &JointLayout) -> Result<Tensor, ApmErro
     Ok(raw.broadcast_div(&total)?)
 }
 
+/// `alpha [B, N]` of the window's last step alone, from the last layer's attention of the
+/// last `q` tokens' queries `[B, heads, q, L]` (`q >= 1`: the value query after the window is
+/// the last token), as a model that computes only its last tokens gives it: the last step of
+/// [`alpha`] on the full attention.
+pub fn alpha_last_step(attention: &Tensor, layout: &JointLayout) -> Result<Tensor, ApmError> {
+    let (_b, _h, q, l) = attention.dims4()?;
+    if l != layout.tokens() || q == 0 || q > l || layout.steps == 0 {
+        return Err(ApmError::Input {
+            name: "attention",
+            message: format!(
+                "{:?} does not fit the last queries over {} tokens",
+                attention.dims(),
+                layout.tokens()
+            ),
+        });
+    }
+    let query = attention.narrow(2, q - 1, 1)?.squeeze(2)?.mean(1)?; // [B, L]
+    let last = layout.steps - 1;
+    let keys: Vec<Tensor> = (0..layout.n_agents)
+        .map(|a| query.narrow(1, layout.action(last, a), 1))
+        .collect::<Result<_, _>>()?;
+    let raw = Tensor::cat(&keys, 1)?; // [B, N]
+    let total = (raw.sum_keepdim(D::Minus1)? + 1e-12)?;
+    Ok(raw.broadcast_div(&total)?)
+}
+
 /// `A = alpha * (Q - V)` with `V [B, K]` broadcast over agents (eq. 2).
 pub fn advantage(alpha: &Tensor, q: &Tensor, v: &Tensor) -> Result<Tensor, ApmError> {
     if alpha.dims() != q.dims() || v.dims() != &alpha.dims()[..2] {

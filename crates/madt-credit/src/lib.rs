@@ -5,6 +5,9 @@ mod apm;
 mod error;
 mod order;
 
-pub use apm::{ContributionTracker, JointLayout, advantage, alpha, contributions, loss_weights};
+pub use apm::{
+    ContributionTracker, JointLayout, advantage, alpha, alpha_last_step, contributions,
+    loss_weights,
+};
 pub use error::{ApmError, CreditError, Result};
 pub use order::AgentOrder;

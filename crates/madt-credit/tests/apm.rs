@@ -3,7 +3,8 @@
 
 use candle_core::{Device, Tensor};
 use madt_credit::{
-    ContributionTracker, JointLayout, advantage, alpha, contributions, loss_weights,
+    ContributionTracker, JointLayout, advantage, alpha, alpha_last_step, contributions,
+    loss_weights,
 };
 
 fn attention_with(rows: &[(usize, usize, f32)], layout: &JointLayout) -> Tensor {
@@ -64,6 +65,65 @@ fn hand_computed_example() {
     );
     assert!((w[1] - 1.0).abs() < 1e-6);
     assert!(loss_weights(&adv, 0.0, 2.0).is_err());
+}
+
+#[test]
+fn the_last_step_from_the_last_queries_is_alphas_last_step() {
+    // K = 2 steps, N = 2 agents: [R, S, o1, a1, o2, a2] x 2, R', S' (14 tokens).
+    let layout = JointLayout {
+        cond_tokens: 2,
+        n_agents: 2,
+        steps: 2,
+    };
+    let l = layout.tokens();
+    // Two heads, every query row a distinct causal distribution.
+    let mut a = vec![0f32; 2 * l * l];
+    for h in 0..2 {
+        for q in 0..l {
+            let row: Vec<f32> = (0..=q)
+                .map(|k| 1.0 + ((h + 3 * q + 7 * k) % 5) as f32)
+                .collect();
+            let total: f32 = row.iter().sum();
+            for (k, v) in row.iter().enumerate() {
+                a[(h * l + q) * l + k] = v / total;
+            }
+        }
+    }
+    let attn = Tensor::from_vec(a, (1, 2, l, l), &Device::Cpu).unwrap();
+    let full = alpha(&attn, &layout)
+        .unwrap()
+        .narrow(1, 1, 1)
+        .unwrap()
+        .squeeze(1)
+        .unwrap();
+    for queries in [1, 8, l] {
+        let tail = attn.narrow(2, l - queries, queries).unwrap();
+        let last = alpha_last_step(&tail, &layout).unwrap();
+        let gap = (&last - &full).unwrap().abs().unwrap().max_all().unwrap();
+        assert!(gap.to_scalar::<f32>().unwrap() < 1e-7, "{queries} queries");
+    }
+    // The first agent's action of the last step (position 9) against the second's (11),
+    // from the last token (13): head 0 weights 1 + (39 + 63) % 5 = 3 and 1 + (39 + 77) % 5
+    // = 2, head 1 weights 4 and 3, over the same totals within each head.
+    let last = alpha_last_step(&attn, &layout)
+        .unwrap()
+        .to_vec2::<f32>()
+        .unwrap();
+    let (t0, t1): (f32, f32) = (
+        (0..14).map(|k| 1.0 + ((39 + 7 * k) % 5) as f32).sum(),
+        (0..14).map(|k| 1.0 + ((1 + 39 + 7 * k) % 5) as f32).sum(),
+    );
+    let (m0, m1) = ((3.0 / t0 + 4.0 / t1) / 2.0, (2.0 / t0 + 3.0 / t1) / 2.0);
+    let expected = [m0 / (m0 + m1), m1 / (m0 + m1)];
+    assert!(
+        (last[0][0] - expected[0]).abs() < 1e-6 && (last[0][1] - expected[1]).abs() < 1e-6,
+        "{last:?} vs {expected:?}"
+    );
+    let wrong = attn.narrow(3, 0, l - 1).unwrap();
+    assert!(
+        alpha_last_step(&wrong, &layout).is_err(),
+        "keys of another layout"
+    );
 }
 
 #[test]

@@ -202,6 +202,35 @@ impl DecisionTransformer {
         kernels: Kernels,
         want_attention: bool,
     ) -> Result<DtOutput> {
+        self.forward_steps(x, kernels, want_attention, false)
+    }
+
+    /// [`forward`](Self::forward)'s predictions for the window's last step only (and the
+    /// value of the step after it), as online fine-tuning's loss reads them: the last block
+    /// computes that step's tokens and the next step's conditioning tokens alone, every
+    /// token of the window still attended to. The same values as the last step of
+    /// `forward`, for about two thirds of its work on the `pretrain-2s3z` shapes.
+    ///
+    /// # Shapes
+    /// [`DtOutput`] with `K = 1`: `action` `[B, 1, N, n]`, `value` `[B, 2]` (the last step's
+    /// and the next), and so on; `attention` `[B', heads, q, L]`, the last `q` tokens'
+    /// queries (`q` = one step's tokens and the conditioning tokens) over all `L` tokens.
+    pub fn forward_last_step(
+        &self,
+        x: &DtInput<'_>,
+        kernels: Kernels,
+        want_attention: bool,
+    ) -> Result<DtOutput> {
+        self.forward_steps(x, kernels, want_attention, true)
+    }
+
+    fn forward_steps(
+        &self,
+        x: &DtInput<'_>,
+        kernels: Kernels,
+        want_attention: bool,
+        last_only: bool,
+    ) -> Result<DtOutput> {
         let (b, k, n, o) = x.obs.dims4()?;
         let t = &self.task;
         let s = t.n_safety;
@@ -283,7 +312,17 @@ impl DecisionTransformer {
             }
         };
         let seqs = self.embed_ln.forward(&seqs.contiguous()?, kernels)?;
-        let (h, attention) = self.transformer.forward(&seqs, kernels, want_attention)?;
+        // The steps whose predictions come out.
+        let (k, h, attention) = if last_only {
+            let queries = per_step + c;
+            let (h, attention) =
+                self.transformer
+                    .forward_last(&seqs, kernels, want_attention, queries)?;
+            (1, h, attention)
+        } else {
+            let (h, attention) = self.transformer.forward(&seqs, kernels, want_attention)?;
+            (k, h, attention)
+        };
 
         // Token outputs back to [B, K, N, 2, d] (observation, action) and the value tokens.
         let (agents_out, value_tokens) = match self.config.agent_mode {

@@ -57,26 +57,46 @@ impl Block {
         k: Kernels,
         want_probs: bool,
     ) -> Result<(Tensor, Option<Tensor>)> {
+        self.forward_last(x, k, want_probs, x.dim(1)?)
+    }
+
+    /// [`forward`](Self::forward)'s outputs for the last `queries` tokens only: with the
+    /// fused kernels the attention's queries, the projection and the MLP run on those rows
+    /// alone (every token still gives its key and value).
+    ///
+    /// # Shapes
+    /// - `x`: `[batch, tokens, d]`
+    /// - output: `[batch, queries, d]`, and with `want_probs` the attention probabilities of
+    ///   those queries `[batch, heads, queries, tokens]` (no gradient)
+    pub fn forward_last(
+        &self,
+        x: &Tensor,
+        k: Kernels,
+        want_probs: bool,
+        queries: usize,
+    ) -> Result<(Tensor, Option<Tensor>)> {
+        let t = x.dim(1)?;
         // The APM reads the attention probabilities; they carry no gradient, so they are
         // recomputed from this block's input rather than kept inside the fused op.
         let probs = if want_probs {
             let qkv = forward_linear(&self.qkv, &self.ln1.forward(&x.detach(), k)?, k)?;
-            Some(kernels::attention_probs(&qkv, self.n_heads)?)
+            Some(kernels::attention_probs_last(&qkv, self.n_heads, queries)?)
         } else {
             None
         };
         let y = match k {
             Kernels::Fused => {
                 let (w, eps) = self.weights()?;
-                kernels::transformer_block(x, &w, self.n_heads, eps)?
+                kernels::transformer_block_last(x, &w, self.n_heads, eps, queries)?
             }
+            // The reference: the whole block, then its last rows.
             Kernels::Plain => {
                 let qkv = forward_linear(&self.qkv, &self.ln1.forward(x, k)?, k)?;
                 let attended = reference::causal_attention(&qkv, self.n_heads)?;
                 let x = (x + forward_linear(&self.proj, &attended, k)?)?;
                 let hidden = forward_linear(&self.fc1, &self.ln2.forward(&x, k)?, k)?;
                 let hidden = reference::gelu(&hidden)?;
-                (&x + forward_linear(&self.fc2, &hidden, k)?)?
+                (&x + forward_linear(&self.fc2, &hidden, k)?)?.narrow(1, t - queries, queries)?
             }
         };
         Ok((y, probs))
@@ -145,13 +165,39 @@ impl Transformer {
         k: Kernels,
         want_probs: bool,
     ) -> Result<(Tensor, Option<Tensor>)> {
+        self.forward_last(x, k, want_probs, x.dim(1)?)
+    }
+
+    /// [`forward`](Self::forward)'s outputs for the last `queries` tokens only: the last
+    /// block computes just those rows (see [`Block::forward_last`]), the others every token,
+    /// whose keys and values the last one reads.
+    ///
+    /// # Shapes
+    /// - `x`: `[batch, tokens, d]` token embeddings
+    /// - output: `[batch, queries, d]`, and with `want_probs` the last layer's attention
+    ///   probabilities of those queries `[batch, heads, queries, tokens]`
+    pub fn forward_last(
+        &self,
+        x: &Tensor,
+        k: Kernels,
+        want_probs: bool,
+        queries: usize,
+    ) -> Result<(Tensor, Option<Tensor>)> {
+        let t = x.dim(1)?;
+        if queries == 0 || queries > t {
+            candle_core::bail!("transformer: {queries} queries among {t} tokens");
+        }
         let mut h = x.clone();
         let mut probs = None;
         let last = self.blocks.len().saturating_sub(1);
         for (i, b) in self.blocks.iter().enumerate() {
-            let (next, p) = b.forward(&h, k, want_probs && i == last)?;
+            let q = if i == last { queries } else { t };
+            let (next, p) = b.forward_last(&h, k, want_probs && i == last, q)?;
             h = next;
             probs = p.or(probs);
+        }
+        if self.blocks.is_empty() {
+            h = h.narrow(1, t - queries, queries)?;
         }
         Ok((self.ln_f.forward(&h, k)?, probs))
     }

@@ -369,3 +369,93 @@ fn timesteps_past_the_table_share_its_last_row() {
     let diff = (last - past).unwrap().abs().unwrap().max_all().unwrap();
     assert_eq!(diff.to_scalar::<f32>().unwrap(), 0.0);
 }
+
+/// `max |a - b|` over `max |b|` (at least 1e-3, so that tiny outputs are not judged by
+/// their rounding alone).
+fn relative_gap(a: &Tensor, b: &Tensor) -> f32 {
+    let scale = b
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap();
+    let gap = (a - b).unwrap().abs().unwrap().max_all().unwrap();
+    gap.to_scalar::<f32>().unwrap() / scale.max(1e-3)
+}
+
+#[test]
+fn the_last_step_forward_is_the_last_step_of_the_forward() {
+    let cases = [
+        (AgentMode::Joint, true, ActionKind::Discrete { n: A }),
+        (AgentMode::Joint, false, ActionKind::Discrete { n: A }),
+        (AgentMode::Independent, true, ActionKind::Discrete { n: A }),
+        (AgentMode::Joint, true, ActionKind::Continuous { dim: 2 }),
+    ];
+    for kernels in [Kernels::Fused, Kernels::Plain] {
+        for (mode, stg, action) in cases {
+            let what = format!("{kernels:?} {mode:?} stg {stg} {action:?}");
+            let continuous = matches!(action, ActionKind::Continuous { .. });
+            let (model, varmap) = build(&config(mode, stg), &task(action));
+            let x = Inputs::new(continuous);
+            let full = model.forward(&x.view(), kernels, true).unwrap();
+            let last = model.forward_last_step(&x.view(), kernels, true).unwrap();
+            let step = |t: &Tensor| t.narrow(1, K - 1, 1).unwrap();
+            let pairs = [
+                ("action", step(&full.action), last.action.clone()),
+                ("q", step(&full.q), last.q.clone()),
+                (
+                    "value",
+                    full.value.narrow(1, K - 1, 2).unwrap(),
+                    last.value.clone(),
+                ),
+                ("cost", step(&full.cost), last.cost.clone()),
+            ];
+            for (name, f, l) in &pairs {
+                assert_eq!(f.dims(), l.dims(), "{what}: {name}");
+                let gap = relative_gap(l, f);
+                assert!(gap < 1e-5, "{what}: {name} differs by {gap}");
+            }
+            if let (Some(f), Some(l)) = (&full.action_cost, &last.action_cost) {
+                assert!(relative_gap(l, &step(f)) < 1e-5, "{what}: action_cost");
+            }
+            if let (Some(f), Some(l)) = (&full.log_std, &last.log_std) {
+                assert!(relative_gap(l, &step(f)) < 1e-5, "{what}: log_std");
+            }
+            // The attention of the last queries: the full one's last rows.
+            let (fa, la) = (full.attention.unwrap(), last.attention.unwrap());
+            let (tokens, queries) = (fa.dim(2).unwrap(), la.dim(2).unwrap());
+            assert_eq!(la.dim(3).unwrap(), tokens, "{what}: every key");
+            let rows = fa.narrow(2, tokens - queries, queries).unwrap();
+            assert!(relative_gap(&la, &rows) < 1e-5, "{what}: attention");
+            // And the same gradients for a loss on the last step.
+            let r = Tensor::randn(0f32, 1.0, last.action.shape(), &Device::Cpu).unwrap();
+            let rv = Tensor::randn(0f32, 1.0, last.value.shape(), &Device::Cpu).unwrap();
+            let loss = |action: &Tensor, value: &Tensor| {
+                let a = (action * &r).unwrap().sum_all().unwrap();
+                let v = (value * &rv).unwrap().sum_all().unwrap();
+                (a + v).unwrap().backward().unwrap()
+            };
+            let gf = loss(
+                &step(&full.action),
+                &full.value.narrow(1, K - 1, 2).unwrap(),
+            );
+            let gl = loss(&last.action, &last.value);
+            let data = varmap.data().lock().unwrap();
+            for (name, var) in data.iter() {
+                match (gf.get(var.as_tensor()), gl.get(var.as_tensor())) {
+                    (Some(f), Some(l)) => {
+                        let gap = relative_gap(l, f);
+                        assert!(gap < 1e-4, "{what}: `{name}`'s gradient differs by {gap}");
+                    }
+                    (None, None) => {}
+                    (f, l) => panic!(
+                        "{what}: `{name}` has a gradient in one forward only ({} / {})",
+                        f.is_some(),
+                        l.is_some()
+                    ),
+                }
+            }
+        }
+    }
+}

@@ -447,6 +447,24 @@ fn fused_block(v: &[Tensor], heads: usize) -> Tensor {
     kernels::transformer_block(&v[0], &block_weights(v), heads, 1e-5).unwrap()
 }
 
+fn fused_block_last(v: &[Tensor], heads: usize, queries: usize) -> Tensor {
+    kernels::transformer_block_last(&v[0], &block_weights(v), heads, 1e-5, queries).unwrap()
+}
+
+/// The last `queries` tokens of `[b, t, d]`.
+fn last_tokens(x: &Tensor, queries: usize) -> Tensor {
+    let t = x.dim(1).unwrap();
+    x.narrow(1, t - queries, queries).unwrap()
+}
+
+/// An upstream gradient of the last tokens `[b, q, d]` as one of every token `[b, t, d]`
+/// (zero before them): the whole op's backward in magnitudes then is the tail's.
+fn padded_to(r: &Tensor, t: usize) -> Tensor {
+    let (b, q, d) = r.dims3().unwrap();
+    let zeros = Tensor::zeros((b, t - q, d), r.dtype(), r.device()).unwrap();
+    Tensor::cat(&[&zeros, r], 1).unwrap()
+}
+
 /// The tolerance of a block of width `d = heads dh` and MLP width `h` over `b x t` tokens.
 /// Forward: the layer norms' mean and variance (2d each), the QKV, projection and fc1 products
 /// (d each), the scores (dh), the softmax's sum and the weighted values (t each), fc2 (h), and
@@ -720,6 +738,33 @@ proptest! {
         )?;
     }
 
+    // The last `q` tokens only: the same values and gradients as the whole block's last rows.
+    #[test]
+    fn block_last_matches_the_composition(b in 1usize..3, t in 1usize..20, tail in 0usize..20, heads in 1usize..3, dh in 1usize..9, h in 1usize..40, seed in any::<u64>()) {
+        prop_assume!(heads * dh >= 3);
+        let q = 1 + tail % t;
+        check_against_reference(
+            &block_vars(b, t, heads * dh, h, seed),
+            &|v| fused_block_last(v, heads, q),
+            &|v| last_tokens(&reference_block(v, heads), q),
+            block_tolerance(b, t, heads, dh, h),
+            &|v, r| block_magnitudes(v, &padded_to(r, t), heads),
+        )?;
+    }
+
+    #[test]
+    fn attention_last_matches_the_composition(b in 1usize..4, t in 1usize..70, tail in 0usize..70, heads in 1usize..4, dh in 1usize..17, seed in any::<u64>()) {
+        let q = 1 + tail % t;
+        let qkv = var_seeded(&[b, t, 3 * heads * dh], 1.0, seed);
+        check_against_reference(
+            &[qkv],
+            &|x| kernels::causal_attention_last(&x[0], heads, q).unwrap(),
+            &|x| last_tokens(&reference::causal_attention(&x[0], heads).unwrap(), q),
+            Tolerance { n: 2 * dh + 5 * t + 4 },
+            &|v, r| vec![attention_magnitude(v[0].as_tensor(), &abs(v[0].as_tensor()), heads, &padded_to(&abs(r), t))],
+        )?;
+    }
+
     #[test]
     fn attention_matches_the_composition(b in 1usize..4, t in 1usize..70, heads in 1usize..4, dh in 1usize..17, seed in any::<u64>()) {
         let qkv = var_seeded(&[b, t, 3 * heads * dh], 1.0, seed);
@@ -819,6 +864,10 @@ fn kernels_match_finite_differences() {
         &|v| kernels::linear(&v[0], &v[1], &v[2]).unwrap(),
     );
     check_finite_differences(&block_vars(2, 7, 8, 12, 3), &|v| fused_block(v, 2));
+    check_finite_differences(&block_vars(2, 7, 8, 12, 4), &|v| fused_block_last(v, 2, 3));
+    check_finite_differences(&[var(&[2, 9, 3 * 2 * 4], 1.0)], &|x| {
+        kernels::causal_attention_last(&x[0], 2, 4).unwrap()
+    });
     check_mlp_finite_differences(600, &[7, 16, 9, 3]);
 }
 
@@ -836,6 +885,19 @@ fn attention_probs_are_causal_distributions() {
         assert!((r.iter().sum::<f32>() - 1.0).abs() < 1e-5);
         assert!(r[i + 1..].iter().all(|&x| x == 0.0));
     }
+    // The last queries' rows are the same numbers (the same arithmetic per row).
+    let all = kernels::attention_probs(&qkv, 2).unwrap();
+    let last = kernels::attention_probs_last(&qkv, 2, 4).unwrap();
+    assert_eq!(last.dims(), &[2, 2, 4, 6]);
+    let diff = (all.narrow(2, 2, 4).unwrap() - last)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap();
+    assert!(diff <= 1e-6, "{diff}");
 }
 
 #[test]
@@ -855,6 +917,16 @@ fn bad_inputs_are_errors() {
     assert!(kernels::layer_norm(&x, &w, &w, 1e-5).is_err());
     let empty = Tensor::zeros((2, 0, 12), DType::F32, &dev).unwrap();
     assert!(kernels::causal_attention(&empty, 2).is_err());
+    for queries in [0, 6] {
+        assert!(
+            kernels::causal_attention_last(&x, 2, queries).is_err(),
+            "{queries} of 5"
+        );
+        assert!(
+            kernels::attention_probs_last(&x, 2, queries).is_err(),
+            "{queries} of 5"
+        );
+    }
     let none = Tensor::zeros((3, 0), DType::F32, &dev).unwrap();
     let w0 = Tensor::zeros(0, DType::F32, &dev).unwrap();
     assert!(kernels::layer_norm(&none, &w0, &w0, 1e-5).is_err());
@@ -876,6 +948,13 @@ fn bad_inputs_are_errors() {
         kernels::transformer_block(&v[0], &w, 2, 1e-5).is_err(),
         "fc2's bias of the weight's shape"
     );
+    let fine = block_weights(&v);
+    for queries in [0, 4] {
+        assert!(
+            kernels::transformer_block_last(&v[0], &fine, 2, 1e-5, queries).is_err(),
+            "{queries} queries of 3 tokens"
+        );
+    }
     assert!(
         kernels::transformer_block(
             &v[0],

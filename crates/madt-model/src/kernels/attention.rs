@@ -1,5 +1,9 @@
 //! Causal multi-head self-attention on a packed `[q | k | v]` projection, forward and
 //! backward, with no transposes or copies outside the kernel.
+//!
+//! The queries may be the last `q` tokens of each sequence only (every token still serves as
+//! a key and a value): the last block of a model whose loss reads only its last tokens
+//! computes just those rows.
 
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor, bail};
 use rayon::prelude::*;
@@ -15,6 +19,8 @@ pub(crate) struct Dims {
     pub(super) d: usize,
     pub(super) h: usize,
     dh: usize,
+    /// Query rows: the last `q` of the `t` tokens (`q = t`: every token).
+    pub(super) q: usize,
     /// `t` rounded up to whole vectors: the row length of the per-head scratch, so that every
     /// loop over key positions runs in whole vectors (a scalar tail per query row would cost
     /// as much as the vector body for short rows).
@@ -24,7 +30,9 @@ pub(crate) struct Dims {
 /// Floats per vector register the padding rounds to (AVX2).
 const PAD: usize = 8;
 
-fn dims(l: &Layout, n_heads: usize, op: &str) -> Result<Dims> {
+/// The sizes of `qkv` with `l`'s layout, the last `queries` tokens as queries (all with
+/// `None`).
+fn dims(l: &Layout, n_heads: usize, queries: Option<usize>, op: &str) -> Result<Dims> {
     let &[b, t, d3] = l.dims() else {
         bail!(
             "{op}: qkv must be [batch, tokens, 3 * d_model], got {:?}",
@@ -38,7 +46,11 @@ fn dims(l: &Layout, n_heads: usize, op: &str) -> Result<Dims> {
     if t == 0 || d == 0 {
         bail!("{op}: qkv {:?} has no tokens or no features", l.dims());
     }
-    Ok(Dims::new(b, t, d, n_heads))
+    let q = queries.unwrap_or(t);
+    if q == 0 || q > t {
+        bail!("{op}: {q} queries among {t} tokens");
+    }
+    Ok(Dims::new(b, t, d, n_heads).with_queries(q))
 }
 
 impl Dims {
@@ -50,18 +62,30 @@ impl Dims {
             d,
             h,
             dh: d / h,
+            q: t,
             tp: t.next_multiple_of(PAD),
         }
+    }
+
+    /// The same sizes with only the last `q` tokens as queries (`1 <= q <= t`, checked by
+    /// callers).
+    pub(crate) fn with_queries(self, q: usize) -> Self {
+        Self { q, ..self }
+    }
+
+    /// The first query's position.
+    fn first_query(self) -> usize {
+        self.t - self.q
     }
 }
 
 /// Per-(batch, head) scratch: the causal probabilities `P` and the backward's score
-/// gradients `dS`, `[T, Tp]` each.
+/// gradients `dS`, `[Q, Tp]` each (`Q` query rows).
 ///
 /// The products are GEMMs on strided views of `qkv`, `dy` and these buffers: `S = Q K^T` and
 /// `dP = dY V^T` over every key (a GEMM does the full square faster than a loop does the
 /// causal half), `P V`, `dS K`, `dS^T Q` and `P^T dY` over the first `T` columns. The
-/// row-wise softmax and score gradients of query row `i` run over its first
+/// row-wise softmax and score gradients of the query at position `i` run over its first
 /// `round_up(i + 1, 8)` columns, in whole vectors; columns past `i` end up exactly 0, so the
 /// GEMMs that read them add nothing from above the diagonal.
 struct Head {
@@ -72,8 +96,8 @@ struct Head {
 impl Head {
     fn new(dm: Dims) -> Self {
         Self {
-            p: vec![0.0; dm.t * dm.tp],
-            ds: vec![0.0; dm.t * dm.tp],
+            p: vec![0.0; dm.q * dm.tp],
+            ds: vec![0.0; dm.q * dm.tp],
         }
     }
 }
@@ -84,20 +108,23 @@ fn span(i: usize) -> usize {
     (i + 1).next_multiple_of(PAD)
 }
 
-/// Head `h`'s queries, keys and values in one batch row of `qkv [T, 3d]`: `[T, dh]` views.
+/// Head `h`'s queries (`[Q, dh]`, the last `Q` tokens), keys and values (`[T, dh]`) in one
+/// batch row of `qkv [T, 3d]`.
 fn qkv_views(qkv: &[f32], h: usize, dm: Dims) -> [View<'_>; 3] {
     let (t, d, dh) = (dm.t, dm.d, dm.dh);
-    [0, d, 2 * d].map(|at| View::strided(qkv, at + h * dh, t, dh, 3 * d))
+    let q = View::strided(qkv, dm.first_query() * 3 * d + h * dh, dm.q, dh, 3 * d);
+    let [k, v] = [d, 2 * d].map(|at| View::strided(qkv, at + h * dh, t, dh, 3 * d));
+    [q, k, v]
 }
 
-/// `p [T, Tp]` = the causal softmax probabilities of head `h` of one batch row.
+/// `p [Q, Tp]` = the causal softmax probabilities of head `h` of one batch row.
 #[inline(always)]
 fn probabilities(p: &mut [f32], qkv: &[f32], h: usize, dm: Dims) {
     let tp = dm.tp;
     let [q, k, _] = qkv_views(qkv, h, dm);
     gemm_strided(p, tp, q, k.t(), false, false);
     let scale = 1.0 / (dm.dh as f32).sqrt();
-    for (i, row) in p.chunks_exact_mut(tp).enumerate() {
+    for (row, i) in p.chunks_exact_mut(tp).zip(dm.first_query()..) {
         let (s, rest) = row.split_at_mut(span(i));
         s[i + 1..].fill(f32::NEG_INFINITY);
         let m = max(s);
@@ -110,27 +137,27 @@ fn probabilities(p: &mut [f32], qkv: &[f32], h: usize, dm: Dims) {
 }
 
 multiversion! {
-    /// One batch row of the forward: `y [T, d]` from `qkv [T, 3d]`; the probabilities of
-    /// every head go to `saved [H, T, Tp]` when given (for the backward), else to scratch.
+    /// One batch row of the forward: `y [Q, d]` from `qkv [T, 3d]`; the probabilities of
+    /// every head go to `saved [H, Q, Tp]` when given (for the backward), else to scratch.
     fn attend(head: &mut Head, y: &mut [f32], qkv: &[f32], saved: Option<&mut [f32]>, dm: Dims) {
-        let (t, tp, d, dh) = (dm.t, dm.tp, dm.d, dm.dh);
+        let (t, q, tp, d, dh) = (dm.t, dm.q, dm.tp, dm.d, dm.dh);
         let mut saved = saved;
         for h in 0..dm.h {
             let p = match saved.as_deref_mut() {
-                Some(all) => &mut all[h * t * tp..(h + 1) * t * tp],
+                Some(all) => &mut all[h * q * tp..(h + 1) * q * tp],
                 None => &mut head.p[..],
             };
             probabilities(p, qkv, h, dm);
             let [_, _, v] = qkv_views(qkv, h, dm);
-            let p = View::strided(p, 0, t, t, tp);
+            let p = View::strided(p, 0, q, t, tp);
             gemm_strided(&mut y[h * dh..], d, p, v, false, false);
         }
     }
 }
 
 multiversion! {
-    /// One batch row of the backward: `dqkv [T, 3d]` from `qkv [T, 3d]` and `dy [T, d]`,
-    /// with the forward's probabilities `saved [H, T, Tp]` or, without them, recomputed.
+    /// One batch row of the backward: `dqkv [T, 3d]` from `qkv [T, 3d]` and `dy [Q, d]`,
+    /// with the forward's probabilities `saved [H, Q, Tp]` or, without them, recomputed.
     fn attend_backward(
         head: &mut Head,
         dqkv: &mut [f32],
@@ -139,21 +166,26 @@ multiversion! {
         saved: Option<&[f32]>,
         dm: Dims,
     ) {
-        let (t, tp, d, dh) = (dm.t, dm.tp, dm.d, dm.dh);
+        let (t, q, tp, d, dh) = (dm.t, dm.q, dm.tp, dm.d, dm.dh);
         let scale = 1.0 / (dh as f32).sqrt();
+        // Tokens before the first query get no query gradient.
+        for row in dqkv.chunks_exact_mut(3 * d).take(dm.first_query()) {
+            row[..d].fill(0.0);
+        }
         for h in 0..dm.h {
             let p: &[f32] = match saved {
-                Some(all) => &all[h * t * tp..(h + 1) * t * tp],
+                Some(all) => &all[h * q * tp..(h + 1) * q * tp],
                 None => {
                     probabilities(&mut head.p, qkv, h, dm);
                     &head.p
                 }
             };
-            let [q, k, v] = qkv_views(qkv, h, dm);
-            let dy_h = View::strided(dy, h * dh, t, dh, d);
+            let [qh, k, v] = qkv_views(qkv, h, dm);
+            let dy_h = View::strided(dy, h * dh, q, dh, d);
             // dP = dY V^T; dS_ij = P_ij (dP_ij - sum_j P_ij dP_ij) / sqrt(dh).
             gemm_strided(&mut head.ds, tp, dy_h, v.t(), false, false);
-            for (i, (ds, p)) in head.ds.chunks_exact_mut(tp).zip(p.chunks_exact(tp)).enumerate() {
+            let rows = head.ds.chunks_exact_mut(tp).zip(p.chunks_exact(tp));
+            for ((ds, p), i) in rows.zip(dm.first_query()..) {
                 let (ds, rest) = ds.split_at_mut(span(i));
                 let p = &p[..span(i)];
                 let weighted = dot(p, ds);
@@ -163,22 +195,23 @@ multiversion! {
                 rest.fill(0.0);
             }
             // dQ = dS K, dK = dS^T Q and dV = P^T dY straight into this head's columns.
-            let ds = View::strided(&head.ds, 0, t, t, tp);
-            let p = View::strided(p, 0, t, t, tp);
-            gemm_strided(&mut dqkv[h * dh..], 3 * d, ds, k, false, false);
-            gemm_strided(&mut dqkv[d + h * dh..], 3 * d, ds.t(), q, false, false);
+            let ds = View::strided(&head.ds, 0, q, t, tp);
+            let p = View::strided(p, 0, q, t, tp);
+            let dq = dm.first_query() * 3 * d + h * dh;
+            gemm_strided(&mut dqkv[dq..], 3 * d, ds, k, false, false);
+            gemm_strided(&mut dqkv[d + h * dh..], 3 * d, ds.t(), qh, false, false);
             gemm_strided(&mut dqkv[2 * d + h * dh..], 3 * d, p.t(), dy_h, false, false);
         }
     }
 }
 
 multiversion! {
-    /// One batch row of every head's probabilities, `out [H, T, T]`.
+    /// One batch row of every head's probabilities, `out [H, Q, T]`.
     fn probs_of_row(head: &mut Head, out: &mut [f32], qkv: &[f32], dm: Dims) {
-        let (t, tp) = (dm.t, dm.tp);
+        let (t, q, tp) = (dm.t, dm.q, dm.tp);
         for h in 0..dm.h {
             probabilities(&mut head.p, qkv, h, dm);
-            for (row, p) in out[h * t * t..(h + 1) * t * t]
+            for (row, p) in out[h * q * t..(h + 1) * q * t]
                 .chunks_exact_mut(t)
                 .zip(head.p.chunks_exact(tp))
             {
@@ -236,17 +269,18 @@ multiversion! {
 
 /// Floats of the probabilities [`forward_into`] can keep for [`backward_into`].
 pub(super) fn saved_len(dm: Dims) -> usize {
-    dm.b * dm.h * dm.t * dm.tp
+    dm.b * dm.h * dm.q * dm.tp
 }
 
-/// Causal attention of every batch row of `qkv [B, T, 3d]` into `y [B, T, d]`, one rayon
-/// task per row; with `saved` (`saved_len` floats) it keeps the probabilities.
+/// Causal attention of every batch row of `qkv [B, T, 3d]` into `y [B, Q, d]` (the last `Q`
+/// tokens' queries), one rayon task per row; with `saved` (`saved_len` floats) it keeps the
+/// probabilities.
 pub(super) fn forward_into(qkv: &[f32], dm: Dims, y: &mut [f32], saved: Option<&mut [f32]>) {
-    let (t, d) = (dm.t, dm.d);
-    let rows = y.par_chunks_mut(t * d).zip(qkv.par_chunks(t * 3 * d));
+    let (t, q, d) = (dm.t, dm.q, dm.d);
+    let rows = y.par_chunks_mut(q * d).zip(qkv.par_chunks(t * 3 * d));
     match saved {
         Some(saved) => rows
-            .zip(saved.par_chunks_mut(dm.h * t * dm.tp))
+            .zip(saved.par_chunks_mut(dm.h * q * dm.tp))
             .for_each_init(
                 || Head::new(dm),
                 |head, ((y, qkv), saved)| attend(head, y, qkv, Some(saved), dm),
@@ -258,7 +292,7 @@ pub(super) fn forward_into(qkv: &[f32], dm: Dims, y: &mut [f32], saved: Option<&
     }
 }
 
-/// The backward of [`forward_into`]: `dqkv [B, T, 3d]` (overwritten) from `dy [B, T, d]`,
+/// The backward of [`forward_into`]: `dqkv [B, T, 3d]` (overwritten) from `dy [B, Q, d]`,
 /// with the probabilities the forward kept or, without them, recomputed.
 pub(super) fn backward_into(
     qkv: &[f32],
@@ -267,12 +301,12 @@ pub(super) fn backward_into(
     dm: Dims,
     dqkv: &mut [f32],
 ) {
-    let (t, d) = (dm.t, dm.d);
+    let (t, q, d) = (dm.t, dm.q, dm.d);
     let rows = dqkv
         .par_chunks_mut(t * 3 * d)
-        .zip(qkv.par_chunks(t * 3 * d).zip(dy.par_chunks(t * d)));
+        .zip(qkv.par_chunks(t * 3 * d).zip(dy.par_chunks(q * d)));
     match saved {
-        Some(saved) => rows.zip(saved.par_chunks(dm.h * t * dm.tp)).for_each_init(
+        Some(saved) => rows.zip(saved.par_chunks(dm.h * q * dm.tp)).for_each_init(
             || Head::new(dm),
             |head, ((dqkv, (qkv, dy)), saved)| {
                 attend_backward(head, dqkv, qkv, dy, Some(saved), dm)
@@ -287,6 +321,7 @@ pub(super) fn backward_into(
 
 struct CausalAttention {
     n_heads: usize,
+    queries: Option<usize>,
 }
 
 impl CustomOp1 for CausalAttention {
@@ -296,28 +331,24 @@ impl CustomOp1 for CausalAttention {
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let qkv = f32_slice(s, l, self.name())?;
-        let dm = dims(l, self.n_heads, self.name())?;
-        let (t, d) = (dm.t, dm.d);
-        let mut y = vec![0f32; dm.b * t * d];
+        let dm = dims(l, self.n_heads, self.queries, self.name())?;
+        let (q, d) = (dm.q, dm.d);
+        let mut y = vec![0f32; dm.b * q * d];
         forward_into(qkv, dm, &mut y, None);
-        Ok((CpuStorage::F32(y), Shape::from((dm.b, t, d))))
+        Ok((CpuStorage::F32(y), Shape::from((dm.b, q, d))))
     }
 
     fn bwd(&self, qkv: &Tensor, _y: &Tensor, dy: &Tensor) -> Result<Option<Tensor>> {
         let grad = qkv.apply_op2_no_bwd(
             &dy.contiguous()?,
-            &CausalAttentionBackward {
-                n_heads: self.n_heads,
-            },
+            &CausalAttentionBackward(CausalAttention { ..*self }),
         )?;
         Ok(Some(grad))
     }
 }
 
 /// `(qkv, dy) -> dqkv`, recomputing the probabilities instead of storing them.
-struct CausalAttentionBackward {
-    n_heads: usize,
-}
+struct CausalAttentionBackward(CausalAttention);
 
 impl CustomOp2 for CausalAttentionBackward {
     fn name(&self) -> &'static str {
@@ -333,7 +364,10 @@ impl CustomOp2 for CausalAttentionBackward {
     ) -> Result<(CpuStorage, Shape)> {
         let qkv = f32_slice(s1, l1, self.name())?;
         let dy = f32_slice(s2, l2, self.name())?;
-        let dm = dims(l1, self.n_heads, self.name())?;
+        let dm = dims(l1, self.0.n_heads, self.0.queries, self.name())?;
+        if dy.len() != dm.b * dm.q * dm.d {
+            bail!("{}: dy does not match the queries", self.name());
+        }
         let mut dqkv = vec![0f32; qkv.len()];
         backward_into(qkv, dy, None, dm, &mut dqkv);
         Ok((CpuStorage::F32(dqkv), l1.shape().clone()))
@@ -348,11 +382,28 @@ impl CustomOp2 for CausalAttentionBackward {
 /// - `qkv`: `[batch, tokens, 3 * d_model]` f32, `[q | k | v]` along the last dimension
 /// - output: `[batch, tokens, d_model]`, heads concatenated
 pub fn causal_attention(qkv: &Tensor, n_heads: usize) -> Result<Tensor> {
-    qkv.contiguous()?.apply_op1(CausalAttention { n_heads })
+    qkv.contiguous()?.apply_op1(CausalAttention {
+        n_heads,
+        queries: None,
+    })
+}
+
+/// [`causal_attention`] for the last `queries` tokens' queries only, over every token's key
+/// and value: the rows `tokens - queries..` of its output, at a fraction of the work.
+///
+/// # Shapes
+/// - `qkv`: `[batch, tokens, 3 * d_model]` f32
+/// - output: `[batch, queries, d_model]`
+pub fn causal_attention_last(qkv: &Tensor, n_heads: usize, queries: usize) -> Result<Tensor> {
+    qkv.contiguous()?.apply_op1(CausalAttention {
+        n_heads,
+        queries: Some(queries),
+    })
 }
 
 struct AttentionProbs {
     n_heads: usize,
+    queries: Option<usize>,
 }
 
 impl CustomOp1 for AttentionProbs {
@@ -362,17 +413,17 @@ impl CustomOp1 for AttentionProbs {
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let qkv = f32_slice(s, l, self.name())?;
-        let dm = dims(l, self.n_heads, self.name())?;
-        let (t, h) = (dm.t, dm.h);
-        let mut probs = vec![0f32; dm.b * h * t * t];
+        let dm = dims(l, self.n_heads, self.queries, self.name())?;
+        let (t, q, h) = (dm.t, dm.q, dm.h);
+        let mut probs = vec![0f32; dm.b * h * q * t];
         probs
-            .par_chunks_mut(h * t * t)
+            .par_chunks_mut(h * q * t)
             .zip(qkv.par_chunks(t * 3 * dm.d))
             .for_each_init(
                 || Head::new(dm),
                 |head, (out, qkv)| probs_of_row(head, out, qkv, dm),
             );
-        Ok((CpuStorage::F32(probs), Shape::from((dm.b, h, t, t))))
+        Ok((CpuStorage::F32(probs), Shape::from((dm.b, h, q, t))))
     }
 }
 
@@ -383,6 +434,20 @@ impl CustomOp1 for AttentionProbs {
 /// - output: `[batch, heads, tokens (query), tokens (key)]`, rows summing to 1, zero above
 ///   the diagonal
 pub fn attention_probs(qkv: &Tensor, n_heads: usize) -> Result<Tensor> {
-    qkv.contiguous()?
-        .apply_op1_no_bwd(&AttentionProbs { n_heads })
+    qkv.contiguous()?.apply_op1_no_bwd(&AttentionProbs {
+        n_heads,
+        queries: None,
+    })
+}
+
+/// [`attention_probs`] of the last `queries` tokens' queries only.
+///
+/// # Shapes
+/// - `qkv`: `[batch, tokens, 3 * d_model]` f32
+/// - output: `[batch, heads, queries, tokens (key)]`
+pub fn attention_probs_last(qkv: &Tensor, n_heads: usize, queries: usize) -> Result<Tensor> {
+    qkv.contiguous()?.apply_op1_no_bwd(&AttentionProbs {
+        n_heads,
+        queries: Some(queries),
+    })
 }

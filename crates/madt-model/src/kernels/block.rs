@@ -7,6 +7,10 @@
 //! own backward and writes each gradient once. The parameters enter as one flat tensor (a
 //! concatenation of the block's variables), so that candle still routes each gradient to its
 //! variable.
+//!
+//! A block may compute only the last `q` tokens of each sequence (every token still gives its
+//! key and value): after its attention, the projection, the MLP and their backward run on
+//! those rows alone.
 
 use std::sync::{Arc, Mutex};
 
@@ -89,7 +93,8 @@ impl Packing {
     }
 }
 
-/// What the forward keeps for the backward, all `[rows, width]` row-major.
+/// What the forward keeps for the backward, all `[rows, width]` row-major: `h1` and `qkv`
+/// over every token, the rest over the query tokens.
 struct Saved {
     /// `ln1(x)`.
     h1: Vec<f32>,
@@ -183,15 +188,15 @@ impl Saved {
     /// probabilities too when they take no more memory than the rest (else the backward
     /// recomputes them). Every buffer is written whole before it is read (see `scratch`).
     fn take(dims: Dims, h: usize, keep_probs: bool) -> Self {
-        let (m, d) = (dims.b * dims.t, dims.d);
+        let (m, mq, d) = (dims.b * dims.t, dims.b * dims.q, dims.d);
         Saved {
             h1: scratch::take(m * d),
             qkv: scratch::take(m * 3 * d),
-            att: scratch::take(m * d),
-            x2: scratch::take(m * d),
-            h2: scratch::take(m * d),
-            z: scratch::take(m * h),
-            g: scratch::take(m * h),
+            att: scratch::take(mq * d),
+            x2: scratch::take(mq * d),
+            h2: scratch::take(mq * d),
+            z: scratch::take(mq * h),
+            g: scratch::take(mq * h),
             // Per token `heads x padded tokens` probabilities against `7d + 2h` other floats.
             probs: (keep_probs && dims.h * dims.tp <= 7 * d + 2 * h)
                 .then(|| scratch::take(attention::saved_len(dims))),
@@ -199,7 +204,8 @@ impl Saved {
     }
 }
 
-/// The block on whole windows: `y` from `x` (`[B, T, d]` each), the activations into `s`.
+/// The block on whole windows: `y [B, Q, d]` (the last `Q` tokens) from `x [B, T, d]`, the
+/// activations into `s`.
 fn forward_into(
     x: &[f32],
     flat: &[f32],
@@ -226,7 +232,14 @@ fn forward_into(
     layer_norm::forward_into(x, ln1_w, ln1_b, eps, &mut s.h1);
     linear::forward_into(&s.h1, qkv_w, qkv_b, &mut s.qkv);
     attention::forward_into(&s.qkv, dims, &mut s.att, s.probs.as_deref_mut());
-    residual_linear_into(x, &s.att, proj_w, proj_b, &mut s.x2);
+    if dims.q == dims.t {
+        residual_linear_into(x, &s.att, proj_w, proj_b, &mut s.x2);
+    } else {
+        let mut tail = scratch::take(dims.b * dims.q * dims.d);
+        for_tails(dims, &mut tail, x, |t, x| t.copy_from_slice(x));
+        residual_linear_into(&tail, &s.att, proj_w, proj_b, &mut s.x2);
+        scratch::give(tail);
+    }
     layer_norm::forward_into(&s.x2, ln2_w, ln2_b, eps, &mut s.h2);
     linear::forward_into(&s.h2, fc1_w, fc1_b, &mut s.z);
     gelu::forward_into(&s.z, &mut s.g);
@@ -244,13 +257,23 @@ struct BlockOp {
 }
 
 impl BlockOp {
-    /// Checks that activations of `x_len` values and `flat_len` parameters fit this block.
-    fn check_sizes(&self, op: &str, x_len: usize, flat_len: usize) -> Result<()> {
-        let Dims { b, t, d, .. } = self.dims;
-        if x_len != b * t * d || flat_len != self.layout.total() {
+    /// Checks that an input of `x_len` values (`[B, T, d]`), a gradient of `dy_len` (`[B, Q,
+    /// d]`) and `flat_len` parameters fit this block.
+    fn check_sizes(&self, op: &str, x_len: usize, dy_len: usize, flat_len: usize) -> Result<()> {
+        let Dims { b, t, q, d, .. } = self.dims;
+        if x_len != b * t * d || dy_len != b * q * d || flat_len != self.layout.total() {
             bail!("{op}: inputs do not match the block's sizes");
         }
         Ok(())
+    }
+}
+
+/// `f(q, x)` for each batch row's query rows `q` (of `[B, Q, d]`) and the same tokens `x` of
+/// `[B, T, d]`.
+fn for_tails(dims: Dims, q: &mut [f32], x: &[f32], f: impl Fn(&mut [f32], &[f32])) {
+    let (t, d, first) = (dims.t, dims.d, dims.t - dims.q);
+    for (q, x) in q.chunks_exact_mut(dims.q * d).zip(x.chunks_exact(t * d)) {
+        f(q, &x[first * d..]);
     }
 }
 
@@ -292,12 +315,13 @@ impl CustomOp2 for BlockOp {
     ) -> Result<(CpuStorage, Shape)> {
         let x = f32_slice(sx, lx, self.name())?;
         let flat = f32_slice(sp, lp, self.name())?;
-        self.check_sizes(self.name(), x.len(), flat.len())?;
+        let Dims { b, q, d, .. } = self.dims;
+        self.check_sizes(self.name(), x.len(), b * q * d, flat.len())?;
         let mut s = Saved::take(self.dims, self.layout.h, true);
-        let mut y = vec![0f32; x.len()];
+        let mut y = vec![0f32; b * q * d];
         forward_into(x, flat, self.layout, self.dims, self.eps, &mut s, &mut y);
         *self.saved.lock().expect("no panic while holding it") = Some(s);
-        Ok((CpuStorage::F32(y), lx.shape().clone()))
+        Ok((CpuStorage::F32(y), Shape::from((b, q, d))))
     }
 
     fn bwd(
@@ -336,14 +360,14 @@ impl CustomOp3 for BlockBackward {
         let flat = f32_slice(sp, lp, self.name())?;
         let dy = f32_slice(sdy, ldy, self.name())?;
         let block = &self.0;
-        block.check_sizes(self.name(), x.len(), flat.len())?;
-        block.check_sizes(self.name(), dy.len(), flat.len())?;
+        block.check_sizes(self.name(), x.len(), dy.len(), flat.len())?;
         let guard = block.saved.lock().expect("no panic while holding it");
         let Some(s) = guard.as_ref() else {
             bail!("{}: the forward's activations are missing", self.name())
         };
-        let Dims { b, t, d, .. } = block.dims;
-        let (h, m) = (block.layout.h, b * t);
+        let Dims { b, t, q, d, .. } = block.dims;
+        // Every token's rows (`m`) and the query tokens' (`mq`).
+        let (h, m, mq) = (block.layout.h, b * t, b * q);
         let w: Parts<&[f32]> = block.layout.split(flat).into();
         let (ln1_w, qkv_w, proj_w, ln2_w, fc1_w, fc2_w) =
             (w.ln1_w, w.qkv_w, w.proj_w, w.ln2_w, w.fc1_w, w.fc2_w);
@@ -354,34 +378,46 @@ impl CustomOp3 for BlockBackward {
         // y = x2 + fc2(gelu(fc1(ln2(x2)))).
         linear::weight_grad_into(dy, &s.g, d, dw.fc2_w, false);
         linear::column_sums_into(dy, dw.fc2_b);
-        let mut dg = scratch::take(m * h);
+        let mut dg = scratch::take(mq * h);
         linear::input_grad_into(dy, fc2_w, d, &mut dg);
-        let mut dz = scratch::take(m * h);
+        let mut dz = scratch::take(mq * h);
         gelu::backward_into(&s.z, &dg, &mut dz);
         scratch::give(dg);
         linear::weight_grad_into(&dz, &s.h2, h, dw.fc1_w, false);
         linear::column_sums_into(&dz, dw.fc1_b);
-        let mut dh = scratch::take(m * d);
-        linear::input_grad_into(&dz, fc1_w, h, &mut dh);
+        let mut dh2 = scratch::take(mq * d);
+        linear::input_grad_into(&dz, fc1_w, h, &mut dh2);
         scratch::give(dz);
-        let mut dx2 = scratch::take(m * d);
-        layer_norm::backward_into(&s.x2, ln2_w, &dh, block.eps, &mut dx2, dw.ln2_w, dw.ln2_b);
+        let mut dx2 = scratch::take(mq * d);
+        layer_norm::backward_into(&s.x2, ln2_w, &dh2, block.eps, &mut dx2, dw.ln2_w, dw.ln2_b);
+        scratch::give(dh2);
         add_into(&mut dx2, dy);
 
         // x2 = x + proj(attention(qkv(ln1(x)))).
         linear::weight_grad_into(&dx2, &s.att, d, dw.proj_w, false);
         linear::column_sums_into(&dx2, dw.proj_b);
-        let mut datt = scratch::take(m * d);
+        let mut datt = scratch::take(mq * d);
         linear::input_grad_into(&dx2, proj_w, d, &mut datt);
         let mut dqkv = scratch::take(m * 3 * d);
         attention::backward_into(&s.qkv, &datt, s.probs.as_deref(), block.dims, &mut dqkv);
         scratch::give(datt);
         linear::weight_grad_into(&dqkv, &s.h1, 3 * d, dw.qkv_w, false);
         linear::column_sums_into(&dqkv, dw.qkv_b);
+        let mut dh = scratch::take(m * d);
         linear::input_grad_into(&dqkv, qkv_w, 3 * d, &mut dh);
         scratch::give(dqkv);
         layer_norm::backward_into(x, ln1_w, &dh, block.eps, dx, dw.ln1_w, dw.ln1_b);
-        add_into(dx, &dx2);
+        if q == t {
+            add_into(dx, &dx2);
+        } else {
+            // The residual reaches the query tokens only.
+            for (dx2, dx) in dx2.chunks_exact(q * d).zip(dx.chunks_exact_mut(t * d)) {
+                dx[(t - q) * d..]
+                    .iter_mut()
+                    .zip(dx2)
+                    .for_each(|(a, b)| *a += b);
+            }
+        }
         scratch::give(dh);
         scratch::give(dx2);
         Ok((CpuStorage::F32(out), Shape::from(m * d + flat.len())))
@@ -398,9 +434,29 @@ impl CustomOp3 for BlockBackward {
 ///   `fc1` `[h, d]`, `[h]`; `fc2` `[d, h]`, `[d]`
 /// - output: `[batch, tokens, d]`
 pub fn transformer_block(x: &Tensor, w: &BlockWeights, n_heads: usize, eps: f32) -> Result<Tensor> {
+    transformer_block_last(x, w, n_heads, eps, x.dim(1)?)
+}
+
+/// [`transformer_block`]'s output for the last `queries` tokens of each sequence only (rows
+/// `tokens - queries..` of it), every token still attended to: the attention's queries, the
+/// projection and the MLP, forward and backward, run on those rows alone.
+///
+/// # Shapes
+/// - `x`: `[batch, tokens, d]` f32; `w` as for [`transformer_block`]
+/// - output: `[batch, queries, d]`
+pub fn transformer_block_last(
+    x: &Tensor,
+    w: &BlockWeights,
+    n_heads: usize,
+    eps: f32,
+    queries: usize,
+) -> Result<Tensor> {
     let (b, t, d) = x.dims3()?;
     if n_heads == 0 || d == 0 || d % n_heads != 0 || t == 0 {
         bail!("transformer_block: {n_heads} heads for width {d} over {t} tokens");
+    }
+    if queries == 0 || queries > t {
+        bail!("transformer_block: {queries} queries among {t} tokens");
     }
     let h = w.fc1.0.dim(0)?;
     let layout = Packing { d, h };
@@ -426,7 +482,7 @@ pub fn transformer_block(x: &Tensor, w: &BlockWeights, n_heads: usize, eps: f32)
     x.contiguous()?.apply_op2(
         &flat,
         BlockOp {
-            dims: Dims::new(b, t, d, n_heads),
+            dims: Dims::new(b, t, d, n_heads).with_queries(queries),
             layout,
             eps,
             saved: Arc::new(Mutex::new(None)),

@@ -36,8 +36,10 @@ mod scratch;
 mod simd;
 mod softmax;
 
-pub use attention::{attention_probs, causal_attention};
-pub use block::{BlockWeights, transformer_block};
+pub use attention::{
+    attention_probs, attention_probs_last, causal_attention, causal_attention_last,
+};
+pub use block::{BlockWeights, transformer_block, transformer_block_last};
 pub(crate) use block::{FlatBlock, LayerCache};
 pub use gelu::gelu;
 pub use gru::{FusedGru, GRU_CHUNK_ROWS, GruTape, fused_gru};
