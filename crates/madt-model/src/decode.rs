@@ -428,9 +428,15 @@ impl DtDecoder {
                 .flat_map(|&s| self.tokens[s].iter().copied())
                 .collect();
             let mut y = vec![0f32; x.len()];
-            for (block, layer) in self.w.blocks.iter().zip(self.caches.iter_mut()) {
-                block.forward_windows(&x, t, layer, &group, &mut y);
-                std::mem::swap(&mut x, &mut y);
+            let last = self.w.blocks.len().saturating_sub(1);
+            for (l, (block, layer)) in self.w.blocks.iter().zip(self.caches.iter_mut()).enumerate()
+            {
+                if l == last {
+                    block.cache_windows(&x, t, layer, &group);
+                } else {
+                    block.forward_windows(&x, t, layer, &group, &mut y);
+                    std::mem::swap(&mut x, &mut y);
+                }
             }
         }
     }

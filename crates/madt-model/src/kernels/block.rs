@@ -564,6 +564,37 @@ impl FlatBlock {
         }
     }
 
+    /// The keys and values of whole windows `x` (`[B, T, d]`, window `w` of sequence
+    /// `seqs[w]`) into their sequences' caches, without the block's outputs: the last
+    /// block's share of rebuilding the caches, whose outputs nothing reads.
+    pub(crate) fn cache_windows(
+        &self,
+        x: &[f32],
+        t: usize,
+        caches: &mut [LayerCache],
+        seqs: &[usize],
+    ) {
+        let d = self.layout.d;
+        let w: Parts<&[f32]> = self.layout.split(&self.flat).into();
+        let rows = x.len() / d;
+        let mut h1 = scratch::take(rows * d);
+        let mut kv = scratch::take(rows * 2 * d);
+        layer_norm::forward_into(x, w.ln1_w, w.ln1_b, self.eps, &mut h1);
+        // The key and value rows of the packed `[q | k | v]` projection.
+        linear::forward_into(&h1, &w.qkv_w[d * d..], &w.qkv_b[d..], &mut kv);
+        for (window, &seq) in kv.chunks_exact(t * 2 * d).zip(seqs) {
+            let c = &mut caches[seq];
+            c.k.clear();
+            c.v.clear();
+            for row in window.chunks_exact(2 * d) {
+                c.k.extend_from_slice(&row[..d]);
+                c.v.extend_from_slice(&row[d..]);
+            }
+        }
+        scratch::give(h1);
+        scratch::give(kv);
+    }
+
     /// `y` from one new token per sequence `x` (`[R, d]`, row `r` of sequence `seqs[r]`,
     /// distinct), which attends to its sequence's cache and is appended to it; with `probs`,
     /// the token's attention over its sequence averaged over heads into `probs[seqs[r]]`.
