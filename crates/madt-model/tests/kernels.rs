@@ -752,6 +752,21 @@ proptest! {
         )?;
     }
 
+    // Enough sequences that the block runs them in groups (at most 256 tokens each), whole
+    // and for the last tokens.
+    #[test]
+    fn block_in_groups_matches_the_composition(b in 14usize..30, t in 20usize..40, tail in 0usize..40, seed in any::<u64>()) {
+        let (heads, dh, h) = (2, 4, 12);
+        let q = 1 + tail % t;
+        check_against_reference(
+            &block_vars(b, t, heads * dh, h, seed),
+            &|v| fused_block_last(v, heads, q),
+            &|v| last_tokens(&reference_block(v, heads), q),
+            block_tolerance(b, t, heads, dh, h),
+            &|v, r| block_magnitudes(v, &padded_to(r, t), heads),
+        )?;
+    }
+
     #[test]
     fn attention_last_matches_the_composition(b in 1usize..4, t in 1usize..70, tail in 0usize..70, heads in 1usize..4, dh in 1usize..17, seed in any::<u64>()) {
         let q = 1 + tail % t;
@@ -869,6 +884,27 @@ fn kernels_match_finite_differences() {
         kernels::causal_attention_last(&x[0], 2, 4).unwrap()
     });
     check_mlp_finite_differences(600, &[7, 16, 9, 3]);
+}
+
+#[test]
+fn the_block_gives_the_same_bits_on_one_thread_and_two() {
+    // 40 sequences of 30 tokens: five groups of 8.
+    let vars = block_vars(40, 30, 8, 12, 5);
+    for queries in [30, 7] {
+        let run = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            pool.install(|| {
+                let r = var_seeded(&[40, queries, 8], 1.0, 6).as_tensor().clone();
+                let (y, grads) = forward_backward(&vars, &r, &|v| fused_block_last(v, 2, queries));
+                let bits = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+                (bits(&y), grads.iter().map(bits).collect::<Vec<_>>())
+            })
+        };
+        assert_eq!(run(1), run(2), "{queries} queries");
+    }
 }
 
 #[test]

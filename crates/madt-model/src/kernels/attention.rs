@@ -73,6 +73,11 @@ impl Dims {
         Self { q, ..self }
     }
 
+    /// The same sizes for `b` sequences.
+    pub(crate) fn with_batch(self, b: usize) -> Self {
+        Self { b, ..self }
+    }
+
     /// The first query's position.
     fn first_query(self) -> usize {
         self.t - self.q

@@ -18,7 +18,7 @@ use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tenso
 use rayon::prelude::*;
 
 use super::attention::{self, Dims};
-use super::{MIN_TASK_ELEMS, f32_slice, gelu, layer_norm, linear, rows_per_task, scratch};
+use super::{MIN_TASK_ELEMS, f32_slice, gelu, layer_norm, linear, matmul, rows_per_task, scratch};
 
 /// The variables of one block, as `transformer::Block` holds them.
 #[derive(Debug, Clone, Copy)]
@@ -253,10 +253,27 @@ struct BlockOp {
     dims: Dims,
     layout: Packing,
     eps: f32,
-    saved: Arc<Mutex<Option<Saved>>>,
+    /// One per group of sequences (see [`BlockOp::group_rows`]).
+    saved: Arc<Mutex<Option<Vec<Saved>>>>,
 }
 
+/// Tokens per group of sequences the block runs as one task.
+///
+/// A block of a small model is a dozen passes over activations of a few thousand tokens;
+/// split op by op across the pool, each pass costs a fork and a join, and a thread waits at
+/// each. Whole sequences in groups of about this many tokens run through the block one group
+/// per task instead, on its own thread, their activations in its cache. The groups depend on
+/// the sizes alone, never on the thread count, and the parameters' gradients are added up in
+/// group order, so that the result does not depend on the threads.
+const GROUP_TOKENS: usize = 256;
+
 impl BlockOp {
+    /// Sequences per group (all of them in one group: its passes then run on the pool).
+    fn group_rows(&self) -> usize {
+        let Dims { b, t, .. } = self.dims;
+        (GROUP_TOKENS / t).max(1).min(b)
+    }
+
     /// Checks that an input of `x_len` values (`[B, T, d]`), a gradient of `dy_len` (`[B, Q,
     /// d]`) and `flat_len` parameters fit this block.
     fn check_sizes(&self, op: &str, x_len: usize, dy_len: usize, flat_len: usize) -> Result<()> {
@@ -315,12 +332,28 @@ impl CustomOp2 for BlockOp {
     ) -> Result<(CpuStorage, Shape)> {
         let x = f32_slice(sx, lx, self.name())?;
         let flat = f32_slice(sp, lp, self.name())?;
-        let Dims { b, q, d, .. } = self.dims;
+        let Dims { b, t, q, d, .. } = self.dims;
         self.check_sizes(self.name(), x.len(), b * q * d, flat.len())?;
-        let mut s = Saved::take(self.dims, self.layout.h, true);
         let mut y = vec![0f32; b * q * d];
-        forward_into(x, flat, self.layout, self.dims, self.eps, &mut s, &mut y);
-        *self.saved.lock().expect("no panic while holding it") = Some(s);
+        let rows = self.group_rows();
+        let saved: Vec<Saved> = if rows >= b {
+            let mut s = Saved::take(self.dims, self.layout.h, true);
+            forward_into(x, flat, self.layout, self.dims, self.eps, &mut s, &mut y);
+            vec![s]
+        } else {
+            y.par_chunks_mut(rows * q * d)
+                .zip(x.par_chunks(rows * t * d))
+                .map(|(y, x)| {
+                    let dims = self.dims.with_batch(x.len() / (t * d));
+                    let mut s = Saved::take(dims, self.layout.h, true);
+                    matmul::serial(|| {
+                        forward_into(x, flat, self.layout, dims, self.eps, &mut s, y)
+                    });
+                    s
+                })
+                .collect()
+        };
+        *self.saved.lock().expect("no panic while holding it") = Some(saved);
         Ok((CpuStorage::F32(y), Shape::from((b, q, d))))
     }
 
@@ -362,66 +395,105 @@ impl CustomOp3 for BlockBackward {
         let block = &self.0;
         block.check_sizes(self.name(), x.len(), dy.len(), flat.len())?;
         let guard = block.saved.lock().expect("no panic while holding it");
-        let Some(s) = guard.as_ref() else {
+        let Some(saved) = guard.as_ref() else {
             bail!("{}: the forward's activations are missing", self.name())
         };
-        let Dims { b, t, q, d, .. } = block.dims;
-        // Every token's rows (`m`) and the query tokens' (`mq`).
-        let (h, m, mq) = (block.layout.h, b * t, b * q);
-        let w: Parts<&[f32]> = block.layout.split(flat).into();
-        let (ln1_w, qkv_w, proj_w, ln2_w, fc1_w, fc2_w) =
-            (w.ln1_w, w.qkv_w, w.proj_w, w.ln2_w, w.fc1_w, w.fc2_w);
-        let mut out = vec![0f32; m * d + flat.len()];
-        let (dx, dp) = out.split_at_mut(m * d);
-        let dw: Parts<&mut [f32]> = block.layout.split_mut(dp).into();
-
-        // y = x2 + fc2(gelu(fc1(ln2(x2)))).
-        linear::weight_grad_into(dy, &s.g, d, dw.fc2_w, false);
-        linear::column_sums_into(dy, dw.fc2_b);
-        let mut dg = scratch::take(mq * h);
-        linear::input_grad_into(dy, fc2_w, d, &mut dg);
-        let mut dz = scratch::take(mq * h);
-        gelu::backward_into(&s.z, &dg, &mut dz);
-        scratch::give(dg);
-        linear::weight_grad_into(&dz, &s.h2, h, dw.fc1_w, false);
-        linear::column_sums_into(&dz, dw.fc1_b);
-        let mut dh2 = scratch::take(mq * d);
-        linear::input_grad_into(&dz, fc1_w, h, &mut dh2);
-        scratch::give(dz);
-        let mut dx2 = scratch::take(mq * d);
-        layer_norm::backward_into(&s.x2, ln2_w, &dh2, block.eps, &mut dx2, dw.ln2_w, dw.ln2_b);
-        scratch::give(dh2);
-        add_into(&mut dx2, dy);
-
-        // x2 = x + proj(attention(qkv(ln1(x)))).
-        linear::weight_grad_into(&dx2, &s.att, d, dw.proj_w, false);
-        linear::column_sums_into(&dx2, dw.proj_b);
-        let mut datt = scratch::take(mq * d);
-        linear::input_grad_into(&dx2, proj_w, d, &mut datt);
-        let mut dqkv = scratch::take(m * 3 * d);
-        attention::backward_into(&s.qkv, &datt, s.probs.as_deref(), block.dims, &mut dqkv);
-        scratch::give(datt);
-        linear::weight_grad_into(&dqkv, &s.h1, 3 * d, dw.qkv_w, false);
-        linear::column_sums_into(&dqkv, dw.qkv_b);
-        let mut dh = scratch::take(m * d);
-        linear::input_grad_into(&dqkv, qkv_w, 3 * d, &mut dh);
-        scratch::give(dqkv);
-        layer_norm::backward_into(x, ln1_w, &dh, block.eps, dx, dw.ln1_w, dw.ln1_b);
-        if q == t {
-            add_into(dx, &dx2);
+        let Dims { b, t, d, .. } = block.dims;
+        let mut out = vec![0f32; b * t * d + flat.len()];
+        let (dx, dp) = out.split_at_mut(b * t * d);
+        let (rows, groups) = (block.group_rows(), saved.len());
+        if groups == 1 {
+            backward_group(x, flat, dy, &saved[0], block, block.dims, dx, dp);
         } else {
-            // The residual reaches the query tokens only.
-            for (dx2, dx) in dx2.chunks_exact(q * d).zip(dx.chunks_exact_mut(t * d)) {
-                dx[(t - q) * d..]
-                    .iter_mut()
-                    .zip(dx2)
-                    .for_each(|(a, b)| *a += b);
+            // Each group's parameter gradient apart, added up in group order: the same bits
+            // whichever thread ran which group.
+            let q = block.dims.q;
+            let partials: Vec<Vec<f32>> = dx
+                .par_chunks_mut(rows * t * d)
+                .zip(x.par_chunks(rows * t * d).zip(dy.par_chunks(rows * q * d)))
+                .zip(saved.par_iter())
+                .map(|((dx, (x, dy)), s)| {
+                    let dims = block.dims.with_batch(x.len() / (t * d));
+                    let mut dp = vec![0f32; flat.len()];
+                    matmul::serial(|| backward_group(x, flat, dy, s, block, dims, dx, &mut dp));
+                    dp
+                })
+                .collect();
+            for p in &partials {
+                dp.iter_mut().zip(p).for_each(|(a, b)| *a += b);
             }
         }
-        scratch::give(dh);
-        scratch::give(dx2);
-        Ok((CpuStorage::F32(out), Shape::from(m * d + flat.len())))
+        Ok((CpuStorage::F32(out), Shape::from(b * t * d + flat.len())))
     }
+}
+
+/// The backward of one group of `dims.b` sequences: `dx` (overwritten) and the parameters'
+/// gradient `dp` (overwritten) from the group's input `x`, output gradient `dy` and the
+/// activations its forward kept.
+#[allow(clippy::too_many_arguments)]
+fn backward_group(
+    x: &[f32],
+    flat: &[f32],
+    dy: &[f32],
+    s: &Saved,
+    block: &BlockOp,
+    dims: Dims,
+    dx: &mut [f32],
+    dp: &mut [f32],
+) {
+    let Dims { b, t, q, d, .. } = dims;
+    // Every token's rows (`m`) and the query tokens' (`mq`).
+    let (h, m, mq) = (block.layout.h, b * t, b * q);
+    let w: Parts<&[f32]> = block.layout.split(flat).into();
+    let (ln1_w, qkv_w, proj_w, ln2_w, fc1_w, fc2_w) =
+        (w.ln1_w, w.qkv_w, w.proj_w, w.ln2_w, w.fc1_w, w.fc2_w);
+    let dw: Parts<&mut [f32]> = block.layout.split_mut(dp).into();
+
+    // y = x2 + fc2(gelu(fc1(ln2(x2)))).
+    linear::weight_grad_into(dy, &s.g, d, dw.fc2_w, false);
+    linear::column_sums_into(dy, dw.fc2_b);
+    let mut dg = scratch::take(mq * h);
+    linear::input_grad_into(dy, fc2_w, d, &mut dg);
+    let mut dz = scratch::take(mq * h);
+    gelu::backward_into(&s.z, &dg, &mut dz);
+    scratch::give(dg);
+    linear::weight_grad_into(&dz, &s.h2, h, dw.fc1_w, false);
+    linear::column_sums_into(&dz, dw.fc1_b);
+    let mut dh2 = scratch::take(mq * d);
+    linear::input_grad_into(&dz, fc1_w, h, &mut dh2);
+    scratch::give(dz);
+    let mut dx2 = scratch::take(mq * d);
+    layer_norm::backward_into(&s.x2, ln2_w, &dh2, block.eps, &mut dx2, dw.ln2_w, dw.ln2_b);
+    scratch::give(dh2);
+    add_into(&mut dx2, dy);
+
+    // x2 = x + proj(attention(qkv(ln1(x)))).
+    linear::weight_grad_into(&dx2, &s.att, d, dw.proj_w, false);
+    linear::column_sums_into(&dx2, dw.proj_b);
+    let mut datt = scratch::take(mq * d);
+    linear::input_grad_into(&dx2, proj_w, d, &mut datt);
+    let mut dqkv = scratch::take(m * 3 * d);
+    attention::backward_into(&s.qkv, &datt, s.probs.as_deref(), dims, &mut dqkv);
+    scratch::give(datt);
+    linear::weight_grad_into(&dqkv, &s.h1, 3 * d, dw.qkv_w, false);
+    linear::column_sums_into(&dqkv, dw.qkv_b);
+    let mut dh = scratch::take(m * d);
+    linear::input_grad_into(&dqkv, qkv_w, 3 * d, &mut dh);
+    scratch::give(dqkv);
+    layer_norm::backward_into(x, ln1_w, &dh, block.eps, dx, dw.ln1_w, dw.ln1_b);
+    if q == t {
+        add_into(dx, &dx2);
+    } else {
+        // The residual reaches the query tokens only.
+        for (dx2, dx) in dx2.chunks_exact(q * d).zip(dx.chunks_exact_mut(t * d)) {
+            dx[(t - q) * d..]
+                .iter_mut()
+                .zip(dx2)
+                .for_each(|(a, b)| *a += b);
+        }
+    }
+    scratch::give(dh);
+    scratch::give(dx2);
 }
 
 /// One pre-LN transformer block `x2 = x + proj(attn(qkv(ln1(x))))`,

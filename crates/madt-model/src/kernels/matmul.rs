@@ -71,6 +71,20 @@ impl<'a> View<'a> {
     }
 }
 
+thread_local! {
+    /// Set while this thread runs a task that is itself one of many on the pool.
+    static SERIAL: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+/// Runs `f` with every product on the calling thread: for a task that is already one of
+/// many on the pool, where splitting its products again only adds hand-offs.
+pub(super) fn serial<R>(f: impl FnOnce() -> R) -> R {
+    let before = SERIAL.with(|s| s.replace(true));
+    let out = f();
+    SERIAL.with(|s| s.set(before));
+    out
+}
+
 /// `dst = (accumulate ? dst : 0) + a b` with `dst` a contiguous `a.rows x b.cols` matrix.
 /// Large products use the rayon pool.
 pub(super) fn gemm_into(dst: &mut [f32], a: View, b: View, accumulate: bool) {
@@ -118,11 +132,12 @@ pub(super) fn gemm_strided(
     let threads = rayon::current_num_threads();
     // Below this many multiply-adds the pool's hand-off costs more than a second core saves
     // (incremental decoding runs these on one row at a time).
-    let parallelism = if parallel && threads > 1 && m * n * k >= 1 << 15 {
-        Parallelism::Rayon(threads)
-    } else {
-        Parallelism::None
-    };
+    let parallelism =
+        if parallel && threads > 1 && m * n * k >= 1 << 15 && !SERIAL.with(|s| s.get()) {
+            Parallelism::Rayon(threads)
+        } else {
+            Parallelism::None
+        };
     // SAFETY: the assert above keeps every element the strides name inside its slice and
     // every stride within `isize`; `dst` is exclusively borrowed and does not alias `a` or
     // `b`.
