@@ -20,6 +20,7 @@ use candle_core::{D, DType, Module, Result as CResult, Tensor};
 use candle_nn::{Embedding, Init, Linear, VarBuilder};
 
 use crate::config::{ActionKind, AgentMode, DtConfig, DtTask};
+use crate::kernels;
 use crate::layers::{Kernels, LayerNorm, forward_linear, layer_norm, linear};
 use crate::transformer::{Transformer, transformer};
 use crate::{ModelError, Result};
@@ -224,36 +225,52 @@ impl DecisionTransformer {
         self.forward_steps(x, kernels, want_attention, true)
     }
 
-    fn forward_steps(
-        &self,
-        x: &DtInput<'_>,
-        kernels: Kernels,
-        want_attention: bool,
-        last_only: bool,
-    ) -> Result<DtOutput> {
-        let (b, k, n, o) = x.obs.dims4()?;
-        let t = &self.task;
-        let s = t.n_safety;
-        if n != t.n_agents || o != t.obs_dim || k > self.config.context_len || k == 0 {
-            return Err(ModelError::Input {
-                name: "obs",
-                message: format!(
-                    "shape {:?}, expected [B, K <= {}, {}, {}]",
-                    x.obs.dims(),
-                    self.config.context_len,
-                    t.n_agents,
-                    t.obs_dim
-                ),
-            });
+    /// The token sequences (before the embedding layer norm), their tokens per step and
+    /// conditioning tokens per step, as one fused op ([`kernels::joint_tokens`]).
+    fn joint_tokens(&self, x: &DtInput<'_>) -> Result<(Tensor, usize, usize)> {
+        fn part(l: &Linear) -> Result<(&Tensor, &Tensor)> {
+            let bias = l.bias().ok_or_else(|| ModelError::Input {
+                name: "model",
+                message: "an embedding without bias".into(),
+            })?;
+            Ok((l.weight(), bias))
         }
-        check("rtg", x.rtg, &[b, k])?;
-        check("stg", x.stg, &[b, k, s])?;
-        check("timesteps", x.timesteps, &[b, k])?;
-        check("next_rtg", x.next_rtg, &[b])?;
-        check("next_stg", x.next_stg, &[b, s])?;
-        check("agent_ids", x.agent_ids, &[b, n])?;
-        let d = self.config.d_model;
+        let action = match (&self.action_discrete, &self.action_continuous) {
+            (Some(e), _) => kernels::ActionEmbedding::Table(e.embeddings()),
+            (_, Some(l)) => {
+                let (w, b) = part(l)?;
+                kernels::ActionEmbedding::Linear(w, b)
+            }
+            _ => unreachable!("one action embedding exists"),
+        };
+        let weights = kernels::TokenWeights {
+            rtg: part(&self.rtg)?,
+            stg: self.stg.as_ref().map(part).transpose()?,
+            obs: part(&self.obs)?,
+            action,
+            time: self.time.embeddings(),
+            agent: self.agent.embeddings(),
+        };
+        let inputs = kernels::TokenInputs {
+            obs: x.obs,
+            actions: x.actions,
+            rtg: x.rtg,
+            stg: x.stg,
+            timesteps: x.timesteps,
+            next_rtg: x.next_rtg,
+            next_stg: x.next_stg,
+            agent_ids: x.agent_ids,
+        };
+        let c = 1 + usize::from(self.stg.is_some());
+        let seqs = kernels::joint_tokens(&inputs, &weights)?;
+        Ok((seqs, c + 2 * self.task.n_agents, c))
+    }
 
+    /// [`joint_tokens`](Self::joint_tokens) (and the independent mode's sequences) composed
+    /// of candle ops.
+    fn composed_tokens(&self, x: &DtInput<'_>, kernels: Kernels) -> Result<(Tensor, usize, usize)> {
+        let (b, k, n, _) = x.obs.dims4()?;
+        let d = self.config.d_model;
         // Embeddings, each [B, K, *, d].
         // Steps past the table share its last row, as in incremental decoding (`time_of`).
         let last_time = (self.config.max_timestep - 1) as f64;
@@ -310,6 +327,42 @@ impl DecisionTransformer {
                     .reshape((b * n, c, d))?;
                 (Tensor::cat(&[&steps, &next_n], 1)?, p)
             }
+        };
+        Ok((seqs, per_step, c))
+    }
+
+    fn forward_steps(
+        &self,
+        x: &DtInput<'_>,
+        kernels: Kernels,
+        want_attention: bool,
+        last_only: bool,
+    ) -> Result<DtOutput> {
+        let (b, k, n, o) = x.obs.dims4()?;
+        let t = &self.task;
+        let s = t.n_safety;
+        if n != t.n_agents || o != t.obs_dim || k > self.config.context_len || k == 0 {
+            return Err(ModelError::Input {
+                name: "obs",
+                message: format!(
+                    "shape {:?}, expected [B, K <= {}, {}, {}]",
+                    x.obs.dims(),
+                    self.config.context_len,
+                    t.n_agents,
+                    t.obs_dim
+                ),
+            });
+        }
+        check("rtg", x.rtg, &[b, k])?;
+        check("stg", x.stg, &[b, k, s])?;
+        check("timesteps", x.timesteps, &[b, k])?;
+        check("next_rtg", x.next_rtg, &[b])?;
+        check("next_stg", x.next_stg, &[b, s])?;
+        check("agent_ids", x.agent_ids, &[b, n])?;
+        let d = self.config.d_model;
+        let (seqs, per_step, c) = match (kernels, self.config.agent_mode) {
+            (Kernels::Fused, AgentMode::Joint) => self.joint_tokens(x)?,
+            _ => self.composed_tokens(x, kernels)?,
         };
         let seqs = self.embed_ln.forward(&seqs.contiguous()?, kernels)?;
         // The steps whose predictions come out.

@@ -1122,3 +1122,225 @@ fn the_forced_tier_is_the_one_that_runs() {
         assert_eq!(tier, asked);
     }
 }
+
+/// The data of a joint-tokens check (no gradient), f32.
+struct TokenCase {
+    obs: Tensor,
+    /// `[b, k, n]` u32 (table) or `[b, k, n, a]` f32.
+    actions: Tensor,
+    rtg: Tensor,
+    stg: Tensor,
+    timesteps: Tensor,
+    next_rtg: Tensor,
+    next_stg: Tensor,
+    agent_ids: Tensor,
+    /// Timestep table rows.
+    times: usize,
+    use_stg: bool,
+    discrete: bool,
+}
+
+#[allow(clippy::too_many_arguments)]
+fn token_case(
+    (b, k, n, o, s, a): (usize, usize, usize, usize, usize, usize),
+    times: usize,
+    use_stg: bool,
+    discrete: bool,
+    seed: u64,
+) -> (TokenCase, Vec<Var>) {
+    let dev = Device::Cpu;
+    let data = |shape: &[usize], salt: u64| var_seeded(shape, 1.0, seed ^ salt).as_tensor().clone();
+    let ints = |len: usize, below: usize, salt: u64| -> Vec<u32> {
+        (0..len as u64)
+            .map(|i| ((i.wrapping_mul(2654435761) ^ seed ^ salt) % below as u64) as u32)
+            .collect()
+    };
+    let actions = if discrete {
+        Tensor::from_vec(ints(b * k * n, a, 3), (b, k, n), &dev).unwrap()
+    } else {
+        data(&[b, k, n, a], 3)
+    };
+    // Agent ids: each window's acting order, a rotation of 0..n.
+    let agent_ids: Vec<u32> = (0..b)
+        .flat_map(|w| (0..n).map(move |p| ((p + w) % n) as u32))
+        .collect();
+    let case = TokenCase {
+        obs: data(&[b, k, n, o], 1),
+        actions,
+        rtg: data(&[b, k], 4),
+        stg: data(&[b, k, s], 5),
+        // Past the table too: those steps share its last row.
+        timesteps: Tensor::from_vec(ints(b * k, times + 3, 6), (b, k), &dev).unwrap(),
+        next_rtg: data(&[b], 7),
+        next_stg: data(&[b, s], 8),
+        agent_ids: Tensor::from_vec(agent_ids, (b, n), &dev).unwrap(),
+        times,
+        use_stg,
+        discrete,
+    };
+    let d = 5;
+    let mut shapes: Vec<Vec<usize>> = vec![vec![d, 1], vec![d]];
+    if use_stg {
+        shapes.extend([vec![d, s], vec![d]]);
+    }
+    shapes.extend([vec![d, o], vec![d]]);
+    if discrete {
+        shapes.push(vec![a, d]);
+    } else {
+        shapes.extend([vec![d, a], vec![d]]);
+    }
+    shapes.extend([vec![times, d], vec![n, d]]);
+    let vars = shapes
+        .iter()
+        .enumerate()
+        .map(|(i, shape)| var_seeded(shape, 1.0, seed ^ (100 + i as u64)))
+        .collect();
+    (case, vars)
+}
+
+/// `(rtg, stg, obs, action, time, agent)` among the variables.
+fn token_parts(v: &[Tensor], case: &TokenCase) -> [Vec<Tensor>; 6] {
+    let mut it = v.iter().cloned();
+    let mut take = |n: usize| -> Vec<Tensor> { (&mut it).take(n).collect() };
+    let rtg = take(2);
+    let stg = if case.use_stg { take(2) } else { Vec::new() };
+    let obs = take(2);
+    let action = take(if case.discrete { 1 } else { 2 });
+    let time = take(1);
+    let agent = take(1);
+    [rtg, stg, obs, action, time, agent]
+}
+
+fn fused_tokens(v: &[Tensor], case: &TokenCase) -> Tensor {
+    let [rtg, stg, obs, action, time, agent] = token_parts(v, case);
+    let weights = kernels::TokenWeights {
+        rtg: (&rtg[0], &rtg[1]),
+        stg: case.use_stg.then(|| (&stg[0], &stg[1])),
+        obs: (&obs[0], &obs[1]),
+        action: if case.discrete {
+            kernels::ActionEmbedding::Table(&action[0])
+        } else {
+            kernels::ActionEmbedding::Linear(&action[0], &action[1])
+        },
+        time: &time[0],
+        agent: &agent[0],
+    };
+    let inputs = kernels::TokenInputs {
+        obs: &case.obs,
+        actions: &case.actions,
+        rtg: &case.rtg,
+        stg: &case.stg,
+        timesteps: &case.timesteps,
+        next_rtg: &case.next_rtg,
+        next_stg: &case.next_stg,
+        agent_ids: &case.agent_ids,
+    };
+    kernels::joint_tokens(&inputs, &weights).unwrap()
+}
+
+/// The joint tokens composed of candle ops in the variables' dtype, from the data mapped
+/// through `data` (the identity, or `abs` for the magnitudes).
+fn reference_tokens(v: &[Tensor], case: &TokenCase, data: &dyn Fn(&Tensor) -> Tensor) -> Tensor {
+    let [rtg, stg, obs, action, time, agent] = token_parts(v, case);
+    let dtype = v[0].dtype();
+    let f = |t: &Tensor| data(&t.to_dtype(dtype).unwrap());
+    let (b, k, n, _) = case.obs.dims4().unwrap();
+    let d = rtg[1].dim(0).unwrap();
+    let lookup = |table: &Tensor, ids: &Tensor| {
+        let flat = ids.flatten_all().unwrap();
+        let mut shape = ids.dims().to_vec();
+        shape.push(d);
+        table
+            .index_select(&flat, 0)
+            .unwrap()
+            .reshape(shape)
+            .unwrap()
+    };
+    let last = (case.times - 1) as f64;
+    let steps = case
+        .timesteps
+        .to_dtype(DType::F64)
+        .unwrap()
+        .clamp(0f64, last)
+        .unwrap();
+    let next = (case
+        .timesteps
+        .narrow(1, k - 1, 1)
+        .unwrap()
+        .to_dtype(DType::F64)
+        .unwrap()
+        + 1.0)
+        .unwrap()
+        .clamp(0f64, last)
+        .unwrap();
+    let ids = |t: Tensor| t.to_dtype(DType::U32).unwrap();
+    let time_e = lookup(&time[0], &ids(steps)).unsqueeze(2).unwrap(); // [b, k, 1, d]
+    let next_time = lookup(&time[0], &ids(next)); // [b, 1, d]
+    let agent_e = lookup(&agent[0], &case.agent_ids).unsqueeze(1).unwrap(); // [b, 1, n, d]
+    let lin = |x: &Tensor, p: &[Tensor]| reference::linear(x, &p[0], &p[1]).unwrap();
+    let obs_e = lin(&f(&case.obs), &obs).broadcast_add(&agent_e).unwrap();
+    let act_e = if case.discrete {
+        lookup(&action[0], &case.actions)
+    } else {
+        lin(&f(&case.actions), &action)
+    }
+    .broadcast_add(&agent_e)
+    .unwrap();
+    let mut cond = vec![
+        lin(&f(&case.rtg).unsqueeze(2).unwrap(), &rtg)
+            .unsqueeze(2)
+            .unwrap(),
+    ];
+    let mut next_cond = vec![lin(&f(&case.next_rtg).reshape((b, 1, 1)).unwrap(), &rtg)];
+    if case.use_stg {
+        cond.push(lin(&f(&case.stg), &stg).unsqueeze(2).unwrap());
+        next_cond.push(lin(&f(&case.next_stg).unsqueeze(1).unwrap(), &stg));
+    }
+    let c = cond.len();
+    let agents = Tensor::stack(&[&obs_e, &act_e], 3)
+        .unwrap()
+        .reshape((b, k, 2 * n, d))
+        .unwrap();
+    let steps = Tensor::cat(&[&Tensor::cat(&cond, 2).unwrap(), &agents], 2)
+        .unwrap()
+        .broadcast_add(&time_e)
+        .unwrap()
+        .reshape((b, k * (c + 2 * n), d))
+        .unwrap();
+    let next = Tensor::cat(&next_cond, 1)
+        .unwrap()
+        .broadcast_add(&next_time)
+        .unwrap();
+    Tensor::cat(&[&steps, &next], 1).unwrap()
+}
+
+proptest! {
+    #![proptest_config(ProptestConfig::default())]
+
+    #[test]
+    fn joint_tokens_match_the_composition(b in 1usize..4, k in 1usize..4, n in 1usize..4, o in 1usize..7, s in 1usize..3, a in 1usize..6, times in 1usize..6, use_stg in any::<bool>(), discrete in any::<bool>(), seed in any::<u64>()) {
+        let (case, vars) = token_case((b, k, n, o, s, a), times, use_stg, discrete, seed);
+        // A token sums at most `max(o, s, a) + 1` products and two embeddings; a parameter's
+        // gradient sums over every token that reads it.
+        let tokens = k * (2 + 2 * n) + 2;
+        check_against_reference(
+            &vars,
+            &|v| fused_tokens(v, &case),
+            &|v| reference_tokens(v, &case, &|t| t.clone()),
+            Tolerance { n: o.max(s).max(a) + 3 + b * tokens },
+            // Linear in each parameter: the terms' magnitudes are the gradients at |data|, |r|.
+            &|v, r| {
+                let (_, grads) = forward_backward(v, &abs(r), &|v| reference_tokens(v, &case, &|t| abs(t)));
+                grads
+            },
+        )?;
+    }
+}
+
+#[test]
+fn joint_tokens_match_finite_differences() {
+    for discrete in [true, false] {
+        let (case, vars) = token_case((2, 3, 2, 4, 2, 3), 4, true, discrete, 11);
+        check_finite_differences(&vars, &|v| fused_tokens(v, &case));
+    }
+}

@@ -35,6 +35,7 @@ pub mod reference;
 mod scratch;
 mod simd;
 mod softmax;
+mod tokens;
 
 pub use attention::{
     attention_probs, attention_probs_last, causal_attention, causal_attention_last,
@@ -52,6 +53,7 @@ pub use mlp::{CHUNK_ROWS, FusedMlp, MlpTape, fused_mlp, he_std};
 pub use peak::{FmaPeak, fma_peak};
 pub use simd::{SIMD_TIER_VAR, SimdTier, gemm_tier, simd_tier};
 pub use softmax::softmax_last_dim;
+pub use tokens::{ActionEmbedding, TokenInputs, TokenWeights, joint_tokens};
 
 use candle_core::{CpuStorage, Layout, Result, bail};
 
