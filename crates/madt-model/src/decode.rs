@@ -33,7 +33,12 @@
 use candle_nn::Linear;
 
 use crate::config::{ActionKind, AgentMode, DtConfig, DtTask};
+use rayon::prelude::*;
+
 use crate::kernels::{self, FlatBlock, LayerCache};
+
+/// Tokens per task when the caches are rebuilt after a slide.
+const REBUILD_TOKENS: usize = 128;
 use crate::{DecisionTransformer, ModelError, Result};
 
 /// A linear layer's weight `[out, in]` and bias `[out]`, as plain buffers.
@@ -404,7 +409,10 @@ impl DtDecoder {
         kernels::layer_norm_into(&cur, &w.ln_f[0], &w.ln_f[1], w.ln_f_eps, h);
     }
 
-    /// Rebuilds the caches of `seqs` from their tokens (grouped by window length).
+    /// Rebuilds the caches of `seqs` from their tokens (grouped by window length), windows
+    /// in groups of about [`REBUILD_TOKENS`] tokens one group per task, each through every
+    /// layer on its thread (a window is a few dozen tokens: split layer by layer across the
+    /// pool, every pass would cost a fork and a join).
     fn rebuild(&mut self, seqs: &[usize]) {
         let d = self.d();
         let mut lengths: Vec<usize> = seqs.iter().map(|&s| self.tokens[s].len() / d).collect();
@@ -423,19 +431,44 @@ impl DtDecoder {
                 }
                 continue;
             }
-            let mut x: Vec<f32> = group
+            // Each sequence's caches `[layer]`, taken out so that the tasks own theirs.
+            let mut taken: Vec<Vec<LayerCache>> = group
                 .iter()
-                .flat_map(|&s| self.tokens[s].iter().copied())
+                .map(|&s| {
+                    self.caches
+                        .iter_mut()
+                        .map(|l| std::mem::take(&mut l[s]))
+                        .collect()
+                })
                 .collect();
-            let mut y = vec![0f32; x.len()];
-            let last = self.w.blocks.len().saturating_sub(1);
-            for (l, (block, layer)) in self.w.blocks.iter().zip(self.caches.iter_mut()).enumerate()
-            {
-                if l == last {
-                    block.cache_windows(&x, t, layer, &group);
-                } else {
-                    block.forward_windows(&x, t, layer, &group, &mut y);
-                    std::mem::swap(&mut x, &mut y);
+            let (tokens, blocks) = (&self.tokens, &self.w.blocks);
+            let per_task = (REBUILD_TOKENS / t).max(1);
+            taken
+                .par_chunks_mut(per_task)
+                .zip(group.par_chunks(per_task))
+                .for_each(|(caches, seqs)| {
+                    kernels::serial(|| {
+                        let mut x: Vec<f32> = seqs
+                            .iter()
+                            .flat_map(|&s| tokens[s].iter().copied())
+                            .collect();
+                        let mut y = vec![0f32; x.len()];
+                        let last = blocks.len().saturating_sub(1);
+                        for (l, block) in blocks.iter().enumerate() {
+                            let mut layer: Vec<&mut LayerCache> =
+                                caches.iter_mut().map(|c| &mut c[l]).collect();
+                            if l == last {
+                                block.cache_windows(&x, t, &mut layer);
+                            } else {
+                                block.forward_windows(&x, t, &mut layer, &mut y);
+                                std::mem::swap(&mut x, &mut y);
+                            }
+                        }
+                    })
+                });
+            for (&s, caches) in group.iter().zip(taken) {
+                for (layer, c) in self.caches.iter_mut().zip(caches) {
+                    layer[s] = c;
                 }
             }
         }

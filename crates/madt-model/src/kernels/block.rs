@@ -611,22 +611,20 @@ impl FlatBlock {
         })
     }
 
-    /// `y` from whole windows `x` (`[B, T, d]`, window `w` of sequence `seqs[w]`); each
-    /// window's keys and values replace its sequence's cache.
+    /// `y` from whole windows `x` (`[B, T, d]`); window `w`'s keys and values replace the
+    /// cache `caches[w]`.
     pub(crate) fn forward_windows(
         &self,
         x: &[f32],
         t: usize,
-        caches: &mut [LayerCache],
-        seqs: &[usize],
+        caches: &mut [&mut LayerCache],
         y: &mut [f32],
     ) {
         let d = self.layout.d;
-        let dims = Dims::new(seqs.len(), t, d, self.heads);
+        let dims = Dims::new(caches.len(), t, d, self.heads);
         let mut s = Saved::take(dims, self.layout.h, false);
         forward_into(x, &self.flat, self.layout, dims, self.eps, &mut s, y);
-        for (window, &seq) in s.qkv.chunks_exact(t * 3 * d).zip(seqs) {
-            let c = &mut caches[seq];
+        for (window, c) in s.qkv.chunks_exact(t * 3 * d).zip(caches) {
             c.k.clear();
             c.v.clear();
             for row in window.chunks_exact(3 * d) {
@@ -636,16 +634,10 @@ impl FlatBlock {
         }
     }
 
-    /// The keys and values of whole windows `x` (`[B, T, d]`, window `w` of sequence
-    /// `seqs[w]`) into their sequences' caches, without the block's outputs: the last
-    /// block's share of rebuilding the caches, whose outputs nothing reads.
-    pub(crate) fn cache_windows(
-        &self,
-        x: &[f32],
-        t: usize,
-        caches: &mut [LayerCache],
-        seqs: &[usize],
-    ) {
+    /// The keys and values of whole windows `x` (`[B, T, d]`) into the caches `caches[w]`,
+    /// without the block's outputs: the last block's share of rebuilding the caches, whose
+    /// outputs nothing reads.
+    pub(crate) fn cache_windows(&self, x: &[f32], t: usize, caches: &mut [&mut LayerCache]) {
         let d = self.layout.d;
         let w: Parts<&[f32]> = self.layout.split(&self.flat).into();
         let rows = x.len() / d;
@@ -654,8 +646,7 @@ impl FlatBlock {
         layer_norm::forward_into(x, w.ln1_w, w.ln1_b, self.eps, &mut h1);
         // The key and value rows of the packed `[q | k | v]` projection.
         linear::forward_into(&h1, &w.qkv_w[d * d..], &w.qkv_b[d..], &mut kv);
-        for (window, &seq) in kv.chunks_exact(t * 2 * d).zip(seqs) {
-            let c = &mut caches[seq];
+        for (window, c) in kv.chunks_exact(t * 2 * d).zip(caches) {
             c.k.clear();
             c.v.clear();
             for row in window.chunks_exact(2 * d) {
@@ -671,6 +662,19 @@ impl FlatBlock {
     /// distinct), which attends to its sequence's cache and is appended to it; with `probs`,
     /// the token's attention over its sequence averaged over heads into `probs[seqs[r]]`.
     pub(crate) fn forward_tokens(
+        &self,
+        x: &[f32],
+        caches: &mut [LayerCache],
+        seqs: &[usize],
+        probs: Option<&mut [Vec<f32>]>,
+        y: &mut [f32],
+    ) {
+        // One token per sequence is a few rows: handing its products to the pool costs more
+        // than the second core gives back.
+        matmul::serial(|| self.forward_tokens_here(x, caches, seqs, probs, y));
+    }
+
+    fn forward_tokens_here(
         &self,
         x: &[f32],
         caches: &mut [LayerCache],

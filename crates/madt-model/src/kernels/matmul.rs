@@ -78,7 +78,7 @@ thread_local! {
 
 /// Runs `f` with every product on the calling thread: for a task that is already one of
 /// many on the pool, where splitting its products again only adds hand-offs.
-pub(super) fn serial<R>(f: impl FnOnce() -> R) -> R {
+pub(crate) fn serial<R>(f: impl FnOnce() -> R) -> R {
     let before = SERIAL.with(|s| s.replace(true));
     let out = f();
     SERIAL.with(|s| s.set(before));

@@ -49,6 +49,7 @@ pub(crate) use layer_norm::forward_into as layer_norm_into;
 pub use layer_norm::layer_norm;
 pub(crate) use linear::forward_into as linear_into;
 pub use linear::linear;
+pub(crate) use matmul::serial;
 pub use mlp::{CHUNK_ROWS, FusedMlp, MlpTape, fused_mlp, he_std};
 pub use peak::{FmaPeak, fma_peak};
 pub use simd::{SIMD_TIER_VAR, SimdTier, gemm_tier, simd_tier};

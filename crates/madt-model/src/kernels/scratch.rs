@@ -10,25 +10,39 @@
 //! element before reading it may take one. Debug builds (the tests) fill it with NaN
 //! instead, so that an element a kernel forgets to write shows in its result.
 
-use std::sync::Mutex;
+use std::collections::HashMap;
+use std::sync::{Mutex, MutexGuard};
 
-/// At most this many floats wait in the pool (256 MiB); beyond it the oldest are freed.
+/// At most this many floats wait in the pool (256 MiB); a buffer that would exceed it empties
+/// the pool first (sizes that keep changing do not pile up).
 const MAX_POOLED: usize = 64 << 20;
 
-/// Buffers waiting to be reused, oldest first.
-static POOL: Mutex<Vec<Vec<f32>>> = Mutex::new(Vec::new());
+/// Buffers waiting to be reused, by length (a step takes and gives back hundreds: a lookup
+/// by length, not a scan of every buffer waiting).
+#[derive(Default)]
+struct Pool {
+    by_len: HashMap<usize, Vec<Vec<f32>>>,
+    floats: usize,
+}
 
-fn pool() -> std::sync::MutexGuard<'static, Vec<Vec<f32>>> {
-    // A panic elsewhere cannot leave the list half-changed: every change is one push or remove.
+static POOL: Mutex<Option<Pool>> = Mutex::new(None);
+
+fn pool() -> MutexGuard<'static, Option<Pool>> {
+    // A panic elsewhere cannot leave the pool half-changed: every change is one push or pop
+    // and its count.
     POOL.lock().unwrap_or_else(|e| e.into_inner())
 }
 
 /// A buffer of `len` floats with unspecified contents (NaN in debug builds).
 pub(super) fn take(len: usize) -> Vec<f32> {
     let reused = {
-        let mut pool = pool();
-        let at = pool.iter().rposition(|v| v.len() == len);
-        at.map(|i| pool.remove(i))
+        let mut guard = pool();
+        let pool = guard.get_or_insert_with(Pool::default);
+        let buf = pool.by_len.get_mut(&len).and_then(Vec::pop);
+        if buf.is_some() {
+            pool.floats -= len;
+        }
+        buf
     };
     let mut buf = reused.unwrap_or_else(|| vec![0.0; len]);
     if cfg!(debug_assertions) {
@@ -39,15 +53,17 @@ pub(super) fn take(len: usize) -> Vec<f32> {
 
 /// Hands `buf` back for a later [`take`] of the same length.
 pub(super) fn give(buf: Vec<f32>) {
-    if buf.is_empty() || buf.len() > MAX_POOLED {
+    let len = buf.len();
+    if len == 0 || len > MAX_POOLED {
         return;
     }
-    let mut pool = pool();
-    pool.push(buf);
-    let mut total: usize = pool.iter().map(Vec::len).sum();
-    while total > MAX_POOLED {
-        total -= pool.remove(0).len();
+    let mut guard = pool();
+    let pool = guard.get_or_insert_with(Pool::default);
+    if pool.floats + len > MAX_POOLED {
+        *pool = Pool::default();
     }
+    pool.floats += len;
+    pool.by_len.entry(len).or_default().push(buf);
 }
 
 #[cfg(test)]
