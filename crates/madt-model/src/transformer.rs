@@ -76,27 +76,40 @@ impl Block {
         queries: usize,
     ) -> Result<(Tensor, Option<Tensor>)> {
         let t = x.dim(1)?;
-        // The APM reads the attention probabilities; they carry no gradient, so they are
-        // recomputed from this block's input rather than kept inside the fused op.
-        let probs = if want_probs {
-            let qkv = forward_linear(&self.qkv, &self.ln1.forward(&x.detach(), k)?, k)?;
-            Some(kernels::attention_probs_last(&qkv, self.n_heads, queries)?)
-        } else {
-            None
-        };
-        let y = match k {
+        // The APM reads the attention probabilities (no gradient): the fused op gives the
+        // ones its forward computed, the plain composition recomputes them.
+        let (y, probs) = match k {
             Kernels::Fused => {
                 let (w, eps) = self.weights()?;
-                kernels::transformer_block_last(x, &w, self.n_heads, eps, queries)?
+                if want_probs {
+                    let (y, p) = kernels::transformer_block_last_with_probs(
+                        x,
+                        &w,
+                        self.n_heads,
+                        eps,
+                        queries,
+                    )?;
+                    (y, Some(p))
+                } else {
+                    let y = kernels::transformer_block_last(x, &w, self.n_heads, eps, queries)?;
+                    (y, None)
+                }
             }
             // The reference: the whole block, then its last rows.
             Kernels::Plain => {
+                let probs = if want_probs {
+                    let qkv = forward_linear(&self.qkv, &self.ln1.forward(&x.detach(), k)?, k)?;
+                    Some(kernels::attention_probs_last(&qkv, self.n_heads, queries)?)
+                } else {
+                    None
+                };
                 let qkv = forward_linear(&self.qkv, &self.ln1.forward(x, k)?, k)?;
                 let attended = reference::causal_attention(&qkv, self.n_heads)?;
                 let x = (x + forward_linear(&self.proj, &attended, k)?)?;
                 let hidden = forward_linear(&self.fc1, &self.ln2.forward(&x, k)?, k)?;
                 let hidden = reference::gelu(&hidden)?;
-                (&x + forward_linear(&self.fc2, &hidden, k)?)?.narrow(1, t - queries, queries)?
+                let y = (&x + forward_linear(&self.fc2, &hidden, k)?)?;
+                (y.narrow(1, t - queries, queries)?, probs)
             }
         };
         Ok((y, probs))

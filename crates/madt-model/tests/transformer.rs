@@ -59,3 +59,29 @@ fn fused_and_plain_agree() {
     assert!(diff < 1e-4, "max difference {diff}");
     assert_eq!(pa.unwrap().dims(), &[2, 2, 7, 7]);
 }
+
+#[test]
+fn the_fused_attention_probabilities_are_the_plain_ones() {
+    let varmap = VarMap::new();
+    let t = net(&varmap);
+    // 7 tokens: the fused op keeps its probabilities; 130: it does not, and they are
+    // recomputed.
+    for tokens in [7, 130] {
+        let x = Tensor::randn(0f32, 1.0, (3, tokens, 16), &Device::Cpu).unwrap();
+        for queries in [tokens, 3] {
+            let (_, fused) = t.forward_last(&x, Kernels::Fused, true, queries).unwrap();
+            let (_, plain) = t.forward_last(&x, Kernels::Plain, true, queries).unwrap();
+            let (fused, plain) = (fused.unwrap(), plain.unwrap());
+            assert_eq!(fused.dims(), &[3, 2, queries, tokens]);
+            let diff = (fused - plain)
+                .unwrap()
+                .abs()
+                .unwrap()
+                .max_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap();
+            assert!(diff < 1e-5, "{tokens} tokens, {queries} queries: {diff}");
+        }
+    }
+}

@@ -523,6 +523,39 @@ pub fn transformer_block_last(
     eps: f32,
     queries: usize,
 ) -> Result<Tensor> {
+    Ok(block_last(x, w, n_heads, eps, queries, false)?.0)
+}
+
+/// [`transformer_block_last`] and its attention probabilities `[batch, heads, queries,
+/// tokens]` (no gradient), the ones its forward computed (recomputed only where the op did
+/// not keep them).
+pub fn transformer_block_last_with_probs(
+    x: &Tensor,
+    w: &BlockWeights,
+    n_heads: usize,
+    eps: f32,
+    queries: usize,
+) -> Result<(Tensor, Tensor)> {
+    let (y, probs) = block_last(x, w, n_heads, eps, queries, true)?;
+    match probs {
+        Some(p) => Ok((y, p)),
+        None => {
+            let h1 = super::layer_norm(&x.detach(), w.ln1.0, w.ln1.1, eps)?;
+            let qkv = super::linear(&h1, w.qkv.0, w.qkv.1)?;
+            Ok((y, attention::probs_last_detached(&qkv, n_heads, queries)?))
+        }
+    }
+}
+
+/// The block's output and, with `want_probs`, the probabilities its forward kept.
+fn block_last(
+    x: &Tensor,
+    w: &BlockWeights,
+    n_heads: usize,
+    eps: f32,
+    queries: usize,
+    want_probs: bool,
+) -> Result<(Tensor, Option<Tensor>)> {
     let (b, t, d) = x.dims3()?;
     if n_heads == 0 || d == 0 || d % n_heads != 0 || t == 0 {
         bail!("transformer_block: {n_heads} heads for width {d} over {t} tokens");
@@ -551,15 +584,34 @@ pub fn transformer_block_last(
             .collect::<Result<Vec<_>>>()?,
         0,
     )?;
-    x.contiguous()?.apply_op2(
+    let dims = Dims::new(b, t, d, n_heads).with_queries(queries);
+    let saved = Arc::new(Mutex::new(None));
+    let y = x.contiguous()?.apply_op2(
         &flat,
         BlockOp {
-            dims: Dims::new(b, t, d, n_heads).with_queries(queries),
+            dims,
             layout,
             eps,
-            saved: Arc::new(Mutex::new(None)),
+            saved: saved.clone(),
         },
-    )
+    )?;
+    if !want_probs {
+        return Ok((y, None));
+    }
+    // The kept probabilities, `[rows, H, Q, Tp]` per group, without the padding columns.
+    let guard = saved.lock().expect("no panic while holding it");
+    let groups: &Vec<Saved> = guard.as_ref().expect("the forward ran");
+    let mut probs = Vec::with_capacity(b * n_heads * queries * t);
+    for group in groups {
+        let Some(p) = &group.probs else {
+            return Ok((y, None));
+        };
+        for row in p.chunks_exact(dims.tp) {
+            probs.extend_from_slice(&row[..t]);
+        }
+    }
+    let probs = Tensor::from_vec(probs, (b, n_heads, queries, t), x.device())?;
+    Ok((y, Some(probs)))
 }
 
 /// The keys and values one block has seen in one sequence, `[tokens, d]` each (heads as

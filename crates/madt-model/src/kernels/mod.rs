@@ -40,7 +40,9 @@ mod tokens;
 pub use attention::{
     attention_probs, attention_probs_last, causal_attention, causal_attention_last,
 };
-pub use block::{BlockWeights, transformer_block, transformer_block_last};
+pub use block::{
+    BlockWeights, transformer_block, transformer_block_last, transformer_block_last_with_probs,
+};
 pub(crate) use block::{FlatBlock, LayerCache};
 pub use gelu::gelu;
 pub use gru::{FusedGru, GRU_CHUNK_ROWS, GruTape, fused_gru};
