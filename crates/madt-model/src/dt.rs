@@ -251,18 +251,8 @@ impl DecisionTransformer {
             time: self.time.embeddings(),
             agent: self.agent.embeddings(),
         };
-        let inputs = kernels::TokenInputs {
-            obs: x.obs,
-            actions: x.actions,
-            rtg: x.rtg,
-            stg: x.stg,
-            timesteps: x.timesteps,
-            next_rtg: x.next_rtg,
-            next_stg: x.next_stg,
-            agent_ids: x.agent_ids,
-        };
         let c = 1 + usize::from(self.stg.is_some());
-        let seqs = kernels::joint_tokens(&inputs, &weights)?;
+        let seqs = kernels::joint_tokens(x, &weights)?;
         Ok((seqs, c + 2 * self.task.n_agents, c))
     }
 

@@ -451,6 +451,24 @@ fn fused_block_last(v: &[Tensor], heads: usize, queries: usize) -> Tensor {
     kernels::transformer_block_last(&v[0], &block_weights(v), heads, 1e-5, queries).unwrap()
 }
 
+/// The block's last `q` of `b x t` tokens (`heads x dh` wide, MLP width `h`) against the
+/// whole composition's last rows.
+fn check_block_last(
+    b: usize,
+    t: usize,
+    q: usize,
+    (heads, dh, h): (usize, usize, usize),
+    seed: u64,
+) -> Result<(), TestCaseError> {
+    check_against_reference(
+        &block_vars(b, t, heads * dh, h, seed),
+        &|v| fused_block_last(v, heads, q),
+        &|v| last_tokens(&reference_block(v, heads), q),
+        block_tolerance(b, t, heads, dh, h),
+        &|v, r| block_magnitudes(v, &padded_to(r, t), heads),
+    )
+}
+
 /// The last `queries` tokens of `[b, t, d]`.
 fn last_tokens(x: &Tensor, queries: usize) -> Tensor {
     let t = x.dim(1).unwrap();
@@ -742,29 +760,14 @@ proptest! {
     #[test]
     fn block_last_matches_the_composition(b in 1usize..3, t in 1usize..20, tail in 0usize..20, heads in 1usize..3, dh in 1usize..9, h in 1usize..40, seed in any::<u64>()) {
         prop_assume!(heads * dh >= 3);
-        let q = 1 + tail % t;
-        check_against_reference(
-            &block_vars(b, t, heads * dh, h, seed),
-            &|v| fused_block_last(v, heads, q),
-            &|v| last_tokens(&reference_block(v, heads), q),
-            block_tolerance(b, t, heads, dh, h),
-            &|v, r| block_magnitudes(v, &padded_to(r, t), heads),
-        )?;
+        check_block_last(b, t, 1 + tail % t, (heads, dh, h), seed)?;
     }
 
     // Enough sequences that the block runs them in groups (at most 256 tokens each), whole
     // and for the last tokens.
     #[test]
     fn block_in_groups_matches_the_composition(b in 14usize..30, t in 20usize..40, tail in 0usize..40, seed in any::<u64>()) {
-        let (heads, dh, h) = (2, 4, 12);
-        let q = 1 + tail % t;
-        check_against_reference(
-            &block_vars(b, t, heads * dh, h, seed),
-            &|v| fused_block_last(v, heads, q),
-            &|v| last_tokens(&reference_block(v, heads), q),
-            block_tolerance(b, t, heads, dh, h),
-            &|v, r| block_magnitudes(v, &padded_to(r, t), heads),
-        )?;
+        check_block_last(b, t, 1 + tail % t, (2, 4, 12), seed)?;
     }
 
     #[test]
@@ -1225,7 +1228,7 @@ fn fused_tokens(v: &[Tensor], case: &TokenCase) -> Tensor {
         time: &time[0],
         agent: &agent[0],
     };
-    let inputs = kernels::TokenInputs {
+    let inputs = madt_model::DtInput {
         obs: &case.obs,
         actions: &case.actions,
         rtg: &case.rtg,

@@ -9,6 +9,17 @@ fn net(varmap: &VarMap) -> madt_model::Transformer {
     transformer(16, 2, 2, 4, vb.pp("t")).unwrap()
 }
 
+fn max_difference(a: &Tensor, b: &Tensor) -> f32 {
+    (a - b)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap()
+}
+
 #[test]
 fn every_parameter_receives_a_finite_nonzero_gradient() {
     for k in [Kernels::Fused, Kernels::Plain] {
@@ -48,14 +59,7 @@ fn fused_and_plain_agree() {
     let x = Tensor::randn(0f32, 1.0, (2, 7, 16), &Device::Cpu).unwrap();
     let (a, pa) = t.forward(&x, Kernels::Fused, true).unwrap();
     let (b, _) = t.forward(&x, Kernels::Plain, false).unwrap();
-    let diff = (a - b)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .max_all()
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap();
+    let diff = max_difference(&a, &b);
     assert!(diff < 1e-4, "max difference {diff}");
     assert_eq!(pa.unwrap().dims(), &[2, 2, 7, 7]);
 }
@@ -73,14 +77,7 @@ fn the_fused_attention_probabilities_are_the_plain_ones() {
             let (_, plain) = t.forward_last(&x, Kernels::Plain, true, queries).unwrap();
             let (fused, plain) = (fused.unwrap(), plain.unwrap());
             assert_eq!(fused.dims(), &[3, 2, queries, tokens]);
-            let diff = (fused - plain)
-                .unwrap()
-                .abs()
-                .unwrap()
-                .max_all()
-                .unwrap()
-                .to_scalar::<f32>()
-                .unwrap();
+            let diff = max_difference(&fused, &plain);
             assert!(diff < 1e-5, "{tokens} tokens, {queries} queries: {diff}");
         }
     }

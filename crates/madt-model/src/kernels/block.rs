@@ -18,7 +18,10 @@ use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tenso
 use rayon::prelude::*;
 
 use super::attention::{self, Dims};
-use super::{MIN_TASK_ELEMS, f32_slice, gelu, layer_norm, linear, matmul, rows_per_task, scratch};
+use super::{
+    MIN_TASK_ELEMS, f32_slice, gelu, layer_norm, linear, matmul, rows_per_task, scratch, split_by,
+    split_by_mut,
+};
 
 /// The variables of one block, as `transformer::Block` holds them.
 #[derive(Debug, Clone, Copy)]
@@ -74,22 +77,12 @@ impl Packing {
 
     /// The twelve slices of `flat`.
     fn split(self, flat: &[f32]) -> [&[f32]; 12] {
-        let mut rest = flat;
-        self.lengths().map(|n| {
-            let (head, tail) = rest.split_at(n);
-            rest = tail;
-            head
-        })
+        split_by(flat, self.lengths())
     }
 
     /// The twelve slices of `flat`, mutably.
     fn split_mut(self, flat: &mut [f32]) -> [&mut [f32]; 12] {
-        let mut rest = flat;
-        self.lengths().map(|n| {
-            let (head, tail) = std::mem::take(&mut rest).split_at_mut(n);
-            rest = tail;
-            head
-        })
+        split_by_mut(flat, self.lengths())
     }
 }
 

@@ -56,7 +56,7 @@ pub use mlp::{CHUNK_ROWS, FusedMlp, MlpTape, fused_mlp, he_std};
 pub use peak::{FmaPeak, fma_peak};
 pub use simd::{SIMD_TIER_VAR, SimdTier, gemm_tier, simd_tier};
 pub use softmax::softmax_last_dim;
-pub use tokens::{ActionEmbedding, TokenInputs, TokenWeights, joint_tokens};
+pub use tokens::{ActionEmbedding, TokenWeights, joint_tokens};
 
 use candle_core::{CpuStorage, Layout, Result, bail};
 
@@ -69,6 +69,27 @@ fn f32_slice<'a>(storage: &'a CpuStorage, layout: &Layout, op: &str) -> Result<&
         Some((start, end)) => Ok(&data[start..end]),
         None => bail!("{op}: the input must be contiguous"),
     }
+}
+
+/// `flat` cut into consecutive slices of the given lengths (a fused op's parameters, packed
+/// into one tensor so that candle routes each gradient to its variable).
+fn split_by<const N: usize>(flat: &[f32], lengths: [usize; N]) -> [&[f32]; N] {
+    let mut rest = flat;
+    lengths.map(|n| {
+        let (head, tail) = rest.split_at(n);
+        rest = tail;
+        head
+    })
+}
+
+/// [`split_by`], mutably.
+fn split_by_mut<const N: usize>(flat: &mut [f32], lengths: [usize; N]) -> [&mut [f32]; N] {
+    let mut rest = flat;
+    lengths.map(|n| {
+        let (head, tail) = std::mem::take(&mut rest).split_at_mut(n);
+        rest = tail;
+        head
+    })
 }
 
 /// Lanes of the reductions below: a single running sum is a serial chain the compiler must

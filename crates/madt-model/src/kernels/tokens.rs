@@ -13,9 +13,11 @@
 use std::sync::Arc;
 
 use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor, bail};
+
+use crate::DtInput;
 use rayon::prelude::*;
 
-use super::{f32_slice, linear};
+use super::{f32_slice, linear, split_by, split_by_mut};
 
 /// The action embedding: a table of discrete actions or a linear layer of continuous ones.
 #[derive(Debug, Clone, Copy)]
@@ -41,27 +43,6 @@ pub struct TokenWeights<'a> {
     pub time: &'a Tensor,
     /// Agent table `[N, d]`.
     pub agent: &'a Tensor,
-}
-
-/// A batch of windows, agents in acting order (the shapes of `DtInput`).
-#[derive(Debug, Clone, Copy)]
-pub struct TokenInputs<'a> {
-    /// `[B, K, N, O]` f32.
-    pub obs: &'a Tensor,
-    /// `[B, K, N]` u32 (table) or `[B, K, N, dim]` f32 (linear).
-    pub actions: &'a Tensor,
-    /// `[B, K]` f32.
-    pub rtg: &'a Tensor,
-    /// `[B, K, S]` f32.
-    pub stg: &'a Tensor,
-    /// `[B, K]` u32.
-    pub timesteps: &'a Tensor,
-    /// `[B]` f32.
-    pub next_rtg: &'a Tensor,
-    /// `[B, S]` f32.
-    pub next_stg: &'a Tensor,
-    /// `[B, N]` u32.
-    pub agent_ids: &'a Tensor,
 }
 
 /// The sizes of one call.
@@ -164,27 +145,11 @@ impl<T> From<[T; 10]> for Params<T> {
 }
 
 fn split(flat: &[f32], sizes: Sizes) -> Params<&[f32]> {
-    let mut rest = flat;
-    sizes
-        .lengths()
-        .map(|n| {
-            let (head, tail) = rest.split_at(n);
-            rest = tail;
-            head
-        })
-        .into()
+    split_by(flat, sizes.lengths()).into()
 }
 
 fn split_mut(flat: &mut [f32], sizes: Sizes) -> Params<&mut [f32]> {
-    let mut rest = flat;
-    sizes
-        .lengths()
-        .map(|n| {
-            let (head, tail) = std::mem::take(&mut rest).split_at_mut(n);
-            rest = tail;
-            head
-        })
-        .into()
+    split_by_mut(flat, sizes.lengths()).into()
 }
 
 /// The op's data, copied out of the input tensors.
@@ -433,9 +398,9 @@ impl candle_core::CustomOp2 for JointTokensBackward {
 /// Timesteps past the table share its last row.
 ///
 /// # Shapes
-/// See [`TokenInputs`] and [`TokenWeights`]; `stg` and `next_stg` are ignored without an
-/// STG embedding.
-pub fn joint_tokens(x: &TokenInputs<'_>, w: &TokenWeights<'_>) -> Result<Tensor> {
+/// See [`DtInput`] and [`TokenWeights`]; `stg` and `next_stg` are ignored without an STG
+/// embedding.
+pub fn joint_tokens(x: &DtInput<'_>, w: &TokenWeights<'_>) -> Result<Tensor> {
     let (b, k, n, o) = x.obs.dims4()?;
     let (times, d) = w.time.dims2()?;
     let s = x.stg.dim(2)?;
