@@ -832,12 +832,14 @@ proptest! {
 
     #[test]
     fn softmax_matches_the_composition(rows in 1usize..50, d in 1usize..70, seed in any::<u64>()) {
-        // The sum (d), the exponential (4) and the division; backward, the sum of p dy (d).
+        // The shift, the exponential (4), the sum (d), the reciprocal and the product;
+        // backward, the sum of p dy (d), the difference and the product. (2d + 8 missed the
+        // shift and the backward's two roundings: a case of d = 3 used 1.03 of it.)
         check_against_reference(
             &[var_seeded(&[rows, d], 3.0, seed)],
             &|v| kernels::softmax_last_dim(&v[0]).unwrap(),
             &|v| reference::softmax_last_dim(&v[0]).unwrap(),
-            Tolerance { n: 2 * d + 8 },
+            Tolerance { n: 2 * d + 10 },
             &|v, r| {
                 let p = reference::softmax_last_dim(v[0].as_tensor()).unwrap();
                 vec![softmax_magnitude(&p, &abs(r))]
