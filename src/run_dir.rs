@@ -14,6 +14,55 @@ pub fn write_json<T: Serialize>(path: &Path, value: &T) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// Refuses an `out` that already holds a run (its metrics, config or checkpoint), so that a
+/// command never writes over what another run made.
+pub fn ensure_fresh(out: &Path) -> anyhow::Result<()> {
+    let held = ["metrics.jsonl", "config.json", "checkpoint"]
+        .into_iter()
+        .find(|name| out.join(name).exists());
+    if let Some(name) = held {
+        anyhow::bail!(
+            "{} already holds a run (its {name}): choose another `out` (--set 'out=\"...\"')",
+            out.display()
+        );
+    }
+    Ok(())
+}
+
+/// Keeps the lines of the metrics file `path` whose `key` is at most `upto` (a resumed run
+/// writes again what followed its checkpoint), through a temporary file and a rename. A
+/// missing file is an empty one; an unreadable file, or a line that is not JSON, is an error
+/// that leaves the file as it was.
+pub fn truncate_metrics(path: &Path, key: &str, upto: u64) -> anyhow::Result<()> {
+    let text = match std::fs::read_to_string(path) {
+        Ok(text) => text,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => String::new(),
+        Err(e) => return Err(e).with_context(|| format!("reading {}", path.display())),
+    };
+    let mut kept = String::with_capacity(text.len());
+    for (n, line) in text.lines().enumerate() {
+        let value: serde_json::Value = serde_json::from_str(line).with_context(|| {
+            format!(
+                "{} line {}: not a metrics line; the file is left as it is",
+                path.display(),
+                n + 1
+            )
+        })?;
+        if value
+            .get(key)
+            .and_then(serde_json::Value::as_u64)
+            .is_some_and(|v| v <= upto)
+        {
+            kept.push_str(line);
+            kept.push('\n');
+        }
+    }
+    let tmp = path.with_extension("jsonl.tmp");
+    std::fs::write(&tmp, kept).with_context(|| format!("writing {}", tmp.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("writing {}", path.display()))?;
+    Ok(())
+}
+
 /// Replaces the directory `dir` by what `fill` writes into a fresh one beside it: a crash
 /// leaves either the old directory or the new one complete (`dir.old` while they swap, which
 /// [`recover`] puts back).
@@ -48,6 +97,54 @@ pub fn recover(dir: &Path) -> anyhow::Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_directory_holding_a_run_is_refused() {
+        let root = std::env::temp_dir().join(format!("so2-madt-fresh-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&root);
+        assert!(ensure_fresh(&root).is_ok(), "a directory not there yet");
+        std::fs::create_dir_all(&root).unwrap();
+        std::fs::write(root.join("notes.txt"), b"mine").unwrap();
+        assert!(ensure_fresh(&root).is_ok(), "a directory without a run");
+        std::fs::write(root.join("metrics.jsonl"), b"{}\n").unwrap();
+        let err = ensure_fresh(&root).unwrap_err().to_string();
+        assert!(
+            err.contains("already holds a run") && err.contains("metrics.jsonl"),
+            "{err}"
+        );
+        std::fs::remove_dir_all(&root).unwrap();
+    }
+
+    #[test]
+    fn metrics_are_kept_up_to_the_checkpoint_and_never_lost() {
+        let root = std::env::temp_dir().join(format!("so2-madt-metrics-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&root);
+        std::fs::create_dir_all(&root).unwrap();
+        let path = root.join("metrics.jsonl");
+        truncate_metrics(&path, "step", 3).unwrap();
+        assert_eq!(
+            std::fs::read_to_string(&path).unwrap(),
+            "",
+            "missing: empty"
+        );
+        let lines = "{\"step\":1}\n{\"kind\":\"eval\",\"step\":3}\n{\"step\":5}\n";
+        std::fs::write(&path, lines).unwrap();
+        truncate_metrics(&path, "step", 3).unwrap();
+        assert_eq!(
+            std::fs::read_to_string(&path).unwrap(),
+            "{\"step\":1}\n{\"kind\":\"eval\",\"step\":3}\n"
+        );
+        let broken = "{\"step\":1}\nnot json\n";
+        std::fs::write(&path, broken).unwrap();
+        let err = format!("{:#}", truncate_metrics(&path, "step", 3).unwrap_err());
+        assert!(err.contains("line 2"), "{err}");
+        assert_eq!(
+            std::fs::read_to_string(&path).unwrap(),
+            broken,
+            "left as it was"
+        );
+        std::fs::remove_dir_all(&root).unwrap();
+    }
 
     #[test]
     fn replaces_whole_directories_and_recovers_a_half_swap() {

@@ -110,7 +110,17 @@ fn mappo_and_mappo_l_run_through_the_binary() {
     );
     assert!(!ok && err.contains("not a train-mappo checkpoint"), "{err}");
 
+    // Training again into the same directory is refused, and leaves the run as it was.
+    let before = std::fs::read(dir.join("run/metrics.jsonl")).unwrap();
+    let (ok, _, err) = so2_madt(&["train-mappo", "--config", c], None);
+    assert!(!ok && err.contains("already holds a run"), "{err}");
+    assert_eq!(
+        std::fs::read(dir.join("run/metrics.jsonl")).unwrap(),
+        before
+    );
+
     // MAPPO-L: far over its tiny budget, the multiplier rises above 0.
+    let run_l = format!("out=\"{}\"", dir.join("run-l").display());
     let (ok, _, err) = so2_madt(
         &[
             "train-mappo",
@@ -119,11 +129,13 @@ fn mappo_and_mappo_l_run_through_the_binary() {
             "--lagrangian",
             "--set",
             "total_env_steps=3200",
+            "--set",
+            &run_l,
         ],
         None,
     );
     assert!(ok, "{err}");
-    let m = lines(&dir.join("run/metrics.jsonl"));
+    let m = lines(&dir.join("run-l/metrics.jsonl"));
     let last = m.iter().rev().find(|l| l["kind"] == "train").unwrap();
     assert!(last["lambda"][0].as_f64().unwrap() > 0.0, "{last}");
 

@@ -690,18 +690,7 @@ pub(crate) fn finetune_until(
         }
         actor.set_contributions(&state.contributions)?;
         (iteration, env_steps) = (state.iteration, state.env_steps);
-        let kept: String = std::fs::read_to_string(&metrics_path)
-            .unwrap_or_default()
-            .lines()
-            .filter(|l| {
-                serde_json::from_str::<serde_json::Value>(l)
-                    .ok()
-                    .and_then(|v| v["iteration"].as_u64())
-                    .is_some_and(|i| i <= iteration)
-            })
-            .map(|l| format!("{l}\n"))
-            .collect();
-        std::fs::write(&metrics_path, kept)?;
+        crate::run_dir::truncate_metrics(&metrics_path, "iteration", iteration)?;
     } else {
         init_value_mlps(&critic_vars, derive_seed(config.seed, 0xC7, 0))?;
         init_value_mlps(&cost_vars, derive_seed(config.seed, 0xCC, 0))?;

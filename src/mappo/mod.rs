@@ -373,6 +373,7 @@ pub fn train_mappo_on(
     let k = constrained.len();
     let mut learner = Learner::new(config, &spec, k)?;
 
+    crate::run_dir::ensure_fresh(&config.out)?;
     std::fs::create_dir_all(&config.out)?;
     std::fs::write(
         config.out.join("config.json"),

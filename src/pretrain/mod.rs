@@ -187,7 +187,7 @@ pub fn pretrain(
         opt.load_state(&moments, state.step)?;
         multipliers = state.multipliers.clone();
         (epoch, step) = (state.epochs_done, state.step);
-        truncate_metrics(&out.join(METRICS), step)?;
+        crate::run_dir::truncate_metrics(&out.join(METRICS), "step", step)?;
     } else {
         write_json(&out.join("config.json"), &cfg)?;
         std::fs::write(out.join(METRICS), b"")?;
@@ -473,23 +473,4 @@ fn first_difference(a: &serde_json::Value, b: &serde_json::Value, at: String) ->
         _ if a != b => Some(at),
         _ => None,
     }
-}
-
-/// Keeps the metrics lines of steps up to `step` (a resumed run rewrites what followed).
-fn truncate_metrics(path: &Path, step: u64) -> anyhow::Result<()> {
-    let text = std::fs::read_to_string(path).unwrap_or_default();
-    let kept: String = text
-        .lines()
-        .filter(|l| {
-            serde_json::from_str::<serde_json::Value>(l)
-                .ok()
-                .and_then(|v| v.get("step").and_then(|s| s.as_u64()))
-                .is_some_and(|s| s <= step)
-        })
-        .map(|l| format!("{l}\n"))
-        .collect();
-    let tmp = path.with_extension("jsonl.tmp");
-    std::fs::write(&tmp, kept)?;
-    std::fs::rename(&tmp, path)?;
-    Ok(())
 }
