@@ -88,6 +88,7 @@ pub fn evaluate_on(
         "evaluation needs at least one episode and one env"
     );
     let start = std::time::Instant::now();
+    crate::run_dir::verify(&config.checkpoint)?;
     let mut conditioning = Conditioning::load(&config.checkpoint)?;
     if let Some(r) = config.target_return {
         anyhow::ensure!(r.is_finite(), "--target-return must be finite");

@@ -439,11 +439,13 @@ impl CheckpointPolicy {
     /// Loads the checkpoint in `dir` for environments of `spec`, `envs` of them, conditioned
     /// as its `conditioning.json` says.
     pub fn load(dir: &Path, spec: &EnvSpec, envs: usize, seed: u64) -> anyhow::Result<Self> {
+        crate::run_dir::verify(dir)?;
         Self::with_conditioning(dir, Conditioning::load(dir)?, spec, envs, seed)
     }
 
-    /// Loads the checkpoint in `dir` with the given conditioning. A fine-tuning checkpoint's
-    /// running APM contributions carry on, so that its agents act in the order it trained in.
+    /// Loads the checkpoint in `dir` with the given conditioning (the caller has checked it
+    /// against its manifest, `run_dir::verify`). A fine-tuning checkpoint's running APM
+    /// contributions carry on, so that its agents act in the order it trained in.
     pub fn with_conditioning(
         dir: &Path,
         conditioning: Conditioning,

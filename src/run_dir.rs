@@ -1,9 +1,117 @@
-//! Writing run directories without ever leaving half a file or half a checkpoint behind.
+//! Writing run directories without ever leaving half a file or half a checkpoint behind, and
+//! reading checkpoints only as they were written.
 
+use std::collections::BTreeMap;
 use std::path::Path;
 
 use anyhow::Context;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+
+/// The file in every checkpoint directory that lists its other files with their sha256.
+pub const MANIFEST: &str = "manifest.json";
+
+/// Set to 1 to load a checkpoint written before checkpoints carried a manifest.
+pub const ALLOW_UNVERIFIED_VAR: &str = "SO2_MADT_ALLOW_UNVERIFIED";
+
+/// What a checkpoint directory holds, written last.
+#[derive(Debug, Serialize, Deserialize)]
+struct Manifest {
+    /// The manifest's own format.
+    format: u32,
+    /// The so2-madt version that wrote the checkpoint.
+    version: String,
+    /// Every other file of the directory and its sha256 (hex).
+    files: BTreeMap<String, String>,
+}
+
+const MANIFEST_FORMAT: u32 = 1;
+
+fn sha256_of(path: &Path) -> anyhow::Result<String> {
+    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    Ok(Sha256::digest(&bytes)
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect())
+}
+
+/// Writes `dir`'s manifest: every file in it (checkpoints are flat) with its sha256. Every
+/// checkpoint the commands write has one; a checkpoint directory assembled by other means
+/// (`madt_model::save_checkpoint` and a `conditioning.json` of one's own) is sealed with it.
+pub fn write_manifest(dir: &Path) -> anyhow::Result<()> {
+    let mut files = BTreeMap::new();
+    for entry in std::fs::read_dir(dir).with_context(|| format!("listing {}", dir.display()))? {
+        let entry = entry?;
+        let name = entry.file_name().to_string_lossy().into_owned();
+        if name == MANIFEST || !entry.file_type()?.is_file() {
+            continue;
+        }
+        files.insert(name, sha256_of(&entry.path())?);
+    }
+    let manifest = Manifest {
+        format: MANIFEST_FORMAT,
+        version: env!("CARGO_PKG_VERSION").into(),
+        files,
+    };
+    write_json(&dir.join(MANIFEST), &manifest)
+}
+
+/// Checks the checkpoint in `dir` against its manifest: every file listed there present with
+/// the sha256 it was written with. A checkpoint without a manifest (written before them) is
+/// refused unless [`ALLOW_UNVERIFIED_VAR`] is 1, then loaded with a warning.
+pub fn verify(dir: &Path) -> anyhow::Result<()> {
+    let path = dir.join(MANIFEST);
+    let text = match std::fs::read(&path) {
+        Ok(text) => text,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound && dir.is_dir() => {
+            let weights = std::fs::read_dir(dir)?
+                .filter_map(Result::ok)
+                .any(|e| e.path().extension().is_some_and(|x| x == "safetensors"));
+            anyhow::ensure!(
+                weights,
+                "{} is not a checkpoint directory (no {MANIFEST}, no weights)",
+                dir.display()
+            );
+            if std::env::var(ALLOW_UNVERIFIED_VAR).is_ok_and(|v| v == "1") {
+                eprintln!(
+                    "warning: {} has no {MANIFEST}; loaded unverified ({ALLOW_UNVERIFIED_VAR}=1)",
+                    dir.display()
+                );
+                return Ok(());
+            }
+            anyhow::bail!(
+                "{} has no {MANIFEST}: it cannot be checked (a checkpoint written before \
+                 checkpoints carried one?); set {ALLOW_UNVERIFIED_VAR}=1 to load it unverified",
+                dir.display()
+            );
+        }
+        Err(e) => return Err(e).with_context(|| format!("reading {}", path.display())),
+    };
+    let manifest: Manifest = serde_json::from_slice(&text)
+        .with_context(|| format!("{}: not a checkpoint manifest", path.display()))?;
+    anyhow::ensure!(
+        manifest.format == MANIFEST_FORMAT,
+        "{}: manifest format {} (this build reads {MANIFEST_FORMAT})",
+        path.display(),
+        manifest.format
+    );
+    for (name, want) in &manifest.files {
+        let file = dir.join(name);
+        anyhow::ensure!(
+            file.is_file(),
+            "{}: {name} is missing (the manifest lists it)",
+            dir.display()
+        );
+        let got = sha256_of(&file)?;
+        anyhow::ensure!(
+            &got == want,
+            "{}: {name} does not match its sha256 in {MANIFEST} (changed or corrupted since it \
+             was written)",
+            dir.display()
+        );
+    }
+    Ok(())
+}
 
 /// Writes `value` as pretty JSON to `path` through a temporary file and a rename.
 pub fn write_json<T: Serialize>(path: &Path, value: &T) -> anyhow::Result<()> {
@@ -63,9 +171,9 @@ pub fn truncate_metrics(path: &Path, key: &str, upto: u64) -> anyhow::Result<()>
     Ok(())
 }
 
-/// Replaces the directory `dir` by what `fill` writes into a fresh one beside it: a crash
-/// leaves either the old directory or the new one complete (`dir.old` while they swap, which
-/// [`recover`] puts back).
+/// Replaces the directory `dir` by what `fill` writes into a fresh one beside it, with its
+/// [`MANIFEST`] written last: a crash leaves either the old directory or the new one complete
+/// (`dir.old` while they swap, which [`recover`] puts back).
 pub fn replace_dir(
     dir: &Path,
     fill: impl FnOnce(&Path) -> anyhow::Result<()>,
@@ -75,6 +183,7 @@ pub fn replace_dir(
     let _ = std::fs::remove_dir_all(&tmp);
     std::fs::create_dir_all(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
     fill(&tmp)?;
+    write_manifest(&tmp)?;
     if dir.exists() {
         let _ = std::fs::remove_dir_all(&old);
         std::fs::rename(dir, &old).with_context(|| format!("moving {} aside", dir.display()))?;
@@ -143,6 +252,43 @@ mod tests {
             broken,
             "left as it was"
         );
+        std::fs::remove_dir_all(&root).unwrap();
+    }
+
+    #[test]
+    fn checkpoints_are_verified_against_their_manifest() {
+        let root = std::env::temp_dir().join(format!("so2-madt-manifest-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&root);
+        std::fs::create_dir_all(&root).unwrap();
+        let dir = root.join("checkpoint");
+        replace_dir(&dir, |d| {
+            std::fs::write(d.join("model.safetensors"), [7u8; 64])?;
+            Ok(std::fs::write(d.join("config.json"), b"{}")?)
+        })
+        .unwrap();
+        verify(&dir).unwrap();
+        let manifest: Manifest =
+            serde_json::from_slice(&std::fs::read(dir.join(MANIFEST)).unwrap()).unwrap();
+        assert_eq!(manifest.files.len(), 2, "{manifest:?}");
+        // One byte flipped in the middle.
+        let mut bytes = std::fs::read(dir.join("model.safetensors")).unwrap();
+        bytes[32] ^= 1;
+        std::fs::write(dir.join("model.safetensors"), &bytes).unwrap();
+        let err = verify(&dir).unwrap_err().to_string();
+        assert!(
+            err.contains("model.safetensors") && err.contains("sha256"),
+            "{err}"
+        );
+        bytes[32] ^= 1;
+        std::fs::write(dir.join("model.safetensors"), &bytes).unwrap();
+        verify(&dir).unwrap();
+        std::fs::remove_file(dir.join("config.json")).unwrap();
+        let err = verify(&dir).unwrap_err().to_string();
+        assert!(err.contains("config.json is missing"), "{err}");
+        std::fs::remove_file(dir.join(MANIFEST)).unwrap();
+        let err = verify(&dir).unwrap_err().to_string();
+        assert!(err.contains(ALLOW_UNVERIFIED_VAR), "{err}");
+        assert!(verify(&root.join("none")).is_err(), "no directory at all");
         std::fs::remove_dir_all(&root).unwrap();
     }
 

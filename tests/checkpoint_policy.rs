@@ -31,6 +31,8 @@ fn a_checkpoint_records_a_dataset() -> anyhow::Result<()> {
         VarBuilder::from_varmap(&varmap, DType::F32, &Device::Cpu),
     )?;
     save_checkpoint(&ckpt, &model, &varmap)?;
+    // A checkpoint directory made outside the commands is sealed with its manifest.
+    so2_madt::run_dir::write_manifest(&ckpt)?;
     let collect_config = CollectConfig {
         env: "smac:3m".into(),
         policy: PolicyName::Checkpoint(ckpt.clone()),
@@ -61,6 +63,7 @@ fn a_checkpoint_records_a_dataset() -> anyhow::Result<()> {
         sample: true,
     };
     std::fs::write(ckpt.join(CONDITIONING), serde_json::to_vec(&conditioning)?)?;
+    so2_madt::run_dir::write_manifest(&ckpt)?;
     let manifest = collect(&collect_config, |_, _| {})?;
     assert_eq!(manifest.episodes, 6);
     assert_eq!(manifest.behaviour.policy, "checkpoint");
@@ -73,6 +76,25 @@ fn a_checkpoint_records_a_dataset() -> anyhow::Result<()> {
         ..collect_config
     };
     assert!(format!("{:#}", collect(&other, |_, _| {}).unwrap_err()).contains("does not fit"));
+    // A byte flipped in the weights is refused, naming the file.
+    let weights = ckpt.join("model.safetensors");
+    let mut bytes = std::fs::read(&weights)?;
+    let middle = bytes.len() / 2;
+    bytes[middle] ^= 0x10;
+    std::fs::write(&weights, &bytes)?;
+    let again = CollectConfig {
+        out: root.join("again"),
+        ..other
+    };
+    let again = CollectConfig {
+        env: "smac:3m".into(),
+        ..again
+    };
+    let e = format!("{:#}", collect(&again, |_, _| {}).unwrap_err());
+    assert!(
+        e.contains("model.safetensors") && e.contains("sha256"),
+        "{e}"
+    );
     std::fs::remove_dir_all(&root)?;
     Ok(())
 }

@@ -5,7 +5,7 @@ mod common;
 
 use std::path::{Path, PathBuf};
 
-use common::so2_madt;
+use common::{so2_madt, so2_madt_with};
 use so2_madt::collect::{CollectConfig, PolicyName, Quality, collect};
 use so2_madt::finetune::{FinetuneConfig, finetune};
 use so2_madt::pretrain::{PretrainConfig, pretrain};
@@ -203,6 +203,47 @@ fn mappo_and_mappo_l_run_through_the_binary() {
         None,
     );
     assert!(!ok && err.contains("recurrent"), "{err}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
+
+/// A checkpoint loads only as it was written: a flipped byte or a missing file is refused by
+/// name, one without its manifest only on request.
+#[test]
+fn checkpoints_are_loaded_only_as_written() {
+    let dir = root("manifest");
+    let ckpt = pretrained(&dir);
+    let evaluate = |vars: &[(&str, &str)]| {
+        let args = [
+            "evaluate",
+            "--checkpoint",
+            ckpt.to_str().unwrap(),
+            "--episodes",
+            "2",
+        ];
+        so2_madt_with(&args, None, vars)
+    };
+    let (ok, _, err) = evaluate(&[]);
+    assert!(ok, "{err}");
+    let weights = ckpt.join("model.safetensors");
+    let bytes = std::fs::read(&weights).unwrap();
+    let mut flipped = bytes.clone();
+    flipped[bytes.len() / 2] ^= 0x01;
+    std::fs::write(&weights, &flipped).unwrap();
+    let (ok, _, err) = evaluate(&[]);
+    assert!(
+        !ok && err.contains("model.safetensors") && err.contains("sha256"),
+        "{err}"
+    );
+    std::fs::write(&weights, &bytes).unwrap();
+    let manifest = ckpt.join(so2_madt::run_dir::MANIFEST);
+    std::fs::remove_file(&manifest).unwrap();
+    let (ok, _, err) = evaluate(&[]);
+    assert!(
+        !ok && err.contains(so2_madt::run_dir::ALLOW_UNVERIFIED_VAR),
+        "{err}"
+    );
+    let (ok, _, err) = evaluate(&[(so2_madt::run_dir::ALLOW_UNVERIFIED_VAR, "1")]);
+    assert!(ok && err.contains("unverified"), "{err}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
 

@@ -505,6 +505,10 @@ pub(crate) fn finetune_until(
             config.out.display()
         );
     }
+    crate::run_dir::verify(&config.checkpoint)?;
+    if resume {
+        crate::run_dir::verify(&ckpt)?;
+    }
     let conditioning = Conditioning::load(&config.checkpoint)?;
     let env_id = pretrained_env(&config.checkpoint)?;
     let mut envs: Vec<Box<dyn MultiAgentEnv>> = (0..config.envs)

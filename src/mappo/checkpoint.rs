@@ -49,6 +49,9 @@ pub fn load_actor(dir: &Path, spec: &EnvSpec) -> anyhow::Result<CategoricalActor
         config: MappoConfig,
     }
     let state_path = dir.join(TRAINER_STATE);
+    if state_path.is_file() {
+        crate::run_dir::verify(dir)?;
+    }
     let text = std::fs::read(&state_path).with_context(|| {
         format!(
             "{}: not a train-mappo checkpoint directory",

@@ -155,6 +155,7 @@ pub fn pretrain(
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     recover(&ckpt)?;
     let (model, varmap, state) = if resume {
+        crate::run_dir::verify(&ckpt)?;
         let state = load_state(&ckpt, &cfg)?;
         let (model, varmap) = load_checkpoint(&ckpt, Some(&task), &device)?;
         (model, varmap, Some(state))

@@ -5,8 +5,18 @@ use std::process::{Command, Stdio};
 
 /// Runs `so2-madt args` with `stdin`; returns (success, stdout, stderr).
 pub fn so2_madt(args: &[&str], stdin: Option<&str>) -> (bool, String, String) {
+    so2_madt_with(args, stdin, &[])
+}
+
+/// [`so2_madt`] with the environment variables `vars` set.
+pub fn so2_madt_with(
+    args: &[&str],
+    stdin: Option<&str>,
+    vars: &[(&str, &str)],
+) -> (bool, String, String) {
     let mut child = Command::new(env!("CARGO_BIN_EXE_so2-madt"))
         .args(args)
+        .envs(vars.iter().copied())
         .stdin(Stdio::piped())
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
