@@ -2,7 +2,7 @@
 //! pre-train SO2-MADT, evaluate, fine-tune online, evaluate again, and write a report
 //! directory (the configs used, both stages' metrics, a summary, plots).
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use serde::{Deserialize, Serialize};
@@ -74,6 +74,41 @@ fn config_of<T: serde::de::DeserializeOwned>(text: &str, sets: &[String]) -> any
     crate::config::from_table(table)
 }
 
+/// Marks a report directory as the pipeline's, so that a later run may replace what it made.
+const OWNER: &str = ".so2-madt-pipeline";
+
+/// Takes `out` for the pipeline: a new or empty directory, or one an earlier run of it made
+/// (its marker file); anything else is refused rather than written into.
+fn claim(out: &Path) -> anyhow::Result<()> {
+    let marker = out.join(OWNER);
+    if out.exists() && !marker.exists() {
+        let empty = std::fs::read_dir(out)
+            .with_context(|| format!("reading {}", out.display()))?
+            .next()
+            .is_none();
+        anyhow::ensure!(
+            empty,
+            "{} is not empty and was not made by the pipeline (no {OWNER}): choose another \
+             --out, or remove it if it is an earlier build's report",
+            out.display()
+        );
+    }
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    std::fs::write(&marker, b"a report directory of `so2-madt pipeline`\n")
+        .with_context(|| format!("writing {}", marker.display()))?;
+    Ok(())
+}
+
+/// Removes `dir` before a stage writes it again, only when it lies inside the pipeline's own
+/// `out` (an override that points a stage elsewhere leaves that directory alone: the stage
+/// then refuses one that holds a run).
+fn replace_own(out: &Path, dir: &Path) -> anyhow::Result<()> {
+    if dir.starts_with(out) && dir != out && dir.exists() {
+        std::fs::remove_dir_all(dir).with_context(|| format!("removing {}", dir.display()))?;
+    }
+    Ok(())
+}
+
 /// Runs the pipeline; `stage(name)` announces each stage, `bar` shows its progress.
 pub fn run(
     config: &PipelineConfig,
@@ -81,13 +116,11 @@ pub fn run(
     bar: &indicatif::ProgressBar,
 ) -> anyhow::Result<PipelineReport> {
     let out = &config.out;
-    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    claim(out)?;
     let t0 = std::time::Instant::now();
     let data = out.join("data");
     stage("collecting the dataset");
-    if data.exists() {
-        std::fs::remove_dir_all(&data)?;
-    }
+    replace_own(out, &data)?;
     let manifest = collect(
         &CollectConfig {
             env: "smac:2s3z".into(),
@@ -115,7 +148,7 @@ pub fn run(
     ];
     pre_sets.extend(config.pretrain_sets.iter().cloned());
     let pre: PretrainConfig = config_of(PRETRAIN_2S3Z, &pre_sets)?;
-    let _ = std::fs::remove_dir_all(&pre.out);
+    replace_own(out, &pre.out)?;
     stage("pre-training SO2-MADT offline");
     let t1 = std::time::Instant::now();
     let summary = pretrain(&pre, false, None, bar)?;
@@ -136,7 +169,7 @@ pub fn run(
     ];
     ft_sets.extend(config.finetune_sets.iter().cloned());
     let ft: FinetuneConfig = config_of(FINETUNE_2S3Z, &ft_sets)?;
-    let _ = std::fs::remove_dir_all(&ft.out);
+    replace_own(out, &ft.out)?;
     stage("fine-tuning online");
     let t2 = std::time::Instant::now();
     finetune(&ft, false, bar)?;

@@ -70,3 +70,42 @@ fn the_whole_pipeline_writes_a_finite_report() {
     assert!(json["finetuned"]["win_rate"].as_f64().is_some());
     std::fs::remove_dir_all(&out).unwrap();
 }
+
+#[test]
+fn the_pipeline_writes_only_into_its_own_directory() {
+    let root = std::env::temp_dir().join(format!("so2-madt-pipeline-own-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&root);
+    // A directory that holds something else is refused, and left as it was.
+    let theirs = root.join("theirs");
+    std::fs::create_dir_all(theirs.join("data")).unwrap();
+    std::fs::write(theirs.join("data/keep.txt"), b"mine").unwrap();
+    let err = run(
+        &PipelineConfig::smac_2s3z(&theirs),
+        |_| {},
+        &indicatif::ProgressBar::hidden(),
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(err.contains("not made by the pipeline"), "{err}");
+    assert_eq!(
+        std::fs::read(theirs.join("data/keep.txt")).unwrap(),
+        b"mine"
+    );
+    // A stage pointed outside the report directory at a run is not removed: the stage
+    // refuses it.
+    let elsewhere = root.join("elsewhere");
+    std::fs::create_dir_all(elsewhere.join("checkpoint")).unwrap();
+    let mut config = PipelineConfig::smac_2s3z(root.join("ours"));
+    config.episodes = 4;
+    config.pretrain_sets.push(format!(
+        "out={}",
+        toml::Value::String(elsewhere.display().to_string())
+    ));
+    let err = format!(
+        "{:#}",
+        run(&config, |_| {}, &indicatif::ProgressBar::hidden()).unwrap_err()
+    );
+    assert!(err.contains("already holds a run"), "{err}");
+    assert!(elsewhere.join("checkpoint").exists());
+    std::fs::remove_dir_all(&root).unwrap();
+}
