@@ -1349,3 +1349,57 @@ fn joint_tokens_match_finite_differences() {
         check_finite_differences(&vars, &|v| fused_tokens(v, &case));
     }
 }
+
+#[test]
+fn joint_tokens_refuse_what_does_not_fit() {
+    let (case, vars) = token_case((2, 3, 2, 4, 2, 3), 4, true, true, 5);
+    let v: Vec<Tensor> = vars.iter().map(|v| v.as_tensor().clone()).collect();
+    let [rtg, stg, obs, action, time, agent] = token_parts(&v, &case);
+    let weights = kernels::TokenWeights {
+        rtg: (&rtg[0], &rtg[1]),
+        stg: Some((&stg[0], &stg[1])),
+        obs: (&obs[0], &obs[1]),
+        action: kernels::ActionEmbedding::Table(&action[0]),
+        time: &time[0],
+        agent: &agent[0],
+    };
+    let inputs = |actions: &Tensor, agent_ids: &Tensor| {
+        let x = madt_model::DtInput {
+            obs: &case.obs,
+            actions,
+            rtg: &case.rtg,
+            stg: &case.stg,
+            timesteps: &case.timesteps,
+            next_rtg: &case.next_rtg,
+            next_stg: &case.next_stg,
+            agent_ids,
+        };
+        kernels::joint_tokens(&x, &weights).map(|_| ())
+    };
+    assert!(inputs(&case.actions, &case.agent_ids).is_ok());
+    let dev = Device::Cpu;
+    let too_big = Tensor::full(3u32, (2, 3, 2), &dev).unwrap();
+    let e = inputs(&too_big, &case.agent_ids).unwrap_err().to_string();
+    assert!(e.contains("actions"), "action 3 of 3: {e}");
+    let no_agent = Tensor::full(2u32, (2, 2), &dev).unwrap();
+    let e = inputs(&case.actions, &no_agent).unwrap_err().to_string();
+    assert!(e.contains("agent ids"), "agent 2 of 2: {e}");
+    // The observation weight transposed.
+    let transposed = obs[0].t().unwrap().contiguous().unwrap();
+    let bad = kernels::TokenWeights {
+        obs: (&transposed, &obs[1]),
+        ..weights
+    };
+    let x = madt_model::DtInput {
+        obs: &case.obs,
+        actions: &case.actions,
+        rtg: &case.rtg,
+        stg: &case.stg,
+        timesteps: &case.timesteps,
+        next_rtg: &case.next_rtg,
+        next_stg: &case.next_stg,
+        agent_ids: &case.agent_ids,
+    };
+    let e = kernels::joint_tokens(&x, &bad).unwrap_err().to_string();
+    assert!(e.contains("shape"), "{e}");
+}
