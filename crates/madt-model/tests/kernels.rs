@@ -1145,6 +1145,22 @@ struct TokenCase {
     discrete: bool,
 }
 
+impl TokenCase {
+    /// The case's windows, with `actions` and `agent_ids` in place of its own.
+    fn input<'a>(&'a self, actions: &'a Tensor, agent_ids: &'a Tensor) -> madt_model::DtInput<'a> {
+        madt_model::DtInput {
+            obs: &self.obs,
+            actions,
+            rtg: &self.rtg,
+            stg: &self.stg,
+            timesteps: &self.timesteps,
+            next_rtg: &self.next_rtg,
+            next_stg: &self.next_stg,
+            agent_ids,
+        }
+    }
+}
+
 #[allow(clippy::too_many_arguments)]
 fn token_case(
     (b, k, n, o, s, a): (usize, usize, usize, usize, usize, usize),
@@ -1230,17 +1246,7 @@ fn fused_tokens(v: &[Tensor], case: &TokenCase) -> Tensor {
         time: &time[0],
         agent: &agent[0],
     };
-    let inputs = madt_model::DtInput {
-        obs: &case.obs,
-        actions: &case.actions,
-        rtg: &case.rtg,
-        stg: &case.stg,
-        timesteps: &case.timesteps,
-        next_rtg: &case.next_rtg,
-        next_stg: &case.next_stg,
-        agent_ids: &case.agent_ids,
-    };
-    kernels::joint_tokens(&inputs, &weights).unwrap()
+    kernels::joint_tokens(&case.input(&case.actions, &case.agent_ids), &weights).unwrap()
 }
 
 /// The joint tokens composed of candle ops in the variables' dtype, from the data mapped
@@ -1364,17 +1370,7 @@ fn joint_tokens_refuse_what_does_not_fit() {
         agent: &agent[0],
     };
     let inputs = |actions: &Tensor, agent_ids: &Tensor| {
-        let x = madt_model::DtInput {
-            obs: &case.obs,
-            actions,
-            rtg: &case.rtg,
-            stg: &case.stg,
-            timesteps: &case.timesteps,
-            next_rtg: &case.next_rtg,
-            next_stg: &case.next_stg,
-            agent_ids,
-        };
-        kernels::joint_tokens(&x, &weights).map(|_| ())
+        kernels::joint_tokens(&case.input(actions, agent_ids), &weights).map(|_| ())
     };
     assert!(inputs(&case.actions, &case.agent_ids).is_ok());
     let dev = Device::Cpu;
@@ -1390,16 +1386,7 @@ fn joint_tokens_refuse_what_does_not_fit() {
         obs: (&transposed, &obs[1]),
         ..weights
     };
-    let x = madt_model::DtInput {
-        obs: &case.obs,
-        actions: &case.actions,
-        rtg: &case.rtg,
-        stg: &case.stg,
-        timesteps: &case.timesteps,
-        next_rtg: &case.next_rtg,
-        next_stg: &case.next_stg,
-        agent_ids: &case.agent_ids,
-    };
+    let x = case.input(&case.actions, &case.agent_ids);
     let e = kernels::joint_tokens(&x, &bad).unwrap_err().to_string();
     assert!(e.contains("shape"), "{e}");
 }
