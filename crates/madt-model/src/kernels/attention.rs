@@ -445,11 +445,6 @@ pub fn attention_probs(qkv: &Tensor, n_heads: usize) -> Result<Tensor> {
     })
 }
 
-/// [`attention_probs_last`] on a tensor that may carry a gradient (it is not propagated).
-pub(super) fn probs_last_detached(qkv: &Tensor, n_heads: usize, queries: usize) -> Result<Tensor> {
-    attention_probs_last(&qkv.detach(), n_heads, queries)
-}
-
 /// [`attention_probs`] of the last `queries` tokens' queries only.
 ///
 /// # Shapes

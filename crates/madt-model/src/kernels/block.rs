@@ -535,7 +535,7 @@ pub fn transformer_block_last_with_probs(
         None => {
             let h1 = super::layer_norm(&x.detach(), w.ln1.0, w.ln1.1, eps)?;
             let qkv = super::linear(&h1, w.qkv.0, w.qkv.1)?;
-            Ok((y, attention::probs_last_detached(&qkv, n_heads, queries)?))
+            Ok((y, attention::attention_probs_last(&qkv, n_heads, queries)?))
         }
     }
 }

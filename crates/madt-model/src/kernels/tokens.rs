@@ -210,11 +210,12 @@ impl JointTokens {
         };
         for t in 0..k {
             let at = w * k + t;
+            let step_time = time(t);
             cond(
                 &mut tokens,
                 data.rtg[at],
                 data.stg.get(at * s..(at + 1) * s).unwrap_or(&[]),
-                time(t),
+                step_time,
             );
             for pos in 0..n {
                 let agent = data.agent_ids[w * n + pos];
@@ -222,8 +223,9 @@ impl JointTokens {
                 let e = (t * n + pos) * d;
                 for embedding in [&obs_e[e..e + d], &act_e[e..e + d]] {
                     let tok = tokens.next().expect("the window's tokens");
-                    for j in 0..d {
-                        tok[j] = embedding[j] + agent[j] + time(t)[j];
+                    for (((x, e), a), te) in tok.iter_mut().zip(embedding).zip(agent).zip(step_time)
+                    {
+                        *x = e + a + te;
                     }
                 }
             }
