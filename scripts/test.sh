@@ -30,14 +30,16 @@ has() { [[ " $flags " == *" $1 "* ]]; }
 tiers=(baseline)
 if has avx2 && has fma; then tiers+=(avx2); fi
 if has avx512f && has avx512vl && has avx512bw && has avx512dq; then tiers+=(avx512); fi
+# `--workspace` resolves features as the run above did, so these reuse its build; building
+# madt-model alone would resolve its dependencies' features anew and rebuild them (minutes).
 for tier in "${tiers[@]}"; do
-    gemm_features=()
+    packages=(--workspace)
     if [[ "$tier" != avx512 && " ${tiers[*]} " == *" avx512 "* ]]; then
-        gemm_features=(--no-default-features)
+        packages=(-p madt-model --no-default-features)
     fi
     echo "test.sh: kernel checks on the $tier tier (${KERNEL_CASES:-2000} cases each)" >&2
     MADT_SIMD=$tier PROPTEST_CASES="${KERNEL_CASES:-2000}" \
-        cargo test -p madt-model --locked "${gemm_features[@]}" --test kernels --test gru --test gru_net "$@"
+        cargo test "${packages[@]}" --locked --test kernels --test gru --test gru_net "$@"
 done
 if [[ "${SO2_MADT_SKIP_MUJOCO:-0}" == 1 ]]; then
     echo "test.sh: SO2_MADT_SKIP_MUJOCO=1: the multi-agent MuJoCo tests were skipped" >&2
