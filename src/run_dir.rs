@@ -137,6 +137,91 @@ pub fn ensure_fresh(out: &Path) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// What `--resume` continues in `out`: `true`, the checkpoint `ckpt`; `false` when the run
+/// stopped before its first checkpoint (killed early), so it starts again from the beginning,
+/// over files only the same run wrote: `out/config.json`, when there, must be `config`.
+/// `command` names the command in the errors.
+pub fn resume_from<T: Serialize + serde::de::DeserializeOwned + PartialEq>(
+    out: &Path,
+    ckpt: &Path,
+    config: &T,
+    command: &str,
+) -> anyhow::Result<bool> {
+    if ckpt.exists() {
+        return Ok(true);
+    }
+    let path = out.join("config.json");
+    let fresh = match std::fs::read(&path) {
+        Ok(bytes) => {
+            // Compared as configs: JSON numbers of f32 fields do not round-trip as values.
+            let theirs: T = serde_json::from_slice(&bytes).with_context(|| {
+                format!("--resume: {} is not a `{command}` config", path.display())
+            })?;
+            if &theirs != config {
+                let (a, b) = (
+                    serde_json::to_value(&theirs)?,
+                    serde_json::to_value(config)?,
+                );
+                let at = first_difference(&a, &b, String::new()).unwrap_or_default();
+                anyhow::bail!(
+                    "--resume: {} holds no checkpoint, and its config.json is another run's \
+                     (differs at {at}): no run of `{command}` with this config to continue there",
+                    out.display()
+                );
+            }
+            true
+        }
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+            anyhow::ensure!(
+                !out.join("metrics.jsonl").exists(),
+                "--resume: {} holds metrics but no config.json and no checkpoint: not a run \
+                 of `{command}` to continue",
+                out.display()
+            );
+            false
+        }
+        Err(e) => return Err(e).with_context(|| format!("reading {}", path.display())),
+    };
+    eprintln!(
+        "note: {} holds no checkpoint {}: starting the run from the beginning",
+        out.display(),
+        if fresh {
+            "yet (the run stopped before its first)"
+        } else {
+            "or run"
+        }
+    );
+    Ok(false)
+}
+
+/// The dotted key of the first place two JSON values differ.
+pub fn first_difference(
+    a: &serde_json::Value,
+    b: &serde_json::Value,
+    at: String,
+) -> Option<String> {
+    match (a, b) {
+        (serde_json::Value::Object(x), serde_json::Value::Object(y)) => {
+            let mut keys: Vec<&String> = x.keys().chain(y.keys()).collect();
+            keys.sort();
+            keys.dedup();
+            keys.into_iter().find_map(|k| {
+                let key = if at.is_empty() {
+                    k.clone()
+                } else {
+                    format!("{at}.{k}")
+                };
+                match (x.get(k), y.get(k)) {
+                    (Some(p), Some(q)) => first_difference(p, q, key),
+                    _ => Some(key),
+                }
+            })
+        }
+        _ if a != b => Some(at),
+        _ => None,
+    }
+}
+
 /// Keeps the lines of the metrics file `path` whose `key` is at most `upto` (a resumed run
 /// writes again what followed its checkpoint), through a temporary file and a rename. A
 /// missing file is an empty one; an unreadable file, or a line that is not JSON, is an error
@@ -221,6 +306,39 @@ mod tests {
             err.contains("already holds a run") && err.contains("metrics.jsonl"),
             "{err}"
         );
+        std::fs::remove_dir_all(&root).unwrap();
+    }
+
+    #[test]
+    fn resume_continues_a_checkpoint_or_restarts_only_its_own_run() {
+        let root = std::env::temp_dir().join(format!("so2-madt-resume-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&root);
+        let ckpt = root.join("checkpoint");
+        let config = serde_json::json!({ "lr": 0.001, "out": "runs/a" });
+        let resume = |c: &serde_json::Value| resume_from(&root, &ckpt, c, "pretrain");
+        assert!(
+            !resume(&config).unwrap(),
+            "nothing there: from the beginning"
+        );
+        std::fs::create_dir_all(&root).unwrap();
+        write_json(&root.join("config.json"), &config).unwrap();
+        assert!(
+            !resume(&config).unwrap(),
+            "killed before its first checkpoint"
+        );
+        let other = serde_json::json!({ "lr": 0.01, "out": "runs/a" });
+        let err = resume(&other).unwrap_err().to_string();
+        assert!(err.contains("another run's (differs at lr)"), "{err}");
+        std::fs::create_dir_all(&ckpt).unwrap();
+        assert!(
+            resume(&other).unwrap(),
+            "a checkpoint: continued (and checked there)"
+        );
+        std::fs::remove_dir_all(&ckpt).unwrap();
+        std::fs::remove_file(root.join("config.json")).unwrap();
+        std::fs::write(root.join("metrics.jsonl"), b"{}\n").unwrap();
+        let err = resume(&config).unwrap_err().to_string();
+        assert!(err.contains("not a run of `pretrain`"), "{err}");
         std::fs::remove_dir_all(&root).unwrap();
     }
 

@@ -492,6 +492,7 @@ pub(crate) fn finetune_until(
     let ckpt = config.out.join("checkpoint");
     std::fs::create_dir_all(&config.out)?;
     crate::run_dir::recover(&ckpt)?;
+    let resume = resume && crate::run_dir::resume_from(&config.out, &ckpt, config, "finetune")?;
 
     // The pre-trained policy, its conditioning and env.
     let source = if resume {
@@ -649,9 +650,19 @@ pub(crate) fn finetune_until(
     let mut actor = DtActor::new(&model, sampling, config.envs, config.seed)?;
     let (mut iteration, mut env_steps) = (0u64, 0u64);
     let metrics_path = config.out.join("metrics.jsonl");
+    // The anchor coefficient of an evaluation the resumed run owes (see `unlogged_eval`).
+    let mut pending_eval = None;
     if resume {
-        let state: FinetuneState =
-            serde_json::from_slice(&std::fs::read(ckpt.join(FINETUNE_STATE))?)?;
+        let path = ckpt.join(FINETUNE_STATE);
+        let bytes = std::fs::read(&path).with_context(|| {
+            format!(
+                "{}: not a fine-tuning checkpoint (no {FINETUNE_STATE}): `finetune --resume` \
+                 continues a run of `finetune`",
+                ckpt.display()
+            )
+        })?;
+        let state: FinetuneState = serde_json::from_slice(&bytes)
+            .with_context(|| format!("{}: not a fine-tuning state", path.display()))?;
         // Iterations may be raised to extend a run: nothing before them depends on the total.
         let same = FinetuneConfig {
             iterations: config.iterations,
@@ -695,6 +706,7 @@ pub(crate) fn finetune_until(
         actor.set_contributions(&state.contributions)?;
         (iteration, env_steps) = (state.iteration, state.env_steps);
         crate::run_dir::truncate_metrics(&metrics_path, "iteration", iteration)?;
+        pending_eval = unlogged_eval(config, &metrics_path, iteration)?;
     } else {
         init_value_mlps(&critic_vars, derive_seed(config.seed, 0xC7, 0))?;
         init_value_mlps(&cost_vars, derive_seed(config.seed, 0xCC, 0))?;
@@ -702,10 +714,7 @@ pub(crate) fn finetune_until(
             critic_params(&critic_vars, &cost_vars),
             adam(p.max_grad_norm),
         )?;
-        std::fs::write(
-            config.out.join("config.json"),
-            serde_json::to_vec_pretty(config)?,
-        )?;
+        crate::run_dir::write_json(&config.out.join("config.json"), config)?;
         std::fs::write(&metrics_path, b"")?;
     }
     let mut metrics = std::fs::OpenOptions::new()
@@ -758,6 +767,12 @@ pub(crate) fn finetune_until(
     };
     let k = model.config().context_len;
     let mut after = None;
+    if let Some(anchor) = pending_eval {
+        let r = eval(&ckpt)?;
+        let line = eval_line(&r, iteration, env_steps, anchor);
+        writeln!(metrics, "{}", serde_json::to_string(&line)?)?;
+        after = Some(r);
+    }
     let (mut rollout_seconds, mut update_seconds, mut greedy_seconds) = (0.0, 0.0, 0.0);
 
     while iteration < config.iterations && env_steps < max_env_steps {
@@ -1044,8 +1059,7 @@ pub(crate) fn finetune_until(
             },
             &config.checkpoint,
         )?;
-        let every = config.eval.every_iterations.max(1);
-        if config.eval.episodes > 0 && (iteration % every == 0 || iteration == config.iterations) {
+        if evaluates_after(config, iteration) {
             let r = eval(&ckpt)?;
             progress.set_message(format!(
                 "greedy win rate {:.2}, return {:.2}, within budget {:.2}",
@@ -1070,6 +1084,39 @@ pub(crate) fn finetune_until(
         rollout_seconds,
         update_seconds,
     })
+}
+
+/// Whether the run evaluates its checkpoint after `iteration` iterations.
+fn evaluates_after(config: &FinetuneConfig, iteration: u64) -> bool {
+    let every = config.eval.every_iterations.max(1);
+    config.eval.episodes > 0 && (iteration.is_multiple_of(every) || iteration == config.iterations)
+}
+
+/// A run killed between saving iteration `iteration`'s checkpoint and logging that
+/// checkpoint's evaluation owes the evaluation: then the anchor coefficient of the iteration
+/// (from its train line), for the eval line the uninterrupted run wrote.
+fn unlogged_eval(
+    config: &FinetuneConfig,
+    metrics: &Path,
+    iteration: u64,
+) -> anyhow::Result<Option<f64>> {
+    if iteration == 0 || !evaluates_after(config, iteration) {
+        return Ok(None);
+    }
+    let text = std::fs::read_to_string(metrics)
+        .with_context(|| format!("reading {}", metrics.display()))?;
+    let mut anchor = None;
+    for line in text.lines() {
+        let line: FinetuneMetrics = serde_json::from_str(line)
+            .with_context(|| format!("{}: not a fine-tuning metrics line", metrics.display()))?;
+        if line.iteration == iteration {
+            match line.kind.as_str() {
+                "eval" => return Ok(None),
+                _ => anchor = Some(line.anchor_coef),
+            }
+        }
+    }
+    Ok(anchor)
 }
 
 /// Plays `episodes_per_env` whole episodes in every env with sampled actions, the envs side

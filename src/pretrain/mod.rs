@@ -154,6 +154,7 @@ pub fn pretrain(
     let ckpt = out.join(CHECKPOINT);
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     recover(&ckpt)?;
+    let resume = resume && crate::run_dir::resume_from(out, &ckpt, &cfg, "pretrain")?;
     let (model, varmap, state) = if resume {
         crate::run_dir::verify(&ckpt)?;
         let state = load_state(&ckpt, &cfg)?;
@@ -431,12 +432,18 @@ fn load_state(dir: &Path, cfg: &PretrainConfig) -> anyhow::Result<TrainerState> 
     let path = dir.join(TRAINER_STATE);
     let text = std::fs::read(&path).with_context(|| {
         format!(
-            "{}: nothing to resume (run without --resume)",
+            "{}: not a pre-training checkpoint (no {TRAINER_STATE}): `pretrain --resume` \
+             continues a run of `pretrain`",
+            dir.display()
+        )
+    })?;
+    let state: TrainerState = serde_json::from_slice(&text).with_context(|| {
+        format!(
+            "{}: not a pre-training checkpoint's state: `pretrain --resume` continues a run of \
+             `pretrain`",
             path.display()
         )
     })?;
-    let state: TrainerState =
-        serde_json::from_slice(&text).with_context(|| format!("{}", path.display()))?;
     if &state.config != cfg {
         let (a, b) = (
             serde_json::to_value(&state.config)?,
@@ -446,32 +453,8 @@ fn load_state(dir: &Path, cfg: &PretrainConfig) -> anyhow::Result<TrainerState> 
             "{}: the run was started with another config (differs at {}); resume with the same \
              config and --set values",
             dir.display(),
-            first_difference(&a, &b, String::new()).unwrap_or_default()
+            crate::run_dir::first_difference(&a, &b, String::new()).unwrap_or_default()
         );
     }
     Ok(state)
-}
-
-/// The dotted key of the first place two JSON values differ.
-fn first_difference(a: &serde_json::Value, b: &serde_json::Value, at: String) -> Option<String> {
-    match (a, b) {
-        (serde_json::Value::Object(x), serde_json::Value::Object(y)) => {
-            let mut keys: Vec<&String> = x.keys().chain(y.keys()).collect();
-            keys.sort();
-            keys.dedup();
-            keys.into_iter().find_map(|k| {
-                let key = if at.is_empty() {
-                    k.clone()
-                } else {
-                    format!("{at}.{k}")
-                };
-                match (x.get(k), y.get(k)) {
-                    (Some(p), Some(q)) => first_difference(p, q, key),
-                    _ => Some(key),
-                }
-            })
-        }
-        _ if a != b => Some(at),
-        _ => None,
-    }
 }
