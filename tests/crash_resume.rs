@@ -1,0 +1,305 @@
+//! Crash safety: `collect`, `pretrain` and `finetune` killed with SIGKILL at seeded random
+//! moments, several times a run, then resumed (`--resume`; `collect` is run again), end with
+//! the files an uninterrupted run writes: the same dataset bytes, the same checkpoint bytes and
+//! the same metrics lines (wall-clock fields aside).
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+fn root(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("so2-madt-crash-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+/// SplitMix64: the kill moments, the same every run of the test.
+struct Moments(u64);
+
+impl Moments {
+    fn below(&mut self, n: u64) -> u64 {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        (z ^ (z >> 31)) % n.max(1)
+    }
+}
+
+fn run(args: &[String]) -> Duration {
+    let started = Instant::now();
+    let out = Command::new(env!("CARGO_BIN_EXE_so2-madt"))
+        .args(args)
+        .output()
+        .expect("the binary starts");
+    assert!(
+        out.status.success(),
+        "so2-madt {}: {}",
+        args.join(" "),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    started.elapsed()
+}
+
+/// When `dir`'s checkpoint was last written.
+fn checkpointed(dir: &Path) -> Option<std::time::SystemTime> {
+    std::fs::metadata(dir.join("checkpoint/manifest.json"))
+        .and_then(|m| m.modified())
+        .ok()
+}
+
+/// Starts `first`, kills it with SIGKILL, `kills` times, each restart with `again`; then lets
+/// `again` finish. With `run_dir` (a command that checkpoints), the first kill comes at a
+/// moment drawn below `full / 4` (`full`: the uninterrupted run's time), most likely before
+/// the first checkpoint, and each later one a moment drawn below `full / 8` after the restart
+/// has written a checkpoint of its own, so that the run gets on and the kills fall between
+/// any two writes; without, at a moment drawn below `full / 2`. A restart may finish before its
+/// kill (then it must have succeeded, and what follows has nothing left to do); a `collect`
+/// killed after its manifest is not run again. Returns how many kills landed mid-run.
+fn killed_and_resumed(
+    first: &[String],
+    again: &[String],
+    full: Duration,
+    kills: usize,
+    run_dir: Option<&Path>,
+    moments: &mut Moments,
+) -> usize {
+    let mut landed = 0;
+    let mut args = first;
+    for kill in 0..kills {
+        if run_dir.is_none() && kill > 0 && finished(again) {
+            // The recording was killed after it had written its manifest: nothing to redo
+            // (`collect` refuses a directory that holds a dataset).
+            return landed;
+        }
+        let before = run_dir.and_then(checkpointed);
+        let mut child = Command::new(env!("CARGO_BIN_EXE_so2-madt"))
+            .args(args)
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .expect("the binary starts");
+        let mut window = full / 2;
+        if let Some(dir) = run_dir {
+            window = full / 4;
+            if kill > 0 {
+                window = full / 8;
+                while child.try_wait().unwrap().is_none() && checkpointed(dir) == before {
+                    std::thread::sleep(Duration::from_millis(1));
+                }
+            }
+        }
+        std::thread::sleep(Duration::from_micros(
+            moments.below(window.as_micros() as u64),
+        ));
+        match child.try_wait().unwrap() {
+            None => {
+                child.kill().unwrap(); // SIGKILL
+                child.wait().unwrap();
+                landed += 1;
+            }
+            Some(status) => assert!(status.success(), "so2-madt {}: {status}", args.join(" ")),
+        }
+        args = again;
+    }
+    if run_dir.is_some() || !finished(again) {
+        run(again);
+    }
+    landed
+}
+
+/// Whether the `collect` of `args` wrote its dataset whole (its manifest, written last).
+fn finished(args: &[String]) -> bool {
+    let out = args.iter().position(|a| a == "--out").map(|i| &args[i + 1]);
+    out.is_some_and(|o| Path::new(o).join("manifest.json").exists())
+}
+
+/// Every file under `dir` with its bytes, by path relative to `dir`.
+fn files(dir: &Path) -> Vec<(String, Vec<u8>)> {
+    let mut all = Vec::new();
+    let mut stack = vec![dir.to_path_buf()];
+    while let Some(d) = stack.pop() {
+        for entry in std::fs::read_dir(&d).unwrap() {
+            let path = entry.unwrap().path();
+            if path.is_dir() {
+                stack.push(path);
+            } else {
+                let name = path.strip_prefix(dir).unwrap().display().to_string();
+                all.push((name, std::fs::read(&path).unwrap()));
+            }
+        }
+    }
+    all.sort();
+    all
+}
+
+/// The metrics lines without their wall-clock fields.
+fn metrics(path: &Path) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(path)
+        .unwrap()
+        .lines()
+        .map(|l| {
+            let mut v: serde_json::Value = serde_json::from_str(l).unwrap();
+            let map = v.as_object_mut().unwrap();
+            map.retain(|k, _| !k.ends_with("_per_s") && k != "seconds");
+            v
+        })
+        .collect()
+}
+
+fn strings(args: &[&str]) -> Vec<String> {
+    args.iter().map(|s| (*s).to_owned()).collect()
+}
+
+fn assert_same(a: &[(String, Vec<u8>)], b: &[(String, Vec<u8>)], what: &str) {
+    let names = |f: &[(String, Vec<u8>)]| f.iter().map(|(n, _)| n.clone()).collect::<Vec<_>>();
+    assert_eq!(names(a), names(b), "{what}: the same files");
+    for ((name, x), (_, y)) in a.iter().zip(b) {
+        assert!(
+            x == y,
+            "{what}: {name} differs from the uninterrupted run's"
+        );
+    }
+}
+
+/// Runs `first` to the end in `out`, moves that aside, then runs it again in `out` killed
+/// `kills` times and resumed with `again`; every file of the two must match, the metrics
+/// lines but for their wall-clock fields.
+fn stage(
+    out: &Path,
+    first: &[String],
+    again: &[String],
+    kills: usize,
+    checkpoints: bool,
+    moments: &mut Moments,
+) {
+    let full = run(first);
+    let straight = out.with_extension("straight");
+    std::fs::rename(out, &straight).unwrap();
+    let landed = killed_and_resumed(
+        first,
+        again,
+        full,
+        kills,
+        checkpoints.then_some(out),
+        moments,
+    );
+    let (a, b) = (files(&straight), files(out));
+    let what = out.file_name().unwrap().to_string_lossy().into_owned();
+    let (metrics_a, metrics_b) = (straight.join("metrics.jsonl"), out.join("metrics.jsonl"));
+    if metrics_a.exists() {
+        assert_eq!(metrics(&metrics_a), metrics(&metrics_b), "{what}: metrics");
+    }
+    let keep = |f: Vec<(String, Vec<u8>)>| {
+        f.into_iter()
+            .filter(|(name, _)| name != "metrics.jsonl")
+            .collect::<Vec<_>>()
+    };
+    assert_same(&keep(a), &keep(b), &what);
+    eprintln!("{what}: {landed} of {kills} kills landed mid-run");
+    assert!(landed > 0, "{what}: none of {kills} kills landed mid-run");
+}
+
+fn with_resume(mut args: Vec<String>) -> Vec<String> {
+    args.push("--resume".into());
+    args
+}
+
+#[test]
+fn killed_runs_resume_to_what_an_uninterrupted_run_writes() {
+    let dir = root("all");
+    let mut moments = Moments(20_261_222);
+
+    // collect: a killed recording leaves no dataset; the same command again records it whole.
+    let data = dir.join("data");
+    let collect = strings(&[
+        "collect",
+        "--env",
+        "smac:3m",
+        "--policy",
+        "heuristic",
+        "--quality",
+        "mixed",
+        "--episodes",
+        "1500",
+        "--envs",
+        "2",
+        "--seed",
+        "3",
+        "--shard-mib",
+        "1",
+        "--out",
+        data.to_str().unwrap(),
+    ]);
+    stage(&data, &collect, &collect, 3, false, &mut moments);
+
+    // pretrain, checkpointed every epoch.
+    let config = dir.join("pretrain.toml");
+    std::fs::write(
+        &config,
+        format!(
+            "dataset = \"{}\"\nout = \"{}\"\n[budget]\nunit_lost = 2.0\n\
+             resource_waste = 1.0\ndangerous_area = 10.0\nexposed_low_health = 4.0\n\
+             [model]\nd_model = 16\nn_layers = 1\nn_heads = 2\ncontext_len = 3\n\
+             max_timestep = 64\n[train]\nepochs = 6\nbatch_size = 32\n\
+             max_steps_per_epoch = 20\nlog_every = 5\n[eval]\nepisodes = 0\n",
+            data.display(),
+            dir.join("pre").display()
+        ),
+    )
+    .unwrap();
+    let pretrain = strings(&["pretrain", "--config", config.to_str().unwrap()]);
+    stage(
+        &dir.join("pre"),
+        &pretrain,
+        &with_resume(pretrain.clone()),
+        5,
+        true,
+        &mut moments,
+    );
+
+    // finetune from that checkpoint, checkpointed every iteration, with greedy evaluations.
+    let config = dir.join("finetune.toml");
+    std::fs::write(
+        &config,
+        format!(
+            "checkpoint = \"{}\"\nout = \"{}\"\niterations = 6\nenvs = 2\n\
+             episodes_per_env = 2\nhidden = 16\n[ppo]\ncritic_warmup_iterations = 1\n\
+             minibatch_size = 16\nactor_lr = 1e-4\n[eval]\nepisodes = 2\n\
+             every_iterations = 2\n[lagrangian]\nbound_scale = 0.5\n",
+            dir.join("pre/checkpoint").display(),
+            dir.join("ft").display()
+        ),
+    )
+    .unwrap();
+    let finetune = strings(&["finetune", "--config", config.to_str().unwrap()]);
+    stage(
+        &dir.join("ft"),
+        &finetune,
+        &with_resume(finetune.clone()),
+        5,
+        true,
+        &mut moments,
+    );
+
+    // `--resume` on another stage's run says so.
+    let resume_in = |mut args: Vec<String>, out: &Path| {
+        args.extend([
+            "--set".into(),
+            format!("out=\"{}\"", out.display()),
+            "--resume".into(),
+        ]);
+        let out = Command::new(env!("CARGO_BIN_EXE_so2-madt"))
+            .args(&args)
+            .output()
+            .unwrap();
+        assert!(!out.status.success());
+        String::from_utf8(out.stderr).unwrap()
+    };
+    let err = resume_in(finetune, &dir.join("pre"));
+    assert!(err.contains("not a fine-tuning checkpoint"), "{err}");
+    let err = resume_in(pretrain, &dir.join("ft"));
+    assert!(err.contains("not a pre-training checkpoint"), "{err}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
