@@ -30,16 +30,30 @@ has() { [[ " $flags " == *" $1 "* ]]; }
 tiers=(baseline)
 if has avx2 && has fma; then tiers+=(avx2); fi
 if has avx512f && has avx512vl && has avx512bw && has avx512dq; then tiers+=(avx512); fi
-# `--workspace` resolves features as the run above did, so these reuse its build; building
-# madt-model alone would resolve its dependencies' features anew and rebuild them (minutes).
+# The tier runs execute the test binaries the run above built: a cargo invocation that selects
+# fewer targets resolves features anew (resolver 2 leaves the other packages' dev-dependencies
+# out) and rebuilds candle and madt-model, minutes on two cores.
+kernel_tests=$(cargo test --workspace --locked --no-run --message-format=json "$@" 2>/dev/null |
+    python3 -c '
+import json, sys
+for line in sys.stdin:
+    m = json.loads(line)
+    t = m.get("target", {})
+    if m.get("executable") and "test" in t.get("kind", []) and t.get("name") in ("kernels", "gru", "gru_net"):
+        print(m["executable"])')
+[[ $(wc -w <<<"$kernel_tests") == 3 ]] || { echo "test.sh: kernel test binaries not found" >&2; exit 1; }
 for tier in "${tiers[@]}"; do
-    packages=(--workspace)
-    if [[ "$tier" != avx512 && " ${tiers[*]} " == *" avx512 "* ]]; then
-        packages=(-p madt-model --no-default-features)
-    fi
     echo "test.sh: kernel checks on the $tier tier (${KERNEL_CASES:-2000} cases each)" >&2
-    MADT_SIMD=$tier PROPTEST_CASES="${KERNEL_CASES:-2000}" \
-        cargo test "${packages[@]}" --locked --test kernels --test gru --test gru_net "$@"
+    if [[ "$tier" != avx512 && " ${tiers[*]} " == *" avx512 "* ]]; then
+        MADT_SIMD=$tier PROPTEST_CASES="${KERNEL_CASES:-2000}" cargo test -p madt-model \
+            --no-default-features --locked --test kernels --test gru --test gru_net "$@"
+        continue
+    fi
+    for exe in $kernel_tests; do
+        # As cargo runs them: from the package root (proptest's regression files).
+        (cd crates/madt-model && MADT_SIMD=$tier PROPTEST_CASES="${KERNEL_CASES:-2000}" \
+            CARGO_MANIFEST_DIR="$PWD" "$exe")
+    done
 done
 if [[ "${SO2_MADT_SKIP_MUJOCO:-0}" == 1 ]]; then
     echo "test.sh: SO2_MADT_SKIP_MUJOCO=1: the multi-agent MuJoCo tests were skipped" >&2

@@ -148,5 +148,12 @@ mod tests {
         apply(&mut t, "train.epocs=2").unwrap();
         let e = from_table::<Outer>(t).unwrap_err().to_string();
         assert!(e.contains("epocs"), "{e}");
+        let mut t = table("name = \"a\"\n[train]\nepochs = 1\n");
+        apply(&mut t, "train.epochs=\"three\"").unwrap();
+        let e = from_table::<Outer>(t).unwrap_err().to_string();
+        assert!(
+            e.contains("invalid type") && e.contains("train.epochs"),
+            "a value of the wrong type names its key: {e}"
+        );
     }
 }

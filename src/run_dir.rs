@@ -400,6 +400,15 @@ mod tests {
         bytes[32] ^= 1;
         std::fs::write(dir.join("model.safetensors"), &bytes).unwrap();
         verify(&dir).unwrap();
+        // A manifest of a format this build does not read (a newer so2-madt's).
+        let text = std::fs::read_to_string(dir.join(MANIFEST)).unwrap();
+        let newer = text.replace("\"format\": 1", "\"format\": 2");
+        assert_ne!(newer, text);
+        std::fs::write(dir.join(MANIFEST), newer).unwrap();
+        let err = verify(&dir).unwrap_err().to_string();
+        assert!(err.contains("manifest format 2"), "{err}");
+        std::fs::write(dir.join(MANIFEST), text).unwrap();
+        verify(&dir).unwrap();
         std::fs::remove_file(dir.join("config.json")).unwrap();
         let err = verify(&dir).unwrap_err().to_string();
         assert!(err.contains("config.json is missing"), "{err}");
