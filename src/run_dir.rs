@@ -158,11 +158,7 @@ pub fn resume_from<T: Serialize + serde::de::DeserializeOwned + PartialEq>(
                 format!("--resume: {} is not a `{command}` config", path.display())
             })?;
             if &theirs != config {
-                let (a, b) = (
-                    serde_json::to_value(&theirs)?,
-                    serde_json::to_value(config)?,
-                );
-                let at = first_difference(&a, &b, String::new()).unwrap_or_default();
+                let at = differs_at(&theirs, config)?;
                 anyhow::bail!(
                     "--resume: {} holds no checkpoint, and its config.json is another run's \
                      (differs at {at}): no run of `{command}` with this config to continue there",
@@ -194,12 +190,14 @@ pub fn resume_from<T: Serialize + serde::de::DeserializeOwned + PartialEq>(
     Ok(false)
 }
 
-/// The dotted key of the first place two JSON values differ.
-pub fn first_difference(
-    a: &serde_json::Value,
-    b: &serde_json::Value,
-    at: String,
-) -> Option<String> {
+/// The dotted key of the first place two configs differ, as JSON.
+pub fn differs_at<T: Serialize>(a: &T, b: &T) -> anyhow::Result<String> {
+    let (a, b) = (serde_json::to_value(a)?, serde_json::to_value(b)?);
+    Ok(first_difference(&a, &b, String::new()).unwrap_or_default())
+}
+
+/// The dotted key under `at` of the first place two JSON values differ.
+fn first_difference(a: &serde_json::Value, b: &serde_json::Value, at: String) -> Option<String> {
     match (a, b) {
         (serde_json::Value::Object(x), serde_json::Value::Object(y)) => {
             let mut keys: Vec<&String> = x.keys().chain(y.keys()).collect();

@@ -49,12 +49,12 @@ fn checkpointed(dir: &Path) -> Option<std::time::SystemTime> {
         .ok()
 }
 
-/// Starts `first`, kills it with SIGKILL, `kills` times, each restart with `again`; then lets
-/// `again` finish. With `run_dir` (a command that checkpoints), the first kill comes at a
-/// moment drawn below `full / 4` (`full`: the uninterrupted run's time), most likely before
-/// the first checkpoint, and each later one a moment drawn below `full / 8` after the restart
-/// has written a checkpoint of its own, so that the run gets on and the kills fall between
-/// any two writes; without, at a moment drawn below `full / 2`. A restart may finish before its
+/// Starts `first` in `out`, kills it with SIGKILL, `kills` times, each restart with `again`;
+/// then lets `again` finish. With `checkpoints`, the first kill comes at a moment drawn below
+/// `full / 4` (`full`: the uninterrupted run's time), most likely before the first
+/// checkpoint, and each later one a moment drawn below `full / 8` after the restart has
+/// written a checkpoint of its own, so that the run gets on and the kills fall between any
+/// two writes; without, at a moment drawn below `full / 2`. A restart may finish before its
 /// kill (then it must have succeeded, and what follows has nothing left to do); a `collect`
 /// killed after its manifest is not run again. Returns how many kills landed mid-run.
 fn killed_and_resumed(
@@ -62,34 +62,35 @@ fn killed_and_resumed(
     again: &[String],
     full: Duration,
     kills: usize,
-    run_dir: Option<&Path>,
+    (out, checkpoints): (&Path, bool),
     moments: &mut Moments,
 ) -> usize {
+    // A `collect` killed after it wrote its manifest (last) has nothing to redo, and refuses
+    // a directory that holds a dataset.
+    let recorded = || !checkpoints && out.join("manifest.json").exists();
     let mut landed = 0;
     let mut args = first;
     for kill in 0..kills {
-        if run_dir.is_none() && kill > 0 && finished(again) {
-            // The recording was killed after it had written its manifest: nothing to redo
-            // (`collect` refuses a directory that holds a dataset).
+        if kill > 0 && recorded() {
             return landed;
         }
-        let before = run_dir.and_then(checkpointed);
+        let before = checkpointed(out);
         let mut child = Command::new(env!("CARGO_BIN_EXE_so2-madt"))
             .args(args)
             .stdout(Stdio::null())
             .stderr(Stdio::null())
             .spawn()
             .expect("the binary starts");
-        let mut window = full / 2;
-        if let Some(dir) = run_dir {
-            window = full / 4;
-            if kill > 0 {
-                window = full / 8;
-                while child.try_wait().unwrap().is_none() && checkpointed(dir) == before {
+        let window = match (checkpoints, kill) {
+            (false, _) => full / 2,
+            (true, 0) => full / 4,
+            (true, _) => {
+                while child.try_wait().unwrap().is_none() && checkpointed(out) == before {
                     std::thread::sleep(Duration::from_millis(1));
                 }
+                full / 8
             }
-        }
+        };
         std::thread::sleep(Duration::from_micros(
             moments.below(window.as_micros() as u64),
         ));
@@ -103,16 +104,10 @@ fn killed_and_resumed(
         }
         args = again;
     }
-    if run_dir.is_some() || !finished(again) {
+    if !recorded() {
         run(again);
     }
     landed
-}
-
-/// Whether the `collect` of `args` wrote its dataset whole (its manifest, written last).
-fn finished(args: &[String]) -> bool {
-    let out = args.iter().position(|a| a == "--out").map(|i| &args[i + 1]);
-    out.is_some_and(|o| Path::new(o).join("manifest.json").exists())
 }
 
 /// Every file under `dir` with its bytes, by path relative to `dir`.
@@ -177,14 +172,7 @@ fn stage(
     let full = run(first);
     let straight = out.with_extension("straight");
     std::fs::rename(out, &straight).unwrap();
-    let landed = killed_and_resumed(
-        first,
-        again,
-        full,
-        kills,
-        checkpoints.then_some(out),
-        moments,
-    );
+    let landed = killed_and_resumed(first, again, full, kills, (out, checkpoints), moments);
     let (a, b) = (files(&straight), files(out));
     let what = out.file_name().unwrap().to_string_lossy().into_owned();
     let (metrics_a, metrics_b) = (straight.join("metrics.jsonl"), out.join("metrics.jsonl"));

@@ -445,15 +445,11 @@ fn load_state(dir: &Path, cfg: &PretrainConfig) -> anyhow::Result<TrainerState> 
         )
     })?;
     if &state.config != cfg {
-        let (a, b) = (
-            serde_json::to_value(&state.config)?,
-            serde_json::to_value(cfg)?,
-        );
         bail!(
             "{}: the run was started with another config (differs at {}); resume with the same \
              config and --set values",
             dir.display(),
-            crate::run_dir::first_difference(&a, &b, String::new()).unwrap_or_default()
+            crate::run_dir::differs_at(&state.config, cfg)?
         );
     }
     Ok(state)
