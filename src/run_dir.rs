@@ -333,6 +333,9 @@ mod tests {
             "a checkpoint: continued (and checked there)"
         );
         std::fs::remove_dir_all(&ckpt).unwrap();
+        std::fs::write(root.join("config.json"), b"{ half a config").unwrap();
+        let err = resume(&config).unwrap_err().to_string();
+        assert!(err.contains("is not a `pretrain` config"), "{err}");
         std::fs::remove_file(root.join("config.json")).unwrap();
         std::fs::write(root.join("metrics.jsonl"), b"{}\n").unwrap();
         let err = resume(&config).unwrap_err().to_string();
