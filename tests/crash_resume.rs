@@ -1,7 +1,7 @@
-//! Crash safety: `collect`, `pretrain` and `finetune` killed with SIGKILL at seeded random
-//! moments, several times a run, then resumed (`--resume`; `collect` is run again), end with
-//! the files an uninterrupted run writes: the same dataset bytes, the same checkpoint bytes and
-//! the same metrics lines (wall-clock fields aside).
+//! Crash safety: `collect`, `pretrain`, `finetune` and `train` (MAPPO-L, rMAPPO) killed with
+//! SIGKILL at seeded random moments, several times a run, then resumed (`--resume`; `collect`
+//! is run again), end with the files an uninterrupted run writes: the same dataset bytes, the
+//! same checkpoint bytes and the same metrics lines (wall-clock fields aside).
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
@@ -177,7 +177,17 @@ fn stage(
     let what = out.file_name().unwrap().to_string_lossy().into_owned();
     let (metrics_a, metrics_b) = (straight.join("metrics.jsonl"), out.join("metrics.jsonl"));
     if metrics_a.exists() {
-        assert_eq!(metrics(&metrics_a), metrics(&metrics_b), "{what}: metrics");
+        let (a, b) = (metrics(&metrics_a), metrics(&metrics_b));
+        if let Some(n) = (0..a.len().max(b.len())).find(|n| a.get(*n) != b.get(*n)) {
+            panic!(
+                "{what}: metrics line {} of {} (resumed: {}) differs:\n  {:?}\n  {:?}",
+                n + 1,
+                a.len(),
+                b.len(),
+                a.get(n),
+                b.get(n)
+            );
+        }
     }
     let keep = |f: Vec<(String, Vec<u8>)>| {
         f.into_iter()
@@ -271,6 +281,53 @@ fn killed_runs_resume_to_what_an_uninterrupted_run_writes() {
         &mut moments,
     );
 
+    // train: MAPPO-L (reward scaling, an entropy target, a multiplier) and rMAPPO (recurrent
+    // states), checkpointed at every evaluation, with episodes running across checkpoints.
+    for (algo, extra) in [
+        (
+            "mappo-l",
+            [
+                "ppo.reward_scaling=true",
+                "ppo.entropy_target=0.5",
+                "lagrangian.budget={dangerous_area=10.0}",
+            ],
+        ),
+        (
+            "rmappo",
+            [
+                "recurrent.chunk_length=5",
+                "ppo.entropy_target=0.5",
+                "ppo.reward_scaling=false",
+            ],
+        ),
+    ] {
+        let out = dir.join(algo);
+        let mut train = strings(&["train", "--algo", algo, "--env", "smac:3m"]);
+        for set in [
+            format!("out=\"{}\"", out.display()),
+            "total_env_steps=16000".into(),
+            "envs=2".into(),
+            "rollout_steps=50".into(),
+            "hidden=16".into(),
+            "ppo.epochs=2".into(),
+            "eval.every_steps=1000".into(),
+            "eval.episodes=2".into(),
+        ]
+        .into_iter()
+        .chain(extra.map(String::from))
+        {
+            train.extend(["--set".into(), set]);
+        }
+        stage(
+            &out,
+            &train,
+            &with_resume(train.clone()),
+            4,
+            true,
+            &mut moments,
+        );
+    }
+
     // `--resume` on another stage's run says so.
     let resume_in = |mut args: Vec<String>, out: &Path| {
         args.extend([
@@ -289,5 +346,8 @@ fn killed_runs_resume_to_what_an_uninterrupted_run_writes() {
     assert!(err.contains("not a fine-tuning checkpoint"), "{err}");
     let err = resume_in(pretrain, &dir.join("ft"));
     assert!(err.contains("not a pre-training checkpoint"), "{err}");
+    let train = strings(&["train", "--algo", "mappo", "--env", "smac:3m"]);
+    let err = resume_in(train, &dir.join("ft"));
+    assert!(err.contains("not a MAPPO checkpoint"), "{err}");
     std::fs::remove_dir_all(&dir).unwrap();
 }

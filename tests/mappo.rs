@@ -33,8 +33,9 @@ fn mappo_learns_a_cue_game_defined_here() {
     let dir = tempfile::tempdir().unwrap();
     let summary = train_mappo_on(
         &config(dir.path(), ""),
-        &make,
+        false,
         &indicatif::ProgressBar::hidden(),
+        &make,
     )
     .unwrap();
     let eval = summary.eval.expect("a final evaluation");
@@ -80,7 +81,7 @@ fn learns_the_continuous_game(recurrent: &str, reward_scaling: bool) -> tempfile
     };
     c.ppo.reward_scaling = reward_scaling;
     let make = || -> anyhow::Result<Box<dyn MultiAgentEnv>> { Ok(Box::new(MirrorGame::new())) };
-    let summary = train_mappo_on(&c, &make, &indicatif::ProgressBar::hidden()).unwrap();
+    let summary = train_mappo_on(&c, false, &indicatif::ProgressBar::hidden(), &make).unwrap();
     let eval = summary.eval.expect("a final evaluation");
     assert!(
         eval.return_mean >= 0.9 * STEPS as f64,
@@ -116,7 +117,7 @@ fn rmappo_learns_a_game_only_a_memory_solves() {
             total_env_steps: 25_600,
             ..config_for("test:recall-game", dir.path(), recurrent)
         };
-        let summary = train_mappo_on(&c, &make, &indicatif::ProgressBar::hidden()).unwrap();
+        let summary = train_mappo_on(&c, false, &indicatif::ProgressBar::hidden(), &make).unwrap();
         returns.push(summary.eval.expect("a final evaluation").return_mean);
         assert_ratio_one(dir.path());
         if !recurrent.is_empty() {
@@ -214,14 +215,14 @@ fn same_run_on_one_and_two_threads(network: &str) {
                 .num_threads(threads)
                 .build()
                 .unwrap()
-                .install(|| train_mappo_on(&c, &make, &indicatif::ProgressBar::hidden()))
+                .install(|| train_mappo_on(&c, false, &indicatif::ProgressBar::hidden(), &make))
                 .unwrap();
             outcome(dir.path())
         })
         .collect();
     assert!(
-        !runs[0].0.is_empty() && runs[0].1.len() == 3,
-        "the actor and two critics"
+        !runs[0].0.is_empty() && runs[0].1.len() == 4,
+        "the actor, two critics and their optimisers"
     );
     assert_eq!(runs[0].0, runs[1].0, "one thread and two differ");
     assert!(

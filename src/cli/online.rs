@@ -89,6 +89,10 @@ pub struct TrainArgs {
     /// The learner and its config.
     #[command(flatten)]
     pub learner: LearnerArgs,
+    /// Continue the run in the config's `out` from its last checkpoint (the same config;
+    /// `total_env_steps` may be raised).
+    #[arg(long)]
+    pub resume: bool,
     /// Print the summary as one JSON object.
     #[arg(long)]
     pub json: bool,
@@ -169,13 +173,20 @@ pub fn online_config(
 }
 
 pub(crate) fn run_train(args: &TrainArgs, out: &mut dyn std::io::Write) -> anyhow::Result<()> {
-    train_and_report(&args.learner.config()?, args.learner.algo, args.json, out)
+    train_and_report(
+        &args.learner.config()?,
+        args.learner.algo,
+        args.resume,
+        args.json,
+        out,
+    )
 }
 
 /// Trains MAPPO or MAPPO-L (the `lagrangian` section decides) and prints the summary.
 pub(crate) fn train_and_report(
     config: &MappoConfig,
     algo: Algo,
+    resume: bool,
     json: bool,
     out: &mut dyn std::io::Write,
 ) -> anyhow::Result<()> {
@@ -186,7 +197,7 @@ pub(crate) fn train_and_report(
         )
         .expect("a valid template"),
     );
-    let summary = train_mappo(config, &progress)?;
+    let summary = train_mappo(config, resume, &progress)?;
     progress.finish_and_clear();
     if json {
         writeln!(out, "{}", serde_json::to_string(&summary)?)?;
@@ -311,7 +322,7 @@ pub fn bench_train(args: &BenchTrainArgs) -> anyhow::Result<TrainBenchReport> {
     config.eval.episodes = 0;
     config.eval.every_steps = u64::MAX;
     let spec = madt_envs::make_env(&config.env)?.spec().clone();
-    let result = train_mappo(&config, &indicatif::ProgressBar::hidden());
+    let result = train_mappo(&config, false, &indicatif::ProgressBar::hidden());
     // The directory is this command's own: nothing else is in it.
     let _ = std::fs::remove_dir_all(&scratch);
     let s: MappoSummary = result?;

@@ -65,6 +65,9 @@ pub struct TrainMappoArgs {
     /// this flag the section is ignored and plain MAPPO runs.
     #[arg(long)]
     pub lagrangian: bool,
+    /// Continue the run in the config's `out` from its last checkpoint.
+    #[arg(long)]
+    pub resume: bool,
     /// Print the summary as one JSON object.
     #[arg(long)]
     pub json: bool,
@@ -239,7 +242,7 @@ pub(crate) fn run_train_mappo(
     } else {
         super::Algo::Mappo
     };
-    super::online::train_and_report(&config, algo, args.json, out)
+    super::online::train_and_report(&config, algo, args.resume, args.json, out)
 }
 
 pub(crate) fn run_finetune(

@@ -1,43 +1,231 @@
-//! A MAPPO checkpoint directory: the actor's and the critics' weights and the trainer's state.
-//! This module owns every file name in it.
+//! A MAPPO checkpoint directory: the actor's and the critics' weights, their optimisers'
+//! moments and the trainer's state, everything a run needs to go on as if never stopped
+//! (the environments as their running episodes' actions, replayed on resume). This module
+//! owns every file name in it.
 
+use std::collections::HashMap;
 use std::path::Path;
 
 use anyhow::{Context, bail};
-use madt_envs::EnvSpec;
-use serde::Deserialize;
+use candle_core::{Device, Tensor};
+use madt_envs::{EnvSpec, VecEnvState};
+use madt_model::FlatAdamW;
+use madt_ppo::{EntropyCoefficient, RewardScale, ValueNorm};
+use madt_safety::LagrangeMultiplier;
+use rand_chacha::ChaCha12Rng;
+use serde::{Deserialize, Serialize};
 
+use super::rollout::MemoryState;
 use super::{CategoricalActor, Learner, MappoConfig, categorical_actor};
 
 /// The actor's weights.
 const ACTOR_WEIGHTS: &str = "actor.safetensors";
-/// The trainer's state (its config, env steps, value norms).
+/// The trainer's state (its config, env steps, value norms, and what resuming needs).
 const TRAINER_STATE: &str = "mappo.json";
+/// The optimisers' moments: `actor.m`, `actor.v`, `critic-{c}.m`, `critic-{c}.v`.
+const OPTIMIZERS: &str = "optimizers.safetensors";
 
 /// Critic `c`'s weights (`0`: the reward's, then one per constrained kind).
 fn critic_weights(c: usize) -> String {
     format!("critic-{c}.safetensors")
 }
 
-/// Replaces `dir` with the learner's networks after `env_steps` steps, atomically.
+/// `mappo.json`.
+#[derive(Debug, Serialize, Deserialize)]
+struct TrainerState {
+    config: MappoConfig,
+    env_steps: u64,
+    value_norms: Vec<ValueNorm>,
+    /// Absent from checkpoints written before `--resume` existed.
+    #[serde(default)]
+    run: Option<RunState>,
+}
+
+/// What the training loop carries from one iteration to the next besides the networks.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub(super) struct RunState {
+    /// Rollouts done.
+    pub iterations: u64,
+    /// The rewards' running scale.
+    pub reward_scale: Option<RewardScale>,
+    /// The entropy bonus's coefficient.
+    pub entropy_coef: EntropyCoefficient,
+    /// One per constrained kind.
+    pub multipliers: Vec<LagrangeMultiplier>,
+    /// The sampling and shuffling stream, where it stands.
+    pub rng: RngState,
+    /// The environments' running episodes.
+    pub envs: VecEnvState,
+    /// The recurrent networks' states (rMAPPO).
+    pub memory: Option<MemoryState>,
+    /// Steps of the actor's optimiser, then each critic's.
+    pub optimizer_steps: Vec<u64>,
+}
+
+/// A ChaCha12 stream's seed, stream and position.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub(super) struct RngState {
+    seed: [u8; 32],
+    stream: u64,
+    /// The position in 32-bit words (a u128: JSON holds it as a string).
+    word_pos: String,
+}
+
+impl RngState {
+    pub fn of(rng: &ChaCha12Rng) -> Self {
+        Self {
+            seed: rng.get_seed(),
+            stream: rng.get_stream(),
+            word_pos: rng.get_word_pos().to_string(),
+        }
+    }
+
+    pub fn rng(&self) -> anyhow::Result<ChaCha12Rng> {
+        use rand::SeedableRng;
+        let mut rng = ChaCha12Rng::from_seed(self.seed);
+        rng.set_stream(self.stream);
+        rng.set_word_pos(
+            self.word_pos
+                .parse()
+                .with_context(|| format!("rng.word_pos `{}` is not a number", self.word_pos))?,
+        );
+        Ok(rng)
+    }
+}
+
+/// Replaces `dir` with the learner's networks, optimisers and the run's state after
+/// `env_steps` steps, atomically.
 pub(super) fn save(
     learner: &Learner,
     dir: &Path,
     config: &MappoConfig,
     env_steps: u64,
+    run: RunState,
 ) -> anyhow::Result<()> {
     crate::run_dir::replace_dir(dir, |tmp| {
         learner.policy.save(&tmp.join(ACTOR_WEIGHTS))?;
         for (c, critic) in learner.critics.iter().enumerate() {
             critic.save(&tmp.join(critic_weights(c)))?;
         }
-        let state = serde_json::json!({
-            "config": config,
-            "env_steps": env_steps,
-            "value_norms": learner.norms,
-        });
+        let mut moments = HashMap::new();
+        for (name, opt) in optimizers(learner) {
+            let (m, v) = opt.moments();
+            moments.insert(
+                format!("{name}.m"),
+                Tensor::from_slice(m, m.len(), &Device::Cpu)?,
+            );
+            moments.insert(
+                format!("{name}.v"),
+                Tensor::from_slice(v, v.len(), &Device::Cpu)?,
+            );
+        }
+        candle_core::safetensors::save(&moments, tmp.join(OPTIMIZERS))?;
+        let state = TrainerState {
+            config: config.clone(),
+            env_steps,
+            value_norms: learner.norms.clone(),
+            run: Some(run),
+        };
         crate::run_dir::write_json(&tmp.join(TRAINER_STATE), &state)
     })
+}
+
+/// The learner's optimisers under their names in [`OPTIMIZERS`], actor first.
+fn optimizers(learner: &Learner) -> Vec<(String, &FlatAdamW)> {
+    std::iter::once(("actor".to_owned(), &learner.actor_opt))
+        .chain(
+            learner
+                .critic_opts
+                .iter()
+                .enumerate()
+                .map(|(c, o)| (format!("critic-{c}"), o)),
+        )
+        .collect()
+}
+
+/// Loads a checkpoint [`save`] wrote into `learner` (built for `config`) and returns the
+/// env steps and run state to go on from. The checkpoint's config must be `config` but for
+/// `total_env_steps` (which may be raised to extend a run).
+pub(super) fn resume(
+    learner: &mut Learner,
+    dir: &Path,
+    config: &MappoConfig,
+) -> anyhow::Result<(u64, RunState)> {
+    crate::run_dir::verify(dir)?;
+    let path = dir.join(TRAINER_STATE);
+    let bytes = std::fs::read(&path).with_context(|| {
+        format!(
+            "{}: not a MAPPO checkpoint (no {TRAINER_STATE}): `train --resume` continues a run \
+             of `train`",
+            dir.display()
+        )
+    })?;
+    let state: TrainerState = serde_json::from_slice(&bytes)
+        .with_context(|| format!("{}: not a MAPPO trainer state", path.display()))?;
+    let same = MappoConfig {
+        total_env_steps: config.total_env_steps,
+        ..state.config.clone()
+    };
+    if &same != config {
+        bail!(
+            "{}: the run was started with another config (it differs at {}); resume with the \
+             same one (only `total_env_steps` may change)",
+            dir.display(),
+            crate::run_dir::differs_at(&same, config)?
+        );
+    }
+    let run = state.run.with_context(|| {
+        format!(
+            "{}: written before MAPPO checkpoints carried the optimisers and the environments' \
+             episodes: it can be evaluated, not resumed",
+            dir.display()
+        )
+    })?;
+    anyhow::ensure!(
+        state.value_norms.len() == learner.critics.len()
+            && run.optimizer_steps.len() == learner.critics.len() + 1
+            && run.multipliers.len() + 1 == learner.critics.len(),
+        "{}: the state is of {} critics, the config has {}",
+        path.display(),
+        state.value_norms.len(),
+        learner.critics.len()
+    );
+    learner.policy.load(&dir.join(ACTOR_WEIGHTS))?;
+    for (c, critic) in learner.critics.iter_mut().enumerate() {
+        let weights = dir.join(critic_weights(c));
+        critic
+            .load(&weights)
+            .with_context(|| format!("{}: critic {c}'s weights", weights.display()))?;
+    }
+    let path = dir.join(OPTIMIZERS);
+    let moments = candle_core::safetensors::load(&path, &Device::Cpu)
+        .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    let read = |name: &str| -> anyhow::Result<Vec<f32>> {
+        moments
+            .get(name)
+            .with_context(|| format!("{}: no tensor `{name}`", path.display()))?
+            .flatten_all()?
+            .to_vec1::<f32>()
+            .with_context(|| format!("{}: `{name}`", path.display()))
+    };
+    let names: Vec<String> = optimizers(learner).into_iter().map(|(n, _)| n).collect();
+    let opts = std::iter::once(&mut learner.actor_opt).chain(learner.critic_opts.iter_mut());
+    for ((name, opt), steps) in names.iter().zip(opts).zip(&run.optimizer_steps) {
+        opt.load_moments(
+            &read(&format!("{name}.m"))?,
+            &read(&format!("{name}.v"))?,
+            *steps,
+        )
+        .with_context(|| format!("{}: `{name}`", path.display()))?;
+    }
+    learner.norms = state.value_norms;
+    learner.reward_scale.clone_from(&run.reward_scale);
+    anyhow::ensure!(
+        learner.reward_scale.is_some() == config.ppo.reward_scaling,
+        "{}: the reward scale's state does not match ppo.reward_scaling",
+        path.display()
+    );
+    Ok((state.env_steps, run))
 }
 
 /// The actor of a `train-mappo` checkpoint directory (`runs/mappo-3m/checkpoint`), sized by the
@@ -91,4 +279,29 @@ pub fn load_actor(dir: &Path, spec: &EnvSpec) -> anyhow::Result<CategoricalActor
         .load(&weights)
         .with_context(|| format!("{}: the actor's weights", weights.display()))?;
     Ok(actor)
+}
+
+#[cfg(test)]
+mod tests {
+    use rand::{RngCore, SeedableRng};
+
+    use super::*;
+
+    #[test]
+    fn the_saved_stream_goes_on_where_it_stood_and_is_std_rngs() {
+        // Runs from before checkpoints kept the stream drew from `StdRng`: the same numbers.
+        let mut std = rand::rngs::StdRng::seed_from_u64(42);
+        let mut rng = ChaCha12Rng::seed_from_u64(42);
+        for _ in 0..37 {
+            assert_eq!(std.next_u32(), rng.next_u32());
+        }
+        let text = serde_json::to_string(&RngState::of(&rng)).unwrap();
+        let mut back = serde_json::from_str::<RngState>(&text)
+            .unwrap()
+            .rng()
+            .unwrap();
+        for _ in 0..100 {
+            assert_eq!(back.next_u64(), rng.next_u64());
+        }
+    }
 }

@@ -28,6 +28,7 @@ use madt_ppo::{
 };
 use madt_safety::{LagrangeMultiplier, in_budget_units};
 use rand::SeedableRng;
+use rand_chacha::ChaCha12Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::evaluate::EpisodeTally;
@@ -186,6 +187,14 @@ impl Policy {
             Policy::Gaussian(a) => a.save(path),
         }
     }
+
+    fn load(&mut self, path: &std::path::Path) -> anyhow::Result<()> {
+        match self {
+            Policy::Categorical(a) => a.load(path),
+            Policy::Gaussian(a) => a.load(path),
+        }
+        .with_context(|| format!("{}: the actor's weights", path.display()))
+    }
 }
 
 /// Recurrent critics' step: each one's state before it, the envs' episode starts, and where
@@ -311,21 +320,28 @@ pub struct MappoSummary {
     pub eval: Option<OnlineMetrics>,
 }
 
-/// Trains MAPPO (MAPPO-L with `config.lagrangian`) on the registry's `config.env`.
+/// Trains MAPPO (MAPPO-L with `config.lagrangian`) on the registry's `config.env` (with
+/// `resume`, continues the run in `config.out` from its checkpoint).
 pub fn train_mappo(
     config: &MappoConfig,
+    resume: bool,
     progress: &indicatif::ProgressBar,
 ) -> anyhow::Result<MappoSummary> {
     let id = config.env.clone();
-    train_mappo_on(config, &crate::env_factory::registry(&id), progress)
+    train_mappo_on(config, resume, progress, &crate::env_factory::registry(&id))
 }
 
-/// Trains MAPPO (MAPPO-L with `config.lagrangian`) on the environments `make_env` makes (a
-/// user's own [`MultiAgentEnv`]); `config.env` must be their spec's id.
+/// [`train_mappo`] on the environments `make_env` makes (a user's own [`MultiAgentEnv`],
+/// deterministic given its seed and actions for `resume`); `config.env` must be their spec's
+/// id.
+///
+/// A checkpoint is taken at every evaluation; a resumed run replays the environments'
+/// running episodes from their recorded actions and goes on exactly as an uninterrupted one.
 pub fn train_mappo_on(
     config: &MappoConfig,
-    make_env: EnvFactory<'_>,
+    resume: bool,
     progress: &indicatif::ProgressBar,
+    make_env: EnvFactory<'_>,
 ) -> anyhow::Result<MappoSummary> {
     let start = Instant::now();
     let p = &config.ppo;
@@ -373,13 +389,28 @@ pub fn train_mappo_on(
     let k = constrained.len();
     let mut learner = Learner::new(config, &spec, k)?;
 
-    crate::run_dir::ensure_fresh(&config.out)?;
+    let ckpt = config.out.join("checkpoint");
+    if !resume {
+        crate::run_dir::ensure_fresh(&config.out)?;
+    }
     std::fs::create_dir_all(&config.out)?;
-    std::fs::write(
-        config.out.join("config.json"),
-        serde_json::to_vec_pretty(config)?,
-    )?;
-    let mut metrics = std::fs::File::create(config.out.join("metrics.jsonl"))?;
+    crate::run_dir::recover(&ckpt)?;
+    let resume = resume && crate::run_dir::resume_from(&config.out, &ckpt, config, "train")?;
+    let metrics_path = config.out.join("metrics.jsonl");
+    let saved = if resume {
+        let (env_steps, run) = checkpoint::resume(&mut learner, &ckpt, config)?;
+        crate::run_dir::truncate_metrics(&metrics_path, "env_steps", env_steps)?;
+        // The same config, `total_env_steps` perhaps raised.
+        crate::run_dir::write_json(&config.out.join("config.json"), config)?;
+        Some((env_steps, run))
+    } else {
+        crate::run_dir::write_json(&config.out.join("config.json"), config)?;
+        std::fs::write(&metrics_path, b"")?;
+        None
+    };
+    let mut metrics = std::fs::OpenOptions::new()
+        .append(true)
+        .open(&metrics_path)?;
     let mut rollout = Rollout::new(RolloutDims {
         steps: config.rollout_steps,
         envs: config.envs,
@@ -395,13 +426,37 @@ pub fn train_mappo_on(
         .as_ref()
         .map(|r| (Memory::new(&learner, &rollout.dims), r.chunk_length));
     let mut minibatch = update::Minibatch::default();
-    let mut rng = rand::rngs::StdRng::seed_from_u64(derive_seed(config.seed, 0x5A, 0));
-    vec.reset()?;
+    // The stream of `StdRng` (ChaCha12), whose position a checkpoint can keep.
+    let mut rng = ChaCha12Rng::seed_from_u64(derive_seed(config.seed, 0x5A, 0));
+    vec.keep_journal();
     let per_iteration = (config.envs * config.rollout_steps) as u64;
     progress.set_length(config.total_env_steps);
     let (mut env_steps, mut next_eval) = (0u64, config.eval.every_steps);
     let mut last_eval = None;
     let (mut rollout_seconds, mut update_seconds, mut iterations) = (0.0, 0.0, 0u64);
+    match saved {
+        Some((steps, run)) => {
+            vec.restore(&run.envs)
+                .context("--resume: bringing the environments back to the checkpoint")?;
+            if let (Some((m, _)), Some(state)) = (memory.as_mut(), &run.memory) {
+                m.restore(state)?;
+            }
+            anyhow::ensure!(
+                memory.is_some() == run.memory.is_some(),
+                "{}: the recurrent states do not match the config's `recurrent`",
+                ckpt.display()
+            );
+            rng = run.rng.rng()?;
+            entropy_coef = run.entropy_coef;
+            multipliers = run.multipliers;
+            (env_steps, iterations) = (steps, run.iterations);
+            let every = config.eval.every_steps.max(1);
+            next_eval = (env_steps / every).saturating_add(1).saturating_mul(every);
+            last_eval = last_eval_line(&metrics_path)?;
+            progress.set_position(env_steps.min(config.total_env_steps));
+        }
+        None => vec.reset()?,
+    }
 
     while env_steps < config.total_env_steps {
         // 1. Roll out.
@@ -496,7 +551,20 @@ pub fn train_mappo_on(
                 writeln!(metrics, "{}", serde_json::to_string(&line)?)?;
                 last_eval = Some(line);
             }
-            checkpoint::save(&learner, &config.out.join("checkpoint"), config, env_steps)?;
+            let run = checkpoint::RunState {
+                iterations,
+                reward_scale: learner.reward_scale.clone(),
+                entropy_coef,
+                multipliers: multipliers.clone(),
+                rng: checkpoint::RngState::of(&rng),
+                envs: vec.state()?,
+                memory: memory.as_ref().map(|(m, _)| m.state()),
+                optimizer_steps: std::iter::once(&learner.actor_opt)
+                    .chain(&learner.critic_opts)
+                    .map(FlatAdamW::steps)
+                    .collect(),
+            };
+            checkpoint::save(&learner, &ckpt, config, env_steps, run)?;
         }
     }
     Ok(MappoSummary {
@@ -508,6 +576,20 @@ pub fn train_mappo_on(
         iterations,
         eval: last_eval,
     })
+}
+
+/// The last `"eval"` line of the metrics file at `path`, if any.
+fn last_eval_line(path: &std::path::Path) -> anyhow::Result<Option<OnlineMetrics>> {
+    let text =
+        std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
+    for line in text.lines().rev() {
+        let m: OnlineMetrics = serde_json::from_str(line)
+            .with_context(|| format!("{}: not a metrics line: {line}", path.display()))?;
+        if m.kind == "eval" {
+            return Ok(Some(m));
+        }
+    }
+    Ok(None)
 }
 
 fn evaluate_greedy(

@@ -45,7 +45,45 @@ pub(super) struct Memory {
     pub hidden: usize,
 }
 
+/// What of a [`Memory`] goes on into the next rollout: the running episodes' states.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub(super) struct MemoryState {
+    actor: Vec<f32>,
+    critics: Vec<Vec<f32>>,
+    starts: Vec<bool>,
+}
+
 impl Memory {
+    /// The running episodes' states, for a checkpoint.
+    pub(super) fn state(&self) -> MemoryState {
+        MemoryState {
+            actor: self.actor.clone(),
+            critics: self.critics.clone(),
+            starts: self.starts.clone(),
+        }
+    }
+
+    /// Goes on from `state` (of the same networks and envs).
+    pub(super) fn restore(&mut self, state: &MemoryState) -> anyhow::Result<()> {
+        let sizes = |m: &MemoryState| {
+            (
+                m.actor.len(),
+                m.critics.iter().map(Vec::len).collect::<Vec<_>>(),
+                m.starts.len(),
+            )
+        };
+        let (want, got) = (sizes(&self.state()), sizes(state));
+        anyhow::ensure!(
+            want == got,
+            "the recurrent states saved are {got:?} (actor, critics, envs), the networks need \
+             {want:?}"
+        );
+        self.actor.clone_from(&state.actor);
+        self.critics.clone_from(&state.critics);
+        self.starts.clone_from(&state.starts);
+        Ok(())
+    }
+
     /// Zero states, every env at an episode's start, for `learner`'s recurrent networks.
     pub(super) fn new(learner: &Learner, d: &RolloutDims) -> Self {
         let h = learner.policy.net().state_dim();

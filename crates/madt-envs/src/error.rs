@@ -37,6 +37,15 @@ pub enum EnvError {
         /// Length found.
         got: usize,
     },
+    /// [`VecEnv::restore`](crate::VecEnv::restore) could not bring environment `env` back to
+    /// its recorded state.
+    #[error("environment {env} of the batch cannot be restored: {message}")]
+    Replay {
+        /// The environment's index in the batch.
+        env: usize,
+        /// What went wrong.
+        message: String,
+    },
     /// `step` was called before `reset`, or after the episode ended.
     #[error("the episode is over (or was never started): call reset first")]
     NeedsReset,

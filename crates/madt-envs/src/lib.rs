@@ -21,4 +21,4 @@ pub use env::{
 pub use error::{EnvError, Result};
 pub use registry::{env_ids, make_env, make_vec_env};
 pub use spec::{ActionSpace, EnvSpec};
-pub use vec_env::VecEnv;
+pub use vec_env::{Journal, VecEnv, VecEnvState, fingerprint};

@@ -1,6 +1,8 @@
-//! [`VecEnv`]: a batch of environments stepped on a thread pool, with auto-reset.
+//! [`VecEnv`]: a batch of environments stepped on a thread pool, with auto-reset, and
+//! [`VecEnvState`]: where its episodes stand, for a learner's checkpoint.
 
 use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
 
 use crate::seed::derive_seed;
 use crate::{
@@ -14,6 +16,66 @@ struct Slot<E> {
     terminal: StepBuffers,
     ended: bool,
     episodes: u64,
+    /// The running episode's joint actions so far (with [`VecEnv::keep_journal`]).
+    journal: Journal,
+}
+
+/// One environment's running episode: the joint actions taken in it, in order.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct Journal {
+    /// Discrete joint actions, `n_agents` per step.
+    pub discrete: Vec<u32>,
+    /// Continuous joint actions, `joint_action_len` per step.
+    pub continuous: Vec<f32>,
+}
+
+impl Journal {
+    fn clear(&mut self) {
+        self.discrete.clear();
+        self.continuous.clear();
+    }
+
+    fn record(&mut self, actions: Actions<'_>) {
+        match actions {
+            Actions::Discrete(a) => self.discrete.extend_from_slice(a),
+            Actions::Continuous(a) => self.continuous.extend_from_slice(a),
+        }
+    }
+}
+
+/// Where every environment of a [`VecEnv`] stands: the index of its running episode, the
+/// actions taken in it, and a fingerprint of the observations, state and masks they led to.
+///
+/// Environments are deterministic given their episode seed and actions, so
+/// [`VecEnv::restore`] brings a fresh batch of the same environments and seed back to this
+/// point by replaying the running episodes: a learner's checkpoint carries environments whose
+/// own state it cannot save (a user's [`MultiAgentEnv`], a physics engine) this way. The
+/// fingerprint catches an environment that does not replay to where it was.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct VecEnvState {
+    /// The batch's seed.
+    pub seed: u64,
+    /// Per environment: the running episode's index (reset with `derive_seed(seed, i, k)`).
+    pub episodes: Vec<u64>,
+    /// Per environment: the running episode's actions.
+    pub journals: Vec<Journal>,
+    /// Per environment: [`fingerprint`] of the buffers after the last action.
+    pub fingerprints: Vec<u64>,
+}
+
+/// FNV-1a over the observations, state and masks of `b`: what the next step starts from.
+pub fn fingerprint(b: &StepBuffers) -> u64 {
+    let mut h = 0xcbf2_9ce4_8422_2325u64;
+    let mut eat = |bytes: &[u8]| {
+        for byte in bytes {
+            h = (h ^ u64::from(*byte)).wrapping_mul(0x0100_0000_01b3);
+        }
+    };
+    for v in b.obs.iter().chain(&b.state) {
+        eat(&v.to_bits().to_le_bytes());
+    }
+    eat(&b.avail);
+    h
 }
 
 /// A batch of environments of one spec, stepped in parallel, each reset automatically when
@@ -32,6 +94,7 @@ pub struct VecEnv<E: MultiAgentEnv> {
     seed: u64,
     pool: Option<rayon::ThreadPool>,
     started: bool,
+    journal: bool,
 }
 
 impl<E: MultiAgentEnv> VecEnv<E> {
@@ -77,6 +140,7 @@ impl<E: MultiAgentEnv> VecEnv<E> {
                 terminal: StepBuffers::new(&spec),
                 ended: false,
                 episodes: 0,
+                journal: Journal::default(),
             })
             .collect();
         Ok(Self {
@@ -85,7 +149,121 @@ impl<E: MultiAgentEnv> VecEnv<E> {
             seed,
             pool,
             started: false,
+            journal: false,
         })
+    }
+
+    /// Records each running episode's actions from the next reset on (the batch must be reset
+    /// before it steps again), so that [`state`](Self::state) can be taken.
+    pub fn keep_journal(&mut self) {
+        self.journal = true;
+        self.started = false;
+    }
+
+    /// Where the episodes stand (see [`VecEnvState`]); needs [`keep_journal`](Self::keep_journal)
+    /// and a reset since.
+    pub fn state(&self) -> Result<VecEnvState> {
+        if !(self.journal && self.started) {
+            return Err(EnvError::InvalidVecEnv(
+                "the state of a batch needs keep_journal() and a reset after it".into(),
+            ));
+        }
+        Ok(VecEnvState {
+            seed: self.seed,
+            episodes: self.slots.iter().map(|s| s.episodes - 1).collect(),
+            journals: self.slots.iter().map(|s| s.journal.clone()).collect(),
+            fingerprints: self.slots.iter().map(|s| fingerprint(&s.out)).collect(),
+        })
+    }
+
+    /// Brings every environment to where `state` says, by resetting it into its running
+    /// episode and replaying that episode's actions; keeps the journal from there. The batch
+    /// must be the one `state` was taken of (its environments and seed, any thread count).
+    /// An environment that refuses a recorded action or ends its episode during the replay,
+    /// or whose observations, state or masks differ from the recorded fingerprint
+    /// afterwards, is an [`EnvError::Replay`]: the state is not this batch's, or the
+    /// environment is not deterministic given its seed and actions.
+    pub fn restore(&mut self, state: &VecEnvState) -> Result<()> {
+        let e = self.slots.len();
+        if state.seed != self.seed
+            || [
+                state.episodes.len(),
+                state.journals.len(),
+                state.fingerprints.len(),
+            ] != [e; 3]
+        {
+            return Err(EnvError::InvalidVecEnv(format!(
+                "a state of {} environments with seed {} restored into {e} with seed {}",
+                state.episodes.len(),
+                state.seed,
+                self.seed
+            )));
+        }
+        let per_step = self.spec.joint_action_len();
+        let discrete = self.spec.n_actions().is_some();
+        let seed = self.seed;
+        self.started = false;
+        let replay = |i: usize, slot: &mut Slot<E>| -> Result<()> {
+            let journal = &state.journals[i];
+            let fail = |message: String| EnvError::Replay { env: i, message };
+            let steps = if discrete {
+                journal.continuous.is_empty()
+                    && journal.discrete.len().is_multiple_of(per_step.max(1))
+            } else {
+                journal.discrete.is_empty()
+                    && journal.continuous.len().is_multiple_of(per_step.max(1))
+            };
+            if !steps {
+                return Err(fail(format!(
+                    "the journal does not hold whole joint actions of {per_step} {} values",
+                    if discrete { "discrete" } else { "continuous" }
+                )));
+            }
+            let k = state.episodes[i];
+            slot.env
+                .reset(derive_seed(seed, i as u64, k), &mut slot.out)?;
+            slot.episodes = k + 1;
+            slot.ended = false;
+            let actions: Vec<Actions<'_>> = if discrete {
+                journal
+                    .discrete
+                    .chunks(per_step)
+                    .map(Actions::Discrete)
+                    .collect()
+            } else {
+                journal
+                    .continuous
+                    .chunks(per_step)
+                    .map(Actions::Continuous)
+                    .collect()
+            };
+            for (t, a) in actions.iter().enumerate() {
+                if slot.out.done() {
+                    return Err(fail(format!(
+                        "the episode ended after {t} of {} steps",
+                        actions.len()
+                    )));
+                }
+                slot.env
+                    .step(*a, &mut slot.out)
+                    .map_err(|e| fail(format!("step {t} of the replay: {e}")))?;
+            }
+            if slot.out.done() || fingerprint(&slot.out) != state.fingerprints[i] {
+                return Err(fail(
+                    "the replayed episode did not come back to the recorded observations, state \
+                     and masks: the environment is not deterministic given its seed and actions"
+                        .into(),
+                ));
+            }
+            slot.journal = journal.clone();
+            Ok(())
+        };
+        for (i, slot) in self.slots.iter_mut().enumerate() {
+            replay(i, slot)?;
+        }
+        self.journal = true;
+        self.started = true;
+        Ok(())
     }
 
     /// The common spec.
@@ -109,6 +287,7 @@ impl<E: MultiAgentEnv> VecEnv<E> {
         self.run(
             |i, slot, _| {
                 slot.ended = false;
+                slot.journal.clear();
                 let s = derive_seed(seed, i as u64, slot.episodes);
                 slot.episodes += 1;
                 slot.env.reset(s, &mut slot.out)
@@ -150,11 +329,15 @@ impl<E: MultiAgentEnv> VecEnv<E> {
                 }
             }?;
         }
-        let seed = self.seed;
+        let (seed, journal) = (self.seed, self.journal);
         let step_one = move |i: usize, slot: &mut Slot<E>, a: Actions<'_>| -> Result<()> {
             slot.env.step(a, &mut slot.out)?;
             slot.ended = slot.out.done();
+            if journal {
+                slot.journal.record(a);
+            }
             if slot.ended {
+                slot.journal.clear();
                 std::mem::swap(&mut slot.out, &mut slot.terminal);
                 let s = derive_seed(seed, i as u64, slot.episodes);
                 slot.episodes += 1;

@@ -2,7 +2,7 @@
 
 use madt_envs::{
     ActionSpace, Actions, EnvError, EnvSpec, EpisodeStats, MultiAgentEnv, StepBuffers, VecEnv,
-    check_discrete_actions,
+    VecEnvState, check_discrete_actions,
 };
 
 /// Each episode's length is drawn from its seed (2..=5 steps); the state carries the seed so
@@ -214,4 +214,116 @@ fn buffers_for_another_spec_are_refused() {
             got: 3
         })
     ));
+}
+
+/// The first available action of every agent of every env, rotated by `t` among those
+/// available: a fixed, valid, varied joint action.
+fn some_actions(v: &VecEnv<Box<dyn MultiAgentEnv>>, t: usize) -> Vec<u32> {
+    let (n, a) = (v.spec().n_agents(), v.spec().n_actions().unwrap());
+    let mut actions = Vec::with_capacity(v.len() * n);
+    for i in 0..v.len() {
+        for agent in 0..n {
+            let avail = v.buffers(i).avail_of(agent);
+            let choices: Vec<u32> = (0..a as u32).filter(|c| avail[*c as usize] == 1).collect();
+            actions.push(choices[(t * 7 + agent * 3 + i) % choices.len()]);
+        }
+    }
+    actions
+}
+
+#[test]
+fn a_restored_batch_goes_on_as_the_original() {
+    let make = |threads| {
+        let envs = (0..3)
+            .map(|_| madt_envs::make_env("smac:3m").unwrap())
+            .collect();
+        let mut v = VecEnv::new(envs, 5, threads).unwrap();
+        v.keep_journal();
+        v
+    };
+    let mut original = make(2);
+    original.reset().unwrap();
+    for t in 0..70 {
+        original
+            .step(Actions::Discrete(&some_actions(&original, t)))
+            .unwrap();
+    }
+    assert!(
+        (0..3).any(|i| original.episodes_started(i) > 1),
+        "an episode ended before the state was taken"
+    );
+    let state = original.state().unwrap();
+    let state: VecEnvState = serde_json::from_str(&serde_json::to_string(&state).unwrap()).unwrap();
+    let mut restored = make(1);
+    restored.restore(&state).unwrap();
+    assert_eq!(restored.state().unwrap(), state);
+    for t in 70..200 {
+        let actions = some_actions(&original, t);
+        original.step(Actions::Discrete(&actions)).unwrap();
+        restored.step(Actions::Discrete(&actions)).unwrap();
+        for i in 0..3 {
+            let (a, b) = (original.buffers(i), restored.buffers(i));
+            assert_eq!(
+                (&a.obs, &a.state, &a.avail, a.reward, a.terminated, &a.info),
+                (&b.obs, &b.state, &b.avail, b.reward, b.terminated, &b.info),
+                "env {i} at step {t}"
+            );
+            assert_eq!(original.episodes_started(i), restored.episodes_started(i));
+        }
+    }
+}
+
+#[test]
+fn a_state_that_does_not_replay_is_refused() {
+    let make = || {
+        let envs = (0..2)
+            .map(|_| madt_envs::make_env("smac:3m").unwrap())
+            .collect();
+        VecEnv::new(envs, 5, 1).unwrap()
+    };
+    let mut v = make();
+    v.reset().unwrap();
+    assert!(
+        matches!(v.state(), Err(EnvError::InvalidVecEnv(_))),
+        "no journal kept"
+    );
+    v.keep_journal();
+    v.reset().unwrap();
+    for t in 0..5 {
+        v.step(Actions::Discrete(&some_actions(&v, t))).unwrap();
+    }
+    let state = v.state().unwrap();
+
+    let mut tampered = state.clone();
+    tampered.fingerprints[1] ^= 1;
+    let err = make().restore(&tampered).unwrap_err();
+    assert!(
+        matches!(&err, EnvError::Replay { env: 1, message } if message.contains("not deterministic")),
+        "{err}"
+    );
+    let mut cut = state.clone();
+    cut.journals[0].discrete.pop();
+    assert!(matches!(
+        make().restore(&cut),
+        Err(EnvError::Replay { env: 0, .. })
+    ));
+    let envs = (0..2)
+        .map(|_| madt_envs::make_env("smac:3m").unwrap())
+        .collect();
+    let mut other_seed = VecEnv::new(envs, 6, 1).unwrap();
+    assert!(matches!(
+        other_seed.restore(&state),
+        Err(EnvError::InvalidVecEnv(_))
+    ));
+    let mut longer = state.clone();
+    longer.journals[0]
+        .discrete
+        .extend(std::iter::repeat_n(1, 3 * 500));
+    assert!(
+        matches!(
+            make().restore(&longer),
+            Err(EnvError::Replay { env: 0, .. })
+        ),
+        "actions after the episode's end (or unavailable ones) are refused"
+    );
 }

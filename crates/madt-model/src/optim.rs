@@ -291,6 +291,38 @@ impl FlatAdamW {
         self.steps
     }
 
+    /// The first and second moments, parameter by parameter: with [`steps`](Self::steps),
+    /// what a checkpoint keeps to continue the run.
+    pub fn moments(&self) -> (&[f32], &[f32]) {
+        (&self.m, &self.v)
+    }
+
+    /// Continues from saved [`moments`](Self::moments) after `steps` steps; refuses moments
+    /// of another size or with a non-finite (or negative second) value.
+    pub fn load_moments(&mut self, m: &[f32], v: &[f32], steps: u64) -> Result<()> {
+        if m.len() != self.m.len() || v.len() != self.v.len() {
+            return Err(ModelError::Input {
+                name: "moments",
+                message: format!(
+                    "{} and {} values for an optimiser of {}",
+                    m.len(),
+                    v.len(),
+                    self.m.len()
+                ),
+            });
+        }
+        if !(m.iter().all(|x| x.is_finite()) && v.iter().all(|x| x.is_finite() && *x >= 0.0)) {
+            return Err(ModelError::Input {
+                name: "moments",
+                message: "a moment is not finite, or a second moment is negative".into(),
+            });
+        }
+        self.m.copy_from_slice(m);
+        self.v.copy_from_slice(v);
+        self.steps = steps;
+        Ok(())
+    }
+
     /// One update of `params` with learning rate `lr` from `grads`. A non-finite gradient norm
     /// is an error and changes nothing.
     pub fn step(&mut self, params: &mut [f32], grads: &[f32], lr: f64) -> Result<StepStats> {
@@ -426,6 +458,33 @@ mod tests {
         assert!((s.at(104) - 0.1).abs() < 1e-12);
         assert!((s.at(10_000) - 0.1).abs() < 1e-12);
         assert!((1..104).all(|t| s.at(t) <= s.at(t - 1) || t <= 4));
+    }
+
+    #[test]
+    fn flat_adamw_continues_from_its_moments_as_if_never_stopped() {
+        let config = AdamWConfig::default();
+        let grads = |t: usize| -> Vec<f32> { (0..5).map(|i| ((t * 5 + i) as f32).sin()).collect() };
+        // Decay on the first three parameters (the weights), not on the last two.
+        let new = || FlatAdamW::new(5, std::iter::once(0..3).collect(), config.clone()).unwrap();
+        let (mut whole, mut p_whole) = (new(), vec![0.5f32; 5]);
+        for t in 0..6 {
+            whole.step(&mut p_whole, &grads(t), 1e-2).unwrap();
+        }
+        let (mut first, mut p) = (new(), vec![0.5f32; 5]);
+        for t in 0..3 {
+            first.step(&mut p, &grads(t), 1e-2).unwrap();
+        }
+        let (m, v) = first.moments();
+        let mut second = new();
+        second.load_moments(m, v, first.steps()).unwrap();
+        for t in 3..6 {
+            second.step(&mut p, &grads(t), 1e-2).unwrap();
+        }
+        assert_eq!(p, p_whole);
+        assert_eq!(second.steps(), 6);
+        assert!(second.load_moments(&[0.0; 4], &[0.0; 5], 1).is_err());
+        assert!(second.load_moments(&[0.0; 5], &[-1.0; 5], 1).is_err());
+        assert!(second.load_moments(&[f32::NAN; 5], &[0.0; 5], 1).is_err());
     }
 
     fn var(values: &[f32]) -> Var {

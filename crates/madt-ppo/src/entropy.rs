@@ -21,13 +21,39 @@
 
 use crate::{PpoError, Result};
 
-/// The entropy coefficient and its rule.
-#[derive(Debug, Clone, Copy, PartialEq)]
+/// The entropy coefficient and its rule (serialised with its current value, for a
+/// checkpoint; read back through the same checks as [`EntropyCoefficient::new`]).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(try_from = "RawCoefficient")]
 pub struct EntropyCoefficient {
     value: f64,
     floor: f64,
     target: Option<f64>,
     lr: f64,
+}
+
+#[derive(serde::Deserialize)]
+struct RawCoefficient {
+    value: f64,
+    floor: f64,
+    target: Option<f64>,
+    lr: f64,
+}
+
+impl TryFrom<RawCoefficient> for EntropyCoefficient {
+    type Error = PpoError;
+
+    fn try_from(r: RawCoefficient) -> Result<Self> {
+        let mut c = Self::new(r.floor, r.target, r.lr)?;
+        if !(r.value.is_finite() && r.value >= c.floor && r.value <= 1.0) {
+            return Err(PpoError::Input {
+                name: "entropy coefficient",
+                message: format!("the value {} is not in [{}, 1]", r.value, c.floor),
+            });
+        }
+        c.value = r.value;
+        Ok(c)
+    }
 }
 
 impl EntropyCoefficient {
@@ -79,6 +105,22 @@ impl EntropyCoefficient {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_saved_coefficient_reads_back_and_a_bad_one_is_refused() {
+        let mut c = EntropyCoefficient::new(0.05, Some(0.5), 0.5).unwrap();
+        c.update(0.1);
+        let text = serde_json::to_string(&c).unwrap();
+        assert_eq!(
+            serde_json::from_str::<EntropyCoefficient>(&text).unwrap(),
+            c
+        );
+        let below = text.replace(&format!("\"value\":{}", c.value), "\"value\":0.01");
+        assert!(
+            serde_json::from_str::<EntropyCoefficient>(&below).is_err(),
+            "{below}"
+        );
+    }
 
     #[test]
     fn fixed_without_a_target() {

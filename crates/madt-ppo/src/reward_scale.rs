@@ -16,13 +16,15 @@
 
 use crate::{PpoError, Result, ValueNorm};
 
-/// The running discounted returns of a batch of envs and their variance.
-#[derive(Debug, Clone)]
+/// The running discounted returns of a batch of envs and their variance (serialised for a
+/// checkpoint).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct RewardScale {
     gamma: f64,
     clip: f32,
     returns: Vec<f64>,
     /// The returns as the statistics take them (kept to not allocate every step).
+    #[serde(skip)]
     scratch: Vec<f32>,
     stats: ValueNorm,
 }
