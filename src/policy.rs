@@ -453,6 +453,7 @@ impl CheckpointPolicy {
         envs: usize,
         seed: u64,
     ) -> anyhow::Result<Self> {
+        crate::run_dir::check_env(dir, spec)?;
         let names: Vec<&str> = conditioning
             .budgets
             .iter()

@@ -5,6 +5,7 @@ use std::collections::BTreeMap;
 use std::path::Path;
 
 use anyhow::Context;
+use madt_envs::EnvSpec;
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
@@ -21,11 +22,35 @@ struct Manifest {
     format: u32,
     /// The so2-madt version that wrote the checkpoint.
     version: String,
+    /// The version of each workspace crate that wrote it (format 2 on).
+    #[serde(default)]
+    crates: BTreeMap<String, String>,
+    /// The spec of the environment the checkpoint was trained for (format 2 on; `None` for a
+    /// directory sealed without one).
+    #[serde(default)]
+    env: Option<EnvSpec>,
     /// Every other file of the directory and its sha256 (hex).
     files: BTreeMap<String, String>,
 }
 
-const MANIFEST_FORMAT: u32 = 1;
+/// The format this build writes; it reads every format from 1 (which lacks `crates` and
+/// `env`) to this one.
+const MANIFEST_FORMAT: u32 = 2;
+
+fn crate_versions() -> BTreeMap<String, String> {
+    [
+        ("so2-madt", env!("CARGO_PKG_VERSION")),
+        ("madt-envs", madt_envs::VERSION),
+        ("madt-data", madt_data::VERSION),
+        ("madt-safety", madt_safety::VERSION),
+        ("madt-model", madt_model::VERSION),
+        ("madt-credit", madt_credit::VERSION),
+        ("madt-ppo", madt_ppo::VERSION),
+    ]
+    .into_iter()
+    .map(|(name, version)| (name.to_owned(), version.to_owned()))
+    .collect()
+}
 
 fn sha256_of(path: &Path) -> anyhow::Result<String> {
     let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
@@ -35,10 +60,11 @@ fn sha256_of(path: &Path) -> anyhow::Result<String> {
         .collect())
 }
 
-/// Writes `dir`'s manifest: every file in it (checkpoints are flat) with its sha256. Every
-/// checkpoint the commands write has one; a checkpoint directory assembled by other means
+/// Writes `dir`'s manifest: every file in it (checkpoints are flat) with its sha256, the crate
+/// versions and the spec of the environment `env` it is for. Every checkpoint the commands
+/// write has one; a checkpoint directory assembled by other means
 /// (`madt_model::save_checkpoint` and a `conditioning.json` of one's own) is sealed with it.
-pub fn write_manifest(dir: &Path) -> anyhow::Result<()> {
+pub fn write_manifest(dir: &Path, env: Option<&EnvSpec>) -> anyhow::Result<()> {
     let mut files = BTreeMap::new();
     for entry in std::fs::read_dir(dir).with_context(|| format!("listing {}", dir.display()))? {
         let entry = entry?;
@@ -51,6 +77,8 @@ pub fn write_manifest(dir: &Path) -> anyhow::Result<()> {
     let manifest = Manifest {
         format: MANIFEST_FORMAT,
         version: env!("CARGO_PKG_VERSION").into(),
+        crates: crate_versions(),
+        env: env.cloned(),
         files,
     };
     write_json(&dir.join(MANIFEST), &manifest)
@@ -87,14 +115,7 @@ pub fn verify(dir: &Path) -> anyhow::Result<()> {
         }
         Err(e) => return Err(e).with_context(|| format!("reading {}", path.display())),
     };
-    let manifest: Manifest = serde_json::from_slice(&text)
-        .with_context(|| format!("{}: not a checkpoint manifest", path.display()))?;
-    anyhow::ensure!(
-        manifest.format == MANIFEST_FORMAT,
-        "{}: manifest format {} (this build reads {MANIFEST_FORMAT})",
-        path.display(),
-        manifest.format
-    );
+    let manifest = read_manifest(&path, &text)?;
     for (name, want) in &manifest.files {
         let file = dir.join(name);
         anyhow::ensure!(
@@ -110,6 +131,50 @@ pub fn verify(dir: &Path) -> anyhow::Result<()> {
             dir.display()
         );
     }
+    Ok(())
+}
+
+fn read_manifest(path: &Path, text: &[u8]) -> anyhow::Result<Manifest> {
+    let manifest: Manifest = serde_json::from_slice(text)
+        .with_context(|| format!("{}: not a checkpoint manifest", path.display()))?;
+    anyhow::ensure!(
+        (1..=MANIFEST_FORMAT).contains(&manifest.format),
+        "{}: manifest format {} (this build reads 1 to {MANIFEST_FORMAT})",
+        path.display(),
+        manifest.format
+    );
+    Ok(manifest)
+}
+
+/// Refuses the checkpoint in `dir` for environments of `spec` when its manifest records
+/// another spec: a checkpoint of another map, or of an environment whose observations,
+/// actions or safety kinds have changed since it was trained. A manifest without a spec
+/// (format 1, or sealed without one), or no manifest, has nothing to compare.
+pub fn check_env(dir: &Path, spec: &EnvSpec) -> anyhow::Result<()> {
+    let path = dir.join(MANIFEST);
+    let text = match std::fs::read(&path) {
+        Ok(text) => text,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(()),
+        Err(e) => return Err(e).with_context(|| format!("reading {}", path.display())),
+    };
+    let Some(env) = read_manifest(&path, &text)?.env else {
+        return Ok(());
+    };
+    anyhow::ensure!(
+        env.id == spec.id,
+        "the checkpoint in {} was trained on {}, not {}",
+        dir.display(),
+        env.id,
+        spec.id
+    );
+    anyhow::ensure!(
+        &env == spec,
+        "the checkpoint in {} was trained on {} when its spec was another: it differs from \
+         today's at `{}` (the environment has changed since)",
+        dir.display(),
+        env.id,
+        differs_at(&env, spec)?
+    );
     Ok(())
 }
 
@@ -255,10 +320,11 @@ pub fn truncate_metrics(path: &Path, key: &str, upto: u64) -> anyhow::Result<()>
 }
 
 /// Replaces the directory `dir` by what `fill` writes into a fresh one beside it, with its
-/// [`MANIFEST`] written last: a crash leaves either the old directory or the new one complete
+/// [`MANIFEST`] (for environments of `env`) written last: a crash leaves either the old directory or the new one complete
 /// (`dir.old` while they swap, which [`recover`] puts back).
 pub fn replace_dir(
     dir: &Path,
+    env: Option<&EnvSpec>,
     fill: impl FnOnce(&Path) -> anyhow::Result<()>,
 ) -> anyhow::Result<()> {
     let tmp = dir.with_extension("tmp");
@@ -266,7 +332,7 @@ pub fn replace_dir(
     let _ = std::fs::remove_dir_all(&tmp);
     std::fs::create_dir_all(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
     fill(&tmp)?;
-    write_manifest(&tmp)?;
+    write_manifest(&tmp, env)?;
     if dir.exists() {
         let _ = std::fs::remove_dir_all(&old);
         std::fs::rename(dir, &old).with_context(|| format!("moving {} aside", dir.display()))?;
@@ -380,7 +446,8 @@ mod tests {
         let _ = std::fs::remove_dir_all(&root);
         std::fs::create_dir_all(&root).unwrap();
         let dir = root.join("checkpoint");
-        replace_dir(&dir, |d| {
+        let spec = madt_envs::make_env("smac:3m").unwrap().spec().clone();
+        replace_dir(&dir, Some(&spec), |d| {
             std::fs::write(d.join("model.safetensors"), [7u8; 64])?;
             Ok(std::fs::write(d.join("config.json"), b"{}")?)
         })
@@ -389,6 +456,18 @@ mod tests {
         let manifest: Manifest =
             serde_json::from_slice(&std::fs::read(dir.join(MANIFEST)).unwrap()).unwrap();
         assert_eq!(manifest.files.len(), 2, "{manifest:?}");
+        assert_eq!(manifest.crates.len(), 7, "{manifest:?}");
+        // The env it was written for, and no other.
+        check_env(&dir, &spec).unwrap();
+        let other = madt_envs::make_env("smac:8m").unwrap().spec().clone();
+        let err = check_env(&dir, &other).unwrap_err().to_string();
+        assert!(err.contains("trained on smac:3m, not smac:8m"), "{err}");
+        let changed = EnvSpec {
+            state_dim: spec.state_dim + 1,
+            ..spec.clone()
+        };
+        let err = check_env(&dir, &changed).unwrap_err().to_string();
+        assert!(err.contains("state_dim"), "{err}");
         // One byte flipped in the middle.
         let mut bytes = std::fs::read(dir.join("model.safetensors")).unwrap();
         bytes[32] ^= 1;
@@ -403,11 +482,20 @@ mod tests {
         verify(&dir).unwrap();
         // A manifest of a format this build does not read (a newer so2-madt's).
         let text = std::fs::read_to_string(dir.join(MANIFEST)).unwrap();
-        let newer = text.replace("\"format\": 1", "\"format\": 2");
+        let newer = text.replace("\"format\": 2", "\"format\": 3");
         assert_ne!(newer, text);
         std::fs::write(dir.join(MANIFEST), newer).unwrap();
         let err = verify(&dir).unwrap_err().to_string();
-        assert!(err.contains("manifest format 2"), "{err}");
+        assert!(err.contains("manifest format 3"), "{err}");
+        // Format 1 (no crates, no env) is read, and has no spec to compare.
+        let mut first: serde_json::Value = serde_json::from_str(&text).unwrap();
+        let fields = first.as_object_mut().unwrap();
+        fields.insert("format".into(), 1.into());
+        fields.remove("crates");
+        fields.remove("env");
+        std::fs::write(dir.join(MANIFEST), first.to_string()).unwrap();
+        verify(&dir).unwrap();
+        check_env(&dir, &other).unwrap();
         std::fs::write(dir.join(MANIFEST), text).unwrap();
         verify(&dir).unwrap();
         std::fs::remove_file(dir.join("config.json")).unwrap();
@@ -426,11 +514,11 @@ mod tests {
         let _ = std::fs::remove_dir_all(&root);
         std::fs::create_dir_all(&root).unwrap();
         let dir = root.join("checkpoint");
-        replace_dir(&dir, |d| Ok(std::fs::write(d.join("a"), b"1")?)).unwrap();
-        replace_dir(&dir, |d| Ok(std::fs::write(d.join("b"), b"2")?)).unwrap();
+        replace_dir(&dir, None, |d| Ok(std::fs::write(d.join("a"), b"1")?)).unwrap();
+        replace_dir(&dir, None, |d| Ok(std::fs::write(d.join("b"), b"2")?)).unwrap();
         assert!(!dir.join("a").exists() && dir.join("b").exists());
         // A failing writer leaves the old directory as it was.
-        assert!(replace_dir(&dir, |_| anyhow::bail!("disk full")).is_err());
+        assert!(replace_dir(&dir, None, |_| anyhow::bail!("disk full")).is_err());
         assert!(dir.join("b").exists());
         // A crash between the renames.
         std::fs::rename(&dir, dir.with_extension("old")).unwrap();

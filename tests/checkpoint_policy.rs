@@ -32,7 +32,7 @@ fn a_checkpoint_records_a_dataset() -> anyhow::Result<()> {
     )?;
     save_checkpoint(&ckpt, &model, &varmap)?;
     // A checkpoint directory made outside the commands is sealed with its manifest.
-    so2_madt::run_dir::write_manifest(&ckpt)?;
+    so2_madt::run_dir::write_manifest(&ckpt, None)?;
     let collect_config = CollectConfig {
         env: "smac:3m".into(),
         policy: PolicyName::Checkpoint(ckpt.clone()),
@@ -63,7 +63,7 @@ fn a_checkpoint_records_a_dataset() -> anyhow::Result<()> {
         sample: true,
     };
     std::fs::write(ckpt.join(CONDITIONING), serde_json::to_vec(&conditioning)?)?;
-    so2_madt::run_dir::write_manifest(&ckpt)?;
+    so2_madt::run_dir::write_manifest(&ckpt, None)?;
     let manifest = collect(&collect_config, |_, _| {})?;
     assert_eq!(manifest.episodes, 6);
     assert_eq!(manifest.behaviour.policy, "checkpoint");

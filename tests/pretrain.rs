@@ -345,12 +345,12 @@ fn pretrain_and_evaluate_through_the_binary() -> anyhow::Result<()> {
         "{report}"
     );
     assert!(within >= 1.0 - over.iter().sum::<f64>() - 1e-9, "{report}");
-    // Another map's env does not fit the checkpoint; an unknown kind is refused.
+    // Another map is refused by the env spec the manifest records; an unknown kind is refused.
     let (ok, _, err) = so2_madt(
         &["evaluate", "--checkpoint", ckpt, "--env", "smac:8m"],
         None,
     );
-    assert!(!ok && err.contains("does not fit"), "{err}");
+    assert!(!ok && err.contains("trained on smac:3m, not smac:8m"), "{err}");
     let (ok, _, err) = so2_madt(
         &["evaluate", "--checkpoint", ckpt, "--budget", "fuel=1"],
         None,

@@ -522,6 +522,10 @@ pub(crate) fn finetune_until(
         config.checkpoint.display(),
         spec.id
     );
+    crate::run_dir::check_env(&config.checkpoint, &spec)?;
+    if resume {
+        crate::run_dir::check_env(&ckpt, &spec)?;
+    }
     let task = task_of(&spec)?;
     let n_actions = spec
         .n_actions()
@@ -1040,6 +1044,7 @@ pub(crate) fn finetune_until(
         writeln!(metrics, "{}", serde_json::to_string(&line)?)?;
         save(
             &ckpt,
+            &spec,
             &model,
             &varmap,
             &critic_vars,
@@ -1340,6 +1345,7 @@ fn copy_vars(from: &VarMap, to: &VarMap) -> anyhow::Result<()> {
 #[allow(clippy::too_many_arguments)]
 fn save(
     dir: &Path,
+    env: &madt_envs::EnvSpec,
     model: &DecisionTransformer,
     varmap: &VarMap,
     critic: &VarMap,
@@ -1350,7 +1356,7 @@ fn save(
     state: &FinetuneState,
     pretrained: &Path,
 ) -> anyhow::Result<()> {
-    crate::run_dir::replace_dir(dir, |tmp| {
+    crate::run_dir::replace_dir(dir, Some(env), |tmp| {
         save_checkpoint(tmp, model, varmap)?;
         critic.save(tmp.join("critic.safetensors"))?;
         if let Some(cost) = cost_critics {

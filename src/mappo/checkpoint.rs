@@ -98,11 +98,12 @@ impl RngState {
 pub(super) fn save(
     learner: &Learner,
     dir: &Path,
+    spec: &EnvSpec,
     config: &MappoConfig,
     env_steps: u64,
     run: RunState,
 ) -> anyhow::Result<()> {
-    crate::run_dir::replace_dir(dir, |tmp| {
+    crate::run_dir::replace_dir(dir, Some(spec), |tmp| {
         learner.policy.save(&tmp.join(ACTOR_WEIGHTS))?;
         for (c, critic) in learner.critics.iter().enumerate() {
             critic.save(&tmp.join(critic_weights(c)))?;
@@ -143,15 +144,18 @@ fn optimizers(learner: &Learner) -> Vec<(String, &FlatAdamW)> {
         .collect()
 }
 
-/// Loads a checkpoint [`save`] wrote into `learner` (built for `config`) and returns the
+/// Loads a checkpoint [`save`] wrote into `learner` (built for `config` and environments of
+/// `spec`) and returns the
 /// env steps and run state to go on from. The checkpoint's config must be `config` but for
 /// `total_env_steps` (which may be raised to extend a run).
 pub(super) fn resume(
     learner: &mut Learner,
     dir: &Path,
+    spec: &EnvSpec,
     config: &MappoConfig,
 ) -> anyhow::Result<(u64, RunState)> {
     crate::run_dir::verify(dir)?;
+    crate::run_dir::check_env(dir, spec)?;
     let path = dir.join(TRAINER_STATE);
     let bytes = std::fs::read(&path).with_context(|| {
         format!(
@@ -239,6 +243,7 @@ pub fn load_actor(dir: &Path, spec: &EnvSpec) -> anyhow::Result<CategoricalActor
     let state_path = dir.join(TRAINER_STATE);
     if state_path.is_file() {
         crate::run_dir::verify(dir)?;
+        crate::run_dir::check_env(dir, spec)?;
     }
     let text = std::fs::read(&state_path).with_context(|| {
         format!(

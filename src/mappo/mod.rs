@@ -398,7 +398,7 @@ pub fn train_mappo_on(
     let resume = resume && crate::run_dir::resume_from(&config.out, &ckpt, config, "train")?;
     let metrics_path = config.out.join("metrics.jsonl");
     let saved = if resume {
-        let (env_steps, run) = checkpoint::resume(&mut learner, &ckpt, config)?;
+        let (env_steps, run) = checkpoint::resume(&mut learner, &ckpt, &spec, config)?;
         crate::run_dir::truncate_metrics(&metrics_path, "env_steps", env_steps)?;
         // The same config, `total_env_steps` perhaps raised.
         crate::run_dir::write_json(&config.out.join("config.json"), config)?;
@@ -564,7 +564,7 @@ pub fn train_mappo_on(
                     .map(FlatAdamW::steps)
                     .collect(),
             };
-            checkpoint::save(&learner, &ckpt, config, env_steps, run)?;
+            checkpoint::save(&learner, &ckpt, &spec, config, env_steps, run)?;
         }
     }
     Ok(MappoSummary {

@@ -314,6 +314,7 @@ pub fn pretrain(
         epoch += 1;
         save_all(
             &ckpt,
+            &env_spec,
             &model,
             &varmap,
             &opt,
@@ -413,13 +414,14 @@ fn eval_line(epoch: u64, step: u64, report: &EvalReport) -> anyhow::Result<Strin
 /// Writes the whole checkpoint, replacing the previous one atomically.
 fn save_all(
     dir: &Path,
+    env: &madt_envs::EnvSpec,
     model: &madt_model::DecisionTransformer,
     varmap: &VarMap,
     opt: &AdamW,
     conditioning: &Conditioning,
     state: &TrainerState,
 ) -> anyhow::Result<()> {
-    replace_dir(dir, |tmp| {
+    replace_dir(dir, Some(env), |tmp| {
         save_checkpoint(tmp, model, varmap)?;
         candle_core::safetensors::save(&opt.state(), tmp.join(OPTIMIZER))?;
         write_json(&tmp.join(CONDITIONING), conditioning)?;

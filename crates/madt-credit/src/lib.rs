@@ -11,3 +11,6 @@ pub use apm::{
 };
 pub use error::{ApmError, CreditError, Result};
 pub use order::AgentOrder;
+
+/// This crate's version, as checkpoints record it.
+pub const VERSION: &str = env!("CARGO_PKG_VERSION");

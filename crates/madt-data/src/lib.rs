@@ -20,3 +20,6 @@ pub use sampler::{
 };
 pub use stats::{DatasetStats, Summary};
 pub use writer::{DatasetHeader, DatasetWriter, write_atomically};
+
+/// This crate's version, as checkpoints record it.
+pub const VERSION: &str = env!("CARGO_PKG_VERSION");

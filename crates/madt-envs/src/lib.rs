@@ -22,3 +22,6 @@ pub use error::{EnvError, Result};
 pub use registry::{env_ids, make_env, make_vec_env};
 pub use spec::{ActionSpace, EnvSpec};
 pub use vec_env::{Journal, VecEnv, VecEnvState, fingerprint};
+
+/// This crate's version, as checkpoints record it.
+pub const VERSION: &str = env!("CARGO_PKG_VERSION");

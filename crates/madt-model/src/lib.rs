@@ -22,3 +22,6 @@ pub use error::{ModelError, Result};
 pub use layers::{Kernels, LayerNorm, forward_linear, layer_norm, linear};
 pub use optim::{AdamW, AdamWConfig, FlatAdamW, LrSchedule, StepStats, named_params};
 pub use transformer::{Block, Transformer, block, transformer};
+
+/// This crate's version, as checkpoints record it.
+pub const VERSION: &str = env!("CARGO_PKG_VERSION");

@@ -21,3 +21,6 @@ pub use loss::{
 pub use policy::{Acted, ActionMode, Actor, Critic, Evaluated, PolicyBatch};
 pub use reward_scale::RewardScale;
 pub use rollout::{Rollout, RolloutDims, ValueNorm, constrained_advantages, lagrangian_advantages};
+
+/// This crate's version, as checkpoints record it.
+pub const VERSION: &str = env!("CARGO_PKG_VERSION");

@@ -14,3 +14,6 @@ pub use overrun::overrun;
 pub use penalty::SafetyPenalty;
 pub use spec::{SafetyKind, SafetySpec};
 pub use stg::{Stg, StgSequence, relabel};
+
+/// This crate's version, as checkpoints record it.
+pub const VERSION: &str = env!("CARGO_PKG_VERSION");
