@@ -351,3 +351,201 @@ fn killed_runs_resume_to_what_an_uninterrupted_run_writes() {
     assert!(err.contains("not a MAPPO checkpoint"), "{err}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+/// The effective user, as the owner of a file this process creates.
+fn effective_uid(dir: &Path) -> u32 {
+    use std::os::unix::fs::MetadataExt;
+    let probe = dir.join("uid-probe");
+    std::fs::write(&probe, b"").unwrap();
+    let uid = std::fs::metadata(&probe).unwrap().uid();
+    std::fs::remove_file(&probe).unwrap();
+    uid
+}
+
+/// Something done to a run directory.
+type Change<'a> = &'a dyn Fn(&Path);
+
+/// A `pretrain` run in `out` whose directory `spoil(out)` makes unwritable once the first
+/// checkpoint is written: the run must stop with an error that names the path and says
+/// `why`, keep its last checkpoint whole (it loads), and after `mend(out)` go on from it to
+/// the end with `--resume`. As root (which writes through permissions) the run is made by
+/// `nobody`, from a copy of the binary that any user may run, in a directory it owns.
+fn spoiled_mid_run(
+    name: &str,
+    (spoil, mend): (Change<'_>, Change<'_>),
+    why: &str,
+    prepare: Change<'_>,
+) {
+    use std::os::unix::fs::PermissionsExt;
+    use std::os::unix::process::CommandExt;
+    let dir = root(name);
+    let mode = |path: &Path, mode: u32| {
+        std::fs::set_permissions(path, std::fs::Permissions::from_mode(mode)).unwrap();
+    };
+    mode(&dir, 0o755);
+    let data = dir.join("data");
+    run(&strings(&[
+        "collect",
+        "--env",
+        "smac:3m",
+        "--policy",
+        "heuristic",
+        "--quality",
+        "mixed",
+        "--episodes",
+        "200",
+        "--seed",
+        "4",
+        "--out",
+        data.to_str().unwrap(),
+    ]));
+    let nobody = (effective_uid(&dir) == 0).then_some(65_534);
+    let bin = dir.join("so2-madt");
+    std::fs::copy(env!("CARGO_BIN_EXE_so2-madt"), &bin).unwrap();
+    mode(&bin, 0o755);
+    let out = dir.join("pre");
+    std::fs::create_dir(&out).unwrap();
+    prepare(&out);
+    if let Some(id) = nobody {
+        std::os::unix::fs::chown(&out, Some(id), Some(id)).unwrap();
+    }
+    let config = dir.join("pretrain.toml");
+    std::fs::write(
+        &config,
+        format!(
+            "dataset = \"{}\"\nout = \"{}\"\n[budget]\nunit_lost = 2.0\n\
+             resource_waste = 1.0\ndangerous_area = 10.0\nexposed_low_health = 4.0\n\
+             [model]\nd_model = 16\nn_layers = 1\nn_heads = 2\ncontext_len = 3\n\
+             max_timestep = 64\n[train]\nepochs = 40\nbatch_size = 32\n\
+             max_steps_per_epoch = 20\nlog_every = 5\n[eval]\nepisodes = 0\n",
+            data.display(),
+            out.display()
+        ),
+    )
+    .unwrap();
+    let pretrain = |resume: bool| {
+        let mut cmd = Command::new(&bin);
+        cmd.args(["pretrain", "--config", config.to_str().unwrap()])
+            .args(resume.then_some("--resume"))
+            .stdout(Stdio::null())
+            .stderr(Stdio::piped());
+        if let Some(id) = nobody {
+            cmd.uid(id).gid(id);
+        }
+        cmd.spawn().expect("the binary starts")
+    };
+
+    let mut child = pretrain(false);
+    while checkpointed(&out).is_none() {
+        assert!(
+            child.try_wait().unwrap().is_none(),
+            "{name}: the run ended before its first checkpoint"
+        );
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    spoil(&out);
+    let failed = child.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&failed.stderr);
+    assert!(!failed.status.success(), "{name}: the run went on: {err}");
+    assert!(
+        err.starts_with("error:")
+            && !err.contains("panicked")
+            && err.contains(&out.display().to_string())
+            && err.contains(why),
+        "{name}: not a clear error: {err}"
+    );
+    eprintln!("{name}: {}", err.trim());
+    // The last checkpoint written is whole and loads.
+    let ckpt = out.join("checkpoint");
+    run(&strings(&[
+        "evaluate",
+        "--checkpoint",
+        ckpt.to_str().unwrap(),
+        "--episodes",
+        "1",
+        "--envs",
+        "1",
+    ]));
+    let epochs_done = || -> serde_json::Value {
+        let state: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(ckpt.join("trainer.json")).unwrap()).unwrap();
+        state["epochs_done"].clone()
+    };
+    let stopped = epochs_done().as_u64().unwrap();
+    assert!(
+        (1..40).contains(&stopped),
+        "{name}: stopped after {stopped}"
+    );
+    mend(&out);
+    let resumed = pretrain(true).wait_with_output().unwrap();
+    assert!(
+        resumed.status.success(),
+        "{name}: {}",
+        String::from_utf8_lossy(&resumed.stderr)
+    );
+    assert_eq!(epochs_done(), 40, "{name}");
+    drop(std::fs::remove_dir_all(&dir));
+}
+
+#[test]
+fn an_unwritable_run_directory_is_a_clear_error_that_keeps_the_last_checkpoint() {
+    use std::os::unix::fs::PermissionsExt;
+    let mode = |mode: u32| {
+        move |out: &Path| {
+            std::fs::set_permissions(out, std::fs::Permissions::from_mode(mode)).unwrap();
+        }
+    };
+    spoiled_mid_run(
+        "read-only",
+        (&mode(0o555), &mode(0o755)),
+        "ermission denied",
+        &|_| {},
+    );
+}
+
+/// A tmpfs mounted for a test, unmounted however the test ends.
+struct Mounted(PathBuf);
+
+impl Drop for Mounted {
+    fn drop(&mut self) {
+        let _ = Command::new("umount").arg(&self.0).status();
+    }
+}
+
+#[test]
+fn a_full_disk_is_a_clear_error_that_keeps_the_last_checkpoint() {
+    // The run directory is a small tmpfs that the test fills once the first checkpoint is
+    // written. Mounting needs root (as in CI); elsewhere there is no disk to fill.
+    let probe = root("mount-probe");
+    if effective_uid(&probe) != 0 {
+        eprintln!("skipped: mounting a tmpfs to fill needs root");
+        return;
+    }
+    drop(std::fs::remove_dir_all(&probe));
+    let mounted = std::cell::RefCell::new(None);
+    let filler = |out: &Path| out.join("filler");
+    let fill = |out: &Path| {
+        use std::io::Write;
+        let mut f = std::fs::File::create(filler(out)).unwrap();
+        let block = vec![0u8; 1 << 16];
+        while f.write_all(&block).and_then(|()| f.sync_data()).is_ok() {}
+    };
+    let free = |out: &Path| std::fs::remove_file(filler(out)).unwrap();
+    spoiled_mid_run(
+        "disk-full",
+        (&fill, &free),
+        "No space left on device",
+        &|out| {
+            let status = Command::new("mount")
+                .args(["-t", "tmpfs", "-o", "size=16m", "tmpfs"])
+                .arg(out)
+                .status()
+                .expect("mount runs");
+            assert!(status.success(), "mounting a tmpfs on {}", out.display());
+            *mounted.borrow_mut() = Some(Mounted(out.to_path_buf()));
+        },
+    );
+    drop(mounted);
+    // What the mount point kept from being removed.
+    drop(std::fs::remove_dir_all(root("disk-full")));
+}

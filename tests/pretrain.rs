@@ -350,7 +350,10 @@ fn pretrain_and_evaluate_through_the_binary() -> anyhow::Result<()> {
         &["evaluate", "--checkpoint", ckpt, "--env", "smac:8m"],
         None,
     );
-    assert!(!ok && err.contains("trained on smac:3m, not smac:8m"), "{err}");
+    assert!(
+        !ok && err.contains("trained on smac:3m, not smac:8m"),
+        "{err}"
+    );
     let (ok, _, err) = so2_madt(
         &["evaluate", "--checkpoint", ckpt, "--budget", "fuel=1"],
         None,
