@@ -117,6 +117,12 @@ pub fn verify(dir: &Path) -> anyhow::Result<()> {
     };
     let manifest = read_manifest(&path, &text)?;
     for (name, want) in &manifest.files {
+        // Checkpoints are flat: a name that leads out of the directory is not one of its files.
+        anyhow::ensure!(
+            !name.is_empty() && !name.contains(['/', '\\']) && name != ".." && name != ".",
+            "{}: the manifest lists `{name}`, not a file name in the directory",
+            path.display()
+        );
         let file = dir.join(name);
         anyhow::ensure!(
             file.is_file(),
@@ -496,8 +502,15 @@ mod tests {
         std::fs::write(dir.join(MANIFEST), first.to_string()).unwrap();
         verify(&dir).unwrap();
         check_env(&dir, &other).unwrap();
-        std::fs::write(dir.join(MANIFEST), text).unwrap();
+        std::fs::write(dir.join(MANIFEST), &text).unwrap();
         verify(&dir).unwrap();
+        // A manifest that names a file outside the directory.
+        let outside = text.replace("\"config.json\"", "\"../config.json\"");
+        assert_ne!(outside, text);
+        std::fs::write(dir.join(MANIFEST), outside).unwrap();
+        let err = verify(&dir).unwrap_err().to_string();
+        assert!(err.contains("not a file name"), "{err}");
+        std::fs::write(dir.join(MANIFEST), &text).unwrap();
         std::fs::remove_file(dir.join("config.json")).unwrap();
         let err = verify(&dir).unwrap_err().to_string();
         assert!(err.contains("config.json is missing"), "{err}");

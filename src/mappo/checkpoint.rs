@@ -36,6 +36,12 @@ struct TrainerState {
     config: MappoConfig,
     env_steps: u64,
     value_norms: Vec<ValueNorm>,
+    /// The rewards' running scale (`ppo.reward_scaling`).
+    #[serde(default)]
+    reward_scale: Option<RewardScale>,
+    /// Steps of the actor's optimiser, then each critic's (in [`optimizers`]' order).
+    #[serde(default)]
+    optimizer_steps: Vec<u64>,
     /// Absent from checkpoints written before `--resume` existed.
     #[serde(default)]
     run: Option<RunState>,
@@ -46,8 +52,6 @@ struct TrainerState {
 pub(super) struct RunState {
     /// Rollouts done.
     pub iterations: u64,
-    /// The rewards' running scale.
-    pub reward_scale: Option<RewardScale>,
     /// The entropy bonus's coefficient.
     pub entropy_coef: EntropyCoefficient,
     /// One per constrained kind.
@@ -58,8 +62,6 @@ pub(super) struct RunState {
     pub envs: VecEnvState,
     /// The recurrent networks' states (rMAPPO).
     pub memory: Option<MemoryState>,
-    /// Steps of the actor's optimiser, then each critic's.
-    pub optimizer_steps: Vec<u64>,
 }
 
 /// A ChaCha12 stream's seed, stream and position.
@@ -125,6 +127,8 @@ pub(super) fn save(
             config: config.clone(),
             env_steps,
             value_norms: learner.norms.clone(),
+            reward_scale: learner.reward_scale.clone(),
+            optimizer_steps: optimizers(learner).iter().map(|(_, o)| o.steps()).collect(),
             run: Some(run),
         };
         crate::run_dir::write_json(&tmp.join(TRAINER_STATE), &state)
@@ -185,14 +189,25 @@ pub(super) fn resume(
             dir.display()
         )
     })?;
-    anyhow::ensure!(
-        state.value_norms.len() == learner.critics.len()
-            && run.optimizer_steps.len() == learner.critics.len() + 1
-            && run.multipliers.len() + 1 == learner.critics.len(),
-        "{}: the state is of {} critics, the config has {}",
-        path.display(),
+    let critics = learner.critics.len();
+    let counts = [
         state.value_norms.len(),
-        learner.critics.len()
+        state.optimizer_steps.len().saturating_sub(1),
+        run.multipliers.len() + 1,
+    ];
+    anyhow::ensure!(
+        counts == [critics; 3] && !state.optimizer_steps.is_empty(),
+        "{}: the state's value norms, critic optimisers and multipliers (+ 1) count {counts:?} \
+         critics, the config has {critics}",
+        path.display()
+    );
+    anyhow::ensure!(
+        state.reward_scale.is_some() == config.ppo.reward_scaling
+            && state.reward_scale.as_ref().is_none_or(|r| {
+                r.envs() == config.envs && r.gamma() == f64::from(config.ppo.gamma)
+            }),
+        "{}: the reward scale's state does not match ppo.reward_scaling, envs and ppo.gamma",
+        path.display()
     );
     learner.policy.load(&dir.join(ACTOR_WEIGHTS))?;
     for (c, critic) in learner.critics.iter_mut().enumerate() {
@@ -214,7 +229,7 @@ pub(super) fn resume(
     };
     let names: Vec<String> = optimizers(learner).into_iter().map(|(n, _)| n).collect();
     let opts = std::iter::once(&mut learner.actor_opt).chain(learner.critic_opts.iter_mut());
-    for ((name, opt), steps) in names.iter().zip(opts).zip(&run.optimizer_steps) {
+    for ((name, opt), steps) in names.iter().zip(opts).zip(&state.optimizer_steps) {
         opt.load_moments(
             &read(&format!("{name}.m"))?,
             &read(&format!("{name}.v"))?,
@@ -223,12 +238,7 @@ pub(super) fn resume(
         .with_context(|| format!("{}: `{name}`", path.display()))?;
     }
     learner.norms = state.value_norms;
-    learner.reward_scale.clone_from(&run.reward_scale);
-    anyhow::ensure!(
-        learner.reward_scale.is_some() == config.ppo.reward_scaling,
-        "{}: the reward scale's state does not match ppo.reward_scaling",
-        path.display()
-    );
+    learner.reward_scale = state.reward_scale;
     Ok((state.env_steps, run))
 }
 

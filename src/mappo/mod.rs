@@ -306,15 +306,16 @@ impl Learner {
 pub struct MappoSummary {
     /// Run directory.
     pub out: std::path::PathBuf,
-    /// Environment steps done.
+    /// Environment steps done (a resumed run's include those before its checkpoint).
     pub env_steps: u64,
-    /// Wall time, seconds.
+    /// Wall time of this invocation (a resumed run's from its resumption), seconds; so are
+    /// the two below and the metrics lines' `seconds`.
     pub seconds: f64,
     /// Of which collecting rollouts (acting, stepping the envs, the critics' values).
     pub rollout_seconds: f64,
     /// Of which PPO updates.
     pub update_seconds: f64,
-    /// Rollouts (and updates) done.
+    /// Rollouts (and updates) done, those before a resumed run's checkpoint included.
     pub iterations: u64,
     /// The last greedy evaluation.
     pub eval: Option<OnlineMetrics>,
@@ -450,8 +451,7 @@ pub fn train_mappo_on(
             entropy_coef = run.entropy_coef;
             multipliers = run.multipliers;
             (env_steps, iterations) = (steps, run.iterations);
-            let every = config.eval.every_steps.max(1);
-            next_eval = (env_steps / every).saturating_add(1).saturating_mul(every);
+            next_eval = eval_after(env_steps, config.eval.every_steps);
             last_eval = last_eval_line(&metrics_path)?;
             progress.set_position(env_steps.min(config.total_env_steps));
         }
@@ -525,9 +525,7 @@ pub fn train_mappo_on(
 
         // 4. Greedy evaluation.
         if env_steps >= next_eval || env_steps >= config.total_env_steps {
-            // The next multiple of `every_steps` after now (a rollout may span several).
-            let every = config.eval.every_steps.max(1);
-            next_eval = (env_steps / every).saturating_add(1).saturating_mul(every);
+            next_eval = eval_after(env_steps, config.eval.every_steps);
             // `eval.episodes = 0` turns evaluation off; the checkpoint is still saved.
             if config.eval.episodes > 0 {
                 let eval = evaluate_greedy(&learner.policy, config, make_env, &constrained)?;
@@ -553,16 +551,11 @@ pub fn train_mappo_on(
             }
             let run = checkpoint::RunState {
                 iterations,
-                reward_scale: learner.reward_scale.clone(),
                 entropy_coef,
                 multipliers: multipliers.clone(),
                 rng: checkpoint::RngState::of(&rng),
                 envs: vec.state()?,
                 memory: memory.as_ref().map(|(m, _)| m.state()),
-                optimizer_steps: std::iter::once(&learner.actor_opt)
-                    .chain(&learner.critic_opts)
-                    .map(FlatAdamW::steps)
-                    .collect(),
             };
             checkpoint::save(&learner, &ckpt, &spec, config, env_steps, run)?;
         }
@@ -576,6 +569,13 @@ pub fn train_mappo_on(
         iterations,
         eval: last_eval,
     })
+}
+
+/// When the evaluation after one at `env_steps` is due: the next multiple of `every` after
+/// now (a rollout may span several).
+fn eval_after(env_steps: u64, every: u64) -> u64 {
+    let every = every.max(1);
+    (env_steps / every).saturating_add(1).saturating_mul(every)
 }
 
 /// The last `"eval"` line of the metrics file at `path`, if any.

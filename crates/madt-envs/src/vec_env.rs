@@ -185,73 +185,73 @@ impl<E: MultiAgentEnv> VecEnv<E> {
     /// environment is not deterministic given its seed and actions.
     pub fn restore(&mut self, state: &VecEnvState) -> Result<()> {
         let e = self.slots.len();
-        if state.seed != self.seed
-            || [
-                state.episodes.len(),
-                state.journals.len(),
-                state.fingerprints.len(),
-            ] != [e; 3]
-        {
+        let lens = [
+            state.episodes.len(),
+            state.journals.len(),
+            state.fingerprints.len(),
+        ];
+        if state.seed != self.seed || lens != [e; 3] {
             return Err(EnvError::InvalidVecEnv(format!(
-                "a state of {} environments with seed {} restored into {e} with seed {}",
-                state.episodes.len(),
-                state.seed,
-                self.seed
+                "a state with seed {} and (episodes, journals, fingerprints) for {lens:?} \
+                 environments restored into {e} with seed {}",
+                state.seed, self.seed
             )));
         }
-        let per_step = self.spec.joint_action_len();
+        let per_step = self.spec.joint_action_len().max(1);
         let discrete = self.spec.n_actions().is_some();
-        let seed = self.seed;
+        let (seed, spec) = (self.seed, &self.spec);
         self.started = false;
         let replay = |i: usize, slot: &mut Slot<E>| -> Result<()> {
             let journal = &state.journals[i];
             let fail = |message: String| EnvError::Replay { env: i, message };
-            let steps = if discrete {
-                journal.continuous.is_empty()
-                    && journal.discrete.len().is_multiple_of(per_step.max(1))
+            let (kind, values, other) = if discrete {
+                ("discrete", journal.discrete.len(), journal.continuous.len())
             } else {
-                journal.discrete.is_empty()
-                    && journal.continuous.len().is_multiple_of(per_step.max(1))
+                (
+                    "continuous",
+                    journal.continuous.len(),
+                    journal.discrete.len(),
+                )
             };
-            if !steps {
+            if other > 0 || !values.is_multiple_of(per_step) {
                 return Err(fail(format!(
-                    "the journal does not hold whole joint actions of {per_step} {} values",
-                    if discrete { "discrete" } else { "continuous" }
+                    "the journal does not hold whole joint actions of {per_step} {kind} values"
                 )));
             }
             let k = state.episodes[i];
             slot.env
                 .reset(derive_seed(seed, i as u64, k), &mut slot.out)?;
-            slot.episodes = k + 1;
+            slot.episodes = k
+                .checked_add(1)
+                .ok_or_else(|| fail(format!("episode index {k} is out of range")))?;
             slot.ended = false;
-            let actions: Vec<Actions<'_>> = if discrete {
-                journal
-                    .discrete
-                    .chunks(per_step)
-                    .map(Actions::Discrete)
-                    .collect()
-            } else {
-                journal
-                    .continuous
-                    .chunks(per_step)
-                    .map(Actions::Continuous)
-                    .collect()
-            };
-            for (t, a) in actions.iter().enumerate() {
+            for t in 0..values / per_step {
+                let steps = t * per_step..(t + 1) * per_step;
+                let a = if discrete {
+                    Actions::Discrete(&journal.discrete[steps])
+                } else {
+                    Actions::Continuous(&journal.continuous[steps])
+                };
                 if slot.out.done() {
                     return Err(fail(format!(
                         "the episode ended after {t} of {} steps",
-                        actions.len()
+                        values / per_step
                     )));
                 }
-                slot.env
-                    .step(*a, &mut slot.out)
+                // Checked as `step` checks them: a user's env need not.
+                let checked = match a {
+                    Actions::Discrete(_) => check_discrete_actions(spec, a, &slot.out.avail),
+                    Actions::Continuous(_) => check_continuous_actions(spec, a),
+                };
+                checked
+                    .and_then(|()| slot.env.step(a, &mut slot.out))
                     .map_err(|e| fail(format!("step {t} of the replay: {e}")))?;
             }
             if slot.out.done() || fingerprint(&slot.out) != state.fingerprints[i] {
                 return Err(fail(
                     "the replayed episode did not come back to the recorded observations, state \
-                     and masks: the environment is not deterministic given its seed and actions"
+                     and masks: the state is not this batch's, or the environment is not \
+                     deterministic given its seed and actions"
                         .into(),
                 ));
             }

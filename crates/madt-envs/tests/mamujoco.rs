@@ -83,6 +83,42 @@ fn vec_env_runs_continuous_tasks_and_resets_them() {
 }
 
 #[test]
+fn a_restored_batch_of_physics_goes_on_as_the_original() {
+    // MuJoCo's state is not saved: the running episodes are replayed from their actions.
+    let make = || {
+        let mut v = make_vec_env("mamujoco:Hopper-3x1", 3, 5).unwrap();
+        v.keep_journal();
+        v
+    };
+    let per_env = make().spec().joint_action_len();
+    let actions = |t: usize| -> Vec<f32> {
+        (0..3 * per_env)
+            .map(|i| ((t * 7 + i * 3) as f32 * 0.37).sin())
+            .collect()
+    };
+    let mut original = make();
+    original.reset().unwrap();
+    for t in 0..150 {
+        original.step(Actions::Continuous(&actions(t))).unwrap();
+    }
+    assert!((0..3).any(|i| original.episodes_started(i) > 1));
+    let mut restored = make();
+    restored.restore(&original.state().unwrap()).unwrap();
+    for t in 150..300 {
+        original.step(Actions::Continuous(&actions(t))).unwrap();
+        restored.step(Actions::Continuous(&actions(t))).unwrap();
+        for i in 0..3 {
+            let (a, b) = (original.buffers(i), restored.buffers(i));
+            assert_eq!(
+                (&a.obs, &a.state, a.reward, &a.violations, a.terminated),
+                (&b.obs, &b.state, b.reward, &b.violations, b.terminated),
+                "env {i} at step {t}"
+            );
+        }
+    }
+}
+
+#[test]
 fn bad_inputs_are_typed_errors() {
     let mut env = MaMujocoEnv::from_id("mamujoco:HalfCheetah-6x1").unwrap();
     let spec = env.spec().clone();

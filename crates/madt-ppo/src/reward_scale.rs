@@ -17,8 +17,9 @@
 use crate::{PpoError, Result, ValueNorm};
 
 /// The running discounted returns of a batch of envs and their variance (serialised for a
-/// checkpoint).
+/// checkpoint; read back through the checks of [`RewardScale::new`], with finite returns).
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(try_from = "RawRewardScale")]
 pub struct RewardScale {
     gamma: f64,
     clip: f32,
@@ -29,7 +30,41 @@ pub struct RewardScale {
     stats: ValueNorm,
 }
 
+#[derive(serde::Deserialize)]
+struct RawRewardScale {
+    gamma: f64,
+    clip: f32,
+    returns: Vec<f64>,
+    stats: ValueNorm,
+}
+
+impl TryFrom<RawRewardScale> for RewardScale {
+    type Error = PpoError;
+
+    fn try_from(r: RawRewardScale) -> Result<Self> {
+        let mut scale = Self::new(r.returns.len(), r.gamma as f32, r.clip)?;
+        if !r.returns.iter().all(|g| g.is_finite()) {
+            return Err(PpoError::Input {
+                name: "RewardScale",
+                message: "a running return is not finite".into(),
+            });
+        }
+        (scale.gamma, scale.returns, scale.stats) = (r.gamma, r.returns, r.stats);
+        Ok(scale)
+    }
+}
+
 impl RewardScale {
+    /// The number of envs it scales for.
+    pub fn envs(&self) -> usize {
+        self.returns.len()
+    }
+
+    /// The discount of its returns.
+    pub fn gamma(&self) -> f64 {
+        self.gamma
+    }
+
     /// For `envs` envs, discount `gamma` in `[0, 1]`, scaled rewards clipped to `[-clip, clip]`
     /// (`clip > 0`; CleanRL clips at 10).
     pub fn new(envs: usize, gamma: f32, clip: f32) -> Result<Self> {
@@ -76,6 +111,29 @@ impl RewardScale {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_saved_scale_reads_back_and_a_bad_one_is_refused() {
+        let mut scale = RewardScale::new(2, 0.99, 10.0).unwrap();
+        scale.apply(&mut [3.0, -1.0], &[false, false]);
+        let text = serde_json::to_string(&scale).unwrap();
+        let back: RewardScale = serde_json::from_str(&text).unwrap();
+        assert_eq!((back.envs(), back.gamma()), (2, scale.gamma()));
+        let mut a = [1.0f32, 2.0];
+        let mut b = a;
+        scale.clone().apply(&mut a, &[false, true]);
+        back.clone().apply(&mut b, &[false, true]);
+        assert_eq!(a, b, "it goes on as the original");
+        for (from, to) in [
+            ("\"clip\":10.0", "\"clip\":-1.0"),
+            ("\"gamma\":", "\"gamma\":2.0,\"x\":"),
+            ("\"var\":", "\"var\":-1.0,\"x\":"),
+        ] {
+            let bad = text.replacen(from, to, 1);
+            assert_ne!(bad, text, "{from}");
+            assert!(serde_json::from_str::<RewardScale>(&bad).is_err(), "{bad}");
+        }
+    }
 
     #[test]
     fn rewards_are_divided_by_the_returns_std() {

@@ -293,11 +293,45 @@ fn check_costs(reward: &[f32], costs: &[f32], k: usize) -> Result<()> {
 
 /// Running mean and variance of value targets (MAPPO's value normalisation): the critic
 /// predicts normalised values; GAE works on denormalised ones.
+///
+/// Serialised for a checkpoint; read back only with a finite mean, a variance and a count
+/// that are finite and not negative (the count above 0).
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(try_from = "RawValueNorm")]
 pub struct ValueNorm {
     mean: f64,
     var: f64,
     count: f64,
+}
+
+#[derive(serde::Deserialize)]
+struct RawValueNorm {
+    mean: f64,
+    var: f64,
+    count: f64,
+}
+
+impl TryFrom<RawValueNorm> for ValueNorm {
+    type Error = PpoError;
+
+    fn try_from(r: RawValueNorm) -> Result<Self> {
+        let finite = r.mean.is_finite() && r.var.is_finite() && r.count.is_finite();
+        if !(finite && r.var >= 0.0 && r.count > 0.0) {
+            return Err(PpoError::Input {
+                name: "ValueNorm",
+                message: format!(
+                    "mean {}, variance {} and count {} must be finite, the variance >= 0, the \
+                     count > 0",
+                    r.mean, r.var, r.count
+                ),
+            });
+        }
+        Ok(Self {
+            mean: r.mean,
+            var: r.var,
+            count: r.count,
+        })
+    }
 }
 
 impl Default for ValueNorm {
