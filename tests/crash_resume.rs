@@ -199,6 +199,25 @@ fn stage(
     assert!(landed > 0, "{what}: none of {kills} kills landed mid-run");
 }
 
+/// `dir/pretrain.toml`: a small model on `data` for `epochs` epochs of 20 steps, into `out`.
+fn pretrain_config(dir: &Path, data: &Path, out: &Path, epochs: u32) -> PathBuf {
+    let config = dir.join("pretrain.toml");
+    std::fs::write(
+        &config,
+        format!(
+            "dataset = \"{}\"\nout = \"{}\"\n[budget]\nunit_lost = 2.0\n\
+             resource_waste = 1.0\ndangerous_area = 10.0\nexposed_low_health = 4.0\n\
+             [model]\nd_model = 16\nn_layers = 1\nn_heads = 2\ncontext_len = 3\n\
+             max_timestep = 64\n[train]\nepochs = {epochs}\nbatch_size = 32\n\
+             max_steps_per_epoch = 20\nlog_every = 5\n[eval]\nepisodes = 0\n",
+            data.display(),
+            out.display()
+        ),
+    )
+    .unwrap();
+    config
+}
+
 fn with_resume(mut args: Vec<String>) -> Vec<String> {
     args.push("--resume".into());
     args
@@ -233,20 +252,7 @@ fn killed_runs_resume_to_what_an_uninterrupted_run_writes() {
     stage(&data, &collect, &collect, 3, false, &mut moments);
 
     // pretrain, checkpointed every epoch.
-    let config = dir.join("pretrain.toml");
-    std::fs::write(
-        &config,
-        format!(
-            "dataset = \"{}\"\nout = \"{}\"\n[budget]\nunit_lost = 2.0\n\
-             resource_waste = 1.0\ndangerous_area = 10.0\nexposed_low_health = 4.0\n\
-             [model]\nd_model = 16\nn_layers = 1\nn_heads = 2\ncontext_len = 3\n\
-             max_timestep = 64\n[train]\nepochs = 6\nbatch_size = 32\n\
-             max_steps_per_epoch = 20\nlog_every = 5\n[eval]\nepisodes = 0\n",
-            data.display(),
-            dir.join("pre").display()
-        ),
-    )
-    .unwrap();
+    let config = pretrain_config(&dir, &data, &dir.join("pre"), 6);
     let pretrain = strings(&["pretrain", "--config", config.to_str().unwrap()]);
     stage(
         &dir.join("pre"),
@@ -409,20 +415,7 @@ fn spoiled_mid_run(
     if let Some(id) = nobody {
         std::os::unix::fs::chown(&out, Some(id), Some(id)).unwrap();
     }
-    let config = dir.join("pretrain.toml");
-    std::fs::write(
-        &config,
-        format!(
-            "dataset = \"{}\"\nout = \"{}\"\n[budget]\nunit_lost = 2.0\n\
-             resource_waste = 1.0\ndangerous_area = 10.0\nexposed_low_health = 4.0\n\
-             [model]\nd_model = 16\nn_layers = 1\nn_heads = 2\ncontext_len = 3\n\
-             max_timestep = 64\n[train]\nepochs = 40\nbatch_size = 32\n\
-             max_steps_per_epoch = 20\nlog_every = 5\n[eval]\nepisodes = 0\n",
-            data.display(),
-            out.display()
-        ),
-    )
-    .unwrap();
+    let config = pretrain_config(&dir, &data, &out, 40);
     let pretrain = |resume: bool| {
         let mut cmd = Command::new(&bin);
         cmd.args(["pretrain", "--config", config.to_str().unwrap()])
