@@ -22,9 +22,10 @@ def last_value(run, kind, metric, index, window):
     if not path.is_file():
         sys.exit(f"{run}: not a run directory (no metrics.jsonl)")
     lines = [json.loads(l) for l in path.read_text().splitlines() if l]
-    lines = [l for l in lines if l.get("kind") == kind]
+    # A metric a line does not measure is null there (fine-tuning's KL without its anchor).
+    lines = [l for l in lines if l.get("kind") == kind and l.get(metric) is not None]
     if not lines:
-        sys.exit(f"{run}: no {kind} lines")
+        sys.exit(f"{run}: no {kind} lines with {metric}")
     value = lambda l: float(l[metric][index] if isinstance(l[metric], list) else l[metric])
     if window is None:
         return value(lines[-1])

@@ -330,8 +330,10 @@ pub struct FinetuneMetrics {
     pub within_budget: f64,
     /// The anchor's coefficient this iteration.
     pub anchor_coef: f64,
-    /// Mean KL to the pre-trained policy over the iteration's actor minibatches (train lines).
-    pub kl_to_pretrained: f64,
+    /// Mean KL to the anchor's reference policy over the iteration's actor minibatches (train
+    /// lines whose loss has the anchor's term; `None` where its coefficient is 0, which skips
+    /// the reference policy's pass).
+    pub kl_to_pretrained: Option<f64>,
     /// The Lagrange multipliers after this iteration's update, per constraint.
     #[serde(default)]
     pub lambda: Vec<f64>,
@@ -488,6 +490,11 @@ pub(crate) fn finetune_until(
     anyhow::ensure!(
         p.epochs > 0 && p.minibatch_size > 0,
         "ppo.epochs and ppo.minibatch_size must be > 0"
+    );
+    anyhow::ensure!(
+        p.anchor_coef >= 0.0 && p.anchor_coef.is_finite(),
+        "ppo.anchor_coef must be >= 0, got {}",
+        p.anchor_coef
     );
     let ckpt = config.out.join("checkpoint");
     std::fs::create_dir_all(&config.out)?;
@@ -889,14 +896,17 @@ pub(crate) fn finetune_until(
 
         // 3. PPO epochs over minibatches of windows.
         let train_actor = iteration >= p.critic_warmup_iterations;
+        // With its coefficient at 0 the anchor's KL adds nothing to the loss: the reference
+        // policy's pass is skipped.
+        let anchored = train_actor && anchor > 0.0;
         let mut kl_sum = (0.0, 0usize);
         let mut first_ratio_error = None;
         // The loss reads each window's last step only: the model computes that step's
         // predictions alone (`forward_last_step`), `[B, 1, ...]`.
         let step = |t: &Tensor| t.squeeze(1)?.contiguous();
-        // The frozen pre-trained policy's log-probabilities at every sample's step, once per
+        // The anchor's reference policy's log-probabilities at every sample's step, once per
         // iteration rather than once per epoch: `[M, N, A]`.
-        let reference_lp = if train_actor {
+        let reference_lp = if anchored {
             let all: Vec<usize> = (0..samples.len()).collect();
             let mut lp = Vec::with_capacity(samples.len() * n * n_actions);
             for chunk in all.chunks(p.minibatch_size) {
@@ -989,30 +999,32 @@ pub(crate) fn finetune_until(
                     None
                 };
                 let surrogate = clipped_surrogate(&lp, &old, &adv, p.clip, weights.as_ref())?;
-                // KL(pi || pi_pretrained) at the step, masked actions contributing 0.
-                let per_sample = n * n_actions;
-                let ref_lp: Vec<f32> = chunk
-                    .iter()
-                    .flat_map(|&i| {
-                        reference_lp[i * per_sample..(i + 1) * per_sample]
-                            .iter()
-                            .copied()
-                    })
-                    .collect();
-                let ref_lp = Tensor::from_vec(ref_lp, (b, n, n_actions), &device)?;
                 let finite = lp_all.ge(f32::MIN)?;
                 let zero = lp_all.zeros_like()?;
-                let (safe, safe_ref) = (
-                    finite.where_cond(&lp_all, &zero)?,
-                    finite.where_cond(&ref_lp, &zero)?,
-                );
+                let safe = finite.where_cond(&lp_all, &zero)?;
                 let probs = safe.exp()?.broadcast_mul(&finite.to_dtype(DType::F32)?)?;
-                let kl = (&probs * (&safe - &safe_ref)?)?.sum(2)?.mean_all()?;
                 let entropy = (&probs * &safe)?.sum(2)?.neg()?.mean_all()?;
-                let loss = ((surrogate + (&kl * anchor)?)? - (entropy * p.entropy_coef)?)?;
+                let mut objective = surrogate;
+                if anchored {
+                    // KL(pi || pi_ref) at the step, masked actions contributing 0.
+                    let per_sample = n * n_actions;
+                    let ref_lp: Vec<f32> = chunk
+                        .iter()
+                        .flat_map(|&i| {
+                            reference_lp[i * per_sample..(i + 1) * per_sample]
+                                .iter()
+                                .copied()
+                        })
+                        .collect();
+                    let ref_lp = Tensor::from_vec(ref_lp, (b, n, n_actions), &device)?;
+                    let safe_ref = finite.where_cond(&ref_lp, &zero)?;
+                    let kl = (&probs * (&safe - &safe_ref)?)?.sum(2)?.mean_all()?;
+                    objective = (objective + (&kl * anchor)?)?;
+                    kl_sum.0 += f64::from(kl.to_scalar::<f32>()?);
+                    kl_sum.1 += 1;
+                }
+                let loss = (objective - (entropy * p.entropy_coef)?)?;
                 check_finite(&loss, "actor", iteration)?;
-                kl_sum.0 += f64::from(kl.to_scalar::<f32>()?);
-                kl_sum.1 += 1;
                 actor_opt.step(&loss.backward()?, p.actor_lr)?;
             }
         }
@@ -1030,11 +1042,7 @@ pub(crate) fn finetune_until(
                 .all(|(x, (_, v))| *x <= f64::from(*v));
             train.add(&ep.info, within);
         }
-        let kl_mean = if kl_sum.1 > 0 {
-            kl_sum.0 / kl_sum.1 as f64
-        } else {
-            0.0
-        };
+        let kl_mean = (kl_sum.1 > 0).then(|| kl_sum.0 / kl_sum.1 as f64);
         let mut line = train_line(&train, iteration, env_steps, anchor);
         line.kl_to_pretrained = kl_mean;
         line.lambda = multipliers.iter().map(LagrangeMultiplier::value).collect();
@@ -1291,7 +1299,7 @@ fn train_line(t: &EpisodeTally, iteration: u64, env_steps: u64, anchor: f64) -> 
         cost_mean: t.cost_mean(),
         within_budget: t.within_budget(),
         anchor_coef: anchor,
-        kl_to_pretrained: 0.0,
+        kl_to_pretrained: None,
         lambda: Vec::new(),
         anchor_reference: 0,
         constraint: Vec::new(),
@@ -1310,7 +1318,7 @@ fn eval_line(r: &EvalReport, iteration: u64, env_steps: u64, anchor: f64) -> Fin
         cost_mean: r.cost_mean.iter().map(|(_, c)| *c).collect(),
         within_budget: r.within_budget,
         anchor_coef: anchor,
-        kl_to_pretrained: 0.0,
+        kl_to_pretrained: None,
         lambda: Vec::new(),
         anchor_reference: 0,
         constraint: Vec::new(),

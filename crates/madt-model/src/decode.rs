@@ -31,15 +31,24 @@
 //! ```
 
 use candle_nn::Linear;
-
-use crate::config::{ActionKind, AgentMode, DtConfig, DtTask};
 use rayon::prelude::*;
 
+use crate::config::{ActionKind, AgentMode, DtConfig, DtTask};
 use crate::kernels::{self, FlatBlock, LayerCache};
+use crate::{DecisionTransformer, ModelError, Result};
 
 /// Tokens per task when the caches are rebuilt after a slide.
 const REBUILD_TOKENS: usize = 128;
-use crate::{DecisionTransformer, ModelError, Result};
+
+/// Sequences per task when each takes one new token: a batch's pass through the whole model
+/// is long enough to pay for a hand-off to the second core, one product of it is not. The
+/// groups depend on the batch alone, so that the rows that share a product never depend on
+/// the threads.
+const PUSH_SEQS: usize = 4;
+
+/// A group's caches `[layer][sequence]` and attention records, taken out of the decoder for
+/// the task that runs the group.
+type Group = (Vec<Vec<LayerCache>>, Vec<Vec<f32>>);
 
 /// A linear layer's weight `[out, in]` and bias `[out]`, as plain buffers.
 #[derive(Debug, Clone)]
@@ -142,7 +151,6 @@ pub struct DtDecoder {
     /// Each sequence's newest token's last-layer attention over its window, mean over heads.
     probs: Vec<Vec<f32>>,
     // Reused buffers.
-    x: Vec<f32>,
     h: Vec<f32>,
     seqs: Vec<usize>,
     values: Vec<f32>,
@@ -168,7 +176,6 @@ impl DecisionTransformer {
             tokens: vec![Vec::new(); seqs],
             caches: vec![vec![LayerCache::default(); seqs]; self.config().n_layers],
             probs: vec![Vec::new(); seqs],
-            x: Vec::new(),
             h: Vec::new(),
             seqs: Vec::new(),
             values: Vec::new(),
@@ -381,7 +388,8 @@ impl DtDecoder {
     }
 
     /// Runs one raw token per sequence (`x [R, d]`, row `r` for sequence `seqs[r]`) through
-    /// the model; leaves the final layer norm's outputs in `self.h`.
+    /// the model; leaves the final layer norm's outputs in `self.h`. The sequences run in
+    /// groups of [`PUSH_SEQS`], one group per task, each through every layer on its thread.
     fn push(&mut self, seqs: &[usize], x: &[f32]) {
         let d = self.d();
         let Self {
@@ -390,7 +398,6 @@ impl DtDecoder {
             caches,
             probs,
             h,
-            x: next,
             ..
         } = self;
         let mut cur = vec![0f32; x.len()];
@@ -398,15 +405,46 @@ impl DtDecoder {
         for (row, &s) in cur.chunks_exact(d).zip(seqs) {
             tokens[s].extend_from_slice(row);
         }
-        next.resize(x.len(), 0.0);
-        let last = w.blocks.len().saturating_sub(1);
-        for (l, (block, layer)) in w.blocks.iter().zip(caches.iter_mut()).enumerate() {
-            let p = (l == last).then_some(&mut probs[..]);
-            block.forward_tokens(&cur, layer, seqs, p, next);
-            std::mem::swap(&mut cur, next);
-        }
+        let mut groups: Vec<Group> = seqs
+            .chunks(PUSH_SEQS)
+            .map(|group| {
+                let layers = (caches.iter_mut())
+                    .map(|l| group.iter().map(|&s| std::mem::take(&mut l[s])).collect())
+                    .collect();
+                let records = group.iter().map(|&s| std::mem::take(&mut probs[s]));
+                (layers, records.collect())
+            })
+            .collect();
         h.resize(x.len(), 0.0);
-        kernels::layer_norm_into(&cur, &w.ln_f[0], &w.ln_f[1], w.ln_f_eps, h);
+        let (blocks, ln_f, ln_f_eps) = (&w.blocks, &w.ln_f, w.ln_f_eps);
+        let last = blocks.len().saturating_sub(1);
+        groups
+            .par_iter_mut()
+            .zip(cur.par_chunks(PUSH_SEQS * d))
+            .zip(h.par_chunks_mut(PUSH_SEQS * d))
+            .for_each(|(((layers, records), cur), h)| {
+                kernels::serial(|| {
+                    let own: Vec<usize> = (0..records.len()).collect();
+                    let mut x = cur.to_vec();
+                    let mut y = vec![0f32; x.len()];
+                    for (l, (block, layer)) in blocks.iter().zip(layers.iter_mut()).enumerate() {
+                        let p = (l == last).then_some(&mut records[..]);
+                        block.forward_tokens(&x, layer, &own, p, &mut y);
+                        std::mem::swap(&mut x, &mut y);
+                    }
+                    kernels::layer_norm_into(&x, &ln_f[0], &ln_f[1], ln_f_eps, h);
+                })
+            });
+        for (group, (layers, records)) in seqs.chunks(PUSH_SEQS).zip(groups) {
+            for (all, layer) in caches.iter_mut().zip(layers) {
+                for (&s, c) in group.iter().zip(layer) {
+                    all[s] = c;
+                }
+            }
+            for (&s, r) in group.iter().zip(records) {
+                probs[s] = r;
+            }
+        }
     }
 
     /// Rebuilds the caches of `seqs` from their tokens (grouped by window length), windows

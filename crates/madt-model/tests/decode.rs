@@ -404,3 +404,51 @@ fn padded_decoding_matches_the_left_padded_training_window() {
         }
     }
 }
+
+#[test]
+fn decoding_gives_the_same_bits_on_one_thread_and_two() {
+    // Nine episodes: the passes run in groups of four, four and one.
+    let (k, n, o, a, s) = (3usize, 3usize, 4usize, 5usize, 2usize);
+    let (model, _vars) = discrete_model((k, n, o, a, s), AgentMode::Joint);
+    let rows: Vec<usize> = (0..9).collect();
+    let run = |threads: usize| {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap();
+        pool.install(|| {
+            let mut decoder = model.decoder(rows.len()).unwrap();
+            let orders: Vec<usize> = rows.iter().flat_map(|_| 0..n).collect();
+            decoder.pad(&rows, &orders).unwrap();
+            let mut seen = Vec::new();
+            for t in 0..5u32 {
+                // Beyond K steps: the windows slide and their caches are rebuilt.
+                let x = |r: usize, j: usize| ((r * 31 + j * 7 + t as usize * 13) as f32).sin();
+                let rtg: Vec<f32> = rows.iter().map(|&r| x(r, 0)).collect();
+                let stg: Vec<f32> = rows
+                    .iter()
+                    .flat_map(|&r| (0..s).map(move |j| x(r, j + 1)))
+                    .collect();
+                let timesteps = vec![t; rows.len()];
+                seen.extend_from_slice(decoder.begin_step(&rows, &rtg, &stg, &timesteps).unwrap());
+                for agent in 0..n {
+                    let agents = vec![agent; rows.len()];
+                    let obs: Vec<f32> = rows
+                        .iter()
+                        .flat_map(|&r| (0..o).map(move |j| x(r, 10 + agent * o + j)))
+                        .collect();
+                    seen.extend_from_slice(decoder.observe(&rows, &agents, &obs).unwrap().action);
+                    let actions: Vec<u32> =
+                        rows.iter().map(|&r| ((r + agent) % a) as u32).collect();
+                    let out = decoder
+                        .act(&rows, &agents, ActionInput::Discrete(&actions))
+                        .unwrap();
+                    seen.extend_from_slice(out.q);
+                    seen.extend_from_slice(out.cost);
+                }
+            }
+            seen.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
+        })
+    };
+    assert_eq!(run(1), run(2));
+}

@@ -98,7 +98,8 @@ struct Saved {
     x2: Vec<f32>,
     /// `ln2(x2)`.
     h2: Vec<f32>,
-    /// `fc1(h2)`, before GELU.
+    /// `fc1(h2)`, before GELU; for a backward, GELU's slope there instead (what the
+    /// backward multiplies by).
     z: Vec<f32>,
     /// `gelu(z)`.
     g: Vec<f32>,
@@ -198,7 +199,8 @@ impl Saved {
 }
 
 /// The block on whole windows: `y [B, Q, d]` (the last `Q` tokens) from `x [B, T, d]`, the
-/// activations into `s`.
+/// activations into `s`, with GELU's slope in `s.z` if `for_backward`.
+#[allow(clippy::too_many_arguments)]
 fn forward_into(
     x: &[f32],
     flat: &[f32],
@@ -207,6 +209,7 @@ fn forward_into(
     eps: f32,
     s: &mut Saved,
     y: &mut [f32],
+    for_backward: bool,
 ) {
     let Parts {
         ln1_w,
@@ -235,7 +238,11 @@ fn forward_into(
     }
     layer_norm::forward_into(&s.x2, ln2_w, ln2_b, eps, &mut s.h2);
     linear::forward_into(&s.h2, fc1_w, fc1_b, &mut s.z);
-    gelu::forward_into(&s.z, &mut s.g);
+    if for_backward {
+        gelu::forward_keeping_slope(&mut s.z, &mut s.g);
+    } else {
+        gelu::forward_into(&s.z, &mut s.g);
+    }
     residual_linear_into(&s.x2, &s.g, fc2_w, fc2_b, y);
 }
 
@@ -331,7 +338,16 @@ impl CustomOp2 for BlockOp {
         let rows = self.group_rows();
         let saved: Vec<Saved> = if rows >= b {
             let mut s = Saved::take(self.dims, self.layout.h, true);
-            forward_into(x, flat, self.layout, self.dims, self.eps, &mut s, &mut y);
+            forward_into(
+                x,
+                flat,
+                self.layout,
+                self.dims,
+                self.eps,
+                &mut s,
+                &mut y,
+                true,
+            );
             vec![s]
         } else {
             y.par_chunks_mut(rows * q * d)
@@ -340,7 +356,7 @@ impl CustomOp2 for BlockOp {
                     let dims = self.dims.with_batch(x.len() / (t * d));
                     let mut s = Saved::take(dims, self.layout.h, true);
                     matmul::serial(|| {
-                        forward_into(x, flat, self.layout, dims, self.eps, &mut s, y)
+                        forward_into(x, flat, self.layout, dims, self.eps, &mut s, y, true)
                     });
                     s
                 })
@@ -447,9 +463,8 @@ fn backward_group(
     linear::column_sums_into(dy, dw.fc2_b);
     let mut dg = scratch::take(mq * h);
     linear::input_grad_into(dy, fc2_w, d, &mut dg);
-    let mut dz = scratch::take(mq * h);
-    gelu::backward_into(&s.z, &dg, &mut dz);
-    scratch::give(dg);
+    gelu::backward_by_slope(&s.z, &mut dg);
+    let dz = dg;
     linear::weight_grad_into(&dz, &s.h2, h, dw.fc1_w, false);
     linear::column_sums_into(&dz, dw.fc1_b);
     let mut dh2 = scratch::take(mq * d);
@@ -668,7 +683,7 @@ impl FlatBlock {
         let d = self.layout.d;
         let dims = Dims::new(caches.len(), t, d, self.heads);
         let mut s = Saved::take(dims, self.layout.h, false);
-        forward_into(x, &self.flat, self.layout, dims, self.eps, &mut s, y);
+        forward_into(x, &self.flat, self.layout, dims, self.eps, &mut s, y, false);
         for (window, c) in s.qkv.chunks_exact(t * 3 * d).zip(caches) {
             c.k.clear();
             c.v.clear();

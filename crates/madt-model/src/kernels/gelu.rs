@@ -58,11 +58,48 @@ multiversion! {
     }
 }
 
+multiversion! {
+    fn gelu_and_slope_chunk(x: &mut [f32], y: &mut [f32]) {
+        for (y, x) in y.iter_mut().zip(x) {
+            let v = *x;
+            let cdf = 0.5 * (1.0 + erf(v * FRAC_1_SQRT_2));
+            let pdf = INV_SQRT_2PI * exp(-0.5 * v * v);
+            *y = v * cdf;
+            *x = cdf + v * pdf;
+        }
+    }
+}
+
+multiversion! {
+    fn scale_chunk(slope: &[f32], dy: &mut [f32]) {
+        for (g, &s) in dy.iter_mut().zip(slope) {
+            *g *= s;
+        }
+    }
+}
+
 /// `y = gelu(x)` on the rayon pool.
 pub(super) fn forward_into(x: &[f32], y: &mut [f32]) {
     y.par_chunks_mut(MIN_TASK_ELEMS)
         .zip(x.par_chunks(MIN_TASK_ELEMS))
         .for_each(|(y, x)| gelu_chunk(x, y));
+}
+
+/// `y = gelu(x)`, with `x` overwritten by `gelu'(x)`, on the rayon pool: a forward whose
+/// backward is [`backward_by_slope`]. The forward, which has the `erf` at hand, pays the
+/// `exp`; the backward is one product per element. The slope is the expression
+/// [`backward_into`] evaluates, so the gradients keep their bits.
+pub(super) fn forward_keeping_slope(x: &mut [f32], y: &mut [f32]) {
+    y.par_chunks_mut(MIN_TASK_ELEMS)
+        .zip(x.par_chunks_mut(MIN_TASK_ELEMS))
+        .for_each(|(y, x)| gelu_and_slope_chunk(x, y));
+}
+
+/// `dy *= slope` (`slope` from [`forward_keeping_slope`]): `dy` becomes the input's gradient.
+pub(super) fn backward_by_slope(slope: &[f32], dy: &mut [f32]) {
+    dy.par_chunks_mut(MIN_TASK_ELEMS)
+        .zip(slope.par_chunks(MIN_TASK_ELEMS))
+        .for_each(|(dy, s)| scale_chunk(s, dy));
 }
 
 /// `dx = dy * gelu'(x)` on the rayon pool.
@@ -128,6 +165,23 @@ pub fn gelu(x: &Tensor) -> Result<Tensor> {
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn the_kept_slope_gives_the_bits_of_the_backward() {
+        let x: Vec<f32> = (-3000..3000).map(|i| i as f32 * 2.1e-3).collect();
+        let dy: Vec<f32> = x.iter().map(|v| (v * 7.0).sin()).collect();
+        let (mut y, mut y_kept) = (vec![0.0; x.len()], vec![0.0; x.len()]);
+        super::forward_into(&x, &mut y);
+        let mut slope = x.clone();
+        super::forward_keeping_slope(&mut slope, &mut y_kept);
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(&y), bits(&y_kept));
+        let mut dx = vec![0.0; x.len()];
+        super::backward_into(&x, &dy, &mut dx);
+        let mut dx_kept = dy.clone();
+        super::backward_by_slope(&slope, &mut dx_kept);
+        assert_eq!(bits(&dx), bits(&dx_kept));
+    }
+
     #[test]
     fn erf_matches_libm() {
         let mut worst = 0f32;
