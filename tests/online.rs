@@ -430,6 +430,32 @@ fn finetuning_runs_and_resumes_exactly() {
     negative.lagrangian.as_mut().unwrap().anchor_per_lambda = -1.0;
     let err = finetune(&negative, false, &bar).unwrap_err().to_string();
     assert!(err.contains("anchor_per_lambda must be >= 0"), "{err}");
+    for bad_anchor in [-0.5, f64::NAN] {
+        let mut c = config("bad-anchor", 1);
+        c.ppo.anchor_coef = bad_anchor;
+        let err = finetune(&c, false, &bar).unwrap_err().to_string();
+        assert!(err.contains("ppo.anchor_coef must be >= 0"), "{err}");
+    }
+    // The KL to the reference is measured where the loss has it, and null where its
+    // coefficient is 0 (the reference policy is then not run).
+    let mut unanchored = config("unanchored", 2);
+    unanchored.ppo.anchor_coef = 0.0;
+    unanchored.lagrangian.as_mut().unwrap().anchor_per_lambda = 0.0;
+    finetune(&unanchored, false, &bar).unwrap();
+    let mut anchored = 0;
+    for run in ["a", "unanchored"] {
+        for line in lines(&dir.join(run).join("metrics.jsonl")) {
+            let trains_actor = line["kind"] == "train" && line["iteration"].as_u64() > Some(1);
+            let kl = line["kl_to_pretrained"].as_f64();
+            if trains_actor && line["anchor_coef"].as_f64() > Some(0.0) {
+                assert!(kl.is_some_and(|kl| kl >= 0.0), "{run}: {line}");
+                anchored += 1;
+            } else {
+                assert!(line["kl_to_pretrained"].is_null(), "{run}: {line}");
+            }
+        }
+    }
+    assert_eq!(anchored, 2, "run a's two actor iterations");
     let mut joint = config("joint", 1);
     joint.lagrangian.as_mut().unwrap().joint = true;
     let err = finetune(&joint, false, &bar).unwrap_err().to_string();
