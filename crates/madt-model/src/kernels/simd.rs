@@ -148,31 +148,52 @@ pub(super) use multiversion;
 /// inputs above 88.3 are clamped there (the kernels call it on `x <= 0`).
 #[inline(always)]
 pub(super) fn exp(x: f32) -> f32 {
+    exp_lanes([x])[0]
+}
+
+/// [`exp`] of `L` values, the same bits, computed stage by stage: each step of the chain is
+/// applied to every lane before the next, so that a block's vectors run side by side (one
+/// `exp` is a chain of a dozen dependent operations that leaves the FMA units waiting on
+/// their latency). Every step is a fused multiply-add: one rounding instead of two, and half
+/// the latency (on a tier without FMA, `mul_add` is libm's correctly rounded `fmaf`: the
+/// same bits again).
+#[inline(always)]
+pub(super) fn exp_lanes<const L: usize>(x: [f32; L]) -> [f32; L] {
     const LOG2_E: f32 = std::f32::consts::LOG2_E;
     const LN2_HI: f32 = 0.693_359_4;
     const LN2_LO: f32 = -2.121_944_4e-4;
-    let underflow = x < -87.3;
-    let x = x.clamp(-87.3, 88.3);
-    let n = (x * LOG2_E + 0.5).floor();
-    let r = x - n * LN2_HI - n * LN2_LO;
-    let p = [
+    const P: [f32; 6] = [
         1.987_569_1e-4,
         1.398_2e-3,
         8.333_452e-3,
         4.166_579_6e-2,
         0.166_666_65,
         0.5,
-    ]
-    .iter()
-    .fold(0.0, |acc, &c| acc * r + c);
-    let e = p * r * r + r + 1.0;
+    ];
     // 2^n from the exponent bits. n + 127 is read off the mantissa of 2^23 + n + 127 rather
     // than by `as i32`, whose saturating conversion the compiler does one lane at a time.
     // The `min` keeps the exponent field finite at the clamp's upper edge.
     const TWO_23: f32 = 8_388_608.0;
-    let biased = (n.min(127.0) + (TWO_23 + 127.0)).to_bits() - TWO_23.to_bits();
-    let scale = f32::from_bits(biased << 23);
-    if underflow { 0.0 } else { e * scale }
+    let (mut n, mut r) = ([0f32; L], [0f32; L]);
+    for i in 0..L {
+        let c = x[i].clamp(-87.3, 88.3);
+        n[i] = c.mul_add(LOG2_E, 0.5).floor();
+        r[i] = n[i].mul_add(-LN2_LO, n[i].mul_add(-LN2_HI, c));
+    }
+    let mut p = [P[0]; L];
+    for &c in &P[1..] {
+        for i in 0..L {
+            p[i] = p[i].mul_add(r[i], c);
+        }
+    }
+    let mut out = [0f32; L];
+    for i in 0..L {
+        let e = (p[i] * r[i]).mul_add(r[i], r[i]) + 1.0;
+        let biased = (n[i].min(127.0) + (TWO_23 + 127.0)).to_bits() - TWO_23.to_bits();
+        let scale = f32::from_bits(biased << 23);
+        out[i] = if x[i] < -87.3 { 0.0 } else { e * scale };
+    }
+    out
 }
 
 /// The logistic function `1 / (1 + e^-x)` on [`exp`]: about 6 unit roundoffs of relative
