@@ -96,12 +96,64 @@ impl AdamWConfig {
     }
 }
 
+/// One step's constants, in f32: the update both optimisers apply to each parameter.
+#[derive(Debug, Clone, Copy)]
+struct StepCoefs {
+    b1: f32,
+    b2: f32,
+    eps: f32,
+    /// The clip's scale of the gradients.
+    scale: f32,
+    rate: f32,
+    inv_bc1: f32,
+    inv_sqrt_bc2: f32,
+    /// What a parameter is multiplied by first: `[without decay, with decay]`.
+    keep: [f32; 2],
+}
+
+impl StepCoefs {
+    fn new(c: &AdamWConfig, steps: u64, clip_scale: f64, lr: f64) -> Self {
+        let (bc1, bc2) = c.bias_corrections(steps);
+        Self {
+            b1: c.beta1 as f32,
+            b2: c.beta2 as f32,
+            eps: c.eps as f32,
+            scale: clip_scale as f32,
+            rate: lr as f32,
+            inv_bc1: (1.0 / bc1) as f32,
+            inv_sqrt_bc2: (1.0 / bc2.sqrt()) as f32,
+            // Decoupled decay scales the parameter before this step's update.
+            keep: [1.0, (1.0 - lr * c.weight_decay) as f32],
+        }
+    }
+
+    /// The update of one parameter `p` from its gradient `g`, with its moments `m` and `v`.
+    #[inline(always)]
+    fn apply(&self, p: &mut f32, g: f32, m: &mut f32, v: &mut f32, decay: bool) {
+        let g = g * self.scale;
+        *m = self.b1 * *m + (1.0 - self.b1) * g;
+        *v = self.b2 * *v + (1.0 - self.b2) * g * g;
+        *p = *p * self.keep[usize::from(decay)]
+            - self.rate * (*m * self.inv_bc1) / (v.sqrt() * self.inv_sqrt_bc2 + self.eps);
+    }
+}
+
+/// The global L2 norm of gradients given in parts, accumulated in f64.
+fn global_norm<'a>(parts: impl Iterator<Item = &'a [f32]>) -> f64 {
+    parts
+        .flat_map(|g| g.iter())
+        .map(|g| f64::from(*g) * f64::from(*g))
+        .sum::<f64>()
+        .sqrt()
+}
+
 struct Param {
     name: String,
     var: Var,
     decay: bool,
-    m: Tensor,
-    v: Tensor,
+    /// The moments, as plain values in the variable's element order.
+    m: Vec<f32>,
+    v: Vec<f32>,
 }
 
 /// What one step did.
@@ -137,11 +189,11 @@ impl AdamW {
         let params = params
             .into_iter()
             .map(|(name, var, decay)| {
-                let zeros = var.as_tensor().zeros_like()?;
+                let n = var.as_tensor().elem_count();
                 Ok(Param {
                     name,
-                    m: zeros.clone(),
-                    v: zeros,
+                    m: vec![0.0; n],
+                    v: vec![0.0; n],
                     var,
                     decay,
                 })
@@ -165,37 +217,29 @@ impl AdamW {
     }
 
     /// One update with learning rate `lr` from `grads` (variables without a gradient are left
-    /// alone). A non-finite gradient norm is an error and changes nothing.
+    /// alone). A non-finite gradient norm is an error and changes nothing. Each variable is
+    /// updated in one pass over its values, the arithmetic of [`FlatAdamW`]: a dozen graph
+    /// ops per variable cost more than the update itself on a small model.
     pub fn step(&mut self, grads: &GradStore, lr: f64) -> Result<StepStats> {
-        let mut sq = 0.0f64;
-        for p in &self.params {
-            if let Some(g) = grads.get(p.var.as_tensor()) {
-                sq += g
-                    .sqr()?
-                    .sum_all()?
-                    .to_dtype(DType::F64)?
-                    .to_scalar::<f64>()?;
-            }
-        }
-        let grad_norm = sq.sqrt();
+        let values = |t: &Tensor| t.flatten_all()?.to_dtype(DType::F32)?.to_vec1::<f32>();
+        let gs = (self.params.iter())
+            .map(|p| grads.get(p.var.as_tensor()).map(values).transpose())
+            .collect::<candle_core::Result<Vec<_>>>()?;
+        let grad_norm = global_norm(gs.iter().flatten().map(Vec::as_slice));
         let clip_scale = self.config.clip_scale(grad_norm)?;
         self.steps += 1;
-        let c = &self.config;
-        let (bc1, bc2) = c.bias_corrections(self.steps);
-        for p in &mut self.params {
-            let Some(g) = grads.get(p.var.as_tensor()) else {
+        let coefs = StepCoefs::new(&self.config, self.steps, clip_scale, lr);
+        for (p, g) in self.params.iter_mut().zip(&gs) {
+            let Some(g) = g else {
                 continue;
             };
-            let g = (g * clip_scale)?;
-            p.m = ((&p.m * c.beta1)? + (&g * (1.0 - c.beta1))?)?;
-            p.v = ((&p.v * c.beta2)? + (g.sqr()? * (1.0 - c.beta2))?)?;
-            let update = ((&p.m / bc1)? / ((&p.v / bc2)?.sqrt()? + c.eps)?)?;
-            let decayed = if p.decay && c.weight_decay > 0.0 {
-                (p.var.as_tensor() * (1.0 - lr * c.weight_decay))?
-            } else {
-                p.var.as_tensor().clone()
-            };
-            p.var.set(&(decayed - (update * lr)?)?)?;
+            let t = p.var.as_tensor();
+            let mut w = values(t)?;
+            for (((w, &g), m), v) in w.iter_mut().zip(g).zip(&mut p.m).zip(&mut p.v) {
+                coefs.apply(w, g, m, v, p.decay);
+            }
+            let w = Tensor::from_vec(w, t.shape(), t.device())?.to_dtype(t.dtype())?;
+            p.var.set(&w)?;
         }
         Ok(StepStats {
             grad_norm,
@@ -205,15 +249,16 @@ impl AdamW {
 
     /// The moments as tensors `m.<name>` and `v.<name>`, to save beside the weights.
     pub fn state(&self) -> HashMap<String, Tensor> {
-        self.params
-            .iter()
-            .flat_map(|p| {
-                [
-                    (format!("m.{}", p.name), p.m.clone()),
-                    (format!("v.{}", p.name), p.v.clone()),
-                ]
-            })
-            .collect()
+        let mut out = HashMap::new();
+        for p in &self.params {
+            let t = p.var.as_tensor();
+            for (key, values) in [("m", &p.m), ("v", &p.v)] {
+                let moment = Tensor::from_slice(values, t.shape(), t.device())
+                    .expect("the moments have the variable's element count");
+                out.insert(format!("{key}.{}", p.name), moment);
+            }
+        }
+        out
     }
 
     /// Restores moments saved by [`state`](Self::state) after `steps` steps; every
@@ -236,9 +281,7 @@ impl AdamW {
                         ),
                     });
                 }
-                *slot = t
-                    .to_dtype(p.var.as_tensor().dtype())?
-                    .to_device(p.var.as_tensor().device())?;
+                *slot = t.flatten_all()?.to_dtype(DType::F32)?.to_vec1::<f32>()?;
             }
         }
         self.steps = steps;
@@ -349,36 +392,21 @@ impl FlatAdamW {
                 ),
             });
         }
-        let grad_norm = grads
-            .iter()
-            .flat_map(|g| g.iter())
-            .map(|g| f64::from(*g) * f64::from(*g))
-            .sum::<f64>()
-            .sqrt();
+        let grad_norm = global_norm(grads.iter().copied());
         let clip_scale = self.config.clip_scale(grad_norm)?;
         self.steps += 1;
-        let c = &self.config;
-        let (bc1, bc2) = c.bias_corrections(self.steps);
-        let (b1, b2, eps) = (c.beta1 as f32, c.beta2 as f32, c.eps as f32);
-        let (scale, rate) = (clip_scale as f32, lr as f32);
-        let (inv_bc1, inv_sqrt_bc2) = ((1.0 / bc1) as f32, (1.0 / bc2.sqrt()) as f32);
-        // Decoupled decay scales the parameter before this step's update, as [`AdamW`] does.
-        let keep = [1.0, (1.0 - lr * c.weight_decay) as f32];
+        let coefs = StepCoefs::new(&self.config, self.steps, clip_scale, lr);
         let mut at = 0;
         for (params, grads) in params.iter_mut().zip(grads) {
             let end = at + params.len();
-            for ((((p, g), m), v), d) in params
+            for ((((p, &g), m), v), &d) in params
                 .iter_mut()
                 .zip(grads.iter())
                 .zip(&mut self.m[at..end])
                 .zip(&mut self.v[at..end])
                 .zip(&self.decays[at..end])
             {
-                let g = g * scale;
-                *m = b1 * *m + (1.0 - b1) * g;
-                *v = b2 * *v + (1.0 - b2) * g * g;
-                *p = *p * keep[usize::from(*d)]
-                    - rate * (*m * inv_bc1) / (v.sqrt() * inv_sqrt_bc2 + eps);
+                coefs.apply(p, g, m, v, d);
             }
             at = end;
         }
