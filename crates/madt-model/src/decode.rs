@@ -50,11 +50,13 @@ const PUSH_SEQS: usize = 4;
 /// the task that runs the group.
 type Group = (Vec<Vec<LayerCache>>, Vec<Vec<f32>>);
 
-/// A linear layer's weight `[out, in]` and bias `[out]`, as plain buffers.
+/// A linear layer's weight `[out, in]` and bias `[out]`, as plain buffers, the weight also
+/// packed for the decoder's products of a few rows.
 #[derive(Debug, Clone)]
 pub(crate) struct Dense {
     w: Vec<f32>,
     b: Vec<f32>,
+    packed: kernels::PackedWeight,
 }
 
 impl Dense {
@@ -65,15 +67,17 @@ impl Dense {
             Some(b) => b.to_vec1::<f32>()?,
             None => vec![0.0; out],
         };
+        let w = w.flatten_all()?.to_vec1::<f32>()?;
         Ok(Self {
-            w: w.flatten_all()?.to_vec1::<f32>()?,
+            packed: kernels::PackedWeight::new(&w, out),
+            w,
             b,
         })
     }
 
     /// `y = x W^T + b` over the rows of `x`.
     fn forward(&self, x: &[f32], y: &mut [f32]) {
-        kernels::linear_into(x, &self.w, &self.b, y);
+        self.packed.forward_into(x, &self.b, y);
     }
 }
 

@@ -18,6 +18,7 @@ use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tenso
 use rayon::prelude::*;
 
 use super::attention::{self, Dims};
+use super::packed::PackedWeight;
 use super::{
     MIN_TASK_ELEMS, f32_slice, gelu, layer_norm, linear, matmul, rows_per_task, scratch, split_by,
     split_by_mut,
@@ -199,11 +200,13 @@ impl Saved {
 }
 
 /// The block on whole windows: `y [B, Q, d]` (the last `Q` tokens) from `x [B, T, d]`, the
-/// activations into `s`, with GELU's slope in `s.z` if `for_backward`.
+/// activations into `s`, with GELU's slope in `s.z` if `for_backward`; `packed` the four
+/// weights of `flat` (see [`pack_weights`]).
 #[allow(clippy::too_many_arguments)]
 fn forward_into(
     x: &[f32],
     flat: &[f32],
+    packed: &[PackedWeight; 4],
     layout: Packing,
     dims: Dims,
     eps: f32,
@@ -211,39 +214,55 @@ fn forward_into(
     y: &mut [f32],
     for_backward: bool,
 ) {
+    // The weights come packed; the norms' and biases' from `flat`.
     let Parts {
         ln1_w,
         ln1_b,
-        qkv_w,
         qkv_b,
-        proj_w,
         proj_b,
         ln2_w,
         ln2_b,
-        fc1_w,
         fc1_b,
-        fc2_w,
         fc2_b,
+        ..
     } = layout.split(flat).into();
+    let [qkv, proj, fc1, fc2] = packed;
     layer_norm::forward_into(x, ln1_w, ln1_b, eps, &mut s.h1);
-    linear::forward_into(&s.h1, qkv_w, qkv_b, &mut s.qkv);
+    qkv.forward_into(&s.h1, qkv_b, &mut s.qkv);
     attention::forward_into(&s.qkv, dims, &mut s.att, s.probs.as_deref_mut());
     if dims.q == dims.t {
-        residual_linear_into(x, &s.att, proj_w, proj_b, &mut s.x2);
+        residual_linear_into(x, &s.att, proj, proj_b, &mut s.x2);
     } else {
         let mut tail = scratch::take(dims.b * dims.q * dims.d);
         for_tails(dims, &mut tail, x, |t, x| t.copy_from_slice(x));
-        residual_linear_into(&tail, &s.att, proj_w, proj_b, &mut s.x2);
+        residual_linear_into(&tail, &s.att, proj, proj_b, &mut s.x2);
         scratch::give(tail);
     }
     layer_norm::forward_into(&s.x2, ln2_w, ln2_b, eps, &mut s.h2);
-    linear::forward_into(&s.h2, fc1_w, fc1_b, &mut s.z);
+    fc1.forward_into(&s.h2, fc1_b, &mut s.z);
     if for_backward {
         gelu::forward_keeping_slope(&mut s.z, &mut s.g);
     } else {
         gelu::forward_into(&s.z, &mut s.g);
     }
-    residual_linear_into(&s.x2, &s.g, fc2_w, fc2_b, y);
+    residual_linear_into(&s.x2, &s.g, fc2, fc2_b, y);
+}
+
+/// The four weights of a block's `flat` parameters (qkv, proj, fc1, fc2) packed for the
+/// forward's products `x W^T`, once per op for all its groups.
+fn pack_weights(flat: &[f32], layout: Packing) -> [PackedWeight; 4] {
+    let (d, h) = (layout.d, layout.h);
+    let w: Parts<&[f32]> = layout.split(flat).into();
+    [(w.qkv_w, 3 * d), (w.proj_w, d), (w.fc1_w, h), (w.fc2_w, d)]
+        .map(|(w, n)| PackedWeight::new(w, n))
+}
+
+/// The same four weights as the right operands of the backward's input gradients `dy W`.
+fn pack_for_input_grads(flat: &[f32], layout: Packing) -> [PackedWeight; 4] {
+    let (d, h) = (layout.d, layout.h);
+    let w: Parts<&[f32]> = layout.split(flat).into();
+    [(w.qkv_w, d), (w.proj_w, d), (w.fc1_w, d), (w.fc2_w, h)]
+        .map(|(w, n)| PackedWeight::right(w, n))
 }
 
 /// The block's sizes, epsilon and the activations its forward keeps; the backward op holds a
@@ -302,8 +321,8 @@ fn add_into(dst: &mut [f32], src: &[f32]) {
 }
 
 /// `dst = x + bias` row by row, then `dst += a W^T`: a linear layer added onto a residual
-/// (the GEMM accumulates onto it, so the addition costs no pass of its own).
-fn residual_linear_into(x: &[f32], a: &[f32], w: &[f32], bias: &[f32], dst: &mut [f32]) {
+/// (the product accumulates onto it, so the addition costs no pass of its own).
+fn residual_linear_into(x: &[f32], a: &[f32], w: &PackedWeight, bias: &[f32], dst: &mut [f32]) {
     let n = bias.len();
     let chunk = n * rows_per_task(n);
     dst.par_chunks_mut(chunk)
@@ -315,7 +334,7 @@ fn residual_linear_into(x: &[f32], a: &[f32], w: &[f32], bias: &[f32], dst: &mut
                 }
             }
         });
-    linear::accumulate_into(a, w, n, dst);
+    w.accumulate_into(a, dst);
 }
 
 impl CustomOp2 for BlockOp {
@@ -336,11 +355,13 @@ impl CustomOp2 for BlockOp {
         self.check_sizes(self.name(), x.len(), b * q * d, flat.len())?;
         let mut y = vec![0f32; b * q * d];
         let rows = self.group_rows();
+        let packed = pack_weights(flat, self.layout);
         let saved: Vec<Saved> = if rows >= b {
             let mut s = Saved::take(self.dims, self.layout.h, true);
             forward_into(
                 x,
                 flat,
+                &packed,
                 self.layout,
                 self.dims,
                 self.eps,
@@ -356,7 +377,17 @@ impl CustomOp2 for BlockOp {
                     let dims = self.dims.with_batch(x.len() / (t * d));
                     let mut s = Saved::take(dims, self.layout.h, true);
                     matmul::serial(|| {
-                        forward_into(x, flat, self.layout, dims, self.eps, &mut s, y, true)
+                        forward_into(
+                            x,
+                            flat,
+                            &packed,
+                            self.layout,
+                            dims,
+                            self.eps,
+                            &mut s,
+                            y,
+                            true,
+                        )
                     });
                     s
                 })
@@ -411,8 +442,9 @@ impl CustomOp3 for BlockBackward {
         let mut out = vec![0f32; b * t * d + flat.len()];
         let (dx, dp) = out.split_at_mut(b * t * d);
         let (rows, groups) = (block.group_rows(), saved.len());
+        let right = pack_for_input_grads(flat, block.layout);
         if groups == 1 {
-            backward_group(x, flat, dy, &saved[0], block, block.dims, dx, dp);
+            backward_group(x, flat, &right, dy, &saved[0], block, block.dims, dx, dp);
         } else {
             // Each group's parameter gradient apart, added up in group order: the same bits
             // whichever thread ran which group.
@@ -424,7 +456,9 @@ impl CustomOp3 for BlockBackward {
                 .map(|((dx, (x, dy)), s)| {
                     let dims = block.dims.with_batch(x.len() / (t * d));
                     let mut dp = vec![0f32; flat.len()];
-                    matmul::serial(|| backward_group(x, flat, dy, s, block, dims, dx, &mut dp));
+                    matmul::serial(|| {
+                        backward_group(x, flat, &right, dy, s, block, dims, dx, &mut dp)
+                    });
                     dp
                 })
                 .collect();
@@ -438,11 +472,13 @@ impl CustomOp3 for BlockBackward {
 
 /// The backward of one group of `dims.b` sequences: `dx` (overwritten) and the parameters'
 /// gradient `dp` (overwritten) from the group's input `x`, output gradient `dy` and the
-/// activations its forward kept.
+/// activations its forward kept; `right` the weights packed for the input gradients (see
+/// [`pack_for_input_grads`]).
 #[allow(clippy::too_many_arguments)]
 fn backward_group(
     x: &[f32],
     flat: &[f32],
+    right: &[PackedWeight; 4],
     dy: &[f32],
     s: &Saved,
     block: &BlockOp,
@@ -454,21 +490,21 @@ fn backward_group(
     // Every token's rows (`m`) and the query tokens' (`mq`).
     let (h, m, mq) = (block.layout.h, b * t, b * q);
     let w: Parts<&[f32]> = block.layout.split(flat).into();
-    let (ln1_w, qkv_w, proj_w, ln2_w, fc1_w, fc2_w) =
-        (w.ln1_w, w.qkv_w, w.proj_w, w.ln2_w, w.fc1_w, w.fc2_w);
+    let (ln1_w, ln2_w) = (w.ln1_w, w.ln2_w);
+    let [qkv_w, proj_w, fc1_w, fc2_w] = right;
     let dw: Parts<&mut [f32]> = block.layout.split_mut(dp).into();
 
     // y = x2 + fc2(gelu(fc1(ln2(x2)))).
     linear::weight_grad_into(dy, &s.g, d, dw.fc2_w, false);
     linear::column_sums_into(dy, dw.fc2_b);
     let mut dg = scratch::take(mq * h);
-    linear::input_grad_into(dy, fc2_w, d, &mut dg);
+    fc2_w.product_into(dy, &mut dg);
     gelu::backward_by_slope(&s.z, &mut dg);
     let dz = dg;
     linear::weight_grad_into(&dz, &s.h2, h, dw.fc1_w, false);
     linear::column_sums_into(&dz, dw.fc1_b);
     let mut dh2 = scratch::take(mq * d);
-    linear::input_grad_into(&dz, fc1_w, h, &mut dh2);
+    fc1_w.product_into(&dz, &mut dh2);
     scratch::give(dz);
     let mut dx2 = scratch::take(mq * d);
     layer_norm::backward_into(&s.x2, ln2_w, &dh2, block.eps, &mut dx2, dw.ln2_w, dw.ln2_b);
@@ -479,14 +515,14 @@ fn backward_group(
     linear::weight_grad_into(&dx2, &s.att, d, dw.proj_w, false);
     linear::column_sums_into(&dx2, dw.proj_b);
     let mut datt = scratch::take(mq * d);
-    linear::input_grad_into(&dx2, proj_w, d, &mut datt);
+    proj_w.product_into(&dx2, &mut datt);
     let mut dqkv = scratch::take(m * 3 * d);
     attention::backward_into(&s.qkv, &datt, s.probs.as_deref(), dims, &mut dqkv);
     scratch::give(datt);
     linear::weight_grad_into(&dqkv, &s.h1, 3 * d, dw.qkv_w, false);
     linear::column_sums_into(&dqkv, dw.qkv_b);
     let mut dh = scratch::take(m * d);
-    linear::input_grad_into(&dqkv, qkv_w, 3 * d, &mut dh);
+    qkv_w.product_into(&dqkv, &mut dh);
     scratch::give(dqkv);
     layer_norm::backward_into(x, ln1_w, &dh, block.eps, dx, dw.ln1_w, dw.ln1_b);
     if q == t {
@@ -636,6 +672,8 @@ pub(crate) struct LayerCache {
 #[derive(Debug, Clone)]
 pub(crate) struct FlatBlock {
     flat: Vec<f32>,
+    /// The four weights, packed for products of a few rows: qkv, proj, fc1, fc2.
+    packed: [PackedWeight; 4],
     layout: Packing,
     heads: usize,
     eps: f32,
@@ -663,8 +701,10 @@ impl FlatBlock {
             }
             flat.extend(v.flatten_all()?.to_vec1::<f32>()?);
         }
+        let packed = pack_weights(&flat, layout);
         Ok(Self {
             flat,
+            packed,
             layout,
             heads,
             eps,
@@ -683,7 +723,18 @@ impl FlatBlock {
         let d = self.layout.d;
         let dims = Dims::new(caches.len(), t, d, self.heads);
         let mut s = Saved::take(dims, self.layout.h, false);
-        forward_into(x, &self.flat, self.layout, dims, self.eps, &mut s, y, false);
+        let packed = &self.packed;
+        forward_into(
+            x,
+            &self.flat,
+            packed,
+            self.layout,
+            dims,
+            self.eps,
+            &mut s,
+            y,
+            false,
+        );
         for (window, c) in s.qkv.chunks_exact(t * 3 * d).zip(caches) {
             c.k.clear();
             c.v.clear();
@@ -747,7 +798,8 @@ impl FlatBlock {
         let mut h1 = scratch::take(r * d);
         let mut qkv = scratch::take(r * 3 * d);
         layer_norm::forward_into(x, w.ln1_w, w.ln1_b, self.eps, &mut h1);
-        linear::forward_into(&h1, w.qkv_w, w.qkv_b, &mut qkv);
+        let [qkv_w, proj_w, fc1_w, fc2_w] = &self.packed;
+        qkv_w.forward_into(&h1, w.qkv_b, &mut qkv);
         let mut att = h1;
         let mut p = Vec::new();
         for ((row, out), &seq) in qkv
@@ -768,14 +820,14 @@ impl FlatBlock {
         }
         scratch::give(qkv);
         let mut x2 = scratch::take(r * d);
-        residual_linear_into(x, &att, w.proj_w, w.proj_b, &mut x2);
+        residual_linear_into(x, &att, proj_w, w.proj_b, &mut x2);
         let mut h2 = att;
         layer_norm::forward_into(&x2, w.ln2_w, w.ln2_b, self.eps, &mut h2);
         let mut z = scratch::take(r * h);
-        linear::forward_into(&h2, w.fc1_w, w.fc1_b, &mut z);
+        fc1_w.forward_into(&h2, w.fc1_b, &mut z);
         let mut g = scratch::take(r * h);
         gelu::forward_into(&z, &mut g);
-        residual_linear_into(&x2, &g, w.fc2_w, w.fc2_b, y);
+        residual_linear_into(&x2, &g, fc2_w, w.fc2_b, y);
         for buf in [h2, x2, z, g] {
             scratch::give(buf);
         }

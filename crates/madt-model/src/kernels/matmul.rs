@@ -85,6 +85,11 @@ pub(crate) fn serial<R>(f: impl FnOnce() -> R) -> R {
     out
 }
 
+/// Whether this thread runs a task that is one of many on the pool (see [`serial`]).
+pub(super) fn is_serial() -> bool {
+    SERIAL.with(|s| s.get())
+}
+
 /// `dst = (accumulate ? dst : 0) + a b` with `dst` a contiguous `a.rows x b.cols` matrix.
 /// Large products use the rayon pool.
 pub(super) fn gemm_into(dst: &mut [f32], a: View, b: View, accumulate: bool) {

@@ -1,0 +1,362 @@
+//! `y (+)= x W^T` with the weight packed once for many products.
+//!
+//! The decoder multiplies a few rows at a time (one token per episode) by weights that stay
+//! fixed for a whole rollout. gemm packs both operands on every call, which on a few rows
+//! costs more than the product: here `W^T` is laid out once in 16-column panels that the
+//! microkernel streams, and the rows of `x` are read in place (each element broadcast).
+//! On the `avx2` and `avx512` tiers the microkernel holds a 6 x 16 tile of `y` in twelve AVX2
+//! registers, one fused multiply-add per element of `x` and panel vector; on the baseline tier
+//! the product falls back to gemm on the unpacked weight.
+
+use rayon::prelude::*;
+
+use super::matmul::{View, gemm_into, is_serial};
+use super::simd::{SimdTier, simd_tier};
+
+/// Columns of a panel: two AVX2 vectors.
+const PANEL: usize = 16;
+/// Rows of `y` a tile holds (twelve accumulators, two panel vectors and a broadcast: fifteen
+/// of the sixteen AVX2 registers).
+const TILE_ROWS: usize = 6;
+
+/// The right operand `B [k, n]` of products `x B` in panels of [`PANEL`] columns,
+/// `[ceil(n / 16), k, 16]` (the last panel zero-padded), beside `B` itself (row-major) for
+/// the baseline tier.
+#[derive(Debug, Clone, Default)]
+pub(crate) struct PackedWeight {
+    n: usize,
+    k: usize,
+    panels: Vec<f32>,
+    b: Vec<f32>,
+}
+
+/// What a tile of `y` starts from.
+#[derive(Clone, Copy)]
+#[cfg_attr(not(target_arch = "x86_64"), allow(dead_code))]
+enum Start<'a> {
+    /// The bias row `[n]` (from the tile's first column on).
+    Bias(&'a [f32]),
+    /// `y`'s own values (the product is added to them).
+    Output,
+    /// Zero.
+    Zero,
+}
+
+impl PackedWeight {
+    /// `W^T` of a linear layer's weight `w [n, k]` (row-major): the products are `x W^T`.
+    ///
+    /// # Panics
+    /// If `w.len()` is not a multiple of `n` (a shape the callers checked).
+    pub(crate) fn new(w: &[f32], n: usize) -> Self {
+        assert!(
+            n > 0 && w.len().is_multiple_of(n),
+            "PackedWeight: {} values for {n} rows",
+            w.len()
+        );
+        let k = w.len() / n;
+        let mut b = vec![0f32; k * n];
+        for (col, row) in w.chunks_exact(k).enumerate() {
+            for (kk, &v) in row.iter().enumerate() {
+                b[kk * n + col] = v;
+            }
+        }
+        Self::of_right(b, n)
+    }
+
+    /// `w [k, n]` itself (row-major) as the right operand: the products are `x W`, a linear
+    /// layer's input gradient `dy W`.
+    pub(crate) fn right(w: &[f32], n: usize) -> Self {
+        assert!(
+            n > 0 && w.len().is_multiple_of(n),
+            "PackedWeight: {} values for {n} columns",
+            w.len()
+        );
+        Self::of_right(w.to_vec(), n)
+    }
+
+    fn of_right(b: Vec<f32>, n: usize) -> Self {
+        let k = b.len() / n;
+        let mut panels = vec![0f32; n.div_ceil(PANEL) * k * PANEL];
+        for (kk, row) in b.chunks_exact(n).enumerate() {
+            for (col, &v) in row.iter().enumerate() {
+                let (p, j) = (col / PANEL, col % PANEL);
+                panels[(p * k + kk) * PANEL + j] = v;
+            }
+        }
+        Self { n, k, panels, b }
+    }
+
+    /// Checks the shapes of a product over `x [m, k]` into `y [m, n]`; returns `m`.
+    fn rows(&self, x: &[f32], y: &[f32]) -> usize {
+        let m = y.len() / self.n;
+        assert!(
+            y.len() == m * self.n && x.len() == m * self.k,
+            "PackedWeight: x of {} and y of {} values for [{m}, {}] x [{}, {}]^T",
+            x.len(),
+            y.len(),
+            self.k,
+            self.n,
+            self.k
+        );
+        m
+    }
+
+    /// The product on gemm, from `y`'s values if `accumulate`.
+    fn fallback(&self, x: &[f32], m: usize, y: &mut [f32], accumulate: bool) {
+        let (a, b) = (View::new(x, m, self.k), View::new(&self.b, self.k, self.n));
+        gemm_into(y, a, b, accumulate);
+    }
+
+    /// `y = x B + bias` for `x [m, k]`, `bias [n]`, `y [m, n]` (overwritten).
+    pub(crate) fn forward_into(&self, x: &[f32], b: &[f32], y: &mut [f32]) {
+        let m = self.rows(x, y);
+        assert_eq!(
+            b.len(),
+            self.n,
+            "PackedWeight: the bias has {} values",
+            b.len()
+        );
+        let fallback = |y: &mut [f32]| {
+            for row in y.chunks_exact_mut(self.n) {
+                row.copy_from_slice(b);
+            }
+            self.fallback(x, m, y, true);
+        };
+        match simd_tier() {
+            SimdTier::Baseline => fallback(y),
+            // SAFETY: the tier guarantees AVX2 and FMA; the shapes were checked above.
+            #[cfg(target_arch = "x86_64")]
+            _ => unsafe { self.product(x, m, y, Start::Bias(b)) },
+            #[cfg(not(target_arch = "x86_64"))]
+            _ => fallback(y),
+        }
+    }
+
+    /// `y += x B` for `x [m, k]`, `y [m, n]`.
+    pub(crate) fn accumulate_into(&self, x: &[f32], y: &mut [f32]) {
+        let m = self.rows(x, y);
+        match simd_tier() {
+            SimdTier::Baseline => self.fallback(x, m, y, true),
+            // SAFETY: as in `forward_into`.
+            #[cfg(target_arch = "x86_64")]
+            _ => unsafe { self.product(x, m, y, Start::Output) },
+            #[cfg(not(target_arch = "x86_64"))]
+            _ => self.fallback(x, m, y, true),
+        }
+    }
+
+    /// `y = x B` for `x [m, k]`, `y [m, n]` (overwritten).
+    pub(crate) fn product_into(&self, x: &[f32], y: &mut [f32]) {
+        let m = self.rows(x, y);
+        match simd_tier() {
+            SimdTier::Baseline => self.fallback(x, m, y, false),
+            // SAFETY: as in `forward_into`.
+            #[cfg(target_arch = "x86_64")]
+            _ => unsafe { self.product(x, m, y, Start::Zero) },
+            #[cfg(not(target_arch = "x86_64"))]
+            _ => self.fallback(x, m, y, false),
+        }
+    }
+
+    /// The product over `m` rows, split by rows across the pool when it is large and this
+    /// thread is not already one task of many (every row's arithmetic is the same however the
+    /// rows are split: the bits do not depend on the threads).
+    ///
+    /// # Safety
+    /// AVX2 and FMA must be available; `x` holds `m * k` values, `y` `m * n`, a bias `n`.
+    #[cfg(target_arch = "x86_64")]
+    unsafe fn product(&self, x: &[f32], m: usize, y: &mut [f32], start: Start<'_>) {
+        let threads = rayon::current_num_threads();
+        if threads == 1 || is_serial() || m * self.n * self.k < 1 << 16 {
+            // SAFETY: the caller's.
+            return unsafe { self.product_here(x, m, y, start) };
+        }
+        let rows = m.div_ceil(threads).div_ceil(TILE_ROWS) * TILE_ROWS;
+        y.par_chunks_mut(rows * self.n)
+            .zip(x.par_chunks(rows * self.k))
+            // SAFETY: the caller's, for these rows.
+            .for_each(|(y, x)| unsafe { self.product_here(x, x.len() / self.k, y, start) });
+    }
+
+    /// [`product`](Self::product) on the calling thread.
+    ///
+    /// # Safety
+    /// As for [`product`](Self::product).
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn product_here(&self, x: &[f32], m: usize, y: &mut [f32], start: Start<'_>) {
+        let (n, k) = (self.n, self.k);
+        for p in 0..n.div_ceil(PANEL) {
+            let panel = unsafe { self.panels.as_ptr().add(p * k * PANEL) };
+            let cols = (n - p * PANEL).min(PANEL);
+            let start = match start {
+                Start::Bias(b) => Start::Bias(&b[p * PANEL..]),
+                other => other,
+            };
+            let mut i = 0;
+            while i < m {
+                let rows = (m - i).min(TILE_ROWS);
+                // SAFETY: rows `i..i + rows` of `x` and `y`, columns `p * 16..p * 16 + cols`.
+                unsafe {
+                    let (xt, yt) = (x.as_ptr().add(i * k), y.as_mut_ptr().add(i * n + p * PANEL));
+                    match rows {
+                        6 => tile::<6>(xt, k, panel, yt, n, cols, start),
+                        5 => tile::<5>(xt, k, panel, yt, n, cols, start),
+                        4 => tile::<4>(xt, k, panel, yt, n, cols, start),
+                        3 => tile::<3>(xt, k, panel, yt, n, cols, start),
+                        2 => tile::<2>(xt, k, panel, yt, n, cols, start),
+                        _ => tile::<1>(xt, k, panel, yt, n, cols, start),
+                    }
+                }
+                i += rows;
+            }
+        }
+    }
+}
+
+/// One tile: rows `0..R` of `y` (rows `ldy` apart), the first `cols` columns of a panel, from
+/// `R` rows of `x` (`k` apart) and the panel `[k, 16]`.
+///
+/// # Safety
+/// AVX2 and FMA; `x` readable for `R` rows of `k`, `y` (and a bias) for `R` rows of `cols`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn tile<const R: usize>(
+    x: *const f32,
+    k: usize,
+    panel: *const f32,
+    y: *mut f32,
+    ldy: usize,
+    cols: usize,
+    start: Start<'_>,
+) {
+    use std::arch::x86_64::*;
+    // The start values, a padded copy of a partial panel's columns.
+    let load = |p: *const f32| -> [__m256; 2] {
+        if cols == PANEL {
+            unsafe { [_mm256_loadu_ps(p), _mm256_loadu_ps(p.add(8))] }
+        } else {
+            let mut buf = [0f32; PANEL];
+            unsafe { std::ptr::copy_nonoverlapping(p, buf.as_mut_ptr(), cols) };
+            unsafe {
+                [
+                    _mm256_loadu_ps(buf.as_ptr()),
+                    _mm256_loadu_ps(buf.as_ptr().add(8)),
+                ]
+            }
+        }
+    };
+    let mut acc = [[_mm256_setzero_ps(); 2]; R];
+    match start {
+        Start::Bias(b) => {
+            let row = load(b.as_ptr());
+            acc.iter_mut().for_each(|a| *a = row);
+        }
+        Start::Output => {
+            for (r, a) in acc.iter_mut().enumerate() {
+                *a = load(unsafe { y.add(r * ldy) });
+            }
+        }
+        Start::Zero => {}
+    }
+    for kk in 0..k {
+        let (b0, b1) = unsafe {
+            let b = panel.add(kk * PANEL);
+            (_mm256_loadu_ps(b), _mm256_loadu_ps(b.add(8)))
+        };
+        for (r, a) in acc.iter_mut().enumerate() {
+            let xv = _mm256_set1_ps(unsafe { *x.add(r * k + kk) });
+            a[0] = _mm256_fmadd_ps(xv, b0, a[0]);
+            a[1] = _mm256_fmadd_ps(xv, b1, a[1]);
+        }
+    }
+    for (r, a) in acc.iter().enumerate() {
+        let out = unsafe { y.add(r * ldy) };
+        if cols == PANEL {
+            unsafe {
+                _mm256_storeu_ps(out, a[0]);
+                _mm256_storeu_ps(out.add(8), a[1]);
+            }
+        } else {
+            let mut buf = [0f32; PANEL];
+            unsafe {
+                _mm256_storeu_ps(buf.as_mut_ptr(), a[0]);
+                _mm256_storeu_ps(buf.as_mut_ptr().add(8), a[1]);
+                std::ptr::copy_nonoverlapping(buf.as_ptr(), out, cols);
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::PackedWeight;
+
+    /// `x W^T (+ b)` in f64.
+    fn reference(x: &[f32], w: &[f32], n: usize, start: &[f32]) -> Vec<f64> {
+        let k = w.len() / n;
+        let m = x.len() / k;
+        (0..m * n)
+            .map(|i| {
+                let (r, c) = (i / n, i % n);
+                let dot: f64 = (0..k)
+                    .map(|j| f64::from(x[r * k + j]) * f64::from(w[c * k + j]))
+                    .sum();
+                f64::from(start[i]) + dot
+            })
+            .collect()
+    }
+
+    /// Every tile height, full and partial panels, against f64: each output is a sum of `k + 1`
+    /// terms, so it is within `(k + 1) u sum |terms|` of the exact value (`u` = 2^-24).
+    #[test]
+    fn products_match_f64_on_every_shape() {
+        let value = |i: usize, s: usize| ((i * s % 97) as f32 - 48.0) / 17.0;
+        for (m, k, n) in [
+            (1, 1, 1),
+            (7, 3, 5),
+            (13, 32, 16),
+            (6, 32, 96),
+            (11, 17, 33),
+            (25, 128, 32),
+        ] {
+            let x: Vec<f32> = (0..m * k).map(|i| value(i, 7)).collect();
+            let w: Vec<f32> = (0..n * k).map(|i| value(i, 5)).collect();
+            let b: Vec<f32> = (0..n).map(|i| value(i, 3)).collect();
+            let packed = PackedWeight::new(&w, n);
+            let mut y = vec![f32::NAN; m * n];
+            packed.forward_into(&x, &b, &mut y);
+            let start: Vec<f32> = (0..m * n).map(|i| b[i % n]).collect();
+            let mut acc: Vec<f32> = (0..m * n).map(|i| value(i, 11)).collect();
+            let before = acc.clone();
+            packed.accumulate_into(&x, &mut acc);
+            // The same products from `W^T` given as the right operand itself.
+            let mut wt = vec![0f32; k * n];
+            for (c, row) in w.chunks_exact(k).enumerate() {
+                for (j, &v) in row.iter().enumerate() {
+                    wt[j * n + c] = v;
+                }
+            }
+            let mut plain = vec![f32::NAN; m * n];
+            PackedWeight::right(&wt, n).product_into(&x, &mut plain);
+            let zeros = vec![0f32; m * n];
+            for (got, start) in [(&y, &start), (&acc, &before), (&plain, &zeros)] {
+                let exact = reference(&x, &w, n, start);
+                let bound = reference(
+                    &x.iter().map(|v| v.abs()).collect::<Vec<_>>(),
+                    &w.iter().map(|v| v.abs()).collect::<Vec<_>>(),
+                    n,
+                    &start.iter().map(|v| v.abs()).collect::<Vec<_>>(),
+                );
+                let u = f64::from(f32::EPSILON) / 2.0;
+                for i in 0..m * n {
+                    let err = (f64::from(got[i]) - exact[i]).abs();
+                    assert!(
+                        err <= (k + 1) as f64 * u * bound[i] * 1.01,
+                        "[{m}, {k}] x [{n}]: element {i} off by {err}"
+                    );
+                }
+            }
+        }
+    }
+}
