@@ -69,7 +69,7 @@ fn backward_sums(
         *dw += dy * ((x - mean) * rstd);
         *db += dy;
     }
-    (sg.iter().sum::<f32>() + tg, sgx.iter().sum::<f32>() + tgx)
+    (super::lanes_sum(sg) + tg, super::lanes_sum(sgx) + tgx)
 }
 
 multiversion! {

@@ -97,6 +97,15 @@ fn split_by_mut<const N: usize>(flat: &mut [f32], lengths: [usize; N]) -> [&mut 
 /// keep in order; eight independent partial sums let it use SIMD registers.
 const LANES: usize = 8;
 
+/// The sum of a reduction's lanes, pairwise as a vector's horizontal sum is taken: three
+/// dependent additions rather than the seven of a fold in order (on rows of a few dozen
+/// values, that chain is most of a reduction's time).
+#[inline(always)]
+fn lanes_sum(a: [f32; LANES]) -> f32 {
+    let b: [f32; 4] = std::array::from_fn(|i| a[i] + a[i + 4]);
+    (b[0] + b[2]) + (b[1] + b[3])
+}
+
 /// `sum_i a_i b_i`, lane-parallel.
 #[inline(always)]
 fn dot(a: &[f32], b: &[f32]) -> f32 {
@@ -110,10 +119,10 @@ fn dot(a: &[f32], b: &[f32]) -> f32 {
     let mut acc = [0f32; LANES];
     for (x, y) in ca.zip(cb) {
         for i in 0..LANES {
-            acc[i] += x[i] * y[i];
+            acc[i] = x[i].mul_add(y[i], acc[i]);
         }
     }
-    acc.iter().sum::<f32>() + tail
+    lanes_sum(acc) + tail
 }
 
 /// `sum_i a_i`, lane-parallel.
@@ -127,7 +136,7 @@ fn sum(a: &[f32]) -> f32 {
             acc[i] += x[i];
         }
     }
-    acc.iter().sum::<f32>() + tail
+    lanes_sum(acc) + tail
 }
 
 /// `max_i a_i` (`-inf` for none), lane-parallel: `f32::max` folded in order is a serial chain
@@ -146,7 +155,8 @@ fn max(a: &[f32]) -> f32 {
             acc[i] = pick(acc[i], x[i]);
         }
     }
-    acc.iter().fold(tail, |m, &x| pick(m, x))
+    let b: [f32; 4] = std::array::from_fn(|i| pick(acc[i], acc[i + 4]));
+    pick(pick(pick(b[0], b[2]), pick(b[1], b[3])), tail)
 }
 
 /// `sum_i (a_i - c)^2`, lane-parallel.
@@ -160,7 +170,7 @@ fn sum_sq_dev(a: &[f32], c: f32) -> f32 {
             acc[i] += (x[i] - c) * (x[i] - c);
         }
     }
-    acc.iter().sum::<f32>() + tail
+    lanes_sum(acc) + tail
 }
 
 /// Rows of at least this many elements per rayon task: smaller tasks cost more to schedule
