@@ -933,99 +933,112 @@ pub(crate) fn finetune_until(
                 idx.swap(i, shuffle.below(i + 1));
             }
             for chunk in idx.chunks(p.minibatch_size) {
-                // Critic.
-                let states: Vec<f32> = chunk
-                    .iter()
-                    .flat_map(|&i| {
-                        let (e, t) = samples[i];
-                        played[e].state_stg[t * critic_dim..(t + 1) * critic_dim]
-                            .iter()
-                            .copied()
-                    })
-                    .collect();
-                let states = Tensor::from_vec(states, (chunk.len(), critic_dim), &device)?;
-                let mse = |critic: &ValueMlp, target: Vec<f32>| {
-                    let target = Tensor::from_vec(target, chunk.len(), &device)?;
-                    anyhow::Ok(((critic.values(&states)? - target)?.sqr()?.mean_all()? * 0.5)?)
-                };
-                let mut value_loss = mse(&critic, chunk.iter().map(|&i| returns[i]).collect())?;
-                let kinds = constraints.len();
-                for (j, c) in cost_critics.iter().enumerate() {
-                    let target = chunk.iter().map(|&i| cost_returns[i * kinds + j]).collect();
-                    value_loss = (value_loss + mse(c, target)?)?;
-                }
-                check_finite(&value_loss, "critic", iteration)?;
-                critic_opt.step(&value_loss.backward()?, p.critic_lr)?;
-                if !train_actor {
-                    continue;
-                }
-                // Actor: the window ending at each sample's step, agents in their episode's order.
-                let (batch, orders, old_lp) = windows(&played, &samples, chunk, k, &dims);
-                let x = BatchTensors::new(&batch, &dims, budget.limits(), &orders, &device)?;
-                let input = x.input();
-                let out = model.forward_last_step(&input, Kernels::Fused, p.apm_weights)?;
-                let b = chunk.len();
-                let last = |t: &Tensor| t.narrow(1, k - 1, 1)?.squeeze(1)?.contiguous();
-                let avail = last(x.avail.as_ref().expect("discrete"))?;
-                let lp_all = candle_nn::ops::log_softmax(
-                    &masked_logits(&step(&out.action)?, &avail)?,
-                    D::Minus1,
-                )?;
-                let actions = last(&x.actions)?;
-                let lp = lp_all.gather(&actions.unsqueeze(2)?, 2)?.squeeze(2)?; // [B, N]
-                let old = Tensor::from_vec(old_lp, (b, n), &device)?;
-                if first_ratio_error.is_none() {
-                    let ratio = (&lp - &old)?.exp()?.flatten_all()?.to_vec1::<f32>()?;
-                    first_ratio_error = Some(
-                        ratio
-                            .iter()
-                            .map(|r| f64::from(r - 1.0).abs())
-                            .fold(0.0, f64::max),
-                    );
-                }
-                let adv: Vec<f32> = chunk.iter().map(|&i| advantages[i]).collect();
-                let adv = Tensor::from_vec(adv, (b, 1), &device)?
-                    .broadcast_as((b, n))?
-                    .contiguous()?;
-                let weights = if p.apm_weights {
-                    let layout = JointLayout {
-                        cond_tokens: model.config().conditioning_tokens(),
-                        n_agents: n,
-                        steps: k,
-                    };
-                    let a = alpha_last_step(out.attention.as_ref().expect("asked for"), &layout)?;
-                    Some((a * n as f64)?.detach())
-                } else {
-                    None
-                };
-                let surrogate = clipped_surrogate(&lp, &old, &adv, p.clip, weights.as_ref())?;
-                let finite = lp_all.ge(f32::MIN)?;
-                let zero = lp_all.zeros_like()?;
-                let safe = finite.where_cond(&lp_all, &zero)?;
-                let probs = safe.exp()?.broadcast_mul(&finite.to_dtype(DType::F32)?)?;
-                let entropy = (&probs * &safe)?.sum(2)?.neg()?.mean_all()?;
-                let mut objective = surrogate;
-                if anchored {
-                    // KL(pi || pi_ref) at the step, masked actions contributing 0.
-                    let per_sample = n * n_actions;
-                    let ref_lp: Vec<f32> = chunk
+                // The critics' step and the actor's read the same minibatch and share
+                // nothing else: side by side, the critics' small serial ops fill the time the
+                // actor's leave a core idle, and neither result depends on the other.
+                let critic_step = || -> anyhow::Result<()> {
+                    // Critic.
+                    let states: Vec<f32> = chunk
                         .iter()
                         .flat_map(|&i| {
-                            reference_lp[i * per_sample..(i + 1) * per_sample]
+                            let (e, t) = samples[i];
+                            played[e].state_stg[t * critic_dim..(t + 1) * critic_dim]
                                 .iter()
                                 .copied()
                         })
                         .collect();
-                    let ref_lp = Tensor::from_vec(ref_lp, (b, n, n_actions), &device)?;
-                    let safe_ref = finite.where_cond(&ref_lp, &zero)?;
-                    let kl = (&probs * (&safe - &safe_ref)?)?.sum(2)?.mean_all()?;
-                    objective = (objective + (&kl * anchor)?)?;
-                    kl_sum.0 += f64::from(kl.to_scalar::<f32>()?);
-                    kl_sum.1 += 1;
-                }
-                let loss = (objective - (entropy * p.entropy_coef)?)?;
-                check_finite(&loss, "actor", iteration)?;
-                actor_opt.step(&loss.backward()?, p.actor_lr)?;
+                    let states = Tensor::from_vec(states, (chunk.len(), critic_dim), &device)?;
+                    let mse = |critic: &ValueMlp, target: Vec<f32>| {
+                        let target = Tensor::from_vec(target, chunk.len(), &device)?;
+                        anyhow::Ok(((critic.values(&states)? - target)?.sqr()?.mean_all()? * 0.5)?)
+                    };
+                    let mut value_loss = mse(&critic, chunk.iter().map(|&i| returns[i]).collect())?;
+                    let kinds = constraints.len();
+                    for (j, c) in cost_critics.iter().enumerate() {
+                        let target = chunk.iter().map(|&i| cost_returns[i * kinds + j]).collect();
+                        value_loss = (value_loss + mse(c, target)?)?;
+                    }
+                    check_finite(&value_loss, "critic", iteration)?;
+                    critic_opt.step(&value_loss.backward()?, p.critic_lr)?;
+                    Ok(())
+                };
+                let actor_step = || -> anyhow::Result<()> {
+                    if !train_actor {
+                        return Ok(());
+                    }
+                    // Actor: the window ending at each sample's step, agents in their episode's order.
+                    let (batch, orders, old_lp) = windows(&played, &samples, chunk, k, &dims);
+                    let x = BatchTensors::new(&batch, &dims, budget.limits(), &orders, &device)?;
+                    let input = x.input();
+                    let out = model.forward_last_step(&input, Kernels::Fused, p.apm_weights)?;
+                    let b = chunk.len();
+                    let last = |t: &Tensor| t.narrow(1, k - 1, 1)?.squeeze(1)?.contiguous();
+                    let avail = last(x.avail.as_ref().expect("discrete"))?;
+                    let lp_all = candle_nn::ops::log_softmax(
+                        &masked_logits(&step(&out.action)?, &avail)?,
+                        D::Minus1,
+                    )?;
+                    let actions = last(&x.actions)?;
+                    let lp = lp_all.gather(&actions.unsqueeze(2)?, 2)?.squeeze(2)?; // [B, N]
+                    let old = Tensor::from_vec(old_lp, (b, n), &device)?;
+                    if first_ratio_error.is_none() {
+                        let ratio = (&lp - &old)?.exp()?.flatten_all()?.to_vec1::<f32>()?;
+                        first_ratio_error = Some(
+                            ratio
+                                .iter()
+                                .map(|r| f64::from(r - 1.0).abs())
+                                .fold(0.0, f64::max),
+                        );
+                    }
+                    let adv: Vec<f32> = chunk.iter().map(|&i| advantages[i]).collect();
+                    let adv = Tensor::from_vec(adv, (b, 1), &device)?
+                        .broadcast_as((b, n))?
+                        .contiguous()?;
+                    let weights = if p.apm_weights {
+                        let layout = JointLayout {
+                            cond_tokens: model.config().conditioning_tokens(),
+                            n_agents: n,
+                            steps: k,
+                        };
+                        let a =
+                            alpha_last_step(out.attention.as_ref().expect("asked for"), &layout)?;
+                        Some((a * n as f64)?.detach())
+                    } else {
+                        None
+                    };
+                    let surrogate = clipped_surrogate(&lp, &old, &adv, p.clip, weights.as_ref())?;
+                    let finite = lp_all.ge(f32::MIN)?;
+                    let zero = lp_all.zeros_like()?;
+                    let safe = finite.where_cond(&lp_all, &zero)?;
+                    let probs = safe.exp()?.broadcast_mul(&finite.to_dtype(DType::F32)?)?;
+                    let entropy = (&probs * &safe)?.sum(2)?.neg()?.mean_all()?;
+                    let mut objective = surrogate;
+                    if anchored {
+                        // KL(pi || pi_ref) at the step, masked actions contributing 0.
+                        let per_sample = n * n_actions;
+                        let ref_lp: Vec<f32> = chunk
+                            .iter()
+                            .flat_map(|&i| {
+                                reference_lp[i * per_sample..(i + 1) * per_sample]
+                                    .iter()
+                                    .copied()
+                            })
+                            .collect();
+                        let ref_lp = Tensor::from_vec(ref_lp, (b, n, n_actions), &device)?;
+                        let safe_ref = finite.where_cond(&ref_lp, &zero)?;
+                        let kl = (&probs * (&safe - &safe_ref)?)?.sum(2)?.mean_all()?;
+                        objective = (objective + (&kl * anchor)?)?;
+                        kl_sum.0 += f64::from(kl.to_scalar::<f32>()?);
+                        kl_sum.1 += 1;
+                    }
+                    let loss = (objective - (entropy * p.entropy_coef)?)?;
+                    check_finite(&loss, "actor", iteration)?;
+                    actor_opt.step(&loss.backward()?, p.actor_lr)?;
+                    Ok(())
+                };
+                let (critic_done, actor_done) = rayon::join(critic_step, actor_step);
+                critic_done?;
+                actor_done?;
             }
         }
         iteration += 1;
