@@ -9,6 +9,7 @@ use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tenso
 use rayon::prelude::*;
 
 use super::matmul::{View, gemm_strided};
+use super::packed;
 use super::simd::{exp, multiversion};
 use super::{dot, f32_slice, max, sum};
 
@@ -85,17 +86,20 @@ impl Dims {
 }
 
 /// Per-(batch, head) scratch: the causal probabilities `P` and the backward's score
-/// gradients `dS`, `[Q, Tp]` each (`Q` query rows).
+/// gradients `dS`, `[Q, Tp]` each (`Q` query rows), and the head's keys transposed, `[dh, Tp]`.
 ///
-/// The products are GEMMs on strided views of `qkv`, `dy` and these buffers: `S = Q K^T` and
-/// `dP = dY V^T` over every key (a GEMM does the full square faster than a loop does the
-/// causal half), `P V`, `dS K`, `dS^T Q` and `P^T dY` over the first `T` columns. The
+/// The scores `S = Q K^T` are a loop over the causal keys of each query (see
+/// [`probabilities`]); the other products are GEMMs on strided views of `qkv`, `dy` and these
+/// buffers: `dP = dY V^T` over every key (a GEMM does the full square faster than a loop does
+/// the causal half), `P V`, `dS K`, `dS^T Q` and `P^T dY` over the first `T` columns. The
 /// row-wise softmax and score gradients of the query at position `i` run over its first
 /// `round_up(i + 1, 8)` columns, in whole vectors; columns past `i` end up exactly 0, so the
 /// GEMMs that read them add nothing from above the diagonal.
 struct Head {
     p: Vec<f32>,
     ds: Vec<f32>,
+    /// The head's keys packed as the right operand of the scores' product.
+    kt: Vec<f32>,
 }
 
 impl Head {
@@ -103,9 +107,13 @@ impl Head {
         Self {
             p: vec![0.0; dm.q * dm.tp],
             ds: vec![0.0; dm.q * dm.tp],
+            kt: Vec::new(),
         }
     }
 }
+
+/// Query rows per call of the scores' product: the microkernel's tile.
+const SCORE_ROWS: usize = 6;
 
 /// Columns query row `i` computes with: its `i + 1` causal ones and padding.
 #[inline(always)]
@@ -122,21 +130,31 @@ fn qkv_views(qkv: &[f32], h: usize, dm: Dims) -> [View<'_>; 3] {
     [q, k, v]
 }
 
-/// `p [Q, Tp]` = the causal softmax probabilities of head `h` of one batch row.
+/// `p [Q, Tp]` = the causal softmax probabilities of head `h` of one batch row. The scores
+/// `S = Q K^T` come from the packed products' microkernel on the head's keys packed into
+/// `kt`, each tile of queries against the keys its last query sees only (a GEMM of the full
+/// square does twice the products, and on a head this small packs as much as it multiplies).
 #[inline(always)]
-fn probabilities(p: &mut [f32], qkv: &[f32], h: usize, dm: Dims) {
-    let tp = dm.tp;
-    let [q, k, _] = qkv_views(qkv, h, dm);
-    gemm_strided(p, tp, q, k.t(), false, false);
-    let scale = 1.0 / (dm.dh as f32).sqrt();
-    for (row, i) in p.chunks_exact_mut(tp).zip(dm.first_query()..) {
+fn probabilities(p: &mut [f32], kt: &mut Vec<f32>, qkv: &[f32], h: usize, dm: Dims) {
+    let (t, tp, d, dh) = (dm.t, dm.tp, dm.d, dm.dh);
+    packed::pack_rows_as_columns(&qkv[d + h * dh..], 3 * d, t, dh, kt);
+    let first = dm.first_query();
+    for start in (0..dm.q).step_by(SCORE_ROWS) {
+        let rows = (dm.q - start).min(SCORE_ROWS);
+        // Every key up to the tile's last query (the panels end at `t`: the scores past it
+        // are left as they are, and masked below).
+        let cols = span(first + start + rows - 1).min(t);
+        let x = &qkv[(first + start) * 3 * d + h * dh..];
+        packed::product_rows(x, 3 * d, rows, dh, kt, cols, &mut p[start * tp..], tp);
+    }
+    let scale = 1.0 / (dh as f32).sqrt();
+    for (row, i) in p.chunks_exact_mut(tp).zip(first..) {
         let (s, rest) = row.split_at_mut(span(i));
         s[i + 1..].fill(f32::NEG_INFINITY);
         let m = max(s);
         s.iter_mut().for_each(|x| *x = exp(scale * (*x - m)));
         let inv = 1.0 / sum(s);
         s.iter_mut().for_each(|x| *x *= inv);
-        // The GEMM's scores past the span (keys after this query).
         rest.fill(0.0);
     }
 }
@@ -152,7 +170,7 @@ multiversion! {
                 Some(all) => &mut all[h * q * tp..(h + 1) * q * tp],
                 None => &mut head.p[..],
             };
-            probabilities(p, qkv, h, dm);
+            probabilities(p, &mut head.kt, qkv, h, dm);
             let [_, _, v] = qkv_views(qkv, h, dm);
             let p = View::strided(p, 0, q, t, tp);
             gemm_strided(&mut y[h * dh..], d, p, v, false, false);
@@ -181,7 +199,7 @@ multiversion! {
             let p: &[f32] = match saved {
                 Some(all) => &all[h * q * tp..(h + 1) * q * tp],
                 None => {
-                    probabilities(&mut head.p, qkv, h, dm);
+                    probabilities(&mut head.p, &mut head.kt, qkv, h, dm);
                     &head.p
                 }
             };
@@ -215,7 +233,7 @@ multiversion! {
     fn probs_of_row(head: &mut Head, out: &mut [f32], qkv: &[f32], dm: Dims) {
         let (t, q, tp) = (dm.t, dm.q, dm.tp);
         for h in 0..dm.h {
-            probabilities(&mut head.p, qkv, h, dm);
+            probabilities(&mut head.p, &mut head.kt, qkv, h, dm);
             for (row, p) in out[h * q * t..(h + 1) * q * t]
                 .chunks_exact_mut(t)
                 .zip(head.p.chunks_exact(tp))

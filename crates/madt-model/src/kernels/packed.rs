@@ -200,12 +200,12 @@ impl PackedWeight {
                 unsafe {
                     let (xt, yt) = (x.as_ptr().add(i * k), y.as_mut_ptr().add(i * n + p * PANEL));
                     match rows {
-                        6 => tile::<6>(xt, k, panel, yt, n, cols, start),
-                        5 => tile::<5>(xt, k, panel, yt, n, cols, start),
-                        4 => tile::<4>(xt, k, panel, yt, n, cols, start),
-                        3 => tile::<3>(xt, k, panel, yt, n, cols, start),
-                        2 => tile::<2>(xt, k, panel, yt, n, cols, start),
-                        _ => tile::<1>(xt, k, panel, yt, n, cols, start),
+                        6 => tile::<6>(xt, k, k, panel, yt, n, cols, start),
+                        5 => tile::<5>(xt, k, k, panel, yt, n, cols, start),
+                        4 => tile::<4>(xt, k, k, panel, yt, n, cols, start),
+                        3 => tile::<3>(xt, k, k, panel, yt, n, cols, start),
+                        2 => tile::<2>(xt, k, k, panel, yt, n, cols, start),
+                        _ => tile::<1>(xt, k, k, panel, yt, n, cols, start),
                     }
                 }
                 i += rows;
@@ -214,15 +214,128 @@ impl PackedWeight {
     }
 }
 
+/// Packs `B = M^T` for the `n` rows of a strided `M` (row `j` is `src[j * ld..][..k]`) into
+/// `panels` in [`PackedWeight`]'s layout: an attention head's keys, for its scores `q K^T`.
+pub(super) fn pack_rows_as_columns(
+    src: &[f32],
+    ld: usize,
+    n: usize,
+    k: usize,
+    panels: &mut Vec<f32>,
+) {
+    panels.clear();
+    panels.resize(n.div_ceil(PANEL) * k * PANEL, 0.0);
+    for j in 0..n {
+        let (p, jj) = (j / PANEL, j % PANEL);
+        for (c, &v) in src[j * ld..][..k].iter().enumerate() {
+            panels[(p * k + c) * PANEL + jj] = v;
+        }
+    }
+}
+
+/// `y[r][..cols] = x_r B` for `rows` rows of `x` (`ldx` apart, `k` values each) and `B`
+/// packed by [`pack_rows_as_columns`] (at least `cols` columns), rows of `y` `ldy` apart, on
+/// the calling thread.
+///
+/// # Panics
+/// If an operand is too short for these sizes (the callers size them).
+#[allow(clippy::too_many_arguments)]
+pub(super) fn product_rows(
+    x: &[f32],
+    ldx: usize,
+    rows: usize,
+    k: usize,
+    panels: &[f32],
+    cols: usize,
+    y: &mut [f32],
+    ldy: usize,
+) {
+    if rows == 0 || cols == 0 {
+        return;
+    }
+    assert!(
+        k <= ldx
+            && cols <= ldy
+            && x.len() >= (rows - 1) * ldx + k
+            && y.len() >= (rows - 1) * ldy + cols
+            && panels.len() >= cols.div_ceil(PANEL) * k * PANEL,
+        "product_rows: operands too short for {rows} x {k} x {cols}"
+    );
+    match simd_tier() {
+        #[cfg(target_arch = "x86_64")]
+        SimdTier::Avx2Fma | SimdTier::Avx512 => {
+            // SAFETY: the tier has AVX2 and FMA; the assert keeps every access in bounds.
+            unsafe { product_rows_avx2(x, ldx, rows, k, panels, cols, y, ldy) }
+        }
+        _ => {
+            for r in 0..rows {
+                let (x, y) = (&x[r * ldx..][..k], &mut y[r * ldy..][..cols]);
+                for (j, out) in y.iter_mut().enumerate() {
+                    let (p, jj) = (j / PANEL, j % PANEL);
+                    *out = (x.iter().enumerate())
+                        .map(|(c, &v)| v * panels[(p * k + c) * PANEL + jj])
+                        .sum();
+                }
+            }
+        }
+    }
+}
+
+/// [`product_rows`] in tiles of [`TILE_ROWS`] rows.
+///
+/// # Safety
+/// AVX2 and FMA; the operands as [`product_rows`] checks them.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+#[allow(clippy::too_many_arguments)]
+unsafe fn product_rows_avx2(
+    x: &[f32],
+    ldx: usize,
+    rows: usize,
+    k: usize,
+    panels: &[f32],
+    cols: usize,
+    y: &mut [f32],
+    ldy: usize,
+) {
+    for p in 0..cols.div_ceil(PANEL) {
+        let panel = unsafe { panels.as_ptr().add(p * k * PANEL) };
+        let width = (cols - p * PANEL).min(PANEL);
+        let mut i = 0;
+        while i < rows {
+            let r = (rows - i).min(TILE_ROWS);
+            // SAFETY: rows `i..i + r` of `x` and `y`, columns `p * 16..p * 16 + width`.
+            unsafe {
+                let (xt, yt) = (
+                    x.as_ptr().add(i * ldx),
+                    y.as_mut_ptr().add(i * ldy + p * PANEL),
+                );
+                let z = Start::Zero;
+                match r {
+                    6 => tile::<6>(xt, ldx, k, panel, yt, ldy, width, z),
+                    5 => tile::<5>(xt, ldx, k, panel, yt, ldy, width, z),
+                    4 => tile::<4>(xt, ldx, k, panel, yt, ldy, width, z),
+                    3 => tile::<3>(xt, ldx, k, panel, yt, ldy, width, z),
+                    2 => tile::<2>(xt, ldx, k, panel, yt, ldy, width, z),
+                    _ => tile::<1>(xt, ldx, k, panel, yt, ldy, width, z),
+                }
+            }
+            i += r;
+        }
+    }
+}
+
 /// One tile: rows `0..R` of `y` (rows `ldy` apart), the first `cols` columns of a panel, from
-/// `R` rows of `x` (`k` apart) and the panel `[k, 16]`.
+/// `R` rows of `x` (`ldx` apart, `k` values each) and the panel `[k, 16]`.
 ///
 /// # Safety
 /// AVX2 and FMA; `x` readable for `R` rows of `k`, `y` (and a bias) for `R` rows of `cols`.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
+#[allow(clippy::too_many_arguments)]
 unsafe fn tile<const R: usize>(
     x: *const f32,
+    ldx: usize,
     k: usize,
     panel: *const f32,
     y: *mut f32,
@@ -265,7 +378,7 @@ unsafe fn tile<const R: usize>(
             (_mm256_loadu_ps(b), _mm256_loadu_ps(b.add(8)))
         };
         for (r, a) in acc.iter_mut().enumerate() {
-            let xv = _mm256_set1_ps(unsafe { *x.add(r * k + kk) });
+            let xv = _mm256_set1_ps(unsafe { *x.add(r * ldx + kk) });
             a[0] = _mm256_fmadd_ps(xv, b0, a[0]);
             a[1] = _mm256_fmadd_ps(xv, b1, a[1]);
         }
