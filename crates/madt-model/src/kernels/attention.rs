@@ -269,9 +269,7 @@ multiversion! {
         for h in 0..heads {
             let cols = h * dh..(h + 1) * dh;
             let qh = &q[cols.clone()];
-            for (pj, kj) in p.iter_mut().zip(k.chunks_exact(d)) {
-                *pj = dot(qh, &kj[cols.clone()]);
-            }
+            cached_scores(qh, k, d, h * dh, p);
             let m = max(p);
             p.iter_mut().for_each(|x| *x = exp(scale * (*x - m)));
             let inv = 1.0 / sum(p);
@@ -287,6 +285,74 @@ multiversion! {
                 m.iter_mut().zip(p.iter()).for_each(|(m, pj)| *m += pj * share);
             }
         }
+    }
+}
+
+/// `p[j] = q . k_j[col..col + q.len()]` for every cached key `j` of `k` (`[tokens, d]`).
+#[inline(always)]
+fn cached_scores(q: &[f32], k: &[f32], d: usize, col: usize, p: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if q.len().is_multiple_of(8) && super::simd_tier() != super::SimdTier::Baseline {
+        // SAFETY: the tier has AVX2 and FMA.
+        return unsafe { cached_scores_avx2(q, k, d, col, p) };
+    }
+    for (pj, kj) in p.iter_mut().zip(k.chunks_exact(d)) {
+        *pj = dot(q, &kj[col..col + q.len()]);
+    }
+}
+
+/// [`cached_scores`] eight keys at a time: each key's products accumulate in a vector of its
+/// own, and one transposing reduction (`hadd`) sums the eight vectors into eight scores,
+/// rather than a horizontal sum per key.
+///
+/// # Safety
+/// AVX2 and FMA; `q.len()` a multiple of 8.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn cached_scores_avx2(q: &[f32], k: &[f32], d: usize, col: usize, p: &mut [f32]) {
+    use std::arch::x86_64::*;
+    let dh = q.len();
+    let tokens = p.len();
+    assert!(
+        col + dh <= d && k.len() >= tokens * d,
+        "cached_scores: keys too short"
+    );
+    let dot8 = |j: usize| -> __m256 {
+        let kj = &k[j * d + col..][..dh];
+        let mut acc = _mm256_setzero_ps();
+        for c in (0..dh).step_by(8) {
+            // SAFETY: `c + 8 <= dh`, within both slices.
+            let (qv, kv) = unsafe {
+                (
+                    _mm256_loadu_ps(q.as_ptr().add(c)),
+                    _mm256_loadu_ps(kj.as_ptr().add(c)),
+                )
+            };
+            acc = _mm256_fmadd_ps(qv, kv, acc);
+        }
+        acc
+    };
+    let blocks = tokens / 8;
+    for b in 0..blocks {
+        let a: [__m256; 8] = std::array::from_fn(|i| dot8(b * 8 + i));
+        // Pairwise sums within each 128-bit half, then the halves of pairs of keys.
+        let t0 = _mm256_hadd_ps(a[0], a[1]);
+        let t1 = _mm256_hadd_ps(a[2], a[3]);
+        let t2 = _mm256_hadd_ps(a[4], a[5]);
+        let t3 = _mm256_hadd_ps(a[6], a[7]);
+        let u0 = _mm256_hadd_ps(t0, t1);
+        let u1 = _mm256_hadd_ps(t2, t3);
+        // u0 holds keys 0-3 (low half) and their upper-half partial sums; likewise u1, 4-7.
+        let lo = _mm256_permute2f128_ps(u0, u1, 0x20);
+        let hi = _mm256_permute2f128_ps(u0, u1, 0x31);
+        // SAFETY: `b * 8 + 8 <= tokens`.
+        unsafe { _mm256_storeu_ps(p.as_mut_ptr().add(b * 8), _mm256_add_ps(lo, hi)) };
+    }
+    for (j, pj) in p.iter_mut().enumerate().skip(blocks * 8) {
+        let mut lanes = [0f32; 8];
+        // SAFETY: eight floats.
+        unsafe { _mm256_storeu_ps(lanes.as_mut_ptr(), dot8(j)) };
+        *pj = super::lanes_sum(lanes);
     }
 }
 
