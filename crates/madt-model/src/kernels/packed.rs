@@ -472,4 +472,37 @@ mod tests {
             }
         }
     }
+
+    /// [`super::product_rows`] on strided rows (as the attention's queries sit in `qkv`),
+    /// every tile height and partial panels, against f64 with the same bound.
+    #[test]
+    fn strided_rows_against_packed_columns_match_f64() {
+        let value = |i: usize, s: usize| ((i * s % 89) as f32 - 44.0) / 13.0;
+        for (rows, k, cols, ldx, n) in [(1, 16, 8, 48, 8), (7, 16, 40, 96, 62), (13, 5, 33, 9, 33)]
+        {
+            let x: Vec<f32> = (0..(rows - 1) * ldx + k).map(|i| value(i, 7)).collect();
+            // `n` keys of `k` values, rows 3k apart, from offset k (a head's keys in qkv).
+            let keys: Vec<f32> = (0..n * 3 * k + k).map(|i| value(i, 5)).collect();
+            let mut panels = Vec::new();
+            super::pack_rows_as_columns(&keys[k..], 3 * k, n, k, &mut panels);
+            let ldy = cols + 3;
+            let mut y = vec![f32::NAN; rows * ldy];
+            super::product_rows(&x, ldx, rows, k, &panels, cols, &mut y, ldy);
+            let u = f64::from(f32::EPSILON) / 2.0;
+            for r in 0..rows {
+                for j in 0..cols {
+                    let terms: Vec<f64> = (0..k)
+                        .map(|c| f64::from(x[r * ldx + c]) * f64::from(keys[k + j * 3 * k + c]))
+                        .collect();
+                    let exact: f64 = terms.iter().sum();
+                    let bound: f64 = terms.iter().map(|t| t.abs()).sum();
+                    let got = f64::from(y[r * ldy + j]);
+                    assert!(
+                        (got - exact).abs() <= k as f64 * u * bound * 1.01,
+                        "row {r}, column {j}: {got} against {exact}"
+                    );
+                }
+            }
+        }
+    }
 }
