@@ -1,7 +1,8 @@
 //! Fine-tuning's critics `V(s, STG)` and `V_c(s, STG)`: MLPs in candle's graph, so that the
 //! reward and cost critics train as one loss with one optimiser (whose state the checkpoint
-//! keeps). MAPPO's critic is the fused network of `mappo::mlp`; moving these onto it, with the
-//! fine-tuning loop onto the shared online engine, is what remains of that engine's issue.
+//! keeps). MAPPO's critic is the fused network of `mappo::mlp`; these stay in the graph, their
+//! step running beside the actor's on each minibatch (`finetune`), in the time the actor's
+//! serial parts leave a core idle.
 
 use candle_core::{D, Tensor};
 use candle_nn::{Linear, VarBuilder};
