@@ -12,6 +12,13 @@
 //! | [`model`] | the multi-agent Decision Transformer |
 //! | [`credit`] | the Agent Prioritization Module |
 //! | [`ppo`] | the online stage's PPO over `Actor`/`Critic` |
+//!
+//! The trainers split their work into many small parallel ops on the rayon pool. Called from
+//! a thread outside the pool, each op is handed to a worker while the caller sleeps; called
+//! from a worker, the ops fork and join in place. The `so2-madt` binary runs its command on
+//! a worker (`rayon::scope(|_| ...)`), and so should a program that calls the trainers in a
+//! loop of its own: the same results either way, the speed of `so2-madt bench train` only on
+//! a worker.
 
 pub use madt_credit as credit;
 pub use madt_data as data;

@@ -904,21 +904,28 @@ pub(crate) fn finetune_until(
         // The loss reads each window's last step only: the model computes that step's
         // predictions alone (`forward_last_step`), `[B, 1, ...]`.
         let step = |t: &Tensor| t.squeeze(1)?.contiguous();
+        // A policy's log-probabilities of every action at the last step of the windows that
+        // end at `chunk`'s samples, `[B, N, A]`, with the windows' actions there `[B, N]`, the
+        // forward's outputs and the log-probabilities recorded while acting.
+        let last_step_log_probs = |policy: &DecisionTransformer, chunk: &[usize], attention| {
+            let (batch, orders, old_lp) = windows(&played, &samples, chunk, k, &dims);
+            let x = BatchTensors::new(&batch, &dims, budget.limits(), &orders, &device)?;
+            let out = policy.forward_last_step(&x.input(), Kernels::Fused, attention)?;
+            let last = |t: &Tensor| t.narrow(1, k - 1, 1)?.squeeze(1)?.contiguous();
+            let avail = last(x.avail.as_ref().expect("discrete"))?;
+            let lp_all = candle_nn::ops::log_softmax(
+                &masked_logits(&step(&out.action)?, &avail)?,
+                D::Minus1,
+            )?;
+            anyhow::Ok((lp_all, last(&x.actions)?, out, old_lp))
+        };
         // The anchor's reference policy's log-probabilities at every sample's step, once per
         // iteration rather than once per epoch: `[M, N, A]`.
         let reference_lp = if anchored {
             let all: Vec<usize> = (0..samples.len()).collect();
             let mut lp = Vec::with_capacity(samples.len() * n * n_actions);
             for chunk in all.chunks(p.minibatch_size) {
-                let (batch, orders, _) = windows(&played, &samples, chunk, k, &dims);
-                let x = BatchTensors::new(&batch, &dims, budget.limits(), &orders, &device)?;
-                let out = reference.forward_last_step(&x.input(), Kernels::Fused, false)?;
-                let last = |t: &Tensor| t.narrow(1, k - 1, 1)?.squeeze(1)?.contiguous();
-                let avail = last(x.avail.as_ref().expect("discrete"))?;
-                let ref_lp = candle_nn::ops::log_softmax(
-                    &masked_logits(&step(&out.action)?, &avail)?,
-                    D::Minus1,
-                )?;
+                let (ref_lp, ..) = last_step_log_probs(&reference, chunk, false)?;
                 lp.extend(ref_lp.flatten_all()?.to_vec1::<f32>()?);
             }
             lp
@@ -967,18 +974,9 @@ pub(crate) fn finetune_until(
                         return Ok(());
                     }
                     // Actor: the window ending at each sample's step, agents in their episode's order.
-                    let (batch, orders, old_lp) = windows(&played, &samples, chunk, k, &dims);
-                    let x = BatchTensors::new(&batch, &dims, budget.limits(), &orders, &device)?;
-                    let input = x.input();
-                    let out = model.forward_last_step(&input, Kernels::Fused, p.apm_weights)?;
+                    let (lp_all, actions, out, old_lp) =
+                        last_step_log_probs(&model, chunk, p.apm_weights)?;
                     let b = chunk.len();
-                    let last = |t: &Tensor| t.narrow(1, k - 1, 1)?.squeeze(1)?.contiguous();
-                    let avail = last(x.avail.as_ref().expect("discrete"))?;
-                    let lp_all = candle_nn::ops::log_softmax(
-                        &masked_logits(&step(&out.action)?, &avail)?,
-                        D::Minus1,
-                    )?;
-                    let actions = last(&x.actions)?;
                     let lp = lp_all.gather(&actions.unsqueeze(2)?, 2)?.squeeze(2)?; // [B, N]
                     let old = Tensor::from_vec(old_lp, (b, n), &device)?;
                     if first_ratio_error.is_none() {

@@ -186,31 +186,8 @@ impl PackedWeight {
     #[target_feature(enable = "avx2,fma")]
     unsafe fn product_here(&self, x: &[f32], m: usize, y: &mut [f32], start: Start<'_>) {
         let (n, k) = (self.n, self.k);
-        for p in 0..n.div_ceil(PANEL) {
-            let panel = unsafe { self.panels.as_ptr().add(p * k * PANEL) };
-            let cols = (n - p * PANEL).min(PANEL);
-            let start = match start {
-                Start::Bias(b) => Start::Bias(&b[p * PANEL..]),
-                other => other,
-            };
-            let mut i = 0;
-            while i < m {
-                let rows = (m - i).min(TILE_ROWS);
-                // SAFETY: rows `i..i + rows` of `x` and `y`, columns `p * 16..p * 16 + cols`.
-                unsafe {
-                    let (xt, yt) = (x.as_ptr().add(i * k), y.as_mut_ptr().add(i * n + p * PANEL));
-                    match rows {
-                        6 => tile::<6>(xt, k, k, panel, yt, n, cols, start),
-                        5 => tile::<5>(xt, k, k, panel, yt, n, cols, start),
-                        4 => tile::<4>(xt, k, k, panel, yt, n, cols, start),
-                        3 => tile::<3>(xt, k, k, panel, yt, n, cols, start),
-                        2 => tile::<2>(xt, k, k, panel, yt, n, cols, start),
-                        _ => tile::<1>(xt, k, k, panel, yt, n, cols, start),
-                    }
-                }
-                i += rows;
-            }
-        }
+        // SAFETY: the caller's; rows of `x` are `k` apart, of `y` `n`.
+        unsafe { tiles(x, k, m, k, &self.panels, n, y, n, start) }
     }
 }
 
@@ -265,7 +242,7 @@ pub(super) fn product_rows(
         #[cfg(target_arch = "x86_64")]
         SimdTier::Avx2Fma | SimdTier::Avx512 => {
             // SAFETY: the tier has AVX2 and FMA; the assert keeps every access in bounds.
-            unsafe { product_rows_avx2(x, ldx, rows, k, panels, cols, y, ldy) }
+            unsafe { tiles(x, ldx, rows, k, panels, cols, y, ldy, Start::Zero) }
         }
         _ => {
             for r in 0..rows {
@@ -281,14 +258,16 @@ pub(super) fn product_rows(
     }
 }
 
-/// [`product_rows`] in tiles of [`TILE_ROWS`] rows.
+/// `y (+)= x B` over `rows` rows of `x` (`ldx` apart, `k` values each) and the first `cols`
+/// columns of `B`'s panels, rows of `y` `ldy` apart: panel by panel, tiles of [`TILE_ROWS`]
+/// rows.
 ///
 /// # Safety
-/// AVX2 and FMA; the operands as [`product_rows`] checks them.
+/// AVX2 and FMA; `x`, `y`, the panels (and a bias) long enough for these sizes.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 #[allow(clippy::too_many_arguments)]
-unsafe fn product_rows_avx2(
+unsafe fn tiles(
     x: &[f32],
     ldx: usize,
     rows: usize,
@@ -297,10 +276,15 @@ unsafe fn product_rows_avx2(
     cols: usize,
     y: &mut [f32],
     ldy: usize,
+    start: Start<'_>,
 ) {
     for p in 0..cols.div_ceil(PANEL) {
         let panel = unsafe { panels.as_ptr().add(p * k * PANEL) };
         let width = (cols - p * PANEL).min(PANEL);
+        let start = match start {
+            Start::Bias(b) => Start::Bias(&b[p * PANEL..]),
+            other => other,
+        };
         let mut i = 0;
         while i < rows {
             let r = (rows - i).min(TILE_ROWS);
@@ -310,14 +294,13 @@ unsafe fn product_rows_avx2(
                     x.as_ptr().add(i * ldx),
                     y.as_mut_ptr().add(i * ldy + p * PANEL),
                 );
-                let z = Start::Zero;
                 match r {
-                    6 => tile::<6>(xt, ldx, k, panel, yt, ldy, width, z),
-                    5 => tile::<5>(xt, ldx, k, panel, yt, ldy, width, z),
-                    4 => tile::<4>(xt, ldx, k, panel, yt, ldy, width, z),
-                    3 => tile::<3>(xt, ldx, k, panel, yt, ldy, width, z),
-                    2 => tile::<2>(xt, ldx, k, panel, yt, ldy, width, z),
-                    _ => tile::<1>(xt, ldx, k, panel, yt, ldy, width, z),
+                    6 => tile::<6>(xt, ldx, k, panel, yt, ldy, width, start),
+                    5 => tile::<5>(xt, ldx, k, panel, yt, ldy, width, start),
+                    4 => tile::<4>(xt, ldx, k, panel, yt, ldy, width, start),
+                    3 => tile::<3>(xt, ldx, k, panel, yt, ldy, width, start),
+                    2 => tile::<2>(xt, ldx, k, panel, yt, ldy, width, start),
+                    _ => tile::<1>(xt, ldx, k, panel, yt, ldy, width, start),
                 }
             }
             i += r;
