@@ -109,53 +109,44 @@ impl PackedWeight {
 
     /// `y = x B + bias` for `x [m, k]`, `bias [n]`, `y [m, n]` (overwritten).
     pub(crate) fn forward_into(&self, x: &[f32], b: &[f32], y: &mut [f32]) {
-        let m = self.rows(x, y);
         assert_eq!(
             b.len(),
             self.n,
             "PackedWeight: the bias has {} values",
             b.len()
         );
-        let fallback = |y: &mut [f32]| {
-            for row in y.chunks_exact_mut(self.n) {
-                row.copy_from_slice(b);
-            }
-            self.fallback(x, m, y, true);
-        };
-        match simd_tier() {
-            SimdTier::Baseline => fallback(y),
-            // SAFETY: the tier guarantees AVX2 and FMA; the shapes were checked above.
-            #[cfg(target_arch = "x86_64")]
-            _ => unsafe { self.product(x, m, y, Start::Bias(b)) },
-            #[cfg(not(target_arch = "x86_64"))]
-            _ => fallback(y),
-        }
+        self.run(x, y, Start::Bias(b));
     }
 
     /// `y += x B` for `x [m, k]`, `y [m, n]`.
     pub(crate) fn accumulate_into(&self, x: &[f32], y: &mut [f32]) {
-        let m = self.rows(x, y);
-        match simd_tier() {
-            SimdTier::Baseline => self.fallback(x, m, y, true),
-            // SAFETY: as in `forward_into`.
-            #[cfg(target_arch = "x86_64")]
-            _ => unsafe { self.product(x, m, y, Start::Output) },
-            #[cfg(not(target_arch = "x86_64"))]
-            _ => self.fallback(x, m, y, true),
-        }
+        self.run(x, y, Start::Output);
     }
 
     /// `y = x B` for `x [m, k]`, `y [m, n]` (overwritten).
     pub(crate) fn product_into(&self, x: &[f32], y: &mut [f32]) {
+        self.run(x, y, Start::Zero);
+    }
+
+    /// The product from `start` on the tier's kernel: the tile, or gemm on the baseline tier.
+    fn run(&self, x: &[f32], y: &mut [f32], start: Start<'_>) {
         let m = self.rows(x, y);
-        match simd_tier() {
-            SimdTier::Baseline => self.fallback(x, m, y, false),
-            // SAFETY: as in `forward_into`.
-            #[cfg(target_arch = "x86_64")]
-            _ => unsafe { self.product(x, m, y, Start::Zero) },
-            #[cfg(not(target_arch = "x86_64"))]
-            _ => self.fallback(x, m, y, false),
+        #[cfg(target_arch = "x86_64")]
+        if simd_tier() != SimdTier::Baseline {
+            // SAFETY: the tier guarantees AVX2 and FMA; `rows` checked the shapes.
+            return unsafe { self.product(x, m, y, start) };
         }
+        let accumulate = match start {
+            Start::Bias(b) => {
+                for row in y.chunks_exact_mut(self.n) {
+                    row.copy_from_slice(b);
+                }
+                true
+            }
+            Start::Output => true,
+            Start::Zero => false,
+        };
+        self.fallback(x, m, y, accumulate);
     }
 
     /// The product over `m` rows, split by rows across the pool when it is large and this
