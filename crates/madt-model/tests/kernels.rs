@@ -996,6 +996,19 @@ fn bad_inputs_are_errors() {
             "{queries} queries of 3 tokens"
         );
     }
+    // An MLP of width 0: fc1 [0, 4], its bias [0], fc2 [4, 0].
+    let (fc1_w, no_bias) = (
+        Tensor::zeros((0, 4), DType::F32, &dev).unwrap(),
+        Tensor::zeros(0, DType::F32, &dev).unwrap(),
+    );
+    let fc2_w = Tensor::zeros((4, 0), DType::F32, &dev).unwrap();
+    let no_mlp = kernels::BlockWeights {
+        fc1: (&fc1_w, &no_bias),
+        fc2: (&fc2_w, fine.fc2.1),
+        ..fine
+    };
+    let err = kernels::transformer_block(&v[0], &no_mlp, 2, 1e-5).expect_err("an MLP of width 0");
+    assert!(err.to_string().contains("width 0"), "{err}");
     assert!(
         kernels::transformer_block(
             &v[0],

@@ -86,7 +86,8 @@ impl Dims {
 }
 
 /// Per-(batch, head) scratch: the causal probabilities `P` and the backward's score
-/// gradients `dS`, `[Q, Tp]` each (`Q` query rows), and the head's keys transposed, `[dh, Tp]`.
+/// gradients `dS`, `[Q, Tp]` each (`Q` query rows), and the head's keys packed as the scores'
+/// right operand (`[ceil(T / 16), dh, 16]` panels).
 ///
 /// The scores `S = Q K^T` are a loop over the causal keys of each query (see
 /// [`probabilities`]); the other products are GEMMs on strided views of `qkv`, `dy` and these
@@ -246,9 +247,9 @@ multiversion! {
 
 multiversion! {
     /// The newest token's attention over a cache: `y [d]` from its query `q [d]` and the
-    /// cached keys and values `k`, `v` (`[tokens, d]` each, the token's own last), the same
-    /// arithmetic as a row of [`forward_into`]; with `mean_probs` (`[tokens]`) its
-    /// probabilities averaged over heads. `p` is scratch of `tokens` floats.
+    /// cached keys and values `k`, `v` (`[tokens, d]` each, the token's own last), the values
+    /// of a row of [`forward_into`] (its scores summed in another order); with `mean_probs`
+    /// (`[tokens]`) its probabilities averaged over heads. `p` is scratch of `tokens` floats.
     pub(crate) fn attend_cached(
         q: &[f32],
         k: &[f32],

@@ -608,6 +608,9 @@ fn block_last(
         bail!("transformer_block: {queries} queries among {t} tokens");
     }
     let h = w.fc1.0.dim(0)?;
+    if h == 0 {
+        bail!("transformer_block: an MLP of width 0");
+    }
     let layout = Packing { d, h };
     let vars = [
         w.ln1.0, w.ln1.1, w.qkv.0, w.qkv.1, w.proj.0, w.proj.1, w.ln2.0, w.ln2.1, w.fc1.0, w.fc1.1,
@@ -674,6 +677,8 @@ pub(crate) struct FlatBlock {
     flat: Vec<f32>,
     /// The four weights, packed for products of a few rows: qkv, proj, fc1, fc2.
     packed: [PackedWeight; 4],
+    /// The key and value rows of the qkv weight, packed: a cache rebuild's last block.
+    kv: PackedWeight,
     layout: Packing,
     heads: usize,
     eps: f32,
@@ -685,6 +690,9 @@ impl FlatBlock {
         let (h, d) = w.fc1.0.dims2()?;
         if heads == 0 || d % heads != 0 {
             bail!("a block of width {d} cannot have {heads} heads");
+        }
+        if h == 0 || d == 0 {
+            bail!("a block of width {d} with an MLP of width {h}");
         }
         let layout = Packing { d, h };
         let vars = [
@@ -702,9 +710,12 @@ impl FlatBlock {
             flat.extend(v.flatten_all()?.to_vec1::<f32>()?);
         }
         let packed = pack_weights(&flat, layout);
+        let qkv_w: &[f32] = Parts::from(layout.split(&flat)).qkv_w;
+        let kv = PackedWeight::new(&qkv_w[d * d..], 2 * d);
         Ok(Self {
             flat,
             packed,
+            kv,
             layout,
             heads,
             eps,
@@ -755,8 +766,9 @@ impl FlatBlock {
         let mut h1 = scratch::take(rows * d);
         let mut kv = scratch::take(rows * 2 * d);
         layer_norm::forward_into(x, w.ln1_w, w.ln1_b, self.eps, &mut h1);
-        // The key and value rows of the packed `[q | k | v]` projection.
-        linear::forward_into(&h1, &w.qkv_w[d * d..], &w.qkv_b[d..], &mut kv);
+        // The key and value rows of the packed `[q | k | v]` projection, rounded as the full
+        // product rounds them.
+        self.kv.forward_into(&h1, &w.qkv_b[d..], &mut kv);
         for (window, c) in kv.chunks_exact(t * 2 * d).zip(caches) {
             c.k.clear();
             c.v.clear();

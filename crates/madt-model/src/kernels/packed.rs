@@ -22,7 +22,7 @@ const TILE_ROWS: usize = 6;
 /// The right operand `B [k, n]` of products `x B` in panels of [`PANEL`] columns,
 /// `[ceil(n / 16), k, 16]` (the last panel zero-padded), beside `B` itself (row-major) for
 /// the baseline tier.
-#[derive(Debug, Clone, Default)]
+#[derive(Debug, Clone)]
 pub(crate) struct PackedWeight {
     n: usize,
     k: usize,
@@ -221,12 +221,18 @@ pub(super) fn product_rows(
     if rows == 0 || cols == 0 {
         return;
     }
+    // Checked arithmetic: a wrapped length would let the tiles read outside.
+    let need = |ld: usize, width: usize| (rows - 1).checked_mul(ld)?.checked_add(width);
+    let panel_floats = cols
+        .div_ceil(PANEL)
+        .checked_mul(k)
+        .and_then(|v| v.checked_mul(PANEL));
     assert!(
         k <= ldx
             && cols <= ldy
-            && x.len() >= (rows - 1) * ldx + k
-            && y.len() >= (rows - 1) * ldy + cols
-            && panels.len() >= cols.div_ceil(PANEL) * k * PANEL,
+            && need(ldx, k).is_some_and(|n| x.len() >= n)
+            && need(ldy, cols).is_some_and(|n| y.len() >= n)
+            && panel_floats.is_some_and(|n| panels.len() >= n),
         "product_rows: operands too short for {rows} x {k} x {cols}"
     );
     match simd_tier() {
@@ -254,7 +260,8 @@ pub(super) fn product_rows(
 /// rows.
 ///
 /// # Safety
-/// AVX2 and FMA; `x`, `y`, the panels (and a bias) long enough for these sizes.
+/// AVX2 and FMA; `x` readable for `(rows - 1) ldx + k` floats, `y` (and a bias) writable for
+/// `(rows - 1) ldy + cols`, the panels for `ceil(cols / 16) k 16`.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 #[allow(clippy::too_many_arguments)]
@@ -303,7 +310,8 @@ unsafe fn tiles(
 /// `R` rows of `x` (`ldx` apart, `k` values each) and the panel `[k, 16]`.
 ///
 /// # Safety
-/// AVX2 and FMA; `x` readable for `R` rows of `k`, `y` (and a bias) for `R` rows of `cols`.
+/// AVX2 and FMA; `x` readable for `R` rows of `k`, `y` (and a bias) for `R` rows of `cols`,
+/// the panel for all `k x 16` floats (a partial panel is zero-padded, and read whole).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2,fma")]
 #[allow(clippy::too_many_arguments)]
