@@ -845,3 +845,27 @@ impl FlatBlock {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use candle_core::{DType, Device, Tensor};
+
+    /// The decoder's copy of a block refuses what the op refuses: an MLP of width 0.
+    #[test]
+    fn a_flat_block_without_an_mlp_is_an_error() {
+        let dev = Device::Cpu;
+        let t = |dims: &[usize]| Tensor::zeros(dims, DType::F32, &dev).unwrap();
+        let (d, vec_d, qkv, qkv_b, proj) = (4, t(&[4]), t(&[12, 4]), t(&[12]), t(&[4, 4]));
+        let (fc1, fc1_b, fc2) = (t(&[0, d]), t(&[0]), t(&[d, 0]));
+        let w = super::BlockWeights {
+            ln1: (&vec_d, &vec_d),
+            qkv: (&qkv, &qkv_b),
+            proj: (&proj, &vec_d),
+            ln2: (&vec_d, &vec_d),
+            fc1: (&fc1, &fc1_b),
+            fc2: (&fc2, &vec_d),
+        };
+        let err = super::FlatBlock::of(&w, 2, 1e-5).expect_err("an MLP of width 0");
+        assert!(err.to_string().contains("MLP of width 0"), "{err}");
+    }
+}
