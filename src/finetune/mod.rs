@@ -902,7 +902,7 @@ pub(crate) fn finetune_until(
         let mut kl_sum = (0.0, 0usize);
         let mut first_ratio_error = None;
         // The loss reads each window's last step only: the model computes that step's
-        // predictions alone (`forward_last_step`), `[B, 1, ...]`.
+        // policy alone (`forward_last_policy`), `[B, 1, ...]`.
         let step = |t: &Tensor| t.squeeze(1)?.contiguous();
         // A policy's log-probabilities of every action at the last step of the windows that
         // end at `chunk`'s samples, `[B, N, A]`, with the windows' actions there `[B, N]`, the
@@ -910,7 +910,7 @@ pub(crate) fn finetune_until(
         let last_step_log_probs = |policy: &DecisionTransformer, chunk: &[usize], attention| {
             let (batch, orders, old_lp) = windows(&played, &samples, chunk, k, &dims);
             let x = BatchTensors::new(&batch, &dims, budget.limits(), &orders, &device)?;
-            let out = policy.forward_last_step(&x.input(), Kernels::Fused, attention)?;
+            let out = policy.forward_last_policy(&x.input(), Kernels::Fused, attention)?;
             let last = |t: &Tensor| t.narrow(1, k - 1, 1)?.squeeze(1)?.contiguous();
             let avail = last(x.avail.as_ref().expect("discrete"))?;
             let lp_all = candle_nn::ops::log_softmax(

@@ -67,6 +67,20 @@ pub struct DtOutput {
     pub attention: Option<Tensor>,
 }
 
+/// What the policy predicts at the window's last step: the part of [`DtOutput`] that online
+/// fine-tuning's actor loss reads.
+#[derive(Debug, Clone)]
+pub struct DtPolicyOutput {
+    /// `[B, 1, N, n]` action logits (discrete) or `[B, 1, N, dim]` Gaussian means.
+    pub action: Tensor,
+    /// `[B, 1, N, dim]` Gaussian log standard deviations, bounded (continuous only).
+    pub log_std: Option<Tensor>,
+    /// Last layer's attention probabilities `[B', heads, N' + 1, tokens]`, when asked: the
+    /// queries of the last step's observation tokens (`N' = N` joint, `B' = B`; `N' = 1`
+    /// independent, `B' = B * N`), then the value query after the window.
+    pub attention: Option<Tensor>,
+}
+
 /// The model. Tensors under `vb`: `embed.{rtg,stg,obs,action,time,agent}`, `embed_ln`,
 /// `transformer`, `head.{action,log_std,q,value,cost,action_cost}`.
 #[derive(Debug, Clone)]
@@ -225,6 +239,49 @@ impl DecisionTransformer {
         self.forward_steps(x, kernels, want_attention, true)
     }
 
+    /// [`forward_last_step`](Self::forward_last_step)'s policy alone: the action head at the
+    /// window's last step and, with `want_attention`, the attention the APM's credit of that
+    /// step reads (the value query after the window, as `madt_credit::alpha_last_step`
+    /// takes it). The last block computes the last step's observation tokens and that value
+    /// query alone, every token of the window still attended to: the same values as
+    /// `forward_last_step`'s, with 6 of its 14 queries on the `pretrain-2s3z` shapes.
+    ///
+    /// # Shapes
+    /// [`DtPolicyOutput`].
+    pub fn forward_last_policy(
+        &self,
+        x: &DtInput<'_>,
+        kernels: Kernels,
+        want_attention: bool,
+    ) -> Result<DtPolicyOutput> {
+        let (seqs, per_step, c) = self.embedded_tokens(x, kernels)?;
+        let (b, k, n, _) = x.obs.dims4()?;
+        let tokens = seqs.dim(1)?;
+        // Observation tokens of the last step: one per agent in the joint sequence, the
+        // agent's own in each of the independent ones.
+        let agents = match self.config.agent_mode {
+            AgentMode::Joint => n,
+            AgentMode::Independent => 1,
+        };
+        let first_obs = (k - 1) * per_step + c;
+        let queries: Vec<usize> = (0..agents)
+            .map(|a| first_obs + 2 * a)
+            .chain([tokens - 1])
+            .collect();
+        let (h, attention) =
+            self.transformer
+                .forward_at(&seqs, kernels, want_attention, &queries)?;
+        let obs_tokens = h
+            .narrow(1, 0, agents)?
+            .reshape((b, 1, n, self.config.d_model))?;
+        let (action, log_std) = self.policy_heads(&obs_tokens, kernels)?;
+        Ok(DtPolicyOutput {
+            action,
+            log_std,
+            attention,
+        })
+    }
+
     /// The token sequences (before the embedding layer norm), their tokens per step and
     /// conditioning tokens per step, as one fused op ([`kernels::joint_tokens`]).
     fn joint_tokens(&self, x: &DtInput<'_>) -> Result<(Tensor, usize, usize)> {
@@ -321,13 +378,9 @@ impl DecisionTransformer {
         Ok((seqs, per_step, c))
     }
 
-    fn forward_steps(
-        &self,
-        x: &DtInput<'_>,
-        kernels: Kernels,
-        want_attention: bool,
-        last_only: bool,
-    ) -> Result<DtOutput> {
+    /// The checked input's token sequences after the embedding layer norm, their tokens per
+    /// step and conditioning tokens per step.
+    fn embedded_tokens(&self, x: &DtInput<'_>, kernels: Kernels) -> Result<(Tensor, usize, usize)> {
         let (b, k, n, o) = x.obs.dims4()?;
         let t = &self.task;
         let s = t.n_safety;
@@ -349,18 +402,57 @@ impl DecisionTransformer {
         check("next_rtg", x.next_rtg, &[b])?;
         check("next_stg", x.next_stg, &[b, s])?;
         check("agent_ids", x.agent_ids, &[b, n])?;
-        let d = self.config.d_model;
         let (seqs, per_step, c) = match (kernels, self.config.agent_mode) {
             (Kernels::Fused, AgentMode::Joint) => self.joint_tokens(x)?,
             _ => self.composed_tokens(x, kernels)?,
         };
         let seqs = self.embed_ln.forward(&seqs.contiguous()?, kernels)?;
+        Ok((seqs, per_step, c))
+    }
+
+    /// The action head's outputs (and the bounded log-std's) on observation tokens
+    /// `[B, K, N, d]`.
+    fn policy_heads(
+        &self,
+        obs_tokens: &Tensor,
+        kernels: Kernels,
+    ) -> Result<(Tensor, Option<Tensor>)> {
+        let obs_tokens = obs_tokens.contiguous()?;
+        let action = forward_linear(&self.action_head, &obs_tokens, kernels)?;
+        let log_std = match &self.log_std_head {
+            Some(head) => {
+                // tanh into [log_std_min, log_std_max] (ODT's bounded log-std).
+                let (lo, hi) = (
+                    f64::from(self.config.log_std_min),
+                    f64::from(self.config.log_std_max),
+                );
+                let raw = forward_linear(head, &obs_tokens, kernels)?.tanh()?;
+                Some(((raw + 1.0)? * (0.5 * (hi - lo)))?.affine(1.0, lo)?)
+            }
+            None => None,
+        };
+        Ok((action, log_std))
+    }
+
+    fn forward_steps(
+        &self,
+        x: &DtInput<'_>,
+        kernels: Kernels,
+        want_attention: bool,
+        last_only: bool,
+    ) -> Result<DtOutput> {
+        let (seqs, per_step, c) = self.embedded_tokens(x, kernels)?;
+        let (b, k, n, _) = x.obs.dims4()?;
+        let t = &self.task;
+        let s = t.n_safety;
+        let d = self.config.d_model;
         // The steps whose predictions come out.
         let (k, h, attention) = if last_only {
-            let queries = per_step + c;
+            let tokens = seqs.dim(1)?;
+            let queries: Vec<usize> = (tokens - (per_step + c)..tokens).collect();
             let (h, attention) =
                 self.transformer
-                    .forward_last(&seqs, kernels, want_attention, queries)?;
+                    .forward_at(&seqs, kernels, want_attention, &queries)?;
             (1, h, attention)
         } else {
             let (h, attention) = self.transformer.forward(&seqs, kernels, want_attention)?;
@@ -392,19 +484,7 @@ impl DecisionTransformer {
         };
         let obs_tokens = agents_out.narrow(3, 0, 1)?.squeeze(3)?.contiguous()?;
         let act_tokens = agents_out.narrow(3, 1, 1)?.squeeze(3)?.contiguous()?;
-        let action = forward_linear(&self.action_head, &obs_tokens, kernels)?;
-        let log_std = match &self.log_std_head {
-            Some(head) => {
-                // tanh into [log_std_min, log_std_max] (ODT's bounded log-std).
-                let (lo, hi) = (
-                    f64::from(self.config.log_std_min),
-                    f64::from(self.config.log_std_max),
-                );
-                let raw = forward_linear(head, &obs_tokens, kernels)?.tanh()?;
-                Some(((raw + 1.0)? * (0.5 * (hi - lo)))?.affine(1.0, lo)?)
-            }
-            None => None,
-        };
+        let (action, log_std) = self.policy_heads(&obs_tokens, kernels)?;
         Ok(DtOutput {
             action,
             log_std,

@@ -15,8 +15,8 @@ pub use checkpoint::{load_checkpoint, save_checkpoint};
 pub use config::{ActionKind, AgentMode, DtConfig, DtTask};
 pub use decode::{ActionHeads, ActionInput, ActionValues, DtDecoder};
 pub use dt::{
-    DecisionTransformer, DtInput, DtOutput, decision_transformer, masked_logits, reinitialise,
-    reinitialise_with,
+    DecisionTransformer, DtInput, DtOutput, DtPolicyOutput, decision_transformer, masked_logits,
+    reinitialise, reinitialise_with,
 };
 pub use error::{ModelError, Result};
 pub use layers::{Kernels, LayerNorm, forward_linear, layer_norm, linear};

@@ -57,49 +57,60 @@ impl Block {
         k: Kernels,
         want_probs: bool,
     ) -> Result<(Tensor, Option<Tensor>)> {
-        self.forward_last(x, k, want_probs, x.dim(1)?)
+        self.forward_queries(x, k, want_probs, None)
     }
 
-    /// [`forward`](Self::forward)'s outputs for the last `queries` tokens only: with the
-    /// fused kernels the attention's queries, the projection and the MLP run on those rows
-    /// alone (every token still gives its key and value).
+    /// [`forward`](Self::forward)'s outputs for the tokens at `queries` only (increasing
+    /// positions): with the fused kernels the attention's queries, the projection and the
+    /// MLP run on those rows alone (every token still gives its key and value).
     ///
     /// # Shapes
     /// - `x`: `[batch, tokens, d]`
-    /// - output: `[batch, queries, d]`, and with `want_probs` the attention probabilities of
-    ///   those queries `[batch, heads, queries, tokens]` (no gradient)
-    pub fn forward_last(
+    /// - output: `[batch, queries.len(), d]`, and with `want_probs` the attention
+    ///   probabilities of those queries `[batch, heads, queries.len(), tokens]` (no gradient)
+    pub fn forward_at(
         &self,
         x: &Tensor,
         k: Kernels,
         want_probs: bool,
-        queries: usize,
+        queries: &[usize],
     ) -> Result<(Tensor, Option<Tensor>)> {
-        let t = x.dim(1)?;
+        self.forward_queries(x, k, want_probs, Some(queries))
+    }
+
+    /// The outputs at `queries`, or at every token with `None`.
+    fn forward_queries(
+        &self,
+        x: &Tensor,
+        k: Kernels,
+        want_probs: bool,
+        queries: Option<&[usize]>,
+    ) -> Result<(Tensor, Option<Tensor>)> {
         // The APM reads the attention probabilities (no gradient): the fused op gives the
         // ones its forward computed, the plain composition recomputes them.
         let (y, probs) = match k {
             Kernels::Fused => {
                 let (w, eps) = self.weights()?;
                 if want_probs {
-                    let (y, p) = kernels::transformer_block_last_with_probs(
-                        x,
-                        &w,
-                        self.n_heads,
-                        eps,
-                        queries,
-                    )?;
+                    let (y, p) =
+                        kernels::transformer_block_with_probs(x, &w, self.n_heads, eps, queries)?;
                     (y, Some(p))
                 } else {
-                    let y = kernels::transformer_block_last(x, &w, self.n_heads, eps, queries)?;
+                    let y = match queries {
+                        Some(at) => kernels::transformer_block_at(x, &w, self.n_heads, eps, at)?,
+                        None => kernels::transformer_block(x, &w, self.n_heads, eps)?,
+                    };
                     (y, None)
                 }
             }
-            // The reference: the whole block, then its last rows.
+            // The reference: the whole block, then the query rows.
             Kernels::Plain => {
                 let probs = if want_probs {
                     let qkv = forward_linear(&self.qkv, &self.ln1.forward(&x.detach(), k)?, k)?;
-                    Some(kernels::attention_probs_last(&qkv, self.n_heads, queries)?)
+                    Some(match queries {
+                        Some(at) => kernels::attention_probs_at(&qkv, self.n_heads, at)?,
+                        None => kernels::attention_probs(&qkv, self.n_heads)?,
+                    })
                 } else {
                     None
                 };
@@ -109,11 +120,26 @@ impl Block {
                 let hidden = forward_linear(&self.fc1, &self.ln2.forward(&x, k)?, k)?;
                 let hidden = reference::gelu(&hidden)?;
                 let y = (&x + forward_linear(&self.fc2, &hidden, k)?)?;
-                (y.narrow(1, t - queries, queries)?, probs)
+                (rows_at(&y, queries)?, probs)
             }
         };
         Ok((y, probs))
     }
+}
+
+/// The rows of `x [batch, tokens, d]` at `queries` (all of them with `None`).
+fn rows_at(x: &Tensor, queries: Option<&[usize]>) -> Result<Tensor> {
+    let Some(at) = queries else {
+        return Ok(x.clone());
+    };
+    let t = x.dim(1)?;
+    if at.is_empty() || at.windows(2).any(|w| w[0] >= w[1]) || at.iter().any(|&i| i >= t) {
+        candle_core::bail!(
+            "transformer: the queries {at:?} are not increasing positions among {t} tokens"
+        );
+    }
+    let index: Vec<u32> = at.iter().map(|&i| i as u32).collect();
+    x.index_select(&Tensor::new(index, x.device())?, 1)
 }
 
 impl Block {
@@ -178,39 +204,45 @@ impl Transformer {
         k: Kernels,
         want_probs: bool,
     ) -> Result<(Tensor, Option<Tensor>)> {
-        self.forward_last(x, k, want_probs, x.dim(1)?)
+        self.forward_queries(x, k, want_probs, None)
     }
 
-    /// [`forward`](Self::forward)'s outputs for the last `queries` tokens only: the last
-    /// block computes just those rows (see [`Block::forward_last`]), the others every token,
-    /// whose keys and values the last one reads.
+    /// [`forward`](Self::forward)'s outputs for the tokens at `queries` only (increasing
+    /// positions): the last block computes just those rows (see [`Block::forward_at`]), the
+    /// others every token, whose keys and values the last one reads.
     ///
     /// # Shapes
     /// - `x`: `[batch, tokens, d]` token embeddings
-    /// - output: `[batch, queries, d]`, and with `want_probs` the last layer's attention
-    ///   probabilities of those queries `[batch, heads, queries, tokens]`
-    pub fn forward_last(
+    /// - output: `[batch, queries.len(), d]`, and with `want_probs` the last layer's
+    ///   attention probabilities of those queries `[batch, heads, queries.len(), tokens]`
+    pub fn forward_at(
         &self,
         x: &Tensor,
         k: Kernels,
         want_probs: bool,
-        queries: usize,
+        queries: &[usize],
     ) -> Result<(Tensor, Option<Tensor>)> {
-        let t = x.dim(1)?;
-        if queries == 0 || queries > t {
-            candle_core::bail!("transformer: {queries} queries among {t} tokens");
-        }
+        self.forward_queries(x, k, want_probs, Some(queries))
+    }
+
+    fn forward_queries(
+        &self,
+        x: &Tensor,
+        k: Kernels,
+        want_probs: bool,
+        queries: Option<&[usize]>,
+    ) -> Result<(Tensor, Option<Tensor>)> {
         let mut h = x.clone();
         let mut probs = None;
         let last = self.blocks.len().saturating_sub(1);
         for (i, b) in self.blocks.iter().enumerate() {
-            let q = if i == last { queries } else { t };
-            let (next, p) = b.forward_last(&h, k, want_probs && i == last, q)?;
+            let at = if i == last { queries } else { None };
+            let (next, p) = b.forward_queries(&h, k, want_probs && i == last, at)?;
             h = next;
             probs = p.or(probs);
         }
         if self.blocks.is_empty() {
-            h = h.narrow(1, t - queries, queries)?;
+            h = rows_at(&h, queries)?;
         }
         Ok((self.ln_f.forward(&h, k)?, probs))
     }

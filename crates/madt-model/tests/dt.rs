@@ -459,3 +459,77 @@ fn the_last_step_forward_is_the_last_step_of_the_forward() {
         }
     }
 }
+
+#[test]
+fn the_last_policy_forward_is_the_policy_of_the_forward_at_the_last_step() {
+    let cases = [
+        (AgentMode::Joint, true, ActionKind::Discrete { n: A }),
+        (AgentMode::Joint, false, ActionKind::Discrete { n: A }),
+        (AgentMode::Independent, true, ActionKind::Discrete { n: A }),
+        (AgentMode::Joint, true, ActionKind::Continuous { dim: 2 }),
+    ];
+    for kernels in [Kernels::Fused, Kernels::Plain] {
+        for (mode, stg, action) in cases {
+            let what = format!("{kernels:?} {mode:?} stg {stg} {action:?}");
+            let continuous = matches!(action, ActionKind::Continuous { .. });
+            let (model, varmap) = build(&config(mode, stg), &task(action));
+            let x = Inputs::new(continuous);
+            let full = model.forward(&x.view(), kernels, true).unwrap();
+            let policy = model.forward_last_policy(&x.view(), kernels, true).unwrap();
+            let step = |t: &Tensor| t.narrow(1, K - 1, 1).unwrap();
+            assert_eq!(policy.action.dims(), step(&full.action).dims(), "{what}");
+            let gap = relative_gap(&policy.action, &step(&full.action));
+            assert!(gap < 1e-5, "{what}: action differs by {gap}");
+            match (&full.log_std, &policy.log_std) {
+                (Some(f), Some(p)) => assert!(relative_gap(p, &step(f)) < 1e-5, "{what}"),
+                (None, None) => {}
+                _ => panic!("{what}: a log-std in one forward only"),
+            }
+            // The attention rows of the last step's observation tokens and of the value
+            // query after the window, in that order.
+            let (fa, pa) = (full.attention.unwrap(), policy.attention.unwrap());
+            let tokens = fa.dim(2).unwrap();
+            let c = 1 + usize::from(stg);
+            let (per_step, agents) = match mode {
+                AgentMode::Joint => (c + 2 * N, N),
+                AgentMode::Independent => (c + 2, 1),
+            };
+            let first_obs = (K - 1) * per_step + c;
+            let rows: Vec<u32> = (0..agents)
+                .map(|a| (first_obs + 2 * a) as u32)
+                .chain([tokens as u32 - 1])
+                .collect();
+            let rows = Tensor::new(rows, &Device::Cpu).unwrap();
+            let expected = fa.index_select(&rows, 2).unwrap();
+            assert_eq!(pa.dims(), expected.dims(), "{what}: attention");
+            assert!(relative_gap(&pa, &expected) < 1e-5, "{what}: attention");
+            // And the same gradients for a loss on the last step's actions.
+            let r = Tensor::randn(0f32, 1.0, policy.action.shape(), &Device::Cpu).unwrap();
+            // The log-std's head too, where there is one.
+            let loss = |action: &Tensor, log_std: Option<Tensor>| {
+                let mut l = (action * &r).unwrap().sum_all().unwrap();
+                if let Some(log_std) = log_std {
+                    l = (l + log_std.sum_all().unwrap()).unwrap();
+                }
+                l.backward().unwrap()
+            };
+            let gf = loss(&step(&full.action), full.log_std.as_ref().map(step));
+            let gp = loss(&policy.action, policy.log_std.clone());
+            let data = varmap.data().lock().unwrap();
+            for (name, var) in data.iter() {
+                match (gf.get(var.as_tensor()), gp.get(var.as_tensor())) {
+                    (Some(f), Some(p)) => {
+                        let gap = relative_gap(p, f);
+                        assert!(gap < 1e-4, "{what}: `{name}`'s gradient differs by {gap}");
+                    }
+                    (None, None) => {}
+                    (f, p) => panic!(
+                        "{what}: `{name}` has a gradient in one forward only ({} / {})",
+                        f.is_some(),
+                        p.is_some()
+                    ),
+                }
+            }
+        }
+    }
+}

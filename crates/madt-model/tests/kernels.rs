@@ -447,40 +447,59 @@ fn fused_block(v: &[Tensor], heads: usize) -> Tensor {
     kernels::transformer_block(&v[0], &block_weights(v), heads, 1e-5).unwrap()
 }
 
-fn fused_block_last(v: &[Tensor], heads: usize, queries: usize) -> Tensor {
-    kernels::transformer_block_last(&v[0], &block_weights(v), heads, 1e-5, queries).unwrap()
+fn fused_block_at(v: &[Tensor], heads: usize, queries: &[usize]) -> Tensor {
+    kernels::transformer_block_at(&v[0], &block_weights(v), heads, 1e-5, queries).unwrap()
 }
 
-/// The block's last `q` of `b x t` tokens (`heads x dh` wide, MLP width `h`) against the
-/// whole composition's last rows.
-fn check_block_last(
+/// The block's tokens at `queries` of `b x t` (`heads x dh` wide, MLP width `h`) against the
+/// whole composition's rows there.
+fn check_block_at(
     b: usize,
     t: usize,
-    q: usize,
+    queries: &[usize],
     (heads, dh, h): (usize, usize, usize),
     seed: u64,
 ) -> Result<(), TestCaseError> {
     check_against_reference(
         &block_vars(b, t, heads * dh, h, seed),
-        &|v| fused_block_last(v, heads, q),
-        &|v| last_tokens(&reference_block(v, heads), q),
+        &|v| fused_block_at(v, heads, queries),
+        &|v| tokens_at(&reference_block(v, heads), queries),
         block_tolerance(b, t, heads, dh, h),
-        &|v, r| block_magnitudes(v, &padded_to(r, t), heads),
+        &|v, r| block_magnitudes(v, &spread_to(r, queries, t), heads),
     )
 }
 
-/// The last `queries` tokens of `[b, t, d]`.
-fn last_tokens(x: &Tensor, queries: usize) -> Tensor {
-    let t = x.dim(1).unwrap();
-    x.narrow(1, t - queries, queries).unwrap()
+/// The tokens at `queries` of `[b, t, d]`.
+fn tokens_at(x: &Tensor, queries: &[usize]) -> Tensor {
+    tokens_at_dim(x, 1, queries)
 }
 
-/// An upstream gradient of the last tokens `[b, q, d]` as one of every token `[b, t, d]`
-/// (zero before them): the whole op's backward in magnitudes then is the tail's.
-fn padded_to(r: &Tensor, t: usize) -> Tensor {
-    let (b, q, d) = r.dims3().unwrap();
-    let zeros = Tensor::zeros((b, t - q, d), r.dtype(), r.device()).unwrap();
-    Tensor::cat(&[&zeros, r], 1).unwrap()
+/// The rows at `queries` of `x` along `dim`.
+fn tokens_at_dim(x: &Tensor, dim: usize, queries: &[usize]) -> Tensor {
+    let index: Vec<u32> = queries.iter().map(|&i| i as u32).collect();
+    x.index_select(&Tensor::new(index, x.device()).unwrap(), dim)
+        .unwrap()
+}
+
+/// An upstream gradient of the tokens at `queries` `[b, q, d]` as one of every token
+/// `[b, t, d]` (zero elsewhere): the whole op's backward in magnitudes then is theirs.
+fn spread_to(r: &Tensor, queries: &[usize], t: usize) -> Tensor {
+    let (b, _, d) = r.dims3().unwrap();
+    let zero = Tensor::zeros((b, 1, d), r.dtype(), r.device()).unwrap();
+    let rows: Vec<Tensor> = (0..t)
+        .map(|i| match queries.iter().position(|&p| p == i) {
+            Some(r_at) => r.narrow(1, r_at, 1).unwrap(),
+            None => zero.clone(),
+        })
+        .collect();
+    Tensor::cat(&rows, 1).unwrap()
+}
+
+/// The query positions among `t` tokens that `mask`'s bits pick (bit `i % 64` for token
+/// `i`), the last token when it picks none: any set a caller may pass, adjacent or not.
+fn queries_of(mask: u64, t: usize) -> Vec<usize> {
+    let at: Vec<usize> = (0..t).filter(|i| mask >> (i % 64) & 1 == 1).collect();
+    if at.is_empty() { vec![t - 1] } else { at }
 }
 
 /// The tolerance of a block of width `d = heads dh` and MLP width `h` over `b x t` tokens.
@@ -756,30 +775,31 @@ proptest! {
         )?;
     }
 
-    // The last `q` tokens only: the same values and gradients as the whole block's last rows.
+    // Some tokens only: the same values and gradients as the whole block's rows there.
     #[test]
-    fn block_last_matches_the_composition(b in 1usize..3, t in 1usize..20, tail in 0usize..20, heads in 1usize..3, dh in 1usize..9, h in 1usize..40, seed in any::<u64>()) {
+    fn block_at_matches_the_composition(b in 1usize..3, t in 1usize..20, mask in any::<u64>(), heads in 1usize..3, dh in 1usize..9, h in 1usize..40, seed in any::<u64>()) {
         prop_assume!(heads * dh >= 3);
-        check_block_last(b, t, 1 + tail % t, (heads, dh, h), seed)?;
+        check_block_at(b, t, &queries_of(mask, t), (heads, dh, h), seed)?;
     }
 
     // Enough sequences that the block runs them in groups (at most 256 tokens each), whole
-    // and for the last tokens.
+    // and for some of the tokens.
     #[test]
-    fn block_in_groups_matches_the_composition(b in 14usize..30, t in 20usize..40, tail in 0usize..40, seed in any::<u64>()) {
-        check_block_last(b, t, 1 + tail % t, (2, 4, 12), seed)?;
+    fn block_in_groups_matches_the_composition(b in 14usize..30, t in 20usize..40, mask in any::<u64>(), seed in any::<u64>()) {
+        check_block_at(b, t, &queries_of(mask, t), (2, 4, 12), seed)?;
+        check_block_at(b, t, &(0..t).collect::<Vec<_>>(), (2, 4, 12), seed)?;
     }
 
     #[test]
-    fn attention_last_matches_the_composition(b in 1usize..4, t in 1usize..70, tail in 0usize..70, heads in 1usize..4, dh in 1usize..17, seed in any::<u64>()) {
-        let q = 1 + tail % t;
+    fn attention_at_matches_the_composition(b in 1usize..4, t in 1usize..70, mask in any::<u64>(), heads in 1usize..4, dh in 1usize..17, seed in any::<u64>()) {
+        let at = queries_of(mask, t);
         let qkv = var_seeded(&[b, t, 3 * heads * dh], 1.0, seed);
         check_against_reference(
             &[qkv],
-            &|x| kernels::causal_attention_last(&x[0], heads, q).unwrap(),
-            &|x| last_tokens(&reference::causal_attention(&x[0], heads).unwrap(), q),
+            &|x| kernels::causal_attention_at(&x[0], heads, &at).unwrap(),
+            &|x| tokens_at(&reference::causal_attention(&x[0], heads).unwrap(), &at),
             Tolerance { n: 2 * dh + 5 * t + 4 },
-            &|v, r| vec![attention_magnitude(v[0].as_tensor(), &abs(v[0].as_tensor()), heads, &padded_to(&abs(r), t))],
+            &|v, r| vec![attention_magnitude(v[0].as_tensor(), &abs(v[0].as_tensor()), heads, &spread_to(&abs(r), &at, t))],
         )?;
     }
 
@@ -884,9 +904,11 @@ fn kernels_match_finite_differences() {
         &|v| kernels::linear(&v[0], &v[1], &v[2]).unwrap(),
     );
     check_finite_differences(&block_vars(2, 7, 8, 12, 3), &|v| fused_block(v, 2));
-    check_finite_differences(&block_vars(2, 7, 8, 12, 4), &|v| fused_block_last(v, 2, 3));
+    check_finite_differences(&block_vars(2, 7, 8, 12, 4), &|v| {
+        fused_block_at(v, 2, &[1, 4, 6])
+    });
     check_finite_differences(&[var(&[2, 9, 3 * 2 * 4], 1.0)], &|x| {
-        kernels::causal_attention_last(&x[0], 2, 4).unwrap()
+        kernels::causal_attention_at(&x[0], 2, &[0, 3, 5, 8]).unwrap()
     });
     check_mlp_finite_differences(600, &[7, 16, 9, 3]);
 }
@@ -895,20 +917,22 @@ fn kernels_match_finite_differences() {
 fn the_block_gives_the_same_bits_on_one_thread_and_two() {
     // 40 sequences of 30 tokens: five groups of 8.
     let vars = block_vars(40, 30, 8, 12, 5);
-    for queries in [30, 7] {
+    for queries in [(0..30).collect(), vec![3, 11, 12, 29]] {
         let run = |threads: usize| {
             let pool = rayon::ThreadPoolBuilder::new()
                 .num_threads(threads)
                 .build()
                 .unwrap();
             pool.install(|| {
-                let r = var_seeded(&[40, queries, 8], 1.0, 6).as_tensor().clone();
-                let (y, grads) = forward_backward(&vars, &r, &|v| fused_block_last(v, 2, queries));
+                let r = var_seeded(&[40, queries.len(), 8], 1.0, 6)
+                    .as_tensor()
+                    .clone();
+                let (y, grads) = forward_backward(&vars, &r, &|v| fused_block_at(v, 2, &queries));
                 let bits = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
                 (bits(&y), grads.iter().map(bits).collect::<Vec<_>>())
             })
         };
-        assert_eq!(run(1), run(2), "{queries} queries");
+        assert_eq!(run(1), run(2), "queries {queries:?}");
     }
 }
 
@@ -926,11 +950,11 @@ fn attention_probs_are_causal_distributions() {
         assert!((r.iter().sum::<f32>() - 1.0).abs() < 1e-5);
         assert!(r[i + 1..].iter().all(|&x| x == 0.0));
     }
-    // The last queries' rows are the same numbers (the same arithmetic per row).
+    // Some queries' rows are the same numbers (the same arithmetic per row).
     let all = kernels::attention_probs(&qkv, 2).unwrap();
-    let last = kernels::attention_probs_last(&qkv, 2, 4).unwrap();
-    assert_eq!(last.dims(), &[2, 2, 4, 6]);
-    let diff = (all.narrow(2, 2, 4).unwrap() - last)
+    let some = kernels::attention_probs_at(&qkv, 2, &[0, 2, 5]).unwrap();
+    assert_eq!(some.dims(), &[2, 2, 3, 6]);
+    let diff = (tokens_at_dim(&all, 2, &[0, 2, 5]) - some)
         .unwrap()
         .abs()
         .unwrap()
@@ -958,14 +982,16 @@ fn bad_inputs_are_errors() {
     assert!(kernels::layer_norm(&x, &w, &w, 1e-5).is_err());
     let empty = Tensor::zeros((2, 0, 12), DType::F32, &dev).unwrap();
     assert!(kernels::causal_attention(&empty, 2).is_err());
-    for queries in [0, 6] {
+    // No query, a position past the 5 tokens, one twice, out of order.
+    let bad: [&[usize]; 4] = [&[], &[1, 5], &[2, 2], &[3, 1]];
+    for queries in bad {
         assert!(
-            kernels::causal_attention_last(&x, 2, queries).is_err(),
-            "{queries} of 5"
+            kernels::causal_attention_at(&x, 2, queries).is_err(),
+            "{queries:?} of 5"
         );
         assert!(
-            kernels::attention_probs_last(&x, 2, queries).is_err(),
-            "{queries} of 5"
+            kernels::attention_probs_at(&x, 2, queries).is_err(),
+            "{queries:?} of 5"
         );
     }
     let none = Tensor::zeros((3, 0), DType::F32, &dev).unwrap();
@@ -990,10 +1016,11 @@ fn bad_inputs_are_errors() {
         "fc2's bias of the weight's shape"
     );
     let fine = block_weights(&v);
-    for queries in [0, 4] {
+    let bad: [&[usize]; 3] = [&[], &[0, 3], &[1, 0]];
+    for queries in bad {
         assert!(
-            kernels::transformer_block_last(&v[0], &fine, 2, 1e-5, queries).is_err(),
-            "{queries} queries of 3 tokens"
+            kernels::transformer_block_at(&v[0], &fine, 2, 1e-5, queries).is_err(),
+            "queries {queries:?} of 3 tokens"
         );
     }
     // An MLP of width 0: fc1 [0, 4], its bias [0], fc2 [4, 0].

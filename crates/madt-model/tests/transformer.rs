@@ -72,13 +72,19 @@ fn the_fused_attention_probabilities_are_the_plain_ones() {
     // recomputed.
     for tokens in [7, 130] {
         let x = Tensor::randn(0f32, 1.0, (3, tokens, 16), &Device::Cpu).unwrap();
-        for queries in [tokens, 3] {
-            let (_, fused) = t.forward_last(&x, Kernels::Fused, true, queries).unwrap();
-            let (_, plain) = t.forward_last(&x, Kernels::Plain, true, queries).unwrap();
+        // Every token, the last three, and three apart from one another.
+        let sets = [
+            (0..tokens).collect(),
+            (tokens - 3..tokens).collect(),
+            vec![1, 4, tokens - 1],
+        ];
+        for at in sets {
+            let (_, fused) = t.forward_at(&x, Kernels::Fused, true, &at).unwrap();
+            let (_, plain) = t.forward_at(&x, Kernels::Plain, true, &at).unwrap();
             let (fused, plain) = (fused.unwrap(), plain.unwrap());
-            assert_eq!(fused.dims(), &[3, 2, queries, tokens]);
+            assert_eq!(fused.dims(), &[3, 2, at.len(), tokens]);
             let diff = max_difference(&fused, &plain);
-            assert!(diff < 1e-5, "{tokens} tokens, {queries} queries: {diff}");
+            assert!(diff < 1e-5, "{tokens} tokens, queries {at:?}: {diff}");
         }
     }
 }

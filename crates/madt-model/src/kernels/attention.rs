@@ -1,9 +1,11 @@
 //! Causal multi-head self-attention on a packed `[q | k | v]` projection, forward and
 //! backward, with no transposes or copies outside the kernel.
 //!
-//! The queries may be the last `q` tokens of each sequence only (every token still serves as
-//! a key and a value): the last block of a model whose loss reads only its last tokens
+//! The queries may be some of the tokens of each sequence only (every token still serves as
+//! a key and a value): the last block of a model whose loss reads a few of its tokens
 //! computes just those rows.
+
+use std::sync::Arc;
 
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor, bail};
 use rayon::prelude::*;
@@ -14,26 +16,43 @@ use super::simd::{exp, multiversion};
 use super::{dot, f32_slice, max, sum};
 
 #[derive(Clone, Copy)]
-pub(crate) struct Dims {
+pub(crate) struct Dims<'q> {
     pub(super) b: usize,
     pub(super) t: usize,
     pub(super) d: usize,
     pub(super) h: usize,
     dh: usize,
-    /// Query rows: the last `q` of the `t` tokens (`q = t`: every token).
+    /// Query rows: `queries.len()`, or `t` when every token is a query.
     pub(super) q: usize,
     /// `t` rounded up to whole vectors: the row length of the per-head scratch, so that every
     /// loop over key positions runs in whole vectors (a scalar tail per query row would cost
     /// as much as the vector body for short rows).
     pub(super) tp: usize,
+    /// The query tokens' positions, increasing (`None`: every token).
+    queries: Option<&'q [usize]>,
 }
 
 /// Floats per vector register the padding rounds to (AVX2).
 const PAD: usize = 8;
 
-/// The sizes of `qkv` with `l`'s layout, the last `queries` tokens as queries (all with
+/// Checks that `queries` are positions among `t` tokens as the ops take them: at least one,
+/// increasing, each below `t`.
+pub(super) fn check_queries(queries: &[usize], t: usize, op: &str) -> Result<()> {
+    let increasing = queries.windows(2).all(|w| w[0] < w[1]);
+    if queries.is_empty() || !increasing || queries.last().is_some_and(|&i| i >= t) {
+        bail!("{op}: the queries {queries:?} are not increasing positions among {t} tokens");
+    }
+    Ok(())
+}
+
+/// The sizes of `qkv` with `l`'s layout, the tokens at `queries` as queries (all with
 /// `None`).
-fn dims(l: &Layout, n_heads: usize, queries: Option<usize>, op: &str) -> Result<Dims> {
+fn dims<'q>(
+    l: &Layout,
+    n_heads: usize,
+    queries: Option<&'q [usize]>,
+    op: &str,
+) -> Result<Dims<'q>> {
     let &[b, t, d3] = l.dims() else {
         bail!(
             "{op}: qkv must be [batch, tokens, 3 * d_model], got {:?}",
@@ -47,15 +66,19 @@ fn dims(l: &Layout, n_heads: usize, queries: Option<usize>, op: &str) -> Result<
     if t == 0 || d == 0 {
         bail!("{op}: qkv {:?} has no tokens or no features", l.dims());
     }
-    let q = queries.unwrap_or(t);
-    if q == 0 || q > t {
-        bail!("{op}: {q} queries among {t} tokens");
+    let dm = Dims::new(b, t, d, n_heads);
+    match queries {
+        Some(at) => {
+            check_queries(at, t, op)?;
+            Ok(dm.with_queries(at))
+        }
+        None => Ok(dm),
     }
-    Ok(Dims::new(b, t, d, n_heads).with_queries(q))
 }
 
-impl Dims {
-    /// `b` rows of `t` tokens of width `d` in `h` heads (`h` divides `d`, checked by callers).
+impl Dims<'static> {
+    /// `b` rows of `t` tokens of width `d` in `h` heads (`h` divides `d`, checked by callers),
+    /// every token a query.
     pub(crate) fn new(b: usize, t: usize, d: usize, h: usize) -> Self {
         Self {
             b,
@@ -65,13 +88,20 @@ impl Dims {
             dh: d / h,
             q: t,
             tp: t.next_multiple_of(PAD),
+            queries: None,
         }
     }
+}
 
-    /// The same sizes with only the last `q` tokens as queries (`1 <= q <= t`, checked by
-    /// callers).
-    pub(crate) fn with_queries(self, q: usize) -> Self {
-        Self { q, ..self }
+impl<'q> Dims<'q> {
+    /// The same sizes with the tokens at `queries` as the queries (checked by callers with
+    /// [`check_queries`]).
+    pub(crate) fn with_queries<'a>(self, queries: &'a [usize]) -> Dims<'a> {
+        Dims {
+            q: queries.len(),
+            queries: Some(queries),
+            ..self
+        }
     }
 
     /// The same sizes for `b` sequences.
@@ -79,20 +109,23 @@ impl Dims {
         Self { b, ..self }
     }
 
-    /// The first query's position.
-    fn first_query(self) -> usize {
-        self.t - self.q
+    /// The position of query row `r`.
+    #[inline(always)]
+    pub(super) fn position(self, r: usize) -> usize {
+        self.queries.map_or(r, |at| at[r])
     }
 }
 
 /// Per-(batch, head) scratch: the causal probabilities `P` and the backward's score
-/// gradients `dS`, `[Q, Tp]` each (`Q` query rows), and the head's keys packed as the scores'
-/// right operand (`[ceil(T / 16), dh, 16]` panels).
+/// gradients `dS`, `[Q, Tp]` each (`Q` query rows), the head's keys packed as the scores'
+/// right operand (`[ceil(T / 16), dh, 16]` panels), and per batch row the query tokens'
+/// queries and their gradients, `[Q, d]` each.
 ///
 /// The scores `S = Q K^T` are a loop over the causal keys of each query (see
 /// [`probabilities`]); the other products are GEMMs on strided views of `qkv`, `dy` and these
 /// buffers: `dP = dY V^T` over every key (a GEMM does the full square faster than a loop does
-/// the causal half), `P V`, `dS K`, `dS^T Q` and `P^T dY` over the first `T` columns. The
+/// the causal half), `P V`, `dS K`, `dS^T Q` and `P^T dY` over the first `T` columns, `Q` and
+/// `dQ` gathered into rows of their own (the query tokens need not be adjacent). The
 /// row-wise softmax and score gradients of the query at position `i` run over its first
 /// `round_up(i + 1, 8)` columns, in whole vectors; columns past `i` end up exactly 0, so the
 /// GEMMs that read them add nothing from above the diagonal.
@@ -101,6 +134,10 @@ struct Head {
     ds: Vec<f32>,
     /// The head's keys packed as the right operand of the scores' product.
     kt: Vec<f32>,
+    /// The query tokens' queries, every head's.
+    qs: Vec<f32>,
+    /// Their gradients.
+    dq: Vec<f32>,
 }
 
 impl Head {
@@ -109,6 +146,16 @@ impl Head {
             p: vec![0.0; dm.q * dm.tp],
             ds: vec![0.0; dm.q * dm.tp],
             kt: Vec::new(),
+            qs: vec![0.0; dm.q * dm.d],
+            dq: vec![0.0; dm.q * dm.d],
+        }
+    }
+
+    /// The query tokens' queries of one batch row of `qkv [T, 3d]` into `qs`.
+    fn gather_queries(&mut self, qkv: &[f32], dm: Dims) {
+        let d = dm.d;
+        for (r, row) in self.qs.chunks_exact_mut(d).enumerate() {
+            row.copy_from_slice(&qkv[dm.position(r) * 3 * d..][..d]);
         }
     }
 }
@@ -122,34 +169,32 @@ fn span(i: usize) -> usize {
     (i + 1).next_multiple_of(PAD)
 }
 
-/// Head `h`'s queries (`[Q, dh]`, the last `Q` tokens), keys and values (`[T, dh]`) in one
-/// batch row of `qkv [T, 3d]`.
-fn qkv_views(qkv: &[f32], h: usize, dm: Dims) -> [View<'_>; 3] {
+/// Head `h`'s keys and values (`[T, dh]`) in one batch row of `qkv [T, 3d]`.
+fn key_value_views<'a>(qkv: &'a [f32], h: usize, dm: Dims) -> [View<'a>; 2] {
     let (t, d, dh) = (dm.t, dm.d, dm.dh);
-    let q = View::strided(qkv, dm.first_query() * 3 * d + h * dh, dm.q, dh, 3 * d);
-    let [k, v] = [d, 2 * d].map(|at| View::strided(qkv, at + h * dh, t, dh, 3 * d));
-    [q, k, v]
+    [d, 2 * d].map(|at| View::strided(qkv, at + h * dh, t, dh, 3 * d))
 }
 
-/// `p [Q, Tp]` = the causal softmax probabilities of head `h` of one batch row. The scores
-/// `S = Q K^T` come from the packed products' microkernel on the head's keys packed into
-/// `kt`, each tile of queries against the keys its last query sees only (a GEMM of the full
-/// square does twice the products, and on a head this small packs as much as it multiplies).
+/// `p [Q, Tp]` = the causal softmax probabilities of head `h` of one batch row, from the
+/// query tokens' queries `qs [Q, d]`. The scores `S = Q K^T` come from the packed products'
+/// microkernel on the head's keys packed into `kt`, each tile of queries against the keys its
+/// last query sees only (a GEMM of the full square does twice the products, and on a head
+/// this small packs as much as it multiplies).
 #[inline(always)]
-fn probabilities(p: &mut [f32], kt: &mut Vec<f32>, qkv: &[f32], h: usize, dm: Dims) {
+fn probabilities(p: &mut [f32], kt: &mut Vec<f32>, qs: &[f32], qkv: &[f32], h: usize, dm: Dims) {
     let (t, tp, d, dh) = (dm.t, dm.tp, dm.d, dm.dh);
     packed::pack_rows_as_columns(&qkv[d + h * dh..], 3 * d, t, dh, kt);
-    let first = dm.first_query();
     for start in (0..dm.q).step_by(SCORE_ROWS) {
         let rows = (dm.q - start).min(SCORE_ROWS);
         // Every key up to the tile's last query (the panels end at `t`: the scores past it
         // are left as they are, and masked below).
-        let cols = span(first + start + rows - 1).min(t);
-        let x = &qkv[(first + start) * 3 * d + h * dh..];
-        packed::product_rows(x, 3 * d, rows, dh, kt, cols, &mut p[start * tp..], tp);
+        let cols = span(dm.position(start + rows - 1)).min(t);
+        let x = &qs[start * d + h * dh..];
+        packed::product_rows(x, d, rows, dh, kt, cols, &mut p[start * tp..], tp);
     }
     let scale = 1.0 / (dh as f32).sqrt();
-    for (row, i) in p.chunks_exact_mut(tp).zip(first..) {
+    for (r, row) in p.chunks_exact_mut(tp).enumerate() {
+        let i = dm.position(r);
         let (s, rest) = row.split_at_mut(span(i));
         s[i + 1..].fill(f32::NEG_INFINITY);
         let m = max(s);
@@ -166,13 +211,14 @@ multiversion! {
     fn attend(head: &mut Head, y: &mut [f32], qkv: &[f32], saved: Option<&mut [f32]>, dm: Dims) {
         let (t, q, tp, d, dh) = (dm.t, dm.q, dm.tp, dm.d, dm.dh);
         let mut saved = saved;
+        head.gather_queries(qkv, dm);
         for h in 0..dm.h {
             let p = match saved.as_deref_mut() {
                 Some(all) => &mut all[h * q * tp..(h + 1) * q * tp],
                 None => &mut head.p[..],
             };
-            probabilities(p, &mut head.kt, qkv, h, dm);
-            let [_, _, v] = qkv_views(qkv, h, dm);
+            probabilities(p, &mut head.kt, &head.qs, qkv, h, dm);
+            let [_, v] = key_value_views(qkv, h, dm);
             let p = View::strided(p, 0, q, t, tp);
             gemm_strided(&mut y[h * dh..], d, p, v, false, false);
         }
@@ -192,24 +238,23 @@ multiversion! {
     ) {
         let (t, q, tp, d, dh) = (dm.t, dm.q, dm.tp, dm.d, dm.dh);
         let scale = 1.0 / (dh as f32).sqrt();
-        // Tokens before the first query get no query gradient.
-        for row in dqkv.chunks_exact_mut(3 * d).take(dm.first_query()) {
-            row[..d].fill(0.0);
-        }
+        head.gather_queries(qkv, dm);
         for h in 0..dm.h {
             let p: &[f32] = match saved {
                 Some(all) => &all[h * q * tp..(h + 1) * q * tp],
                 None => {
-                    probabilities(&mut head.p, &mut head.kt, qkv, h, dm);
+                    probabilities(&mut head.p, &mut head.kt, &head.qs, qkv, h, dm);
                     &head.p
                 }
             };
-            let [qh, k, v] = qkv_views(qkv, h, dm);
+            let [k, v] = key_value_views(qkv, h, dm);
+            let qh = View::strided(&head.qs, h * dh, q, dh, d);
             let dy_h = View::strided(dy, h * dh, q, dh, d);
             // dP = dY V^T; dS_ij = P_ij (dP_ij - sum_j P_ij dP_ij) / sqrt(dh).
             gemm_strided(&mut head.ds, tp, dy_h, v.t(), false, false);
             let rows = head.ds.chunks_exact_mut(tp).zip(p.chunks_exact(tp));
-            for ((ds, p), i) in rows.zip(dm.first_query()..) {
+            for (r, (ds, p)) in rows.enumerate() {
+                let i = dm.position(r);
                 let (ds, rest) = ds.split_at_mut(span(i));
                 let p = &p[..span(i)];
                 let weighted = dot(p, ds);
@@ -218,13 +263,22 @@ multiversion! {
                 }
                 rest.fill(0.0);
             }
-            // dQ = dS K, dK = dS^T Q and dV = P^T dY straight into this head's columns.
+            // dQ = dS K into this head's columns of the query rows; dK = dS^T Q and
+            // dV = P^T dY straight into its columns of `dqkv`.
             let ds = View::strided(&head.ds, 0, q, t, tp);
             let p = View::strided(p, 0, q, t, tp);
-            let dq = dm.first_query() * 3 * d + h * dh;
-            gemm_strided(&mut dqkv[dq..], 3 * d, ds, k, false, false);
+            gemm_strided(&mut head.dq[h * dh..], d, ds, k, false, false);
             gemm_strided(&mut dqkv[d + h * dh..], 3 * d, ds.t(), qh, false, false);
             gemm_strided(&mut dqkv[2 * d + h * dh..], 3 * d, p.t(), dy_h, false, false);
+        }
+        // Tokens that are no query get no query gradient.
+        if q < t {
+            for row in dqkv.chunks_exact_mut(3 * d) {
+                row[..d].fill(0.0);
+            }
+        }
+        for (r, dq) in head.dq.chunks_exact(d).enumerate() {
+            dqkv[dm.position(r) * 3 * d..][..d].copy_from_slice(dq);
         }
     }
 }
@@ -233,8 +287,9 @@ multiversion! {
     /// One batch row of every head's probabilities, `out [H, Q, T]`.
     fn probs_of_row(head: &mut Head, out: &mut [f32], qkv: &[f32], dm: Dims) {
         let (t, q, tp) = (dm.t, dm.q, dm.tp);
+        head.gather_queries(qkv, dm);
         for h in 0..dm.h {
-            probabilities(&mut head.p, &mut head.kt, qkv, h, dm);
+            probabilities(&mut head.p, &mut head.kt, &head.qs, qkv, h, dm);
             for (row, p) in out[h * q * t..(h + 1) * q * t]
                 .chunks_exact_mut(t)
                 .zip(head.p.chunks_exact(tp))
@@ -362,8 +417,8 @@ pub(super) fn saved_len(dm: Dims) -> usize {
     dm.b * dm.h * dm.q * dm.tp
 }
 
-/// Causal attention of every batch row of `qkv [B, T, 3d]` into `y [B, Q, d]` (the last `Q`
-/// tokens' queries), one rayon task per row; with `saved` (`saved_len` floats) it keeps the
+/// Causal attention of every batch row of `qkv [B, T, 3d]` into `y [B, Q, d]` (the query
+/// tokens' rows), one rayon task per row; with `saved` (`saved_len` floats) it keeps the
 /// probabilities.
 pub(super) fn forward_into(qkv: &[f32], dm: Dims, y: &mut [f32], saved: Option<&mut [f32]>) {
     let (t, q, d) = (dm.t, dm.q, dm.d);
@@ -409,9 +464,10 @@ pub(super) fn backward_into(
     }
 }
 
+#[derive(Clone)]
 struct CausalAttention {
     n_heads: usize,
-    queries: Option<usize>,
+    queries: Option<Arc<[usize]>>,
 }
 
 impl CustomOp1 for CausalAttention {
@@ -421,7 +477,7 @@ impl CustomOp1 for CausalAttention {
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let qkv = f32_slice(s, l, self.name())?;
-        let dm = dims(l, self.n_heads, self.queries, self.name())?;
+        let dm = dims(l, self.n_heads, self.queries.as_deref(), self.name())?;
         let (q, d) = (dm.q, dm.d);
         let mut y = vec![0f32; dm.b * q * d];
         forward_into(qkv, dm, &mut y, None);
@@ -429,10 +485,8 @@ impl CustomOp1 for CausalAttention {
     }
 
     fn bwd(&self, qkv: &Tensor, _y: &Tensor, dy: &Tensor) -> Result<Option<Tensor>> {
-        let grad = qkv.apply_op2_no_bwd(
-            &dy.contiguous()?,
-            &CausalAttentionBackward(CausalAttention { ..*self }),
-        )?;
+        let grad =
+            qkv.apply_op2_no_bwd(&dy.contiguous()?, &CausalAttentionBackward(self.clone()))?;
         Ok(Some(grad))
     }
 }
@@ -454,7 +508,7 @@ impl CustomOp2 for CausalAttentionBackward {
     ) -> Result<(CpuStorage, Shape)> {
         let qkv = f32_slice(s1, l1, self.name())?;
         let dy = f32_slice(s2, l2, self.name())?;
-        let dm = dims(l1, self.0.n_heads, self.0.queries, self.name())?;
+        let dm = dims(l1, self.0.n_heads, self.0.queries.as_deref(), self.name())?;
         if dy.len() != dm.b * dm.q * dm.d {
             bail!("{}: dy does not match the queries", self.name());
         }
@@ -478,22 +532,23 @@ pub fn causal_attention(qkv: &Tensor, n_heads: usize) -> Result<Tensor> {
     })
 }
 
-/// [`causal_attention`] for the last `queries` tokens' queries only, over every token's key
-/// and value: the rows `tokens - queries..` of its output, at a fraction of the work.
+/// [`causal_attention`] for the queries of the tokens at `queries` only (increasing
+/// positions), over every token's key and value: those rows of its output, at a fraction of
+/// the work.
 ///
 /// # Shapes
 /// - `qkv`: `[batch, tokens, 3 * d_model]` f32
-/// - output: `[batch, queries, d_model]`
-pub fn causal_attention_last(qkv: &Tensor, n_heads: usize, queries: usize) -> Result<Tensor> {
+/// - output: `[batch, queries.len(), d_model]`
+pub fn causal_attention_at(qkv: &Tensor, n_heads: usize, queries: &[usize]) -> Result<Tensor> {
     qkv.contiguous()?.apply_op1(CausalAttention {
         n_heads,
-        queries: Some(queries),
+        queries: Some(queries.into()),
     })
 }
 
 struct AttentionProbs {
     n_heads: usize,
-    queries: Option<usize>,
+    queries: Option<Arc<[usize]>>,
 }
 
 impl CustomOp1 for AttentionProbs {
@@ -503,7 +558,7 @@ impl CustomOp1 for AttentionProbs {
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let qkv = f32_slice(s, l, self.name())?;
-        let dm = dims(l, self.n_heads, self.queries, self.name())?;
+        let dm = dims(l, self.n_heads, self.queries.as_deref(), self.name())?;
         let (t, q, h) = (dm.t, dm.q, dm.h);
         let mut probs = vec![0f32; dm.b * h * q * t];
         probs
@@ -530,14 +585,14 @@ pub fn attention_probs(qkv: &Tensor, n_heads: usize) -> Result<Tensor> {
     })
 }
 
-/// [`attention_probs`] of the last `queries` tokens' queries only.
+/// [`attention_probs`] of the queries of the tokens at `queries` only (increasing positions).
 ///
 /// # Shapes
 /// - `qkv`: `[batch, tokens, 3 * d_model]` f32
-/// - output: `[batch, heads, queries, tokens (key)]`
-pub fn attention_probs_last(qkv: &Tensor, n_heads: usize, queries: usize) -> Result<Tensor> {
+/// - output: `[batch, heads, queries.len(), tokens (key)]`
+pub fn attention_probs_at(qkv: &Tensor, n_heads: usize, queries: &[usize]) -> Result<Tensor> {
     qkv.contiguous()?.apply_op1_no_bwd(&AttentionProbs {
         n_heads,
-        queries: Some(queries),
+        queries: Some(queries.into()),
     })
 }

@@ -8,7 +8,7 @@
 //! concatenation of the block's variables), so that candle still routes each gradient to its
 //! variable.
 //!
-//! A block may compute only the last `q` tokens of each sequence (every token still gives its
+//! A block may compute only some of the tokens of each sequence (every token still gives its
 //! key and value): after its attention, the projection, the MLP and their backward run on
 //! those rows alone.
 
@@ -199,7 +199,7 @@ impl Saved {
     }
 }
 
-/// The block on whole windows: `y [B, Q, d]` (the last `Q` tokens) from `x [B, T, d]`, the
+/// The block on whole windows: `y [B, Q, d]` (the query tokens) from `x [B, T, d]`, the
 /// activations into `s`, with GELU's slope in `s.z` if `for_backward`; `packed` the four
 /// weights of `flat` (see [`pack_weights`]).
 #[allow(clippy::too_many_arguments)]
@@ -233,10 +233,10 @@ fn forward_into(
     if dims.q == dims.t {
         residual_linear_into(x, &s.att, proj, proj_b, &mut s.x2);
     } else {
-        let mut tail = scratch::take(dims.b * dims.q * dims.d);
-        for_tails(dims, &mut tail, x, |t, x| t.copy_from_slice(x));
-        residual_linear_into(&tail, &s.att, proj, proj_b, &mut s.x2);
-        scratch::give(tail);
+        let mut rows = scratch::take(dims.b * dims.q * dims.d);
+        gather_query_rows(dims, x, &mut rows);
+        residual_linear_into(&rows, &s.att, proj, proj_b, &mut s.x2);
+        scratch::give(rows);
     }
     layer_norm::forward_into(&s.x2, ln2_w, ln2_b, eps, &mut s.h2);
     fc1.forward_into(&s.h2, fc1_b, &mut s.z);
@@ -269,7 +269,10 @@ fn pack_for_input_grads(flat: &[f32], layout: Packing) -> [PackedWeight; 4] {
 /// clone (the same `saved`).
 #[derive(Clone)]
 struct BlockOp {
-    dims: Dims,
+    /// The sizes, every token a query.
+    sizes: Dims<'static>,
+    /// The query tokens' positions, when not every token is one.
+    queries: Option<Arc<[usize]>>,
     layout: Packing,
     eps: f32,
     /// One per group of sequences (see [`BlockOp::group_rows`]).
@@ -287,16 +290,24 @@ struct BlockOp {
 const GROUP_TOKENS: usize = 256;
 
 impl BlockOp {
+    /// The sizes with the query tokens.
+    fn dims(&self) -> Dims<'_> {
+        match &self.queries {
+            Some(at) => self.sizes.with_queries(at),
+            None => self.sizes,
+        }
+    }
+
     /// Sequences per group (all of them in one group: its passes then run on the pool).
     fn group_rows(&self) -> usize {
-        let Dims { b, t, .. } = self.dims;
+        let Dims { b, t, .. } = self.sizes;
         (GROUP_TOKENS / t).max(1).min(b)
     }
 
     /// Checks that an input of `x_len` values (`[B, T, d]`), a gradient of `dy_len` (`[B, Q,
     /// d]`) and `flat_len` parameters fit this block.
     fn check_sizes(&self, op: &str, x_len: usize, dy_len: usize, flat_len: usize) -> Result<()> {
-        let Dims { b, t, q, d, .. } = self.dims;
+        let Dims { b, t, q, d, .. } = self.dims();
         if x_len != b * t * d || dy_len != b * q * d || flat_len != self.layout.total() {
             bail!("{op}: inputs do not match the block's sizes");
         }
@@ -304,12 +315,13 @@ impl BlockOp {
     }
 }
 
-/// `f(q, x)` for each batch row's query rows `q` (of `[B, Q, d]`) and the same tokens `x` of
-/// `[B, T, d]`.
-fn for_tails(dims: Dims, q: &mut [f32], x: &[f32], f: impl Fn(&mut [f32], &[f32])) {
-    let (t, d, first) = (dims.t, dims.d, dims.t - dims.q);
-    for (q, x) in q.chunks_exact_mut(dims.q * d).zip(x.chunks_exact(t * d)) {
-        f(q, &x[first * d..]);
+/// The query tokens' rows `[B, Q, d]` of `x [B, T, d]` into `rows`.
+fn gather_query_rows(dims: Dims, x: &[f32], rows: &mut [f32]) {
+    let (t, d) = (dims.t, dims.d);
+    for (rows, x) in rows.chunks_exact_mut(dims.q * d).zip(x.chunks_exact(t * d)) {
+        for (r, row) in rows.chunks_exact_mut(d).enumerate() {
+            row.copy_from_slice(&x[dims.position(r) * d..][..d]);
+        }
     }
 }
 
@@ -351,19 +363,20 @@ impl CustomOp2 for BlockOp {
     ) -> Result<(CpuStorage, Shape)> {
         let x = f32_slice(sx, lx, self.name())?;
         let flat = f32_slice(sp, lp, self.name())?;
-        let Dims { b, t, q, d, .. } = self.dims;
+        let all = self.dims();
+        let Dims { b, t, q, d, .. } = all;
         self.check_sizes(self.name(), x.len(), b * q * d, flat.len())?;
         let mut y = vec![0f32; b * q * d];
         let rows = self.group_rows();
         let packed = pack_weights(flat, self.layout);
         let saved: Vec<Saved> = if rows >= b {
-            let mut s = Saved::take(self.dims, self.layout.h, true);
+            let mut s = Saved::take(all, self.layout.h, true);
             forward_into(
                 x,
                 flat,
                 &packed,
                 self.layout,
-                self.dims,
+                all,
                 self.eps,
                 &mut s,
                 &mut y,
@@ -374,7 +387,7 @@ impl CustomOp2 for BlockOp {
             y.par_chunks_mut(rows * q * d)
                 .zip(x.par_chunks(rows * t * d))
                 .map(|(y, x)| {
-                    let dims = self.dims.with_batch(x.len() / (t * d));
+                    let dims = all.with_batch(x.len() / (t * d));
                     let mut s = Saved::take(dims, self.layout.h, true);
                     matmul::serial(|| {
                         forward_into(
@@ -438,23 +451,23 @@ impl CustomOp3 for BlockBackward {
         let Some(saved) = guard.as_ref() else {
             bail!("{}: the forward's activations are missing", self.name())
         };
-        let Dims { b, t, d, .. } = block.dims;
+        let all = block.dims();
+        let Dims { b, t, q, d, .. } = all;
         let mut out = vec![0f32; b * t * d + flat.len()];
         let (dx, dp) = out.split_at_mut(b * t * d);
         let (rows, groups) = (block.group_rows(), saved.len());
         let right = pack_for_input_grads(flat, block.layout);
         if groups == 1 {
-            backward_group(x, flat, &right, dy, &saved[0], block, block.dims, dx, dp);
+            backward_group(x, flat, &right, dy, &saved[0], block, all, dx, dp);
         } else {
             // Each group's parameter gradient apart, added up in group order: the same bits
             // whichever thread ran which group.
-            let q = block.dims.q;
             let partials: Vec<Vec<f32>> = dx
                 .par_chunks_mut(rows * t * d)
                 .zip(x.par_chunks(rows * t * d).zip(dy.par_chunks(rows * q * d)))
                 .zip(saved.par_iter())
                 .map(|((dx, (x, dy)), s)| {
-                    let dims = block.dims.with_batch(x.len() / (t * d));
+                    let dims = all.with_batch(x.len() / (t * d));
                     let mut dp = vec![0f32; flat.len()];
                     matmul::serial(|| {
                         backward_group(x, flat, &right, dy, s, block, dims, dx, &mut dp)
@@ -530,10 +543,12 @@ fn backward_group(
     } else {
         // The residual reaches the query tokens only.
         for (dx2, dx) in dx2.chunks_exact(q * d).zip(dx.chunks_exact_mut(t * d)) {
-            dx[(t - q) * d..]
-                .iter_mut()
-                .zip(dx2)
-                .for_each(|(a, b)| *a += b);
+            for (r, dx2) in dx2.chunks_exact(d).enumerate() {
+                dx[dims.position(r) * d..][..d]
+                    .iter_mut()
+                    .zip(dx2)
+                    .for_each(|(a, b)| *a += b);
+            }
         }
     }
     scratch::give(dh);
@@ -550,62 +565,68 @@ fn backward_group(
 ///   `fc1` `[h, d]`, `[h]`; `fc2` `[d, h]`, `[d]`
 /// - output: `[batch, tokens, d]`
 pub fn transformer_block(x: &Tensor, w: &BlockWeights, n_heads: usize, eps: f32) -> Result<Tensor> {
-    transformer_block_last(x, w, n_heads, eps, x.dim(1)?)
+    Ok(block_at(x, w, n_heads, eps, None, false)?.0)
 }
 
-/// [`transformer_block`]'s output for the last `queries` tokens of each sequence only (rows
-/// `tokens - queries..` of it), every token still attended to: the attention's queries, the
-/// projection and the MLP, forward and backward, run on those rows alone.
+/// [`transformer_block`]'s output for the tokens at `queries` of each sequence only
+/// (increasing positions; those rows of its output), every token still attended to: the
+/// attention's queries, the projection and the MLP, forward and backward, run on those rows
+/// alone.
 ///
 /// # Shapes
 /// - `x`: `[batch, tokens, d]` f32; `w` as for [`transformer_block`]
-/// - output: `[batch, queries, d]`
-pub fn transformer_block_last(
+/// - output: `[batch, queries.len(), d]`
+pub fn transformer_block_at(
     x: &Tensor,
     w: &BlockWeights,
     n_heads: usize,
     eps: f32,
-    queries: usize,
+    queries: &[usize],
 ) -> Result<Tensor> {
-    Ok(block_last(x, w, n_heads, eps, queries, false)?.0)
+    Ok(block_at(x, w, n_heads, eps, Some(queries), false)?.0)
 }
 
-/// [`transformer_block_last`] and its attention probabilities `[batch, heads, queries,
-/// tokens]` (no gradient), the ones its forward computed (recomputed only where the op did
-/// not keep them).
-pub fn transformer_block_last_with_probs(
+/// [`transformer_block_at`] (with `queries`, else [`transformer_block`]) and its attention
+/// probabilities `[batch, heads, queries, tokens]` (no gradient), the ones its forward
+/// computed (recomputed only where the op did not keep them).
+pub fn transformer_block_with_probs(
     x: &Tensor,
     w: &BlockWeights,
     n_heads: usize,
     eps: f32,
-    queries: usize,
+    queries: Option<&[usize]>,
 ) -> Result<(Tensor, Tensor)> {
-    let (y, probs) = block_last(x, w, n_heads, eps, queries, true)?;
+    let (y, probs) = block_at(x, w, n_heads, eps, queries, true)?;
     match probs {
         Some(p) => Ok((y, p)),
         None => {
             let h1 = super::layer_norm(&x.detach(), w.ln1.0, w.ln1.1, eps)?;
             let qkv = super::linear(&h1, w.qkv.0, w.qkv.1)?;
-            Ok((y, attention::attention_probs_last(&qkv, n_heads, queries)?))
+            let p = match queries {
+                Some(at) => attention::attention_probs_at(&qkv, n_heads, at)?,
+                None => attention::attention_probs(&qkv, n_heads)?,
+            };
+            Ok((y, p))
         }
     }
 }
 
-/// The block's output and, with `want_probs`, the probabilities its forward kept.
-fn block_last(
+/// The block's output at `queries` (every token with `None`) and, with `want_probs`, the
+/// probabilities its forward kept.
+fn block_at(
     x: &Tensor,
     w: &BlockWeights,
     n_heads: usize,
     eps: f32,
-    queries: usize,
+    queries: Option<&[usize]>,
     want_probs: bool,
 ) -> Result<(Tensor, Option<Tensor>)> {
     let (b, t, d) = x.dims3()?;
     if n_heads == 0 || d == 0 || d % n_heads != 0 || t == 0 {
         bail!("transformer_block: {n_heads} heads for width {d} over {t} tokens");
     }
-    if queries == 0 || queries > t {
-        bail!("transformer_block: {queries} queries among {t} tokens");
+    if let Some(at) = queries {
+        attention::check_queries(at, t, "transformer_block")?;
     }
     let h = w.fc1.0.dim(0)?;
     if h == 0 {
@@ -631,12 +652,14 @@ fn block_last(
             .collect::<Result<Vec<_>>>()?,
         0,
     )?;
-    let dims = Dims::new(b, t, d, n_heads).with_queries(queries);
+    let sizes = Dims::new(b, t, d, n_heads);
+    let q = queries.map_or(t, <[usize]>::len);
     let saved = Arc::new(Mutex::new(None));
     let y = x.contiguous()?.apply_op2(
         &flat,
         BlockOp {
-            dims,
+            sizes,
+            queries: queries.map(Arc::from),
             layout,
             eps,
             saved: saved.clone(),
@@ -648,16 +671,16 @@ fn block_last(
     // The kept probabilities, `[rows, H, Q, Tp]` per group, without the padding columns.
     let guard = saved.lock().expect("no panic while holding it");
     let groups: &Vec<Saved> = guard.as_ref().expect("the forward ran");
-    let mut probs = Vec::with_capacity(b * n_heads * queries * t);
+    let mut probs = Vec::with_capacity(b * n_heads * q * t);
     for group in groups {
         let Some(p) = &group.probs else {
             return Ok((y, None));
         };
-        for row in p.chunks_exact(dims.tp) {
+        for row in p.chunks_exact(sizes.tp) {
             probs.extend_from_slice(&row[..t]);
         }
     }
-    let probs = Tensor::from_vec(probs, (b, n_heads, queries, t), x.device())?;
+    let probs = Tensor::from_vec(probs, (b, n_heads, q, t), x.device())?;
     Ok((y, Some(probs)))
 }
 

@@ -38,11 +38,9 @@ mod simd;
 mod softmax;
 mod tokens;
 
-pub use attention::{
-    attention_probs, attention_probs_last, causal_attention, causal_attention_last,
-};
+pub use attention::{attention_probs, attention_probs_at, causal_attention, causal_attention_at};
 pub use block::{
-    BlockWeights, transformer_block, transformer_block_last, transformer_block_last_with_probs,
+    BlockWeights, transformer_block, transformer_block_at, transformer_block_with_probs,
 };
 pub(crate) use block::{FlatBlock, LayerCache};
 pub use gelu::gelu;
