@@ -74,10 +74,11 @@ pub fn alpha(attention: &Tensor, layout: &JointLayout) -> Result<Tensor, ApmErro
     Ok(raw.broadcast_div(&total)?)
 }
 
-/// `alpha [B, N]` of the window's last step alone, from the last layer's attention of the
-/// last `q` tokens' queries `[B, heads, q, L]` (`q >= 1`: the value query after the window is
-/// the last token), as a model that computes only its last tokens gives it: the last step of
-/// [`alpha`] on the full attention.
+/// `alpha [B, N]` of the window's last step alone, from the last layer's attention of some
+/// tokens' queries `[B, heads, q, L]` whose last row is the value query after the window (the
+/// last token), as a model that computes only a few tokens gives it (the Decision
+/// Transformer's `forward_last_step` or `forward_last_policy`): the last step of [`alpha`] on
+/// the full attention.
 pub fn alpha_last_step(attention: &Tensor, layout: &JointLayout) -> Result<Tensor, ApmError> {
     let (_b, _h, q, l) = attention.dims4()?;
     if l != layout.tokens() || q == 0 || q > l || layout.steps == 0 {

@@ -96,10 +96,7 @@ impl Block {
                         kernels::transformer_block_with_probs(x, &w, self.n_heads, eps, queries)?;
                     (y, Some(p))
                 } else {
-                    let y = match queries {
-                        Some(at) => kernels::transformer_block_at(x, &w, self.n_heads, eps, at)?,
-                        None => kernels::transformer_block(x, &w, self.n_heads, eps)?,
-                    };
+                    let y = kernels::transformer_block_of(x, &w, self.n_heads, eps, queries)?;
                     (y, None)
                 }
             }
@@ -107,10 +104,7 @@ impl Block {
             Kernels::Plain => {
                 let probs = if want_probs {
                     let qkv = forward_linear(&self.qkv, &self.ln1.forward(&x.detach(), k)?, k)?;
-                    Some(match queries {
-                        Some(at) => kernels::attention_probs_at(&qkv, self.n_heads, at)?,
-                        None => kernels::attention_probs(&qkv, self.n_heads)?,
-                    })
+                    Some(kernels::attention_probs_of(&qkv, self.n_heads, queries)?)
                 } else {
                     None
                 };
@@ -132,12 +126,7 @@ fn rows_at(x: &Tensor, queries: Option<&[usize]>) -> Result<Tensor> {
     let Some(at) = queries else {
         return Ok(x.clone());
     };
-    let t = x.dim(1)?;
-    if at.is_empty() || at.windows(2).any(|w| w[0] >= w[1]) || at.iter().any(|&i| i >= t) {
-        candle_core::bail!(
-            "transformer: the queries {at:?} are not increasing positions among {t} tokens"
-        );
-    }
+    kernels::check_queries(at, x.dim(1)?, "transformer")?;
     let index: Vec<u32> = at.iter().map(|&i| i as u32).collect();
     x.index_select(&Tensor::new(index, x.device())?, 1)
 }
@@ -232,6 +221,10 @@ impl Transformer {
         want_probs: bool,
         queries: Option<&[usize]>,
     ) -> Result<(Tensor, Option<Tensor>)> {
+        // Checked before any block runs.
+        if let Some(at) = queries {
+            kernels::check_queries(at, x.dim(1)?, "transformer")?;
+        }
         let mut h = x.clone();
         let mut probs = None;
         let last = self.blocks.len().saturating_sub(1);

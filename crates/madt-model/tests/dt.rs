@@ -1,6 +1,7 @@
 //! The Decision Transformer: gradients reach every parameter, the causal structure of the
 //! token layout holds, masks are exact, checkpoints round-trip and refuse what does not fit.
 
+use candle_core::backprop::GradStore;
 use candle_core::{DType, Device, IndexOp, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 use madt_model::{
@@ -384,16 +385,43 @@ fn relative_gap(a: &Tensor, b: &Tensor) -> f32 {
     gap.to_scalar::<f32>().unwrap() / scale.max(1e-3)
 }
 
+/// The models the last-step forwards are checked on: joint with and without STG, independent,
+/// continuous actions in both modes.
+const LAST_STEP_CASES: [(AgentMode, bool, ActionKind); 5] = [
+    (AgentMode::Joint, true, ActionKind::Discrete { n: A }),
+    (AgentMode::Joint, false, ActionKind::Discrete { n: A }),
+    (AgentMode::Independent, true, ActionKind::Discrete { n: A }),
+    (AgentMode::Joint, true, ActionKind::Continuous { dim: 2 }),
+    (
+        AgentMode::Independent,
+        true,
+        ActionKind::Continuous { dim: 2 },
+    ),
+];
+
+/// Every variable of `varmap` has a gradient in both or in neither, the same to 1e-4.
+fn assert_same_gradients(what: &str, varmap: &VarMap, a: &GradStore, b: &GradStore) {
+    let data = varmap.data().lock().unwrap();
+    for (name, var) in data.iter() {
+        match (a.get(var.as_tensor()), b.get(var.as_tensor())) {
+            (Some(a), Some(b)) => {
+                let gap = relative_gap(b, a);
+                assert!(gap < 1e-4, "{what}: `{name}`'s gradient differs by {gap}");
+            }
+            (None, None) => {}
+            (a, b) => panic!(
+                "{what}: `{name}` has a gradient in one forward only ({} / {})",
+                a.is_some(),
+                b.is_some()
+            ),
+        }
+    }
+}
+
 #[test]
 fn the_last_step_forward_is_the_last_step_of_the_forward() {
-    let cases = [
-        (AgentMode::Joint, true, ActionKind::Discrete { n: A }),
-        (AgentMode::Joint, false, ActionKind::Discrete { n: A }),
-        (AgentMode::Independent, true, ActionKind::Discrete { n: A }),
-        (AgentMode::Joint, true, ActionKind::Continuous { dim: 2 }),
-    ];
     for kernels in [Kernels::Fused, Kernels::Plain] {
-        for (mode, stg, action) in cases {
+        for (mode, stg, action) in LAST_STEP_CASES {
             let what = format!("{kernels:?} {mode:?} stg {stg} {action:?}");
             let continuous = matches!(action, ActionKind::Continuous { .. });
             let (model, varmap) = build(&config(mode, stg), &task(action));
@@ -441,35 +469,15 @@ fn the_last_step_forward_is_the_last_step_of_the_forward() {
                 &full.value.narrow(1, K - 1, 2).unwrap(),
             );
             let gl = loss(&last.action, &last.value);
-            let data = varmap.data().lock().unwrap();
-            for (name, var) in data.iter() {
-                match (gf.get(var.as_tensor()), gl.get(var.as_tensor())) {
-                    (Some(f), Some(l)) => {
-                        let gap = relative_gap(l, f);
-                        assert!(gap < 1e-4, "{what}: `{name}`'s gradient differs by {gap}");
-                    }
-                    (None, None) => {}
-                    (f, l) => panic!(
-                        "{what}: `{name}` has a gradient in one forward only ({} / {})",
-                        f.is_some(),
-                        l.is_some()
-                    ),
-                }
-            }
+            assert_same_gradients(&what, &varmap, &gf, &gl);
         }
     }
 }
 
 #[test]
 fn the_last_policy_forward_is_the_policy_of_the_forward_at_the_last_step() {
-    let cases = [
-        (AgentMode::Joint, true, ActionKind::Discrete { n: A }),
-        (AgentMode::Joint, false, ActionKind::Discrete { n: A }),
-        (AgentMode::Independent, true, ActionKind::Discrete { n: A }),
-        (AgentMode::Joint, true, ActionKind::Continuous { dim: 2 }),
-    ];
     for kernels in [Kernels::Fused, Kernels::Plain] {
-        for (mode, stg, action) in cases {
+        for (mode, stg, action) in LAST_STEP_CASES {
             let what = format!("{kernels:?} {mode:?} stg {stg} {action:?}");
             let continuous = matches!(action, ActionKind::Continuous { .. });
             let (model, varmap) = build(&config(mode, stg), &task(action));
@@ -515,21 +523,7 @@ fn the_last_policy_forward_is_the_policy_of_the_forward_at_the_last_step() {
             };
             let gf = loss(&step(&full.action), full.log_std.as_ref().map(step));
             let gp = loss(&policy.action, policy.log_std.clone());
-            let data = varmap.data().lock().unwrap();
-            for (name, var) in data.iter() {
-                match (gf.get(var.as_tensor()), gp.get(var.as_tensor())) {
-                    (Some(f), Some(p)) => {
-                        let gap = relative_gap(p, f);
-                        assert!(gap < 1e-4, "{what}: `{name}`'s gradient differs by {gap}");
-                    }
-                    (None, None) => {}
-                    (f, p) => panic!(
-                        "{what}: `{name}` has a gradient in one forward only ({} / {})",
-                        f.is_some(),
-                        p.is_some()
-                    ),
-                }
-            }
+            assert_same_gradients(&what, &varmap, &gf, &gp);
         }
     }
 }

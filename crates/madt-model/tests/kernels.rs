@@ -777,9 +777,12 @@ proptest! {
 
     // Some tokens only: the same values and gradients as the whole block's rows there.
     #[test]
-    fn block_at_matches_the_composition(b in 1usize..3, t in 1usize..20, mask in any::<u64>(), heads in 1usize..3, dh in 1usize..9, h in 1usize..40, seed in any::<u64>()) {
+    fn block_at_matches_the_composition(b in 1usize..3, t in 1usize..20, mask in any::<u64>(), tail in 0usize..20, heads in 1usize..3, dh in 1usize..9, h in 1usize..40, seed in any::<u64>()) {
         prop_assume!(heads * dh >= 3);
         check_block_at(b, t, &queries_of(mask, t), (heads, dh, h), seed)?;
+        // And the last tokens, as the decoder's and the last-step forward's ask for them.
+        let last: Vec<usize> = (t - 1 - tail % t..t).collect();
+        check_block_at(b, t, &last, (heads, dh, h), seed)?;
     }
 
     // Enough sequences that the block runs them in groups (at most 256 tokens each), whole

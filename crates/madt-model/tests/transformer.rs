@@ -88,3 +88,28 @@ fn the_fused_attention_probabilities_are_the_plain_ones() {
         }
     }
 }
+
+#[test]
+fn bad_query_positions_are_errors_on_both_paths() {
+    let varmap = VarMap::new();
+    let t = net(&varmap);
+    let x = Tensor::randn(0f32, 1.0, (2, 5, 16), &Device::Cpu).unwrap();
+    // No query, a position past the 5 tokens, one twice, out of order.
+    let bad: [&[usize]; 4] = [&[], &[1, 5], &[2, 2], &[3, 1]];
+    for k in [Kernels::Fused, Kernels::Plain] {
+        for at in bad {
+            let err = t.forward_at(&x, k, false, at).expect_err("refused");
+            assert!(
+                err.to_string().contains("increasing"),
+                "{k:?} {at:?}: {err}"
+            );
+        }
+    }
+    // Without blocks the final layer norm reads the rows alone: the same check.
+    let empty = VarMap::new();
+    let vb = VarBuilder::from_varmap(&empty, DType::F32, &Device::Cpu);
+    let none = transformer(16, 0, 2, 4, vb).unwrap();
+    assert!(none.forward_at(&x, Kernels::Fused, false, &[4, 4]).is_err());
+    let (y, _) = none.forward_at(&x, Kernels::Fused, false, &[0, 4]).unwrap();
+    assert_eq!(y.dims(), &[2, 2, 16]);
+}

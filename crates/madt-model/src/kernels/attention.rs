@@ -37,7 +37,7 @@ const PAD: usize = 8;
 
 /// Checks that `queries` are positions among `t` tokens as the ops take them: at least one,
 /// increasing, each below `t`.
-pub(super) fn check_queries(queries: &[usize], t: usize, op: &str) -> Result<()> {
+pub(crate) fn check_queries(queries: &[usize], t: usize, op: &str) -> Result<()> {
     let increasing = queries.windows(2).all(|w| w[0] < w[1]);
     if queries.is_empty() || !increasing || queries.last().is_some_and(|&i| i >= t) {
         bail!("{op}: the queries {queries:?} are not increasing positions among {t} tokens");
@@ -579,10 +579,7 @@ impl CustomOp1 for AttentionProbs {
 /// - output: `[batch, heads, tokens (query), tokens (key)]`, rows summing to 1, zero above
 ///   the diagonal
 pub fn attention_probs(qkv: &Tensor, n_heads: usize) -> Result<Tensor> {
-    qkv.contiguous()?.apply_op1_no_bwd(&AttentionProbs {
-        n_heads,
-        queries: None,
-    })
+    attention_probs_of(qkv, n_heads, None)
 }
 
 /// [`attention_probs`] of the queries of the tokens at `queries` only (increasing positions).
@@ -591,8 +588,17 @@ pub fn attention_probs(qkv: &Tensor, n_heads: usize) -> Result<Tensor> {
 /// - `qkv`: `[batch, tokens, 3 * d_model]` f32
 /// - output: `[batch, heads, queries.len(), tokens (key)]`
 pub fn attention_probs_at(qkv: &Tensor, n_heads: usize, queries: &[usize]) -> Result<Tensor> {
+    attention_probs_of(qkv, n_heads, Some(queries))
+}
+
+/// [`attention_probs_at`] with `queries`, [`attention_probs`] without.
+pub(crate) fn attention_probs_of(
+    qkv: &Tensor,
+    n_heads: usize,
+    queries: Option<&[usize]>,
+) -> Result<Tensor> {
     qkv.contiguous()?.apply_op1_no_bwd(&AttentionProbs {
         n_heads,
-        queries: Some(queries.into()),
+        queries: queries.map(Arc::from),
     })
 }

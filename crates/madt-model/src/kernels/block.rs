@@ -565,7 +565,7 @@ fn backward_group(
 ///   `fc1` `[h, d]`, `[h]`; `fc2` `[d, h]`, `[d]`
 /// - output: `[batch, tokens, d]`
 pub fn transformer_block(x: &Tensor, w: &BlockWeights, n_heads: usize, eps: f32) -> Result<Tensor> {
-    Ok(block_at(x, w, n_heads, eps, None, false)?.0)
+    transformer_block_of(x, w, n_heads, eps, None)
 }
 
 /// [`transformer_block`]'s output for the tokens at `queries` of each sequence only
@@ -583,7 +583,18 @@ pub fn transformer_block_at(
     eps: f32,
     queries: &[usize],
 ) -> Result<Tensor> {
-    Ok(block_at(x, w, n_heads, eps, Some(queries), false)?.0)
+    transformer_block_of(x, w, n_heads, eps, Some(queries))
+}
+
+/// [`transformer_block_at`] with `queries`, [`transformer_block`] without.
+pub(crate) fn transformer_block_of(
+    x: &Tensor,
+    w: &BlockWeights,
+    n_heads: usize,
+    eps: f32,
+    queries: Option<&[usize]>,
+) -> Result<Tensor> {
+    Ok(block_at(x, w, n_heads, eps, queries, false)?.0)
 }
 
 /// [`transformer_block_at`] (with `queries`, else [`transformer_block`]) and its attention
@@ -602,11 +613,7 @@ pub fn transformer_block_with_probs(
         None => {
             let h1 = super::layer_norm(&x.detach(), w.ln1.0, w.ln1.1, eps)?;
             let qkv = super::linear(&h1, w.qkv.0, w.qkv.1)?;
-            let p = match queries {
-                Some(at) => attention::attention_probs_at(&qkv, n_heads, at)?,
-                None => attention::attention_probs(&qkv, n_heads)?,
-            };
-            Ok((y, p))
+            Ok((y, attention::attention_probs_of(&qkv, n_heads, queries)?))
         }
     }
 }

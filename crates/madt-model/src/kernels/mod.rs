@@ -39,10 +39,11 @@ mod softmax;
 mod tokens;
 
 pub use attention::{attention_probs, attention_probs_at, causal_attention, causal_attention_at};
+pub(crate) use attention::{attention_probs_of, check_queries};
 pub use block::{
     BlockWeights, transformer_block, transformer_block_at, transformer_block_with_probs,
 };
-pub(crate) use block::{FlatBlock, LayerCache};
+pub(crate) use block::{FlatBlock, LayerCache, transformer_block_of};
 pub use gelu::gelu;
 pub use gru::{FusedGru, GRU_CHUNK_ROWS, GruTape, fused_gru};
 pub use gru_net::{GruNet, GruNetTape, fused_gru_net};
