@@ -170,6 +170,19 @@ fn block(c: &mut Criterion) {
                 })
             });
         }
+        if (batch, t) == (64, 62) {
+            // Fine-tuning's last block: the last step's five observation tokens and the value
+            // query after the window (`DecisionTransformer::forward_last_policy`).
+            let queries = [50, 52, 54, 56, 58, 61];
+            group.bench_with_input(BenchmarkId::new("fused_at6", &id), &t, |b, _| {
+                b.iter(|| {
+                    let (y, _) = net
+                        .forward_at(x.as_tensor(), Kernels::Fused, false, &queries)
+                        .expect("forward");
+                    y.sum_all().expect("sum").backward().expect("backward")
+                })
+            });
+        }
     }
     group.finish();
 }

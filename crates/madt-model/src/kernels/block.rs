@@ -18,6 +18,7 @@ use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tenso
 use rayon::prelude::*;
 
 use super::attention::{self, Dims};
+use super::matmul::View;
 use super::packed::PackedWeight;
 use super::{
     MIN_TASK_ELEMS, f32_slice, gelu, layer_norm, linear, matmul, rows_per_task, scratch, split_by,
@@ -201,12 +202,16 @@ impl Saved {
 
 /// The block on whole windows: `y [B, Q, d]` (the query tokens) from `x [B, T, d]`, the
 /// activations into `s`, with GELU's slope in `s.z` if `for_backward`; `packed` the four
-/// weights of `flat` (see [`pack_weights`]).
+/// weights of `flat` (see [`pack_weights`]) and, when not every token is a query, `split`
+/// the qkv weight's query and key-value rows apart (see [`pack_split`]): the queries are
+/// computed for the query tokens alone, and `s.qkv`'s query columns of the other tokens are
+/// left unwritten (nothing reads them).
 #[allow(clippy::too_many_arguments)]
 fn forward_into(
     x: &[f32],
     flat: &[f32],
     packed: &[PackedWeight; 4],
+    split: Option<&[PackedWeight; 2]>,
     layout: Packing,
     dims: Dims,
     eps: f32,
@@ -228,13 +233,26 @@ fn forward_into(
     } = layout.split(flat).into();
     let [qkv, proj, fc1, fc2] = packed;
     layer_norm::forward_into(x, ln1_w, ln1_b, eps, &mut s.h1);
-    qkv.forward_into(&s.h1, qkv_b, &mut s.qkv);
+    match split {
+        Some([q_w, kv_w]) if dims.q < dims.t => {
+            let (m, mq, d) = (dims.b * dims.t, dims.b * dims.q, dims.d);
+            kv_w.forward_strided(&s.h1, d, m, &qkv_b[d..], &mut s.qkv[d..], 3 * d);
+            let mut rows = scratch::take(mq * d);
+            gather_query_rows(dims, &s.h1, d, &mut rows);
+            let mut queries = scratch::take(mq * d);
+            q_w.forward_into(&rows, &qkv_b[..d], &mut queries);
+            scatter_query_rows(dims, &queries, &mut s.qkv, 3 * d, false);
+            scratch::give(rows);
+            scratch::give(queries);
+        }
+        _ => qkv.forward_into(&s.h1, qkv_b, &mut s.qkv),
+    }
     attention::forward_into(&s.qkv, dims, &mut s.att, s.probs.as_deref_mut());
     if dims.q == dims.t {
         residual_linear_into(x, &s.att, proj, proj_b, &mut s.x2);
     } else {
         let mut rows = scratch::take(dims.b * dims.q * dims.d);
-        gather_query_rows(dims, x, &mut rows);
+        gather_query_rows(dims, x, dims.d, &mut rows);
         residual_linear_into(&rows, &s.att, proj, proj_b, &mut s.x2);
         scratch::give(rows);
     }
@@ -263,6 +281,20 @@ fn pack_for_input_grads(flat: &[f32], layout: Packing) -> [PackedWeight; 4] {
     let w: Parts<&[f32]> = layout.split(flat).into();
     [(w.qkv_w, d), (w.proj_w, d), (w.fc1_w, d), (w.fc2_w, h)]
         .map(|(w, n)| PackedWeight::right(w, n))
+}
+
+/// The qkv weight's query rows and its key and value rows, packed apart for the forward's
+/// products `x W^T` (`for_input_grads`: as the right operands of the input gradients): a
+/// block whose queries are some of the tokens computes the queries of those alone.
+fn pack_split(flat: &[f32], layout: Packing, for_input_grads: bool) -> [PackedWeight; 2] {
+    let d = layout.d;
+    let w: Parts<&[f32]> = layout.split(flat).into();
+    let (q, kv) = w.qkv_w.split_at(d * d);
+    if for_input_grads {
+        [PackedWeight::right(q, d), PackedWeight::right(kv, d)]
+    } else {
+        [PackedWeight::new(q, d), PackedWeight::new(kv, 2 * d)]
+    }
 }
 
 /// The block's sizes, epsilon and the activations its forward keeps; the backward op holds a
@@ -315,12 +347,34 @@ impl BlockOp {
     }
 }
 
-/// The query tokens' rows `[B, Q, d]` of `x [B, T, d]` into `rows`.
-fn gather_query_rows(dims: Dims, x: &[f32], rows: &mut [f32]) {
+/// The query tokens' rows `[B, Q, d]` of `x [B, T, ld]` (its first `d` columns) into `rows`.
+fn gather_query_rows(dims: Dims, x: &[f32], ld: usize, rows: &mut [f32]) {
     let (t, d) = (dims.t, dims.d);
-    for (rows, x) in rows.chunks_exact_mut(dims.q * d).zip(x.chunks_exact(t * d)) {
+    for (rows, x) in rows
+        .chunks_exact_mut(dims.q * d)
+        .zip(x.chunks_exact(t * ld))
+    {
         for (r, row) in rows.chunks_exact_mut(d).enumerate() {
-            row.copy_from_slice(&x[dims.position(r) * d..][..d]);
+            row.copy_from_slice(&x[dims.position(r) * ld..][..d]);
+        }
+    }
+}
+
+/// The query tokens' rows `rows [B, Q, d]` into (with `add`, onto) the first `d` columns of
+/// their rows of `dst [B, T, ld]`.
+fn scatter_query_rows(dims: Dims, rows: &[f32], dst: &mut [f32], ld: usize, add: bool) {
+    let (t, d) = (dims.t, dims.d);
+    for (rows, dst) in rows
+        .chunks_exact(dims.q * d)
+        .zip(dst.chunks_exact_mut(t * ld))
+    {
+        for (r, row) in rows.chunks_exact(d).enumerate() {
+            let out = &mut dst[dims.position(r) * ld..][..d];
+            if add {
+                out.iter_mut().zip(row).for_each(|(o, v)| *o += v);
+            } else {
+                out.copy_from_slice(row);
+            }
         }
     }
 }
@@ -369,12 +423,14 @@ impl CustomOp2 for BlockOp {
         let mut y = vec![0f32; b * q * d];
         let rows = self.group_rows();
         let packed = pack_weights(flat, self.layout);
+        let split = (q < t).then(|| pack_split(flat, self.layout, false));
         let saved: Vec<Saved> = if rows >= b {
             let mut s = Saved::take(all, self.layout.h, true);
             forward_into(
                 x,
                 flat,
                 &packed,
+                split.as_ref(),
                 self.layout,
                 all,
                 self.eps,
@@ -394,6 +450,7 @@ impl CustomOp2 for BlockOp {
                             x,
                             flat,
                             &packed,
+                            split.as_ref(),
                             self.layout,
                             dims,
                             self.eps,
@@ -457,8 +514,10 @@ impl CustomOp3 for BlockBackward {
         let (dx, dp) = out.split_at_mut(b * t * d);
         let (rows, groups) = (block.group_rows(), saved.len());
         let right = pack_for_input_grads(flat, block.layout);
+        let split = (q < t).then(|| pack_split(flat, block.layout, true));
+        let split = split.as_ref();
         if groups == 1 {
-            backward_group(x, flat, &right, dy, &saved[0], block, all, dx, dp);
+            backward_group(x, flat, &right, split, dy, &saved[0], block, all, dx, dp);
         } else {
             // Each group's parameter gradient apart, added up in group order: the same bits
             // whichever thread ran which group.
@@ -470,7 +529,7 @@ impl CustomOp3 for BlockBackward {
                     let dims = all.with_batch(x.len() / (t * d));
                     let mut dp = vec![0f32; flat.len()];
                     matmul::serial(|| {
-                        backward_group(x, flat, &right, dy, s, block, dims, dx, &mut dp)
+                        backward_group(x, flat, &right, split, dy, s, block, dims, dx, &mut dp)
                     });
                     dp
                 })
@@ -486,12 +545,15 @@ impl CustomOp3 for BlockBackward {
 /// The backward of one group of `dims.b` sequences: `dx` (overwritten) and the parameters'
 /// gradient `dp` (overwritten) from the group's input `x`, output gradient `dy` and the
 /// activations its forward kept; `right` the weights packed for the input gradients (see
-/// [`pack_for_input_grads`]).
+/// [`pack_for_input_grads`]) and, when not every token is a query, `split` the qkv weight's
+/// query and key-value rows apart (see [`pack_split`]): the query's gradients then enter the
+/// products for the query tokens alone (the others' are zero).
 #[allow(clippy::too_many_arguments)]
 fn backward_group(
     x: &[f32],
     flat: &[f32],
     right: &[PackedWeight; 4],
+    split: Option<&[PackedWeight; 2]>,
     dy: &[f32],
     s: &Saved,
     block: &BlockOp,
@@ -532,24 +594,38 @@ fn backward_group(
     let mut dqkv = scratch::take(m * 3 * d);
     attention::backward_into(&s.qkv, &datt, s.probs.as_deref(), dims, &mut dqkv);
     scratch::give(datt);
-    linear::weight_grad_into(&dqkv, &s.h1, 3 * d, dw.qkv_w, false);
     linear::column_sums_into(&dqkv, dw.qkv_b);
     let mut dh = scratch::take(m * d);
-    qkv_w.product_into(&dqkv, &mut dh);
+    match split {
+        Some([q_w, kv_w]) if q < t => {
+            // The keys' and values' gradients over every token.
+            let (dw_q, dw_kv) = dw.qkv_w.split_at_mut(d * d);
+            let dkv = View::strided(&dqkv, d, m, 2 * d, 3 * d);
+            matmul::gemm_strided(dw_kv, d, dkv.t(), View::new(&s.h1, m, d), false, true);
+            kv_w.product_strided(&dqkv[d..], 3 * d, m, &mut dh);
+            // The queries' over the query tokens.
+            let (mut dq, mut h1q) = (scratch::take(mq * d), scratch::take(mq * d));
+            gather_query_rows(dims, &dqkv, 3 * d, &mut dq);
+            gather_query_rows(dims, &s.h1, d, &mut h1q);
+            linear::weight_grad_into(&dq, &h1q, d, dw_q, false);
+            let mut dhq = h1q;
+            q_w.product_into(&dq, &mut dhq);
+            scatter_query_rows(dims, &dhq, &mut dh, d, true);
+            scratch::give(dq);
+            scratch::give(dhq);
+        }
+        _ => {
+            linear::weight_grad_into(&dqkv, &s.h1, 3 * d, dw.qkv_w, false);
+            qkv_w.product_into(&dqkv, &mut dh);
+        }
+    }
     scratch::give(dqkv);
     layer_norm::backward_into(x, ln1_w, &dh, block.eps, dx, dw.ln1_w, dw.ln1_b);
     if q == t {
         add_into(dx, &dx2);
     } else {
         // The residual reaches the query tokens only.
-        for (dx2, dx) in dx2.chunks_exact(q * d).zip(dx.chunks_exact_mut(t * d)) {
-            for (r, dx2) in dx2.chunks_exact(d).enumerate() {
-                dx[dims.position(r) * d..][..d]
-                    .iter_mut()
-                    .zip(dx2)
-                    .for_each(|(a, b)| *a += b);
-            }
-        }
+        scatter_query_rows(dims, &dx2, dx, d, true);
     }
     scratch::give(dh);
     scratch::give(dx2);
@@ -769,6 +845,7 @@ impl FlatBlock {
             x,
             &self.flat,
             packed,
+            None,
             self.layout,
             dims,
             self.eps,

@@ -10,7 +10,7 @@
 
 use rayon::prelude::*;
 
-use super::matmul::{View, gemm_into, is_serial};
+use super::matmul::{View, gemm_strided, is_serial};
 use super::simd::{SimdTier, simd_tier};
 
 /// Columns of a panel: two AVX2 vectors.
@@ -101,10 +101,40 @@ impl PackedWeight {
         m
     }
 
+    /// Checks that `m` rows of `x` (`ldx` apart) and of `y` (`ldy` apart) fit their slices.
+    fn check_strided(&self, x: &[f32], ldx: usize, m: usize, y: &[f32], ldy: usize) {
+        // Checked arithmetic: a wrapped length would let the tiles read outside.
+        let need = |ld: usize, width: usize| {
+            m.checked_sub(1)
+                .map_or(Some(0), |last| last.checked_mul(ld)?.checked_add(width))
+        };
+        assert!(
+            self.k <= ldx
+                && self.n <= ldy
+                && need(ldx, self.k).is_some_and(|n| x.len() >= n)
+                && need(ldy, self.n).is_some_and(|n| y.len() >= n),
+            "PackedWeight: {m} rows {ldx} and {ldy} apart do not fit x of {} and y of {} \
+             values for [{}, {}]",
+            x.len(),
+            y.len(),
+            self.k,
+            self.n
+        );
+    }
+
     /// The product on gemm, from `y`'s values if `accumulate`.
-    fn fallback(&self, x: &[f32], m: usize, y: &mut [f32], accumulate: bool) {
-        let (a, b) = (View::new(x, m, self.k), View::new(&self.b, self.k, self.n));
-        gemm_into(y, a, b, accumulate);
+    fn fallback(
+        &self,
+        x: &[f32],
+        ldx: usize,
+        m: usize,
+        y: &mut [f32],
+        ldy: usize,
+        accumulate: bool,
+    ) {
+        let a = View::strided(x, 0, m, self.k, ldx);
+        let b = View::new(&self.b, self.k, self.n);
+        gemm_strided(y, ldy, a, b, accumulate, true);
     }
 
     /// `y = x B + bias` for `x [m, k]`, `bias [n]`, `y [m, n]` (overwritten).
@@ -128,25 +158,69 @@ impl PackedWeight {
         self.run(x, y, Start::Zero);
     }
 
+    /// [`forward_into`](Self::forward_into) on `m` rows of `x` `ldx` apart into rows of `y`
+    /// `ldy` apart (columns `0..n` of each; the rest of a row is left as it is): a product
+    /// into some columns of a wider buffer.
+    pub(crate) fn forward_strided(
+        &self,
+        x: &[f32],
+        ldx: usize,
+        m: usize,
+        b: &[f32],
+        y: &mut [f32],
+        ldy: usize,
+    ) {
+        assert_eq!(
+            b.len(),
+            self.n,
+            "PackedWeight: the bias has {} values",
+            b.len()
+        );
+        self.check_strided(x, ldx, m, y, ldy);
+        self.run_strided(x, ldx, m, y, ldy, Start::Bias(b));
+    }
+
+    /// [`product_into`](Self::product_into) on `m` rows of `x` `ldx` apart (the columns
+    /// `0..k` of each) into a contiguous `y [m, n]`: a product from some columns of a wider
+    /// buffer.
+    pub(crate) fn product_strided(&self, x: &[f32], ldx: usize, m: usize, y: &mut [f32]) {
+        let n = self.n;
+        self.check_strided(x, ldx, m, y, n);
+        self.run_strided(x, ldx, m, y, n, Start::Zero);
+    }
+
     /// The product from `start` on the tier's kernel: the tile, or gemm on the baseline tier.
     fn run(&self, x: &[f32], y: &mut [f32], start: Start<'_>) {
         let m = self.rows(x, y);
+        self.run_strided(x, self.k, m, y, self.n, start);
+    }
+
+    /// [`run`](Self::run) on rows `ldx` and `ldy` apart (checked by the callers).
+    fn run_strided(
+        &self,
+        x: &[f32],
+        ldx: usize,
+        m: usize,
+        y: &mut [f32],
+        ldy: usize,
+        start: Start<'_>,
+    ) {
         #[cfg(target_arch = "x86_64")]
         if simd_tier() != SimdTier::Baseline {
-            // SAFETY: the tier guarantees AVX2 and FMA; `rows` checked the shapes.
-            return unsafe { self.product(x, m, y, start) };
+            // SAFETY: the tier guarantees AVX2 and FMA; the callers checked the shapes.
+            return unsafe { self.product(x, ldx, m, y, ldy, start) };
         }
         let accumulate = match start {
             Start::Bias(b) => {
-                for row in y.chunks_exact_mut(self.n) {
-                    row.copy_from_slice(b);
+                for row in y.chunks_mut(ldy).take(m) {
+                    row[..self.n].copy_from_slice(b);
                 }
                 true
             }
             Start::Output => true,
             Start::Zero => false,
         };
-        self.fallback(x, m, y, accumulate);
+        self.fallback(x, ldx, m, y, ldy, accumulate);
     }
 
     /// The product over `m` rows, split by rows across the pool when it is large and this
@@ -154,19 +228,33 @@ impl PackedWeight {
     /// rows are split: the bits do not depend on the threads).
     ///
     /// # Safety
-    /// AVX2 and FMA must be available; `x` holds `m * k` values, `y` `m * n`, a bias `n`.
+    /// AVX2 and FMA must be available; `x` holds `m` rows `ldx` apart of `k` values, `y` `m`
+    /// rows `ldy` apart of `n`, a bias `n`.
     #[cfg(target_arch = "x86_64")]
-    unsafe fn product(&self, x: &[f32], m: usize, y: &mut [f32], start: Start<'_>) {
+    unsafe fn product(
+        &self,
+        x: &[f32],
+        ldx: usize,
+        m: usize,
+        y: &mut [f32],
+        ldy: usize,
+        start: Start<'_>,
+    ) {
         let threads = rayon::current_num_threads();
         if threads == 1 || is_serial() || m * self.n * self.k < 1 << 16 {
             // SAFETY: the caller's.
-            return unsafe { self.product_here(x, m, y, start) };
+            return unsafe { self.product_here(x, ldx, m, y, ldy, start) };
         }
         let rows = m.div_ceil(threads).div_ceil(TILE_ROWS) * TILE_ROWS;
-        y.par_chunks_mut(rows * self.n)
-            .zip(x.par_chunks(rows * self.k))
-            // SAFETY: the caller's, for these rows.
-            .for_each(|(y, x)| unsafe { self.product_here(x, x.len() / self.k, y, start) });
+        y.par_chunks_mut(rows * ldy)
+            .zip(x.par_chunks(rows * ldx))
+            .enumerate()
+            .for_each(|(i, (y, x))| {
+                let m = rows.min(m.saturating_sub(i * rows));
+                // SAFETY: the caller's, for these rows: the chunks start at row `i * rows`
+                // of both, and the last one holds what its rows need.
+                unsafe { self.product_here(x, ldx, m, y, ldy, start) }
+            });
     }
 
     /// [`product`](Self::product) on the calling thread.
@@ -175,10 +263,17 @@ impl PackedWeight {
     /// As for [`product`](Self::product).
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2,fma")]
-    unsafe fn product_here(&self, x: &[f32], m: usize, y: &mut [f32], start: Start<'_>) {
-        let (n, k) = (self.n, self.k);
-        // SAFETY: the caller's; rows of `x` are `k` apart, of `y` `n`.
-        unsafe { tiles(x, k, m, k, &self.panels, n, y, n, start) }
+    unsafe fn product_here(
+        &self,
+        x: &[f32],
+        ldx: usize,
+        m: usize,
+        y: &mut [f32],
+        ldy: usize,
+        start: Start<'_>,
+    ) {
+        // SAFETY: the caller's.
+        unsafe { tiles(x, ldx, m, self.k, &self.panels, self.n, y, ldy, start) }
     }
 }
 
@@ -434,8 +529,37 @@ mod tests {
             }
             let mut plain = vec![f32::NAN; m * n];
             PackedWeight::right(&wt, n).product_into(&x, &mut plain);
+            // And on rows of wider buffers: `x` 2 columns wider, `y` 3, its extra columns
+            // left as they were.
+            let (ldx, ldy) = (k + 2, n + 3);
+            let wide_x: Vec<f32> = (0..m * ldx)
+                .map(|i| {
+                    if i % ldx < k {
+                        x[i / ldx * k + i % ldx]
+                    } else {
+                        f32::NAN
+                    }
+                })
+                .collect();
+            let mut wide_y = vec![-7f32; m * ldy];
+            packed.forward_strided(&wide_x, ldx, m, &b, &mut wide_y, ldy);
+            assert!(
+                wide_y
+                    .iter()
+                    .enumerate()
+                    .all(|(i, &v)| i % ldy < n || v == -7.0)
+            );
+            let strided: Vec<f32> = (0..m * n).map(|i| wide_y[i / n * ldy + i % n]).collect();
+            let mut from_wide = vec![f32::NAN; m * n];
+            PackedWeight::right(&wt, n).product_strided(&wide_x, ldx, m, &mut from_wide);
             let zeros = vec![0f32; m * n];
-            for (got, start) in [(&y, &start), (&acc, &before), (&plain, &zeros)] {
+            for (got, start) in [
+                (&y, &start),
+                (&acc, &before),
+                (&plain, &zeros),
+                (&strided, &start),
+                (&from_wide, &zeros),
+            ] {
                 let exact = reference(&x, &w, n, start);
                 let bound = reference(
                     &x.iter().map(|v| v.abs()).collect::<Vec<_>>(),
