@@ -4,6 +4,8 @@ use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor, bail};
 use rayon::prelude::*;
 
 use super::simd::multiversion;
+#[cfg(target_arch = "x86_64")]
+use super::{SimdTier, simd_tier};
 use super::{f32_slice, rows_per_task};
 
 struct LayerNorm {
@@ -101,12 +103,254 @@ multiversion! {
     }
 }
 
+/// Rows of `d` values the AVX2 kernels take eight at a time: all but the last `rows % 8`,
+/// when the rows are whole vectors and the tier has AVX2 (else none).
+fn blocked_rows(rows: usize, d: usize) -> usize {
+    #[cfg(target_arch = "x86_64")]
+    if d.is_multiple_of(8) && simd_tier() != SimdTier::Baseline {
+        return rows / BLOCK * BLOCK;
+    }
+    let _ = (rows, d);
+    0
+}
+
+/// [`normalise_rows`] on the rows of one task: eight at a time where [`blocked_rows`] says
+/// so, the same arithmetic as row by row (the same bits), the rest row by row.
+fn normalise_task(x: &[f32], y: &mut [f32], w: &[f32], b: &[f32], eps: f32) {
+    let d = w.len();
+    let blocked = blocked_rows(x.len() / d, d) * d;
+    #[cfg(target_arch = "x86_64")]
+    if blocked > 0 {
+        // SAFETY: `blocked_rows` checked AVX2 and FMA, and that the rows are whole vectors.
+        unsafe { avx2::normalise_blocks(&x[..blocked], &mut y[..blocked], w, b, eps) };
+    }
+    normalise_rows(&x[blocked..], &mut y[blocked..], w, b, eps);
+}
+
+/// [`normalise_rows_backward`] on the rows of one task, as [`normalise_task`] splits them.
+fn backward_task(x: &[f32], dy: &[f32], w: &[f32], dx: &mut [f32], acc: &mut [f32], eps: f32) {
+    let d = w.len();
+    let blocked = blocked_rows(x.len() / d, d) * d;
+    #[cfg(target_arch = "x86_64")]
+    if blocked > 0 {
+        // SAFETY: as in `normalise_task`.
+        unsafe {
+            avx2::normalise_blocks_backward(
+                &x[..blocked],
+                &dy[..blocked],
+                w,
+                &mut dx[..blocked],
+                acc,
+                eps,
+            )
+        };
+    }
+    normalise_rows_backward(
+        &x[blocked..],
+        &dy[blocked..],
+        w,
+        &mut dx[blocked..],
+        acc,
+        eps,
+    );
+}
+
+/// Rows per block of the AVX2 kernels.
+const BLOCK: usize = 8;
+
+/// Layer norm eight rows at a time. A row of a small model is a few vectors: row by row,
+/// each row's two reductions, its square root and divisions are one dependent chain, and
+/// the chain is most of the time. Eight rows' chains side by side overlap, and their
+/// horizontal sums, square roots and divisions share vectors. Each row's arithmetic is
+/// exactly [`normalise_rows`]'s and [`normalise_rows_backward`]'s (the same operations in
+/// the same order, the lanes summed as [`super::lanes_sum`] does), so the bits do not depend
+/// on which rows went through which path.
+#[cfg(target_arch = "x86_64")]
+mod avx2 {
+    use std::arch::x86_64::*;
+
+    use super::BLOCK;
+
+    /// The lane sums of eight rows' 8-lane accumulators in [`super::super::lanes_sum`]'s
+    /// order: vector `i` holds row `2i`'s sum in its low four lanes and row `2i + 1`'s in
+    /// its high four.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    fn pair_sums(a: [__m256; BLOCK]) -> [__m256; BLOCK / 2] {
+        std::array::from_fn(|i| {
+            let (r, s) = (a[2 * i], a[2 * i + 1]);
+            // b_j = a_j + a_{j + 4}, rows r and s side by side.
+            let b = _mm256_add_ps(
+                _mm256_permute2f128_ps(r, s, 0x20),
+                _mm256_permute2f128_ps(r, s, 0x31),
+            );
+            // (b_0 + b_2, b_1 + b_3) in each half, then their sum in every lane.
+            let e = _mm256_add_ps(b, _mm256_permute_ps(b, 0b01_00_11_10));
+            _mm256_add_ps(e, _mm256_permute_ps(e, 0b10_11_00_01))
+        })
+    }
+
+    /// Row `r`'s value of [`pair_sums`]-shaped vectors, in every lane.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    fn row_of(v: &[__m256; BLOCK / 2], r: usize) -> __m256 {
+        let pair = v[r / 2];
+        if r.is_multiple_of(2) {
+            _mm256_permute2f128_ps(pair, pair, 0x00)
+        } else {
+            _mm256_permute2f128_ps(pair, pair, 0x11)
+        }
+    }
+
+    /// Each row's mean and reciprocal standard deviation, as `super::moments` computes
+    /// them, for the eight rows of `d` values at `x`.
+    ///
+    /// # Safety
+    /// `x` holds `8 d` values, `d` a multiple of 8.
+    #[inline]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn moments(x: &[f32], d: usize, eps: f32) -> ([__m256; 4], [__m256; 4]) {
+        let load = |r: usize, c: usize| unsafe { _mm256_loadu_ps(x.as_ptr().add(r * d + c)) };
+        let n = _mm256_set1_ps(d as f32);
+        let sums = pair_sums(std::array::from_fn(|r| {
+            (0..d)
+                .step_by(8)
+                .fold(_mm256_setzero_ps(), |acc, c| _mm256_add_ps(acc, load(r, c)))
+        }));
+        let mean = sums.map(|s| _mm256_div_ps(s, n));
+        let sq_dev = pair_sums(std::array::from_fn(|r| {
+            let m = row_of(&mean, r);
+            (0..d).step_by(8).fold(_mm256_setzero_ps(), |acc, c| {
+                let t = _mm256_sub_ps(load(r, c), m);
+                _mm256_add_ps(acc, _mm256_mul_ps(t, t))
+            })
+        }));
+        let (one, eps) = (_mm256_set1_ps(1.0), _mm256_set1_ps(eps));
+        let rstd = sq_dev
+            .map(|v| _mm256_div_ps(one, _mm256_sqrt_ps(_mm256_add_ps(_mm256_div_ps(v, n), eps))));
+        (mean, rstd)
+    }
+
+    /// `super::normalise_rows` on rows in blocks of eight (`x.len()` a multiple of `8 d`).
+    ///
+    /// # Safety
+    /// AVX2 and FMA; `d = w.len() = b.len()` a multiple of 8, `y` as long as `x`.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn normalise_blocks(
+        x: &[f32],
+        y: &mut [f32],
+        w: &[f32],
+        b: &[f32],
+        eps: f32,
+    ) {
+        let d = w.len();
+        assert!(
+            d.is_multiple_of(8)
+                && b.len() == d
+                && x.len() == y.len()
+                && x.len().is_multiple_of(BLOCK * d),
+            "normalise_blocks: shapes checked by the callers"
+        );
+        for (x, y) in x.chunks_exact(BLOCK * d).zip(y.chunks_exact_mut(BLOCK * d)) {
+            // SAFETY: eight rows of `d` values.
+            let (mean, rstd) = unsafe { moments(x, d, eps) };
+            for r in 0..BLOCK {
+                let (m, rs) = (row_of(&mean, r), row_of(&rstd, r));
+                for c in (0..d).step_by(8) {
+                    // SAFETY: `r * d + c + 8 <= 8 d`, `c + 8 <= d`.
+                    unsafe {
+                        let xv = _mm256_loadu_ps(x.as_ptr().add(r * d + c));
+                        let (wv, bv) = (
+                            _mm256_loadu_ps(w.as_ptr().add(c)),
+                            _mm256_loadu_ps(b.as_ptr().add(c)),
+                        );
+                        let v = _mm256_mul_ps(_mm256_mul_ps(_mm256_sub_ps(xv, m), rs), wv);
+                        _mm256_storeu_ps(y.as_mut_ptr().add(r * d + c), _mm256_add_ps(v, bv));
+                    }
+                }
+            }
+        }
+    }
+
+    /// `super::normalise_rows_backward` on rows in blocks of eight (`x.len()` a multiple of
+    /// `8 d`): `dx`, and the rows' contributions to `acc = [dw | db]`, row after row.
+    ///
+    /// # Safety
+    /// AVX2 and FMA; `d = w.len()` a multiple of 8, `dy` and `dx` as long as `x`, `acc` `2 d`.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn normalise_blocks_backward(
+        x: &[f32],
+        dy: &[f32],
+        w: &[f32],
+        dx: &mut [f32],
+        acc: &mut [f32],
+        eps: f32,
+    ) {
+        let d = w.len();
+        assert!(
+            d.is_multiple_of(8)
+                && dy.len() == x.len()
+                && dx.len() == x.len()
+                && acc.len() == 2 * d
+                && x.len().is_multiple_of(BLOCK * d),
+            "normalise_blocks_backward: shapes checked by the callers"
+        );
+        let n = _mm256_set1_ps(d as f32);
+        let blocks = x.chunks_exact(BLOCK * d).zip(dy.chunks_exact(BLOCK * d));
+        for ((x, dy), dx) in blocks.zip(dx.chunks_exact_mut(BLOCK * d)) {
+            // SAFETY: eight rows of `d` values.
+            let (mean, rstd) = unsafe { moments(x, d, eps) };
+            // SAFETY (the loads below): `r * d + c + 8 <= 8 d`, `c + 8 <= d`, `d + c + 8 <= 2 d`.
+            let at = |v: &[f32], i: usize| unsafe { _mm256_loadu_ps(v.as_ptr().add(i)) };
+            let (mut sg, mut sgx) = ([_mm256_setzero_ps(); BLOCK], [_mm256_setzero_ps(); BLOCK]);
+            for r in 0..BLOCK {
+                let (m, rs) = (row_of(&mean, r), row_of(&rstd, r));
+                for c in (0..d).step_by(8) {
+                    let g = _mm256_mul_ps(at(dy, r * d + c), at(w, c));
+                    sg[r] = _mm256_add_ps(sg[r], g);
+                    let xhat = _mm256_mul_ps(_mm256_sub_ps(at(x, r * d + c), m), rs);
+                    sgx[r] = _mm256_add_ps(sgx[r], _mm256_mul_ps(g, xhat));
+                }
+                // The parameters' gradients, as the row-by-row pass adds them.
+                for c in (0..d).step_by(8) {
+                    let dyv = at(dy, r * d + c);
+                    let xhat = _mm256_mul_ps(_mm256_sub_ps(at(x, r * d + c), m), rs);
+                    let dw = _mm256_add_ps(at(acc, c), _mm256_mul_ps(dyv, xhat));
+                    let db = _mm256_add_ps(at(acc, d + c), dyv);
+                    // SAFETY: within `acc`.
+                    unsafe {
+                        _mm256_storeu_ps(acc.as_mut_ptr().add(c), dw);
+                        _mm256_storeu_ps(acc.as_mut_ptr().add(d + c), db);
+                    }
+                }
+            }
+            // The row-by-row sums add their (empty) scalar tails, from +0.
+            let zero = _mm256_setzero_ps();
+            let mean_g = pair_sums(sg).map(|s| _mm256_div_ps(_mm256_add_ps(s, zero), n));
+            let mean_gx = pair_sums(sgx).map(|s| _mm256_div_ps(_mm256_add_ps(s, zero), n));
+            for r in 0..BLOCK {
+                let (m, rs) = (row_of(&mean, r), row_of(&rstd, r));
+                let (mg, mgx) = (row_of(&mean_g, r), row_of(&mean_gx, r));
+                for c in (0..d).step_by(8) {
+                    let xhat = _mm256_mul_ps(_mm256_sub_ps(at(x, r * d + c), m), rs);
+                    let g = _mm256_mul_ps(at(dy, r * d + c), at(w, c));
+                    let inner = _mm256_sub_ps(_mm256_sub_ps(g, mg), _mm256_mul_ps(xhat, mgx));
+                    // SAFETY: within `dx`.
+                    unsafe {
+                        _mm256_storeu_ps(dx.as_mut_ptr().add(r * d + c), _mm256_mul_ps(rs, inner))
+                    };
+                }
+            }
+        }
+    }
+}
+
 /// Layer norm of the `w.len()`-wide rows of `x` into `y`, on the rayon pool.
 pub(crate) fn forward_into(x: &[f32], w: &[f32], b: &[f32], eps: f32, y: &mut [f32]) {
     let chunk = w.len() * rows_per_task(w.len());
     y.par_chunks_mut(chunk)
         .zip(x.par_chunks(chunk))
-        .for_each(|(y, x)| normalise_rows(x, y, w, b, eps));
+        .for_each(|(y, x)| normalise_task(x, y, w, b, eps));
 }
 
 /// The backward of [`forward_into`]: `dx` (overwritten), and `dw`, `db` added into.
@@ -128,7 +372,7 @@ pub(super) fn backward_into(
         .zip(x.par_chunks(chunk).zip(dy.par_chunks(chunk)))
         .map(|(dx, (x, dy))| {
             let mut acc = vec![0f32; 2 * d];
-            normalise_rows_backward(x, dy, w, dx, &mut acc, eps);
+            backward_task(x, dy, w, dx, &mut acc, eps);
             acc
         })
         .collect();
@@ -231,4 +475,33 @@ pub fn layer_norm(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f32) -> Resul
         &bias.contiguous()?,
         LayerNorm { eps },
     )
+}
+
+#[cfg(test)]
+mod tests {
+    /// Rows eight at a time give the bits of rows one at a time, forward and backward, the
+    /// parameters' gradients included (on a tier without AVX2 both are the row-by-row path).
+    #[test]
+    fn blocks_of_rows_give_the_bits_of_single_rows() {
+        let value = |i: usize, s: usize| ((i * s % 101) as f32 - 50.0) / 23.0;
+        for (rows, d) in [(8, 8), (21, 32), (16, 64), (9, 24), (3, 32)] {
+            let x: Vec<f32> = (0..rows * d)
+                .map(|i| value(i, 7) * (1 + i % 5) as f32)
+                .collect();
+            let dy: Vec<f32> = (0..rows * d).map(|i| value(i, 11)).collect();
+            let w: Vec<f32> = (0..d).map(|i| value(i, 3)).collect();
+            let b: Vec<f32> = (0..d).map(|i| value(i, 13)).collect();
+            let (mut blocked, mut single) = (vec![0f32; rows * d], vec![0f32; rows * d]);
+            super::normalise_task(&x, &mut blocked, &w, &b, 1e-5);
+            super::normalise_rows(&x, &mut single, &w, &b, 1e-5);
+            let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&blocked), bits(&single), "forward, {rows} x {d}");
+            let (mut dx_b, mut dx_s) = (vec![0f32; rows * d], vec![0f32; rows * d]);
+            let (mut acc_b, mut acc_s) = (vec![0.5f32; 2 * d], vec![0.5f32; 2 * d]);
+            super::backward_task(&x, &dy, &w, &mut dx_b, &mut acc_b, 1e-5);
+            super::normalise_rows_backward(&x, &dy, &w, &mut dx_s, &mut acc_s, 1e-5);
+            assert_eq!(bits(&dx_b), bits(&dx_s), "dx, {rows} x {d}");
+            assert_eq!(bits(&acc_b), bits(&acc_s), "dw and db, {rows} x {d}");
+        }
+    }
 }
