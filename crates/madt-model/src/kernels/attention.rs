@@ -329,18 +329,82 @@ multiversion! {
             let m = max(p);
             p.iter_mut().for_each(|x| *x = exp(scale * (*x - m)));
             let inv = 1.0 / sum(p);
-            let yh = &mut y[cols.clone()];
-            for (pj, vj) in p.iter().zip(v.chunks_exact(d)) {
-                let w = pj * inv;
-                for (o, x) in yh.iter_mut().zip(&vj[cols.clone()]) {
-                    *o += w * x;
-                }
-            }
+            weighted_values(p, inv, v, d, h * dh, &mut y[cols.clone()]);
             if let Some(m) = mean_probs.as_deref_mut() {
                 let share = inv / heads as f32;
                 m.iter_mut().zip(p.iter()).for_each(|(m, pj)| *m += pj * share);
             }
         }
+    }
+}
+
+/// `y = sum_j (p_j inv) v_j[col..col + y.len()]` over the cached values `v` (`[tokens, d]`),
+/// `y` zero on entry.
+#[inline(always)]
+fn weighted_values(p: &[f32], inv: f32, v: &[f32], d: usize, col: usize, y: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    if y.len().is_multiple_of(8) && y.len() <= 32 && super::simd_tier() != super::SimdTier::Baseline
+    {
+        // SAFETY: the tier has AVX2 and FMA; the head is one to four whole vectors.
+        return unsafe {
+            match y.len() / 8 {
+                1 => weighted_values_avx2::<1>(p, inv, v, d, col, y),
+                2 => weighted_values_avx2::<2>(p, inv, v, d, col, y),
+                3 => weighted_values_avx2::<3>(p, inv, v, d, col, y),
+                _ => weighted_values_avx2::<4>(p, inv, v, d, col, y),
+            }
+        };
+    }
+    for (pj, vj) in p.iter().zip(v.chunks_exact(d)) {
+        let w = pj * inv;
+        for (o, x) in y.iter_mut().zip(&vj[col..]) {
+            *o += w * x;
+        }
+    }
+}
+
+/// [`weighted_values`] for a head of `NV` vectors, in registers: the even keys' and the odd
+/// keys' sums apart, so that two chains of fused multiply-adds run side by side (a sum kept
+/// in `y` is a chain through memory, one store and reload a key).
+///
+/// # Safety
+/// AVX2 and FMA; `y.len() = 8 NV`, `col + 8 NV <= d`, `v` at least `p.len()` rows of `d`.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn weighted_values_avx2<const NV: usize>(
+    p: &[f32],
+    inv: f32,
+    v: &[f32],
+    d: usize,
+    col: usize,
+    y: &mut [f32],
+) {
+    use std::arch::x86_64::*;
+    assert!(
+        y.len() == 8 * NV && col + 8 * NV <= d && v.len() >= p.len() * d,
+        "weighted_values: values too short"
+    );
+    let (mut even, mut odd) = ([_mm256_setzero_ps(); NV], [_mm256_setzero_ps(); NV]);
+    let add_row = |acc: &mut [__m256; NV], j: usize, pj: f32| {
+        let w = _mm256_set1_ps(pj * inv);
+        for (c, a) in acc.iter_mut().enumerate() {
+            // SAFETY: row `j` of `v`, columns `col + 8c..col + 8c + 8` (asserted above).
+            let x = unsafe { _mm256_loadu_ps(v.as_ptr().add(j * d + col + 8 * c)) };
+            *a = _mm256_fmadd_ps(w, x, *a);
+        }
+    };
+    let pairs = p.chunks_exact(2);
+    let last = pairs.remainder().first().copied();
+    for (i, pair) in pairs.enumerate() {
+        add_row(&mut even, 2 * i, pair[0]);
+        add_row(&mut odd, 2 * i + 1, pair[1]);
+    }
+    if let Some(pj) = last {
+        add_row(&mut even, p.len() - 1, pj);
+    }
+    for (c, (e, o)) in even.iter().zip(&odd).enumerate() {
+        // SAFETY: `8c + 8 <= y.len()`.
+        unsafe { _mm256_storeu_ps(y.as_mut_ptr().add(8 * c), _mm256_add_ps(*e, *o)) };
     }
 }
 
@@ -601,4 +665,73 @@ pub(crate) fn attention_probs_of(
         n_heads,
         queries: queries.map(Arc::from),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    /// The newest token's attention over a cache against f64, for heads that take each path
+    /// of the weighted values (one to four vectors on AVX2, and widths that are not whole
+    /// vectors or wider, row by row), with the bound of the fused attention's checks: each
+    /// output within `(2 dh + 5 T + 4) u` of its magnitude, the values' and, through the
+    /// probabilities, the scores'.
+    #[test]
+    fn cached_attention_matches_f64() {
+        let value = |i: usize, s: usize| ((i * s % 97) as f32 - 48.0) / 31.0;
+        for (heads, dh, tokens) in [
+            (2, 16, 62),
+            (1, 8, 1),
+            (3, 24, 17),
+            (1, 32, 70),
+            (2, 12, 9),
+            (1, 40, 33),
+        ] {
+            let d = heads * dh;
+            let q: Vec<f32> = (0..d).map(|i| value(i, 7)).collect();
+            let k: Vec<f32> = (0..tokens * d).map(|i| value(i, 5)).collect();
+            let v: Vec<f32> = (0..tokens * d).map(|i| value(i, 3)).collect();
+            let (mut p, mut y, mut mean) =
+                (vec![0f32; tokens], vec![f32::NAN; d], vec![0f32; tokens]);
+            super::attend_cached(&q, &k, &v, heads, &mut p, &mut y, Some(&mut mean));
+            let scale = 1.0 / (dh as f64).sqrt();
+            let mut mean_ref = vec![0f64; tokens];
+            for h in 0..heads {
+                let cols = h * dh..(h + 1) * dh;
+                let dot = |j: usize, abs: bool| -> f64 {
+                    cols.clone()
+                        .map(|c| {
+                            let t = f64::from(q[c]) * f64::from(k[j * d + c]);
+                            if abs { t.abs() } else { t }
+                        })
+                        .sum::<f64>()
+                        * scale
+                };
+                let s: Vec<f64> = (0..tokens).map(|j| dot(j, false)).collect();
+                let m = s.iter().cloned().fold(f64::NEG_INFINITY, f64::max);
+                let e: Vec<f64> = s.iter().map(|x| (x - m).exp()).collect();
+                let total: f64 = e.iter().sum();
+                let probs: Vec<f64> = e.iter().map(|x| x / total).collect();
+                for (mr, pj) in mean_ref.iter_mut().zip(&probs) {
+                    *mr += pj / heads as f64;
+                }
+                let u = f64::from(f32::EPSILON) / 2.0;
+                let n = (2 * dh + 5 * tokens + 4) as f64;
+                for c in cols.clone() {
+                    let vc = |j: usize| f64::from(v[j * d + c]);
+                    let exact: f64 = (0..tokens).map(|j| probs[j] * vc(j)).sum();
+                    let vmax = (0..tokens).map(|j| vc(j).abs()).fold(0.0, f64::max);
+                    let magnitude: f64 = (0..tokens)
+                        .map(|j| probs[j] * (vc(j).abs() + vmax * dot(j, true)))
+                        .sum();
+                    let err = (f64::from(y[c]) - exact).abs();
+                    assert!(
+                        err <= n * u * magnitude,
+                        "{heads} x {dh}, {tokens} tokens: column {c} off by {err}"
+                    );
+                }
+            }
+            for (got, want) in mean.iter().zip(&mean_ref) {
+                assert!((f64::from(*got) - want).abs() <= 1e-6, "mean probabilities");
+            }
+        }
+    }
 }
