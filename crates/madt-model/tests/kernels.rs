@@ -502,6 +502,16 @@ fn queries_of(mask: u64, t: usize) -> Vec<usize> {
     if at.is_empty() { vec![t - 1] } else { at }
 }
 
+/// Query positions of three kinds: every token (`kind` 0), the last tokens as the decoder and
+/// the last-step forward ask for them (1: as many as `mask` says), or any set ([`queries_of`]).
+fn queries_of_kind(kind: usize, mask: u64, t: usize) -> Vec<usize> {
+    match kind {
+        0 => (0..t).collect(),
+        1 => (t - 1 - (mask as usize) % t..t).collect(),
+        _ => queries_of(mask, t),
+    }
+}
+
 /// The tolerance of a block of width `d = heads dh` and MLP width `h` over `b x t` tokens.
 /// Forward: the layer norms' mean and variance (2d each), the QKV, projection and fc1 products
 /// (d each), the scores (dh), the softmax's sum and the weighted values (t each), fc2 (h), and
@@ -777,20 +787,16 @@ proptest! {
 
     // Some tokens only: the same values and gradients as the whole block's rows there.
     #[test]
-    fn block_at_matches_the_composition(b in 1usize..3, t in 1usize..20, mask in any::<u64>(), tail in 0usize..20, heads in 1usize..3, dh in 1usize..9, h in 1usize..40, seed in any::<u64>()) {
+    fn block_at_matches_the_composition(b in 1usize..3, t in 1usize..20, kind in 0usize..3, mask in any::<u64>(), heads in 1usize..3, dh in 1usize..9, h in 1usize..40, seed in any::<u64>()) {
         prop_assume!(heads * dh >= 3);
-        check_block_at(b, t, &queries_of(mask, t), (heads, dh, h), seed)?;
-        // And the last tokens, as the decoder's and the last-step forward's ask for them.
-        let last: Vec<usize> = (t - 1 - tail % t..t).collect();
-        check_block_at(b, t, &last, (heads, dh, h), seed)?;
+        check_block_at(b, t, &queries_of_kind(kind, mask, t), (heads, dh, h), seed)?;
     }
 
     // Enough sequences that the block runs them in groups (at most 256 tokens each), whole
     // and for some of the tokens.
     #[test]
-    fn block_in_groups_matches_the_composition(b in 14usize..30, t in 20usize..40, mask in any::<u64>(), seed in any::<u64>()) {
-        check_block_at(b, t, &queries_of(mask, t), (2, 4, 12), seed)?;
-        check_block_at(b, t, &(0..t).collect::<Vec<_>>(), (2, 4, 12), seed)?;
+    fn block_in_groups_matches_the_composition(b in 14usize..30, t in 20usize..40, kind in 0usize..3, mask in any::<u64>(), seed in any::<u64>()) {
+        check_block_at(b, t, &queries_of_kind(kind, mask, t), (2, 4, 12), seed)?;
     }
 
     #[test]
