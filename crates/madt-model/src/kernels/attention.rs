@@ -303,8 +303,9 @@ multiversion! {
 multiversion! {
     /// The newest token's attention over a cache: `y [d]` from its query `q [d]` and the
     /// cached keys and values `k`, `v` (`[tokens, d]` each, the token's own last), the values
-    /// of a row of [`forward_into`] (its scores summed in another order); with `mean_probs`
-    /// (`[tokens]`) its probabilities averaged over heads. `p` is scratch of `tokens` floats.
+    /// of a row of [`forward_into`] (its scores and weighted values summed in other orders);
+    /// with `mean_probs` (`[tokens]`) its probabilities averaged over heads. `p` is scratch of
+    /// `tokens` floats.
     pub(crate) fn attend_cached(
         q: &[f32],
         k: &[f32],

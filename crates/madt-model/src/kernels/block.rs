@@ -182,7 +182,8 @@ impl Drop for Saved {
 impl Saved {
     /// Buffers for windows of `dims` with MLP width `h`; with `keep_probs`, the attention
     /// probabilities too when they take no more memory than the rest (else the backward
-    /// recomputes them). Every buffer is written whole before it is read (see `scratch`).
+    /// recomputes them). Every value read is written first (see `scratch`): `qkv`'s query
+    /// columns of the tokens that are no query stay unwritten (see [`forward_into`]).
     fn take(dims: Dims, h: usize, keep_probs: bool) -> Self {
         let (m, mq, d) = (dims.b * dims.t, dims.b * dims.q, dims.d);
         Saved {

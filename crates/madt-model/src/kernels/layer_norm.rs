@@ -484,7 +484,7 @@ mod tests {
     #[test]
     fn blocks_of_rows_give_the_bits_of_single_rows() {
         let value = |i: usize, s: usize| ((i * s % 101) as f32 - 50.0) / 23.0;
-        for (rows, d) in [(8, 8), (21, 32), (16, 64), (9, 24), (3, 32)] {
+        for (rows, d) in [(8, 8), (21, 32), (16, 64), (9, 24), (11, 16)] {
             let x: Vec<f32> = (0..rows * d)
                 .map(|i| value(i, 7) * (1 + i % 5) as f32)
                 .collect();

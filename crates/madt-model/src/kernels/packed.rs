@@ -579,6 +579,50 @@ mod tests {
         }
     }
 
+    /// The products split across two threads, into and from the key-value columns of a
+    /// `[q | k | v]` buffer (`&mut buf[d..]`, rows `3d` apart: its last chunk shorter than
+    /// the others), give the bits of one thread, and leave the query columns alone.
+    #[test]
+    fn strided_products_across_threads_give_the_bits_of_one() {
+        let value = |i: usize, s: usize| ((i * s % 89) as f32 - 44.0) / 13.0;
+        let (m, d) = (203, 32);
+        let x: Vec<f32> = (0..m * d).map(|i| value(i, 7)).collect();
+        let w: Vec<f32> = (0..2 * d * d).map(|i| value(i, 5)).collect();
+        let b: Vec<f32> = (0..2 * d).map(|i| value(i, 3)).collect();
+        let (kv, right) = (PackedWeight::new(&w, 2 * d), PackedWeight::right(&w, d));
+        let run = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new()
+                .num_threads(threads)
+                .build()
+                .unwrap();
+            pool.install(|| {
+                let mut buf = vec![-7f32; m * 3 * d];
+                kv.forward_strided(&x, d, m, &b, &mut buf[d..], 3 * d);
+                let mut back = vec![f32::NAN; m * d];
+                right.product_strided(&buf[d..], 3 * d, m, &mut back);
+                (buf, back)
+            })
+        };
+        let (one, two) = (run(1), run(2));
+        let bits = |v: &[f32]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(&one.0), bits(&two.0), "forward");
+        assert_eq!(bits(&one.1), bits(&two.1), "product");
+        assert!(
+            one.0
+                .chunks_exact(3 * d)
+                .all(|row| row[..d].iter().all(|&v| v == -7.0))
+        );
+        // And against the contiguous product.
+        let mut plain = vec![0f32; m * 2 * d];
+        kv.forward_into(&x, &b, &mut plain);
+        let strided: Vec<f32> = one
+            .0
+            .chunks_exact(3 * d)
+            .flat_map(|r| r[d..].to_vec())
+            .collect();
+        assert_eq!(bits(&strided), bits(&plain), "strided against contiguous");
+    }
+
     /// [`super::product_rows`] on strided rows (as the attention's queries sit in `qkv`),
     /// every tile height and partial panels, against f64 with the same bound.
     #[test]
