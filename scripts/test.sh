@@ -19,7 +19,10 @@ if [[ "${SO2_MADT_SKIP_MUJOCO:-0}" != 1 ]]; then
     ./scripts/setup-mujoco.sh
 fi
 
-cargo test --workspace --locked "$@"
+# Every test target and the doc tests, not the examples: `cargo test` alone also builds them
+# (about 40 s of CPU), and clippy's `--all-targets` in CI already compiles them.
+cargo test --workspace --locked --tests "$@"
+cargo test --workspace --locked --doc "$@"
 
 # The fused kernels on every instruction-set tier this CPU runs, not only the widest that
 # the run above picked: a CPU without AVX-512 takes the AVX2 + FMA paths (ours and gemm's).
@@ -33,7 +36,7 @@ if has avx512f && has avx512vl && has avx512bw && has avx512dq; then tiers+=(avx
 # The tier runs execute the test binaries the run above built: a cargo invocation that selects
 # fewer targets resolves features anew (resolver 2 leaves the other packages' dev-dependencies
 # out) and rebuilds candle and madt-model, minutes on two cores.
-kernel_tests=$(cargo test --workspace --locked --no-run --message-format=json "$@" 2>/dev/null |
+kernel_tests=$(cargo test --workspace --locked --tests --no-run --message-format=json "$@" 2>/dev/null |
     python3 -c '
 import json, sys
 for line in sys.stdin:

@@ -2,9 +2,7 @@
 //! env factories and never the id registry: record a dataset, pre-train on it, fine-tune and
 //! evaluate. PPO's ratio starts at 1 on the custom env too.
 
-mod games;
-
-use games::{CueGame, STEPS};
+use crate::games::{CueGame, STEPS};
 use madt_data::{ActionsMut, Behaviour, BehaviourPolicy, DatasetHeader, DatasetWriter, record};
 use madt_envs::seed::SplitMix64;
 use madt_envs::{MultiAgentEnv, StepBuffers};

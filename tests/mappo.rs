@@ -3,9 +3,7 @@
 //! ratio starts at 1 on every update, and the same seed gives the same run on one and on two
 //! threads.
 
-mod games;
-
-use games::{CueGame, MirrorGame, STEPS};
+use crate::games::{CueGame, MirrorGame, STEPS};
 use madt_envs::MultiAgentEnv;
 use so2_madt::mappo::{MappoConfig, train_mappo_on};
 

@@ -1,11 +1,9 @@
 //! The online stage: MAPPO and MAPPO-L through the binary, and SO2-MADT fine-tuning from a
 //! pre-trained checkpoint, resumed exactly.
 
-mod common;
-
 use std::path::{Path, PathBuf};
 
-use common::{so2_madt, so2_madt_with};
+use crate::common::{so2_madt, so2_madt_with};
 use so2_madt::collect::{CollectConfig, PolicyName, Quality, collect};
 use so2_madt::finetune::{FinetuneConfig, finetune};
 use so2_madt::pretrain::{PretrainConfig, pretrain};

@@ -1,13 +1,11 @@
 //! The offline stage: the loss reaches every parameter, runs resume exactly, bad numbers stop
 //! a run with a clear message, and `pretrain`/`evaluate` work through the binary.
 
-mod common;
-
 use std::path::{Path, PathBuf};
 
+use crate::common::so2_madt;
 use candle_core::{DType, Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
-use common::so2_madt;
 use so2_madt::collect::{CollectConfig, PolicyName, Quality, collect};
 use so2_madt::credit::AgentOrder;
 use so2_madt::data::{Batch, Dataset, WindowSampler};
