@@ -287,13 +287,14 @@ fn killed_runs_resume_to_what_an_uninterrupted_run_writes() {
         &mut moments,
     );
 
-    // train: MAPPO-L (reward scaling, an entropy target, a multiplier) and rMAPPO (recurrent
-    // states), checkpointed at every evaluation, with episodes running across checkpoints.
+    // train: MAPPO-L (reward scaling, input statistics, an entropy target, a multiplier) and
+    // rMAPPO (recurrent states), checkpointed at every evaluation, with episodes running across checkpoints.
     for (algo, extra) in [
         (
             "mappo-l",
             [
                 "ppo.reward_scaling=true",
+                "ppo.normalise_observations=true",
                 "ppo.entropy_target=0.5",
                 "lagrangian.budget={dangerous_area=10.0}",
             ],
@@ -304,6 +305,7 @@ fn killed_runs_resume_to_what_an_uninterrupted_run_writes() {
                 "recurrent.chunk_length=5",
                 "ppo.entropy_target=0.5",
                 "ppo.reward_scaling=false",
+                "ppo.normalise_observations=false",
             ],
         ),
     ] {

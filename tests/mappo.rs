@@ -5,7 +5,7 @@
 
 use crate::games::{CueGame, MirrorGame, STEPS};
 use madt_envs::MultiAgentEnv;
-use so2_madt::mappo::{MappoConfig, train_mappo_on};
+use so2_madt::mappo::{MappoConfig, PpoSection, train_mappo_on};
 
 fn config(out: &std::path::Path, extra: &str) -> MappoConfig {
     config_for("test:cue-game", out, extra)
@@ -71,13 +71,13 @@ fn assert_ratio_one(run: &std::path::Path) {
 
 /// Trains MAPPO (or, with a `[recurrent]` section, rMAPPO) on the continuous game: its greedy
 /// return reaches 90 % of the optimum and PPO's ratio starts at 1. Returns the run directory.
-fn learns_the_continuous_game(recurrent: &str, reward_scaling: bool) -> tempfile::TempDir {
+fn learns_the_continuous_game(recurrent: &str, set: fn(&mut PpoSection)) -> tempfile::TempDir {
     let dir = tempfile::tempdir().unwrap();
     let mut c = MappoConfig {
         total_env_steps: 25_600,
         ..config_for("test:mirror-game", dir.path(), recurrent)
     };
-    c.ppo.reward_scaling = reward_scaling;
+    set(&mut c.ppo);
     let make = || -> anyhow::Result<Box<dyn MultiAgentEnv>> { Ok(Box::new(MirrorGame::new())) };
     let summary = train_mappo_on(&c, false, &indicatif::ProgressBar::hidden(), &make).unwrap();
     let eval = summary.eval.expect("a final evaluation");
@@ -91,14 +91,23 @@ fn learns_the_continuous_game(recurrent: &str, reward_scaling: bool) -> tempfile
     dir
 }
 
+/// MAPPO learns the continuous game as configured, on scaled rewards (what it reports, the
+/// greedy return the helper checks against the game's optimum of 8, is the game's own
+/// return), and on normalised observations and states (PPO's ratio starting at 1: the update
+/// sees the inputs the actor acted on). The same seed with either setting trains other
+/// weights than without: neither is ignored.
 #[test]
 fn mappo_learns_a_continuous_game_defined_here() {
-    let dir = learns_the_continuous_game("", false);
+    let plain = learns_the_continuous_game("", |_| {});
     // The checkpoint's actor is a Gaussian one: not a categorical actor for `collect`.
     assert!(
-        so2_madt::mappo::load_actor(&dir.path().join("checkpoint"), MirrorGame::new().spec())
+        so2_madt::mappo::load_actor(&plain.path().join("checkpoint"), MirrorGame::new().spec())
             .is_err()
     );
+    let scaled = learns_the_continuous_game("", |p| p.reward_scaling = true);
+    assert_ne!(outcome(scaled.path()).1, outcome(plain.path()).1);
+    let normalised = learns_the_continuous_game("", |p| p.normalise_observations = true);
+    assert_ne!(outcome(normalised.path()).1, outcome(plain.path()).1);
 }
 
 /// rMAPPO's recurrent actor remembers the cue shown at an episode's first step: its greedy
@@ -144,17 +153,7 @@ fn rmappo_learns_a_game_only_a_memory_solves() {
 /// rMAPPO's Gaussian actor learns the continuous game.
 #[test]
 fn rmappo_learns_the_continuous_game() {
-    learns_the_continuous_game("[recurrent]\nchunk_length = 8\n", false);
-}
-
-/// MAPPO learns the continuous game on scaled rewards too, and what it reports (the greedy
-/// return the helper checks against the game's optimum of 8) is the game's own return.
-#[test]
-fn mappo_learns_the_continuous_game_on_scaled_rewards() {
-    let scaled = learns_the_continuous_game("", true);
-    // The same seed without the scaling trains other weights: the setting is not ignored.
-    let plain = learns_the_continuous_game("", false);
-    assert_ne!(outcome(scaled.path()).1, outcome(plain.path()).1);
+    learns_the_continuous_game("[recurrent]\nchunk_length = 8\n", |_| {});
 }
 
 /// Everything a run writes but its wall times and its directory: the metrics lines without

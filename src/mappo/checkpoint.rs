@@ -15,7 +15,7 @@ use madt_safety::LagrangeMultiplier;
 use rand_chacha::ChaCha12Rng;
 use serde::{Deserialize, Serialize};
 
-use super::rollout::MemoryState;
+use super::rollout::{InputNorm, MemoryState};
 use super::{CategoricalActor, Learner, MappoConfig, categorical_actor};
 
 /// The actor's weights.
@@ -39,6 +39,10 @@ struct TrainerState {
     /// The rewards' running scale (`ppo.reward_scaling`).
     #[serde(default)]
     reward_scale: Option<RewardScale>,
+    /// The networks' input statistics (`ppo.normalise_observations`): the actor acts on
+    /// observations normalised by them.
+    #[serde(default)]
+    input_norm: Option<InputNorm>,
     /// Steps of the actor's optimiser, then each critic's (in [`optimizers`]' order).
     #[serde(default)]
     optimizer_steps: Vec<u64>,
@@ -128,6 +132,7 @@ pub(super) fn save(
             env_steps,
             value_norms: learner.norms.clone(),
             reward_scale: learner.reward_scale.clone(),
+            input_norm: learner.input_norm.clone(),
             optimizer_steps: optimizers(learner).iter().map(|(_, o)| o.steps()).collect(),
             run: Some(run),
         };
@@ -209,6 +214,13 @@ pub(super) fn resume(
         "{}: the reward scale's state does not match ppo.reward_scaling, envs and ppo.gamma",
         path.display()
     );
+    anyhow::ensure!(
+        state.input_norm.is_some() == config.ppo.normalise_observations
+            && state.input_norm.as_ref().is_none_or(|s| s.fits(spec)),
+        "{}: the input statistics saved do not match ppo.normalise_observations and the \
+         environment's observation and state sizes",
+        path.display()
+    );
     learner.policy.load(&dir.join(ACTOR_WEIGHTS))?;
     for (c, critic) in learner.critics.iter_mut().enumerate() {
         let weights = dir.join(critic_weights(c));
@@ -239,6 +251,7 @@ pub(super) fn resume(
     }
     learner.norms = state.value_norms;
     learner.reward_scale = state.reward_scale;
+    learner.input_norm = state.input_norm;
     Ok((state.env_steps, run))
 }
 
@@ -275,6 +288,14 @@ pub fn load_actor(dir: &Path, spec: &EnvSpec) -> anyhow::Result<CategoricalActor
         bail!(
             "the MAPPO checkpoint in {} is recurrent (rMAPPO): its actor keeps a state per \
              episode, which acting one step at a time through the Actor seam has not",
+            dir.display()
+        );
+    }
+    if state.config.ppo.normalise_observations {
+        bail!(
+            "the MAPPO checkpoint in {} normalises its observations \
+             (ppo.normalise_observations), which the actor this loads does not do yet: its \
+             figures are the greedy evaluations in the run's metrics.jsonl",
             dir.display()
         );
     }

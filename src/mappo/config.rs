@@ -93,6 +93,13 @@ pub struct PpoSection {
     /// uses it, the return cut at terminations only), clipped to +-10. Returns and costs are
     /// reported unscaled.
     pub reward_scaling: bool,
+    /// Feed the actor and the critics normalised inputs: each feature of the agents' joint
+    /// observation and of the state shifted by its running mean and divided by its running
+    /// standard deviation, clipped to +-10 (`madt_ppo::ObsNorm`: Gymnasium's
+    /// `NormalizeObservation`, the other half of CleanRL's PPO recipe for MuJoCo). The
+    /// statistics take every rollout step's observations and stay fixed during evaluation;
+    /// they are saved with the actor.
+    pub normalise_observations: bool,
 }
 
 impl Default for PpoSection {
@@ -112,6 +119,7 @@ impl Default for PpoSection {
             max_grad_norm: 10.0,
             target_kl: None,
             reward_scaling: false,
+            normalise_observations: false,
         }
     }
 }

@@ -32,7 +32,7 @@ use rand_chacha::ChaCha12Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::evaluate::EpisodeTally;
-use rollout::{Memory, within};
+use rollout::{InputNorm, Memory, within};
 
 pub use categorical::{ActorTape, CategoricalActor, categorical_actor};
 pub use checkpoint::load_actor;
@@ -218,6 +218,8 @@ pub(crate) struct Learner {
     norms: Vec<ValueNorm>,
     /// The rewards' scale (`ppo.reward_scaling`), carried from rollout to rollout.
     reward_scale: Option<RewardScale>,
+    /// The networks' input statistics (`ppo.normalise_observations`).
+    input_norm: Option<InputNorm>,
 }
 
 impl Learner {
@@ -269,6 +271,11 @@ impl Learner {
                 .ppo
                 .reward_scaling
                 .then(|| RewardScale::new(config.envs, config.ppo.gamma, 10.0))
+                .transpose()?,
+            input_norm: config
+                .ppo
+                .normalise_observations
+                .then(|| InputNorm::new(spec))
                 .transpose()?,
             policy,
             critics,
@@ -528,7 +535,13 @@ pub fn train_mappo_on(
             next_eval = eval_after(env_steps, config.eval.every_steps);
             // `eval.episodes = 0` turns evaluation off; the checkpoint is still saved.
             if config.eval.episodes > 0 {
-                let eval = evaluate_greedy(&learner.policy, config, make_env, &constrained)?;
+                let eval = evaluate_greedy(
+                    &learner.policy,
+                    learner.input_norm.as_ref(),
+                    config,
+                    make_env,
+                    &constrained,
+                )?;
                 let line = line(
                     &eval,
                     "eval",
@@ -592,8 +605,11 @@ fn last_eval_line(path: &std::path::Path) -> anyhow::Result<Option<OnlineMetrics
     Ok(None)
 }
 
+/// `policy`'s greedy episodes, its inputs normalised by `input_norm`'s statistics as they
+/// stand (when it was trained with them).
 fn evaluate_greedy(
     policy: &Policy,
+    input_norm: Option<&InputNorm>,
     config: &MappoConfig,
     make_env: EnvFactory<'_>,
     constrained: &[(usize, f32)],
@@ -633,6 +649,9 @@ fn evaluate_greedy(
         for i in 0..e {
             obs.extend_from_slice(&vec.buffers(i).obs);
             avail.extend_from_slice(&vec.buffers(i).avail);
+        }
+        if let Some(norm) = input_norm {
+            norm.observations(&mut obs)?;
         }
         let seq = policy.net().is_recurrent().then_some(Sequences {
             h0: &state,
@@ -700,7 +719,7 @@ mod tests {
         for seed in [1, 2] {
             let actor = Policy::Categorical(categorical_actor(3, 30, 9, 16, false, seed).unwrap());
             let make = || Ok(madt_envs::make_env("smac:3m")?);
-            let e = evaluate_greedy(&actor, &config, &make, &[]).unwrap();
+            let e = evaluate_greedy(&actor, None, &config, &make, &[]).unwrap();
             results.push((e.episodes(), e.return_mean()));
         }
         assert_ne!(results[0], results[1]);

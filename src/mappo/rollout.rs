@@ -4,8 +4,8 @@
 //! carry their states from step to step and from one rollout to the next ([`Memory`]), which
 //! records each step's for the update.
 
-use madt_envs::{Actions, MultiAgentEnv, VecEnv};
-use madt_ppo::{ActionMode, Rollout, RolloutDims};
+use madt_envs::{Actions, EnvSpec, MultiAgentEnv, VecEnv};
+use madt_ppo::{ActionMode, ObsNorm, Rollout, RolloutDims};
 
 use super::{Learner, Policy, Sequences};
 use crate::evaluate::EpisodeTally;
@@ -18,6 +18,48 @@ pub(super) fn within(info: &madt_envs::StepInfo, budget: &Constrained) -> bool {
     budget
         .iter()
         .all(|(k, v)| info.episode_cost[*k] <= f64::from(*v))
+}
+
+/// The networks' input statistics (`ppo.normalise_observations`): one feature per value of
+/// the agents' joint observation, so that each agent's features are normalised on their own,
+/// and one per value of the critics' state.
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub(super) struct InputNorm {
+    obs: ObsNorm,
+    state: ObsNorm,
+}
+
+impl InputNorm {
+    /// Statistics for `spec`'s observations and state, clipped at CleanRL's 10.
+    pub(super) fn new(spec: &EnvSpec) -> anyhow::Result<Self> {
+        Ok(Self {
+            obs: ObsNorm::new(spec.n_agents() * spec.obs_dim(), 10.0)?,
+            state: ObsNorm::new(spec.state_dim, 10.0)?,
+        })
+    }
+
+    /// Whether it normalises `spec`'s observations and state.
+    pub(super) fn fits(&self, spec: &EnvSpec) -> bool {
+        self.obs.dim() == spec.n_agents() * spec.obs_dim() && self.state.dim() == spec.state_dim
+    }
+
+    /// One step's observations `[E, N * obs_dim]` and states `[E, state_dim]` folded into the
+    /// statistics, then normalised in place.
+    fn train(&mut self, obs: &mut [f32], state: &mut [f32]) -> anyhow::Result<()> {
+        self.obs.update_and_normalise(obs)?;
+        self.state.update_and_normalise(state)?;
+        Ok(())
+    }
+
+    /// Observations `[E, N * obs_dim]` normalised in place, the statistics as they are.
+    pub(super) fn observations(&self, obs: &mut [f32]) -> anyhow::Result<()> {
+        Ok(self.obs.normalise(obs)?)
+    }
+
+    /// States `[E, state_dim]` normalised in place, the statistics as they are.
+    fn states(&self, state: &mut [f32]) -> anyhow::Result<()> {
+        Ok(self.state.normalise(state)?)
+    }
 }
 
 /// The recurrent networks' states: where the envs' episodes are now, and where they were at
@@ -134,6 +176,12 @@ pub(super) fn collect<E: MultiAgentEnv>(
             rollout.critic_input[(base + i) * sd..(base + i + 1) * sd].copy_from_slice(&b.state);
             rollout.avail[(base + i) * n * na..(base + i + 1) * n * na].copy_from_slice(&b.avail);
         }
+        if let Some(norm) = learner.input_norm.as_mut() {
+            norm.train(
+                &mut rollout.obs[base * n * o..(base + e) * n * o],
+                &mut rollout.critic_input[base * sd..(base + e) * sd],
+            )?;
+        }
         let agents = base * n..(base + e) * n;
         let ad = d.act_dim;
         if let Some(m) = memory.as_deref_mut() {
@@ -236,6 +284,9 @@ pub(super) fn collect<E: MultiAgentEnv>(
             if let Some(m) = memory.as_deref_mut() {
                 m.starts[i] = ended;
             }
+        }
+        if let Some(norm) = learner.input_norm.as_ref() {
+            norm.states(&mut next_state)?;
         }
         if let Some(scale) = learner.reward_scale.as_mut() {
             let (rewards, terminated) = (&mut rollout.rewards, &rollout.terminated);

@@ -7,6 +7,7 @@ mod error;
 mod gae;
 pub mod gaussian;
 mod loss;
+mod obs_norm;
 mod policy;
 mod reward_scale;
 mod rollout;
@@ -18,6 +19,7 @@ pub use loss::{
     approx_kl, approx_kl_of, clipped_surrogate, clipped_surrogate_grad, clipped_value_loss,
     clipped_value_loss_grad,
 };
+pub use obs_norm::ObsNorm;
 pub use policy::{Acted, ActionMode, Actor, Critic, Evaluated, PolicyBatch};
 pub use reward_scale::RewardScale;
 pub use rollout::{Rollout, RolloutDims, ValueNorm, constrained_advantages, lagrangian_advantages};
