@@ -20,9 +20,22 @@ if [[ "${SO2_MADT_SKIP_MUJOCO:-0}" != 1 ]]; then
 fi
 
 # Every test target and the doc tests, not the examples: `cargo test` alone also builds them
-# (about 40 s of CPU), and clippy's `--all-targets` in CI already compiles them.
-cargo test --workspace --locked --tests "$@"
-cargo test --workspace --locked --doc "$@"
+# (about 40 s of CPU), and clippy's `--all-targets` in CI already checks them. Arguments that
+# pick targets themselves (`--test end_to_end`) go to one plain `cargo test`.
+picks=false
+for arg in "$@"; do
+    case $arg in
+    --) break ;;
+    --lib | --bins | --bin | --bin=* | --tests | --test | --test=* | --examples | --example | \
+        --example=* | --benches | --bench | --bench=* | --doc | --all-targets) picks=true ;;
+    esac
+done
+if $picks; then
+    cargo test --workspace --locked "$@"
+else
+    cargo test --workspace --locked --tests "$@"
+    cargo test --workspace --locked --doc "$@"
+fi
 
 # The fused kernels on every instruction-set tier this CPU runs, not only the widest that
 # the run above picked: a CPU without AVX-512 takes the AVX2 + FMA paths (ours and gemm's).

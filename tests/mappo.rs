@@ -108,6 +108,16 @@ fn mappo_learns_a_continuous_game_defined_here() {
     assert_ne!(outcome(scaled.path()).1, outcome(plain.path()).1);
     let normalised = learns_the_continuous_game("", |p| p.normalise_observations = true);
     assert_ne!(outcome(normalised.path()).1, outcome(plain.path()).1);
+    // An actor loaded to act on raw observations would not be the one trained.
+    let refused = so2_madt::mappo::load_actor(
+        &normalised.path().join("checkpoint"),
+        MirrorGame::new().spec(),
+    )
+    .unwrap_err();
+    assert!(
+        format!("{refused:#}").contains("normalise_observations"),
+        "{refused:#}"
+    );
 }
 
 /// rMAPPO's recurrent actor remembers the cue shown at an episode's first step: its greedy

@@ -98,7 +98,8 @@ pub struct PpoSection {
     /// standard deviation, clipped to +-10 (`madt_ppo::ObsNorm`: Gymnasium's
     /// `NormalizeObservation`, the other half of CleanRL's PPO recipe for MuJoCo). The
     /// statistics take every rollout step's observations and stay fixed during evaluation;
-    /// they are saved with the actor.
+    /// the checkpoint's trainer state keeps them (the bootstrap's next states are normalised
+    /// by them as they stand, without being folded in, as SB3's `VecNormalize` does).
     pub normalise_observations: bool,
 }
 

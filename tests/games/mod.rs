@@ -1,7 +1,5 @@
 //! Small games with known optima, defined in the tests and trained through the pipelines' env
-//! factories: the seams a user's own environment plugs into. Each test binary uses some of
-//! them.
-#![allow(dead_code)]
+//! factories: the seams a user's own environment plugs into.
 
 use madt_envs::seed::SplitMix64;
 use madt_envs::{

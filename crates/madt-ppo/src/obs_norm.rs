@@ -3,7 +3,7 @@
 //! and CleanRL's `TransformObservation` clip at 10 do for PPO on MuJoCo. A learner folds each
 //! batch of observations into the statistics before normalising it while it trains, and only
 //! normalises (the statistics frozen) while it is evaluated; the statistics belong to the
-//! policy and are saved with it.
+//! policy, and a checkpoint keeps them.
 //!
 //! ```
 //! use madt_ppo::ObsNorm;
