@@ -7,6 +7,7 @@ mod error;
 mod gae;
 pub mod gaussian;
 mod loss;
+mod moments;
 mod obs_norm;
 mod policy;
 mod reward_scale;

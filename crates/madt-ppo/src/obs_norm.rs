@@ -16,6 +16,7 @@
 //! # Ok::<(), madt_ppo::PpoError>(())
 //! ```
 
+use crate::moments::pool_moments;
 use crate::{PpoError, Result};
 
 /// The running mean and variance of each of `dim` features (parallel Welford from Gymnasium's
@@ -118,19 +119,11 @@ impl ObsNorm {
         if rows == 0 {
             return Ok(());
         }
-        let n = rows as f64;
-        let total = self.count + n;
-        for j in 0..d {
-            let column = || batch.iter().skip(j).step_by(d).map(|x| f64::from(*x));
-            let mean = column().sum::<f64>() / n;
-            let var = column().map(|x| (x - mean).powi(2)).sum::<f64>() / n;
-            let delta = mean - self.mean[j];
-            self.mean[j] += delta * n / total;
-            self.var[j] =
-                (self.var[j] * self.count + var * n + delta * delta * self.count * n / total)
-                    / total;
+        for (j, (mean, var)) in self.mean.iter_mut().zip(&mut self.var).enumerate() {
+            let column = batch.iter().skip(j).step_by(d).map(|x| f64::from(*x));
+            pool_moments(mean, var, self.count, column);
         }
-        self.count = total;
+        self.count += rows as f64;
         Ok(())
     }
 

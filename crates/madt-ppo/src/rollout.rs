@@ -4,6 +4,7 @@
 //! costs, terminated vs truncated, and the bootstrap values of the states after each step.
 
 use crate::gae::{Segment, gae, normalise};
+use crate::moments::pool_moments;
 use crate::{PpoError, Result};
 
 /// Sizes of a rollout.
@@ -347,22 +348,9 @@ impl Default for ValueNorm {
 impl ValueNorm {
     /// Folds a batch of targets into the statistics (parallel Welford).
     pub fn update(&mut self, targets: &[f32]) {
-        if targets.is_empty() {
-            return;
-        }
-        let n = targets.len() as f64;
-        let mean = targets.iter().map(|x| f64::from(*x)).sum::<f64>() / n;
-        let var = targets
-            .iter()
-            .map(|x| (f64::from(*x) - mean).powi(2))
-            .sum::<f64>()
-            / n;
-        let total = self.count + n;
-        let delta = mean - self.mean;
-        self.mean += delta * n / total;
-        self.var =
-            (self.var * self.count + var * n + delta * delta * self.count * n / total) / total;
-        self.count = total;
+        let batch = targets.iter().map(|x| f64::from(*x));
+        pool_moments(&mut self.mean, &mut self.var, self.count, batch);
+        self.count += targets.len() as f64;
     }
 
     /// `(x - mean) / std`.
