@@ -287,8 +287,9 @@ fn killed_runs_resume_to_what_an_uninterrupted_run_writes() {
         &mut moments,
     );
 
-    // train: MAPPO-L (reward scaling, input statistics, an entropy target, a multiplier) and
-    // rMAPPO (recurrent states), checkpointed at every evaluation, with episodes running across checkpoints.
+    // train: MAPPO-L (reward scaling, input statistics, an entropy target, a multiplier),
+    // HAPPO (an actor and an optimiser per agent, the agents' order drawn from the run's
+    // stream) and rMAPPO (recurrent states), checkpointed at every evaluation, with episodes running across checkpoints.
     for (algo, extra) in [
         (
             "mappo-l",
@@ -297,6 +298,15 @@ fn killed_runs_resume_to_what_an_uninterrupted_run_writes() {
                 "ppo.normalise_observations=true",
                 "ppo.entropy_target=0.5",
                 "lagrangian.budget={dangerous_area=10.0}",
+            ],
+        ),
+        (
+            "happo",
+            [
+                "ppo.reward_scaling=true",
+                "ppo.normalise_observations=true",
+                "ppo.entropy_target=0.5",
+                "ppo.minibatches=2",
             ],
         ),
         (

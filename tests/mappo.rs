@@ -5,7 +5,7 @@
 
 use crate::games::{CueGame, MirrorGame, STEPS};
 use madt_envs::MultiAgentEnv;
-use so2_madt::mappo::{MappoConfig, PpoSection, train_mappo_on};
+use so2_madt::mappo::{MappoConfig, train_mappo_on};
 
 fn config(out: &std::path::Path, extra: &str) -> MappoConfig {
     config_for("test:cue-game", out, extra)
@@ -69,15 +69,16 @@ fn assert_ratio_one(run: &std::path::Path) {
     assert!(updates > 0);
 }
 
-/// Trains MAPPO (or, with a `[recurrent]` section, rMAPPO) on the continuous game: its greedy
-/// return reaches 90 % of the optimum and PPO's ratio starts at 1. Returns the run directory.
-fn learns_the_continuous_game(recurrent: &str, set: fn(&mut PpoSection)) -> tempfile::TempDir {
+/// Trains MAPPO (or, with a `[recurrent]` section, rMAPPO; `set` may make it HAPPO) on the
+/// continuous game: its greedy return reaches 90 % of the optimum and PPO's ratio starts at 1.
+/// Returns the run directory.
+fn learns_the_continuous_game(recurrent: &str, set: fn(&mut MappoConfig)) -> tempfile::TempDir {
     let dir = tempfile::tempdir().unwrap();
     let mut c = MappoConfig {
         total_env_steps: 25_600,
         ..config_for("test:mirror-game", dir.path(), recurrent)
     };
-    set(&mut c.ppo);
+    set(&mut c);
     let make = || -> anyhow::Result<Box<dyn MultiAgentEnv>> { Ok(Box::new(MirrorGame::new())) };
     let summary = train_mappo_on(&c, false, &indicatif::ProgressBar::hidden(), &make).unwrap();
     let eval = summary.eval.expect("a final evaluation");
@@ -104,9 +105,9 @@ fn mappo_learns_a_continuous_game_defined_here() {
         so2_madt::mappo::load_actor(&plain.path().join("checkpoint"), MirrorGame::new().spec())
             .is_err()
     );
-    let scaled = learns_the_continuous_game("", |p| p.reward_scaling = true);
+    let scaled = learns_the_continuous_game("", |c| c.ppo.reward_scaling = true);
     assert_ne!(outcome(scaled.path()).1, outcome(plain.path()).1);
-    let normalised = learns_the_continuous_game("", |p| p.normalise_observations = true);
+    let normalised = learns_the_continuous_game("", |c| c.ppo.normalise_observations = true);
     assert_ne!(outcome(normalised.path()).1, outcome(plain.path()).1);
     // An actor loaded to act on raw observations would not be the one trained.
     let refused = so2_madt::mappo::load_actor(
@@ -116,6 +117,26 @@ fn mappo_learns_a_continuous_game_defined_here() {
     .unwrap_err();
     assert!(
         format!("{refused:#}").contains("normalise_observations"),
+        "{refused:#}"
+    );
+}
+
+/// HAPPO's actors, one per agent and updated one after another, learn the continuous game,
+/// whose two agents must answer the same cue with opposite actions; its checkpoint holds an
+/// actor per agent, which the shared actor `collect` loads is not.
+#[test]
+fn happo_learns_the_continuous_game() {
+    let dir = learns_the_continuous_game("", |c| {
+        c.share_actor = false;
+        c.sequential_update = true;
+    });
+    let ckpt = dir.path().join("checkpoint");
+    for a in 0..2 {
+        assert!(ckpt.join(format!("actor-{a}.safetensors")).is_file());
+    }
+    let refused = so2_madt::mappo::load_actor(&ckpt, MirrorGame::new().spec()).unwrap_err();
+    assert!(
+        format!("{refused:#}").contains("share_actor"),
         "{refused:#}"
     );
 }

@@ -18,6 +18,11 @@ pub const MAPPO_2S3Z: &str = include_str!("../../configs/mappo-2s3z.toml");
 /// JaxMARL's MAPPO (128 wide) with MAPPO's 10-step training sequences.
 pub const RMAPPO_2S3Z: &str = include_str!("../../configs/rmappo-2s3z.toml");
 
+/// The embedded default of every online learner on multi-agent MuJoCo (`--env mamujoco:...`
+/// without `--config`): CleanRL's PPO recipe for MuJoCo on HalfCheetah-2x3, with its velocity
+/// budget for MAPPO-L.
+pub const MAPPO_HALFCHEETAH: &str = include_str!("../../configs/mappo-halfcheetah.toml");
+
 /// The embedded default of `bench train --algo finetune`.
 pub const FINETUNE_2S3Z: &str = include_str!("../../configs/finetune-2s3z.toml");
 
@@ -34,6 +39,10 @@ pub enum Algo {
     /// rMAPPO: MAPPO with recurrent (GRU) actor and critics (the config's `[recurrent]`
     /// section, or its defaults); no cost term.
     Rmappo,
+    /// HAPPO (Kuba et al., 2022): an actor per agent, updated one after another in a random
+    /// order with the ratio product of those before (`share_actor = false`,
+    /// `sequential_update = true`), MLP networks; no cost term.
+    Happo,
     /// SO2-MADT's online stage: PPO fine-tuning of a pre-trained checkpoint (`bench train`
     /// only; runs are `so2-madt finetune`).
     Finetune,
@@ -46,6 +55,7 @@ impl Algo {
             Algo::Mappo => "mappo",
             Algo::MappoL => "mappo-l",
             Algo::Rmappo => "rmappo",
+            Algo::Happo => "happo",
             Algo::Finetune => "finetune",
         }
     }
@@ -63,7 +73,8 @@ pub struct LearnerArgs {
     pub env: Option<String>,
     /// TOML config; without it the embedded configs/mappo-2s3z.toml (configs/rmappo-2s3z.toml
     /// for rmappo; its budgets are 2s3z's: give another map's config, or `--set
-    /// lagrangian.budget...`, for MAPPO-L elsewhere).
+    /// lagrangian.budget...`, for MAPPO-L elsewhere), or configs/mappo-halfcheetah.toml for a
+    /// `mamujoco:` env.
     #[arg(long)]
     pub config: Option<PathBuf>,
     /// Override a config key, e.g. --set total_env_steps=200000 (repeatable).
@@ -122,8 +133,10 @@ pub fn online_config(
     config: Option<&std::path::Path>,
     sets: &[String],
 ) -> anyhow::Result<MappoConfig> {
+    let mujoco = env.is_some_and(|e| e.starts_with("mamujoco:"));
     let (default_name, default_text) = match algo {
         Algo::Rmappo => ("configs/rmappo-2s3z.toml", RMAPPO_2S3Z),
+        _ if mujoco => ("configs/mappo-halfcheetah.toml", MAPPO_HALFCHEETAH),
         _ => ("configs/mappo-2s3z.toml", MAPPO_2S3Z),
     };
     let name = config.map_or(default_name.to_owned(), |p| p.display().to_string());
@@ -156,6 +169,12 @@ pub fn online_config(
             c.lagrangian = None;
             c.recurrent.get_or_insert_with(Default::default);
             c.validate()?;
+        }
+        Algo::Happo => {
+            c.lagrangian = None;
+            c.recurrent = None;
+            c.share_actor = false;
+            c.sequential_update = true;
         }
         Algo::MappoL => {
             c.recurrent = None;
@@ -210,6 +229,7 @@ pub(crate) fn train_and_report(
             Algo::Mappo => "MAPPO",
             Algo::MappoL => "MAPPO-L",
             Algo::Rmappo => "rMAPPO",
+            Algo::Happo => "HAPPO",
             Algo::Finetune => "SO2-MADT fine-tuning",
         },
         config.env,
@@ -280,7 +300,8 @@ fn update_flops(config: &MappoConfig, spec: &madt_envs::EnvSpec) -> f64 {
     let out = spec
         .n_actions()
         .unwrap_or_else(|| spec.action_dims().first().copied().unwrap_or(0));
-    let actor = net(o + n, out);
+    let ids = if config.share_actor { n } else { 1 };
+    let actor = net(o + ids, out);
     let critic = net(spec.state_dim, 1);
     let critics = 1 + config.lagrangian.as_ref().map_or(0, |l| l.budget.len());
     let steps = (config.envs * config.rollout_steps) as f64;

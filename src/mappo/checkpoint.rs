@@ -18,12 +18,22 @@ use serde::{Deserialize, Serialize};
 use super::rollout::{InputNorm, MemoryState};
 use super::{CategoricalActor, Learner, MappoConfig, categorical_actor};
 
-/// The actor's weights.
+/// The shared actor's weights.
 const ACTOR_WEIGHTS: &str = "actor.safetensors";
 /// The trainer's state (its config, env steps, value norms, and what resuming needs).
 const TRAINER_STATE: &str = "mappo.json";
-/// The optimisers' moments: `actor.m`, `actor.v`, `critic-{c}.m`, `critic-{c}.v`.
+/// The optimisers' moments: `actor.m`, `actor.v` (`actor-{j}.m`, `actor-{j}.v` for actors of
+/// their own), `critic-{c}.m`, `critic-{c}.v`.
 const OPTIMIZERS: &str = "optimizers.safetensors";
+
+/// Actor `a`'s name: `actor` when shared, else `actor-{a}` (agent `a`'s own).
+fn actor_name(learner: &Learner, a: usize) -> String {
+    if learner.actors.is_shared() {
+        "actor".into()
+    } else {
+        format!("actor-{a}")
+    }
+}
 
 /// Critic `c`'s weights (`0`: the reward's, then one per constrained kind).
 fn critic_weights(c: usize) -> String {
@@ -43,7 +53,7 @@ struct TrainerState {
     /// observations normalised by them.
     #[serde(default)]
     input_norm: Option<InputNorm>,
-    /// Steps of the actor's optimiser, then each critic's (in [`optimizers`]' order).
+    /// Steps of each actor's optimiser, then each critic's (in [`optimizers`]' order).
     #[serde(default)]
     optimizer_steps: Vec<u64>,
     /// Absent from checkpoints written before `--resume` existed.
@@ -110,7 +120,9 @@ pub(super) fn save(
     run: RunState,
 ) -> anyhow::Result<()> {
     crate::run_dir::replace_dir(dir, Some(spec), |tmp| {
-        learner.policy.save(&tmp.join(ACTOR_WEIGHTS))?;
+        for (a, actor) in learner.actors.policies().iter().enumerate() {
+            actor.save(&tmp.join(format!("{}.safetensors", actor_name(learner, a))))?;
+        }
         for (c, critic) in learner.critics.iter().enumerate() {
             critic.save(&tmp.join(critic_weights(c)))?;
         }
@@ -140,9 +152,11 @@ pub(super) fn save(
     })
 }
 
-/// The learner's optimisers under their names in [`OPTIMIZERS`], actor first.
+/// The learner's optimisers under their names in [`OPTIMIZERS`], the actors' first.
 fn optimizers(learner: &Learner) -> Vec<(String, &FlatAdamW)> {
-    std::iter::once(("actor".to_owned(), &learner.actor_opt))
+    let actors = learner.actor_opts.iter().enumerate();
+    actors
+        .map(|(a, o)| (actor_name(learner, a), o))
         .chain(
             learner
                 .critic_opts
@@ -194,14 +208,14 @@ pub(super) fn resume(
             dir.display()
         )
     })?;
-    let critics = learner.critics.len();
+    let (critics, actors) = (learner.critics.len(), learner.actor_opts.len());
     let counts = [
         state.value_norms.len(),
-        state.optimizer_steps.len().saturating_sub(1),
+        state.optimizer_steps.len().saturating_sub(actors),
         run.multipliers.len() + 1,
     ];
     anyhow::ensure!(
-        counts == [critics; 3] && !state.optimizer_steps.is_empty(),
+        counts == [critics; 3] && state.optimizer_steps.len() >= actors,
         "{}: the state's value norms, critic optimisers and multipliers (+ 1) count {counts:?} \
          critics, the config has {critics}",
         path.display()
@@ -221,7 +235,10 @@ pub(super) fn resume(
          environment's observation and state sizes",
         path.display()
     );
-    learner.policy.load(&dir.join(ACTOR_WEIGHTS))?;
+    for a in 0..actors {
+        let weights = dir.join(format!("{}.safetensors", actor_name(learner, a)));
+        learner.actors.policies_mut()[a].load(&weights)?;
+    }
     for (c, critic) in learner.critics.iter_mut().enumerate() {
         let weights = dir.join(critic_weights(c));
         critic
@@ -240,7 +257,10 @@ pub(super) fn resume(
             .with_context(|| format!("{}: `{name}`", path.display()))
     };
     let names: Vec<String> = optimizers(learner).into_iter().map(|(n, _)| n).collect();
-    let opts = std::iter::once(&mut learner.actor_opt).chain(learner.critic_opts.iter_mut());
+    let opts = learner
+        .actor_opts
+        .iter_mut()
+        .chain(learner.critic_opts.iter_mut());
     for ((name, opt), steps) in names.iter().zip(opts).zip(&state.optimizer_steps) {
         opt.load_moments(
             &read(&format!("{name}.m"))?,
@@ -282,6 +302,14 @@ pub fn load_actor(dir: &Path, spec: &EnvSpec) -> anyhow::Result<CategoricalActor
             dir.display(),
             state.config.env,
             spec.id
+        );
+    }
+    if !state.config.share_actor {
+        bail!(
+            "the MAPPO checkpoint in {} has an actor per agent (share_actor = false, as \
+             HAPPO's): acting through the Actor seam takes one shared actor; its figures are \
+             the greedy evaluations in the run's metrics.jsonl",
+            dir.display()
         );
     }
     if state.config.recurrent.is_some() {

@@ -32,6 +32,20 @@ pub struct MappoConfig {
     /// Dense`, all `hidden` wide), trained on chunks of the rollout. `None`: MLPs.
     #[serde(default)]
     pub recurrent: Option<RecurrentSection>,
+    /// One actor for every agent, its input the observation and the agent's one-hot id
+    /// (MAPPO's parameter sharing; HARL's `share_param = true`), or one actor per agent
+    /// (`false`: heterogeneous agents, as HAPPO and HARL's multi-agent MuJoCo recipes have
+    /// them). Actors of their own need MLP networks (no `[recurrent]`).
+    #[serde(default = "default_true")]
+    pub share_actor: bool,
+    /// HAPPO (Kuba et al., 2022, as HARL implements it): the actors are updated one after
+    /// another in a random order each iteration, each for `ppo.epochs` epochs on its own
+    /// agent's rows, its advantages weighted by the ratio product of the agents updated
+    /// before it (`madt_ppo::sequential_weights`); the critics then take their own
+    /// `ppo.epochs`. `false`: every actor steps on every minibatch together (MAPPO). Needs
+    /// MLP networks.
+    #[serde(default)]
+    pub sequential_update: bool,
     /// PPO's hyperparameters.
     #[serde(default)]
     pub ppo: PpoSection,
@@ -51,6 +65,9 @@ fn default_rollout() -> usize {
 }
 fn default_hidden() -> usize {
     64
+}
+fn default_true() -> bool {
+    true
 }
 
 /// PPO's hyperparameters, under the names of the MAPPO paper.
@@ -194,6 +211,11 @@ impl MappoConfig {
             p.epochs > 0 && p.minibatches > 0 && p.minibatches <= steps,
             "ppo.epochs must be > 0 and ppo.minibatches in 1..=envs * rollout_steps ({steps})"
         );
+        anyhow::ensure!(
+            self.recurrent.is_none() || (self.share_actor && !self.sequential_update),
+            "[recurrent] needs share_actor = true and sequential_update = false: actors of \
+             their own and HAPPO's sequential update are implemented for MLP networks"
+        );
         if let Some(r) = &self.recurrent {
             let l = r.chunk_length;
             anyhow::ensure!(
@@ -233,5 +255,27 @@ impl MappoConfig {
             anyhow::bail!("lagrangian.budget.{k} = {v}: a budget must be finite and >= 0");
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn config(extra: &str) -> MappoConfig {
+        let text = format!("env = \"smac:3m\"\nout = \"unused\"\ntotal_env_steps = 1\n{extra}");
+        crate::config::from_table(toml::from_str(&text).unwrap()).unwrap()
+    }
+
+    #[test]
+    fn actors_of_their_own_and_happo_need_mlps() {
+        assert!(config("").share_actor && !config("").sequential_update);
+        for actors in ["share_actor = false\n", "sequential_update = true\n"] {
+            assert!(config(actors).validate().is_ok());
+            let e = config(&format!("{actors}[recurrent]\n"))
+                .validate()
+                .unwrap_err();
+            assert!(e.to_string().contains("MLP"), "{e}");
+        }
     }
 }

@@ -4,8 +4,10 @@
 //! over minibatches (`update`), greedy evaluation every `eval.every_steps` environment steps
 //! and a checkpoint (`checkpoint`). The networks (`trunk`) are fused MLPs, or with
 //! `[recurrent]` the GRU networks of rMAPPO, whose states the rollout carries from step to
-//! step and records for the update's sequences.
+//! step and records for the update's sequences. The agents share one actor or have one each
+//! (`actors`); HAPPO (Kuba et al., 2022) is the latter with the update's sequential form.
 
+mod actors;
 mod categorical;
 mod checkpoint;
 mod config;
@@ -32,6 +34,7 @@ use rand_chacha::ChaCha12Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::evaluate::EpisodeTally;
+use actors::{ActorTapes, Actors, AgentRows};
 use rollout::{InputNorm, Memory, within};
 
 pub use categorical::{ActorTape, CategoricalActor, categorical_actor};
@@ -119,14 +122,17 @@ pub enum Policy {
 
 impl Policy {
     /// The actor for `spec`'s action spaces (every agent's the same: discrete with one `n`,
-    /// or one box of one size) on a trunk `hidden` wide, recurrent or not.
+    /// or one box of one size) on a trunk `hidden` wide, recurrent or not, acting for
+    /// `n_agents` agents (all of `spec`'s, the agent's one-hot id in its input, or 1 for an
+    /// agent's actor of its own).
     pub fn for_spec(
         spec: &EnvSpec,
+        n_agents: usize,
         hidden: usize,
         recurrent: bool,
         seed: u64,
     ) -> anyhow::Result<Self> {
-        let (n, o) = (spec.n_agents(), spec.obs_dim());
+        let (n, o) = (n_agents, spec.obs_dim());
         if let Some(n_actions) = spec.n_actions() {
             return Ok(Policy::Categorical(categorical_actor(
                 n, o, n_actions, hidden, recurrent, seed,
@@ -203,12 +209,18 @@ type CriticSteps<'a> = (&'a [Vec<f32>], &'a [bool], &'a mut [Vec<f32>]);
 
 /// The networks, their optimisers and the buffers their forward and backward reuse.
 pub(crate) struct Learner {
-    policy: Policy,
-    actor_opt: FlatAdamW,
-    actor_tape: ActorTape,
-    gaussian_tape: GaussianTape,
+    actors: Actors,
+    /// One per actor.
+    actor_opts: Vec<FlatAdamW>,
+    /// One per actor.
+    actor_tapes: Vec<ActorTapes>,
+    /// An agent's rows, for actors of their own.
+    agent_rows: AgentRows,
+    /// The gradients of one actor (all have the same shapes).
     actor_grads: Vec<f32>,
     log_std_grads: Vec<f32>,
+    /// HAPPO's sequential update (`sequential_update`).
+    sequential: bool,
     /// The reward critic, then one cost critic per constrained kind.
     critics: Vec<StateCritic>,
     critic_opts: Vec<FlatAdamW>,
@@ -232,12 +244,9 @@ impl Learner {
             ..AdamWConfig::default()
         };
         let recurrent = config.recurrent.is_some();
-        let policy = Policy::for_spec(
-            spec,
-            config.hidden,
-            recurrent,
-            derive_seed(config.seed, 0xAC, 0),
-        )?;
+        let actors = Actors::for_spec(spec, config.hidden, recurrent, config.share_actor, |a| {
+            derive_seed(config.seed, 0xAC, a)
+        })?;
         let critics = (0..=k)
             .map(|c| {
                 state_critic(
@@ -249,13 +258,18 @@ impl Learner {
             })
             .collect::<anyhow::Result<Vec<_>>>()?;
         let opt = |n: usize| FlatAdamW::new(n, Vec::new(), adam.clone());
-        let net_params = policy.net().n_params();
+        let first = &actors.policies()[0];
         Ok(Self {
-            actor_opt: opt(policy.n_params())?,
-            actor_grads: vec![0.0; net_params],
-            log_std_grads: vec![0.0; policy.act_dim()],
-            actor_tape: ActorTape::default(),
-            gaussian_tape: GaussianTape::default(),
+            actor_opts: actors
+                .policies()
+                .iter()
+                .map(|a| opt(a.n_params()))
+                .collect::<Result<_, _>>()?,
+            actor_grads: vec![0.0; first.net().n_params()],
+            log_std_grads: vec![0.0; first.act_dim()],
+            actor_tapes: vec![ActorTapes::default(); actors.policies().len()],
+            agent_rows: AgentRows::default(),
+            sequential: config.sequential_update,
             critic_opts: critics
                 .iter()
                 .map(|c| opt(c.net().n_params()))
@@ -277,7 +291,7 @@ impl Learner {
                 .normalise_observations
                 .then(|| InputNorm::new(spec))
                 .transpose()?,
-            policy,
+            actors,
             critics,
         })
     }
@@ -426,7 +440,7 @@ pub fn train_mappo_on(
         obs_dim: o,
         critic_dim: sd,
         n_actions,
-        act_dim: learner.policy.act_dim(),
+        act_dim: learner.actors.act_dim(),
         n_costs: k,
     });
     let mut memory = config
@@ -536,7 +550,7 @@ pub fn train_mappo_on(
             // `eval.episodes = 0` turns evaluation off; the checkpoint is still saved.
             if config.eval.episodes > 0 {
                 let eval = evaluate_greedy(
-                    &learner.policy,
+                    &learner.actors,
                     learner.input_norm.as_ref(),
                     config,
                     make_env,
@@ -605,10 +619,10 @@ fn last_eval_line(path: &std::path::Path) -> anyhow::Result<Option<OnlineMetrics
     Ok(None)
 }
 
-/// `policy`'s greedy episodes, its inputs normalised by `input_norm`'s statistics as they
-/// stand (when it was trained with them).
+/// The actors' greedy episodes, their inputs normalised by `input_norm`'s statistics as they
+/// stand (when they were trained with them).
 fn evaluate_greedy(
-    policy: &Policy,
+    actors: &Actors,
     input_norm: Option<&InputNorm>,
     config: &MappoConfig,
     make_env: EnvFactory<'_>,
@@ -635,12 +649,13 @@ fn evaluate_greedy(
     let mut count = vec![0usize; e];
     let mut done = EpisodeTally::default();
     let mut rng = rand::rngs::StdRng::seed_from_u64(0);
-    let (mut tape, mut gaussian_tape) = (ActorTape::default(), GaussianTape::default());
+    let mut tapes = vec![ActorTapes::default(); actors.policies().len()];
+    let mut rows = AgentRows::default();
     let (mut obs, mut avail) = (Vec::with_capacity(e * n * o), Vec::with_capacity(e * n * a));
     // A recurrent actor's state per agent and whether its episode starts at the next step.
-    let mut state = vec![0f32; e * n * policy.net().state_dim()];
+    let mut state = vec![0f32; e * n * actors.state_dim()];
     let mut starts = vec![true; e * n];
-    let d = policy.act_dim();
+    let d = actors.act_dim();
     let (mut actions, mut log_probs) = (vec![0u32; e * n], vec![0f32; e * n]);
     let (mut means, mut clipped) = (vec![0f32; e * n * d], vec![0f32; e * n * d]);
     while count.iter().zip(&quota).any(|(c, q)| c < q) {
@@ -653,40 +668,30 @@ fn evaluate_greedy(
         if let Some(norm) = input_norm {
             norm.observations(&mut obs)?;
         }
-        let seq = policy.net().is_recurrent().then_some(Sequences {
+        let seq = actors.is_recurrent().then_some(Sequences {
             h0: &state,
             starts: &starts,
         });
-        match policy {
-            Policy::Categorical(actor) => {
-                actor.forward(&obs, Some(&avail), seq, &mut tape)?;
-                actor.choose(
-                    &tape,
-                    ActionMode::Greedy,
-                    &mut rng,
-                    &mut actions,
-                    &mut log_probs,
-                )?;
-                vec.step(Actions::Discrete(&actions))?;
-            }
-            Policy::Gaussian(actor) => {
-                actor.forward(&obs, seq, &mut gaussian_tape)?;
-                actor.choose(
-                    &gaussian_tape,
-                    ActionMode::Greedy,
-                    &mut rng,
-                    &mut means,
-                    &mut log_probs,
-                )?;
-                actor.clip(&means, &mut clipped);
-                vec.step(Actions::Continuous(&clipped))?;
-            }
+        actors.act(
+            &obs,
+            &avail,
+            seq,
+            ActionMode::Greedy,
+            &mut rng,
+            &mut tapes,
+            &mut rows,
+            &mut actions,
+            &mut means,
+            &mut log_probs,
+        )?;
+        if d == 0 {
+            vec.step(Actions::Discrete(&actions))?;
+        } else {
+            actors.clip(&means, &mut clipped);
+            vec.step(Actions::Continuous(&clipped))?;
         }
-        if policy.net().is_recurrent() {
-            state.copy_from_slice(match policy {
-                Policy::Categorical(_) => tape.last_state(),
-                Policy::Gaussian(_) => gaussian_tape.last_state(),
-            });
+        if actors.is_recurrent() {
+            state.copy_from_slice(actors.last_state(&tapes));
         }
         for i in 0..e {
             let ended = vec.terminal(i);
@@ -717,9 +722,10 @@ mod tests {
         .unwrap();
         let mut results = Vec::new();
         for seed in [1, 2] {
-            let actor = Policy::Categorical(categorical_actor(3, 30, 9, 16, false, seed).unwrap());
+            let spec = madt_envs::make_env("smac:3m").unwrap().spec().clone();
+            let actors = Actors::for_spec(&spec, 16, false, true, |_| seed).unwrap();
             let make = || Ok(madt_envs::make_env("smac:3m")?);
-            let e = evaluate_greedy(&actor, None, &config, &make, &[]).unwrap();
+            let e = evaluate_greedy(&actors, None, &config, &make, &[]).unwrap();
             results.push((e.episodes(), e.return_mean()));
         }
         assert_ne!(results[0], results[1]);
@@ -791,13 +797,23 @@ mod tests {
 
     /// The log-probabilities the update recomputes on its first minibatch are the ones the
     /// rollout recorded while acting (masks, agent ids and row order aligned): PPO's ratio
-    /// starts at exactly 1, with and without a cost critic.
+    /// starts at exactly 1, with and without a cost critic, with a shared actor and with
+    /// actors of their own (MAPPO's joint update and HAPPO's sequential one, where each
+    /// agent's first minibatch comes before its own steps).
     #[test]
     fn the_first_minibatch_has_ratio_one() {
-        for lagrangian in [false, true] {
-            let mut text = String::from(
+        let actors = [
+            "",
+            "share_actor = false\n",
+            "share_actor = false\nsequential_update = true\n",
+        ];
+        for (lagrangian, actors) in [false, true]
+            .into_iter()
+            .flat_map(|l| actors.map(|a| (l, a)))
+        {
+            let mut text = format!(
                 "env = \"smac:3m\"\nout = \"unused\"\ntotal_env_steps = 1\nenvs = 3\n\
-                 rollout_steps = 40\nhidden = 16\n[ppo]\nepochs = 1\nminibatches = 2\n",
+                 rollout_steps = 40\nhidden = 16\n{actors}[ppo]\nepochs = 1\nminibatches = 2\n",
             );
             if lagrangian {
                 text.push_str("[lagrangian]\nbudget = { dangerous_area = 1.0 }\n");
@@ -852,12 +868,12 @@ mod tests {
             .unwrap();
             assert!(
                 stats.first_ratio_error < 1e-5,
-                "ratio off 1 by {} on the first minibatch",
+                "{actors}: ratio off 1 by {} on the first minibatch",
                 stats.first_ratio_error
             );
             assert!(
                 stats.kl > 0.0,
-                "the second minibatch sees the first one's step"
+                "{actors}: the second minibatch sees the first one's step"
             );
         }
     }

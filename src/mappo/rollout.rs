@@ -7,7 +7,7 @@
 use madt_envs::{Actions, EnvSpec, MultiAgentEnv, VecEnv};
 use madt_ppo::{ActionMode, ObsNorm, Rollout, RolloutDims};
 
-use super::{Learner, Policy, Sequences};
+use super::{Learner, Sequences};
 use crate::evaluate::EpisodeTally;
 
 /// The constrained safety kinds, in the env's order, with their episode-cost budgets.
@@ -128,7 +128,7 @@ impl Memory {
 
     /// Zero states, every env at an episode's start, for `learner`'s recurrent networks.
     pub(super) fn new(learner: &Learner, d: &RolloutDims) -> Self {
-        let h = learner.policy.net().state_dim();
+        let h = learner.actors.state_dim();
         let (t, e, n) = (d.steps, d.envs, d.n_agents);
         let critics = learner.critics.len();
         Memory {
@@ -200,53 +200,33 @@ pub(super) fn collect<E: MultiAgentEnv>(
             starts: &m.agent_starts,
         });
         let Learner {
-            policy,
-            actor_tape,
-            gaussian_tape,
+            actors,
+            actor_tapes,
+            agent_rows,
             ..
         } = &mut *learner;
-        match policy {
-            Policy::Categorical(actor) => {
-                actor.forward(
-                    &rollout.obs[agents.start * o..agents.end * o],
-                    Some(&rollout.avail[agents.start * na..agents.end * na]),
-                    seq,
-                    actor_tape,
-                )?;
-                actor.choose(
-                    actor_tape,
-                    ActionMode::Sample,
-                    rng,
-                    &mut rollout.actions[agents.clone()],
-                    &mut rollout.log_probs[agents.clone()],
-                )?;
-            }
-            Policy::Gaussian(actor) => {
-                actor.forward(
-                    &rollout.obs[agents.start * o..agents.end * o],
-                    seq,
-                    gaussian_tape,
-                )?;
-                actor.choose(
-                    gaussian_tape,
-                    ActionMode::Sample,
-                    rng,
-                    &mut rollout.continuous_actions[agents.start * ad..agents.end * ad],
-                    &mut rollout.log_probs[agents.clone()],
-                )?;
-                clipped.resize(e * n * ad, 0.0);
-                actor.clip(
-                    &rollout.continuous_actions[agents.start * ad..agents.end * ad],
-                    &mut clipped,
-                );
-            }
+        actors.act(
+            &rollout.obs[agents.start * o..agents.end * o],
+            &rollout.avail[agents.start * na..agents.end * na],
+            seq,
+            ActionMode::Sample,
+            rng,
+            actor_tapes,
+            agent_rows,
+            &mut rollout.actions[agents.clone()],
+            &mut rollout.continuous_actions[agents.start * ad..agents.end * ad],
+            &mut rollout.log_probs[agents.clone()],
+        )?;
+        if ad > 0 {
+            clipped.resize(e * n * ad, 0.0);
+            actors.clip(
+                &rollout.continuous_actions[agents.start * ad..agents.end * ad],
+                &mut clipped,
+            );
         }
         if let Some(m) = memory.as_deref_mut() {
-            let after = match &learner.policy {
-                Policy::Categorical(_) => learner.actor_tape.last_state(),
-                Policy::Gaussian(_) => learner.gaussian_tape.last_state(),
-            };
-            m.actor.copy_from_slice(after);
+            m.actor
+                .copy_from_slice(learner.actors.last_state(&learner.actor_tapes));
         }
         let states = &rollout.critic_input[base * sd..(base + e) * sd];
         match memory.as_deref_mut() {
@@ -260,9 +240,10 @@ pub(super) fn collect<E: MultiAgentEnv>(
             }
             None => learner.values(states, None, &mut values)?,
         }
-        match learner.policy {
-            Policy::Categorical(_) => vec.step(Actions::Discrete(&rollout.actions[agents]))?,
-            Policy::Gaussian(_) => vec.step(Actions::Continuous(&clipped))?,
+        if ad == 0 {
+            vec.step(Actions::Discrete(&rollout.actions[agents]))?;
+        } else {
+            vec.step(Actions::Continuous(&clipped))?;
         }
         // The state after each step: the final state when the episode ended (bootstrap on
         // truncation), else the next one.
@@ -313,4 +294,22 @@ pub(super) fn collect<E: MultiAgentEnv>(
         }
     }
     Ok(finished)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A resumed run's input statistics must be of its environment's sizes: those of another
+    /// map (other observation and state widths) do not fit.
+    #[test]
+    fn input_statistics_fit_only_their_environments_sizes() {
+        let spec = |id| madt_envs::make_env(id).unwrap().spec().clone();
+        let (three, eight) = (spec("smac:3m"), spec("smac:8m"));
+        let norm = InputNorm::new(&three).unwrap();
+        assert!(norm.fits(&three));
+        assert!(!norm.fits(&eight));
+        let text = serde_json::to_string(&norm).unwrap();
+        assert_eq!(serde_json::from_str::<InputNorm>(&text).unwrap(), norm);
+    }
 }

@@ -1,44 +1,65 @@
-//! PPO's epochs over one rollout: per minibatch, the clipped surrogate with the entropy bonus
-//! for the actor and the clipped value loss for every critic, each network's gradient from
-//! its fused backward and one AdamW step. Recurrent networks train on minibatches of whole
-//! sequences, each from the state the rollout recorded at its first step.
+//! PPO's epochs over one rollout, each network's gradient from its fused backward and one
+//! AdamW step per minibatch.
+//!
+//! - MAPPO: per minibatch, the clipped surrogate with the entropy bonus for every actor and
+//!   the clipped value loss for every critic. Recurrent networks train on minibatches of
+//!   whole sequences, each from the state the rollout recorded at its first step.
+//! - HAPPO (`sequential_update`): the actors one after another in a random order, each for
+//!   all the epochs on its own agent's rows, its surrogate weighted by the ratio product of
+//!   the agents updated before it ([`madt_ppo::sequential_weights`]); then the critics' epochs.
+
+use std::ops::Range;
 
 use anyhow::bail;
 use madt_ppo::{
-    Rollout, approx_kl_of, categorical, clipped_surrogate_grad, clipped_value_loss_grad,
+    Rollout, ValueNorm, approx_kl_of, categorical, clipped_surrogate_grad, clipped_value_loss_grad,
+    sequential_weights, update_order,
 };
 use rand::RngCore;
 
+use super::actors::{ActorTapes, gather_agents};
 use super::{Learner, Memory, Policy, PpoSection, Sequences};
 
 /// What an update measured.
 #[derive(Debug, Clone, Copy, Default)]
 pub(super) struct UpdateStats {
-    /// `KL(rollout policy || policy)` at the last minibatch, before its step.
+    /// `KL(rollout policy || policy)` at the last minibatch, before its step (HAPPO: the mean
+    /// over the agents of each one's at its last minibatch).
     pub kl: f64,
-    /// Mean entropy over the first minibatch's agent-steps, before any step.
+    /// Mean entropy over the first minibatch's agent-steps, before any step (HAPPO: over each
+    /// agent's first minibatch, before its steps).
     pub entropy: f64,
     /// The same over the agent-steps with more than one available action.
     pub active_entropy: f64,
-    /// `max |rho - 1|` on the first minibatch, before any step: 0 to rounding when the
-    /// update recomputes the log-probabilities the rollout recorded.
+    /// `max |rho - 1|` on the first minibatch, before any step (HAPPO: on each actor's first
+    /// that no step has touched): 0 to rounding when the update recomputes the
+    /// log-probabilities the rollout recorded.
     pub first_ratio_error: f64,
 }
 
-/// Minibatch buffers, kept across updates.
+/// One actor's rows of a minibatch.
 #[derive(Debug, Default)]
-pub(super) struct Minibatch {
+struct ActorBatch {
     obs: Vec<f32>,
     avail: Vec<u8>,
     actions: Vec<u32>,
     continuous_actions: Vec<f32>,
     old_log_probs: Vec<f32>,
     advantages: Vec<f32>,
-    states: Vec<f32>,
+    /// HAPPO's weights of the surrogate's terms (empty: 1).
+    weights: Vec<f32>,
     log_probs: Vec<f32>,
     entropy: Vec<f32>,
     d_log_probs: Vec<f32>,
     d_entropy: Vec<f32>,
+}
+
+/// Minibatch buffers, kept across updates.
+#[derive(Debug, Default)]
+pub(super) struct Minibatch {
+    /// One per actor.
+    actors: Vec<ActorBatch>,
+    states: Vec<f32>,
     old_values: Vec<f32>,
     targets: Vec<f32>,
     values: Vec<f32>,
@@ -47,12 +68,26 @@ pub(super) struct Minibatch {
     actor_starts: Vec<bool>,
     critic_h0: Vec<f32>,
     critic_starts: Vec<bool>,
+    /// HAPPO's ratio product per sample.
+    sample_weights: Vec<f32>,
 }
 
+/// Rows `idx` of `src` `[S, width]`.
 fn gather<T: Copy>(out: &mut Vec<T>, src: &[T], idx: &[usize], width: usize) {
-    out.clear();
-    for &i in idx {
-        out.extend_from_slice(&src[i * width..(i + 1) * width]);
+    gather_agents(out, src, idx.iter().copied(), 1, 0..1, width);
+}
+
+/// Critic `c`'s old value and target of sample `i`, in its units before normalisation
+/// (`c = 0`: the reward's).
+fn raw(rollout: &Rollout, c: usize, i: usize) -> (f32, f32) {
+    let k = rollout.dims.n_costs;
+    if c == 0 {
+        (rollout.values[i], rollout.returns[i])
+    } else {
+        (
+            rollout.cost_values[i * k + c - 1],
+            rollout.cost_returns[i * k + c - 1],
+        )
     }
 }
 
@@ -71,24 +106,50 @@ pub(super) fn update(
     mb: &mut Minibatch,
     env_steps: u64,
 ) -> anyhow::Result<UpdateStats> {
-    let d = rollout.dims;
-    let (n, o, sd, na, k) = (d.n_agents, d.obs_dim, d.critic_dim, d.n_actions, d.n_costs);
-    // Critic `c`'s old values and targets, in its normalised units (`c = 0`: the reward's).
-    let raw = |c: usize, i: usize| {
-        if c == 0 {
-            (rollout.values[i], rollout.returns[i])
-        } else {
-            (
-                rollout.cost_values[i * k + c - 1],
-                rollout.cost_returns[i * k + c - 1],
-            )
-        }
-    };
     let old_norms = learner.norms.clone();
     for (c, norm) in learner.norms.iter_mut().enumerate() {
-        let targets: Vec<f32> = (0..rollout.len()).map(|i| raw(c, i).1).collect();
+        let targets: Vec<f32> = (0..rollout.len()).map(|i| raw(rollout, c, i).1).collect();
         norm.update(&targets);
     }
+    mb.actors
+        .resize_with(learner.actors.policies().len(), ActorBatch::default);
+    let step = Step {
+        rollout,
+        advantages,
+        p,
+        entropy_coef,
+        old_norms: &old_norms,
+        env_steps,
+    };
+    if learner.sequential {
+        anyhow::ensure!(recurrent.is_none(), "HAPPO's update is for MLP networks");
+        return sequential_update(learner, &step, rng, mb);
+    }
+    joint_update(learner, &step, recurrent, rng, mb)
+}
+
+/// What every step of one update reads.
+struct Step<'a> {
+    rollout: &'a Rollout,
+    advantages: &'a [f32],
+    p: &'a PpoSection,
+    entropy_coef: f64,
+    /// The value norms the rollout's values were recorded under.
+    old_norms: &'a [ValueNorm],
+    env_steps: u64,
+}
+
+/// MAPPO's: every actor and critic steps on every minibatch.
+fn joint_update(
+    learner: &mut Learner,
+    s: &Step<'_>,
+    recurrent: Option<(&Memory, usize)>,
+    rng: &mut dyn RngCore,
+    mb: &mut Minibatch,
+) -> anyhow::Result<UpdateStats> {
+    let (rollout, p) = (s.rollout, s.p);
+    let n = rollout.dims.n_agents;
+    let actors = mb.actors.len();
     let mut stats = UpdateStats::default();
     let mut first = true;
     'epochs: for _ in 0..p.epochs {
@@ -114,130 +175,33 @@ pub(super) fn update(
                 h0: &mb.actor_h0,
                 starts: &mb.actor_starts,
             });
-            gather(&mut mb.obs, &rollout.obs, &idx, n * o);
-            gather(&mut mb.avail, &rollout.avail, &idx, n * na);
-            let ad = d.act_dim;
-            if ad == 0 {
-                gather(&mut mb.actions, &rollout.actions, &idx, n);
-            } else {
-                gather(
-                    &mut mb.continuous_actions,
-                    &rollout.continuous_actions,
-                    &idx,
-                    n * ad,
-                );
-            }
-            gather(&mut mb.old_log_probs, &rollout.log_probs, &idx, n);
-            gather(&mut mb.states, &rollout.critic_input, &idx, sd);
-            mb.advantages.clear();
-            mb.advantages.extend(
-                idx.iter()
-                    .flat_map(|&i| std::iter::repeat_n(advantages[i], n)),
-            );
-
-            // Actor.
-            mb.log_probs.clear();
-            mb.entropy.clear();
-            match &learner.policy {
-                Policy::Categorical(actor) => {
-                    actor.forward(&mb.obs, Some(&mb.avail), actor_seq, &mut learner.actor_tape)?;
-                    let lp = &learner.actor_tape.log_probs;
-                    for (row, &a) in lp.chunks_exact(na).zip(&mb.actions) {
-                        mb.log_probs.push(row[a as usize]);
-                        mb.entropy.push(categorical::entropy(row));
-                    }
+            let mut entropy = EntropySums::default();
+            stats.kl = 0.0;
+            for (a, batch) in mb.actors.iter_mut().enumerate() {
+                let agents = learner.actors.agents_of(a);
+                fill_actor_batch(batch, s, &idx, agents, None);
+                let policy = &learner.actors.policies()[a];
+                forward_actor(policy, &mut learner.actor_tapes[a], batch, actor_seq)?;
+                if first {
+                    entropy.add(batch, rollout.dims.n_actions);
+                    stats.first_ratio_error = stats.first_ratio_error.max(ratio_error(batch));
                 }
-                Policy::Gaussian(actor) => {
-                    actor.forward(&mb.obs, actor_seq, &mut learner.gaussian_tape)?;
-                    let h = actor.log_probs(
-                        &learner.gaussian_tape,
-                        &mb.continuous_actions,
-                        &mut mb.log_probs,
-                    );
-                    mb.entropy.resize(mb.log_probs.len(), h);
-                }
+                // The actors' rows are as many each: the mean of their means is the mean.
+                stats.kl += approx_kl_of(&batch.log_probs, &batch.old_log_probs)? / actors as f64;
             }
             if first {
                 first = false;
-                let rows = mb.entropy.len().max(1) as f64;
-                stats.entropy = mb.entropy.iter().map(|h| f64::from(*h)).sum::<f64>() / rows;
-                // Continuous actors always have a choice; discrete agents with one available
-                // action (the dead) have none.
-                stats.active_entropy = if na == 0 {
-                    stats.entropy
-                } else {
-                    let (mut sum, mut count) = (0.0, 0usize);
-                    for (h, flags) in mb.entropy.iter().zip(mb.avail.chunks_exact(na)) {
-                        if flags.iter().filter(|f| **f != 0).count() > 1 {
-                            sum += f64::from(*h);
-                            count += 1;
-                        }
-                    }
-                    if count > 0 { sum / count as f64 } else { 0.0 }
-                };
-                stats.first_ratio_error = mb
-                    .log_probs
-                    .iter()
-                    .zip(&mb.old_log_probs)
-                    .map(|(l, o)| (f64::from(l - o).exp() - 1.0).abs())
-                    .fold(0.0, f64::max);
+                (stats.entropy, stats.active_entropy) = entropy.means();
             }
-            stats.kl = approx_kl_of(&mb.log_probs, &mb.old_log_probs)?;
-            // Past the KL target the actor takes no more steps; this minibatch still trains
+            // Past the KL target the actors take no more steps; this minibatch still trains
             // the critics, then the update ends.
             let stop = p.target_kl.is_some_and(|t| stats.kl > t);
             if !stop {
-                actor_step(learner, mb, p, entropy_coef, env_steps)?;
-            }
-
-            // Critics.
-            let critics = learner
-                .critics
-                .iter_mut()
-                .zip(&mut learner.critic_opts)
-                .zip(&mut learner.critic_grads)
-                .zip(old_norms.iter().zip(&learner.norms));
-            for (c, (((critic, opt), grads), (old_norm, norm))) in critics.enumerate() {
-                mb.old_values.clear();
-                mb.targets.clear();
-                for &i in &idx {
-                    let (v, t) = raw(c, i);
-                    mb.old_values.push(old_norm.normalise(v));
-                    mb.targets.push(norm.normalise(t));
+                for (a, batch) in mb.actors.iter_mut().enumerate() {
+                    actor_step(learner, a, batch, s)?;
                 }
-                let seq = match recurrent {
-                    Some((memory, chunk)) => {
-                        let h = memory.hidden;
-                        gather(
-                            &mut mb.critic_h0,
-                            &memory.critic_h0[c],
-                            &idx[..m / chunk],
-                            h,
-                        );
-                        Some(Sequences {
-                            h0: &mb.critic_h0,
-                            starts: &mb.critic_starts,
-                        })
-                    }
-                    None => None,
-                };
-                critic.forward(&mb.states, seq, &mut learner.critic_tape, &mut mb.values)?;
-                mb.d_values.resize(m, 0.0);
-                let loss = clipped_value_loss_grad(
-                    &mb.values,
-                    &mb.old_values,
-                    &mb.targets,
-                    p.value_clip,
-                    &mut mb.d_values,
-                )?;
-                check_finite(loss, "critic", env_steps)?;
-                critic
-                    .net()
-                    .backward(&mut learner.critic_tape, &mb.d_values, grads)?;
-                let net = critic.net_mut();
-                let parts = net.grad_parts(grads);
-                opt.step_parts(&mut net.params_mut(), &parts, p.critic_lr)?;
             }
+            critic_steps(learner, s, &idx, recurrent, mb)?;
             if stop {
                 break 'epochs;
             }
@@ -246,65 +210,323 @@ pub(super) fn update(
     Ok(stats)
 }
 
-/// One actor step on the minibatch `mb` holds (its log-probabilities and entropies already
-/// computed by the policy's forward): `loss = surrogate - coef * mean(H)`.
+/// HAPPO's: the agents' actors in a random order, each weighted by the ratio product of those
+/// before it, then the critics.
+fn sequential_update(
+    learner: &mut Learner,
+    s: &Step<'_>,
+    rng: &mut dyn RngCore,
+    mb: &mut Minibatch,
+) -> anyhow::Result<UpdateStats> {
+    let (rollout, p) = (s.rollout, s.p);
+    let (n, len) = (rollout.dims.n_agents, rollout.len());
+    mb.sample_weights.clear();
+    mb.sample_weights.resize(len, 1.0);
+    let everything: Vec<usize> = (0..len).collect();
+    let mut stats = UpdateStats::default();
+    let mut entropy = EntropySums::default();
+    let order = update_order(n, rng);
+    for (position, &j) in order.iter().enumerate() {
+        let a = learner.actors.actor_of(j);
+        // An actor of its own is as the rollout left it until its turn (a shared one only
+        // before the first agent's).
+        let untouched = !learner.actors.is_shared() || position == 0;
+        let (mut first, mut kl) = (true, 0.0);
+        'epochs: for _ in 0..p.epochs {
+            for idx in rollout.minibatches(p.minibatches, rng)? {
+                let batch = &mut mb.actors[a];
+                fill_actor_batch(batch, s, &idx, j..j + 1, Some(&mb.sample_weights));
+                let policy = &learner.actors.policies()[a];
+                forward_actor(policy, &mut learner.actor_tapes[a], batch, None)?;
+                if first {
+                    first = false;
+                    entropy.add(batch, rollout.dims.n_actions);
+                    if untouched {
+                        stats.first_ratio_error = stats.first_ratio_error.max(ratio_error(batch));
+                    }
+                }
+                kl = approx_kl_of(&batch.log_probs, &batch.old_log_probs)?;
+                if p.target_kl.is_some_and(|t| kl > t) {
+                    break 'epochs;
+                }
+                actor_step(learner, a, batch, s)?;
+            }
+        }
+        stats.kl += kl / n as f64;
+        // The agents after this one see its ratios on the whole rollout, after its update.
+        if position + 1 < n {
+            let batch = &mut mb.actors[a];
+            fill_actor_batch(batch, s, &everything, j..j + 1, None);
+            let policy = &learner.actors.policies()[a];
+            forward_actor(policy, &mut learner.actor_tapes[a], batch, None)?;
+            sequential_weights(
+                &mut mb.sample_weights,
+                &batch.log_probs,
+                &batch.old_log_probs,
+            )?;
+        }
+    }
+    (stats.entropy, stats.active_entropy) = entropy.means();
+    for _ in 0..p.epochs {
+        for idx in rollout.minibatches(p.minibatches, rng)? {
+            critic_steps(learner, s, &idx, None, mb)?;
+        }
+    }
+    Ok(stats)
+}
+
+/// `batch` filled with the rows of `agents` of the samples `idx`, each sample's advantage
+/// (and HAPPO's weight) repeated for each of its agents.
+fn fill_actor_batch(
+    batch: &mut ActorBatch,
+    s: &Step<'_>,
+    idx: &[usize],
+    agents: Range<usize>,
+    weights: Option<&[f32]>,
+) {
+    let r = s.rollout;
+    let d = r.dims;
+    let (n, per_sample) = (d.n_agents, agents.len());
+    let rows = || idx.iter().copied();
+    gather_agents(&mut batch.obs, &r.obs, rows(), n, agents.clone(), d.obs_dim);
+    gather_agents(
+        &mut batch.avail,
+        &r.avail,
+        rows(),
+        n,
+        agents.clone(),
+        d.n_actions,
+    );
+    if d.act_dim == 0 {
+        gather_agents(&mut batch.actions, &r.actions, rows(), n, agents.clone(), 1);
+    } else {
+        let (out, src) = (&mut batch.continuous_actions, &r.continuous_actions);
+        gather_agents(out, src, rows(), n, agents.clone(), d.act_dim);
+    }
+    gather_agents(&mut batch.old_log_probs, &r.log_probs, rows(), n, agents, 1);
+    let repeat = |out: &mut Vec<f32>, per: &[f32]| {
+        out.clear();
+        out.extend(rows().flat_map(|i| std::iter::repeat_n(per[i], per_sample)));
+    };
+    repeat(&mut batch.advantages, s.advantages);
+    match weights {
+        Some(w) => repeat(&mut batch.weights, w),
+        None => batch.weights.clear(),
+    }
+}
+
+/// The log-probabilities of the batch's actions and the entropies under `policy`.
+fn forward_actor(
+    policy: &Policy,
+    tapes: &mut ActorTapes,
+    batch: &mut ActorBatch,
+    seq: Option<Sequences<'_>>,
+) -> anyhow::Result<()> {
+    batch.log_probs.clear();
+    batch.entropy.clear();
+    match policy {
+        Policy::Categorical(actor) => {
+            let tape = &mut tapes.categorical;
+            actor.forward(&batch.obs, Some(&batch.avail), seq, tape)?;
+            let na = actor.dims().2;
+            for (row, &a) in tape.log_probs.chunks_exact(na).zip(&batch.actions) {
+                batch.log_probs.push(row[a as usize]);
+                batch.entropy.push(categorical::entropy(row));
+            }
+        }
+        Policy::Gaussian(actor) => {
+            actor.forward(&batch.obs, seq, &mut tapes.gaussian)?;
+            let h = actor.log_probs(
+                &tapes.gaussian,
+                &batch.continuous_actions,
+                &mut batch.log_probs,
+            );
+            batch.entropy.resize(batch.log_probs.len(), h);
+        }
+    }
+    Ok(())
+}
+
+/// `max |rho - 1|` of a batch's forward.
+fn ratio_error(batch: &ActorBatch) -> f64 {
+    batch
+        .log_probs
+        .iter()
+        .zip(&batch.old_log_probs)
+        .map(|(l, o)| (f64::from(l - o).exp() - 1.0).abs())
+        .fold(0.0, f64::max)
+}
+
+/// Entropy sums over agent-steps, all of them and those with a choice.
+#[derive(Debug, Default)]
+struct EntropySums {
+    sum: f64,
+    rows: usize,
+    active: f64,
+    active_rows: usize,
+}
+
+impl EntropySums {
+    fn add(&mut self, batch: &ActorBatch, n_actions: usize) {
+        self.sum += batch.entropy.iter().map(|h| f64::from(*h)).sum::<f64>();
+        self.rows += batch.entropy.len();
+        // Continuous actors always have a choice; discrete agents with one available action
+        // (the dead) have none.
+        if n_actions == 0 {
+            self.active += batch.entropy.iter().map(|h| f64::from(*h)).sum::<f64>();
+            self.active_rows += batch.entropy.len();
+            return;
+        }
+        for (h, flags) in batch
+            .entropy
+            .iter()
+            .zip(batch.avail.chunks_exact(n_actions))
+        {
+            if flags.iter().filter(|f| **f != 0).count() > 1 {
+                self.active += f64::from(*h);
+                self.active_rows += 1;
+            }
+        }
+    }
+
+    /// The mean entropy over all the rows and over the active ones (0 without any).
+    fn means(&self) -> (f64, f64) {
+        let mean = |sum: f64, rows: usize| if rows > 0 { sum / rows as f64 } else { 0.0 };
+        (
+            mean(self.sum, self.rows),
+            mean(self.active, self.active_rows),
+        )
+    }
+}
+
+/// One step of actor `a` on `batch` (its log-probabilities and entropies already computed by
+/// [`forward_actor`]): `loss = surrogate - coef * mean(H)`.
 fn actor_step(
     learner: &mut Learner,
-    mb: &mut Minibatch,
-    p: &PpoSection,
-    entropy_coef: f64,
-    env_steps: u64,
+    a: usize,
+    batch: &mut ActorBatch,
+    s: &Step<'_>,
 ) -> anyhow::Result<()> {
-    let rows = mb.log_probs.len();
-    mb.d_log_probs.resize(rows, 0.0);
+    let (p, entropy_coef) = (s.p, s.entropy_coef);
+    let rows = batch.log_probs.len();
+    batch.d_log_probs.resize(rows, 0.0);
+    let weights = (!batch.weights.is_empty()).then_some(batch.weights.as_slice());
     let surrogate = clipped_surrogate_grad(
-        &mb.log_probs,
-        &mb.old_log_probs,
-        &mb.advantages,
+        &batch.log_probs,
+        &batch.old_log_probs,
+        &batch.advantages,
         p.clip,
-        None,
-        &mut mb.d_log_probs,
+        weights,
+        &mut batch.d_log_probs,
     )?;
-    let mean_h = mb.entropy.iter().map(|h| f64::from(*h)).sum::<f64>() / rows.max(1) as f64;
-    check_finite(surrogate - entropy_coef * mean_h, "actor", env_steps)?;
-    mb.d_entropy.clear();
-    mb.d_entropy
+    let mean_h = batch.entropy.iter().map(|h| f64::from(*h)).sum::<f64>() / rows.max(1) as f64;
+    check_finite(surrogate - entropy_coef * mean_h, "actor", s.env_steps)?;
+    batch.d_entropy.clear();
+    batch
+        .d_entropy
         .resize(rows, (-entropy_coef / rows.max(1) as f64) as f32);
     let Learner {
-        policy,
-        actor_opt,
-        actor_tape,
-        gaussian_tape,
+        actors,
+        actor_opts,
+        actor_tapes,
         actor_grads,
         log_std_grads,
         ..
     } = learner;
-    match policy {
+    let (opt, tapes) = (&mut actor_opts[a], &mut actor_tapes[a]);
+    match &mut actors.policies_mut()[a] {
         Policy::Categorical(actor) => {
             actor.backward(
-                actor_tape,
-                &mb.actions,
-                &mb.d_log_probs,
-                &mb.d_entropy,
+                &mut tapes.categorical,
+                &batch.actions,
+                &batch.d_log_probs,
+                &batch.d_entropy,
                 actor_grads,
             )?;
             let net = actor.net_mut();
             let parts = net.grad_parts(actor_grads);
-            actor_opt.step_parts(&mut net.params_mut(), &parts, p.actor_lr)?;
+            opt.step_parts(&mut net.params_mut(), &parts, p.actor_lr)?;
         }
         Policy::Gaussian(actor) => {
             actor.backward(
-                gaussian_tape,
-                &mb.continuous_actions,
-                &mb.d_log_probs,
-                &mb.d_entropy,
+                &mut tapes.gaussian,
+                &batch.continuous_actions,
+                &batch.d_log_probs,
+                &batch.d_entropy,
                 actor_grads,
                 log_std_grads,
             )?;
             let mut parts = actor.net().grad_parts(actor_grads);
             parts.push(log_std_grads);
-            actor_opt.step_parts(&mut actor.params_mut(), &parts, p.actor_lr)?;
+            opt.step_parts(&mut actor.params_mut(), &parts, p.actor_lr)?;
         }
+    }
+    Ok(())
+}
+
+/// One step of every critic on the samples `idx` (recurrent ones from the states `mb`'s
+/// sequence starts hold).
+fn critic_steps(
+    learner: &mut Learner,
+    s: &Step<'_>,
+    idx: &[usize],
+    recurrent: Option<(&Memory, usize)>,
+    mb: &mut Minibatch,
+) -> anyhow::Result<()> {
+    let (rollout, p) = (s.rollout, s.p);
+    let m = idx.len();
+    gather(
+        &mut mb.states,
+        &rollout.critic_input,
+        idx,
+        rollout.dims.critic_dim,
+    );
+    let critics = learner
+        .critics
+        .iter_mut()
+        .zip(&mut learner.critic_opts)
+        .zip(&mut learner.critic_grads)
+        .zip(s.old_norms.iter().zip(&learner.norms));
+    for (c, (((critic, opt), grads), (old_norm, norm))) in critics.enumerate() {
+        mb.old_values.clear();
+        mb.targets.clear();
+        for &i in idx {
+            let (v, t) = raw(rollout, c, i);
+            mb.old_values.push(old_norm.normalise(v));
+            mb.targets.push(norm.normalise(t));
+        }
+        let seq = match recurrent {
+            Some((memory, chunk)) => {
+                let starts = &idx[..m / chunk];
+                gather(
+                    &mut mb.critic_h0,
+                    &memory.critic_h0[c],
+                    starts,
+                    memory.hidden,
+                );
+                Some(Sequences {
+                    h0: &mb.critic_h0,
+                    starts: &mb.critic_starts,
+                })
+            }
+            None => None,
+        };
+        critic.forward(&mb.states, seq, &mut learner.critic_tape, &mut mb.values)?;
+        mb.d_values.resize(m, 0.0);
+        let loss = clipped_value_loss_grad(
+            &mb.values,
+            &mb.old_values,
+            &mb.targets,
+            p.value_clip,
+            &mut mb.d_values,
+        )?;
+        check_finite(loss, "critic", s.env_steps)?;
+        critic
+            .net()
+            .backward(&mut learner.critic_tape, &mb.d_values, grads)?;
+        let net = critic.net_mut();
+        let parts = net.grad_parts(grads);
+        opt.step_parts(&mut net.params_mut(), &parts, p.critic_lr)?;
     }
     Ok(())
 }

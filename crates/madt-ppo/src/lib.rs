@@ -12,6 +12,7 @@ mod obs_norm;
 mod policy;
 mod reward_scale;
 mod rollout;
+mod sequential;
 
 pub use entropy::EntropyCoefficient;
 pub use error::{PpoError, Result};
@@ -24,6 +25,7 @@ pub use obs_norm::ObsNorm;
 pub use policy::{Acted, ActionMode, Actor, Critic, Evaluated, PolicyBatch};
 pub use reward_scale::RewardScale;
 pub use rollout::{Rollout, RolloutDims, ValueNorm, constrained_advantages, lagrangian_advantages};
+pub use sequential::{sequential_weights, update_order};
 
 /// This crate's version, as checkpoints record it.
 pub const VERSION: &str = env!("CARGO_PKG_VERSION");
