@@ -10,17 +10,17 @@ use serde::Serialize;
 use crate::mappo::RecurrentSection;
 use crate::mappo::{MappoConfig, MappoSummary, train_mappo};
 
-/// The embedded default of every online learner: MAPPO's 2s3z recipe, whose `[lagrangian]`
-/// section MAPPO-L uses.
+/// The embedded default of the online learners but rMAPPO's (and on SMAC-compatible maps):
+/// MAPPO's 2s3z recipe, whose `[lagrangian]` section MAPPO-L uses.
 pub const MAPPO_2S3Z: &str = include_str!("../../configs/mappo-2s3z.toml");
 
 /// The embedded default of `--algo rmappo`: the same recipe on the recurrent network of
 /// JaxMARL's MAPPO (128 wide) with MAPPO's 10-step training sequences.
 pub const RMAPPO_2S3Z: &str = include_str!("../../configs/rmappo-2s3z.toml");
 
-/// The embedded default of every online learner on multi-agent MuJoCo (`--env mamujoco:...`
-/// without `--config`): CleanRL's PPO recipe for MuJoCo on HalfCheetah-2x3, with its velocity
-/// budget for MAPPO-L.
+/// The embedded default of MAPPO, MAPPO-L and HAPPO on multi-agent MuJoCo (a `mamujoco:` id
+/// by `--env` or `--set env=...`, without `--config`): CleanRL's PPO recipe for MuJoCo on
+/// HalfCheetah-2x3, with its velocity budget for MAPPO-L.
 pub const MAPPO_HALFCHEETAH: &str = include_str!("../../configs/mappo-halfcheetah.toml");
 
 /// The embedded default of `bench train --algo finetune`.
@@ -133,7 +133,10 @@ pub fn online_config(
     config: Option<&std::path::Path>,
     sets: &[String],
 ) -> anyhow::Result<MappoConfig> {
-    let mujoco = env.is_some_and(|e| e.starts_with("mamujoco:"));
+    let mujoco = env.is_some_and(|e| e.starts_with("mamujoco:"))
+        || sets
+            .iter()
+            .any(|s| crate::config::set_key(s) == Some("env") && s.contains("mamujoco:"));
     let (default_name, default_text) = match algo {
         Algo::Rmappo => ("configs/rmappo-2s3z.toml", RMAPPO_2S3Z),
         _ if mujoco => ("configs/mappo-halfcheetah.toml", MAPPO_HALFCHEETAH),
@@ -160,6 +163,9 @@ pub fn online_config(
         table.insert("env".into(), toml::Value::String(env.to_owned()));
     }
     let mut c: MappoConfig = crate::config::with_sets(table, sets, &name)?;
+    // The learner picks the update: HAPPO's sequential one is `--algo happo`'s alone (MAPPO
+    // may still have actors of its own, `share_actor = false`).
+    c.sequential_update = algo == Algo::Happo;
     match algo {
         Algo::Mappo => {
             c.lagrangian = None;
@@ -447,6 +453,29 @@ pub(crate) fn run_bench(args: &BenchTrainArgs, out: &mut dyn std::io::Write) -> 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// `--algo happo` is actors of their own with the sequential update, whatever the config
+    /// says, and no other learner runs the sequential update; a `mamujoco:` id without a
+    /// config gets the MuJoCo recipe.
+    #[test]
+    fn happo_and_the_mujoco_default() {
+        let id = "mamujoco:HalfCheetah-2x3";
+        let h = online_config(Algo::Happo, Some(id), None, &[]).unwrap();
+        assert!(!h.share_actor && h.sequential_update && h.lagrangian.is_none());
+        assert_eq!((h.envs, h.rollout_steps, h.ppo.epochs), (4, 512, 10));
+        h.validate().unwrap();
+        let set = online_config(Algo::MappoL, None, None, &[format!("env=\"{id}\"")]).unwrap();
+        assert_eq!(
+            set.lagrangian.unwrap().budget.keys().collect::<Vec<_>>(),
+            ["velocity"]
+        );
+        let sets = [
+            "sequential_update=true".to_owned(),
+            "share_actor=false".to_owned(),
+        ];
+        let m = online_config(Algo::Mappo, None, None, &sets).unwrap();
+        assert!(!m.share_actor && !m.sequential_update);
+    }
 
     #[test]
     fn env_names_the_run_and_cannot_be_given_twice() {

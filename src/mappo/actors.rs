@@ -16,6 +16,8 @@ use super::{ActorTape, GaussianTape, Policy, Sequences};
 #[derive(Debug, Clone)]
 pub(crate) struct Actors {
     policies: Vec<Policy>,
+    /// One policy for every agent (else one each, even of a single agent).
+    shared: bool,
     n_agents: usize,
     obs_dim: usize,
     n_actions: usize,
@@ -85,6 +87,7 @@ impl Actors {
         };
         Ok(Self {
             policies,
+            shared: share,
             n_agents: n,
             obs_dim: spec.obs_dim(),
             n_actions: spec.n_actions().unwrap_or(0),
@@ -102,7 +105,7 @@ impl Actors {
 
     /// Whether one actor acts for every agent.
     pub(crate) fn is_shared(&self) -> bool {
-        self.policies.len() == 1
+        self.shared
     }
 
     /// The agents whose rows actor `a` reads.
@@ -112,11 +115,6 @@ impl Actors {
         } else {
             a..a + 1
         }
-    }
-
-    /// The actor that acts for agent `j`.
-    pub(crate) fn actor_of(&self, j: usize) -> usize {
-        if self.is_shared() { 0 } else { j }
     }
 
     /// Whether the actors keep a state from step to step (only a shared one can).
@@ -183,14 +181,22 @@ impl Actors {
                 out,
             );
         }
+        let total = log_probs.len();
         anyhow::ensure!(
-            tapes.len() == n && log_probs.len() * o == obs.len(),
-            "{} tapes and {} log-probabilities for {n} actors and {} observation values",
+            seq.is_none()
+                && tapes.len() == n
+                && total.is_multiple_of(n)
+                && [obs.len(), avail.len(), actions.len(), continuous.len()]
+                    == [total * o, total * na, total, total * d],
+            "actors of their own take no recurrent context, and {} tapes, {} observation values, \
+             {} masks, {} + {} action values for {total} rows of {n} agents",
             tapes.len(),
-            log_probs.len(),
-            obs.len()
+            obs.len(),
+            avail.len(),
+            actions.len(),
+            continuous.len()
         );
-        let samples = log_probs.len() / n;
+        let samples = total / n;
         for (j, (policy, tape)) in self.policies.iter().zip(tapes.iter_mut()).enumerate() {
             gather_agents(&mut rows.obs, obs, 0..samples, n, j..j + 1, o);
             gather_agents(&mut rows.avail, avail, 0..samples, n, j..j + 1, na);

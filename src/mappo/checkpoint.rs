@@ -18,7 +18,7 @@ use serde::{Deserialize, Serialize};
 use super::rollout::{InputNorm, MemoryState};
 use super::{CategoricalActor, Learner, MappoConfig, categorical_actor};
 
-/// The shared actor's weights.
+/// The shared actor's weights (actor `a`'s: [`actor_weights`]).
 const ACTOR_WEIGHTS: &str = "actor.safetensors";
 /// The trainer's state (its config, env steps, value norms, and what resuming needs).
 const TRAINER_STATE: &str = "mappo.json";
@@ -32,6 +32,15 @@ fn actor_name(learner: &Learner, a: usize) -> String {
         "actor".into()
     } else {
         format!("actor-{a}")
+    }
+}
+
+/// Actor `a`'s weights: [`ACTOR_WEIGHTS`] when shared, else `actor-{a}.safetensors`.
+fn actor_weights(learner: &Learner, a: usize) -> String {
+    if learner.actors.is_shared() {
+        ACTOR_WEIGHTS.into()
+    } else {
+        format!("{}.safetensors", actor_name(learner, a))
     }
 }
 
@@ -121,7 +130,7 @@ pub(super) fn save(
 ) -> anyhow::Result<()> {
     crate::run_dir::replace_dir(dir, Some(spec), |tmp| {
         for (a, actor) in learner.actors.policies().iter().enumerate() {
-            actor.save(&tmp.join(format!("{}.safetensors", actor_name(learner, a))))?;
+            actor.save(&tmp.join(actor_weights(learner, a)))?;
         }
         for (c, critic) in learner.critics.iter().enumerate() {
             critic.save(&tmp.join(critic_weights(c)))?;
@@ -236,7 +245,7 @@ pub(super) fn resume(
         path.display()
     );
     for a in 0..actors {
-        let weights = dir.join(format!("{}.safetensors", actor_name(learner, a)));
+        let weights = dir.join(actor_weights(learner, a));
         learner.actors.policies_mut()[a].load(&weights)?;
     }
     for (c, critic) in learner.critics.iter_mut().enumerate() {

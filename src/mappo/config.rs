@@ -43,7 +43,7 @@ pub struct MappoConfig {
     /// agent's rows, its advantages weighted by the ratio product of the agents updated
     /// before it (`madt_ppo::sequential_weights`); the critics then take their own
     /// `ppo.epochs`. `false`: every actor steps on every minibatch together (MAPPO). Needs
-    /// MLP networks.
+    /// `share_actor = false` and MLP networks.
     #[serde(default)]
     pub sequential_update: bool,
     /// PPO's hyperparameters.
@@ -212,6 +212,11 @@ impl MappoConfig {
             "ppo.epochs must be > 0 and ppo.minibatches in 1..=envs * rollout_steps ({steps})"
         );
         anyhow::ensure!(
+            !(self.sequential_update && self.share_actor),
+            "sequential_update (HAPPO) needs share_actor = false: it updates each agent's own \
+             actor in turn"
+        );
+        anyhow::ensure!(
             self.recurrent.is_none() || (self.share_actor && !self.sequential_update),
             "[recurrent] needs share_actor = true and sequential_update = false: actors of \
              their own and HAPPO's sequential update are implemented for MLP networks"
@@ -270,12 +275,17 @@ mod tests {
     #[test]
     fn actors_of_their_own_and_happo_need_mlps() {
         assert!(config("").share_actor && !config("").sequential_update);
-        for actors in ["share_actor = false\n", "sequential_update = true\n"] {
+        let happo = "share_actor = false\nsequential_update = true\n";
+        for actors in ["share_actor = false\n", happo] {
             assert!(config(actors).validate().is_ok());
             let e = config(&format!("{actors}[recurrent]\n"))
                 .validate()
                 .unwrap_err();
             assert!(e.to_string().contains("MLP"), "{e}");
         }
+        // A shared actor reads its agents' ids off their rows' order: it cannot take one
+        // agent's rows alone.
+        let e = config("sequential_update = true\n").validate().unwrap_err();
+        assert!(e.to_string().contains("share_actor = false"), "{e}");
     }
 }

@@ -31,8 +31,8 @@ pub(super) struct UpdateStats {
     pub entropy: f64,
     /// The same over the agent-steps with more than one available action.
     pub active_entropy: f64,
-    /// `max |rho - 1|` on the first minibatch, before any step (HAPPO: on each actor's first
-    /// that no step has touched): 0 to rounding when the update recomputes the
+    /// `max |rho - 1|` on the first minibatch, before any step (HAPPO: on each agent's first,
+    /// before its actor's steps): 0 to rounding when the update recomputes the
     /// log-probabilities the rollout recorded.
     pub first_ratio_error: f64,
 }
@@ -178,10 +178,7 @@ fn joint_update(
             let mut entropy = EntropySums::default();
             stats.kl = 0.0;
             for (a, batch) in mb.actors.iter_mut().enumerate() {
-                let agents = learner.actors.agents_of(a);
-                fill_actor_batch(batch, s, &idx, agents, None);
-                let policy = &learner.actors.policies()[a];
-                forward_actor(policy, &mut learner.actor_tapes[a], batch, actor_seq)?;
+                actor_forward(learner, a, batch, s, &idx, None, actor_seq)?;
                 if first {
                     entropy.add(batch, rollout.dims.n_actions);
                     stats.first_ratio_error = stats.first_ratio_error.max(ratio_error(batch));
@@ -225,40 +222,37 @@ fn sequential_update(
     let everything: Vec<usize> = (0..len).collect();
     let mut stats = UpdateStats::default();
     let mut entropy = EntropySums::default();
+    anyhow::ensure!(
+        !learner.actors.is_shared() || n == 1,
+        "HAPPO's sequential update needs an actor per agent"
+    );
     let order = update_order(n, rng);
     for (position, &j) in order.iter().enumerate() {
-        let a = learner.actors.actor_of(j);
-        // An actor of its own is as the rollout left it until its turn (a shared one only
-        // before the first agent's).
-        let untouched = !learner.actors.is_shared() || position == 0;
         let (mut first, mut kl) = (true, 0.0);
         'epochs: for _ in 0..p.epochs {
             for idx in rollout.minibatches(p.minibatches, rng)? {
-                let batch = &mut mb.actors[a];
-                fill_actor_batch(batch, s, &idx, j..j + 1, Some(&mb.sample_weights));
-                let policy = &learner.actors.policies()[a];
-                forward_actor(policy, &mut learner.actor_tapes[a], batch, None)?;
+                let batch = &mut mb.actors[j];
+                let weights = Some(mb.sample_weights.as_slice());
+                actor_forward(learner, j, batch, s, &idx, weights, None)?;
+                // Agent j's actor is as the rollout left it until its turn: its first ratio
+                // is 1.
                 if first {
                     first = false;
                     entropy.add(batch, rollout.dims.n_actions);
-                    if untouched {
-                        stats.first_ratio_error = stats.first_ratio_error.max(ratio_error(batch));
-                    }
+                    stats.first_ratio_error = stats.first_ratio_error.max(ratio_error(batch));
                 }
                 kl = approx_kl_of(&batch.log_probs, &batch.old_log_probs)?;
                 if p.target_kl.is_some_and(|t| kl > t) {
                     break 'epochs;
                 }
-                actor_step(learner, a, batch, s)?;
+                actor_step(learner, j, batch, s)?;
             }
         }
         stats.kl += kl / n as f64;
         // The agents after this one see its ratios on the whole rollout, after its update.
         if position + 1 < n {
-            let batch = &mut mb.actors[a];
-            fill_actor_batch(batch, s, &everything, j..j + 1, None);
-            let policy = &learner.actors.policies()[a];
-            forward_actor(policy, &mut learner.actor_tapes[a], batch, None)?;
+            let batch = &mut mb.actors[j];
+            actor_forward(learner, j, batch, s, &everything, None, None)?;
             sequential_weights(
                 &mut mb.sample_weights,
                 &batch.log_probs,
@@ -273,6 +267,23 @@ fn sequential_update(
         }
     }
     Ok(stats)
+}
+
+/// Actor `a`'s rows of the samples `idx` into `batch` (with HAPPO's `weights` per sample),
+/// and their log-probabilities and entropies under it.
+#[allow(clippy::too_many_arguments)]
+fn actor_forward(
+    learner: &mut Learner,
+    a: usize,
+    batch: &mut ActorBatch,
+    s: &Step<'_>,
+    idx: &[usize],
+    weights: Option<&[f32]>,
+    seq: Option<Sequences<'_>>,
+) -> anyhow::Result<()> {
+    fill_actor_batch(batch, s, idx, learner.actors.agents_of(a), weights);
+    let policy = &learner.actors.policies()[a];
+    forward_actor(policy, &mut learner.actor_tapes[a], batch, seq)
 }
 
 /// `batch` filled with the rows of `agents` of the samples `idx`, each sample's advantage
@@ -368,12 +379,13 @@ struct EntropySums {
 
 impl EntropySums {
     fn add(&mut self, batch: &ActorBatch, n_actions: usize) {
-        self.sum += batch.entropy.iter().map(|h| f64::from(*h)).sum::<f64>();
+        let sum = batch.entropy.iter().map(|h| f64::from(*h)).sum::<f64>();
+        self.sum += sum;
         self.rows += batch.entropy.len();
         // Continuous actors always have a choice; discrete agents with one available action
         // (the dead) have none.
         if n_actions == 0 {
-            self.active += batch.entropy.iter().map(|h| f64::from(*h)).sum::<f64>();
+            self.active += sum;
             self.active_rows += batch.entropy.len();
             return;
         }
