@@ -9,15 +9,15 @@ use madt_data::{
 };
 use madt_envs::seed::{SplitMix64, derive_seed};
 use madt_envs::smac::{HeuristicPolicy, SmacEnv, Temper};
-use madt_envs::{MultiAgentEnv, StepBuffers, VecEnv, random_valid_actions};
-use madt_ppo::{ActionMode, Actor, PolicyBatch};
+use madt_envs::{ActionSpace, Actions, MultiAgentEnv, StepBuffers, VecEnv, random_valid_actions};
+use madt_ppo::ActionMode;
 use serde::{Deserialize, Serialize};
 
 use crate::env_factory::EnvFactory;
-use crate::mappo::CategoricalActor;
+use crate::mappo::TrainedPolicy;
 
-/// Data quality: the behaviour policy's per-agent chance of a random valid action instead of
-/// its own (`good` 0.05, `medium` 0.3, `poor` 0.7); `mixed` draws the level, and for scripted
+/// Data quality: the behaviour policy's per-agent chance of a random valid action (for
+/// continuous actions, a uniform draw from the action box) instead of its own (`good` 0.05, `medium` 0.3, `poor` 0.7); `mixed` draws the level, and for scripted
 /// policies the temper too, per episode, so the data spans returns and safety costs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "snake_case")]
@@ -78,7 +78,8 @@ pub enum PolicyName {
     Random,
     /// A saved Decision Transformer checkpoint.
     Checkpoint(PathBuf),
-    /// The actor of a `train-mappo` checkpoint, sampling its actions.
+    /// The actors of a `train` checkpoint (MAPPO, MAPPO-L or HAPPO, discrete or continuous
+    /// actions), sampling their actions.
     Mappo(PathBuf),
 }
 
@@ -174,36 +175,46 @@ fn explore(out: &mut [u32], avail: &[u8], n_actions: usize, epsilon: f32, rng: &
     }
 }
 
-/// A trained MAPPO actor sampling its actions, one environment at a time, with the quality's
-/// epsilon-random actions on top (the way SMAC's offline datasets are made from trained
-/// policies).
+/// A trained MAPPO, MAPPO-L or HAPPO policy sampling its actions, one environment at a time,
+/// with the quality's epsilon-random actions on top (the way SMAC's offline datasets are made
+/// from trained policies): a random valid action for a discrete agent, a uniform draw from
+/// the action box for a continuous one.
 struct MappoBehaviour {
-    actor: CategoricalActor,
+    policy: TrainedPolicy,
     rng: Vec<SplitMix64>,
     epsilon: Vec<f32>,
     quality: Quality,
     n_agents: usize,
-    obs_dim: usize,
     n_actions: usize,
+    /// Each agent's action box (continuous actions).
+    boxes: Vec<(usize, f32, f32)>,
 }
 
 impl MappoBehaviour {
-    fn act_one(&mut self, i: usize, b: &StepBuffers, out: &mut [u32]) -> anyhow::Result<()> {
-        let device = candle_core::Device::Cpu;
-        let (n, o, a) = (self.n_agents, self.obs_dim, self.n_actions);
-        let obs = candle_core::Tensor::from_slice(&b.obs, (1, n, o), &device)?;
-        let avail = candle_core::Tensor::from_slice(&b.avail, (1, n, a), &device)?;
+    fn act_one(&mut self, i: usize, b: &StepBuffers, out: ActionsMut<'_>) -> anyhow::Result<()> {
         let rng = &mut self.rng[i];
-        let acted = self.actor.act(
-            &PolicyBatch {
-                obs: &obs,
-                avail: Some(&avail),
-            },
-            ActionMode::Sample,
-            rng,
-        )?;
-        out.copy_from_slice(&acted.actions.flatten_all()?.to_vec1::<u32>()?);
-        explore(out, &b.avail, a, self.epsilon[i], rng);
+        let acted = self
+            .policy
+            .act(&b.obs, &b.avail, self.n_agents, ActionMode::Sample, rng)?;
+        match (acted, out) {
+            (Actions::Discrete(a), ActionsMut::Discrete(out)) => {
+                out.copy_from_slice(a);
+                explore(out, &b.avail, self.n_actions, self.epsilon[i], rng);
+            }
+            (Actions::Continuous(a), ActionsMut::Continuous(out)) => {
+                out.copy_from_slice(a);
+                let mut at = 0;
+                for &(dim, low, high) in &self.boxes {
+                    if rng.next_f32() < self.epsilon[i] {
+                        for x in &mut out[at..at + dim] {
+                            *x = rng.uniform(low, high);
+                        }
+                    }
+                    at += dim;
+                }
+            }
+            _ => bail!("the policy's actions are not of the environment's kind"),
+        }
         Ok(())
     }
 }
@@ -220,7 +231,6 @@ impl<E: MultiAgentEnv> BehaviourPolicy<E> for MappoBehaviour {
         buffers: &StepBuffers,
         out: ActionsMut<'_>,
     ) -> madt_data::Result<()> {
-        let out = out.discrete("the MAPPO actor")?;
         self.act_one(i, buffers, out)
             .map_err(|e| madt_data::DataError::Policy(format!("MAPPO policy in env {i}: {e:#}")))
     }
@@ -366,7 +376,8 @@ fn collect_from_checkpoint(
     write_dataset(config, header, vec, &mut policy, progress)
 }
 
-/// Records a dataset with a trained MAPPO actor on a discrete-action environment.
+/// Records a dataset with a trained MAPPO, MAPPO-L or HAPPO policy (discrete or continuous
+/// actions, its input statistics applied).
 fn collect_from_mappo(
     config: &CollectConfig,
     dir: &std::path::Path,
@@ -374,17 +385,24 @@ fn collect_from_mappo(
     progress: impl FnMut(usize, usize),
 ) -> anyhow::Result<Manifest> {
     let spec = vec.spec().clone();
-    let actor = crate::mappo::load_actor(dir, &spec)?;
+    let boxes = spec
+        .action_spaces
+        .iter()
+        .filter_map(|a| match *a {
+            ActionSpace::Continuous { dim, low, high } => Some((dim, low, high)),
+            ActionSpace::Discrete { .. } => None,
+        })
+        .collect();
     let mut policy = MappoBehaviour {
-        actor,
+        policy: crate::mappo::load_policy(dir, &spec)?,
         rng: (0..config.envs)
             .map(|i| SplitMix64::new(derive_seed(config.seed, 0xB1, i as u64)))
             .collect(),
         epsilon: vec![0.0; config.envs],
         quality: config.quality,
         n_agents: spec.n_agents(),
-        obs_dim: spec.obs_dim(),
-        n_actions: spec.n_actions().context("MAPPO's actions are discrete")?,
+        n_actions: spec.n_actions().unwrap_or(0),
+        boxes,
     };
     let header = DatasetHeader {
         env_spec: spec,

@@ -5,6 +5,7 @@
 
 use crate::games::{CueGame, MirrorGame, STEPS};
 use madt_envs::MultiAgentEnv;
+use so2_madt::collect::{CollectConfig, Quality, collect_on};
 use so2_madt::mappo::{MappoConfig, train_mappo_on};
 
 fn config(out: &std::path::Path, extra: &str) -> MappoConfig {
@@ -119,11 +120,43 @@ fn mappo_learns_a_continuous_game_defined_here() {
         format!("{refused:#}").contains("normalise_observations"),
         "{refused:#}"
     );
+    collects_continuous_data(normalised.path());
+}
+
+/// A continuous checkpoint records datasets (`collect --policy mappo:DIR`) with its input
+/// statistics applied: good data (5 % of the agents' actions uniform in the box) returns near
+/// the optimum of 8, poor data (70 %) less than half of that.
+fn collects_continuous_data(run: &std::path::Path) {
+    let make = || -> anyhow::Result<Box<dyn MultiAgentEnv>> { Ok(Box::new(MirrorGame::new())) };
+    let policy = format!("mappo:{}", run.join("checkpoint").display());
+    let collect = |quality, out: &str| {
+        let config = CollectConfig {
+            env: "test:mirror-game".into(),
+            policy: policy.parse().unwrap(),
+            quality,
+            episodes: 16,
+            seed: 5,
+            envs: 2,
+            shard_bytes: 1 << 20,
+            out: run.join(out),
+        };
+        collect_on(&config, &make, |_, _| {}).unwrap()
+    };
+    let (good, poor) = (
+        collect(Quality::Good, "good"),
+        collect(Quality::Poor, "poor"),
+    );
+    assert_eq!(
+        (good.episodes, good.behaviour.policy.as_str()),
+        (16, "mappo")
+    );
+    let (g, p) = (good.measured.return_mean, poor.measured.return_mean);
+    assert!(g >= 0.75 * STEPS as f64 && p < 0.5 * g, "good {g}, poor {p}");
 }
 
 /// HAPPO's actors, one per agent and updated one after another, learn the continuous game,
 /// whose two agents must answer the same cue with opposite actions; its checkpoint holds an
-/// actor per agent, which the shared actor `collect` loads is not.
+/// actor per agent, which the Actor seam's shared actor is not, and which records datasets.
 #[test]
 fn happo_learns_the_continuous_game() {
     let dir = learns_the_continuous_game("", |c| {
@@ -139,6 +172,7 @@ fn happo_learns_the_continuous_game() {
         format!("{refused:#}").contains("share_actor"),
         "{refused:#}"
     );
+    collects_continuous_data(dir.path());
 }
 
 /// rMAPPO's recurrent actor remembers the cue shown at an episode's first step: its greedy

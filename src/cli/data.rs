@@ -19,7 +19,8 @@ pub struct CollectArgs {
     /// Behaviour policy: heuristic (SMAC's), cautious (avoids hazards, retreats when low),
     /// reckless (ignores hazards, never holds back), patient (waits for the enemy to come
     /// into range, avoids hazards), random, checkpoint:DIR (a saved
-    /// Decision Transformer) or mappo:DIR (a train-mappo checkpoint, sampling).
+    /// Decision Transformer) or mappo:DIR (a `train` checkpoint of MAPPO, MAPPO-L or HAPPO,
+    /// discrete or continuous, sampling).
     #[arg(long, default_value = "heuristic")]
     pub policy: PolicyName,
     /// Data quality: the policy's chance of a random action (good 0.05, medium 0.3,

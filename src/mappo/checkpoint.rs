@@ -15,8 +15,9 @@ use madt_safety::LagrangeMultiplier;
 use rand_chacha::ChaCha12Rng;
 use serde::{Deserialize, Serialize};
 
+use super::actors::Actors;
 use super::rollout::{InputNorm, MemoryState};
-use super::{CategoricalActor, Learner, MappoConfig, categorical_actor};
+use super::{CategoricalActor, Learner, MappoConfig, TrainedPolicy, categorical_actor};
 
 /// The shared actor's weights (actor `a`'s: [`actor_weights`]).
 const ACTOR_WEIGHTS: &str = "actor.safetensors";
@@ -27,8 +28,8 @@ const TRAINER_STATE: &str = "mappo.json";
 const OPTIMIZERS: &str = "optimizers.safetensors";
 
 /// Actor `a`'s name: `actor` when shared, else `actor-{a}` (agent `a`'s own).
-fn actor_name(learner: &Learner, a: usize) -> String {
-    if learner.actors.is_shared() {
+fn actor_name(actors: &Actors, a: usize) -> String {
+    if actors.is_shared() {
         "actor".into()
     } else {
         format!("actor-{a}")
@@ -36,12 +37,21 @@ fn actor_name(learner: &Learner, a: usize) -> String {
 }
 
 /// Actor `a`'s weights: [`ACTOR_WEIGHTS`] when shared, else `actor-{a}.safetensors`.
-fn actor_weights(learner: &Learner, a: usize) -> String {
-    if learner.actors.is_shared() {
+fn actor_weights(actors: &Actors, a: usize) -> String {
+    if actors.is_shared() {
         ACTOR_WEIGHTS.into()
     } else {
-        format!("{}.safetensors", actor_name(learner, a))
+        format!("{}.safetensors", actor_name(actors, a))
     }
+}
+
+/// Reads every actor's weights from `dir`.
+fn load_actors(actors: &mut Actors, dir: &Path) -> anyhow::Result<()> {
+    for a in 0..actors.policies().len() {
+        let weights = dir.join(actor_weights(actors, a));
+        actors.policies_mut()[a].load(&weights)?;
+    }
+    Ok(())
 }
 
 /// Critic `c`'s weights (`0`: the reward's, then one per constrained kind).
@@ -130,7 +140,7 @@ pub(super) fn save(
 ) -> anyhow::Result<()> {
     crate::run_dir::replace_dir(dir, Some(spec), |tmp| {
         for (a, actor) in learner.actors.policies().iter().enumerate() {
-            actor.save(&tmp.join(actor_weights(learner, a)))?;
+            actor.save(&tmp.join(actor_weights(&learner.actors, a)))?;
         }
         for (c, critic) in learner.critics.iter().enumerate() {
             critic.save(&tmp.join(critic_weights(c)))?;
@@ -165,7 +175,7 @@ pub(super) fn save(
 fn optimizers(learner: &Learner) -> Vec<(String, &FlatAdamW)> {
     let actors = learner.actor_opts.iter().enumerate();
     actors
-        .map(|(a, o)| (actor_name(learner, a), o))
+        .map(|(a, o)| (actor_name(&learner.actors, a), o))
         .chain(
             learner
                 .critic_opts
@@ -244,10 +254,7 @@ pub(super) fn resume(
          environment's observation and state sizes",
         path.display()
     );
-    for a in 0..actors {
-        let weights = dir.join(actor_weights(learner, a));
-        learner.actors.policies_mut()[a].load(&weights)?;
-    }
+    load_actors(&mut learner.actors, dir)?;
     for (c, critic) in learner.critics.iter_mut().enumerate() {
         let weights = dir.join(critic_weights(c));
         critic
@@ -284,14 +291,10 @@ pub(super) fn resume(
     Ok((state.env_steps, run))
 }
 
-/// The actor of a `train-mappo` checkpoint directory (`runs/mappo-3m/checkpoint`), sized by the
-/// config its trainer state records, for environments of `spec` (which must be the
-/// environment it was trained on).
-pub fn load_actor(dir: &Path, spec: &EnvSpec) -> anyhow::Result<CategoricalActor> {
-    #[derive(Deserialize)]
-    struct State {
-        config: MappoConfig,
-    }
+/// The trainer state of the `train` checkpoint in `dir`, verified against its manifest, for
+/// acting on environments of `spec` (the one it was trained on) one step at a time: a
+/// recurrent checkpoint is refused.
+fn trained_state(dir: &Path, spec: &EnvSpec) -> anyhow::Result<TrainerState> {
     let state_path = dir.join(TRAINER_STATE);
     if state_path.is_file() {
         crate::run_dir::verify(dir)?;
@@ -303,7 +306,7 @@ pub fn load_actor(dir: &Path, spec: &EnvSpec) -> anyhow::Result<CategoricalActor
             state_path.display()
         )
     })?;
-    let state: State = serde_json::from_slice(&text)
+    let state: TrainerState = serde_json::from_slice(&text)
         .with_context(|| format!("{}: not a train-mappo state", state_path.display()))?;
     if state.config.env != spec.id {
         bail!(
@@ -313,26 +316,54 @@ pub fn load_actor(dir: &Path, spec: &EnvSpec) -> anyhow::Result<CategoricalActor
             spec.id
         );
     }
-    if !state.config.share_actor {
-        bail!(
-            "the MAPPO checkpoint in {} has an actor per agent (share_actor = false, as \
-             HAPPO's): acting through the Actor seam takes one shared actor; its figures are \
-             the greedy evaluations in the run's metrics.jsonl",
-            dir.display()
-        );
-    }
     if state.config.recurrent.is_some() {
         bail!(
             "the MAPPO checkpoint in {} is recurrent (rMAPPO): its actor keeps a state per \
-             episode, which acting one step at a time through the Actor seam has not",
+             episode, which acting one step at a time has not",
+            dir.display()
+        );
+    }
+    Ok(state)
+}
+
+/// The actors of a `train` checkpoint directory (`runs/mappo-halfcheetah/checkpoint`; MAPPO,
+/// MAPPO-L or HAPPO, discrete or continuous, shared or one per agent) with the input
+/// statistics they were trained with, for environments of `spec` (the one it was trained on).
+pub fn load_policy(dir: &Path, spec: &EnvSpec) -> anyhow::Result<TrainedPolicy> {
+    let state = trained_state(dir, spec)?;
+    let c = &state.config;
+    let mut actors = Actors::for_spec(spec, c.hidden, false, c.share_actor, |_| 0)?;
+    load_actors(&mut actors, dir)?;
+    if let Some(norm) = &state.input_norm {
+        anyhow::ensure!(
+            norm.fits(spec),
+            "{}: the input statistics saved are not of {}'s observation and state sizes",
+            dir.display(),
+            spec.id
+        );
+    }
+    Ok(TrainedPolicy::new(actors, state.input_norm))
+}
+
+/// The shared categorical actor of a `train-mappo` checkpoint directory
+/// (`runs/mappo-3m/checkpoint`), sized by the config its trainer state records, for
+/// environments of `spec` (which must be the environment it was trained on), as the
+/// [`madt_ppo::Actor`] seam takes it: [`load_policy`] takes every checkpoint.
+pub fn load_actor(dir: &Path, spec: &EnvSpec) -> anyhow::Result<CategoricalActor> {
+    let state = trained_state(dir, spec)?;
+    if !state.config.share_actor {
+        bail!(
+            "the MAPPO checkpoint in {} has an actor per agent (share_actor = false, as \
+             HAPPO's): acting through the Actor seam takes one shared actor; load_policy \
+             takes it",
             dir.display()
         );
     }
     if state.config.ppo.normalise_observations {
         bail!(
             "the MAPPO checkpoint in {} normalises its observations \
-             (ppo.normalise_observations), which the actor this loads does not do yet: its \
-             figures are the greedy evaluations in the run's metrics.jsonl",
+             (ppo.normalise_observations), which the Actor seam's actor does not do: \
+             load_policy applies its statistics",
             dir.display()
         );
     }

@@ -14,6 +14,7 @@ mod config;
 mod critic;
 mod gaussian;
 mod rollout;
+mod trained;
 mod trunk;
 mod update;
 
@@ -38,10 +39,11 @@ use actors::{ActorTapes, Actors, AgentRows};
 use rollout::{InputNorm, Memory, within};
 
 pub use categorical::{ActorTape, CategoricalActor, categorical_actor};
-pub use checkpoint::load_actor;
+pub use checkpoint::{load_actor, load_policy};
 pub use config::{LagrangianSection, MappoConfig, OnlineEvalSection, PpoSection, RecurrentSection};
 pub use critic::{StateCritic, state_critic};
 pub use gaussian::{GaussianActor, GaussianTape, gaussian_actor};
+pub use trained::TrainedPolicy;
 pub use trunk::{Sequences, Trunk, TrunkTape};
 
 pub use crate::env_factory::EnvFactory;
