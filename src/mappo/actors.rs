@@ -103,6 +103,11 @@ impl Actors {
         &mut self.policies
     }
 
+    /// The agents they act for.
+    pub(crate) fn n_agents(&self) -> usize {
+        self.n_agents
+    }
+
     /// Whether one actor acts for every agent.
     pub(crate) fn is_shared(&self) -> bool {
         self.shared

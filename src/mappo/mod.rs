@@ -22,6 +22,7 @@ use std::io::Write;
 use std::time::Instant;
 
 use anyhow::{Context, bail};
+use madt_data::ActionsMut;
 use madt_envs::seed::derive_seed;
 use madt_envs::{ActionSpace, Actions, EnvSpec, VecEnv};
 use madt_model::{AdamWConfig, FlatAdamW};
@@ -631,35 +632,108 @@ fn evaluate_greedy(
     constrained: &[(usize, f32)],
 ) -> anyhow::Result<EpisodeTally> {
     let e = config.envs.min(config.eval.episodes).max(1);
+    let n = actors.n_agents();
+    let mut rng = rand::rngs::StdRng::seed_from_u64(0);
+    let mut tapes = vec![ActorTapes::default(); actors.policies().len()];
+    let mut rows = AgentRows::default();
+    let mut obs = Vec::new();
+    // A recurrent actor's state per agent and whether its episode starts at the next step.
+    let mut state = vec![0f32; e * n * actors.state_dim()];
+    let mut agent_starts = vec![true; e * n];
+    let (mut log_probs, mut means) = (vec![0f32; e * n], vec![0f32; e * n * actors.act_dim()]);
+    let episodes = GreedyEpisodes {
+        envs: e,
+        episodes: config.eval.episodes,
+        seed: derive_seed(config.seed, 0xE7A1, 0),
+    };
+    let mut act = |raw: &[f32], avail: &[u8], starts: &[bool], out: ActionsMut<'_>| {
+        obs.clear();
+        obs.extend_from_slice(raw);
+        if let Some(norm) = input_norm {
+            norm.observations(&mut obs)?;
+        }
+        for (i, s) in starts.iter().enumerate() {
+            agent_starts[i * n..(i + 1) * n].fill(*s);
+        }
+        let seq = actors.is_recurrent().then_some(Sequences {
+            h0: &state,
+            starts: &agent_starts,
+        });
+        let (discrete, continuous) = match out {
+            ActionsMut::Discrete(a) => (a, &mut [][..]),
+            ActionsMut::Continuous(c) => (&mut [][..], c),
+        };
+        let mode = ActionMode::Greedy;
+        let scratch = if continuous.is_empty() {
+            &mut [][..]
+        } else {
+            &mut means[..]
+        };
+        actors.act(
+            &obs,
+            avail,
+            seq,
+            mode,
+            &mut rng,
+            &mut tapes,
+            &mut rows,
+            discrete,
+            scratch,
+            &mut log_probs,
+        )?;
+        actors.clip(scratch, continuous);
+        if actors.is_recurrent() {
+            state.copy_from_slice(actors.last_state(&tapes));
+        }
+        Ok(())
+    };
+    greedy_episodes(&episodes, make_env, constrained, &mut act)
+}
+
+/// Where an online learner's greedy evaluation runs: `episodes` episodes on at most `envs`
+/// environments, the same episodes at every evaluation (`seed`), apart from training's.
+pub(crate) struct GreedyEpisodes {
+    pub envs: usize,
+    pub episodes: usize,
+    pub seed: u64,
+}
+
+/// A learner's joint actions for every environment's step: raw observations `[E, N,
+/// obs_dim]`, masks `[E, N, n_actions]`, which environments start an episode `[E]`, and where
+/// the actions go (discrete `[E, N]`, or continuous `[E, sum(action_dims)]` in the box).
+pub(crate) type ActGreedy<'a> =
+    dyn FnMut(&[f32], &[u8], &[bool], ActionsMut<'_>) -> anyhow::Result<()> + 'a;
+
+/// Runs `at`'s episodes with `act` and tallies them (within `constrained`'s budgets or not).
+/// Env `i` runs its own share of the episodes (`i, i + e, ...`), so that short episodes are
+/// not over-represented.
+pub(crate) fn greedy_episodes(
+    at: &GreedyEpisodes,
+    make_env: EnvFactory<'_>,
+    constrained: &[(usize, f32)],
+    act: &mut ActGreedy<'_>,
+) -> anyhow::Result<EpisodeTally> {
+    let e = at.envs.min(at.episodes).max(1);
     let envs = (0..e)
         .map(|_| make_env())
         .collect::<anyhow::Result<Vec<_>>>()?;
-    // Evaluation episodes are the same at every evaluation, apart from training's.
-    let mut vec = VecEnv::new(envs, derive_seed(config.seed, 0xE7A1, 0), 1)?;
+    let mut vec = VecEnv::new(envs, at.seed, 1)?;
     let spec = vec.spec().clone();
     let (n, o, a) = (
         spec.n_agents(),
         spec.obs_dim(),
         spec.n_actions().unwrap_or(0),
     );
+    let width: usize = spec.action_dims().iter().sum();
     vec.reset()?;
-    // Env i runs its own share of the episodes (i, i + e, ...), so short episodes are not
-    // over-represented.
     let quota: Vec<usize> = (0..e)
-        .map(|i| config.eval.episodes.saturating_sub(i).div_ceil(e))
+        .map(|i| at.episodes.saturating_sub(i).div_ceil(e))
         .collect();
     let mut count = vec![0usize; e];
     let mut done = EpisodeTally::default();
-    let mut rng = rand::rngs::StdRng::seed_from_u64(0);
-    let mut tapes = vec![ActorTapes::default(); actors.policies().len()];
-    let mut rows = AgentRows::default();
     let (mut obs, mut avail) = (Vec::with_capacity(e * n * o), Vec::with_capacity(e * n * a));
-    // A recurrent actor's state per agent and whether its episode starts at the next step.
-    let mut state = vec![0f32; e * n * actors.state_dim()];
-    let mut starts = vec![true; e * n];
-    let d = actors.act_dim();
-    let (mut actions, mut log_probs) = (vec![0u32; e * n], vec![0f32; e * n]);
-    let (mut means, mut clipped) = (vec![0f32; e * n * d], vec![0f32; e * n * d]);
+    let mut starts = vec![true; e];
+    let (mut actions, mut continuous) = (vec![0u32; e * n], vec![0f32; e * width]);
     while count.iter().zip(&quota).any(|(c, q)| c < q) {
         obs.clear();
         avail.clear();
@@ -667,37 +741,21 @@ fn evaluate_greedy(
             obs.extend_from_slice(&vec.buffers(i).obs);
             avail.extend_from_slice(&vec.buffers(i).avail);
         }
-        if let Some(norm) = input_norm {
-            norm.observations(&mut obs)?;
-        }
-        let seq = actors.is_recurrent().then_some(Sequences {
-            h0: &state,
-            starts: &starts,
-        });
-        actors.act(
-            &obs,
-            &avail,
-            seq,
-            ActionMode::Greedy,
-            &mut rng,
-            &mut tapes,
-            &mut rows,
-            &mut actions,
-            &mut means,
-            &mut log_probs,
-        )?;
-        if d == 0 {
+        if spec.n_actions().is_some() {
+            act(&obs, &avail, &starts, ActionsMut::Discrete(&mut actions))?;
             vec.step(Actions::Discrete(&actions))?;
         } else {
-            actors.clip(&means, &mut clipped);
-            vec.step(Actions::Continuous(&clipped))?;
-        }
-        if actors.is_recurrent() {
-            state.copy_from_slice(actors.last_state(&tapes));
+            act(
+                &obs,
+                &avail,
+                &starts,
+                ActionsMut::Continuous(&mut continuous),
+            )?;
+            vec.step(Actions::Continuous(&continuous))?;
         }
         for i in 0..e {
             let ended = vec.terminal(i);
-            starts[i * n..(i + 1) * n].fill(ended.is_some());
+            starts[i] = ended.is_some();
             if let Some(t) = ended
                 && count[i] < quota[i]
             {
