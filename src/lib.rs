@@ -33,6 +33,7 @@ pub mod config;
 pub mod env_factory;
 pub mod evaluate;
 pub mod finetune;
+pub mod maddpg;
 pub mod mappo;
 pub mod pipeline;
 pub mod policy;

@@ -3,6 +3,7 @@
 
 use so2_madt::config::load;
 use so2_madt::finetune::FinetuneConfig;
+use so2_madt::maddpg::MaddpgConfig;
 use so2_madt::mappo::MappoConfig;
 use so2_madt::pretrain::PretrainConfig;
 
@@ -19,6 +20,8 @@ fn shipped_configs_parse() -> anyhow::Result<()> {
             load::<FinetuneConfig>(&path, &[])?;
         } else if name.starts_with("mappo-") {
             load::<MappoConfig>(&path, &[])?;
+        } else if name.starts_with("maddpg-") {
+            load::<MaddpgConfig>(&path, &[])?.validate()?;
         } else if name.starts_with("rmappo-") {
             let config = load::<MappoConfig>(&path, &[])?;
             assert!(

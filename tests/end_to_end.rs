@@ -13,6 +13,7 @@ mod configs;
 mod crash_resume;
 mod custom_env;
 mod fuzz_regressions;
+mod maddpg;
 mod mappo;
 mod online;
 mod pipeline;

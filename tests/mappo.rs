@@ -151,7 +151,10 @@ fn collects_continuous_data(run: &std::path::Path) {
         (16, "mappo")
     );
     let (g, p) = (good.measured.return_mean, poor.measured.return_mean);
-    assert!(g >= 0.75 * STEPS as f64 && p < 0.5 * g, "good {g}, poor {p}");
+    assert!(
+        g >= 0.75 * STEPS as f64 && p < 0.5 * g,
+        "good {g}, poor {p}"
+    );
 }
 
 /// HAPPO's actors, one per agent and updated one after another, learn the continuous game,

@@ -6,6 +6,7 @@ use std::path::PathBuf;
 use clap::{Args, ValueEnum};
 use serde::Serialize;
 
+use crate::maddpg::MaddpgConfig;
 #[cfg(test)]
 use crate::mappo::RecurrentSection;
 use crate::mappo::{MappoConfig, MappoSummary, train_mappo};
@@ -22,6 +23,9 @@ pub const RMAPPO_2S3Z: &str = include_str!("../../configs/rmappo-2s3z.toml");
 /// by `--env` or `--set env=...`, without `--config`): CleanRL's PPO recipe for MuJoCo on
 /// HalfCheetah-2x3, with its velocity budget for MAPPO-L.
 pub const MAPPO_HALFCHEETAH: &str = include_str!("../../configs/mappo-halfcheetah.toml");
+
+/// The embedded default of `--algo maddpg`.
+pub const MADDPG_HALFCHEETAH: &str = include_str!("../../configs/maddpg-halfcheetah.toml");
 
 /// The embedded default of `bench train --algo finetune`.
 pub const FINETUNE_2S3Z: &str = include_str!("../../configs/finetune-2s3z.toml");
@@ -43,6 +47,11 @@ pub enum Algo {
     /// order with the ratio product of those before (`share_actor = false`,
     /// `sequential_update = true`), MLP networks; no cost term.
     Happo,
+    /// MADDPG (Lowe et al., 2017): deterministic actors, one per agent, and a centralised
+    /// critic, off-policy from a replay buffer with target networks (continuous actions; its
+    /// own config, embedded configs/maddpg-halfcheetah.toml; no `--resume` yet, not in `bench
+    /// train`).
+    Maddpg,
     /// SO2-MADT's online stage: PPO fine-tuning of a pre-trained checkpoint (`bench train`
     /// only; runs are `so2-madt finetune`).
     Finetune,
@@ -56,6 +65,7 @@ impl Algo {
             Algo::MappoL => "mappo-l",
             Algo::Rmappo => "rmappo",
             Algo::Happo => "happo",
+            Algo::Maddpg => "maddpg",
             Algo::Finetune => "finetune",
         }
     }
@@ -193,11 +203,18 @@ pub fn online_config(
             "fine-tuning starts from a pre-trained checkpoint: run `so2-madt finetune \
              --checkpoint DIR` (or `bench train --algo finetune --checkpoint DIR`)"
         ),
+        Algo::Maddpg => anyhow::bail!(
+            "MADDPG has its own config (configs/maddpg-halfcheetah.toml): `train --algo \
+             maddpg` reads it; `bench train` measures the on-policy learners"
+        ),
     }
     Ok(c)
 }
 
 pub(crate) fn run_train(args: &TrainArgs, out: &mut dyn std::io::Write) -> anyhow::Result<()> {
+    if args.learner.algo == Algo::Maddpg {
+        return train_maddpg_and_report(args, out);
+    }
     train_and_report(
         &args.learner.config()?,
         args.learner.algo,
@@ -205,6 +222,76 @@ pub(crate) fn run_train(args: &TrainArgs, out: &mut dyn std::io::Write) -> anyho
         args.json,
         out,
     )
+}
+
+/// MADDPG's config: the file (or the embedded default), `--env`, then the overrides.
+pub fn maddpg_config(args: &LearnerArgs) -> anyhow::Result<MaddpgConfig> {
+    let name = args.config.as_ref().map_or_else(
+        || "configs/maddpg-halfcheetah.toml".to_owned(),
+        |p| p.display().to_string(),
+    );
+    let mut table = match &args.config {
+        Some(path) => crate::config::read_table(path)?,
+        None => crate::config::parse_table(MADDPG_HALFCHEETAH, &name)?,
+    };
+    if let Some(env) = &args.env {
+        let sets_key = |key: &str| {
+            args.set
+                .iter()
+                .any(|s| crate::config::set_key(s) == Some(key))
+        };
+        anyhow::ensure!(
+            !sets_key("env"),
+            "--env and --set env=... name the environment twice"
+        );
+        if table.get("env").and_then(|v| v.as_str()) != Some(env.as_str()) && !sets_key("out") {
+            let out = format!("runs/maddpg-{}", env.replace(':', "-"));
+            table.insert("out".into(), toml::Value::String(out));
+        }
+        table.insert("env".into(), toml::Value::String(env.clone()));
+    }
+    let c: MaddpgConfig = crate::config::with_sets(table, &args.set, &name)?;
+    c.validate()?;
+    Ok(c)
+}
+
+fn train_maddpg_and_report(args: &TrainArgs, out: &mut dyn std::io::Write) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        !args.resume,
+        "MADDPG runs cannot be resumed yet: its checkpoint keeps the networks, not the replay \
+         buffer and the optimisers a resumed run would go on from"
+    );
+    let config = maddpg_config(&args.learner)?;
+    let progress = indicatif::ProgressBar::new(0);
+    progress.set_style(
+        indicatif::ProgressStyle::with_template(
+            "{spinner} {bar:30} {pos}/{len} env steps  {msg}  ETA {eta}",
+        )
+        .expect("a valid template"),
+    );
+    let summary = crate::maddpg::train_maddpg(&config, &progress)?;
+    progress.finish_and_clear();
+    if args.json {
+        writeln!(out, "{}", serde_json::to_string(&summary)?)?;
+        return Ok(());
+    }
+    writeln!(
+        out,
+        "MADDPG on {}: {} env steps, {} gradient steps in {:.0} s; run directory {}",
+        config.env,
+        summary.env_steps,
+        summary.gradient_steps,
+        summary.seconds,
+        summary.out.display()
+    )?;
+    if let Some(e) = &summary.eval {
+        writeln!(
+            out,
+            "  greedy: return {:.2}, cost {:?}",
+            e.return_mean, e.cost_mean
+        )?;
+    }
+    Ok(())
 }
 
 /// Trains MAPPO or MAPPO-L (the `lagrangian` section decides) and prints the summary.
@@ -236,6 +323,7 @@ pub(crate) fn train_and_report(
             Algo::MappoL => "MAPPO-L",
             Algo::Rmappo => "rMAPPO",
             Algo::Happo => "HAPPO",
+            Algo::Maddpg => "MADDPG",
             Algo::Finetune => "SO2-MADT fine-tuning",
         },
         config.env,
@@ -475,6 +563,28 @@ mod tests {
         ];
         let m = online_config(Algo::Mappo, None, None, &sets).unwrap();
         assert!(!m.share_actor && !m.sequential_update);
+    }
+
+    /// MADDPG reads its own config: the embedded default, `--env` naming the run, the
+    /// overrides checked before anything is written.
+    #[test]
+    fn maddpg_has_its_own_config() {
+        let args = |env: Option<&str>, set: &[&str]| LearnerArgs {
+            algo: Algo::Maddpg,
+            env: env.map(String::from),
+            config: None,
+            set: set.iter().map(|s| s.to_string()).collect(),
+        };
+        let c = maddpg_config(&args(None, &[])).unwrap();
+        assert_eq!(
+            (c.env.as_str(), c.batch_size),
+            ("mamujoco:HalfCheetah-2x3", 256)
+        );
+        let w = maddpg_config(&args(Some("mamujoco:Walker2d-3x2"), &[])).unwrap();
+        assert_eq!(w.out, PathBuf::from("runs/maddpg-mamujoco-Walker2d-3x2"));
+        assert!(maddpg_config(&args(None, &["batch_size=0"])).is_err());
+        assert!(maddpg_config(&args(None, &["tau=2.0"])).is_err());
+        assert!(online_config(Algo::Maddpg, None, None, &[]).is_err());
     }
 
     #[test]

@@ -57,7 +57,13 @@ pub(crate) fn gather_agents<T: Copy>(
 }
 
 /// Agent `j`'s rows `src` `[S, width]` into their places in `dst` `[S, n, width]`.
-fn scatter_agent_rows<T: Copy>(src: &[T], n: usize, j: usize, width: usize, dst: &mut [T]) {
+pub(crate) fn scatter_agent_rows<T: Copy>(
+    src: &[T],
+    n: usize,
+    j: usize,
+    width: usize,
+    dst: &mut [T],
+) {
     if width == 0 {
         return;
     }

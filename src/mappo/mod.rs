@@ -37,6 +37,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::evaluate::EpisodeTally;
 use actors::{ActorTapes, Actors, AgentRows};
+pub(crate) use actors::{gather_agents, scatter_agent_rows};
 use rollout::{InputNorm, Memory, within};
 
 pub use categorical::{ActorTape, CategoricalActor, categorical_actor};
@@ -88,7 +89,7 @@ pub struct OnlineMetrics {
     pub first_ratio_error: f64,
 }
 
-fn line(
+pub(crate) fn line(
     t: &EpisodeTally,
     kind: &str,
     env_steps: u64,
@@ -603,7 +604,7 @@ pub fn train_mappo_on(
 
 /// When the evaluation after one at `env_steps` is due: the next multiple of `every` after
 /// now (a rollout may span several).
-fn eval_after(env_steps: u64, every: u64) -> u64 {
+pub(crate) fn eval_after(env_steps: u64, every: u64) -> u64 {
     let every = every.max(1);
     (env_steps / every).saturating_add(1).saturating_mul(every)
 }
@@ -641,6 +642,7 @@ fn evaluate_greedy(
     let mut state = vec![0f32; e * n * actors.state_dim()];
     let mut agent_starts = vec![true; e * n];
     let (mut log_probs, mut means) = (vec![0f32; e * n], vec![0f32; e * n * actors.act_dim()]);
+    let mut unused_discrete = vec![0u32; e * n];
     let episodes = GreedyEpisodes {
         envs: e,
         episodes: config.eval.episodes,
@@ -659,9 +661,10 @@ fn evaluate_greedy(
             h0: &state,
             starts: &agent_starts,
         });
+        // The actors write a discrete action slot per agent row whatever the kind.
         let (discrete, continuous) = match out {
             ActionsMut::Discrete(a) => (a, &mut [][..]),
-            ActionsMut::Continuous(c) => (&mut [][..], c),
+            ActionsMut::Continuous(c) => (&mut unused_discrete[..], c),
         };
         let mode = ActionMode::Greedy;
         let scratch = if continuous.is_empty() {

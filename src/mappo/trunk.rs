@@ -131,6 +131,17 @@ impl Trunk {
         }
     }
 
+    /// The parameters in the parts [`params_mut`](Self::params_mut) gives.
+    pub fn params(&self) -> Vec<&[f32]> {
+        match self {
+            Trunk::Mlp(n) => vec![n.params()],
+            Trunk::Gru(n) => {
+                let (encoder, gru, head) = n.parts();
+                vec![encoder.params(), gru.params(), head.params()]
+            }
+        }
+    }
+
     /// `grads` split as [`params_mut`](Self::params_mut) splits the parameters.
     pub fn grad_parts<'a>(&self, grads: &'a [f32]) -> Vec<&'a [f32]> {
         match self {
@@ -194,6 +205,27 @@ impl Trunk {
             Trunk::Gru(n) => n.backward(&mut tape.gru, dy, grads),
         }
         .map_err(model_error)
+    }
+
+    /// [`backward`](Self::backward), and the gradient with respect to the input into `dx`
+    /// `[rows, in]` (an MLP's: what a critic's action inputs pass on to the actors).
+    pub fn backward_input(
+        &self,
+        tape: &mut TrunkTape,
+        dy: &[f32],
+        grads: &mut [f32],
+        dx: &mut [f32],
+    ) -> madt_ppo::Result<()> {
+        match self {
+            Trunk::Mlp(n) => n
+                .backward_input(&mut tape.mlp, dy, grads, dx)
+                .map_err(model_error),
+            Trunk::Gru(_) => Err(PpoError::Input {
+                name: "network",
+                message: "the input gradient is an MLP's (the recurrent network's is not kept)"
+                    .into(),
+            }),
+        }
     }
 
     /// The weights as named tensors: an MLP's `l{i}.weight` `[out, in]` and `l{i}.bias`; the

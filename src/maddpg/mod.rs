@@ -1,0 +1,252 @@
+//! MADDPG (Lowe et al., 2017), the paper's off-policy baseline on multi-agent MuJoCo, written
+//! top to bottom: step the `VecEnv` with every agent's deterministic action plus Gaussian
+//! exploration noise (uniform actions before `learning_starts`), keep the transitions in a
+//! replay buffer (`replay`), take `gradient_steps` steps per environment step on uniform
+//! samples of it (`update`: the centralised critic toward its target networks' bootstrap,
+//! the actors up its action gradient, the soft target updates), evaluate the actors without
+//! noise every `eval.every_steps` environment steps and save a checkpoint (`checkpoint`).
+//!
+//! ```no_run
+//! use so2_madt::maddpg::{MaddpgConfig, train_maddpg};
+//!
+//! let text = "env = \"mamujoco:HalfCheetah-2x3\"\nout = \"runs/maddpg\"\ntotal_env_steps = 100000\n";
+//! let config: MaddpgConfig = so2_madt::config::from_table(toml::from_str(text)?)?;
+//! let summary = train_maddpg(&config, &indicatif::ProgressBar::hidden())?;
+//! println!("{:?}", summary.eval.map(|e| e.return_mean));
+//! # Ok::<(), anyhow::Error>(())
+//! ```
+
+mod checkpoint;
+mod config;
+mod networks;
+mod replay;
+mod update;
+
+use std::io::Write;
+use std::time::Instant;
+
+use anyhow::Context;
+use madt_data::ActionsMut;
+use madt_envs::seed::derive_seed;
+use madt_envs::{ActionSpace, Actions};
+use madt_model::AdamWConfig;
+use madt_ppo::gaussian::standard_normal;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha12Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::env_factory::EnvFactory;
+use crate::evaluate::EpisodeTally;
+use crate::mappo::{GreedyEpisodes, OnlineMetrics, Trunk, eval_after, greedy_episodes, line};
+pub use config::MaddpgConfig;
+use networks::DeterministicActor;
+use replay::{Batch, ReplayBuffer, Transition, TransitionDims};
+use update::Learner;
+
+/// What a run reports.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct MaddpgSummary {
+    /// Run directory.
+    pub out: std::path::PathBuf,
+    /// Environment steps done.
+    pub env_steps: u64,
+    /// Wall time, seconds.
+    pub seconds: f64,
+    /// Gradient steps taken (critic steps; the actors take one per `policy_frequency`).
+    pub gradient_steps: u64,
+    /// The last greedy evaluation.
+    pub eval: Option<OnlineMetrics>,
+}
+
+/// Trains MADDPG on the registry's `config.env`.
+pub fn train_maddpg(
+    config: &MaddpgConfig,
+    progress: &indicatif::ProgressBar,
+) -> anyhow::Result<MaddpgSummary> {
+    train_maddpg_on(config, progress, &crate::env_factory::registry(&config.env))
+}
+
+/// [`train_maddpg`] on the environments `make_env` makes (a user's own continuous-action
+/// [`MultiAgentEnv`](madt_envs::MultiAgentEnv)); `config.env` must be their spec's id.
+pub fn train_maddpg_on(
+    config: &MaddpgConfig,
+    progress: &indicatif::ProgressBar,
+    make_env: EnvFactory<'_>,
+) -> anyhow::Result<MaddpgSummary> {
+    let start = Instant::now();
+    config.validate()?;
+    let mut vec = crate::env_factory::vec_env(make_env, config.envs, config.seed)?;
+    let spec = vec.spec().clone();
+    anyhow::ensure!(
+        spec.id == config.env,
+        "the environments are {}, the config names {}",
+        spec.id,
+        config.env
+    );
+    let Some(&ActionSpace::Continuous { dim, low, high }) = spec.action_spaces.first() else {
+        anyhow::bail!(
+            "{}: MADDPG's actors are deterministic: it needs continuous actions",
+            spec.id
+        );
+    };
+    anyhow::ensure!(
+        spec.action_spaces
+            .iter()
+            .all(|a| *a == ActionSpace::Continuous { dim, low, high }),
+        "{}: MADDPG here needs every agent's action box to be the same ({:?})",
+        spec.id,
+        spec.action_spaces
+    );
+    let (n, o, s) = (spec.n_agents(), spec.obs_dim(), spec.state_dim);
+    let actors = (0..n)
+        .map(|j| {
+            let seed = derive_seed(config.seed, 0xAC, j as u64);
+            DeterministicActor::new(o, dim, (low, high), config.hidden, seed)
+        })
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    let critic_seed = derive_seed(config.seed, 0xC1, 0);
+    let critic = Trunk::new(s + n * dim, config.hidden, 1, false, critic_seed, 1.0)?;
+    let adam = AdamWConfig {
+        weight_decay: 0.0,
+        max_grad_norm: Some(config.max_grad_norm),
+        beta2: 0.999,
+        eps: 1e-8,
+        ..AdamWConfig::default()
+    };
+    let mut learner = Learner::new(actors, critic, &adam, (n, o, dim, s))?;
+
+    crate::run_dir::ensure_fresh(&config.out)?;
+    std::fs::create_dir_all(&config.out)?;
+    crate::run_dir::write_json(&config.out.join("config.json"), config)?;
+    let metrics_path = config.out.join("metrics.jsonl");
+    std::fs::write(&metrics_path, b"")?;
+    let mut metrics = std::fs::OpenOptions::new()
+        .append(true)
+        .open(&metrics_path)?;
+    let ckpt = config.out.join("checkpoint");
+
+    let dims = TransitionDims {
+        obs: n * o,
+        state: s,
+        action: n * dim,
+    };
+    let mut buffer = ReplayBuffer::new(dims, config.buffer_size);
+    let mut batch = Batch::default();
+    let mut rng = ChaCha12Rng::seed_from_u64(derive_seed(config.seed, 0x5A, 1));
+    let e = config.envs;
+    let (mut obs, mut state) = (vec![0f32; e * n * o], vec![0f32; e * s]);
+    let mut actions = vec![0f32; e * n * dim];
+    let half = 0.5 * (high - low);
+    let (mut env_steps, mut gradient_steps) = (0u64, 0u64);
+    let (mut next_eval, mut next_log) = (config.eval.every_steps, config.log_every_steps);
+    let (mut tally, mut last_eval) = (EpisodeTally::default(), None);
+    let mut last = update::StepStats::default();
+    progress.set_length(config.total_env_steps);
+    vec.reset()?;
+    while env_steps < config.total_env_steps {
+        // 1. Act: uniform before learning starts, then the actors plus Gaussian noise.
+        for i in 0..e {
+            obs[i * n * o..(i + 1) * n * o].copy_from_slice(&vec.buffers(i).obs);
+            state[i * s..(i + 1) * s].copy_from_slice(&vec.buffers(i).state);
+        }
+        if env_steps < config.learning_starts {
+            for x in &mut actions {
+                *x = rng.random_range(low..high);
+            }
+        } else {
+            learner.act(&obs, &mut actions)?;
+            for x in &mut actions {
+                let noise = config.exploration_noise * half * standard_normal(&mut rng);
+                *x = (*x + noise).clamp(low, high);
+            }
+        }
+        vec.step(Actions::Continuous(&actions))?;
+
+        // 2. Keep the transitions (a truncated episode's with its final observation).
+        for i in 0..e {
+            let (b, ended) = match vec.terminal(i) {
+                Some(t) => (t, true),
+                None => (vec.buffers(i), false),
+            };
+            buffer.push(&Transition {
+                obs: &obs[i * n * o..(i + 1) * n * o],
+                state: &state[i * s..(i + 1) * s],
+                action: &actions[i * n * dim..(i + 1) * n * dim],
+                reward: b.reward,
+                terminated: b.terminated,
+                next_obs: &b.obs,
+                next_state: &b.state,
+            })?;
+            if ended {
+                tally.add(&b.info, true);
+            }
+        }
+        env_steps += e as u64;
+        progress.set_position(env_steps.min(config.total_env_steps));
+
+        // 3. Learn.
+        if env_steps >= config.learning_starts && buffer.len() >= config.batch_size {
+            for _ in 0..config.gradient_steps {
+                buffer.sample(config.batch_size, &mut rng, &mut batch);
+                let stats = learner.step(&batch, config, env_steps)?;
+                last.critic_loss = stats.critic_loss;
+                if stats.q != 0.0 {
+                    last.q = stats.q;
+                }
+                gradient_steps += 1;
+            }
+        }
+        let seconds = start.elapsed().as_secs_f64();
+        if env_steps >= next_log {
+            next_log = eval_after(env_steps, config.log_every_steps);
+            if tally.episodes() > 0 {
+                let l = line(&tally, "train", env_steps, seconds, Vec::new(), 0.0);
+                writeln!(metrics, "{}", serde_json::to_string(&l)?)?;
+            }
+            tally = EpisodeTally::default();
+            progress.set_message(format!(
+                "critic loss {:.3}, Q {:.2}",
+                last.critic_loss, last.q
+            ));
+        }
+
+        // 4. Greedy evaluation and the checkpoint.
+        if env_steps >= next_eval || env_steps >= config.total_env_steps {
+            next_eval = eval_after(env_steps, config.eval.every_steps);
+            if config.eval.episodes > 0 {
+                let eval = evaluate_greedy(&mut learner, config, make_env)?;
+                let l = line(&eval, "eval", env_steps, seconds, Vec::new(), 0.0);
+                progress.set_message(format!("greedy return {:.1}", l.return_mean));
+                writeln!(metrics, "{}", serde_json::to_string(&l)?)?;
+                last_eval = Some(l);
+            }
+            checkpoint::save(&learner, &ckpt, &spec, config, env_steps)
+                .with_context(|| format!("saving {}", ckpt.display()))?;
+        }
+    }
+    Ok(MaddpgSummary {
+        out: config.out.clone(),
+        env_steps,
+        seconds: start.elapsed().as_secs_f64(),
+        gradient_steps,
+        eval: last_eval,
+    })
+}
+
+/// The actors' episodes without exploration noise.
+fn evaluate_greedy(
+    learner: &mut Learner,
+    config: &MaddpgConfig,
+    make_env: EnvFactory<'_>,
+) -> anyhow::Result<EpisodeTally> {
+    let at = GreedyEpisodes {
+        envs: config.envs,
+        episodes: config.eval.episodes,
+        seed: derive_seed(config.seed, 0xE7A1, 0),
+    };
+    let mut act = |obs: &[f32], _: &[u8], _: &[bool], out: ActionsMut<'_>| match out {
+        ActionsMut::Continuous(out) => learner.act(obs, out),
+        ActionsMut::Discrete(_) => anyhow::bail!("MADDPG's actions are continuous"),
+    };
+    greedy_episodes(&at, make_env, &[], &mut act)
+}
