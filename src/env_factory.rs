@@ -25,3 +25,20 @@ pub fn vec_env(
         .collect::<anyhow::Result<Vec<_>>>()?;
     Ok(VecEnv::on_cores(boxed, seed)?)
 }
+
+/// [`vec_env`] for a run whose config names `id`: the environments `make` builds must be
+/// that one.
+pub fn vec_env_of(
+    make: EnvFactory<'_>,
+    envs: usize,
+    seed: u64,
+    id: &str,
+) -> anyhow::Result<VecEnv<Box<dyn MultiAgentEnv>>> {
+    let vec = vec_env(make, envs, seed)?;
+    anyhow::ensure!(
+        vec.spec().id == id,
+        "the environments are {}, the config names {id}",
+        vec.spec().id
+    );
+    Ok(vec)
+}

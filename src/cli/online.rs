@@ -24,6 +24,9 @@ pub const RMAPPO_2S3Z: &str = include_str!("../../configs/rmappo-2s3z.toml");
 /// HalfCheetah-2x3, with its velocity budget for MAPPO-L.
 pub const MAPPO_HALFCHEETAH: &str = include_str!("../../configs/mappo-halfcheetah.toml");
 
+/// The online learners' progress bar.
+const ENV_STEPS_BAR: &str = "{spinner} {bar:30} {pos}/{len} env steps  {msg}  ETA {eta}";
+
 /// The embedded default of `--algo maddpg`.
 pub const MADDPG_HALFCHEETAH: &str = include_str!("../../configs/maddpg-halfcheetah.toml");
 
@@ -262,13 +265,7 @@ fn train_maddpg_and_report(args: &TrainArgs, out: &mut dyn std::io::Write) -> an
          buffer and the optimisers a resumed run would go on from"
     );
     let config = maddpg_config(&args.learner)?;
-    let progress = indicatif::ProgressBar::new(0);
-    progress.set_style(
-        indicatif::ProgressStyle::with_template(
-            "{spinner} {bar:30} {pos}/{len} env steps  {msg}  ETA {eta}",
-        )
-        .expect("a valid template"),
-    );
+    let progress = super::train::bar(0, ENV_STEPS_BAR);
     let summary = crate::maddpg::train_maddpg(&config, &progress)?;
     progress.finish_and_clear();
     if args.json {
@@ -302,13 +299,7 @@ pub(crate) fn train_and_report(
     json: bool,
     out: &mut dyn std::io::Write,
 ) -> anyhow::Result<()> {
-    let progress = indicatif::ProgressBar::new(0);
-    progress.set_style(
-        indicatif::ProgressStyle::with_template(
-            "{spinner} {bar:30} {pos}/{len} env steps  {msg}  ETA {eta}",
-        )
-        .expect("a valid template"),
-    );
+    let progress = super::train::bar(0, ENV_STEPS_BAR);
     let summary = train_mappo(config, resume, &progress)?;
     progress.finish_and_clear();
     if json {

@@ -121,7 +121,7 @@ pub(crate) fn parse_budgets(args: &[String]) -> anyhow::Result<Vec<(String, f32)
         .collect()
 }
 
-fn bar(len: u64, template: &str) -> ProgressBar {
+pub(crate) fn bar(len: u64, template: &str) -> ProgressBar {
     let bar = ProgressBar::new(len);
     bar.set_style(ProgressStyle::with_template(template).expect("a valid template"));
     bar

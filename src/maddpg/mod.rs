@@ -75,14 +75,8 @@ pub fn train_maddpg_on(
 ) -> anyhow::Result<MaddpgSummary> {
     let start = Instant::now();
     config.validate()?;
-    let mut vec = crate::env_factory::vec_env(make_env, config.envs, config.seed)?;
+    let mut vec = crate::env_factory::vec_env_of(make_env, config.envs, config.seed, &config.env)?;
     let spec = vec.spec().clone();
-    anyhow::ensure!(
-        spec.id == config.env,
-        "the environments are {}, the config names {}",
-        spec.id,
-        config.env
-    );
     let Some(&ActionSpace::Continuous { dim, low, high }) = spec.action_spaces.first() else {
         anyhow::bail!(
             "{}: MADDPG's actors are deterministic: it needs continuous actions",

@@ -375,14 +375,8 @@ pub fn train_mappo_on(
     let mut entropy_coef =
         EntropyCoefficient::new(p.entropy_coef, p.entropy_target, p.entropy_coef_lr)
             .context("ppo.entropy_coef, ppo.entropy_target, ppo.entropy_coef_lr")?;
-    let mut vec = crate::env_factory::vec_env(make_env, config.envs, config.seed)?;
+    let mut vec = crate::env_factory::vec_env_of(make_env, config.envs, config.seed, &config.env)?;
     let spec = vec.spec().clone();
-    anyhow::ensure!(
-        spec.id == config.env,
-        "the environments are {}, the config names {}",
-        spec.id,
-        config.env
-    );
     let n_actions = spec.n_actions().unwrap_or(0);
     let (n, o, sd) = (spec.n_agents(), spec.obs_dim(), spec.state_dim);
     // Constrained kinds, in the env's order.
