@@ -122,3 +122,35 @@ fn mamujoco_info_and_bench() -> anyhow::Result<()> {
     assert_eq!(v["env_steps"], 600);
     Ok(())
 }
+
+/// `bench train --algo maddpg` on multi-agent MuJoCo: the whole loop's and the gradient
+/// steps' figures, learning from the first full batch; `train --algo maddpg --resume` is
+/// refused with the reason.
+#[test]
+#[cfg(feature = "mujoco")]
+fn maddpg_bench_and_resume_refusal() -> anyhow::Result<()> {
+    let args = [
+        "bench",
+        "train",
+        "--algo",
+        "maddpg",
+        "--steps",
+        "1200",
+        "--set",
+        "batch_size=64",
+        "--json",
+    ];
+    let (ok, out, err) = so2_madt(&args, None);
+    assert!(ok, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out)?;
+    assert_eq!(
+        (v["algo"].as_str(), v["env_steps"].as_u64()),
+        (Some("maddpg"), Some(1200))
+    );
+    assert!(
+        v["update_ms"].as_f64().unwrap() > 0.0 && v["update_gflop_per_s"].as_f64().unwrap() > 0.0
+    );
+    let (ok, _, err) = so2_madt(&["train", "--algo", "maddpg", "--resume"], None);
+    assert!(!ok && err.contains("cannot be resumed yet"), "{err}");
+    Ok(())
+}

@@ -52,8 +52,8 @@ pub enum Algo {
     Happo,
     /// MADDPG (Lowe et al., 2017): deterministic actors, one per agent, and a centralised
     /// critic, off-policy from a replay buffer with target networks (continuous actions; its
-    /// own config, embedded configs/maddpg-halfcheetah.toml; no `--resume` yet, not in `bench
-    /// train`).
+    /// own config, embedded configs/maddpg-halfcheetah.toml; no `--resume` yet; `bench
+    /// train` times its gradient steps).
     Maddpg,
     /// SO2-MADT's online stage: PPO fine-tuning of a pre-trained checkpoint (`bench train`
     /// only; runs are `so2-madt finetune`).
@@ -208,7 +208,7 @@ pub fn online_config(
         ),
         Algo::Maddpg => anyhow::bail!(
             "MADDPG has its own config (configs/maddpg-halfcheetah.toml): `train --algo \
-             maddpg` reads it; `bench train` measures the on-policy learners"
+             maddpg` and `bench train --algo maddpg` read it"
         ),
     }
     Ok(c)
@@ -371,14 +371,7 @@ fn update_flops(config: &MappoConfig, spec: &madt_envs::EnvSpec) -> f64 {
         } else {
             vec![(i, h), (h, h), (h, out)]
         };
-        matrices
-            .iter()
-            .enumerate()
-            .map(|(l, (a, b))| {
-                let f = 2.0 * (a * b) as f64;
-                if l == 0 { 2.0 * f } else { 3.0 * f }
-            })
-            .sum()
+        trained_row_flops(&matrices)
     };
     let (n, o) = (spec.n_agents(), spec.obs_dim());
     // Logits for discrete actions, means for continuous ones.
@@ -391,6 +384,70 @@ fn update_flops(config: &MappoConfig, spec: &madt_envs::EnvSpec) -> f64 {
     let critics = 1 + config.lagrangian.as_ref().map_or(0, |l| l.budget.len());
     let steps = (config.envs * config.rollout_steps) as f64;
     config.ppo.epochs as f64 * steps * (n as f64 * actor + critics as f64 * critic)
+}
+
+/// FLOPs of one row through matrices `[in, out]`: the forward.
+fn forward_row_flops(matrices: &[(usize, usize)]) -> f64 {
+    matrices.iter().map(|(a, b)| 2.0 * (a * b) as f64).sum()
+}
+
+/// The same with the backward for the weights (the forward again) and the inputs (but the
+/// first layer's).
+fn trained_row_flops(matrices: &[(usize, usize)]) -> f64 {
+    let first = matrices.first().map_or(0.0, |(a, b)| 2.0 * (a * b) as f64);
+    3.0 * forward_row_flops(matrices) - first
+}
+
+/// FLOPs of one MADDPG gradient step (`Learner::step`) on a batch: every target actor's and
+/// the target critic's forward, the critic's training rows, and every `policy_frequency`
+/// steps the actors' training rows with the critic's forward and backward to its inputs.
+fn maddpg_step_flops(config: &MaddpgConfig, spec: &madt_envs::EnvSpec) -> f64 {
+    let (h, n, o, s) = (
+        config.hidden,
+        spec.n_agents(),
+        spec.obs_dim(),
+        spec.state_dim,
+    );
+    let a = spec.action_dims().first().copied().unwrap_or(0);
+    let actor = [(o, h), (h, h), (h, a)];
+    let critic = [(s + n * a, h), (h, h), (h, 1)];
+    let nf = n as f64;
+    let targets = nf * forward_row_flops(&actor) + forward_row_flops(&critic);
+    let actors = nf * trained_row_flops(&actor) + 3.0 * forward_row_flops(&critic);
+    config.batch_size as f64
+        * (targets + trained_row_flops(&critic) + actors / config.policy_frequency as f64)
+}
+
+/// `bench train --algo maddpg`: the loop learning from its first full batch (no uniform
+/// warm-up, so that every step is what the loop does once learning), no evaluation.
+fn bench_maddpg(args: &BenchTrainArgs) -> anyhow::Result<TrainBenchReport> {
+    let mut config = maddpg_config(&args.learner)?;
+    let scratch = scratch_dir()?;
+    config.out = scratch.clone();
+    config.total_env_steps = args.steps;
+    config.learning_starts = config.batch_size as u64;
+    config.eval.episodes = 0;
+    config.eval.every_steps = u64::MAX;
+    let spec = madt_envs::make_env(&config.env)?.spec().clone();
+    let result = crate::maddpg::train_maddpg(&config, &indicatif::ProgressBar::hidden());
+    // The directory is this command's own: nothing else is in it.
+    let _ = std::fs::remove_dir_all(&scratch);
+    let s = result?;
+    let steps = s.gradient_steps.max(1) as f64;
+    Ok(TrainBenchReport {
+        algo: Algo::Maddpg,
+        env: config.env.clone(),
+        env_steps: s.env_steps,
+        env_steps_per_s: s.env_steps as f64 / s.seconds,
+        rollout_env_steps_per_s: s.env_steps as f64 / (s.seconds - s.update_seconds),
+        update_ms: 1e3 * s.update_seconds / steps,
+        update_gflop_per_s: Some(
+            maddpg_step_flops(&config, &spec) * steps / s.update_seconds / 1e9,
+        ),
+        threads: rayon::current_num_threads(),
+        simd_tier: madt_model::kernels::simd_tier().name(),
+        gemm_tier: madt_model::kernels::gemm_tier().name(),
+    })
 }
 
 /// A fresh scratch run directory's path under the system's temporary directory.
@@ -416,6 +473,13 @@ pub fn bench_train(args: &BenchTrainArgs) -> anyhow::Result<TrainBenchReport> {
     anyhow::ensure!(args.steps > 0, "--steps must be at least 1");
     if args.learner.algo == Algo::Finetune {
         return bench_finetune(args);
+    }
+    if args.learner.algo == Algo::Maddpg {
+        anyhow::ensure!(
+            args.checkpoint.is_none(),
+            "--checkpoint is for --algo finetune"
+        );
+        return bench_maddpg(args);
     }
     anyhow::ensure!(
         args.checkpoint.is_none(),

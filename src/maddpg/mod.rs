@@ -54,6 +54,8 @@ pub struct MaddpgSummary {
     pub seconds: f64,
     /// Gradient steps taken (critic steps; the actors take one per `policy_frequency`).
     pub gradient_steps: u64,
+    /// Of the wall time, in gradient steps (sampling the buffer included).
+    pub update_seconds: f64,
     /// The last greedy evaluation.
     pub eval: Option<OnlineMetrics>,
 }
@@ -131,7 +133,7 @@ pub fn train_maddpg_on(
     let (mut obs, mut state) = (vec![0f32; e * n * o], vec![0f32; e * s]);
     let mut actions = vec![0f32; e * n * dim];
     let half = 0.5 * (high - low);
-    let (mut env_steps, mut gradient_steps) = (0u64, 0u64);
+    let (mut env_steps, mut gradient_steps, mut update_seconds) = (0u64, 0u64, 0.0);
     let (mut next_eval, mut next_log) = (config.eval.every_steps, config.log_every_steps);
     let (mut tally, mut last_eval) = (EpisodeTally::default(), None);
     let mut last = update::StepStats::default();
@@ -180,6 +182,7 @@ pub fn train_maddpg_on(
 
         // 3. Learn.
         if env_steps >= config.learning_starts && buffer.len() >= config.batch_size {
+            let t = Instant::now();
             for _ in 0..config.gradient_steps {
                 buffer.sample(config.batch_size, &mut rng, &mut batch);
                 let stats = learner.step(&batch, config, env_steps)?;
@@ -189,6 +192,7 @@ pub fn train_maddpg_on(
                 }
                 gradient_steps += 1;
             }
+            update_seconds += t.elapsed().as_secs_f64();
         }
         let seconds = start.elapsed().as_secs_f64();
         if env_steps >= next_log {
@@ -223,6 +227,7 @@ pub fn train_maddpg_on(
         env_steps,
         seconds: start.elapsed().as_secs_f64(),
         gradient_steps,
+        update_seconds,
         eval: last_eval,
     })
 }
