@@ -26,6 +26,23 @@ pub fn vec_env(
     Ok(VecEnv::on_cores(boxed, seed)?)
 }
 
+/// The one action box every agent of `spec` has, `(dim, low, high)`: what an actor of
+/// continuous actions shared by the agents, or the same for each, needs.
+pub fn common_action_box(spec: &madt_envs::EnvSpec) -> anyhow::Result<(usize, f32, f32)> {
+    let Some(&madt_envs::ActionSpace::Continuous { dim, low, high }) = spec.action_spaces.first()
+    else {
+        anyhow::bail!("{}: agent 0's actions are not continuous (a box)", spec.id);
+    };
+    let same = madt_envs::ActionSpace::Continuous { dim, low, high };
+    anyhow::ensure!(
+        spec.action_spaces.iter().all(|a| *a == same),
+        "{}: the actors need every agent's action box to be the same ({:?})",
+        spec.id,
+        spec.action_spaces
+    );
+    Ok((dim, low, high))
+}
+
 /// [`vec_env`] for a run whose config names `id`: the environments `make` builds must be
 /// that one.
 pub fn vec_env_of(

@@ -139,6 +139,37 @@ pub struct BenchTrainArgs {
     pub json: bool,
 }
 
+/// A learner's config: the file `config` (or the embedded `default`, its name and text),
+/// `env` put in, then the overrides. Another env's run directory is not this run's: unless
+/// `out` is set, a run on another env than the config's goes to runs/<algo>-<env>.
+fn learner_config<T: serde::de::DeserializeOwned>(
+    algo: Algo,
+    (default_name, default_text): (&str, &str),
+    env: Option<&str>,
+    config: Option<&std::path::Path>,
+    sets: &[String],
+) -> anyhow::Result<T> {
+    let name = config.map_or(default_name.to_owned(), |p| p.display().to_string());
+    let mut table = match config {
+        Some(path) => crate::config::read_table(path)?,
+        None => crate::config::parse_table(default_text, &name)?,
+    };
+    let sets_key = |key: &str| sets.iter().any(|s| crate::config::set_key(s) == Some(key));
+    if let Some(env) = env {
+        anyhow::ensure!(
+            !sets_key("env"),
+            "--env and --set env=... name the environment twice"
+        );
+        let other = table.get("env").and_then(|v| v.as_str()) != Some(env);
+        if other && !sets_key("out") {
+            let out = format!("runs/{}-{}", algo.name(), env.replace(':', "-"));
+            table.insert("out".into(), toml::Value::String(out));
+        }
+        table.insert("env".into(), toml::Value::String(env.to_owned()));
+    }
+    crate::config::with_sets(table, sets, &name)
+}
+
 /// The config of `algo` from `config` (or the embedded default), `env` and the overrides.
 pub fn online_config(
     algo: Algo,
@@ -155,27 +186,7 @@ pub fn online_config(
         _ if mujoco => ("configs/mappo-halfcheetah.toml", MAPPO_HALFCHEETAH),
         _ => ("configs/mappo-2s3z.toml", MAPPO_2S3Z),
     };
-    let name = config.map_or(default_name.to_owned(), |p| p.display().to_string());
-    let mut table = match config {
-        Some(path) => crate::config::read_table(path)?,
-        None => crate::config::parse_table(default_text, &name)?,
-    };
-    let sets_key = |key: &str| sets.iter().any(|s| crate::config::set_key(s) == Some(key));
-    if let Some(env) = env {
-        anyhow::ensure!(
-            !sets_key("env"),
-            "--env and --set env=... name the environment twice"
-        );
-        // Another map's run directory is not this run's: unless `out` is set, a run on
-        // another env than the config's goes to runs/<algo>-<env>.
-        let other = table.get("env").and_then(|v| v.as_str()) != Some(env);
-        if other && !sets_key("out") {
-            let out = format!("runs/{}-{}", algo.name(), env.replace(':', "-"));
-            table.insert("out".into(), toml::Value::String(out));
-        }
-        table.insert("env".into(), toml::Value::String(env.to_owned()));
-    }
-    let mut c: MappoConfig = crate::config::with_sets(table, sets, &name)?;
+    let mut c: MappoConfig = learner_config(algo, (default_name, default_text), env, config, sets)?;
     // The learner picks the update: HAPPO's sequential one is `--algo happo`'s alone (MAPPO
     // may still have actors of its own, `share_actor = false`).
     c.sequential_update = algo == Algo::Happo;
@@ -229,31 +240,13 @@ pub(crate) fn run_train(args: &TrainArgs, out: &mut dyn std::io::Write) -> anyho
 
 /// MADDPG's config: the file (or the embedded default), `--env`, then the overrides.
 pub fn maddpg_config(args: &LearnerArgs) -> anyhow::Result<MaddpgConfig> {
-    let name = args.config.as_ref().map_or_else(
-        || "configs/maddpg-halfcheetah.toml".to_owned(),
-        |p| p.display().to_string(),
-    );
-    let mut table = match &args.config {
-        Some(path) => crate::config::read_table(path)?,
-        None => crate::config::parse_table(MADDPG_HALFCHEETAH, &name)?,
-    };
-    if let Some(env) = &args.env {
-        let sets_key = |key: &str| {
-            args.set
-                .iter()
-                .any(|s| crate::config::set_key(s) == Some(key))
-        };
-        anyhow::ensure!(
-            !sets_key("env"),
-            "--env and --set env=... name the environment twice"
-        );
-        if table.get("env").and_then(|v| v.as_str()) != Some(env.as_str()) && !sets_key("out") {
-            let out = format!("runs/maddpg-{}", env.replace(':', "-"));
-            table.insert("out".into(), toml::Value::String(out));
-        }
-        table.insert("env".into(), toml::Value::String(env.clone()));
-    }
-    let c: MaddpgConfig = crate::config::with_sets(table, &args.set, &name)?;
+    let c: MaddpgConfig = learner_config(
+        Algo::Maddpg,
+        ("configs/maddpg-halfcheetah.toml", MADDPG_HALFCHEETAH),
+        args.env.as_deref(),
+        args.config.as_deref(),
+        &args.set,
+    )?;
     c.validate()?;
     Ok(c)
 }
@@ -422,6 +415,12 @@ fn maddpg_step_flops(config: &MaddpgConfig, spec: &madt_envs::EnvSpec) -> f64 {
 /// warm-up, so that every step is what the loop does once learning), no evaluation.
 fn bench_maddpg(args: &BenchTrainArgs) -> anyhow::Result<TrainBenchReport> {
     let mut config = maddpg_config(&args.learner)?;
+    anyhow::ensure!(
+        args.steps > config.batch_size as u64,
+        "--steps {} takes no gradient step: learning starts after batch_size = {} env steps",
+        args.steps,
+        config.batch_size
+    );
     let scratch = scratch_dir()?;
     config.out = scratch.clone();
     config.total_env_steps = args.steps;
@@ -474,17 +473,13 @@ pub fn bench_train(args: &BenchTrainArgs) -> anyhow::Result<TrainBenchReport> {
     if args.learner.algo == Algo::Finetune {
         return bench_finetune(args);
     }
-    if args.learner.algo == Algo::Maddpg {
-        anyhow::ensure!(
-            args.checkpoint.is_none(),
-            "--checkpoint is for --algo finetune"
-        );
-        return bench_maddpg(args);
-    }
     anyhow::ensure!(
         args.checkpoint.is_none(),
         "--checkpoint is for --algo finetune"
     );
+    if args.learner.algo == Algo::Maddpg {
+        return bench_maddpg(args);
+    }
     let mut config = args.learner.config()?;
     let scratch = scratch_dir()?;
     config.out = scratch.clone();

@@ -1,7 +1,7 @@
 //! A MADDPG checkpoint directory: every actor's and the critic's weights and their targets,
 //! and the trainer state (its config and env steps). This module owns every file name in it.
-//! It is for evaluation and inspection: `--resume` would need the replay buffer and the
-//! optimisers too, which it does not keep yet.
+//! Nothing in the project loads it yet (the weights are safetensors for inspection); `--resume`
+//! would need the replay buffer and the optimisers too, which it does not keep yet.
 
 use std::path::Path;
 

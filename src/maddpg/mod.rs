@@ -27,8 +27,8 @@ use std::time::Instant;
 
 use anyhow::Context;
 use madt_data::ActionsMut;
+use madt_envs::Actions;
 use madt_envs::seed::derive_seed;
-use madt_envs::{ActionSpace, Actions};
 use madt_model::AdamWConfig;
 use madt_ppo::gaussian::standard_normal;
 use rand::{Rng, SeedableRng};
@@ -79,20 +79,8 @@ pub fn train_maddpg_on(
     config.validate()?;
     let mut vec = crate::env_factory::vec_env_of(make_env, config.envs, config.seed, &config.env)?;
     let spec = vec.spec().clone();
-    let Some(&ActionSpace::Continuous { dim, low, high }) = spec.action_spaces.first() else {
-        anyhow::bail!(
-            "{}: MADDPG's actors are deterministic: it needs continuous actions",
-            spec.id
-        );
-    };
-    anyhow::ensure!(
-        spec.action_spaces
-            .iter()
-            .all(|a| *a == ActionSpace::Continuous { dim, low, high }),
-        "{}: MADDPG here needs every agent's action box to be the same ({:?})",
-        spec.id,
-        spec.action_spaces
-    );
+    let (dim, low, high) = crate::env_factory::common_action_box(&spec)
+        .context("MADDPG's deterministic actors need continuous actions")?;
     let (n, o, s) = (spec.n_agents(), spec.obs_dim(), spec.state_dim);
     let actors = (0..n)
         .map(|j| {
@@ -184,12 +172,10 @@ pub fn train_maddpg_on(
         if env_steps >= config.learning_starts && buffer.len() >= config.batch_size {
             let t = Instant::now();
             for _ in 0..config.gradient_steps {
-                buffer.sample(config.batch_size, &mut rng, &mut batch);
+                buffer.sample(config.batch_size, &mut rng, &mut batch)?;
                 let stats = learner.step(&batch, config, env_steps)?;
                 last.critic_loss = stats.critic_loss;
-                if stats.q != 0.0 {
-                    last.q = stats.q;
-                }
+                last.q = stats.q.or(last.q);
                 gradient_steps += 1;
             }
             update_seconds += t.elapsed().as_secs_f64();
@@ -204,7 +190,8 @@ pub fn train_maddpg_on(
             tally = EpisodeTally::default();
             progress.set_message(format!(
                 "critic loss {:.3}, Q {:.2}",
-                last.critic_loss, last.q
+                last.critic_loss,
+                last.q.unwrap_or(f64::NAN)
             ));
         }
 
@@ -212,7 +199,7 @@ pub fn train_maddpg_on(
         if env_steps >= next_eval || env_steps >= config.total_env_steps {
             next_eval = eval_after(env_steps, config.eval.every_steps);
             if config.eval.episodes > 0 {
-                let eval = evaluate_greedy(&mut learner, config, make_env)?;
+                let eval = evaluate_greedy(&mut learner, &spec, config, make_env)?;
                 let l = line(&eval, "eval", env_steps, seconds, Vec::new(), 0.0);
                 progress.set_message(format!("greedy return {:.1}", l.return_mean));
                 writeln!(metrics, "{}", serde_json::to_string(&l)?)?;
@@ -235,10 +222,12 @@ pub fn train_maddpg_on(
 /// The actors' episodes without exploration noise.
 fn evaluate_greedy(
     learner: &mut Learner,
+    spec: &madt_envs::EnvSpec,
     config: &MaddpgConfig,
     make_env: EnvFactory<'_>,
 ) -> anyhow::Result<EpisodeTally> {
     let at = GreedyEpisodes {
+        spec,
         envs: config.envs,
         episodes: config.eval.episodes,
         seed: derive_seed(config.seed, 0xE7A1, 0),

@@ -114,7 +114,13 @@ impl ReplayBuffer {
     }
 
     /// `b` transitions drawn uniformly with replacement into `batch`.
-    pub(crate) fn sample(&self, b: usize, rng: &mut dyn rand::RngCore, batch: &mut Batch) {
+    pub(crate) fn sample(
+        &self,
+        b: usize,
+        rng: &mut dyn rand::RngCore,
+        batch: &mut Batch,
+    ) -> anyhow::Result<()> {
+        anyhow::ensure!(self.len > 0, "an empty replay buffer has nothing to sample");
         let d = self.dims;
         let idx: Vec<usize> = (0..b).map(|_| rng.random_range(0..self.len)).collect();
         fn take<T: Copy>(out: &mut Vec<T>, src: &[T], idx: &[usize], width: usize) {
@@ -130,6 +136,7 @@ impl ReplayBuffer {
         take(&mut batch.terminated, &self.terminated, &idx, 1);
         take(&mut batch.next_obs, &self.next_obs, &idx, d.obs);
         take(&mut batch.next_state, &self.next_state, &idx, d.state);
+        Ok(())
     }
 }
 
@@ -163,7 +170,10 @@ mod tests {
         }
         assert_eq!(ring.len(), 3);
         let mut batch = Batch::default();
-        ring.sample(200, &mut rand::rngs::StdRng::seed_from_u64(1), &mut batch);
+        let mut rng = rand::rngs::StdRng::seed_from_u64(1);
+        let empty = ReplayBuffer::new(dims, 3);
+        assert!(empty.sample(1, &mut rng, &mut batch).is_err());
+        ring.sample(200, &mut rng, &mut batch).unwrap();
         let mut seen: Vec<u32> = batch.reward.iter().map(|r| *r as u32).collect();
         seen.sort_unstable();
         seen.dedup();

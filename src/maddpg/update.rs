@@ -43,8 +43,8 @@ pub(crate) struct Learner {
 pub(crate) struct StepStats {
     /// The critic's mean squared TD error before its step.
     pub critic_loss: f64,
-    /// The mean `Q(s, mu(o))` at the last actor step.
-    pub q: f64,
+    /// The mean `Q(s, mu(o))`, when the step moved the actors.
+    pub q: Option<f64>,
 }
 
 impl Learner {
@@ -85,6 +85,11 @@ impl Learner {
     /// its actor (`target`: its target actor), each one's forward kept in `passes`.
     fn joint_actions(&mut self, obs: &[f32], target: bool) -> anyhow::Result<()> {
         let (n, o, a, _) = self.dims;
+        anyhow::ensure!(
+            n * o > 0 && obs.len().is_multiple_of(n * o),
+            "{} observation values are not rows of {n} agents x {o}",
+            obs.len()
+        );
         let b = obs.len() / (n * o);
         self.joint.resize(b * n * a, 0.0);
         let actors = if target {
@@ -104,6 +109,12 @@ impl Learner {
     /// obs_dim]`, into `out` `[E, N * act_dim]`.
     pub(crate) fn act(&mut self, obs: &[f32], out: &mut [f32]) -> anyhow::Result<()> {
         self.joint_actions(obs, false)?;
+        anyhow::ensure!(
+            out.len() == self.joint.len(),
+            "{} action values for {} joint actions' values",
+            out.len(),
+            self.joint.len()
+        );
         out.copy_from_slice(&self.joint);
         Ok(())
     }
@@ -154,7 +165,7 @@ impl Learner {
             self.d_q.push(2.0 * (q - y) / b as f32);
         }
         stats.critic_loss = loss / b.max(1) as f64;
-        check_finite(stats.critic_loss, "critic", env_steps)?;
+        check_finite(stats.critic_loss, "critic's loss", env_steps)?;
         self.critic
             .backward(&mut self.critic_tape, &self.d_q, &mut self.critic_grads)?;
         let parts = self.critic.grad_parts(&self.critic_grads);
@@ -169,8 +180,9 @@ impl Learner {
         let (n, _, a, s) = self.dims;
         self.joint_actions(&batch.obs, false)?;
         self.values(&batch.state, false)?;
-        stats.q = self.q.iter().map(|q| f64::from(*q)).sum::<f64>() / b.max(1) as f64;
-        check_finite(stats.q, "actor", env_steps)?;
+        let q = self.q.iter().map(|q| f64::from(*q)).sum::<f64>() / b.max(1) as f64;
+        check_finite(q, "critic's value of the actors' actions", env_steps)?;
+        stats.q = Some(q);
         self.d_q.clear();
         self.d_q.resize(b, -1.0 / b as f32);
         self.d_input.resize(self.input.len(), 0.0);
@@ -205,8 +217,8 @@ impl Learner {
 fn check_finite(x: f64, what: &str, env_steps: u64) -> anyhow::Result<()> {
     anyhow::ensure!(
         x.is_finite(),
-        "the {what} loss is {x} after {env_steps} env steps; the last checkpoint is kept; \
-         lower actor_lr / critic_lr"
+        "the {what} is {x} after {env_steps} env steps; the last checkpoint is kept; lower \
+         actor_lr / critic_lr"
     );
     Ok(())
 }

@@ -332,6 +332,12 @@ fn trained_state(dir: &Path, spec: &EnvSpec) -> anyhow::Result<TrainerState> {
 pub fn load_policy(dir: &Path, spec: &EnvSpec) -> anyhow::Result<TrainedPolicy> {
     let state = trained_state(dir, spec)?;
     let c = &state.config;
+    anyhow::ensure!(
+        c.ppo.normalise_observations == state.input_norm.is_some(),
+        "{}: the trainer state's input statistics do not match its \
+         ppo.normalise_observations",
+        dir.display()
+    );
     let mut actors = Actors::for_spec(spec, c.hidden, false, c.share_actor, |_| 0)?;
     load_actors(&mut actors, dir)?;
     if let Some(norm) = &state.input_norm {

@@ -24,7 +24,7 @@ use std::time::Instant;
 use anyhow::{Context, bail};
 use madt_data::ActionsMut;
 use madt_envs::seed::derive_seed;
-use madt_envs::{ActionSpace, Actions, EnvSpec, VecEnv};
+use madt_envs::{Actions, EnvSpec, VecEnv};
 use madt_model::{AdamWConfig, FlatAdamW};
 use madt_ppo::{
     ActionMode, EntropyCoefficient, RewardScale, Rollout, RolloutDims, ValueNorm,
@@ -142,20 +142,7 @@ impl Policy {
                 n, o, n_actions, hidden, recurrent, seed,
             )?));
         }
-        let ActionSpace::Continuous { dim, low, high } = spec.action_spaces[0] else {
-            bail!(
-                "{}: agent 0's action space is neither discrete nor a box",
-                spec.id
-            );
-        };
-        anyhow::ensure!(
-            spec.action_spaces
-                .iter()
-                .all(|a| *a == ActionSpace::Continuous { dim, low, high }),
-            "{}: the shared actor needs every agent's action box to be the same ({:?})",
-            spec.id,
-            spec.action_spaces
-        );
+        let (dim, low, high) = crate::env_factory::common_action_box(spec)?;
         Ok(Policy::Gaussian(gaussian_actor(
             n,
             o,
@@ -550,6 +537,7 @@ pub fn train_mappo_on(
                 let eval = evaluate_greedy(
                     &learner.actors,
                     learner.input_norm.as_ref(),
+                    &spec,
                     config,
                     make_env,
                     &constrained,
@@ -622,6 +610,7 @@ fn last_eval_line(path: &std::path::Path) -> anyhow::Result<Option<OnlineMetrics
 fn evaluate_greedy(
     actors: &Actors,
     input_norm: Option<&InputNorm>,
+    spec: &EnvSpec,
     config: &MappoConfig,
     make_env: EnvFactory<'_>,
     constrained: &[(usize, f32)],
@@ -638,6 +627,7 @@ fn evaluate_greedy(
     let (mut log_probs, mut means) = (vec![0f32; e * n], vec![0f32; e * n * actors.act_dim()]);
     let mut unused_discrete = vec![0u32; e * n];
     let episodes = GreedyEpisodes {
+        spec,
         envs: e,
         episodes: config.eval.episodes,
         seed: derive_seed(config.seed, 0xE7A1, 0),
@@ -688,8 +678,10 @@ fn evaluate_greedy(
 }
 
 /// Where an online learner's greedy evaluation runs: `episodes` episodes on at most `envs`
-/// environments, the same episodes at every evaluation (`seed`), apart from training's.
-pub(crate) struct GreedyEpisodes {
+/// environments of the training's `spec`, the same episodes at every evaluation (`seed`),
+/// apart from training's.
+pub(crate) struct GreedyEpisodes<'a> {
+    pub spec: &'a EnvSpec,
     pub envs: usize,
     pub episodes: usize,
     pub seed: u64,
@@ -705,7 +697,7 @@ pub(crate) type ActGreedy<'a> =
 /// Env `i` runs its own share of the episodes (`i, i + e, ...`), so that short episodes are
 /// not over-represented.
 pub(crate) fn greedy_episodes(
-    at: &GreedyEpisodes,
+    at: &GreedyEpisodes<'_>,
     make_env: EnvFactory<'_>,
     constrained: &[(usize, f32)],
     act: &mut ActGreedy<'_>,
@@ -716,6 +708,12 @@ pub(crate) fn greedy_episodes(
         .collect::<anyhow::Result<Vec<_>>>()?;
     let mut vec = VecEnv::new(envs, at.seed, 1)?;
     let spec = vec.spec().clone();
+    anyhow::ensure!(
+        &spec == at.spec,
+        "the evaluation's environments ({}) are not of the training's spec ({})",
+        spec.id,
+        at.spec.id
+    );
     let (n, o, a) = (
         spec.n_agents(),
         spec.obs_dim(),
@@ -782,7 +780,7 @@ mod tests {
             let spec = madt_envs::make_env("smac:3m").unwrap().spec().clone();
             let actors = Actors::for_spec(&spec, 16, false, true, |_| seed).unwrap();
             let make = || Ok(madt_envs::make_env("smac:3m")?);
-            let e = evaluate_greedy(&actors, None, &config, &make, &[]).unwrap();
+            let e = evaluate_greedy(&actors, None, &spec, &config, &make, &[]).unwrap();
             results.push((e.episodes(), e.return_mean()));
         }
         assert_ne!(results[0], results[1]);
