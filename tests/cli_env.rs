@@ -150,6 +150,9 @@ fn maddpg_bench_and_resume_refusal() -> anyhow::Result<()> {
     assert!(
         v["update_ms"].as_f64().unwrap() > 0.0 && v["update_gflop_per_s"].as_f64().unwrap() > 0.0
     );
+    let short = ["bench", "train", "--algo", "maddpg", "--steps", "256"];
+    let (ok, _, err) = so2_madt(&short, None);
+    assert!(!ok && err.contains("takes no gradient step"), "{err}");
     let (ok, _, err) = so2_madt(&["train", "--algo", "maddpg", "--resume"], None);
     assert!(!ok && err.contains("cannot be resumed yet"), "{err}");
     Ok(())

@@ -784,6 +784,12 @@ mod tests {
             results.push((e.episodes(), e.return_mean()));
         }
         assert_ne!(results[0], results[1]);
+        // Environments of another spec than the training's are refused, not evaluated.
+        let spec = madt_envs::make_env("smac:3m").unwrap().spec().clone();
+        let actors = Actors::for_spec(&spec, 16, false, true, |_| 1).unwrap();
+        let other = || Ok(madt_envs::make_env("smac:8m")?);
+        let e = evaluate_greedy(&actors, None, &spec, &config, &other, &[]).unwrap_err();
+        assert!(e.to_string().contains("not of the training's spec"), "{e}");
     }
 
     /// A recurrent update's sequences start from the states the rollout recorded: with them
