@@ -152,6 +152,9 @@ pub struct ActStep {
     pub actions: Vec<u32>,
     /// `[R, N * dim]` continuous actions by agent id, clamped to `[-1, 1]` (empty for discrete).
     pub continuous: Vec<f32>,
+    /// `[R, N * dim]` the continuous actions as drawn, before the clamp: the ones `log_probs`
+    /// scores (empty for discrete).
+    pub sampled: Vec<f32>,
     /// `[R, N]` log-probability of each agent's action under the policy it was drawn from
     /// (continuous: of the action before the clamp), by agent id.
     pub log_probs: Vec<f32>,
@@ -357,10 +360,12 @@ impl DtActor {
         step.log_probs.resize(rows.len() * n, 0.0);
         step.actions.clear();
         step.continuous.clear();
+        step.sampled.clear();
         if discrete {
             step.actions.resize(rows.len() * n, 0);
         } else {
             step.continuous.resize(rows.len() * n * dim, 0.0);
+            step.sampled.resize(rows.len() * n * dim, 0.0);
         }
         let mut agents = vec![0usize; rows.len()];
         let mut obs = vec![0f32; rows.len() * o];
@@ -397,6 +402,8 @@ impl DtActor {
                         *x = v.clamp(-1.0, 1.0);
                     }
                     step.continuous[(i * n + a) * dim..(i * n + a + 1) * dim].copy_from_slice(slot);
+                    step.sampled[(i * n + a) * dim..(i * n + a + 1) * dim]
+                        .copy_from_slice(&row_buf);
                 }
             }
             let taken = if discrete {

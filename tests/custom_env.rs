@@ -2,7 +2,7 @@
 //! env factories and never the id registry: record a dataset, pre-train on it, fine-tune and
 //! evaluate. PPO's ratio starts at 1 on the custom env too.
 
-use crate::games::{CueGame, STEPS};
+use crate::games::{CueGame, MirrorGame, STEPS};
 use madt_data::{ActionsMut, Behaviour, BehaviourPolicy, DatasetHeader, DatasetWriter, record};
 use madt_envs::seed::SplitMix64;
 use madt_envs::{MultiAgentEnv, StepBuffers};
@@ -41,6 +41,112 @@ impl BehaviourPolicy<Box<dyn MultiAgentEnv>> for Noisy {
             };
         }
         Ok(())
+    }
+}
+
+/// The mirror game's behaviour data: each agent plays its part of the optimum (agent 0 the cue,
+/// agent 1 its opposite) off by a uniform error in `[-0.9, 0.9]`, clamped to the box: wide
+/// enough that the pre-trained policy draws actions outside it.
+struct NoisyMirror {
+    rng: SplitMix64,
+}
+
+impl BehaviourPolicy<Box<dyn MultiAgentEnv>> for NoisyMirror {
+    fn begin_episode(&mut self, _: usize, _: &Box<dyn MultiAgentEnv>) {}
+
+    fn act(
+        &mut self,
+        _: usize,
+        _: &Box<dyn MultiAgentEnv>,
+        b: &StepBuffers,
+        out: ActionsMut<'_>,
+    ) -> madt_data::Result<()> {
+        let ActionsMut::Continuous(out) = out else {
+            panic!("the mirror game's actions are continuous")
+        };
+        let cue = b.obs_of(0)[0];
+        out[0] = (cue + self.rng.uniform(-0.9, 0.9)).clamp(-1.0, 1.0);
+        out[1] = (-cue + self.rng.uniform(-0.9, 0.9)).clamp(-1.0, 1.0);
+        Ok(())
+    }
+}
+
+/// The continuous pipeline on the mirror game: pre-training with the Gaussian head, then
+/// fine-tuning from sampled episodes with the KL anchor and the cost term. PPO's ratio starts at
+/// 1: the update scores the actions as drawn, not as clamped to the box.
+#[test]
+fn the_continuous_dt_pipeline_runs_on_an_env_defined_here() {
+    let make = || -> anyhow::Result<Box<dyn MultiAgentEnv>> { Ok(Box::new(MirrorGame::new())) };
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    let mut vec = so2_madt::env_factory::vec_env(&make, 2, 1).unwrap();
+    let header = DatasetHeader {
+        env_spec: vec.spec().clone(),
+        quality: "medium".into(),
+        behaviour: Behaviour {
+            policy: "noisy-mirror".into(),
+            params: serde_json::json!({ "error": 0.9 }),
+        },
+        seed: 1,
+    };
+    let mut writer = DatasetWriter::create(&data, header, 1 << 20).unwrap();
+    let mut policy = NoisyMirror {
+        rng: SplitMix64::new(5),
+    };
+    record(&mut vec, &mut policy, 64, |episode| writer.push(&episode)).unwrap();
+    writer.finish().unwrap();
+
+    let text = format!(
+        "dataset = \"{}\"\nout = \"{}\"\n[budget]\nmiss = 3.0\n[model]\nd_model = 16\n\
+         n_layers = 1\nn_heads = 2\ncontext_len = 3\nmax_timestep = 16\n[sampler]\n\
+         rtg_scale = 0.125\n[train]\nepochs = 8\nbatch_size = 16\nlr = 3e-3\nwarmup_steps = 10\n[eval]\nepisodes = 0\n",
+        data.display(),
+        dir.path().join("pre").display()
+    );
+    let config: PretrainConfig =
+        so2_madt::config::from_table(toml::from_str(&text).unwrap()).unwrap();
+    let bar = indicatif::ProgressBar::hidden();
+    pretrain(&config, false, None, &bar).unwrap();
+    let pretrained = dir.path().join("pre/checkpoint");
+
+    let text = format!(
+        "checkpoint = \"{}\"\nout = \"{}\"\niterations = 3\nenvs = 2\nepisodes_per_env = 2\n\
+         hidden = 16\n[ppo]\ncritic_warmup_iterations = 1\nminibatch_size = 16\n\
+         actor_lr = 1e-4\nanchor_coef = 0.5\n[eval]\nepisodes = 4\nevery_iterations = 3\n\
+         [lagrangian]\nmultiplier = {{ init = 0.5, max = 10.0, rule = \"gradient_ascent\", lr = 1.0 }}\n",
+        pretrained.display(),
+        dir.path().join("ft").display()
+    );
+    let config: FinetuneConfig =
+        so2_madt::config::from_table(toml::from_str(&text).unwrap()).unwrap();
+    let summary = finetune_on(&config, false, &bar, &make).unwrap();
+    assert_eq!(summary.env_steps, 3 * 4 * STEPS as u64);
+    let (before, after) = (summary.before.unwrap(), summary.after.unwrap());
+    // The data's error costs about 0.4 a step (a return of about 4.8 in 8 steps); a policy of
+    // means 0 and std 1 about -1.6 a step. Greedy, the model plays the data's means.
+    assert!(
+        before.return_mean > 6.0,
+        "pre-trained return {}",
+        before.return_mean
+    );
+    assert!(after.return_mean.is_finite() && after.episodes == 4);
+    let metrics = std::fs::read_to_string(dir.path().join("ft/metrics.jsonl")).unwrap();
+    let trained: Vec<serde_json::Value> = metrics
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+        .filter(|v| v["first_ratio_error"].is_number())
+        .collect();
+    assert_eq!(
+        trained.len(),
+        2,
+        "the iterations after the critic's warm-up"
+    );
+    for line in &trained {
+        let e = line["first_ratio_error"].as_f64().unwrap();
+        assert!(e < 1e-5, "PPO's ratio is off 1 by {e}: {line}");
+        let kl = line["kl_to_pretrained"].as_f64().unwrap();
+        assert!(kl.is_finite() && kl >= 0.0, "{line}");
+        assert_eq!(line["lambda"].as_array().unwrap().len(), 1, "{line}");
     }
 }
 

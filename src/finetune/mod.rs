@@ -20,10 +20,16 @@
 //! fixed within an episode (so the training windows see the order the actions were taken in)
 //! and updated between episodes from the running APM contributions.
 //!
+//! Discrete actions come from the masked categorical, continuous ones from the Gaussian head:
+//! drawn unbounded, clamped to the box for the env and the model's action tokens, and scored
+//! as drawn by the log-probability the update recomputes (`step_policy`), so PPO's ratio
+//! starts at 1 with either.
+//!
 //! Iterations start from freshly seeded episodes, so a run resumed from its checkpoint (taken
 //! after every iteration) continues exactly as an uninterrupted one.
 
 mod critic;
+mod step_policy;
 
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -36,14 +42,15 @@ use madt_data::{Batch, EpisodeDims};
 use madt_envs::seed::{SplitMix64, derive_seed};
 use madt_envs::{Actions, MultiAgentEnv, StepBuffers};
 use madt_model::{
-    AdamW, AdamWConfig, AgentMode, DecisionTransformer, Kernels, load_checkpoint, masked_logits,
-    save_checkpoint,
+    ActionKind, AdamW, AdamWConfig, AgentMode, DecisionTransformer, Kernels, load_checkpoint,
+    masked_logits, save_checkpoint,
 };
 use madt_ppo::{Critic, Segment, clipped_surrogate, constrained_advantages, gae};
 use madt_safety::{LagrangeMultiplier, MultiplierConfig, SafetySpec, in_budget_units};
 use serde::{Deserialize, Serialize};
 
 use self::critic::{ValueMlp, init_value_mlps, value_mlp};
+use self::step_policy::StepPolicy;
 use crate::env_factory::EnvFactory;
 use crate::evaluate::{EpisodeTally, EvalConfig, EvalReport, evaluate_on};
 use crate::policy::{CONDITIONING, Conditioning, DtActor, task_of};
@@ -402,7 +409,13 @@ struct Played {
     obs: Vec<f32>,
     state_stg: Vec<f32>,
     avail: Vec<u8>,
+    /// Discrete actions `[T, N]`.
     actions: Vec<u32>,
+    /// Continuous actions `[T, N * dim]` as the env took them (clamped to the box), which the
+    /// model's action tokens read.
+    continuous: Vec<f32>,
+    /// The same as drawn, before the clamp, which `log_probs` scores.
+    sampled: Vec<f32>,
     log_probs: Vec<f32>,
     rtg: Vec<f32>,
     stg: Vec<f32>,
@@ -534,9 +547,10 @@ pub(crate) fn finetune_until(
         crate::run_dir::check_env(&ckpt, &spec)?;
     }
     let task = task_of(&spec)?;
-    let n_actions = spec
-        .n_actions()
-        .context("fine-tuning is implemented for discrete actions")?;
+    let (discrete, action_dim) = match task.action {
+        ActionKind::Discrete { n } => (true, n),
+        ActionKind::Continuous { dim } => (false, spec.n_agents() * dim),
+    };
     let (model, varmap) = load_checkpoint(&source, Some(&task), &device)?;
     let (reference, mut reference_vars) =
         load_checkpoint(&config.checkpoint, Some(&task), &device)?;
@@ -772,8 +786,8 @@ pub(crate) fn finetune_until(
         n_agents: n,
         obs_dim: o,
         state_dim: spec.state_dim,
-        action_dim: n_actions,
-        discrete: true,
+        action_dim,
+        discrete,
         n_safety: s,
     };
     let k = model.config().context_len;
@@ -904,31 +918,43 @@ pub(crate) fn finetune_until(
         // The loss reads each window's last step only: the model computes that step's
         // policy alone (`forward_last_policy`), `[B, 1, ...]`.
         let step = |t: &Tensor| t.squeeze(1)?.contiguous();
-        // A policy's log-probabilities of every action at the last step of the windows that
-        // end at `chunk`'s samples, `[B, N, A]`, with the windows' actions there `[B, N]`, the
+        // A policy at the last step of the windows that end at `chunk`'s samples, with the
         // forward's outputs and the log-probabilities recorded while acting.
-        let last_step_log_probs = |policy: &DecisionTransformer, chunk: &[usize], attention| {
-            let (batch, orders, old_lp) = windows(&played, &samples, chunk, k, &dims);
-            let x = BatchTensors::new(&batch, &dims, budget.limits(), &orders, &device)?;
+        let last_step_policy = |policy: &DecisionTransformer, chunk: &[usize], attention| {
+            let w = windows(&played, &samples, chunk, k, &dims);
+            let x = BatchTensors::new(&w.batch, &dims, budget.limits(), &w.orders, &device)?;
             let out = policy.forward_last_policy(&x.input(), Kernels::Fused, attention)?;
             let last = |t: &Tensor| t.narrow(1, k - 1, 1)?.squeeze(1)?.contiguous();
-            let avail = last(x.avail.as_ref().expect("discrete"))?;
-            let lp_all = candle_nn::ops::log_softmax(
-                &masked_logits(&step(&out.action)?, &avail)?,
-                D::Minus1,
-            )?;
-            anyhow::Ok((lp_all, last(&x.actions)?, out, old_lp))
+            let at_step = match (&x.avail, &out.log_std) {
+                (Some(avail), None) => StepPolicy::Categorical {
+                    log_probs: candle_nn::ops::log_softmax(
+                        &masked_logits(&step(&out.action)?, &last(avail)?)?,
+                        D::Minus1,
+                    )?,
+                    taken: last(&x.actions)?,
+                },
+                (None, Some(log_std)) => {
+                    let dim = action_dim / n;
+                    StepPolicy::Gaussian {
+                        mean: step(&out.action)?,
+                        log_std: step(log_std)?,
+                        taken: Tensor::from_vec(w.sampled, (chunk.len(), n, dim), &device)?,
+                    }
+                }
+                _ => bail!("the windows' actions do not fit the model's action head"),
+            };
+            anyhow::Ok((at_step, out, w.old_log_probs))
         };
-        // The anchor's reference policy's log-probabilities at every sample's step, once per
-        // iteration rather than once per epoch: `[M, N, A]`.
-        let reference_lp = if anchored {
+        // The anchor's reference policy at every sample's step, once per iteration rather than
+        // once per epoch: `[M, N, W]` (`StepPolicy::reference_stats`).
+        let reference_stats = if anchored {
             let all: Vec<usize> = (0..samples.len()).collect();
-            let mut lp = Vec::with_capacity(samples.len() * n * n_actions);
+            let mut stats = Vec::new();
             for chunk in all.chunks(p.minibatch_size) {
-                let (ref_lp, ..) = last_step_log_probs(&reference, chunk, false)?;
-                lp.extend(ref_lp.flatten_all()?.to_vec1::<f32>()?);
+                let (at_step, ..) = last_step_policy(&reference, chunk, false)?;
+                stats.extend(at_step.reference_stats()?.flatten_all()?.to_vec1::<f32>()?);
             }
-            lp
+            stats
         } else {
             Vec::new()
         };
@@ -974,10 +1000,9 @@ pub(crate) fn finetune_until(
                         return Ok(());
                     }
                     // Actor: the window ending at each sample's step, agents in their episode's order.
-                    let (lp_all, actions, out, old_lp) =
-                        last_step_log_probs(&model, chunk, p.apm_weights)?;
+                    let (at_step, out, old_lp) = last_step_policy(&model, chunk, p.apm_weights)?;
                     let b = chunk.len();
-                    let lp = lp_all.gather(&actions.unsqueeze(2)?, 2)?.squeeze(2)?; // [B, N]
+                    let lp = at_step.log_prob()?; // [B, N]
                     let old = Tensor::from_vec(old_lp, (b, n), &device)?;
                     if first_ratio_error.is_none() {
                         let ratio = (&lp - &old)?.exp()?.flatten_all()?.to_vec1::<f32>()?;
@@ -1005,26 +1030,24 @@ pub(crate) fn finetune_until(
                         None
                     };
                     let surrogate = clipped_surrogate(&lp, &old, &adv, p.clip, weights.as_ref())?;
-                    let finite = lp_all.ge(f32::MIN)?;
-                    let zero = lp_all.zeros_like()?;
-                    let safe = finite.where_cond(&lp_all, &zero)?;
-                    let probs = safe.exp()?.broadcast_mul(&finite.to_dtype(DType::F32)?)?;
-                    let entropy = (&probs * &safe)?.sum(2)?.neg()?.mean_all()?;
-                    let mut objective = surrogate;
-                    if anchored {
-                        // KL(pi || pi_ref) at the step, masked actions contributing 0.
-                        let per_sample = n * n_actions;
-                        let ref_lp: Vec<f32> = chunk
+                    let reference = if anchored {
+                        let per_sample = reference_stats.len() / samples.len();
+                        let stats: Vec<f32> = chunk
                             .iter()
                             .flat_map(|&i| {
-                                reference_lp[i * per_sample..(i + 1) * per_sample]
+                                reference_stats[i * per_sample..(i + 1) * per_sample]
                                     .iter()
                                     .copied()
                             })
                             .collect();
-                        let ref_lp = Tensor::from_vec(ref_lp, (b, n, n_actions), &device)?;
-                        let safe_ref = finite.where_cond(&ref_lp, &zero)?;
-                        let kl = (&probs * (&safe - &safe_ref)?)?.sum(2)?.mean_all()?;
+                        Some(Tensor::from_vec(stats, (b, n, per_sample / n), &device)?)
+                    } else {
+                        None
+                    };
+                    // KL(pi || pi_ref) at the step.
+                    let (entropy, kl) = at_step.entropy_and_kl(reference.as_ref())?;
+                    let mut objective = surrogate;
+                    if let Some(kl) = kl {
                         objective = (objective + (&kl * anchor)?)?;
                         kl_sum.0 += f64::from(kl.to_scalar::<f32>()?);
                         kl_sum.1 += 1;
@@ -1188,7 +1211,13 @@ fn play(
     while !active.is_empty() {
         let views: Vec<&StepBuffers> = active.iter().map(|&i| &buffers[i]).collect();
         let step = actor.act(&active, &views)?;
-        let s = step.stg.len() / active.len();
+        // Widths per row: the conditioning, and the discrete or the continuous actions (the
+        // other is empty).
+        let (s, d, c) = (
+            step.stg.len() / active.len(),
+            step.actions.len() / active.len(),
+            step.continuous.len() / active.len(),
+        );
         for (r, &i) in active.iter().enumerate() {
             let (b, ep) = (&buffers[i], &mut current[i]);
             let stg = &step.stg[r * s..(r + 1) * s];
@@ -1199,15 +1228,24 @@ fn play(
             ep.rtg.push(step.rtg[r]);
             ep.stg.extend_from_slice(stg);
             ep.actions
-                .extend_from_slice(&step.actions[r * n..(r + 1) * n]);
+                .extend_from_slice(&step.actions[r * d..(r + 1) * d]);
+            ep.continuous
+                .extend_from_slice(&step.continuous[r * c..(r + 1) * c]);
+            ep.sampled
+                .extend_from_slice(&step.sampled[r * c..(r + 1) * c]);
             ep.log_probs
                 .extend_from_slice(&step.log_probs[r * n..(r + 1) * n]);
         }
-        let actions = step.actions.clone();
+        let (actions, continuous) = (step.actions.clone(), step.continuous.clone());
         let mut still = Vec::with_capacity(active.len());
         for (r, &i) in active.iter().enumerate() {
             let b = &mut buffers[i];
-            envs[i].step(Actions::Discrete(&actions[r * n..(r + 1) * n]), b)?;
+            let taken = if c > 0 {
+                Actions::Continuous(&continuous[r * c..(r + 1) * c])
+            } else {
+                Actions::Discrete(&actions[r * d..(r + 1) * d])
+            };
+            envs[i].step(taken, b)?;
             let ep = &mut current[i];
             ep.rewards.push(b.reward);
             ep.costs.extend_from_slice(&b.violations);
@@ -1240,21 +1278,41 @@ fn play(
         .collect())
 }
 
-/// The windows of `K` steps ending at each sample of `chunk`, as a sampler batch; with the
-/// episode's order per window and the old log-probabilities in acting order.
+/// The training windows of one minibatch.
+struct Windows {
+    /// The windows of `K` steps ending at each sample, as a sampler batch.
+    batch: Batch,
+    /// Each window's episode's acting order.
+    orders: Vec<AgentOrder>,
+    /// `[B, N]` the log-probabilities recorded while acting at each window's last step, in
+    /// acting order.
+    old_log_probs: Vec<f32>,
+    /// `[B, N, dim]` the continuous actions drawn at each window's last step, in acting order
+    /// (empty for discrete).
+    sampled: Vec<f32>,
+}
+
+/// The windows of `K` steps ending at each sample of `chunk`.
 fn windows(
     played: &[Played],
     samples: &[(usize, usize)],
     chunk: &[usize],
     k: usize,
     d: &EpisodeDims,
-) -> (Batch, Vec<AgentOrder>, Vec<f32>) {
-    let (b, n, o, na, s) = (chunk.len(), d.n_agents, d.obs_dim, d.action_dim, d.n_safety);
+) -> Windows {
+    let (b, n, o, s) = (chunk.len(), d.n_agents, d.obs_dim, d.n_safety);
+    // Widths per step: discrete actions and their masks, or continuous actions.
+    let (na, dn, dc) = if d.discrete {
+        (d.action_dim, n, 0)
+    } else {
+        (0, 0, d.action_dim)
+    };
     let mut batch = Batch {
         batch_size: b,
         context_len: k,
         obs: vec![0.0; b * k * n * o],
-        actions: vec![0; b * k * n],
+        actions: vec![0; b * k * dn],
+        actions_f32: vec![0.0; b * k * dc],
         avail: vec![0; b * k * n * na],
         rtg: vec![0.0; b * k],
         stg: vec![0.0; b * k * s],
@@ -1268,6 +1326,7 @@ fn windows(
     };
     let mut orders = Vec::with_capacity(b);
     let mut old = Vec::with_capacity(b * n);
+    let mut sampled = Vec::with_capacity(b * dc);
     for (slot, &i) in chunk.iter().enumerate() {
         let (e, end) = samples[i];
         let ep = &played[e];
@@ -1280,8 +1339,9 @@ fn windows(
         copy(&mut batch.obs, &ep.obs, n * o);
         copy(&mut batch.rtg, &ep.rtg, 1);
         copy(&mut batch.stg, &ep.stg, s);
-        batch.actions[row * n..(row + len) * n]
-            .copy_from_slice(&ep.actions[first * n..(first + len) * n]);
+        copy(&mut batch.actions_f32, &ep.continuous, dc);
+        batch.actions[row * dn..(row + len) * dn]
+            .copy_from_slice(&ep.actions[first * dn..(first + len) * dn]);
         batch.avail[row * n * na..(row + len) * n * na]
             .copy_from_slice(&ep.avail[first * n * na..(first + len) * n * na]);
         for j in 0..len {
@@ -1294,9 +1354,19 @@ fn windows(
         let order =
             AgentOrder::from_permutation(ep.order.clone()).expect("an order is a permutation");
         old.extend(ep.order.iter().map(|&a| ep.log_probs[end * n + a]));
+        let dim = dc / n.max(1);
+        for &a in &ep.order {
+            let at = end * dc + a * dim;
+            sampled.extend_from_slice(&ep.sampled[at..at + dim]);
+        }
         orders.push(order);
     }
-    (batch, orders, old)
+    Windows {
+        batch,
+        orders,
+        old_log_probs: old,
+        sampled,
+    }
 }
 
 fn train_line(t: &EpisodeTally, iteration: u64, env_steps: u64, anchor: f64) -> FinetuneMetrics {

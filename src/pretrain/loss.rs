@@ -23,7 +23,9 @@
 use candle_core::{D, DType, Device, Tensor};
 use madt_credit::{AgentOrder, JointLayout, advantage, alpha, contributions, loss_weights};
 use madt_data::{Batch, EpisodeDims};
-use madt_model::{AgentMode, DecisionTransformer, DtInput, DtOutput, Kernels, masked_logits};
+use madt_model::{
+    AgentMode, DecisionTransformer, DtInput, DtOutput, Kernels, gaussian_log_prob, masked_logits,
+};
 use madt_safety::SafetyPenalty;
 
 use super::config::LossConfig;
@@ -245,12 +247,7 @@ pub fn offline_loss(
             log_prob_all = Some(lp);
             taken
         }
-        (None, Some(log_std)) => {
-            let z = ((&x.actions - &out.action)? / log_std.exp()?)?;
-            let per_dim = ((z.sqr()? * -0.5)? - log_std)?
-                .affine(1.0, -0.5 * (2.0 * std::f64::consts::PI).ln())?;
-            per_dim.sum(3)?
-        }
+        (None, Some(log_std)) => gaussian_log_prob(&out.action, log_std, &x.actions)?,
         _ => anyhow::bail!("the batch's actions do not fit the model's action head"),
     };
 

@@ -6,6 +6,7 @@ mod config;
 mod decode;
 mod dt;
 mod error;
+mod gaussian;
 pub mod kernels;
 mod layers;
 mod optim;
@@ -19,6 +20,7 @@ pub use dt::{
     reinitialise, reinitialise_with,
 };
 pub use error::{ModelError, Result};
+pub use gaussian::{gaussian_entropy, gaussian_kl, gaussian_log_prob};
 pub use layers::{Kernels, LayerNorm, forward_linear, layer_norm, linear};
 pub use optim::{AdamW, AdamWConfig, FlatAdamW, LrSchedule, StepStats, named_params};
 pub use transformer::{Block, Transformer, block, transformer};
