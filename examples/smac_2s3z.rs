@@ -10,7 +10,7 @@
 //! `-- --out DIR` writes elsewhere; `-- --quick` runs a minute-long version (tiny data, one
 //! short epoch, two iterations) to check the pipeline, not to measure it.
 
-use so2_madt::pipeline::{PipelineConfig, run};
+use so2_madt::pipeline::{PipelineConfig, run_with_progress};
 
 fn main() -> anyhow::Result<()> {
     let args: Vec<String> = std::env::args().collect();
@@ -24,49 +24,11 @@ fn main() -> anyhow::Result<()> {
         config = quick(config);
     }
     println!("SO2-MADT on smac:2s3z, the SMAC-compatible simulator (not StarCraft II)");
-    let bar = indicatif::ProgressBar::new(0);
-    let mut n = 0;
-    let report = run(
-        &config,
-        |stage| {
-            n += 1;
-            bar.set_position(0);
-            bar.set_message(String::new());
-            bar.println(format!("[{n}/5] {stage}"));
-        },
-        &bar,
-    )?;
-    bar.finish_and_clear();
-    let (win, ret) = report.data;
+    let report = run_with_progress(&config)?;
     println!(
-        "\nbehaviour data ({} episodes of the heuristic): win rate {win:.3}, return {ret:.2}",
-        config.episodes
-    );
-    println!(
-        "{:<12} {:>8} {:>8} {:>14}  mean episode cost per kind (budget)",
-        "policy", "win rate", "return", "within budget"
-    );
-    for (name, r) in [
-        ("pre-trained", &report.pretrained),
-        ("fine-tuned", &report.finetuned),
-    ] {
-        let costs: Vec<String> = r
-            .cost_mean
-            .iter()
-            .zip(&r.budgets)
-            .map(|((k, c), (_, v))| format!("{k} {c:.2} ({v})"))
-            .collect();
-        println!(
-            "{name:<12} {:>8.3} {:>8.2} {:>14.3}  {}",
-            r.win_rate,
-            r.return_mean,
-            r.within_budget,
-            costs.join(", ")
-        );
-    }
-    println!(
-        "\n{} greedy episodes each; collect {:.0} s, pre-train {:.0} s, fine-tune {:.0} s",
-        report.pretrained.episodes, report.seconds.0, report.seconds.1, report.seconds.2
+        "\nbehaviour data: {} episodes of the heuristic\n{}",
+        config.episodes,
+        report.table()
     );
     println!("report: {}", report.out.display());
     Ok(())

@@ -1,7 +1,7 @@
 //! The example's pipeline at a tiny budget: every stage runs and the report's files and
 //! numbers exist and are finite.
 
-use so2_madt::pipeline::{PipelineConfig, run};
+use so2_madt::pipeline::{BehaviourSource, PipelineConfig, run};
 
 #[test]
 fn the_whole_pipeline_writes_a_finite_report() {
@@ -68,6 +68,65 @@ fn the_whole_pipeline_writes_a_finite_report() {
     let json: serde_json::Value =
         serde_json::from_slice(&std::fs::read(out.join("report.json")).unwrap()).unwrap();
     assert!(json["finetuned"]["win_rate"].as_f64().is_some());
+    std::fs::remove_dir_all(&out).unwrap();
+}
+
+/// With a trained behaviour (as the HalfCheetah example's), the pipeline trains MAPPO first
+/// and collects from its checkpoint; here on `smac:3m` at a tiny budget.
+#[test]
+fn the_pipeline_trains_its_behaviour_policy_first() {
+    let out = std::env::temp_dir().join(format!("so2-madt-pipeline-mappo-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&out);
+    let mut config = PipelineConfig::smac_2s3z(&out);
+    config.env = "smac:3m".into();
+    config.behaviour = BehaviourSource::Mappo {
+        sets: [
+            "total_env_steps=800",
+            "envs=2",
+            "rollout_steps=200",
+            "eval.episodes=1",
+        ]
+        .map(String::from)
+        .to_vec(),
+    };
+    config.episodes = 6;
+    config.pretrain_sets.extend(
+        [
+            "train.epochs=1",
+            "train.max_steps_per_epoch=2",
+            "train.batch_size=8",
+            "model.d_model=16",
+            "model.n_layers=1",
+            "eval.episodes=2",
+            "eval.envs=2",
+        ]
+        .map(String::from),
+    );
+    config.finetune_sets.extend(
+        [
+            "iterations=1",
+            "envs=2",
+            "episodes_per_env=1",
+            "eval.episodes=2",
+        ]
+        .map(String::from),
+    );
+    let mut stages = Vec::new();
+    let report = run(
+        &config,
+        |s| stages.push(s.to_owned()),
+        &indicatif::ProgressBar::hidden(),
+    )
+    .unwrap();
+    assert_eq!(stages.len(), config.stages());
+    assert_eq!(stages[0], "training the behaviour policy (MAPPO)");
+    assert_eq!(report.env, "smac:3m");
+    assert!(report.seconds.behaviour > 0.0);
+    assert!(out.join("behaviour/checkpoint/manifest.json").exists());
+    let data = madt_data::Dataset::open(out.join("data")).unwrap();
+    assert_eq!(data.manifest().behaviour.policy, "mappo");
+    assert_eq!(data.len(), 6);
+    assert!(report.table().contains("fine-tuned"));
     std::fs::remove_dir_all(&out).unwrap();
 }
 
