@@ -79,8 +79,9 @@ pub enum PolicyName {
     /// A saved Decision Transformer checkpoint.
     Checkpoint(PathBuf),
     /// The actors of a `train` checkpoint (MAPPO, MAPPO-L or HAPPO, discrete or continuous
-    /// actions), sampling their actions.
-    Mappo(PathBuf),
+    /// actions), sampling their actions; with several checkpoints (`mappo:DIR,DIR,...`), one
+    /// drawn per episode (data mixed by checkpoint, as D4RL's replay datasets are).
+    Mappo(Vec<PathBuf>),
 }
 
 impl std::str::FromStr for PolicyName {
@@ -95,10 +96,12 @@ impl std::str::FromStr for PolicyName {
             "random" => Ok(Self::Random),
             _ => match (s.strip_prefix("checkpoint:"), s.strip_prefix("mappo:")) {
                 (Some(dir), _) if !dir.is_empty() => Ok(Self::Checkpoint(dir.into())),
-                (_, Some(dir)) if !dir.is_empty() => Ok(Self::Mappo(dir.into())),
+                (_, Some(dirs)) if !dirs.split(',').any(str::is_empty) => {
+                    Ok(Self::Mappo(dirs.split(',').map(PathBuf::from).collect()))
+                }
                 _ => Err(format!(
                     "unknown policy `{s}`: use heuristic, cautious, reckless, patient, \
-                     random, checkpoint:DIR or mappo:DIR"
+                     random, checkpoint:DIR or mappo:DIR[,DIR...]"
                 )),
             },
         }
@@ -180,7 +183,9 @@ fn explore(out: &mut [u32], avail: &[u8], n_actions: usize, epsilon: f32, rng: &
 /// from trained policies): a random valid action for a discrete agent, a uniform draw from
 /// the action box for a continuous one.
 struct MappoBehaviour {
-    policy: TrainedPolicy,
+    policies: Vec<TrainedPolicy>,
+    /// The policy each env's episode plays.
+    playing: Vec<usize>,
     rng: Vec<SplitMix64>,
     epsilon: Vec<f32>,
     quality: Quality,
@@ -193,9 +198,13 @@ struct MappoBehaviour {
 impl MappoBehaviour {
     fn act_one(&mut self, i: usize, b: &StepBuffers, out: ActionsMut<'_>) -> anyhow::Result<()> {
         let rng = &mut self.rng[i];
-        let acted = self
-            .policy
-            .act(&b.obs, &b.avail, self.n_agents, ActionMode::Sample, rng)?;
+        let acted = self.policies[self.playing[i]].act(
+            &b.obs,
+            &b.avail,
+            self.n_agents,
+            ActionMode::Sample,
+            rng,
+        )?;
         match (acted, out) {
             (Actions::Discrete(a), ActionsMut::Discrete(out)) => {
                 out.copy_from_slice(a);
@@ -222,6 +231,10 @@ impl MappoBehaviour {
 impl<E: MultiAgentEnv> BehaviourPolicy<E> for MappoBehaviour {
     fn begin_episode(&mut self, i: usize, _env: &E) {
         self.epsilon[i] = self.quality.epsilon(&mut self.rng[i]);
+        // One checkpoint draws nothing: its datasets stay those of before several were taken.
+        if self.policies.len() > 1 {
+            self.playing[i] = self.rng[i].below(self.policies.len());
+        }
     }
 
     fn act(
@@ -342,7 +355,7 @@ pub fn collect_on(
     );
     match &config.policy {
         PolicyName::Checkpoint(dir) => collect_from_checkpoint(config, dir, &mut vec, progress),
-        PolicyName::Mappo(dir) => collect_from_mappo(config, dir, &mut vec, progress),
+        PolicyName::Mappo(dirs) => collect_from_mappo(config, dirs, &mut vec, progress),
         scripted => bail!(
             "--policy {scripted:?} is one of the SMAC-compatible simulator's scripted policies: \
              collect_on takes checkpoint:DIR or mappo:DIR"
@@ -376,11 +389,11 @@ fn collect_from_checkpoint(
     write_dataset(config, header, vec, &mut policy, progress)
 }
 
-/// Records a dataset with a trained MAPPO, MAPPO-L or HAPPO policy (discrete or continuous
-/// actions, its input statistics applied).
+/// Records a dataset with trained MAPPO, MAPPO-L or HAPPO policies (discrete or continuous
+/// actions, their input statistics applied), one drawn per episode.
 fn collect_from_mappo(
     config: &CollectConfig,
-    dir: &std::path::Path,
+    dirs: &[PathBuf],
     vec: &mut VecEnv<Box<dyn MultiAgentEnv>>,
     progress: impl FnMut(usize, usize),
 ) -> anyhow::Result<Manifest> {
@@ -393,8 +406,13 @@ fn collect_from_mappo(
             ActionSpace::Discrete { .. } => None,
         })
         .collect();
+    anyhow::ensure!(!dirs.is_empty(), "mappo: names no checkpoint");
     let mut policy = MappoBehaviour {
-        policy: crate::mappo::load_policy(dir, &spec)?,
+        policies: dirs
+            .iter()
+            .map(|dir| crate::mappo::load_policy(dir, &spec))
+            .collect::<anyhow::Result<_>>()?,
+        playing: vec![0; config.envs],
         rng: (0..config.envs)
             .map(|i| SplitMix64::new(derive_seed(config.seed, 0xB1, i as u64)))
             .collect(),
@@ -409,11 +427,18 @@ fn collect_from_mappo(
         quality: config.quality.name().to_owned(),
         behaviour: Behaviour {
             policy: "mappo".to_owned(),
-            params: serde_json::json!({
-                "checkpoint": dir.display().to_string(),
-                "epsilon": config.quality.epsilon_json(),
-                "envs": config.envs,
-            }),
+            params: match dirs {
+                [dir] => serde_json::json!({
+                    "checkpoint": dir.display().to_string(),
+                    "epsilon": config.quality.epsilon_json(),
+                    "envs": config.envs,
+                }),
+                _ => serde_json::json!({
+                    "checkpoints": dirs.iter().map(|d| d.display().to_string()).collect::<Vec<_>>(),
+                    "epsilon": config.quality.epsilon_json(),
+                    "envs": config.envs,
+                }),
+            },
         },
         seed: config.seed,
     };

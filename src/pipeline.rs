@@ -285,7 +285,7 @@ pub fn run(
             let t = std::time::Instant::now();
             crate::mappo::train_mappo(&mappo, false, bar)?;
             seconds.behaviour = t.elapsed().as_secs_f64();
-            PolicyName::Mappo(mappo.out.join("checkpoint"))
+            PolicyName::Mappo(vec![mappo.out.join("checkpoint")])
         }
     };
     let t0 = std::time::Instant::now();

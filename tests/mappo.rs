@@ -121,6 +121,49 @@ fn mappo_learns_a_continuous_game_defined_here() {
         "{refused:#}"
     );
     collects_continuous_data(normalised.path());
+    collects_data_mixed_by_checkpoint(plain.path(), normalised.path());
+}
+
+/// `mappo:DIR,DIR` draws one of the checkpoints per episode: the data is neither checkpoint's
+/// alone, and the manifest names both.
+fn collects_data_mixed_by_checkpoint(a: &std::path::Path, b: &std::path::Path) {
+    let make = || -> anyhow::Result<Box<dyn MultiAgentEnv>> { Ok(Box::new(MirrorGame::new())) };
+    let out = tempfile::tempdir().unwrap();
+    let collect = |policy: String, name: &str| {
+        let config = CollectConfig {
+            env: "test:mirror-game".into(),
+            policy: policy.parse().unwrap(),
+            quality: Quality::Good,
+            episodes: 16,
+            seed: 5,
+            envs: 2,
+            shard_bytes: 1 << 20,
+            out: out.path().join(name),
+        };
+        collect_on(&config, &make, |_, _| {}).unwrap();
+        madt_data::Dataset::open(out.path().join(name)).unwrap()
+    };
+    let (a, b) = (a.join("checkpoint"), b.join("checkpoint"));
+    let mixed = collect(format!("mappo:{},{}", a.display(), b.display()), "mixed");
+    let params = &mixed.manifest().behaviour.params;
+    let named: Vec<&str> = (params["checkpoints"].as_array().unwrap().iter())
+        .map(|d| d.as_str().unwrap())
+        .collect();
+    assert_eq!(named, [a.display().to_string(), b.display().to_string()]);
+    let rewards = |d: &madt_data::Dataset| -> Vec<Vec<f32>> {
+        (0..d.len()).map(|e| d.episode(e).reward).collect()
+    };
+    let mixed_rewards = rewards(&mixed);
+    for single in [a, b] {
+        let alone = collect(format!("mappo:{}", single.display()), "alone");
+        assert_ne!(rewards(&alone), mixed_rewards, "{}", single.display());
+        std::fs::remove_dir_all(out.path().join("alone")).unwrap();
+    }
+    assert!(
+        "mappo:a,,b"
+            .parse::<so2_madt::collect::PolicyName>()
+            .is_err()
+    );
 }
 
 /// A continuous checkpoint records datasets (`collect --policy mappo:DIR`) with its input

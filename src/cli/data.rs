@@ -20,7 +20,7 @@ pub struct CollectArgs {
     /// reckless (ignores hazards, never holds back), patient (waits for the enemy to come
     /// into range, avoids hazards), random, checkpoint:DIR (a saved
     /// Decision Transformer) or mappo:DIR (a `train` checkpoint of MAPPO, MAPPO-L or HAPPO,
-    /// discrete or continuous, sampling).
+    /// discrete or continuous, sampling; mappo:DIR,DIR,... draws one of several per episode).
     #[arg(long, default_value = "heuristic")]
     pub policy: PolicyName,
     /// Data quality: the policy's chance of a random action (good 0.05, medium 0.3,
