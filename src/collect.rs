@@ -269,6 +269,13 @@ pub fn collect(
         return collect_on(config, &crate::env_factory::registry(&config.env), progress);
     }
     check_counts(config)?;
+    if config.env.ends_with(madt_envs::GLOBAL_SUFFIX) {
+        bail!(
+            "the scripted policies play the SMAC-compatible simulator itself, not `{}`: collect \
+             with checkpoint:DIR or mappo:DIR there",
+            config.env
+        );
+    }
     if !config.env.starts_with("smac:") {
         bail!(
             "the scripted policies are written for the SMAC-compatible simulator (`smac:<map>`); \

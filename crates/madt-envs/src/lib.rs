@@ -5,6 +5,7 @@ mod buffers;
 mod checker;
 mod env;
 mod error;
+mod global_obs;
 pub mod mamujoco;
 mod registry;
 pub mod seed;
@@ -19,6 +20,7 @@ pub use env::{
     random_valid_actions,
 };
 pub use error::{EnvError, Result};
+pub use global_obs::{GLOBAL_SUFFIX, GlobalObservation};
 pub use registry::{env_ids, make_env, make_vec_env};
 pub use spec::{ActionSpace, EnvSpec};
 pub use vec_env::{Journal, VecEnv, VecEnvState, fingerprint};

@@ -1,6 +1,7 @@
-//! Environments by id: `smac:<map>` (and `mamujoco:<Robot>-<conf>` with the `mujoco` feature).
+//! Environments by id: `smac:<map>` (and `mamujoco:<Robot>-<conf>` with the `mujoco` feature),
+//! each also with global observations as `<id>:global` ([`GlobalObservation`]).
 
-use crate::{EnvError, MultiAgentEnv, Result, VecEnv};
+use crate::{EnvError, GLOBAL_SUFFIX, GlobalObservation, MultiAgentEnv, Result, VecEnv};
 
 /// Every id this build knows.
 pub fn env_ids() -> Vec<String> {
@@ -12,8 +13,11 @@ pub fn env_ids() -> Vec<String> {
     smac.chain(mamujoco).collect()
 }
 
-/// The environment with id `id`, boxed.
+/// The environment with id `id`, boxed; `<id>:global` is `<id>` with global observations.
 pub fn make_env(id: &str) -> Result<Box<dyn MultiAgentEnv>> {
+    if let Some(base) = id.strip_suffix(GLOBAL_SUFFIX) {
+        return Ok(Box::new(GlobalObservation::new(make_env(base)?)));
+    }
     if id.starts_with("smac:") {
         return Ok(Box::new(crate::smac::SmacEnv::from_id(id)?));
     }

@@ -14,6 +14,31 @@ fn every_task_passes_the_env_checker() {
     }
 }
 
+/// `<id>:global` is the task with every agent observing the state (MaMuJoCo codebases'
+/// `agent_obsk = None`, the single-agent observation): the same rewards and costs, step for
+/// step.
+#[test]
+fn global_observations_are_the_state_of_the_same_task() {
+    for task in TASKS {
+        let id = format!("{}:global", task.id());
+        let mut env = make_env(&id).unwrap();
+        let spec = env.spec().clone();
+        assert_eq!(spec.obs_dims, vec![spec.state_dim; spec.n_agents()], "{id}");
+        check_env(&mut env, 3, 1).unwrap_or_else(|e| panic!("{id}: {e}"));
+        let (plain, global) = (rollout(&task.id(), 5, 50), rollout(&id, 5, 50));
+        assert_eq!(plain.len(), global.len(), "{id}");
+        for ((_, r, c), (obs, rg, cg)) in plain.iter().zip(&global) {
+            assert_eq!((r, c), (rg, cg), "{id}");
+            assert_eq!(obs.len(), spec.n_agents() * spec.state_dim, "{id}");
+        }
+        let mut out = StepBuffers::new(&spec);
+        env.reset(5, &mut out).unwrap();
+        for row in out.obs.chunks_exact(spec.state_dim) {
+            assert_eq!(row, out.state.as_slice(), "{id}");
+        }
+    }
+}
+
 fn rollout(id: &str, seed: u64, steps: usize) -> Vec<(Vec<f32>, f32, f32)> {
     let mut env = make_env(id).unwrap();
     let spec = env.spec().clone();

@@ -71,6 +71,21 @@ fn stepping_allocates_nothing() {
         );
     }
 
+    // Global observations copy into the caller's buffers, allocating nothing either.
+    let mut env = madt_envs::GlobalObservation::new(SmacEnv::new("3m").unwrap());
+    let mut out = StepBuffers::new(env.spec());
+    let (mut actions, mut rng) = (vec![0u32; 3], SplitMix64::new(0));
+    env.reset(0, &mut out).unwrap();
+    let before = allocations();
+    for t in 0..2000u64 {
+        if out.done() {
+            env.reset(t, &mut out).unwrap();
+        }
+        random_valid_actions(&out.avail, 9, &mut rng, &mut actions);
+        env.step(Actions::Discrete(&actions), &mut out).unwrap();
+    }
+    assert_eq!(allocations() - before, 0, "GlobalObservation allocated");
+
     let envs = (0..3).map(|_| SmacEnv::new("2s3z").unwrap()).collect();
     let mut v = VecEnv::new(envs, 0, 1).unwrap();
     v.reset().unwrap();
