@@ -197,7 +197,7 @@ pub fn env_of_checkpoint(dir: &Path) -> Option<String> {
 }
 
 /// Sums over finished episodes: wins, return, cost per kind, episodes within budget.
-#[derive(Debug, Clone, Default)]
+#[derive(Debug, Clone, Default, Serialize, Deserialize)]
 pub struct EpisodeTally {
     n: usize,
     wins: usize,

@@ -6,6 +6,7 @@ use std::path::Path;
 
 use anyhow::Context;
 use madt_envs::EnvSpec;
+use rand_chacha::ChaCha12Rng;
 use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
@@ -358,8 +359,43 @@ pub fn recover(dir: &Path) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// A ChaCha12 stream's seed, stream and position.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct RngState {
+    seed: [u8; 32],
+    stream: u64,
+    /// The position in 32-bit words (a u128: JSON holds it as a string).
+    word_pos: String,
+}
+
+impl RngState {
+    /// Where `rng` stands.
+    pub fn of(rng: &ChaCha12Rng) -> Self {
+        Self {
+            seed: rng.get_seed(),
+            stream: rng.get_stream(),
+            word_pos: rng.get_word_pos().to_string(),
+        }
+    }
+
+    /// The stream again, where it stood.
+    pub fn rng(&self) -> anyhow::Result<ChaCha12Rng> {
+        use rand::SeedableRng;
+        let mut rng = ChaCha12Rng::from_seed(self.seed);
+        rng.set_stream(self.stream);
+        rng.set_word_pos(
+            self.word_pos
+                .parse()
+                .with_context(|| format!("rng.word_pos `{}` is not a number", self.word_pos))?,
+        );
+        Ok(rng)
+    }
+}
+
 #[cfg(test)]
 mod tests {
+    use rand::{RngCore, SeedableRng};
+
     use super::*;
 
     #[test]
@@ -538,5 +574,23 @@ mod tests {
         recover(&dir).unwrap();
         assert!(dir.join("b").exists());
         std::fs::remove_dir_all(&root).unwrap();
+    }
+
+    #[test]
+    fn the_saved_stream_goes_on_where_it_stood_and_is_std_rngs() {
+        // Runs from before checkpoints kept the stream drew from `StdRng`: the same numbers.
+        let mut std = rand::rngs::StdRng::seed_from_u64(42);
+        let mut rng = ChaCha12Rng::seed_from_u64(42);
+        for _ in 0..37 {
+            assert_eq!(std.next_u32(), rng.next_u32());
+        }
+        let text = serde_json::to_string(&RngState::of(&rng)).unwrap();
+        let mut back = serde_json::from_str::<RngState>(&text)
+            .unwrap()
+            .rng()
+            .unwrap();
+        for _ in 0..100 {
+            assert_eq!(back.next_u64(), rng.next_u64());
+        }
     }
 }

@@ -25,7 +25,7 @@ fn maddpg_learns_the_continuous_game() {
     let dir = tempfile::tempdir().unwrap();
     let make = || -> anyhow::Result<Box<dyn MultiAgentEnv>> { Ok(Box::new(MirrorGame::new())) };
     let c = config("test:mirror-game", dir.path());
-    let summary = train_maddpg_on(&c, &indicatif::ProgressBar::hidden(), &make).unwrap();
+    let summary = train_maddpg_on(&c, false, &indicatif::ProgressBar::hidden(), &make).unwrap();
     let eval = summary.eval.expect("a final evaluation");
     assert!(
         eval.return_mean >= 0.9 * STEPS as f64,
@@ -52,8 +52,82 @@ fn maddpg_learns_the_continuous_game() {
         2
     );
     // A second run into the same directory is refused, not written over.
-    let again = train_maddpg_on(&c, &indicatif::ProgressBar::hidden(), &make);
+    let again = train_maddpg_on(&c, false, &indicatif::ProgressBar::hidden(), &make);
     assert!(again.is_err());
+}
+
+/// A run stopped at a checkpoint and resumed (`--resume`) writes what an uninterrupted one
+/// does: the same networks, targets, optimisers and replay buffer, byte for byte, and the
+/// same metrics but for their wall times.
+#[test]
+fn a_resumed_run_goes_on_as_an_uninterrupted_one() {
+    let make = || -> anyhow::Result<Box<dyn MultiAgentEnv>> { Ok(Box::new(MirrorGame::new())) };
+    let bar = indicatif::ProgressBar::hidden();
+    let (straight, stopped) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    let run = |out: &std::path::Path, steps: u64| MaddpgConfig {
+        total_env_steps: steps,
+        learning_starts: 400,
+        eval: so2_madt::mappo::OnlineEvalSection {
+            every_steps: 1200,
+            episodes: 2,
+        },
+        log_every_steps: 500,
+        ..config("test:mirror-game", out)
+    };
+    train_maddpg_on(&run(straight.path(), 2400), false, &bar, &make).unwrap();
+    train_maddpg_on(&run(stopped.path(), 1200), false, &bar, &make).unwrap();
+    let resumed = train_maddpg_on(&run(stopped.path(), 2400), true, &bar, &make).unwrap();
+    assert_eq!(resumed.env_steps, 2400);
+    let files = |dir: &std::path::Path| -> Vec<(String, Vec<u8>)> {
+        let mut files: Vec<(String, Vec<u8>)> = std::fs::read_dir(dir.join("checkpoint"))
+            .unwrap()
+            .map(|e| e.unwrap())
+            .map(|e| {
+                (
+                    e.file_name().into_string().unwrap(),
+                    std::fs::read(e.path()).unwrap(),
+                )
+            })
+            .collect();
+        files.sort();
+        files
+    };
+    let (a, b) = (files(straight.path()), files(stopped.path()));
+    let names: Vec<&str> = a.iter().map(|(n, _)| n.as_str()).collect();
+    assert!(names.contains(&"replay.safetensors") && names.contains(&"optimizers.safetensors"));
+    assert_eq!(names, b.iter().map(|(n, _)| n.as_str()).collect::<Vec<_>>());
+    // The trainer states differ in their run directory alone.
+    let state = |bytes: &[u8]| {
+        let mut v: serde_json::Value = serde_json::from_slice(bytes).unwrap();
+        v["config"].as_object_mut().unwrap().remove("out");
+        v
+    };
+    for ((name, x), (_, y)) in a.iter().zip(&b) {
+        match name.as_str() {
+            "maddpg.json" => assert_eq!(state(x), state(y)),
+            // Its hash of maddpg.json differs with the directory.
+            "manifest.json" => {}
+            _ => assert!(x == y, "{name} differs"),
+        }
+    }
+    let lines = |dir: &std::path::Path| -> Vec<serde_json::Value> {
+        let text = std::fs::read_to_string(dir.join("metrics.jsonl")).unwrap();
+        text.lines()
+            .map(|l| {
+                let mut v: serde_json::Value = serde_json::from_str(l).unwrap();
+                v.as_object_mut().unwrap().remove("seconds");
+                v
+            })
+            .collect()
+    };
+    assert_eq!(lines(straight.path()), lines(stopped.path()));
+    // Another config than the checkpoint's (but for total_env_steps) is refused.
+    let other = MaddpgConfig {
+        tau: 0.01,
+        ..run(stopped.path(), 3600)
+    };
+    let e = train_maddpg_on(&other, true, &bar, &make).unwrap_err();
+    assert!(format!("{e:#}").contains("another config"), "{e:#}");
 }
 
 #[test]
@@ -61,6 +135,6 @@ fn maddpg_refuses_discrete_actions() {
     let dir = tempfile::tempdir().unwrap();
     let make = || -> anyhow::Result<Box<dyn MultiAgentEnv>> { Ok(Box::new(CueGame::new())) };
     let c = config("test:cue-game", dir.path());
-    let e = train_maddpg_on(&c, &indicatif::ProgressBar::hidden(), &make).unwrap_err();
+    let e = train_maddpg_on(&c, false, &indicatif::ProgressBar::hidden(), &make).unwrap_err();
     assert!(e.to_string().contains("continuous"), "{e}");
 }

@@ -52,7 +52,7 @@ pub enum Algo {
     Happo,
     /// MADDPG (Lowe et al., 2017): deterministic actors, one per agent, and a centralised
     /// critic, off-policy from a replay buffer with target networks (continuous actions; its
-    /// own config, embedded configs/maddpg-halfcheetah.toml; no `--resume` yet; `bench
+    /// own config, embedded configs/maddpg-halfcheetah.toml; `--resume` as the others; `bench
     /// train` times its gradient steps).
     Maddpg,
     /// SO2-MADT's online stage: PPO fine-tuning of a pre-trained checkpoint (`bench train`
@@ -252,14 +252,9 @@ pub fn maddpg_config(args: &LearnerArgs) -> anyhow::Result<MaddpgConfig> {
 }
 
 fn train_maddpg_and_report(args: &TrainArgs, out: &mut dyn std::io::Write) -> anyhow::Result<()> {
-    anyhow::ensure!(
-        !args.resume,
-        "MADDPG runs cannot be resumed yet: its checkpoint keeps the networks, not the replay \
-         buffer and the optimisers a resumed run would go on from"
-    );
     let config = maddpg_config(&args.learner)?;
     let progress = super::train::bar(0, ENV_STEPS_BAR);
-    let summary = crate::maddpg::train_maddpg(&config, &progress)?;
+    let summary = crate::maddpg::train_maddpg(&config, args.resume, &progress)?;
     progress.finish_and_clear();
     if args.json {
         writeln!(out, "{}", serde_json::to_string(&summary)?)?;
@@ -428,7 +423,7 @@ fn bench_maddpg(args: &BenchTrainArgs) -> anyhow::Result<TrainBenchReport> {
     config.eval.episodes = 0;
     config.eval.every_steps = u64::MAX;
     let spec = madt_envs::make_env(&config.env)?.spec().clone();
-    let result = crate::maddpg::train_maddpg(&config, &indicatif::ProgressBar::hidden());
+    let result = crate::maddpg::train_maddpg(&config, false, &indicatif::ProgressBar::hidden());
     // The directory is this command's own: nothing else is in it.
     let _ = std::fs::remove_dir_all(&scratch);
     let s = result?;

@@ -4,14 +4,15 @@
 //! replay buffer (`replay`), take `gradient_steps` steps per environment step on uniform
 //! samples of it (`update`: the centralised critic toward its target networks' bootstrap,
 //! the actors up its action gradient, the soft target updates), evaluate the actors without
-//! noise every `eval.every_steps` environment steps and save a checkpoint (`checkpoint`).
+//! noise every `eval.every_steps` environment steps and save a checkpoint (`checkpoint`), from
+//! which `--resume` goes on exactly as an uninterrupted run.
 //!
 //! ```no_run
 //! use so2_madt::maddpg::{MaddpgConfig, train_maddpg};
 //!
 //! let text = "env = \"mamujoco:HalfCheetah-2x3\"\nout = \"runs/maddpg\"\ntotal_env_steps = 100000\n";
 //! let config: MaddpgConfig = so2_madt::config::from_table(toml::from_str(text)?)?;
-//! let summary = train_maddpg(&config, &indicatif::ProgressBar::hidden())?;
+//! let summary = train_maddpg(&config, false, &indicatif::ProgressBar::hidden())?;
 //! println!("{:?}", summary.eval.map(|e| e.return_mean));
 //! # Ok::<(), anyhow::Error>(())
 //! ```
@@ -60,18 +61,27 @@ pub struct MaddpgSummary {
     pub eval: Option<OnlineMetrics>,
 }
 
-/// Trains MADDPG on the registry's `config.env`.
+/// Trains MADDPG on the registry's `config.env` (with `resume`, continues the run in
+/// `config.out` from its checkpoint).
 pub fn train_maddpg(
     config: &MaddpgConfig,
+    resume: bool,
     progress: &indicatif::ProgressBar,
 ) -> anyhow::Result<MaddpgSummary> {
-    train_maddpg_on(config, progress, &crate::env_factory::registry(&config.env))
+    train_maddpg_on(
+        config,
+        resume,
+        progress,
+        &crate::env_factory::registry(&config.env),
+    )
 }
 
 /// [`train_maddpg`] on the environments `make_env` makes (a user's own continuous-action
-/// [`MultiAgentEnv`](madt_envs::MultiAgentEnv)); `config.env` must be their spec's id.
+/// [`MultiAgentEnv`](madt_envs::MultiAgentEnv), deterministic given its seed and actions for
+/// `resume`); `config.env` must be their spec's id.
 pub fn train_maddpg_on(
     config: &MaddpgConfig,
+    resume: bool,
     progress: &indicatif::ProgressBar,
     make_env: EnvFactory<'_>,
 ) -> anyhow::Result<MaddpgSummary> {
@@ -99,23 +109,36 @@ pub fn train_maddpg_on(
     };
     let mut learner = Learner::new(actors, critic, &adam, (n, o, dim, s))?;
 
-    crate::run_dir::ensure_fresh(&config.out)?;
-    std::fs::create_dir_all(&config.out)?;
-    crate::run_dir::write_json(&config.out.join("config.json"), config)?;
-    let metrics_path = config.out.join("metrics.jsonl");
-    std::fs::write(&metrics_path, b"")?;
-    let mut metrics = std::fs::OpenOptions::new()
-        .append(true)
-        .open(&metrics_path)?;
-    let ckpt = config.out.join("checkpoint");
-
     let dims = TransitionDims {
         obs: n * o,
         state: s,
         action: n * dim,
     };
+    let ckpt = config.out.join("checkpoint");
+    if !resume {
+        crate::run_dir::ensure_fresh(&config.out)?;
+    }
+    std::fs::create_dir_all(&config.out)?;
+    crate::run_dir::recover(&ckpt)?;
+    let resume = resume && crate::run_dir::resume_from(&config.out, &ckpt, config, "train")?;
+    let metrics_path = config.out.join("metrics.jsonl");
+    let saved = if resume {
+        let saved = checkpoint::resume(&mut learner, dims, &ckpt, &spec, config)?;
+        crate::run_dir::truncate_metrics(&metrics_path, "env_steps", saved.1)?;
+        Some(saved)
+    } else {
+        std::fs::write(&metrics_path, b"")?;
+        None
+    };
+    // The same config, `total_env_steps` perhaps raised.
+    crate::run_dir::write_json(&config.out.join("config.json"), config)?;
+    let mut metrics = std::fs::OpenOptions::new()
+        .append(true)
+        .open(&metrics_path)?;
+
     let mut buffer = ReplayBuffer::new(dims, config.buffer_size);
     let mut batch = Batch::default();
+    // ChaCha12, whose position a checkpoint can keep.
     let mut rng = ChaCha12Rng::seed_from_u64(derive_seed(config.seed, 0x5A, 1));
     let e = config.envs;
     let (mut obs, mut state) = (vec![0f32; e * n * o], vec![0f32; e * s]);
@@ -126,7 +149,21 @@ pub fn train_maddpg_on(
     let (mut tally, mut last_eval) = (EpisodeTally::default(), None);
     let mut last = update::StepStats::default();
     progress.set_length(config.total_env_steps);
-    vec.reset()?;
+    vec.keep_journal();
+    match saved {
+        Some((saved_buffer, steps, run)) => {
+            vec.restore(&run.envs)
+                .context("--resume: bringing the environments back to the checkpoint")?;
+            buffer = saved_buffer;
+            rng = run.rng.rng()?;
+            (env_steps, gradient_steps) = (steps, run.gradient_steps);
+            (next_log, tally) = (run.next_log, run.tally);
+            next_eval = eval_after(env_steps, config.eval.every_steps);
+            last_eval = crate::mappo::last_eval_line(&metrics_path)?;
+            progress.set_position(env_steps.min(config.total_env_steps));
+        }
+        None => vec.reset()?,
+    }
     while env_steps < config.total_env_steps {
         // 1. Act: uniform before learning starts, then the actors plus Gaussian noise.
         for i in 0..e {
@@ -205,7 +242,15 @@ pub fn train_maddpg_on(
                 writeln!(metrics, "{}", serde_json::to_string(&l)?)?;
                 last_eval = Some(l);
             }
-            checkpoint::save(&learner, &ckpt, &spec, config, env_steps)
+            let run = checkpoint::RunState {
+                gradient_steps,
+                next_log,
+                tally: tally.clone(),
+                rng: crate::run_dir::RngState::of(&rng),
+                envs: vec.state()?,
+                replay_next: buffer.next(),
+            };
+            checkpoint::save(&learner, &buffer, &ckpt, &spec, config, env_steps, run)
                 .with_context(|| format!("saving {}", ckpt.display()))?;
         }
     }

@@ -2,6 +2,11 @@
 //! action, the reward, whether the episode terminated, and the observations and state after
 //! the step), sampled uniformly.
 
+use std::collections::HashMap;
+use std::path::Path;
+
+use anyhow::Context;
+use candle_core::{Device, Tensor};
 use rand::Rng;
 
 /// Sizes of one transition.
@@ -113,6 +118,95 @@ impl ReplayBuffer {
         Ok(())
     }
 
+    /// Where the next transition goes (the oldest, once full).
+    pub(crate) fn next(&self) -> usize {
+        self.next
+    }
+
+    /// Writes the transitions held, in their slots, to `path` (safetensors: `obs`, `state`,
+    /// `action`, `reward`, `terminated` as u8, `next_obs`, `next_state`, one row each).
+    pub(crate) fn save(&self, path: &Path) -> anyhow::Result<()> {
+        let (d, rows) = (self.dims, self.len);
+        let cpu = &Device::Cpu;
+        let terminated: Vec<u8> = self.terminated.iter().map(|&t| u8::from(t)).collect();
+        let mut tensors = HashMap::new();
+        for (name, values, width) in [
+            ("obs", &self.obs, d.obs),
+            ("state", &self.state, d.state),
+            ("action", &self.action, d.action),
+            ("reward", &self.reward, 1),
+            ("next_obs", &self.next_obs, d.obs),
+            ("next_state", &self.next_state, d.state),
+        ] {
+            tensors.insert(
+                name.to_owned(),
+                Tensor::from_slice(values, (rows, width), cpu)?,
+            );
+        }
+        tensors.insert(
+            "terminated".to_owned(),
+            Tensor::from_vec(terminated, (rows, 1), cpu)?,
+        );
+        candle_core::safetensors::save(&tensors, path)?;
+        Ok(())
+    }
+
+    /// The buffer [`save`](Self::save) wrote to `path`, with `next` its next slot; refuses
+    /// transitions of other sizes, more than `capacity` of them, or a slot that does not fit.
+    pub(crate) fn load(
+        dims: TransitionDims,
+        capacity: usize,
+        path: &Path,
+        next: usize,
+    ) -> anyhow::Result<Self> {
+        let tensors = candle_core::safetensors::load(path, &Device::Cpu)
+            .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+        anyhow::ensure!(
+            tensors.len() == 7,
+            "{}: {} tensors, a replay buffer has 7",
+            path.display(),
+            tensors.len()
+        );
+        let rows = tensors
+            .get("reward")
+            .with_context(|| format!("{}: no `reward`", path.display()))?
+            .dim(0)?;
+        anyhow::ensure!(
+            rows <= capacity && next < capacity && (rows == capacity || next == rows),
+            "{}: {rows} transitions with the next at slot {next} do not fit a buffer of {capacity}",
+            path.display()
+        );
+        let read = |name: &str, width: usize| -> anyhow::Result<Tensor> {
+            let t = tensors
+                .get(name)
+                .with_context(|| format!("{}: no `{name}`", path.display()))?;
+            anyhow::ensure!(
+                t.dims() == [rows, width],
+                "{}: `{name}` is {:?}, not [{rows}, {width}]",
+                path.display(),
+                t.dims()
+            );
+            Ok(t.clone())
+        };
+        let floats = |name: &str, width: usize| -> anyhow::Result<Vec<f32>> {
+            Ok(read(name, width)?.flatten_all()?.to_vec1::<f32>()?)
+        };
+        let terminated = read("terminated", 1)?.flatten_all()?.to_vec1::<u8>()?;
+        Ok(Self {
+            dims,
+            capacity,
+            len: rows,
+            next,
+            obs: floats("obs", dims.obs)?,
+            state: floats("state", dims.state)?,
+            action: floats("action", dims.action)?,
+            reward: floats("reward", 1)?,
+            terminated: terminated.into_iter().map(|t| t != 0).collect(),
+            next_obs: floats("next_obs", dims.obs)?,
+            next_state: floats("next_state", dims.state)?,
+        })
+    }
+
     /// `b` transitions drawn uniformly with replacement into `batch`.
     pub(crate) fn sample(
         &self,
@@ -196,5 +290,53 @@ mod tests {
             }
         };
         assert!(ring.push(&bad).is_err());
+    }
+
+    /// A saved ring comes back whole: the same draws, and the same slot overwritten next.
+    #[test]
+    fn a_saved_ring_samples_and_fills_as_the_original() {
+        let dims = TransitionDims {
+            obs: 2,
+            state: 1,
+            action: 1,
+        };
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("replay.safetensors");
+        let push = |ring: &mut ReplayBuffer, k: usize| {
+            let x = k as f32;
+            ring.push(&Transition {
+                obs: &[x, -x],
+                state: &[x],
+                action: &[0.5 * x],
+                reward: x,
+                terminated: k.is_multiple_of(3),
+                next_obs: &[x + 1.0, x],
+                next_state: &[x + 1.0],
+            })
+            .unwrap();
+        };
+        for held in [2, 7] {
+            let mut ring = ReplayBuffer::new(dims, 4);
+            (0..held).for_each(|k| push(&mut ring, k));
+            ring.save(&path).unwrap();
+            let mut back = ReplayBuffer::load(dims, 4, &path, ring.next()).unwrap();
+            for r in [&mut ring, &mut back] {
+                push(r, 100);
+            }
+            let (mut a, mut b) = (Batch::default(), Batch::default());
+            let mut rng = rand::rngs::StdRng::seed_from_u64(3);
+            ring.sample(64, &mut rng, &mut a).unwrap();
+            let mut rng = rand::rngs::StdRng::seed_from_u64(3);
+            back.sample(64, &mut rng, &mut b).unwrap();
+            assert_eq!(
+                (a.obs, a.reward, a.terminated),
+                (b.obs, b.reward, b.terminated)
+            );
+            assert_eq!((a.next_state, a.action), (b.next_state, b.action));
+            // Another buffer's sizes or slot are refused.
+            let other = TransitionDims { obs: 3, ..dims };
+            assert!(ReplayBuffer::load(other, 4, &path, ring.next()).is_err());
+            assert!(ReplayBuffer::load(dims, 1, &path, 0).is_err());
+        }
     }
 }

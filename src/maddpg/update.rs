@@ -35,7 +35,8 @@ pub(crate) struct Learner {
     d_actions: Vec<f32>,
     critic_grads: Vec<f32>,
     actor_grads: Vec<f32>,
-    steps: u64,
+    /// Critic steps taken (a checkpoint's run state restores it).
+    pub steps: u64,
 }
 
 /// What a step measured.

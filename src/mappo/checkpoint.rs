@@ -12,7 +12,6 @@ use madt_envs::{EnvSpec, VecEnvState};
 use madt_model::FlatAdamW;
 use madt_ppo::{EntropyCoefficient, RewardScale, ValueNorm};
 use madt_safety::LagrangeMultiplier;
-use rand_chacha::ChaCha12Rng;
 use serde::{Deserialize, Serialize};
 
 use super::actors::Actors;
@@ -90,42 +89,11 @@ pub(super) struct RunState {
     /// One per constrained kind.
     pub multipliers: Vec<LagrangeMultiplier>,
     /// The sampling and shuffling stream, where it stands.
-    pub rng: RngState,
+    pub rng: crate::run_dir::RngState,
     /// The environments' running episodes.
     pub envs: VecEnvState,
     /// The recurrent networks' states (rMAPPO).
     pub memory: Option<MemoryState>,
-}
-
-/// A ChaCha12 stream's seed, stream and position.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub(super) struct RngState {
-    seed: [u8; 32],
-    stream: u64,
-    /// The position in 32-bit words (a u128: JSON holds it as a string).
-    word_pos: String,
-}
-
-impl RngState {
-    pub fn of(rng: &ChaCha12Rng) -> Self {
-        Self {
-            seed: rng.get_seed(),
-            stream: rng.get_stream(),
-            word_pos: rng.get_word_pos().to_string(),
-        }
-    }
-
-    pub fn rng(&self) -> anyhow::Result<ChaCha12Rng> {
-        use rand::SeedableRng;
-        let mut rng = ChaCha12Rng::from_seed(self.seed);
-        rng.set_stream(self.stream);
-        rng.set_word_pos(
-            self.word_pos
-                .parse()
-                .with_context(|| format!("rng.word_pos `{}` is not a number", self.word_pos))?,
-        );
-        Ok(rng)
-    }
 }
 
 /// Replaces `dir` with the learner's networks, optimisers and the run's state after
@@ -389,29 +357,4 @@ pub fn load_actor(dir: &Path, spec: &EnvSpec) -> anyhow::Result<CategoricalActor
         .load(&weights)
         .with_context(|| format!("{}: the actor's weights", weights.display()))?;
     Ok(actor)
-}
-
-#[cfg(test)]
-mod tests {
-    use rand::{RngCore, SeedableRng};
-
-    use super::*;
-
-    #[test]
-    fn the_saved_stream_goes_on_where_it_stood_and_is_std_rngs() {
-        // Runs from before checkpoints kept the stream drew from `StdRng`: the same numbers.
-        let mut std = rand::rngs::StdRng::seed_from_u64(42);
-        let mut rng = ChaCha12Rng::seed_from_u64(42);
-        for _ in 0..37 {
-            assert_eq!(std.next_u32(), rng.next_u32());
-        }
-        let text = serde_json::to_string(&RngState::of(&rng)).unwrap();
-        let mut back = serde_json::from_str::<RngState>(&text)
-            .unwrap()
-            .rng()
-            .unwrap();
-        for _ in 0..100 {
-            assert_eq!(back.next_u64(), rng.next_u64());
-        }
-    }
 }

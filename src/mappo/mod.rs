@@ -566,7 +566,7 @@ pub fn train_mappo_on(
                 iterations,
                 entropy_coef,
                 multipliers: multipliers.clone(),
-                rng: checkpoint::RngState::of(&rng),
+                rng: crate::run_dir::RngState::of(&rng),
                 envs: vec.state()?,
                 memory: memory.as_ref().map(|(m, _)| m.state()),
             };
@@ -592,7 +592,7 @@ pub(crate) fn eval_after(env_steps: u64, every: u64) -> u64 {
 }
 
 /// The last `"eval"` line of the metrics file at `path`, if any.
-fn last_eval_line(path: &std::path::Path) -> anyhow::Result<Option<OnlineMetrics>> {
+pub(crate) fn last_eval_line(path: &std::path::Path) -> anyhow::Result<Option<OnlineMetrics>> {
     let text =
         std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?;
     for line in text.lines().rev() {
