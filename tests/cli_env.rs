@@ -124,11 +124,11 @@ fn mamujoco_info_and_bench() -> anyhow::Result<()> {
 }
 
 /// `bench train --algo maddpg` on multi-agent MuJoCo: the whole loop's and the gradient
-/// steps' figures, learning from the first full batch; `train --algo maddpg --resume` is
-/// refused with the reason.
+/// steps' figures, learning from the first full batch; `train --algo maddpg --resume`
+/// extends a finished run (tests/maddpg.rs checks it goes on exactly).
 #[test]
 #[cfg(feature = "mujoco")]
-fn maddpg_bench_and_resume_refusal() -> anyhow::Result<()> {
+fn maddpg_bench_and_resume() -> anyhow::Result<()> {
     let args = [
         "bench",
         "train",
@@ -153,7 +153,34 @@ fn maddpg_bench_and_resume_refusal() -> anyhow::Result<()> {
     let short = ["bench", "train", "--algo", "maddpg", "--steps", "256"];
     let (ok, _, err) = so2_madt(&short, None);
     assert!(!ok && err.contains("takes no gradient step"), "{err}");
-    let (ok, _, err) = so2_madt(&["train", "--algo", "maddpg", "--resume"], None);
-    assert!(!ok && err.contains("cannot be resumed yet"), "{err}");
+    let dir = tempfile::tempdir()?;
+    let out = format!(
+        "out={}",
+        toml::Value::String(dir.path().display().to_string())
+    );
+    let train = |steps: &str, resume: bool| {
+        let mut args = vec!["train", "--algo", "maddpg", "--set", &out, "--set", steps];
+        args.extend([
+            "--set",
+            "learning_starts=400",
+            "--set",
+            "batch_size=64",
+            "--set",
+            "eval.every_steps=600",
+            "--set",
+            "eval.episodes=1",
+            "--json",
+        ]);
+        if resume {
+            args.push("--resume");
+        }
+        so2_madt(&args, None)
+    };
+    let (ok, _, err) = train("total_env_steps=600", false);
+    assert!(ok, "{err}");
+    let (ok, out, err) = train("total_env_steps=1200", true);
+    assert!(ok, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out)?;
+    assert_eq!(v["env_steps"], 1200);
     Ok(())
 }
