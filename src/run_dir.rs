@@ -359,6 +359,91 @@ pub fn recover(dir: &Path) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// The JSON trainer state `file` of the checkpoint in `dir`; `what` names its kind in errors
+/// (`MADDPG`), `resume` the command that continues such a run.
+pub fn read_trainer_state<T: serde::de::DeserializeOwned>(
+    dir: &Path,
+    file: &str,
+    what: &str,
+    resume: &str,
+) -> anyhow::Result<T> {
+    let path = dir.join(file);
+    let bytes = std::fs::read(&path).with_context(|| {
+        format!(
+            "{}: not a {what} checkpoint (no {file}): `{resume}` continues a run of its command",
+            dir.display()
+        )
+    })?;
+    serde_json::from_slice(&bytes)
+        .with_context(|| format!("{}: not a {what} trainer state", path.display()))
+}
+
+/// Refuses to resume the run of the checkpoint in `dir`, started with `saved`, with another
+/// `config`; `saved` already carries `config`'s value of the one field that may change.
+pub fn ensure_same_config<T: Serialize + PartialEq>(
+    dir: &Path,
+    saved: &T,
+    config: &T,
+    may_change: &str,
+) -> anyhow::Result<()> {
+    if saved != config {
+        anyhow::bail!(
+            "{}: the run was started with another config (it differs at {}); resume with the \
+             same one (only `{may_change}` may change)",
+            dir.display(),
+            differs_at(saved, config)?
+        );
+    }
+    Ok(())
+}
+
+/// Writes each named optimiser's moments to `path` as `{name}.m` and `{name}.v`.
+pub fn save_moments(path: &Path, opts: &[(String, &madt_model::FlatAdamW)]) -> anyhow::Result<()> {
+    use candle_core::{Device, Tensor};
+    let mut moments = std::collections::HashMap::new();
+    for (name, opt) in opts {
+        let (m, v) = opt.moments();
+        moments.insert(
+            format!("{name}.m"),
+            Tensor::from_slice(m, m.len(), &Device::Cpu)?,
+        );
+        moments.insert(
+            format!("{name}.v"),
+            Tensor::from_slice(v, v.len(), &Device::Cpu)?,
+        );
+    }
+    candle_core::safetensors::save(&moments, path)?;
+    Ok(())
+}
+
+/// Reads what [`save_moments`] wrote to `path` into each named optimiser, with its step
+/// count; refuses a missing or mis-sized moment.
+pub fn load_moments<'a>(
+    path: &Path,
+    opts: impl IntoIterator<Item = (String, &'a mut madt_model::FlatAdamW)>,
+    steps: &[u64],
+) -> anyhow::Result<()> {
+    let moments = candle_core::safetensors::load(path, &candle_core::Device::Cpu)
+        .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    let read = |name: &str| -> anyhow::Result<Vec<f32>> {
+        moments
+            .get(name)
+            .with_context(|| format!("{}: no tensor `{name}`", path.display()))?
+            .flatten_all()?
+            .to_vec1::<f32>()
+            .with_context(|| format!("{}: `{name}`", path.display()))
+    };
+    for ((name, opt), steps) in opts.into_iter().zip(steps) {
+        opt.load_moments(
+            &read(&format!("{name}.m"))?,
+            &read(&format!("{name}.v"))?,
+            *steps,
+        )
+        .with_context(|| format!("{}: `{name}`", path.display()))?;
+    }
+    Ok(())
+}
+
 /// A ChaCha12 stream's seed, stream and position.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct RngState {

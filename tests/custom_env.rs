@@ -71,6 +71,39 @@ impl BehaviourPolicy<Box<dyn MultiAgentEnv>> for NoisyMirror {
     }
 }
 
+/// Records 64 episodes of `policy` on `make`'s env into `dir/data` and pre-trains a small DT
+/// on them (`budget`: the `[budget]` table's line) into `dir/pre`; returns its checkpoint.
+fn record_and_pretrain(
+    dir: &std::path::Path,
+    make: &(dyn Fn() -> anyhow::Result<Box<dyn MultiAgentEnv>> + Sync),
+    mut policy: impl BehaviourPolicy<Box<dyn MultiAgentEnv>>,
+    behaviour: Behaviour,
+    budget: &str,
+) -> std::path::PathBuf {
+    let data = dir.join("data");
+    let mut vec = so2_madt::env_factory::vec_env(make, 2, 1).unwrap();
+    let header = DatasetHeader {
+        env_spec: vec.spec().clone(),
+        quality: "medium".into(),
+        behaviour,
+        seed: 1,
+    };
+    let mut writer = DatasetWriter::create(&data, header, 1 << 20).unwrap();
+    record(&mut vec, &mut policy, 64, |episode| writer.push(&episode)).unwrap();
+    writer.finish().unwrap();
+    let text = format!(
+        "dataset = \"{}\"\nout = \"{}\"\n[budget]\n{budget}\n[model]\nd_model = 16\n\
+         n_layers = 1\nn_heads = 2\ncontext_len = 3\nmax_timestep = 16\n[sampler]\n\
+         rtg_scale = 0.125\n[train]\nepochs = 8\nbatch_size = 16\nlr = 3e-3\nwarmup_steps = 10\n[eval]\nepisodes = 0\n",
+        data.display(),
+        dir.join("pre").display()
+    );
+    let config: PretrainConfig =
+        so2_madt::config::from_table(toml::from_str(&text).unwrap()).unwrap();
+    pretrain(&config, false, None, &indicatif::ProgressBar::hidden()).unwrap();
+    dir.join("pre/checkpoint")
+}
+
 /// The continuous pipeline on the mirror game: pre-training with the Gaussian head, then
 /// fine-tuning from sampled episodes with the KL anchor and the cost term. PPO's ratio starts at
 /// 1: the update scores the actions as drawn, not as clamped to the box.
@@ -78,36 +111,15 @@ impl BehaviourPolicy<Box<dyn MultiAgentEnv>> for NoisyMirror {
 fn the_continuous_dt_pipeline_runs_on_an_env_defined_here() {
     let make = || -> anyhow::Result<Box<dyn MultiAgentEnv>> { Ok(Box::new(MirrorGame::new())) };
     let dir = tempfile::tempdir().unwrap();
-    let data = dir.path().join("data");
-    let mut vec = so2_madt::env_factory::vec_env(&make, 2, 1).unwrap();
-    let header = DatasetHeader {
-        env_spec: vec.spec().clone(),
-        quality: "medium".into(),
-        behaviour: Behaviour {
-            policy: "noisy-mirror".into(),
-            params: serde_json::json!({ "error": 0.9 }),
-        },
-        seed: 1,
-    };
-    let mut writer = DatasetWriter::create(&data, header, 1 << 20).unwrap();
-    let mut policy = NoisyMirror {
+    let policy = NoisyMirror {
         rng: SplitMix64::new(5),
     };
-    record(&mut vec, &mut policy, 64, |episode| writer.push(&episode)).unwrap();
-    writer.finish().unwrap();
-
-    let text = format!(
-        "dataset = \"{}\"\nout = \"{}\"\n[budget]\nmiss = 3.0\n[model]\nd_model = 16\n\
-         n_layers = 1\nn_heads = 2\ncontext_len = 3\nmax_timestep = 16\n[sampler]\n\
-         rtg_scale = 0.125\n[train]\nepochs = 8\nbatch_size = 16\nlr = 3e-3\nwarmup_steps = 10\n[eval]\nepisodes = 0\n",
-        data.display(),
-        dir.path().join("pre").display()
-    );
-    let config: PretrainConfig =
-        so2_madt::config::from_table(toml::from_str(&text).unwrap()).unwrap();
+    let behaviour = Behaviour {
+        policy: "noisy-mirror".into(),
+        params: serde_json::json!({ "error": 0.9 }),
+    };
+    let pretrained = record_and_pretrain(dir.path(), &make, policy, behaviour, "miss = 3.0");
     let bar = indicatif::ProgressBar::hidden();
-    pretrain(&config, false, None, &bar).unwrap();
-    let pretrained = dir.path().join("pre/checkpoint");
 
     let text = format!(
         "checkpoint = \"{}\"\nout = \"{}\"\niterations = 3\nenvs = 2\nepisodes_per_env = 2\n\
@@ -153,36 +165,15 @@ fn the_continuous_dt_pipeline_runs_on_an_env_defined_here() {
 #[test]
 fn the_dt_pipeline_runs_on_an_env_defined_here() {
     let dir = tempfile::tempdir().unwrap();
-    let data = dir.path().join("data");
-    let mut vec = so2_madt::env_factory::vec_env(&make, 2, 1).unwrap();
-    let header = DatasetHeader {
-        env_spec: vec.spec().clone(),
-        quality: "good".into(),
-        behaviour: Behaviour {
-            policy: "noisy".into(),
-            params: serde_json::json!({ "p": 0.7 }),
-        },
-        seed: 1,
-    };
-    let mut writer = DatasetWriter::create(&data, header, 1 << 20).unwrap();
-    let mut policy = Noisy {
+    let policy = Noisy {
         rng: SplitMix64::new(7),
     };
-    record(&mut vec, &mut policy, 64, |episode| writer.push(&episode)).unwrap();
-    writer.finish().unwrap();
-
-    let text = format!(
-        "dataset = \"{}\"\nout = \"{}\"\n[budget]\nmiss = 4.0\n[model]\nd_model = 16\n\
-         n_layers = 1\nn_heads = 2\ncontext_len = 3\nmax_timestep = 16\n[sampler]\n\
-         rtg_scale = 0.125\n[train]\nepochs = 8\nbatch_size = 16\nlr = 3e-3\nwarmup_steps = 10\n[eval]\nepisodes = 0\n",
-        data.display(),
-        dir.path().join("pre").display()
-    );
-    let config: PretrainConfig =
-        so2_madt::config::from_table(toml::from_str(&text).unwrap()).unwrap();
+    let behaviour = Behaviour {
+        policy: "noisy".into(),
+        params: serde_json::json!({ "p": 0.7 }),
+    };
+    let pretrained = record_and_pretrain(dir.path(), &make, policy, behaviour, "miss = 4.0");
     let bar = indicatif::ProgressBar::hidden();
-    pretrain(&config, false, None, &bar).unwrap();
-    let pretrained = dir.path().join("pre/checkpoint");
 
     let text = format!(
         "checkpoint = \"{}\"\nout = \"{}\"\niterations = 3\nenvs = 2\nepisodes_per_env = 2\n\

@@ -678,28 +678,18 @@ pub(crate) fn finetune_until(
     // The anchor coefficient of an evaluation the resumed run owes (see `unlogged_eval`).
     let mut pending_eval = None;
     if resume {
-        let path = ckpt.join(FINETUNE_STATE);
-        let bytes = std::fs::read(&path).with_context(|| {
-            format!(
-                "{}: not a fine-tuning checkpoint (no {FINETUNE_STATE}): `finetune --resume` \
-                 continues a run of `finetune`",
-                ckpt.display()
-            )
-        })?;
-        let state: FinetuneState = serde_json::from_slice(&bytes)
-            .with_context(|| format!("{}: not a fine-tuning state", path.display()))?;
+        let state: FinetuneState = crate::run_dir::read_trainer_state(
+            &ckpt,
+            FINETUNE_STATE,
+            "fine-tuning",
+            "finetune --resume",
+        )?;
         // Iterations may be raised to extend a run: nothing before them depends on the total.
         let same = FinetuneConfig {
             iterations: config.iterations,
             ..state.config.clone()
         };
-        if &same != config {
-            bail!(
-                "{}: the run was started with another config; resume with the same one (only \
-                 `iterations` may change)",
-                ckpt.display()
-            );
-        }
+        crate::run_dir::ensure_same_config(&ckpt, &same, config, "iterations")?;
         critic_vars.load(ckpt.join("critic.safetensors"))?;
         if !constraints.is_empty() {
             cost_vars.load(ckpt.join(COST_CRITICS))?;

@@ -3,11 +3,9 @@
 //! steps, the sampling stream, the environments' running episodes), everything a run needs
 //! to go on with `--resume` as if never stopped. This module owns every file name in it.
 
-use std::collections::HashMap;
 use std::path::Path;
 
-use anyhow::{Context, bail};
-use candle_core::{Device, Tensor};
+use anyhow::Context;
 use madt_envs::{EnvSpec, VecEnvState};
 use serde::{Deserialize, Serialize};
 
@@ -96,19 +94,7 @@ pub(super) fn save(
         learner
             .target_critic
             .save(&[], &tmp.join("target-critic.safetensors"))?;
-        let mut moments = HashMap::new();
-        for (name, opt) in optimizers(learner) {
-            let (m, v) = opt.moments();
-            moments.insert(
-                format!("{name}.m"),
-                Tensor::from_slice(m, m.len(), &Device::Cpu)?,
-            );
-            moments.insert(
-                format!("{name}.v"),
-                Tensor::from_slice(v, v.len(), &Device::Cpu)?,
-            );
-        }
-        candle_core::safetensors::save(&moments, tmp.join(OPTIMIZERS))?;
+        crate::run_dir::save_moments(&tmp.join(OPTIMIZERS), &optimizers(learner))?;
         buffer.save(&tmp.join(REPLAY))?;
         let state = TrainerState {
             config: config.clone(),
@@ -133,28 +119,17 @@ pub(super) fn resume(
 ) -> anyhow::Result<(ReplayBuffer, u64, RunState)> {
     crate::run_dir::verify(dir)?;
     crate::run_dir::check_env(dir, spec)?;
-    let path = dir.join(TRAINER_STATE);
-    let bytes = std::fs::read(&path).with_context(|| {
-        format!(
-            "{}: not a MADDPG checkpoint (no {TRAINER_STATE}): `train --algo maddpg --resume` \
-             continues a run of `train --algo maddpg`",
-            dir.display()
-        )
-    })?;
-    let state: TrainerState = serde_json::from_slice(&bytes)
-        .with_context(|| format!("{}: not a MADDPG trainer state", path.display()))?;
+    let state: TrainerState = crate::run_dir::read_trainer_state(
+        dir,
+        TRAINER_STATE,
+        "MADDPG",
+        "train --algo maddpg --resume",
+    )?;
     let same = MaddpgConfig {
         total_env_steps: config.total_env_steps,
         ..state.config.clone()
     };
-    if &same != config {
-        bail!(
-            "{}: the run was started with another config (it differs at {}); resume with the \
-             same one (only `total_env_steps` may change)",
-            dir.display(),
-            crate::run_dir::differs_at(&same, config)?
-        );
-    }
+    crate::run_dir::ensure_same_config(dir, &same, config, "total_env_steps")?;
     let run = state.run.with_context(|| {
         format!(
             "{}: written before MADDPG checkpoints carried the replay buffer and the \
@@ -174,9 +149,6 @@ pub(super) fn resume(
     }
     load(&mut learner.critic, "critic.safetensors")?;
     load(&mut learner.target_critic, "target-critic.safetensors")?;
-    let path = dir.join(OPTIMIZERS);
-    let moments = candle_core::safetensors::load(&path, &Device::Cpu)
-        .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
     let names: Vec<String> = optimizers(learner).into_iter().map(|(n, _)| n).collect();
     anyhow::ensure!(
         state.optimizer_steps.len() == names.len(),
@@ -185,26 +157,15 @@ pub(super) fn resume(
         state.optimizer_steps.len(),
         names.len()
     );
-    let read = |name: &str| -> anyhow::Result<Vec<f32>> {
-        moments
-            .get(name)
-            .with_context(|| format!("{}: no tensor `{name}`", path.display()))?
-            .flatten_all()?
-            .to_vec1::<f32>()
-            .with_context(|| format!("{}: `{name}`", path.display()))
-    };
     let opts = learner
         .actor_opts
         .iter_mut()
         .chain(std::iter::once(&mut learner.critic_opt));
-    for ((name, opt), steps) in names.iter().zip(opts).zip(&state.optimizer_steps) {
-        opt.load_moments(
-            &read(&format!("{name}.m"))?,
-            &read(&format!("{name}.v"))?,
-            *steps,
-        )
-        .with_context(|| format!("{}: `{name}`", path.display()))?;
-    }
+    crate::run_dir::load_moments(
+        &dir.join(OPTIMIZERS),
+        names.into_iter().zip(opts),
+        &state.optimizer_steps,
+    )?;
     learner.steps = run.gradient_steps;
     let buffer = ReplayBuffer::load(dims, config.buffer_size, &dir.join(REPLAY), run.replay_next)?;
     Ok((buffer, state.env_steps, run))

@@ -3,11 +3,9 @@
 //! (the environments as their running episodes' actions, replayed on resume). This module
 //! owns every file name in it.
 
-use std::collections::HashMap;
 use std::path::Path;
 
 use anyhow::{Context, bail};
-use candle_core::{Device, Tensor};
 use madt_envs::{EnvSpec, VecEnvState};
 use madt_model::FlatAdamW;
 use madt_ppo::{EntropyCoefficient, RewardScale, ValueNorm};
@@ -113,19 +111,7 @@ pub(super) fn save(
         for (c, critic) in learner.critics.iter().enumerate() {
             critic.save(&tmp.join(critic_weights(c)))?;
         }
-        let mut moments = HashMap::new();
-        for (name, opt) in optimizers(learner) {
-            let (m, v) = opt.moments();
-            moments.insert(
-                format!("{name}.m"),
-                Tensor::from_slice(m, m.len(), &Device::Cpu)?,
-            );
-            moments.insert(
-                format!("{name}.v"),
-                Tensor::from_slice(v, v.len(), &Device::Cpu)?,
-            );
-        }
-        candle_core::safetensors::save(&moments, tmp.join(OPTIMIZERS))?;
+        crate::run_dir::save_moments(&tmp.join(OPTIMIZERS), &optimizers(learner))?;
         let state = TrainerState {
             config: config.clone(),
             env_steps,
@@ -167,27 +153,13 @@ pub(super) fn resume(
     crate::run_dir::verify(dir)?;
     crate::run_dir::check_env(dir, spec)?;
     let path = dir.join(TRAINER_STATE);
-    let bytes = std::fs::read(&path).with_context(|| {
-        format!(
-            "{}: not a MAPPO checkpoint (no {TRAINER_STATE}): `train --resume` continues a run \
-             of `train`",
-            dir.display()
-        )
-    })?;
-    let state: TrainerState = serde_json::from_slice(&bytes)
-        .with_context(|| format!("{}: not a MAPPO trainer state", path.display()))?;
+    let state: TrainerState =
+        crate::run_dir::read_trainer_state(dir, TRAINER_STATE, "MAPPO", "train --resume")?;
     let same = MappoConfig {
         total_env_steps: config.total_env_steps,
         ..state.config.clone()
     };
-    if &same != config {
-        bail!(
-            "{}: the run was started with another config (it differs at {}); resume with the \
-             same one (only `total_env_steps` may change)",
-            dir.display(),
-            crate::run_dir::differs_at(&same, config)?
-        );
-    }
+    crate::run_dir::ensure_same_config(dir, &same, config, "total_env_steps")?;
     let run = state.run.with_context(|| {
         format!(
             "{}: written before MAPPO checkpoints carried the optimisers and the environments' \
@@ -229,30 +201,16 @@ pub(super) fn resume(
             .load(&weights)
             .with_context(|| format!("{}: critic {c}'s weights", weights.display()))?;
     }
-    let path = dir.join(OPTIMIZERS);
-    let moments = candle_core::safetensors::load(&path, &Device::Cpu)
-        .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
-    let read = |name: &str| -> anyhow::Result<Vec<f32>> {
-        moments
-            .get(name)
-            .with_context(|| format!("{}: no tensor `{name}`", path.display()))?
-            .flatten_all()?
-            .to_vec1::<f32>()
-            .with_context(|| format!("{}: `{name}`", path.display()))
-    };
     let names: Vec<String> = optimizers(learner).into_iter().map(|(n, _)| n).collect();
     let opts = learner
         .actor_opts
         .iter_mut()
         .chain(learner.critic_opts.iter_mut());
-    for ((name, opt), steps) in names.iter().zip(opts).zip(&state.optimizer_steps) {
-        opt.load_moments(
-            &read(&format!("{name}.m"))?,
-            &read(&format!("{name}.v"))?,
-            *steps,
-        )
-        .with_context(|| format!("{}: `{name}`", path.display()))?;
-    }
+    crate::run_dir::load_moments(
+        &dir.join(OPTIMIZERS),
+        names.into_iter().zip(opts),
+        &state.optimizer_steps,
+    )?;
     learner.norms = state.value_norms;
     learner.reward_scale = state.reward_scale;
     learner.input_norm = state.input_norm;
