@@ -8,7 +8,7 @@
 //! evaluate it, fine-tune it online with the cost term against the velocity budget of 25 an
 //! episode (`configs/finetune-halfcheetah.toml`), evaluate again, and write the report
 //! directory `runs/mamujoco_halfcheetah/` (configs, the behaviour's and both stages' metrics,
-//! `report.json`, `summary.md`, learning curves as SVG and PNG). About 5 minutes on 2 cores
+//! `report.json`, `summary.md`, learning curves as SVG and PNG). About 3.5 minutes on 2 cores
 //! once built.
 //!
 //! `-- --out DIR` writes elsewhere; `-- --quick` runs a short version (a behaviour trained

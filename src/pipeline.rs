@@ -88,7 +88,7 @@ impl PipelineConfig {
     /// Multi-agent MuJoCo's HalfCheetah-2x3 (real MuJoCo, the `mujoco` feature): MAPPO
     /// trained for 1 M env steps (seed 1) as the behaviour policy, 100 episodes of it at
     /// medium quality, SO2-MADT pre-trained on them and fine-tuned with the velocity budget's
-    /// cost term (about 5 minutes on 2 cores).
+    /// cost term (about 3.5 minutes on 2 cores).
     pub fn mamujoco_halfcheetah(out: impl Into<PathBuf>) -> Self {
         Self {
             out: out.into(),
