@@ -130,6 +130,31 @@ fn the_pipeline_trains_its_behaviour_policy_first() {
     std::fs::remove_dir_all(&out).unwrap();
 }
 
+/// A behaviour the pipeline cannot collect with is a clear error: an unknown policy, and SMAC's
+/// scripted policies on an env seen through global observations (they play the simulator
+/// itself).
+#[test]
+fn behaviours_it_cannot_collect_with_are_refused() {
+    let out = std::env::temp_dir().join(format!("so2-madt-pipeline-bad-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&out);
+    let bar = indicatif::ProgressBar::hidden();
+    let mut config = PipelineConfig::smac_2s3z(&out);
+    config.behaviour = BehaviourSource::Named {
+        policy: "bogus".into(),
+    };
+    let err = format!("{:#}", run(&config, |_| {}, &bar).unwrap_err());
+    assert!(
+        err.contains("behaviour policy") && err.contains("bogus"),
+        "{err}"
+    );
+    let mut config = PipelineConfig::smac_2s3z(&out);
+    config.env = "smac:3m:global".into();
+    let err = format!("{:#}", run(&config, |_| {}, &bar).unwrap_err());
+    assert!(err.contains("scripted policies play"), "{err}");
+    assert!(!out.join("data").exists(), "nothing was collected");
+    std::fs::remove_dir_all(&out).unwrap();
+}
+
 #[test]
 fn the_pipeline_writes_only_into_its_own_directory() {
     let root = std::env::temp_dir().join(format!("so2-madt-pipeline-own-{}", std::process::id()));
