@@ -173,6 +173,8 @@ pub struct DtActor {
     task: DtTask,
     rule: OrderRule,
     mode: ActionMode,
+    /// `ln` of the factor on the Gaussian head's standard deviation (0: as trained).
+    log_std_shift: f32,
     tracker: ContributionTracker,
     rows: Vec<ActorRow>,
     step: ActStep,
@@ -205,6 +207,7 @@ impl DtActor {
             } else {
                 ActionMode::Greedy
             },
+            log_std_shift: 0.0,
             tracker: ContributionTracker::new(n),
             rows: (0..batch)
                 .map(|i| ActorRow {
@@ -221,6 +224,18 @@ impl DtActor {
             task,
             step: ActStep::default(),
         })
+    }
+
+    /// The same actor sampling continuous actions with the Gaussian head's standard deviation
+    /// times `scale` (its log-std plus `ln scale`), and recording their log-probabilities
+    /// under that narrower or wider policy. Fine-tuning's `ppo.action_std_scale`.
+    pub fn with_std_scale(mut self, scale: f32) -> anyhow::Result<Self> {
+        anyhow::ensure!(
+            scale.is_finite() && scale > 0.0,
+            "a standard deviation's scale must be finite and > 0, got {scale}"
+        );
+        self.log_std_shift = scale.ln();
+        Ok(self)
     }
 
     /// Takes `model`'s current weights (after an optimiser step); call between episodes.
@@ -372,6 +387,7 @@ impl DtActor {
         let mut chosen_u32 = vec![0u32; rows.len()];
         let mut chosen_f32 = vec![0f32; if discrete { 0 } else { rows.len() * dim }];
         let mut row_buf = vec![0f32; dim];
+        let mut log_std_buf = vec![0f32; if discrete { 0 } else { dim }];
         for pos in 0..n {
             for (i, (&row, b)) in rows.iter().zip(buffers).enumerate() {
                 let a = self.rows[row].order[pos];
@@ -394,7 +410,13 @@ impl DtActor {
                 } else {
                     let mean = &heads.action[i * dim..(i + 1) * dim];
                     let log_std = heads.log_std.context("a continuous head has a log-std")?;
-                    let log_std = &log_std[i * dim..(i + 1) * dim];
+                    let mut log_std = &log_std[i * dim..(i + 1) * dim];
+                    if self.log_std_shift != 0.0 {
+                        for (s, &l) in log_std_buf.iter_mut().zip(log_std) {
+                            *s = l + self.log_std_shift;
+                        }
+                        log_std = &log_std_buf;
+                    }
                     step.log_probs[i * n + a] =
                         gaussian::choose(mean, log_std, mode, rng, &mut row_buf);
                     let slot = &mut chosen_f32[i * dim..(i + 1) * dim];

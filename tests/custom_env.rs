@@ -160,6 +160,38 @@ fn the_continuous_dt_pipeline_runs_on_an_env_defined_here() {
         assert!(kl.is_finite() && kl >= 0.0, "{line}");
         assert_eq!(line["lambda"].as_array().unwrap().len(), 1, "{line}");
     }
+
+    // A narrowed head: the rollouts play near the means (the pre-trained head's spread costs
+    // about 0.3 a step: measured, 3.5 against 6.1 over the 8 steps), and the update scores
+    // the actions under the same narrowed policy. With the scale at 1 the two runs are one.
+    let narrow = text.replace("[ppo]\n", "[ppo]\naction_std_scale = 0.1\n");
+    let mut narrow: FinetuneConfig =
+        so2_madt::config::from_table(toml::from_str(&narrow).unwrap()).unwrap();
+    narrow.out = dir.path().join("ft-narrow");
+    finetune_on(&narrow, false, &bar, &make).unwrap();
+    let lines = |run: &str| -> Vec<serde_json::Value> {
+        std::fs::read_to_string(dir.path().join(run).join("metrics.jsonl"))
+            .unwrap()
+            .lines()
+            .map(|l| serde_json::from_str(l).unwrap())
+            .filter(|v: &serde_json::Value| v["kind"] == "train")
+            .collect()
+    };
+    let (wide, narrowed) = (lines("ft"), lines("ft-narrow"));
+    let first_return = |l: &[serde_json::Value]| l[0]["return_mean"].as_f64().unwrap();
+    assert!(
+        first_return(&narrowed) > first_return(&wide) + 1.0,
+        "sampled returns of the pre-trained policy, narrowed {} and as trained {}",
+        first_return(&narrowed),
+        first_return(&wide)
+    );
+    for line in narrowed
+        .iter()
+        .filter(|l| l["first_ratio_error"].is_number())
+    {
+        let e = line["first_ratio_error"].as_f64().unwrap();
+        assert!(e < 1e-5, "PPO's ratio is off 1 by {e}: {line}");
+    }
 }
 
 #[test]
@@ -190,6 +222,16 @@ fn the_dt_pipeline_runs_on_an_env_defined_here() {
         .unwrap_err()
         .to_string();
     assert!(e.contains("pre-trained on test:cue-game"), "{e}");
+    // A standard deviation's scale has nothing to scale on discrete actions.
+    let mut scaled = config.clone();
+    scaled.ppo.action_std_scale = 0.5;
+    let e = finetune_on(&scaled, false, &bar, &make)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        e.contains("action_std_scale") && e.contains("discrete"),
+        "{e}"
+    );
     let summary = finetune_on(&config, false, &bar, &make).unwrap();
     assert_eq!(summary.env_steps, 3 * 4 * STEPS as u64);
     let after = summary.after.expect("a final evaluation");

@@ -254,6 +254,14 @@ pub struct FinetunePpo {
     pub clip: f64,
     /// Entropy bonus coefficient.
     pub entropy_coef: f64,
+    /// Continuous actions: the policy fine-tuned is the pre-trained Gaussian head with its
+    /// standard deviation times this, in the rollouts, the update's log-probabilities and the
+    /// anchor's KL alike (the policy trained is the one that acts; greedy episodes take the
+    /// mean either way). Below 1 the sampled episodes run closer to the greedy policy that is
+    /// deployed, so that their costs, and the cost advantages taken on them, are the deployed
+    /// policy's: on HalfCheetah the exploration noise slows the cheetah below the velocity
+    /// threshold. `1`: the head as pre-trained; discrete actions accept only 1.
+    pub action_std_scale: f64,
     /// PPO epochs per iteration.
     pub epochs: usize,
     /// Windows per minibatch.
@@ -281,6 +289,7 @@ impl Default for FinetunePpo {
             gae_lambda: 0.95,
             clip: 0.2,
             entropy_coef: 0.0,
+            action_std_scale: 1.0,
             epochs: 2,
             minibatch_size: 64,
             actor_lr: 1e-5,
@@ -509,6 +518,11 @@ pub(crate) fn finetune_until(
         "ppo.anchor_coef must be >= 0, got {}",
         p.anchor_coef
     );
+    anyhow::ensure!(
+        p.action_std_scale > 0.0 && p.action_std_scale.is_finite(),
+        "ppo.action_std_scale must be > 0, got {}",
+        p.action_std_scale
+    );
     let ckpt = config.out.join("checkpoint");
     std::fs::create_dir_all(&config.out)?;
     crate::run_dir::recover(&ckpt)?;
@@ -551,6 +565,15 @@ pub(crate) fn finetune_until(
         ActionKind::Discrete { n } => (true, n),
         ActionKind::Continuous { dim } => (false, spec.n_agents() * dim),
     };
+    anyhow::ensure!(
+        !discrete || p.action_std_scale == 1.0,
+        "ppo.action_std_scale scales a Gaussian head's standard deviation: {} has discrete \
+         actions (got {})",
+        spec.id,
+        p.action_std_scale
+    );
+    // The actor's shift to the bit (`DtActor::with_std_scale`), so that the ratio starts at 1.
+    let log_std_shift = (p.action_std_scale as f32).ln();
     let (model, varmap) = load_checkpoint(&source, Some(&task), &device)?;
     let (reference, mut reference_vars) =
         load_checkpoint(&config.checkpoint, Some(&task), &device)?;
@@ -672,7 +695,8 @@ pub(crate) fn finetune_until(
         sample: true,
         ..conditioning.clone()
     };
-    let mut actor = DtActor::new(&model, sampling, config.envs, config.seed)?;
+    let mut actor = DtActor::new(&model, sampling, config.envs, config.seed)?
+        .with_std_scale(p.action_std_scale as f32)?;
     let (mut iteration, mut env_steps) = (0u64, 0u64);
     let metrics_path = config.out.join("metrics.jsonl");
     // The anchor coefficient of an evaluation the resumed run owes (see `unlogged_eval`).
@@ -927,7 +951,7 @@ pub(crate) fn finetune_until(
                     let dim = action_dim / n;
                     StepPolicy::Gaussian {
                         mean: step(&out.action)?,
-                        log_std: step(log_std)?,
+                        log_std: step(log_std)?.affine(1.0, f64::from(log_std_shift))?,
                         taken: Tensor::from_vec(w.sampled, (chunk.len(), n, dim), &device)?,
                     }
                 }
