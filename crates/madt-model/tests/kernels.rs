@@ -766,6 +766,37 @@ fn check_mlp_finite_differences(rows: usize, dims: &[usize]) {
 /// in the derivative also the exponential (2 ulp) and its argument.
 const GELU_ROUNDINGS: usize = 16;
 
+/// Enough sequences that the block runs them in groups (at most 256 tokens each), whole and
+/// for some of the tokens. An eighth of PROPTEST_CASES (which `proptest!` would impose on
+/// any count set here): a case is 280-1,170 tokens, about 15 ms where the other block checks
+/// take under 1, and what it adds to them, the split into groups, is the same code path in
+/// every case; the kernels' arithmetic is checked below at the full count.
+#[test]
+fn block_in_groups_matches_the_composition() {
+    let defaults = ProptestConfig::default();
+    let mut runner = proptest::test_runner::TestRunner::new(ProptestConfig {
+        cases: defaults.cases.div_ceil(8),
+        source_file: Some(file!()),
+        test_name: Some(concat!(
+            module_path!(),
+            "::block_in_groups_matches_the_composition"
+        )),
+        ..defaults
+    });
+    let cases = (
+        14usize..30,
+        20usize..40,
+        0usize..3,
+        any::<u64>(),
+        any::<u64>(),
+    );
+    if let Err(e) = runner.run(&cases, |(b, t, kind, mask, seed)| {
+        check_block_at(b, t, &queries_of_kind(kind, mask, t), (2, 4, 12), seed)
+    }) {
+        panic!("{e}\n{runner}");
+    }
+}
+
 proptest! {
     // Cases come from PROPTEST_CASES (scripts/test.sh sets them); the seed from
     // PROPTEST_RNG_SEED, fixed in CI so that a red run means a change broke something.
@@ -790,13 +821,6 @@ proptest! {
     fn block_at_matches_the_composition(b in 1usize..3, t in 1usize..20, kind in 0usize..3, mask in any::<u64>(), heads in 1usize..3, dh in 1usize..9, h in 1usize..40, seed in any::<u64>()) {
         prop_assume!(heads * dh >= 3);
         check_block_at(b, t, &queries_of_kind(kind, mask, t), (heads, dh, h), seed)?;
-    }
-
-    // Enough sequences that the block runs them in groups (at most 256 tokens each), whole
-    // and for some of the tokens.
-    #[test]
-    fn block_in_groups_matches_the_composition(b in 14usize..30, t in 20usize..40, kind in 0usize..3, mask in any::<u64>(), seed in any::<u64>()) {
-        check_block_at(b, t, &queries_of_kind(kind, mask, t), (2, 4, 12), seed)?;
     }
 
     #[test]
