@@ -3,7 +3,7 @@
 # measures it: the MAPPO behaviour policy and its medium data (once), then per seed a
 # pre-training, its held-out evaluations at budgets 5, 25 and 1000, a fine-tuning and its
 # held-out evaluation; then the table (scripts/so2madt_halfcheetah_table.py).
-#   scripts/so2madt_halfcheetah.sh OUT_DIR SEED...     # e.g. runs/so2madt-hc 6 7 8 9 10
+#   scripts/so2madt_halfcheetah.sh OUT_DIR SEED...     # e.g. runs/so2madt-hc 11 12 13 14 15
 # Needs a release build with `--features mujoco` (so2-madt on PATH, or SO2_MADT=path).
 set -euo pipefail
 configs="$(cd "$(dirname "$0")/.." && pwd)/configs"
