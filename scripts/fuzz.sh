@@ -18,7 +18,9 @@ if rustup run nightly rustc --version >/dev/null 2>&1; then
 else
     export RUSTC_BOOTSTRAP=1
 fi
-command -v cargo-fuzz >/dev/null || cargo install cargo-fuzz --version 0.13.2 --locked
+# Unoptimised: it only drives cargo and libFuzzer, and builds in half the time (24 s against
+# 49 s on two cores).
+command -v cargo-fuzz >/dev/null || cargo install --debug cargo-fuzz --version 0.13.2 --locked
 
 # Seeds: a real dataset and checkpoint, packed as the targets unpack them, and the configs.
 # The test run's binary (`cargo build --bin` alone would resolve features anew and rebuild
