@@ -338,3 +338,45 @@ fn same_run_on_one_and_two_threads(network: &str) {
         "the weights of one thread and two differ"
     );
 }
+
+/// MAPPO-L's multiplier follows the gap to `bound_scale * budget`: from the same first
+/// rollout, gradient ascent moves `lambda` by `lr * (cost / budget - bound_scale)`, so two
+/// runs that differ only in the bound differ by `lr * (1 - 0.25)` after it.
+#[test]
+fn mappo_l_aims_its_multiplier_at_the_bound() {
+    let lambdas: Vec<f64> = ["", "bound_scale = 0.25\n"]
+        .iter()
+        .map(|bound| {
+            let dir = tempfile::tempdir().unwrap();
+            let extra = format!(
+                "[lagrangian]\nbudget = {{ miss = 2.0 }}\n{bound}multiplier = {{ init = 1.0, \
+                 max = 100.0, rule = \"gradient_ascent\", lr = 0.5 }}\n"
+            );
+            let c = config(dir.path(), &extra);
+            let c = MappoConfig {
+                total_env_steps: (c.envs * c.rollout_steps) as u64,
+                ..c
+            };
+            train_mappo_on(&c, false, &indicatif::ProgressBar::hidden(), &make).unwrap();
+            let metrics = std::fs::read_to_string(dir.path().join("metrics.jsonl")).unwrap();
+            let first: serde_json::Value = metrics
+                .lines()
+                .map(|l| serde_json::from_str(l).unwrap())
+                .find(|v: &serde_json::Value| v["kind"] == "train")
+                .expect("a train line");
+            first["lambda"][0].as_f64().unwrap()
+        })
+        .collect();
+    // lambda = 1 + 0.5 (cost / 2 - bound) stays above 0 for any cost >= 0: no clamp.
+    assert!(
+        (lambdas[1] - lambdas[0] - 0.5 * 0.75).abs() < 1e-6,
+        "lambda after the first rollout: {lambdas:?}"
+    );
+    let dir = tempfile::tempdir().unwrap();
+    let c = config(
+        dir.path(),
+        "[lagrangian]\nbudget = { miss = 2.0 }\nbound_scale = 0.0\n",
+    );
+    let e = c.validate().unwrap_err().to_string();
+    assert!(e.contains("bound_scale"), "{e}");
+}

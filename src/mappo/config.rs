@@ -166,9 +166,19 @@ impl Default for RecurrentSection {
 pub struct LagrangianSection {
     /// Episode-cost budget per constrained safety kind (others are unconstrained).
     pub budget: BTreeMap<String, f32>,
+    /// Each multiplier follows the gap between the mean episode cost and `bound_scale *
+    /// budget`, as fine-tuning's does: at 1 the mean settles at the budget, so about half the
+    /// measurements sit above it; below 1 it aims under the budget. Whether an episode counts
+    /// as within budget is judged against the budget itself.
+    #[serde(default = "default_bound_scale")]
+    pub bound_scale: f64,
     /// The multipliers' rule.
     #[serde(default = "default_multiplier")]
     pub multiplier: MultiplierConfig,
+}
+
+fn default_bound_scale() -> f64 {
+    1.0
 }
 
 fn default_multiplier() -> MultiplierConfig {
@@ -258,6 +268,13 @@ impl MappoConfig {
             .find(|(_, v)| !(v.is_finite() && **v >= 0.0))
         {
             anyhow::bail!("lagrangian.budget.{k} = {v}: a budget must be finite and >= 0");
+        }
+        if let Some(l) = &self.lagrangian {
+            anyhow::ensure!(
+                positive(l.bound_scale),
+                "lagrangian.bound_scale must be finite and > 0, got {}",
+                l.bound_scale
+            );
         }
         Ok(())
     }

@@ -485,11 +485,12 @@ pub fn train_mappo_on(
         rollout.compute_advantages(p.gamma, p.gae_lambda)?;
         if finished.episodes() > 0 {
             let cost = finished.cost_mean();
+            let bound_scale = config.lagrangian.as_ref().map_or(1.0, |l| l.bound_scale);
             for (m, &(kind, budget)) in multipliers.iter_mut().zip(&constrained) {
                 let budget = f64::from(budget);
                 m.update(
                     in_budget_units(cost[kind], budget),
-                    in_budget_units(budget, budget),
+                    in_budget_units(bound_scale * budget, budget),
                 )?;
             }
         }
