@@ -232,6 +232,11 @@ fn the_dt_pipeline_runs_on_an_env_defined_here() {
         e.contains("action_std_scale") && e.contains("discrete"),
         "{e}"
     );
+    scaled.ppo.action_std_scale = 0.0;
+    let e = finetune_on(&scaled, false, &bar, &make)
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("action_std_scale must be > 0"), "{e}");
     let summary = finetune_on(&config, false, &bar, &make).unwrap();
     assert_eq!(summary.env_steps, 3 * 4 * STEPS as u64);
     let after = summary.after.expect("a final evaluation");
@@ -270,6 +275,14 @@ fn the_dt_pipeline_runs_on_an_env_defined_here() {
     let (model, _) =
         so2_madt::model::load_checkpoint(&pretrained, Some(&task), &candle_core::Device::Cpu)
             .unwrap();
+    let conditioning = so2_madt::policy::Conditioning::load(&pretrained).unwrap();
+    let actor = so2_madt::policy::DtActor::new(&model, conditioning, 2, 0).unwrap();
+    let e = actor
+        .with_std_scale(0.0)
+        .err()
+        .expect("a scale of 0")
+        .to_string();
+    assert!(e.contains("> 0"), "{e}");
     let conditioning = so2_madt::policy::Conditioning::load(&pretrained).unwrap();
     let mut actor = so2_madt::policy::DtActor::new(&model, conditioning, 2, 0).unwrap();
     let b = StepBuffers::new(&spec);
