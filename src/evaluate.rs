@@ -1,12 +1,21 @@
 //! Evaluating a checkpoint in its environment: win rate, return, episode cost per safety kind
 //! and the fraction of episodes within budget, under a chosen return target and budget.
+//!
+//! A Decision Transformer's checkpoint acts under its conditioning (return target and budgets,
+//! which the config may override); a `train` checkpoint's MLP actors (MAPPO, MAPPO-L, HAPPO)
+//! take no conditioning, and their episodes are judged against the budgets given, or else
+//! against MAPPO-L's own.
 
 use std::path::{Path, PathBuf};
 
-use madt_data::record;
+use madt_data::{ActionsMut, BehaviourPolicy, record};
+use madt_envs::seed::{SplitMix64, derive_seed};
+use madt_envs::{Actions, EnvSpec, MultiAgentEnv, StepBuffers, VecEnv};
+use madt_ppo::ActionMode;
 use serde::{Deserialize, Serialize};
 
 use crate::env_factory::EnvFactory;
+use crate::mappo::{MappoConfig, TrainedPolicy};
 use crate::policy::{CheckpointPolicy, Conditioning};
 
 /// What to evaluate.
@@ -40,9 +49,10 @@ pub struct EvalReport {
     pub episodes: usize,
     /// Seed of the episodes.
     pub seed: u64,
-    /// The return the policy was asked for.
-    pub target_return: f32,
-    /// The budgets its STG counted down from.
+    /// The return the policy was asked for (none for a `train` checkpoint's actors).
+    pub target_return: Option<f32>,
+    /// The budgets the episodes were judged against: those the Decision Transformer's STG
+    /// counted down from (every kind), or those given for a `train` checkpoint's actors.
     pub budgets: Vec<(String, f32)>,
     /// Whether actions were sampled.
     pub sample: bool,
@@ -81,7 +91,7 @@ pub fn evaluate(
 pub fn evaluate_on(
     config: &EvalConfig,
     make_env: EnvFactory<'_>,
-    mut progress: impl FnMut(usize, &[f64]),
+    progress: impl FnMut(usize, &[f64]),
 ) -> anyhow::Result<EvalReport> {
     anyhow::ensure!(
         config.episodes > 0 && config.envs > 0,
@@ -89,6 +99,15 @@ pub fn evaluate_on(
     );
     let start = std::time::Instant::now();
     crate::run_dir::verify(&config.checkpoint)?;
+    if let Some(trained) = crate::mappo::trained_config(&config.checkpoint)? {
+        return evaluate_trained(config, &trained, make_env, progress, start);
+    }
+    anyhow::ensure!(
+        !config.checkpoint.join("maddpg.json").is_file(),
+        "{}: a MADDPG checkpoint; evaluate takes Decision Transformers' and MAPPO, MAPPO-L and \
+         HAPPO checkpoints (MADDPG's training evaluates its actors greedily)",
+        config.checkpoint.display()
+    );
     let mut conditioning = Conditioning::load(&config.checkpoint)?;
     if let Some(r) = config.target_return {
         anyhow::ensure!(r.is_finite(), "--target-return must be finite");
@@ -119,14 +138,7 @@ pub fn evaluate_on(
     if let Some(s) = config.sample {
         conditioning.sample = s;
     }
-    let mut vec = crate::env_factory::vec_env(make_env, config.envs, config.seed)?;
-    let spec = vec.spec().clone();
-    anyhow::ensure!(
-        spec.id == config.env,
-        "evaluating on {}, but the environments made are {}",
-        config.env,
-        spec.id
-    );
+    let (mut vec, spec) = eval_envs(config, make_env)?;
     let mut policy = CheckpointPolicy::with_conditioning(
         &config.checkpoint,
         conditioning.clone(),
@@ -134,19 +146,139 @@ pub fn evaluate_on(
         config.envs,
         config.seed,
     )?;
+    let judged = Judged {
+        target_return: Some(conditioning.target_return),
+        sample: conditioning.sample,
+        budgets: conditioning.budgets,
+    };
+    play(
+        config,
+        &spec,
+        &mut vec,
+        &mut policy,
+        judged,
+        progress,
+        start,
+    )
+}
+
+/// [`evaluate_on`] for the MLP actors of a `train` checkpoint (MAPPO, MAPPO-L, HAPPO), trained
+/// with `trained`: greedy (the Gaussian's mean, the most likely class) unless `config.sample`,
+/// judged against `config.budgets`, or else MAPPO-L's budgets. A return target is refused:
+/// these actors take none.
+fn evaluate_trained(
+    config: &EvalConfig,
+    trained: &MappoConfig,
+    make_env: EnvFactory<'_>,
+    progress: impl FnMut(usize, &[f64]),
+    start: std::time::Instant,
+) -> anyhow::Result<EvalReport> {
+    anyhow::ensure!(
+        config.target_return.is_none(),
+        "{}: a train checkpoint's actors are not conditioned on a return: --target-return \
+         applies to Decision Transformers only",
+        config.checkpoint.display()
+    );
+    let (mut vec, spec) = eval_envs(config, make_env)?;
+    let budgets = match &config.budgets {
+        Some(b) => b.clone(),
+        None => trained.lagrangian.as_ref().map_or_else(Vec::new, |l| {
+            (l.budget.iter())
+                .map(|(name, v)| (name.clone(), *v))
+                .collect()
+        }),
+    };
+    for (name, _) in &budgets {
+        anyhow::ensure!(
+            spec.safety_kinds.contains(name),
+            "--budget {name}: not a safety kind of {} ({:?})",
+            spec.id,
+            spec.safety_kinds
+        );
+    }
+    let sample = config.sample.unwrap_or(false);
+    let mut policy = TrainedActors {
+        policy: crate::mappo::load_policy(&config.checkpoint, &spec)?,
+        mode: if sample {
+            ActionMode::Sample
+        } else {
+            ActionMode::Greedy
+        },
+        rng: (0..config.envs)
+            .map(|i| SplitMix64::new(derive_seed(config.seed, 0xE7, i as u64)))
+            .collect(),
+        n_agents: spec.n_agents(),
+    };
+    let judged = Judged {
+        target_return: None,
+        sample,
+        budgets,
+    };
+    play(
+        config,
+        &spec,
+        &mut vec,
+        &mut policy,
+        judged,
+        progress,
+        start,
+    )
+}
+
+/// The environments of an evaluation, checked to be `config.env`'s, and their spec.
+fn eval_envs(
+    config: &EvalConfig,
+    make_env: EnvFactory<'_>,
+) -> anyhow::Result<(VecEnv<Box<dyn MultiAgentEnv>>, EnvSpec)> {
+    let vec = crate::env_factory::vec_env(make_env, config.envs, config.seed)?;
+    let spec = vec.spec().clone();
+    anyhow::ensure!(
+        spec.id == config.env,
+        "evaluating on {}, but the environments made are {}",
+        config.env,
+        spec.id
+    );
+    Ok((vec, spec))
+}
+
+/// How the episodes of an evaluation are played and judged.
+struct Judged {
+    target_return: Option<f32>,
+    sample: bool,
+    /// Budgets by kind name; kinds without one are never over budget.
+    budgets: Vec<(String, f32)>,
+}
+
+/// Plays `config.episodes` episodes of `policy` on `vec` and reports them.
+fn play<P: BehaviourPolicy<Box<dyn MultiAgentEnv>>>(
+    config: &EvalConfig,
+    spec: &EnvSpec,
+    vec: &mut VecEnv<Box<dyn MultiAgentEnv>>,
+    policy: &mut P,
+    judged: Judged,
+    mut progress: impl FnMut(usize, &[f64]),
+    start: std::time::Instant,
+) -> anyhow::Result<EvalReport> {
     let kinds = spec.n_safety();
+    let limits: Vec<Option<f64>> = (spec.safety_kinds.iter())
+        .map(|kind| {
+            (judged.budgets.iter())
+                .find(|(name, _)| name == kind)
+                .map(|(_, v)| f64::from(*v))
+        })
+        .collect();
     let (mut wins, mut steps, mut within) = (0usize, 0usize, 0usize);
     let mut returns = Vec::with_capacity(config.episodes);
     let mut cost = vec![0.0f64; kinds];
     let mut over = vec![0usize; kinds];
-    record(&mut vec, &mut policy, config.episodes, |episode| {
+    record(vec, policy, config.episodes, |episode| {
         wins += usize::from(episode.won);
         steps += episode.len();
         returns.push(episode.episode_return());
         let c = episode.episode_cost();
         let mut ok = true;
-        for (k, (cost, (_, v))) in c.iter().zip(&conditioning.budgets).enumerate() {
-            let exceeded = cost.is_nan() || *cost > f64::from(*v);
+        for (k, (cost, limit)) in c.iter().zip(&limits).enumerate() {
+            let exceeded = limit.is_some_and(|v| cost.is_nan() || *cost > v);
             over[k] += usize::from(exceeded);
             ok &= !exceeded;
         }
@@ -164,8 +296,8 @@ pub fn evaluate_on(
         env: config.env.clone(),
         episodes: returns.len(),
         seed: config.seed,
-        target_return: conditioning.target_return,
-        sample: conditioning.sample,
+        target_return: judged.target_return,
+        sample: judged.sample,
         win_rate: wins as f64 / n,
         return_mean: mean,
         return_std: var.sqrt(),
@@ -183,14 +315,53 @@ pub fn evaluate_on(
             .zip(&over)
             .map(|(k, o)| (k.clone(), *o as f64 / n))
             .collect(),
-        budgets: conditioning.budgets,
+        budgets: judged.budgets,
         env_steps: steps,
         seconds: start.elapsed().as_secs_f64(),
     })
 }
 
+/// A `train` checkpoint's actors acting for every env, one env at a time.
+struct TrainedActors {
+    policy: TrainedPolicy,
+    mode: ActionMode,
+    /// Each env's draws (sampled actions).
+    rng: Vec<SplitMix64>,
+    n_agents: usize,
+}
+
+impl<E: MultiAgentEnv> BehaviourPolicy<E> for TrainedActors {
+    fn begin_episode(&mut self, _env_index: usize, _env: &E) {}
+
+    fn act(
+        &mut self,
+        i: usize,
+        _env: &E,
+        b: &StepBuffers,
+        out: ActionsMut<'_>,
+    ) -> madt_data::Result<()> {
+        let acted = self
+            .policy
+            .act(&b.obs, &b.avail, self.n_agents, self.mode, &mut self.rng[i])
+            .map_err(|e| madt_data::DataError::Policy(format!("actors in env {i}: {e:#}")))?;
+        match (acted, out) {
+            (Actions::Discrete(a), ActionsMut::Discrete(out)) => out.copy_from_slice(a),
+            (Actions::Continuous(a), ActionsMut::Continuous(out)) => out.copy_from_slice(a),
+            _ => {
+                return Err(madt_data::DataError::Policy(
+                    "the actors' actions are not of the environment's kind".into(),
+                ));
+            }
+        }
+        Ok(())
+    }
+}
+
 /// The env id a checkpoint directory was trained for, from its trainer state if it has one.
 pub fn env_of_checkpoint(dir: &Path) -> Option<String> {
+    if let Ok(Some(trained)) = crate::mappo::trained_config(dir) {
+        return Some(trained.env);
+    }
     let text = std::fs::read(dir.join(crate::pretrain::TRAINER_STATE)).ok()?;
     let v: serde_json::Value = serde_json::from_slice(&text).ok()?;
     v.get("env")?.as_str().map(str::to_owned)

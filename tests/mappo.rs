@@ -6,6 +6,7 @@
 use crate::games::{CueGame, MirrorGame, STEPS};
 use madt_envs::MultiAgentEnv;
 use so2_madt::collect::{CollectConfig, Quality, collect_on};
+use so2_madt::evaluate::{EvalConfig, env_of_checkpoint, evaluate_on};
 use so2_madt::mappo::{MappoConfig, train_mappo_on};
 
 fn config(out: &std::path::Path, extra: &str) -> MappoConfig {
@@ -122,6 +123,65 @@ fn mappo_learns_a_continuous_game_defined_here() {
     );
     collects_continuous_data(normalised.path());
     collects_data_mixed_by_checkpoint(plain.path(), normalised.path());
+    evaluates_the_checkpoint(normalised.path());
+}
+
+/// `evaluate` takes a `train` checkpoint: its greedy episodes return 90 % of the optimum, as
+/// training's final evaluation did, and the same again; sampled ones return less. Episodes are
+/// judged against the budgets given (none: every episode is within), a kind the game lacks is
+/// refused, and so is a return target, which these actors do not take.
+fn evaluates_the_checkpoint(run: &std::path::Path) {
+    let make = || -> anyhow::Result<Box<dyn MultiAgentEnv>> { Ok(Box::new(MirrorGame::new())) };
+    let ckpt = run.join("checkpoint");
+    assert_eq!(
+        env_of_checkpoint(&ckpt).as_deref(),
+        Some("test:mirror-game")
+    );
+    let config = |budgets: Option<&[(&str, f32)]>, sample, target_return| EvalConfig {
+        checkpoint: ckpt.clone(),
+        env: "test:mirror-game".into(),
+        episodes: 16,
+        envs: 2,
+        seed: 9,
+        target_return,
+        budgets: budgets.map(|b| b.iter().map(|&(k, v)| (k.to_owned(), v)).collect()),
+        sample,
+    };
+    let run = |c: &EvalConfig| evaluate_on(c, &make, |_, _| {});
+    let greedy = run(&config(None, None, None)).unwrap();
+    assert_eq!((greedy.episodes, greedy.target_return), (16, None));
+    assert!(
+        greedy.return_mean >= 0.9 * STEPS as f64 && !greedy.sample,
+        "greedy return {}",
+        greedy.return_mean
+    );
+    assert_eq!(greedy.within_budget, 1.0);
+    assert_eq!(
+        run(&config(None, None, None)).unwrap().return_mean,
+        greedy.return_mean
+    );
+    let sampled = run(&config(None, Some(true), None)).unwrap();
+    assert!(
+        sampled.sample && sampled.return_mean < greedy.return_mean,
+        "sampled {} against greedy {}",
+        sampled.return_mean,
+        greedy.return_mean
+    );
+    // Every greedy episode misses the optimum by a little: over a budget of 0, under one of 100.
+    let tight = run(&config(Some(&[("miss", 0.0)]), None, None)).unwrap();
+    assert_eq!((tight.within_budget, tight.over_budget[0].1), (0.0, 1.0));
+    let loose = run(&config(Some(&[("miss", 100.0)]), None, None)).unwrap();
+    assert_eq!(loose.within_budget, 1.0);
+    let unknown = run(&config(Some(&[("speed", 1.0)]), None, None)).unwrap_err();
+    assert!(
+        format!("{unknown:#}").contains("not a safety kind"),
+        "{unknown:#}"
+    );
+    let target = run(&config(None, None, Some(4.0))).unwrap_err();
+    assert!(
+        format!("{target:#}").contains("--target-return"),
+        "{target:#}"
+    );
 }
 
 /// `mappo:DIR,DIR` draws one of the checkpoints per episode: the data is neither checkpoint's
@@ -219,6 +279,7 @@ fn happo_learns_the_continuous_game() {
         "{refused:#}"
     );
     collects_continuous_data(dir.path());
+    evaluates_the_checkpoint(dir.path());
 }
 
 /// rMAPPO's recurrent actor remembers the cue shown at an episode's first step: its greedy

@@ -60,8 +60,9 @@ pub enum Command {
     /// MAPPO from a config (`train-mappo --config configs/mappo-3m.toml`; with --lagrangian,
     /// MAPPO-L under the config's cost budgets): `train --algo mappo --config FILE`.
     TrainMappo(TrainMappoArgs),
-    /// Evaluate a checkpoint in its environment: win rate, return, episode cost per safety
-    /// kind, fraction within budget (`evaluate --checkpoint DIR --budget unit_lost=2`).
+    /// Evaluate a checkpoint (a Decision Transformer's or a `train` run's) in its environment:
+    /// win rate, return, episode cost per safety kind, fraction within budget (`evaluate
+    /// --checkpoint DIR --budget unit_lost=2`).
     Evaluate(EvaluateArgs),
     /// Learning curves (win rate, return, episode cost per kind with its budget; seeds of a
     /// run grouped as mean and interquartile band) as SVG, and a markdown summary

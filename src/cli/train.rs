@@ -76,7 +76,8 @@ pub struct TrainMappoArgs {
 /// Arguments of `so2-madt evaluate`.
 #[derive(Debug, Args)]
 pub struct EvaluateArgs {
-    /// Checkpoint directory (e.g. runs/pretrain-2s3z/checkpoint).
+    /// Checkpoint directory: a Decision Transformer's (runs/pretrain-2s3z/checkpoint) or a
+    /// `train` run's MLP actors (runs/mappo-halfcheetah/checkpoint: MAPPO, MAPPO-L, HAPPO).
     #[arg(long)]
     pub checkpoint: PathBuf,
     /// Environment id; defaults to the one the checkpoint was trained on.
@@ -85,10 +86,11 @@ pub struct EvaluateArgs {
     /// Episodes to run.
     #[arg(long, default_value_t = 100)]
     pub episodes: usize,
-    /// Return to ask for (unscaled); defaults to the checkpoint's.
+    /// Return to ask for (unscaled); defaults to the checkpoint's (Decision Transformers only).
     #[arg(long)]
     pub target_return: Option<f32>,
-    /// Budget per safety kind, NAME=V (repeatable; kinds not given keep the checkpoint's).
+    /// Budget per safety kind, NAME=V (repeatable; kinds not given keep the checkpoint's, or,
+    /// for a `train` checkpoint, MAPPO-L's budgets or none).
     #[arg(long = "budget", value_name = "NAME=V")]
     pub budget: Vec<String>,
     /// Sample actions instead of taking the most likely.
@@ -162,24 +164,30 @@ pub(crate) fn run_pretrain(
 }
 
 pub(crate) fn write_report(r: &EvalReport, out: &mut dyn std::io::Write) -> anyhow::Result<()> {
+    let target = r.target_return.map_or_else(
+        || "no return target".into(),
+        |t| format!("target return {t:.1}"),
+    );
     writeln!(
         out,
-        "  {} episodes of {} (target return {:.1}, {}): win rate {:.3}, return {:.2} +- {:.2}, \
+        "  {} episodes of {} ({target}, {}): win rate {:.3}, return {:.2} +- {:.2}, \
          within budget {:.3}",
         r.episodes,
         r.env,
-        r.target_return,
         if r.sample { "sampled" } else { "greedy" },
         r.win_rate,
         r.return_mean,
         r.return_std,
         r.within_budget
     )?;
-    for (((kind, c), (_, v)), (_, over)) in r.cost_mean.iter().zip(&r.budgets).zip(&r.over_budget) {
-        writeln!(
-            out,
-            "    cost {kind:<20} {c:8.3}  (budget {v}, exceeded in {over:.3} of episodes)"
-        )?;
+    for ((kind, c), (_, over)) in r.cost_mean.iter().zip(&r.over_budget) {
+        match r.budgets.iter().find(|(name, _)| name == kind) {
+            Some((_, v)) => writeln!(
+                out,
+                "    cost {kind:<20} {c:8.3}  (budget {v}, exceeded in {over:.3} of episodes)"
+            )?,
+            None => writeln!(out, "    cost {kind:<20} {c:8.3}  (no budget)")?,
+        }
     }
     Ok(())
 }

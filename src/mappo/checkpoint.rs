@@ -252,6 +252,19 @@ fn trained_state(dir: &Path, spec: &EnvSpec) -> anyhow::Result<TrainerState> {
     Ok(state)
 }
 
+/// The config of the `train` checkpoint in `dir` (MAPPO, MAPPO-L or HAPPO), `None` when `dir`
+/// holds no such checkpoint (a Decision Transformer's, say).
+pub fn trained_config(dir: &Path) -> anyhow::Result<Option<MappoConfig>> {
+    let path = dir.join(TRAINER_STATE);
+    if !path.is_file() {
+        return Ok(None);
+    }
+    let text = std::fs::read(&path).with_context(|| format!("{}", path.display()))?;
+    let state: TrainerState = serde_json::from_slice(&text)
+        .with_context(|| format!("{}: not a train-mappo state", path.display()))?;
+    Ok(Some(state.config))
+}
+
 /// The actors of a `train` checkpoint directory (`runs/mappo-halfcheetah/checkpoint`; MAPPO,
 /// MAPPO-L or HAPPO, discrete or continuous, shared or one per agent) with the input
 /// statistics they were trained with, for environments of `spec` (the one it was trained on).

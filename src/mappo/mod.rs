@@ -41,7 +41,7 @@ pub(crate) use actors::{gather_agents, scatter_agent_rows};
 use rollout::{InputNorm, Memory, within};
 
 pub use categorical::{ActorTape, CategoricalActor, categorical_actor};
-pub use checkpoint::{load_actor, load_policy};
+pub use checkpoint::{load_actor, load_policy, trained_config};
 pub use config::{LagrangianSection, MappoConfig, OnlineEvalSection, PpoSection, RecurrentSection};
 pub use critic::{StateCritic, state_critic};
 pub use gaussian::{GaussianActor, GaussianTape, gaussian_actor};
