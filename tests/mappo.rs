@@ -50,6 +50,21 @@ fn mappo_learns_a_cue_game_defined_here() {
         so2_madt::mappo::load_actor(&dir.path().join("checkpoint"), CueGame::new().spec()).unwrap();
     assert_eq!(actor.dims(), (2, 3, 4));
     assert_ratio_one(dir.path());
+    // A checkpoint of before resumable runs (no run state), sealed as such, is refused a
+    // resume, with what it can still be used for.
+    let ckpt = dir.path().join("checkpoint");
+    let path = ckpt.join("mappo.json");
+    let mut state: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(&path).unwrap()).unwrap();
+    state.as_object_mut().unwrap().remove("run");
+    std::fs::write(&path, serde_json::to_vec(&state).unwrap()).unwrap();
+    so2_madt::run_dir::write_manifest(&ckpt, Some(CueGame::new().spec())).unwrap();
+    let longer = MappoConfig {
+        total_env_steps: 25_600,
+        ..config(dir.path(), "")
+    };
+    let e = train_mappo_on(&longer, true, &indicatif::ProgressBar::hidden(), &make).unwrap_err();
+    assert!(format!("{e:#}").contains("not resumed"), "{e:#}");
 }
 
 /// Every update's first minibatch recomputes the log-probabilities the rollout recorded.
@@ -124,6 +139,17 @@ fn mappo_learns_a_continuous_game_defined_here() {
     collects_continuous_data(normalised.path());
     collects_data_mixed_by_checkpoint(plain.path(), normalised.path());
     evaluates_the_checkpoint(normalised.path());
+    // A trainer state whose config disowns the input statistics it carries (edited, and
+    // sealed again) is refused: its actors would act on inputs they were not trained on.
+    let ckpt = normalised.path().join("checkpoint");
+    let path = ckpt.join("mappo.json");
+    let mut state: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(&path).unwrap()).unwrap();
+    state["config"]["ppo"]["normalise_observations"] = false.into();
+    std::fs::write(&path, serde_json::to_vec(&state).unwrap()).unwrap();
+    so2_madt::run_dir::write_manifest(&ckpt, Some(MirrorGame::new().spec())).unwrap();
+    let e = so2_madt::mappo::load_policy(&ckpt, MirrorGame::new().spec()).unwrap_err();
+    assert!(format!("{e:#}").contains("input statistics"), "{e:#}");
 }
 
 /// `evaluate` takes a `train` checkpoint: its greedy episodes return 90 % of the optimum, as
