@@ -246,6 +246,11 @@ fn checkpoints_are_loaded_only_as_written() {
 }
 
 fn pretrained(dir: &Path) -> PathBuf {
+    pretrained_as(dir, "none")
+}
+
+/// [`pretrained`] with a pre-training ablation (`none`, `madt`, ...).
+fn pretrained_as(dir: &Path, ablation: &str) -> PathBuf {
     let data = dir.join("data");
     collect(
         &CollectConfig {
@@ -262,7 +267,7 @@ fn pretrained(dir: &Path) -> PathBuf {
     )
     .unwrap();
     let text = format!(
-        "dataset = \"{}\"\nout = \"{}\"\n[budget]\nunit_lost = 2.0\nresource_waste = 1.0\n\
+        "dataset = \"{}\"\nout = \"{}\"\nablation = \"{ablation}\"\n[budget]\nunit_lost = 2.0\nresource_waste = 1.0\n\
          dangerous_area = 10.0\nexposed_low_health = 4.0\n[model]\nd_model = 16\nn_layers = 1\n\
          n_heads = 2\ncontext_len = 3\nmax_timestep = 64\n[train]\nepochs = 1\nbatch_size = 16\n\
          max_steps_per_epoch = 4\n[eval]\nepisodes = 0\n",
@@ -310,6 +315,42 @@ fn bench_train_measures_finetuning() {
     assert!(e.contains("not a pre-training checkpoint"), "{e}");
     let e = err(args(Algo::Mappo, None, Some(ckpt)));
     assert!(e.contains("--checkpoint is for --algo finetune"), "{e}");
+}
+
+/// MADT online, the paper's MADT baseline: the MADT ablation (independent agents, no STG)
+/// fine-tuned by the same online stage without the APM's weights and the cost term. Its PPO
+/// ratio starts at 1 (the independent sequences' windows are the decoder's); with the APM's
+/// weights asked for it is refused, saying how to run it.
+#[test]
+fn madt_online_fine_tunes_the_madt_ablation() {
+    let dir = root("finetune-madt");
+    let ckpt = pretrained_as(&dir, "madt");
+    let config = |apm: bool| -> FinetuneConfig {
+        let text = format!(
+            "checkpoint = \"{}\"\nout = \"{}\"\niterations = 3\nenvs = 2\nepisodes_per_env = 1\n\
+             hidden = 16\n[ppo]\ncritic_warmup_iterations = 1\nminibatch_size = 16\n\
+             apm_weights = {apm}\n[eval]\nepisodes = 2\nevery_iterations = 3\n",
+            ckpt.display(),
+            dir.join(format!("ft-{apm}")).display()
+        );
+        so2_madt::config::from_table(toml::from_str(&text).unwrap()).unwrap()
+    };
+    let bar = indicatif::ProgressBar::hidden();
+    let err = format!("{:#}", finetune(&config(true), false, &bar).unwrap_err());
+    assert!(err.contains("ppo.apm_weights=false"), "{err}");
+    let summary = finetune(&config(false), false, &bar).unwrap();
+    assert_eq!(summary.iterations, 3);
+    let errors: Vec<f64> = lines(&dir.join("ft-false/metrics.jsonl"))
+        .iter()
+        .filter_map(|l| l["first_ratio_error"].as_f64())
+        .collect();
+    assert_eq!(
+        errors.len(),
+        2,
+        "the two iterations after the critic's warm-up"
+    );
+    assert!(errors.iter().all(|e| *e < 1e-5), "{errors:?}");
+    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 #[test]

@@ -584,7 +584,8 @@ pub(crate) fn finetune_until(
     let mut anchor_reference = 0u64;
     anyhow::ensure!(
         model.config().agent_mode == AgentMode::Joint || !p.apm_weights,
-        "ppo.apm_weights needs a joint-mode model"
+        "ppo.apm_weights needs a joint-mode model; an independent one (the MADT ablation, \
+         fine-tuned as MADT online) runs with --set ppo.apm_weights=false"
     );
     let budget = SafetySpec::new(conditioning.budgets.iter().cloned())?;
     let (n, o, s) = (spec.n_agents(), spec.obs_dim(), spec.n_safety());
