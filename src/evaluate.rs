@@ -15,7 +15,7 @@ use madt_ppo::ActionMode;
 use serde::{Deserialize, Serialize};
 
 use crate::env_factory::EnvFactory;
-use crate::mappo::{MappoConfig, TrainedPolicy};
+use crate::mappo::TrainedPolicy;
 use crate::policy::{CheckpointPolicy, Conditioning};
 
 /// What to evaluate.
@@ -99,13 +99,19 @@ pub fn evaluate_on(
     );
     let start = std::time::Instant::now();
     crate::run_dir::verify(&config.checkpoint)?;
-    if let Some(trained) = crate::mappo::trained_config(&config.checkpoint)? {
-        return evaluate_trained(config, &trained, make_env, progress, start);
+    if crate::mappo::holds_actors(&config.checkpoint) {
+        // MAPPO-L's budgets judge its episodes when no others are given.
+        let own = crate::mappo::trained_config(&config.checkpoint)?
+            .and_then(|c| c.lagrangian)
+            .map(|l| l.budget.into_iter().collect())
+            .unwrap_or_default();
+        return evaluate_trained(config, own, make_env, progress, start);
     }
     anyhow::ensure!(
         !config.checkpoint.join("maddpg.json").is_file(),
         "{}: a MADDPG checkpoint; evaluate takes Decision Transformers' and MAPPO, MAPPO-L and \
-         HAPPO checkpoints (MADDPG's training evaluates its actors greedily)",
+         HAPPO checkpoints and behaviour cloning's (MADDPG's training evaluates its actors \
+         greedily)",
         config.checkpoint.display()
     );
     let mut conditioning = Conditioning::load(&config.checkpoint)?;
@@ -162,13 +168,13 @@ pub fn evaluate_on(
     )
 }
 
-/// [`evaluate_on`] for the MLP actors of a `train` checkpoint (MAPPO, MAPPO-L, HAPPO), trained
-/// with `trained`: greedy (the Gaussian's mean, the most likely class) unless `config.sample`,
-/// judged against `config.budgets`, or else MAPPO-L's budgets. A return target is refused:
-/// these actors take none.
+/// [`evaluate_on`] for a checkpoint of MLP actors (a `train` run's: MAPPO, MAPPO-L, HAPPO; or
+/// behaviour cloning's): greedy (the Gaussian's mean, the most likely class) unless
+/// `config.sample`, judged against `config.budgets`, or else the checkpoint's `own` (MAPPO-L's).
+/// A return target is refused: these actors take none.
 fn evaluate_trained(
     config: &EvalConfig,
-    trained: &MappoConfig,
+    own: Vec<(String, f32)>,
     make_env: EnvFactory<'_>,
     progress: impl FnMut(usize, &[f64]),
     start: std::time::Instant,
@@ -180,14 +186,7 @@ fn evaluate_trained(
         config.checkpoint.display()
     );
     let (mut vec, spec) = eval_envs(config, make_env)?;
-    let budgets = match &config.budgets {
-        Some(b) => b.clone(),
-        None => trained.lagrangian.as_ref().map_or_else(Vec::new, |l| {
-            (l.budget.iter())
-                .map(|(name, v)| (name.clone(), *v))
-                .collect()
-        }),
-    };
+    let budgets = config.budgets.clone().unwrap_or(own);
     for (name, _) in &budgets {
         anyhow::ensure!(
             spec.safety_kinds.contains(name),
@@ -359,8 +358,8 @@ impl<E: MultiAgentEnv> BehaviourPolicy<E> for TrainedActors {
 
 /// The env id a checkpoint directory was trained for, from its trainer state if it has one.
 pub fn env_of_checkpoint(dir: &Path) -> Option<String> {
-    if let Ok(Some(trained)) = crate::mappo::trained_config(dir) {
-        return Some(trained.env);
+    if let Some(env) = crate::mappo::actors_env(dir) {
+        return Some(env);
     }
     let text = std::fs::read(dir.join(crate::pretrain::TRAINER_STATE)).ok()?;
     let v: serde_json::Value = serde_json::from_slice(&text).ok()?;

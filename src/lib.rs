@@ -27,6 +27,7 @@ pub use madt_model as model;
 pub use madt_ppo as ppo;
 pub use madt_safety as safety;
 
+pub mod bc;
 pub mod cli;
 pub mod collect;
 pub mod config;

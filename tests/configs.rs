@@ -1,6 +1,7 @@
 //! Every config shipped in `configs/` parses as the run config its name says (unknown keys
 //! are errors), so a typo there fails here rather than at the start of a long run.
 
+use so2_madt::bc::BcConfig;
 use so2_madt::config::load;
 use so2_madt::finetune::FinetuneConfig;
 use so2_madt::maddpg::MaddpgConfig;
@@ -20,6 +21,8 @@ fn shipped_configs_parse() -> anyhow::Result<()> {
             load::<FinetuneConfig>(&path, &[])?;
         } else if name.starts_with("mappo-") {
             load::<MappoConfig>(&path, &[])?;
+        } else if name.starts_with("bc-") {
+            load::<BcConfig>(&path, &[])?.validate()?;
         } else if name.starts_with("maddpg-") {
             load::<MaddpgConfig>(&path, &[])?.validate()?;
         } else if name.starts_with("rmappo-") {

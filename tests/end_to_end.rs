@@ -8,6 +8,7 @@
 mod common;
 mod games;
 
+mod bc;
 mod checkpoint_policy;
 mod configs;
 mod crash_resume;

@@ -13,7 +13,8 @@ fn config(out: &std::path::Path, extra: &str) -> MappoConfig {
     config_for("test:cue-game", out, extra)
 }
 
-fn config_for(env: &str, out: &std::path::Path, extra: &str) -> MappoConfig {
+/// The tests' MAPPO config on `env` (a game of `crate::games`), with `extra` TOML after it.
+pub(crate) fn config_for(env: &str, out: &std::path::Path, extra: &str) -> MappoConfig {
     let text = format!(
         "env = \"{env}\"\nout = \"{}\"\nseed = 3\ntotal_env_steps = 12800\nenvs = 8\n\
          rollout_steps = 32\nhidden = 32\n[ppo]\nepochs = 4\nminibatches = 2\n\

@@ -256,27 +256,25 @@ fn train_maddpg_and_report(args: &TrainArgs, out: &mut dyn std::io::Write) -> an
     let progress = super::train::bar(0, ENV_STEPS_BAR);
     let summary = crate::maddpg::train_maddpg(&config, args.resume, &progress)?;
     progress.finish_and_clear();
-    if args.json {
-        writeln!(out, "{}", serde_json::to_string(&summary)?)?;
-        return Ok(());
-    }
-    writeln!(
-        out,
-        "MADDPG on {}: {} env steps, {} gradient steps in {:.0} s; run directory {}",
-        config.env,
-        summary.env_steps,
-        summary.gradient_steps,
-        summary.seconds,
-        summary.out.display()
-    )?;
-    if let Some(e) = &summary.eval {
+    super::train::print_summary(&summary, args.json, out, |out| {
         writeln!(
             out,
-            "  greedy: return {:.2}, cost {:?}",
-            e.return_mean, e.cost_mean
+            "MADDPG on {}: {} env steps, {} gradient steps in {:.0} s; run directory {}",
+            config.env,
+            summary.env_steps,
+            summary.gradient_steps,
+            summary.seconds,
+            summary.out.display()
         )?;
-    }
-    Ok(())
+        if let Some(e) = &summary.eval {
+            writeln!(
+                out,
+                "  greedy: return {:.2}, cost {:?}",
+                e.return_mean, e.cost_mean
+            )?;
+        }
+        Ok(())
+    })
 }
 
 /// Trains MAPPO or MAPPO-L (the `lagrangian` section decides) and prints the summary.

@@ -11,10 +11,23 @@ use crate::finetune::{FinetuneConfig, finetune};
 use crate::mappo::MappoConfig;
 use crate::pretrain::{PretrainConfig, pretrain};
 
+/// What `so2-madt pretrain` trains offline.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum PretrainAlgo {
+    /// The Decision Transformer of SO2-MADT (with its ablations, MADT among them).
+    #[value(name = "so2-madt")]
+    So2Madt,
+    /// Behaviour cloning of each agent's actions by an MLP actor.
+    Bc,
+}
+
 /// Arguments of `so2-madt pretrain`.
 #[derive(Debug, Args)]
 pub struct PretrainArgs {
-    /// TOML config (see configs/, e.g. configs/pretrain-2s3z.toml).
+    /// What to train.
+    #[arg(long, value_enum, default_value_t = PretrainAlgo::So2Madt)]
+    pub algo: PretrainAlgo,
+    /// TOML config (see configs/, e.g. configs/pretrain-2s3z.toml, configs/bc-2s3z.toml).
     #[arg(long)]
     pub config: PathBuf,
     /// Override a config key, e.g. --set train.epochs=3 --set ablation=no_stg (repeatable).
@@ -133,34 +146,78 @@ pub(crate) fn run_pretrain(
     args: &PretrainArgs,
     out: &mut dyn std::io::Write,
 ) -> anyhow::Result<()> {
+    if args.algo == PretrainAlgo::Bc {
+        return run_bc(args, out);
+    }
     let config: PretrainConfig = crate::config::load(&args.config, &args.set)?;
     let progress = bar(0, "{spinner} {bar:30} step {pos}/{len}  {msg}  ETA {eta}");
     let summary = pretrain(&config, args.resume, args.until_epoch, &progress)?;
     progress.finish_and_clear();
-    if args.json {
-        writeln!(out, "{}", serde_json::to_string(&summary)?)?;
-        return Ok(());
-    }
-    writeln!(
-        out,
-        "pre-trained on {} for {} epochs ({} steps) in {:.0} s; run directory {}",
-        summary.env,
-        summary.epochs,
-        summary.steps,
-        summary.seconds,
-        summary.out.display()
-    )?;
-    if let Some(m) = &summary.last {
+    print_summary(&summary, args.json, out, |out| {
         writeln!(
             out,
-            "  last loss {:.4} (action {:.4}, q {:.4}, value {:.4}, cost {:.4}, penalty {:.4})",
-            m.loss, m.action, m.q, m.value, m.cost, m.penalty
+            "pre-trained on {} for {} epochs ({} steps) in {:.0} s; run directory {}",
+            summary.env,
+            summary.epochs,
+            summary.steps,
+            summary.seconds,
+            summary.out.display()
         )?;
+        if let Some(m) = &summary.last {
+            writeln!(
+                out,
+                "  last loss {:.4} (action {:.4}, q {:.4}, value {:.4}, cost {:.4}, penalty {:.4})",
+                m.loss, m.action, m.q, m.value, m.cost, m.penalty
+            )?;
+        }
+        summary
+            .eval
+            .as_ref()
+            .map_or(Ok(()), |r| write_report(r, out))
+    })
+}
+
+/// `pretrain --algo bc`.
+fn run_bc(args: &PretrainArgs, out: &mut dyn std::io::Write) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        !args.resume && args.until_epoch.is_none(),
+        "--algo bc has no --resume or --until-epoch: a run takes minutes, run it again"
+    );
+    let config: crate::bc::BcConfig = crate::config::load(&args.config, &args.set)?;
+    let progress = bar(0, "{spinner} {bar:30} minibatch {pos}/{len}  ETA {eta}");
+    let summary = crate::bc::train_bc(&config, &progress)?;
+    progress.finish_and_clear();
+    print_summary(&summary, args.json, out, |out| {
+        writeln!(
+            out,
+            "cloned {} agent-steps of {} for {} epochs ({} steps) in {:.0} s; run directory {}",
+            summary.rows,
+            summary.env,
+            summary.epochs,
+            summary.steps,
+            summary.seconds,
+            summary.out.display()
+        )?;
+        writeln!(out, "  last loss {:.4}", summary.last_loss)?;
+        summary
+            .eval
+            .as_ref()
+            .map_or(Ok(()), |r| write_report(r, out))
+    })
+}
+
+/// A run's summary as one JSON line (`--json`), or as `text` writes it for a reader.
+pub(crate) fn print_summary<S: serde::Serialize>(
+    summary: &S,
+    json: bool,
+    out: &mut dyn std::io::Write,
+    text: impl FnOnce(&mut dyn std::io::Write) -> anyhow::Result<()>,
+) -> anyhow::Result<()> {
+    if json {
+        writeln!(out, "{}", serde_json::to_string(summary)?)?;
+        return Ok(());
     }
-    if let Some(r) = &summary.eval {
-        write_report(r, out)?;
-    }
-    Ok(())
+    text(out)
 }
 
 pub(crate) fn write_report(r: &EvalReport, out: &mut dyn std::io::Write) -> anyhow::Result<()> {
@@ -271,24 +328,22 @@ pub(crate) fn run_finetune(
     );
     let summary = finetune(&config, args.resume, &progress)?;
     progress.finish_and_clear();
-    if args.json {
-        writeln!(out, "{}", serde_json::to_string(&summary)?)?;
-        return Ok(());
-    }
-    writeln!(
-        out,
-        "fine-tuned {} for {} iterations ({} env steps) in {:.0} s; run directory {}",
-        config.checkpoint.display(),
-        summary.iterations,
-        summary.env_steps,
-        summary.seconds,
-        summary.out.display()
-    )?;
-    for (label, r) in [("before", &summary.before), ("after", &summary.after)] {
-        if let Some(r) = r {
-            writeln!(out, "{label}:")?;
-            write_report(r, out)?;
+    print_summary(&summary, args.json, out, |out| {
+        writeln!(
+            out,
+            "fine-tuned {} for {} iterations ({} env steps) in {:.0} s; run directory {}",
+            config.checkpoint.display(),
+            summary.iterations,
+            summary.env_steps,
+            summary.seconds,
+            summary.out.display()
+        )?;
+        for (label, r) in [("before", &summary.before), ("after", &summary.after)] {
+            if let Some(r) = r {
+                writeln!(out, "{label}:")?;
+                write_report(r, out)?;
+            }
         }
-    }
-    Ok(())
+        Ok(())
+    })
 }

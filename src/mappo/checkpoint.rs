@@ -42,6 +42,14 @@ fn actor_weights(actors: &Actors, a: usize) -> String {
     }
 }
 
+/// Writes every actor's weights into `dir`.
+fn save_actors(actors: &Actors, dir: &Path) -> anyhow::Result<()> {
+    for (a, actor) in actors.policies().iter().enumerate() {
+        actor.save(&dir.join(actor_weights(actors, a)))?;
+    }
+    Ok(())
+}
+
 /// Reads every actor's weights from `dir`.
 fn load_actors(actors: &mut Actors, dir: &Path) -> anyhow::Result<()> {
     for a in 0..actors.policies().len() {
@@ -105,9 +113,7 @@ pub(super) fn save(
     run: RunState,
 ) -> anyhow::Result<()> {
     crate::run_dir::replace_dir(dir, Some(spec), |tmp| {
-        for (a, actor) in learner.actors.policies().iter().enumerate() {
-            actor.save(&tmp.join(actor_weights(&learner.actors, a)))?;
-        }
+        save_actors(&learner.actors, tmp)?;
         for (c, critic) in learner.critics.iter().enumerate() {
             critic.save(&tmp.join(critic_weights(c)))?;
         }
@@ -252,6 +258,51 @@ fn trained_state(dir: &Path, spec: &EnvSpec) -> anyhow::Result<TrainerState> {
     Ok(state)
 }
 
+/// `actors.json`: what acting needs of a checkpoint of MLP actors that no `train` run wrote
+/// (behaviour cloning's): the environment and the actors' shapes. Their inputs are raw.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub(crate) struct ActorsState {
+    pub env: String,
+    pub hidden: usize,
+    pub share_actor: bool,
+}
+
+const ACTORS_STATE: &str = "actors.json";
+
+/// Replaces `dir` with `actors`' weights, their [`ActorsState`] and what `extra` writes into
+/// the new directory, atomically: a checkpoint [`load_policy`] (and so `evaluate` and
+/// `collect --policy mappo:DIR`) takes.
+pub(crate) fn save_actors_checkpoint(
+    dir: &Path,
+    spec: &EnvSpec,
+    actors: &Actors,
+    state: &ActorsState,
+    extra: impl FnOnce(&Path) -> anyhow::Result<()>,
+) -> anyhow::Result<()> {
+    crate::run_dir::replace_dir(dir, Some(spec), |tmp| {
+        save_actors(actors, tmp)?;
+        crate::run_dir::write_json(&tmp.join(ACTORS_STATE), state)?;
+        extra(tmp)
+    })
+}
+
+/// Whether `dir` holds a checkpoint of MLP actors [`load_policy`] takes: a `train` run's or
+/// one with an [`ActorsState`].
+pub fn holds_actors(dir: &Path) -> bool {
+    dir.join(TRAINER_STATE).is_file() || dir.join(ACTORS_STATE).is_file()
+}
+
+/// The environment the checkpoint of MLP actors in `dir` acts in, if it is one.
+pub fn actors_env(dir: &Path) -> Option<String> {
+    if let Ok(Some(c)) = trained_config(dir) {
+        return Some(c.env);
+    }
+    let text = std::fs::read(dir.join(ACTORS_STATE)).ok()?;
+    serde_json::from_slice::<ActorsState>(&text)
+        .ok()
+        .map(|s| s.env)
+}
+
 /// The config of the `train` checkpoint in `dir` (MAPPO, MAPPO-L or HAPPO), `None` when `dir`
 /// holds no such checkpoint (a Decision Transformer's, say).
 pub fn trained_config(dir: &Path) -> anyhow::Result<Option<MappoConfig>> {
@@ -269,6 +320,24 @@ pub fn trained_config(dir: &Path) -> anyhow::Result<Option<MappoConfig>> {
 /// MAPPO-L or HAPPO, discrete or continuous, shared or one per agent) with the input
 /// statistics they were trained with, for environments of `spec` (the one it was trained on).
 pub fn load_policy(dir: &Path, spec: &EnvSpec) -> anyhow::Result<TrainedPolicy> {
+    let actors_state = dir.join(ACTORS_STATE);
+    if !dir.join(TRAINER_STATE).is_file() && actors_state.is_file() {
+        crate::run_dir::verify(dir)?;
+        crate::run_dir::check_env(dir, spec)?;
+        let text = std::fs::read(&actors_state)?;
+        let s: ActorsState = serde_json::from_slice(&text)
+            .with_context(|| format!("{}: not an actors' state", actors_state.display()))?;
+        anyhow::ensure!(
+            s.env == spec.id,
+            "the actors in {} act in {}, not {}",
+            dir.display(),
+            s.env,
+            spec.id
+        );
+        let mut actors = Actors::for_spec(spec, s.hidden, false, s.share_actor, |_| 0)?;
+        load_actors(&mut actors, dir)?;
+        return Ok(TrainedPolicy::new(actors, None));
+    }
     let state = trained_state(dir, spec)?;
     let c = &state.config;
     anyhow::ensure!(

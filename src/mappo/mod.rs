@@ -36,12 +36,14 @@ use rand_chacha::ChaCha12Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::evaluate::EpisodeTally;
-use actors::{ActorTapes, Actors, AgentRows};
-pub(crate) use actors::{gather_agents, scatter_agent_rows};
+use actors::AgentRows;
+pub(crate) use actors::{ActorTapes, Actors, gather_agents, scatter_agent_rows};
+pub(crate) use checkpoint::{ActorsState, save_actors_checkpoint};
 use rollout::{InputNorm, Memory, within};
+pub(crate) use update::{ActorBatch, backward_and_step, forward_actor};
 
 pub use categorical::{ActorTape, CategoricalActor, categorical_actor};
-pub use checkpoint::{load_actor, load_policy, trained_config};
+pub use checkpoint::{actors_env, holds_actors, load_actor, load_policy, trained_config};
 pub use config::{LagrangianSection, MappoConfig, OnlineEvalSection, PpoSection, RecurrentSection};
 pub use critic::{StateCritic, state_critic};
 pub use gaussian::{GaussianActor, GaussianTape, gaussian_actor};
@@ -155,7 +157,7 @@ impl Policy {
     }
 
     /// The actor's network.
-    fn net(&self) -> &Trunk {
+    pub(crate) fn net(&self) -> &Trunk {
         match self {
             Policy::Categorical(a) => a.net(),
             Policy::Gaussian(a) => a.net(),
@@ -163,7 +165,7 @@ impl Policy {
     }
 
     /// Parameters in all.
-    fn n_params(&self) -> usize {
+    pub(crate) fn n_params(&self) -> usize {
         match self {
             Policy::Categorical(a) => a.net().n_params(),
             Policy::Gaussian(a) => a.n_params(),
@@ -171,7 +173,7 @@ impl Policy {
     }
 
     /// Continuous action dimensions per agent (0 for discrete).
-    fn act_dim(&self) -> usize {
+    pub(crate) fn act_dim(&self) -> usize {
         match self {
             Policy::Categorical(_) => 0,
             Policy::Gaussian(a) => a.dims().2,

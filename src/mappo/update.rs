@@ -37,21 +37,22 @@ pub(super) struct UpdateStats {
     pub first_ratio_error: f64,
 }
 
-/// One actor's rows of a minibatch.
+/// One actor's rows of a minibatch: its inputs (observations, masks, the actions taken), what
+/// [`forward_actor`] computes of them, and the loss's gradients [`backward_and_step`] takes.
 #[derive(Debug, Default)]
-struct ActorBatch {
-    obs: Vec<f32>,
-    avail: Vec<u8>,
-    actions: Vec<u32>,
-    continuous_actions: Vec<f32>,
+pub(crate) struct ActorBatch {
+    pub(crate) obs: Vec<f32>,
+    pub(crate) avail: Vec<u8>,
+    pub(crate) actions: Vec<u32>,
+    pub(crate) continuous_actions: Vec<f32>,
     old_log_probs: Vec<f32>,
     advantages: Vec<f32>,
     /// HAPPO's weights of the surrogate's terms (empty: 1).
     weights: Vec<f32>,
-    log_probs: Vec<f32>,
-    entropy: Vec<f32>,
-    d_log_probs: Vec<f32>,
-    d_entropy: Vec<f32>,
+    pub(crate) log_probs: Vec<f32>,
+    pub(crate) entropy: Vec<f32>,
+    pub(crate) d_log_probs: Vec<f32>,
+    pub(crate) d_entropy: Vec<f32>,
 }
 
 /// Minibatch buffers, kept across updates.
@@ -327,7 +328,7 @@ fn fill_actor_batch(
 }
 
 /// The log-probabilities of the batch's actions and the entropies under `policy`.
-fn forward_actor(
+pub(crate) fn forward_actor(
     policy: &Policy,
     tapes: &mut ActorTapes,
     batch: &mut ActorBatch,
@@ -445,8 +446,31 @@ fn actor_step(
         log_std_grads,
         ..
     } = learner;
-    let (opt, tapes) = (&mut actor_opts[a], &mut actor_tapes[a]);
-    match &mut actors.policies_mut()[a] {
+    backward_and_step(
+        &mut actors.policies_mut()[a],
+        &mut actor_tapes[a],
+        batch,
+        actor_grads,
+        log_std_grads,
+        &mut actor_opts[a],
+        p.actor_lr,
+    )
+}
+
+/// The gradient of `sum d_log_probs log p(action) + sum d_entropy H` through `policy`'s last
+/// [`forward_actor`] on `batch`, then one step of `opt` at `lr`: PPO's actor step and
+/// behaviour cloning's alike. `actor_grads` and `log_std_grads` are scratch of the network's
+/// and the log-std's sizes.
+pub(crate) fn backward_and_step(
+    policy: &mut Policy,
+    tapes: &mut ActorTapes,
+    batch: &ActorBatch,
+    actor_grads: &mut [f32],
+    log_std_grads: &mut [f32],
+    opt: &mut madt_model::FlatAdamW,
+    lr: f64,
+) -> anyhow::Result<()> {
+    match policy {
         Policy::Categorical(actor) => {
             actor.backward(
                 &mut tapes.categorical,
@@ -457,7 +481,7 @@ fn actor_step(
             )?;
             let net = actor.net_mut();
             let parts = net.grad_parts(actor_grads);
-            opt.step_parts(&mut net.params_mut(), &parts, p.actor_lr)?;
+            opt.step_parts(&mut net.params_mut(), &parts, lr)?;
         }
         Policy::Gaussian(actor) => {
             actor.backward(
@@ -470,7 +494,7 @@ fn actor_step(
             )?;
             let mut parts = actor.net().grad_parts(actor_grads);
             parts.push(log_std_grads);
-            opt.step_parts(&mut actor.params_mut(), &parts, p.actor_lr)?;
+            opt.step_parts(&mut actor.params_mut(), &parts, lr)?;
         }
     }
     Ok(())
