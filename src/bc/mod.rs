@@ -133,11 +133,7 @@ fn run(
         "{}: no steps to imitate",
         config.dataset.display()
     );
-    std::fs::create_dir_all(&config.out)?;
-    crate::run_dir::write_json(&config.out.join("config.json"), config)?;
-    let mut metrics =
-        std::io::BufWriter::new(std::fs::File::create(config.out.join("metrics.jsonl"))?);
-
+    // The actors first: a dataset they cannot act on writes no run directory.
     let mut actors = Actors::for_spec(&spec, config.hidden, false, config.share_actor, |a| {
         derive_seed(config.seed, 0xAC, a)
     })?;
@@ -158,6 +154,10 @@ fn run(
     let per_agent_action = if discrete { 1 } else { dims.action_dim / n };
     let batches_per_epoch = steps_in_data.div_ceil(config.batch_size);
     progress.set_length((config.epochs * batches_per_epoch) as u64);
+    std::fs::create_dir_all(&config.out)?;
+    crate::run_dir::write_json(&config.out.join("config.json"), config)?;
+    let mut metrics =
+        std::io::BufWriter::new(std::fs::File::create(config.out.join("metrics.jsonl"))?);
 
     // 1-2. Epochs of minibatches of steps, each actor on its agents' rows.
     let (mut steps, mut last_loss) = (0u64, f64::NAN);
