@@ -66,7 +66,8 @@ pub struct EvalReport {
     pub length_mean: f64,
     /// Mean episode cost per kind.
     pub cost_mean: Vec<(String, f64)>,
-    /// Fraction of episodes whose cost is within the budget for every kind.
+    /// Fraction of episodes whose cost is within the budget for every kind (1 when no kind
+    /// has a budget: `budgets` is then empty).
     pub within_budget: f64,
     /// Per kind, the fraction of episodes whose cost exceeds that kind's budget: which kind
     /// keeps `within_budget` down.
@@ -170,7 +171,8 @@ pub fn evaluate_on(
 
 /// [`evaluate_on`] for a checkpoint of MLP actors (a `train` run's: MAPPO, MAPPO-L, HAPPO; or
 /// behaviour cloning's): greedy (the Gaussian's mean, the most likely class) unless
-/// `config.sample`, judged against `config.budgets`, or else the checkpoint's `own` (MAPPO-L's).
+/// `config.sample`, judged against the checkpoint's `own` budgets (MAPPO-L's) with
+/// `config.budgets` overriding them kind by kind.
 /// A return target is refused: these actors take none.
 fn evaluate_trained(
     config: &EvalConfig,
@@ -186,14 +188,14 @@ fn evaluate_trained(
         config.checkpoint.display()
     );
     let (mut vec, spec) = eval_envs(config, make_env)?;
-    let budgets = config.budgets.clone().unwrap_or(own);
-    for (name, _) in &budgets {
-        anyhow::ensure!(
-            spec.safety_kinds.contains(name),
-            "--budget {name}: not a safety kind of {} ({:?})",
-            spec.id,
-            spec.safety_kinds
-        );
+    // The budgets given override the checkpoint's own kind by kind; the others stay.
+    let mut budgets = own;
+    for (name, v) in config.budgets.iter().flatten() {
+        check_budget(&spec, name, *v, &format!("--budget {name}={v}"))?;
+        match budgets.iter_mut().find(|(n, _)| n == name) {
+            Some(b) => b.1 = *v,
+            None => budgets.push((name.clone(), *v)),
+        }
     }
     let sample = config.sample.unwrap_or(false);
     let mut policy = TrainedActors {
@@ -222,6 +224,22 @@ fn evaluate_trained(
         progress,
         start,
     )
+}
+
+/// Refuses a budget `v` of `kind` that `spec` has no such kind for, or that is not finite and
+/// `>= 0`; `what` names it in the error (`--budget k=v`, `[budget] k = v`).
+pub(crate) fn check_budget(spec: &EnvSpec, kind: &str, v: f32, what: &str) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        spec.safety_kinds.iter().any(|k| k == kind),
+        "{what}: not a safety kind of {} ({:?})",
+        spec.id,
+        spec.safety_kinds
+    );
+    anyhow::ensure!(
+        v.is_finite() && v >= 0.0,
+        "{what}: a budget is finite and >= 0"
+    );
+    Ok(())
 }
 
 /// The environments of an evaluation, checked to be `config.env`'s, and their spec.

@@ -129,9 +129,38 @@ fn bc_clones_a_discrete_policy() {
     );
 }
 
+/// The continuous game's two agents answer one cue with opposite actions: one shared actor
+/// tells them apart by their ids, actors of their own learn one answer each. A budget of a
+/// kind the game lacks is refused before anything is written.
 #[test]
 fn bc_clones_a_continuous_policy() {
     let dir = tempfile::tempdir().unwrap();
     let make = || -> anyhow::Result<Box<dyn MultiAgentEnv>> { Ok(Box::new(MirrorGame::new())) };
     clones(dir.path(), "test:mirror-game", &make);
+    let data = dir.path().join("data");
+    let own = BcConfig {
+        share_actor: false,
+        ..bc_config(&data, &dir.path().join("own"))
+    };
+    let summary = train_bc_on(&own, &indicatif::ProgressBar::hidden(), &make).unwrap();
+    let eval = summary.eval.expect("a final evaluation");
+    assert!(
+        eval.return_mean >= 0.9 * STEPS as f64,
+        "actors of their own: greedy return {}",
+        eval.return_mean
+    );
+    for a in 0..2 {
+        let file = dir
+            .path()
+            .join(format!("own/checkpoint/actor-{a}.safetensors"));
+        assert!(file.is_file(), "{}", file.display());
+    }
+    let mut typo = bc_config(&data, &dir.path().join("typo"));
+    typo.budget.insert("mis".into(), 1.0);
+    let e = train_bc_on(&typo, &indicatif::ProgressBar::hidden(), &make).unwrap_err();
+    assert!(format!("{e:#}").contains("[budget] mis"), "{e:#}");
+    assert!(
+        !dir.path().join("typo").exists(),
+        "a refused run wrote its directory"
+    );
 }

@@ -153,8 +153,8 @@ fn mappo_learns_a_continuous_game_defined_here() {
     assert!(format!("{e:#}").contains("input statistics"), "{e:#}");
 }
 
-/// `evaluate` takes a `train` checkpoint: its greedy episodes return 90 % of the optimum, as
-/// training's final evaluation did, and the same again; sampled ones return less. Episodes are
+/// `evaluate` takes a `train` checkpoint: its greedy episodes return 90 % of the optimum (the
+/// bar training's final evaluation passed), and the same again; sampled ones return less. Episodes are
 /// judged against the budgets given (none: every episode is within), a kind the game lacks is
 /// refused, and so is a return target, which these actors do not take.
 fn evaluates_the_checkpoint(run: &std::path::Path) {
@@ -430,6 +430,31 @@ fn same_run_on_one_and_two_threads(network: &str) {
 /// MAPPO-L's multiplier follows the gap to `bound_scale * budget`: from the same first
 /// rollout, gradient ascent moves `lambda` by `lr * (cost / budget - bound_scale)`, so two
 /// runs that differ only in the bound differ by `lr * (1 - 0.25)` after it.
+/// `evaluate` judges a MAPPO-L checkpoint's episodes against its own budget unless a
+/// `--budget` of that kind overrides it.
+fn evaluates_against_its_budget(ckpt: &std::path::Path) {
+    let config = |budgets: Option<Vec<(String, f32)>>| EvalConfig {
+        checkpoint: ckpt.to_path_buf(),
+        env: "test:cue-game".into(),
+        episodes: 4,
+        envs: 2,
+        seed: 9,
+        target_return: None,
+        budgets,
+        sample: None,
+    };
+    let own = evaluate_on(&config(None), &make, |_, _| {}).unwrap();
+    assert_eq!(own.budgets, vec![("miss".to_owned(), 2.0)]);
+    let given = evaluate_on(&config(Some(vec![("miss".into(), 0.5)])), &make, |_, _| {}).unwrap();
+    assert_eq!(given.budgets, vec![("miss".to_owned(), 0.5)]);
+    let nan = evaluate_on(
+        &config(Some(vec![("miss".into(), f32::NAN)])),
+        &make,
+        |_, _| {},
+    );
+    assert!(format!("{:#}", nan.unwrap_err()).contains("finite"));
+}
+
 #[test]
 fn mappo_l_aims_its_multiplier_at_the_bound() {
     let lambdas: Vec<f64> = ["", "bound_scale = 0.25\n"]
@@ -446,6 +471,7 @@ fn mappo_l_aims_its_multiplier_at_the_bound() {
                 ..c
             };
             train_mappo_on(&c, false, &indicatif::ProgressBar::hidden(), &make).unwrap();
+            evaluates_against_its_budget(&dir.path().join("checkpoint"));
             let metrics = std::fs::read_to_string(dir.path().join("metrics.jsonl")).unwrap();
             let first: serde_json::Value = metrics
                 .lines()

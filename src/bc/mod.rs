@@ -11,7 +11,9 @@
 //!    `collect --policy mappo:DIR` take it as they take a `train` run's; greedy episodes judge
 //!    the cloned policy at the end.
 //!
-//! A run takes seconds to minutes, so it has no `--resume`: a stopped run is run again.
+//! A run takes seconds to minutes, so it has no `--resume`: a stopped run is run again, into a
+//! new `out` or after its directory is removed. Whatever the evaluation needs (its
+//! environment, the budgets' kinds) is checked before training.
 //!
 //! ```no_run
 //! # fn main() -> anyhow::Result<()> {
@@ -36,7 +38,7 @@ use serde::{Deserialize, Serialize};
 pub use config::{BcConfig, BcEvalSection};
 
 use crate::env_factory::EnvFactory;
-use crate::evaluate::{EvalConfig, EvalReport, evaluate_on};
+use crate::evaluate::{EvalConfig, EvalReport, check_budget, evaluate_on};
 use crate::mappo::{
     ActorBatch, ActorTapes, Actors, ActorsState, backward_and_step, forward_actor, gather_agents,
     save_actors_checkpoint,
@@ -72,7 +74,7 @@ pub struct BcSummary {
 pub struct BcMetrics {
     /// `train` or `eval`.
     pub kind: String,
-    /// Epochs done before the line (`train`: the epoch it sums up).
+    /// Epochs done (`train`: the one the line sums up is the last of them).
     pub epoch: usize,
     /// AdamW steps of each actor so far.
     pub step: u64,
@@ -133,10 +135,23 @@ fn run(
         "{}: no steps to imitate",
         config.dataset.display()
     );
-    // The actors first: a dataset they cannot act on writes no run directory.
+    // Everything that can refuse the run before it writes anything: the actors (a dataset
+    // they cannot act on), the evaluation's environment and budgets.
     let mut actors = Actors::for_spec(&spec, config.hidden, false, config.share_actor, |a| {
         derive_seed(config.seed, 0xAC, a)
     })?;
+    for (kind, v) in &config.budget {
+        check_budget(&spec, kind, *v, &format!("[budget] {kind} = {v}"))?;
+    }
+    if config.eval.episodes > 0 {
+        let env = make_env()?;
+        anyhow::ensure!(
+            env.spec() == &spec,
+            "the evaluation's environments ({}) are not those the dataset was recorded on ({})",
+            env.spec().id,
+            spec.id
+        );
+    }
     let adam = AdamWConfig {
         weight_decay: 0.0,
         max_grad_norm: Some(config.max_grad_norm),
@@ -218,7 +233,7 @@ fn run(
         last_loss = loss_sum / rows_seen.max(1) as f64;
         let line = BcMetrics {
             kind: "train".into(),
-            epoch,
+            epoch: epoch + 1,
             step: steps,
             loss: Some(last_loss),
             eval: None,

@@ -49,7 +49,8 @@ pub enum Command {
     #[command(subcommand)]
     Bench(BenchCommand),
     /// Pre-train SO2-MADT offline on a dataset (`pretrain --config configs/pretrain-2s3z.toml
-    /// [--set train.epochs=3] [--resume]`).
+    /// [--set train.epochs=3] [--resume]`), or clone its behaviour (`pretrain --algo bc
+    /// --config configs/bc-2s3z.toml`).
     Pretrain(PretrainArgs),
     /// Fine-tune a pre-trained SO2-MADT checkpoint online with PPO (`finetune --checkpoint
     /// runs/pretrain-2s3z/checkpoint --config configs/finetune-2s3z.toml`).

@@ -102,8 +102,8 @@ pub struct EvaluateArgs {
     /// Return to ask for (unscaled); defaults to the checkpoint's (Decision Transformers only).
     #[arg(long)]
     pub target_return: Option<f32>,
-    /// Budget per safety kind, NAME=V (repeatable; kinds not given keep the checkpoint's, or,
-    /// for a `train` checkpoint, MAPPO-L's budgets or none).
+    /// Budget per safety kind, NAME=V (repeatable; kinds not given keep the checkpoint's: the
+    /// DT's conditioning, MAPPO-L's budgets, or none).
     #[arg(long = "budget", value_name = "NAME=V")]
     pub budget: Vec<String>,
     /// Sample actions instead of taking the most likely.
@@ -181,7 +181,8 @@ pub(crate) fn run_pretrain(
 fn run_bc(args: &PretrainArgs, out: &mut dyn std::io::Write) -> anyhow::Result<()> {
     anyhow::ensure!(
         !args.resume && args.until_epoch.is_none(),
-        "--algo bc has no --resume or --until-epoch: a run takes minutes, run it again"
+        "--algo bc has no --resume or --until-epoch: a run takes minutes; run it again into a \
+         new `out` (or after removing the stopped run's directory)"
     );
     let config: crate::bc::BcConfig = crate::config::load(&args.config, &args.set)?;
     let progress = bar(0, "{spinner} {bar:30} minibatch {pos}/{len}  ETA {eta}");
@@ -225,17 +226,20 @@ pub(crate) fn write_report(r: &EvalReport, out: &mut dyn std::io::Write) -> anyh
         || "no return target".into(),
         |t| format!("target return {t:.1}"),
     );
+    let within = if r.budgets.is_empty() {
+        "no budgets".into()
+    } else {
+        format!("within budget {:.3}", r.within_budget)
+    };
     writeln!(
         out,
-        "  {} episodes of {} ({target}, {}): win rate {:.3}, return {:.2} +- {:.2}, \
-         within budget {:.3}",
+        "  {} episodes of {} ({target}, {}): win rate {:.3}, return {:.2} +- {:.2}, {within}",
         r.episodes,
         r.env,
         if r.sample { "sampled" } else { "greedy" },
         r.win_rate,
         r.return_mean,
         r.return_std,
-        r.within_budget
     )?;
     for ((kind, c), (_, over)) in r.cost_mean.iter().zip(&r.over_budget) {
         match r.budgets.iter().find(|(name, _)| name == kind) {
