@@ -235,6 +235,11 @@ fn plot(
     groups: &Series,
     budgets: &[f64],
 ) -> anyhow::Result<Vec<PathBuf>> {
+    // A metric no evaluation measured (every value null) has nothing to draw, and axes over
+    // no points have no range.
+    if groups.iter().all(|(_, band)| band.is_empty()) {
+        return Ok(Vec::new());
+    }
     let (svg, png) = (path.with_extension("svg"), path.with_extension("png"));
     let area = SVGBackend::new(&svg, (720, 440)).into_drawing_area();
     draw(area, title, x_label, groups, budgets)?;
@@ -426,6 +431,23 @@ pub fn render(runs: &[PathBuf], out: &Path) -> anyhow::Result<Vec<PathBuf>> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Axes over no points had no range, and drawing them never ended.
+    #[test]
+    fn a_metric_without_values_draws_no_figure() {
+        let dir = tempfile::tempdir().unwrap();
+        let nothing: Series = vec![("run (1 run)".into(), band(&[(&[10.0], &[f64::NAN])]))];
+        let files = plot(
+            &dir.path().join("win_rate"),
+            "win rate",
+            "steps",
+            &nothing,
+            &[],
+        )
+        .unwrap();
+        assert!(files.is_empty());
+        assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 0);
+    }
 
     #[test]
     fn seeds_group_and_bands_are_quartiles() {

@@ -103,6 +103,17 @@ fn bc_clones_a_discrete_policy() {
         "{}",
         report.return_mean
     );
+    // `report` reads the run's evaluation line (plots need a font this machine may lack).
+    let drawn = so2_madt::report::render(std::slice::from_ref(&out), &dir.path().join("report"));
+    if let Err(e) = &drawn {
+        assert!(format!("{e:#}").contains("font"), "{e:#}");
+    }
+    let summary = std::fs::read_to_string(dir.path().join("report/summary.md")).unwrap();
+    let row = summary
+        .lines()
+        .find(|l| l.contains("bc"))
+        .expect("the BC run's row");
+    assert!(!row.contains("NaN"), "{row}");
     // The same seed writes the same actors; a run directory is never written over.
     let again = dir.path().join("bc-again");
     let config = bc_config(&dir.path().join("data"), &again);

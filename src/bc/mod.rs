@@ -69,7 +69,8 @@ pub struct BcSummary {
 }
 
 /// One line of `metrics.jsonl`: an epoch's mean loss (`train`), or the final evaluation
-/// (`eval`).
+/// (`eval`, the report's fields inline, as pre-training's evaluation lines have them, so that
+/// `report` reads them).
 #[derive(Debug, Clone, Serialize, Deserialize)]
 pub struct BcMetrics {
     /// `train` or `eval`.
@@ -82,7 +83,7 @@ pub struct BcMetrics {
     #[serde(skip_serializing_if = "Option::is_none")]
     pub loss: Option<f64>,
     /// The greedy episodes' report (`eval`).
-    #[serde(skip_serializing_if = "Option::is_none")]
+    #[serde(flatten)]
     pub eval: Option<EvalReport>,
 }
 
