@@ -350,10 +350,17 @@ pub fn replace_dir(
 }
 
 /// After a crash between the two renames of [`replace_dir`], puts the complete old directory
-/// back.
+/// back; after one while the old directory was being removed (the new one already in
+/// place), removes what is left of it.
 pub fn recover(dir: &Path) -> anyhow::Result<()> {
     let old = dir.with_extension("old");
-    if !dir.exists() && old.exists() {
+    if !old.exists() {
+        return Ok(());
+    }
+    if dir.exists() {
+        std::fs::remove_dir_all(&old)
+            .with_context(|| format!("removing the stale {}", old.display()))?;
+    } else {
         std::fs::rename(&old, dir)?;
     }
     Ok(())
@@ -658,6 +665,12 @@ mod tests {
         std::fs::rename(&dir, dir.with_extension("old")).unwrap();
         recover(&dir).unwrap();
         assert!(dir.join("b").exists());
+        // A crash while the old directory was being removed: its remains go, the new stays.
+        let old = dir.with_extension("old");
+        std::fs::create_dir_all(&old).unwrap();
+        std::fs::write(old.join("a"), b"1").unwrap();
+        recover(&dir).unwrap();
+        assert!(!old.exists() && dir.join("b").exists());
         std::fs::remove_dir_all(&root).unwrap();
     }
 

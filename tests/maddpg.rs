@@ -131,12 +131,9 @@ fn a_resumed_run_goes_on_as_an_uninterrupted_one() {
     // A checkpoint of before resumable runs (no run state: no replay buffer, no optimisers),
     // sealed as such, is refused a resume, with what it can still be used for.
     let ckpt = stopped.path().join("checkpoint");
-    let path = ckpt.join("maddpg.json");
-    let mut state: serde_json::Value =
-        serde_json::from_slice(&std::fs::read(&path).unwrap()).unwrap();
-    state.as_object_mut().unwrap().remove("run");
-    std::fs::write(&path, serde_json::to_vec(&state).unwrap()).unwrap();
-    so2_madt::run_dir::write_manifest(&ckpt, Some(MirrorGame::new().spec())).unwrap();
+    crate::mappo::edit_trainer_state(&ckpt, "maddpg.json", MirrorGame::new().spec(), |s| {
+        s.as_object_mut().unwrap().remove("run");
+    });
     let e = train_maddpg_on(&run(stopped.path(), 3600), true, &bar, &make).unwrap_err();
     assert!(format!("{e:#}").contains("the run not resumed"), "{e:#}");
 }

@@ -54,12 +54,9 @@ fn mappo_learns_a_cue_game_defined_here() {
     // A checkpoint of before resumable runs (no run state), sealed as such, is refused a
     // resume, with what it can still be used for.
     let ckpt = dir.path().join("checkpoint");
-    let path = ckpt.join("mappo.json");
-    let mut state: serde_json::Value =
-        serde_json::from_slice(&std::fs::read(&path).unwrap()).unwrap();
-    state.as_object_mut().unwrap().remove("run");
-    std::fs::write(&path, serde_json::to_vec(&state).unwrap()).unwrap();
-    so2_madt::run_dir::write_manifest(&ckpt, Some(CueGame::new().spec())).unwrap();
+    edit_trainer_state(&ckpt, "mappo.json", CueGame::new().spec(), |s| {
+        s.as_object_mut().unwrap().remove("run");
+    });
     let longer = MappoConfig {
         total_env_steps: 25_600,
         ..config(dir.path(), "")
@@ -143,12 +140,9 @@ fn mappo_learns_a_continuous_game_defined_here() {
     // A trainer state whose config disowns the input statistics it carries (edited, and
     // sealed again) is refused: its actors would act on inputs they were not trained on.
     let ckpt = normalised.path().join("checkpoint");
-    let path = ckpt.join("mappo.json");
-    let mut state: serde_json::Value =
-        serde_json::from_slice(&std::fs::read(&path).unwrap()).unwrap();
-    state["config"]["ppo"]["normalise_observations"] = false.into();
-    std::fs::write(&path, serde_json::to_vec(&state).unwrap()).unwrap();
-    so2_madt::run_dir::write_manifest(&ckpt, Some(MirrorGame::new().spec())).unwrap();
+    edit_trainer_state(&ckpt, "mappo.json", MirrorGame::new().spec(), |s| {
+        s["config"]["ppo"]["normalise_observations"] = false.into();
+    });
     let e = so2_madt::mappo::load_policy(&ckpt, MirrorGame::new().spec()).unwrap_err();
     assert!(format!("{e:#}").contains("input statistics"), "{e:#}");
 }
@@ -493,4 +487,21 @@ fn mappo_l_aims_its_multiplier_at_the_bound() {
     );
     let e = c.validate().unwrap_err().to_string();
     assert!(e.contains("bound_scale"), "{e}");
+}
+
+/// Edits the JSON trainer state `file` of the checkpoint `ckpt` (of an env of `spec`) with
+/// `edit`, then seals the checkpoint again: a state no command writes, for the refusals that
+/// only such a state reaches.
+pub(crate) fn edit_trainer_state(
+    ckpt: &std::path::Path,
+    file: &str,
+    spec: &madt_envs::EnvSpec,
+    edit: impl FnOnce(&mut serde_json::Value),
+) {
+    let path = ckpt.join(file);
+    let mut state: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(&path).unwrap()).unwrap();
+    edit(&mut state);
+    std::fs::write(&path, serde_json::to_vec(&state).unwrap()).unwrap();
+    so2_madt::run_dir::write_manifest(ckpt, Some(spec)).unwrap();
 }
