@@ -292,6 +292,45 @@ fn first_difference(a: &serde_json::Value, b: &serde_json::Value, at: String) ->
     }
 }
 
+/// Opens an online learner's run directory `out` (its `checkpoint/`, `config.json` and
+/// `metrics.jsonl`): refuses one that holds a run unless `resume`, puts back a checkpoint a
+/// kill left half-replaced, and with `resume` (and a checkpoint to resume from) loads it with
+/// `load`, which returns what the run goes on from and its env steps, after which the metrics
+/// are cut. Writes `config` (its `total_env_steps` perhaps raised) and returns the loaded
+/// state and the metrics file, opened to append.
+pub fn open_online_run<T, S>(
+    out: &Path,
+    resume: bool,
+    config: &T,
+    load: impl FnOnce(&Path) -> anyhow::Result<(S, u64)>,
+) -> anyhow::Result<(Option<S>, std::fs::File)>
+where
+    T: Serialize + serde::de::DeserializeOwned + PartialEq,
+{
+    let ckpt = out.join("checkpoint");
+    if !resume {
+        ensure_fresh(out)?;
+    }
+    std::fs::create_dir_all(out)?;
+    recover(&ckpt)?;
+    let resume = resume && resume_from(out, &ckpt, config, "train")?;
+    let metrics_path = out.join("metrics.jsonl");
+    let saved = if resume {
+        let (saved, env_steps) = load(&ckpt)?;
+        truncate_metrics(&metrics_path, "env_steps", env_steps)?;
+        Some(saved)
+    } else {
+        std::fs::write(&metrics_path, b"")?;
+        None
+    };
+    write_json(&out.join("config.json"), config)?;
+    let metrics = std::fs::OpenOptions::new()
+        .append(true)
+        .open(&metrics_path)
+        .with_context(|| format!("opening {}", metrics_path.display()))?;
+    Ok((saved, metrics))
+}
+
 /// Keeps the lines of the metrics file `path` whose `key` is at most `upto` (a resumed run
 /// writes again what followed its checkpoint), through a temporary file and a rename. A
 /// missing file is an empty one; an unreadable file, or a line that is not JSON, is an error
@@ -481,6 +520,70 @@ impl RngState {
                 .with_context(|| format!("rng.word_pos `{}` is not a number", self.word_pos))?,
         );
         Ok(rng)
+    }
+}
+
+/// A replay ring's file as its `load` reads it: named tensors of one row per slot.
+pub(crate) struct RingTensors {
+    tensors: std::collections::HashMap<String, candle_core::Tensor>,
+    rows: usize,
+    path: std::path::PathBuf,
+}
+
+impl RingTensors {
+    /// The `count` tensors of the file `path`, whose `rows_of` tensor's rows are the slots
+    /// held; refuses another count, more than `capacity` rows, or a `next` slot (where the
+    /// ring writes next) that does not fit them. `what` names the ring in errors.
+    pub(crate) fn load(
+        path: &Path,
+        count: usize,
+        rows_of: &str,
+        (capacity, next): (usize, usize),
+        what: &str,
+    ) -> anyhow::Result<Self> {
+        let tensors = candle_core::safetensors::load(path, &candle_core::Device::Cpu)
+            .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+        anyhow::ensure!(
+            tensors.len() == count,
+            "{}: {} tensors, {what} has {count}",
+            path.display(),
+            tensors.len()
+        );
+        let rows = tensors
+            .get(rows_of)
+            .with_context(|| format!("{}: no `{rows_of}`", path.display()))?
+            .dim(0)?;
+        anyhow::ensure!(
+            rows <= capacity && next < capacity && (rows == capacity || next == rows),
+            "{}: {rows} rows with the next at slot {next} do not fit {what} of {capacity}",
+            path.display()
+        );
+        Ok(Self {
+            tensors,
+            rows,
+            path: path.to_owned(),
+        })
+    }
+
+    /// Slots held.
+    pub(crate) fn rows(&self) -> usize {
+        self.rows
+    }
+
+    /// The tensor `name`, which must be `[rows, width]`, flattened.
+    pub(crate) fn read(&self, name: &str, width: usize) -> anyhow::Result<candle_core::Tensor> {
+        let path = self.path.display();
+        let t = self
+            .tensors
+            .get(name)
+            .with_context(|| format!("{path}: no `{name}`"))?;
+        anyhow::ensure!(
+            t.dims() == [self.rows, width],
+            "{path}: `{name}` is {:?}, not [{}, {width}]",
+            t.dims(),
+            self.rows
+        );
+        Ok(t.flatten_all()?)
     }
 }
 

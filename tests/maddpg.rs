@@ -78,49 +78,9 @@ fn a_resumed_run_goes_on_as_an_uninterrupted_one() {
     train_maddpg_on(&run(stopped.path(), 1200), false, &bar, &make).unwrap();
     let resumed = train_maddpg_on(&run(stopped.path(), 2400), true, &bar, &make).unwrap();
     assert_eq!(resumed.env_steps, 2400);
-    let files = |dir: &std::path::Path| -> Vec<(String, Vec<u8>)> {
-        let mut files: Vec<(String, Vec<u8>)> = std::fs::read_dir(dir.join("checkpoint"))
-            .unwrap()
-            .map(|e| e.unwrap())
-            .map(|e| {
-                (
-                    e.file_name().into_string().unwrap(),
-                    std::fs::read(e.path()).unwrap(),
-                )
-            })
-            .collect();
-        files.sort();
-        files
-    };
-    let (a, b) = (files(straight.path()), files(stopped.path()));
-    let names: Vec<&str> = a.iter().map(|(n, _)| n.as_str()).collect();
-    assert!(names.contains(&"replay.safetensors") && names.contains(&"optimizers.safetensors"));
-    assert_eq!(names, b.iter().map(|(n, _)| n.as_str()).collect::<Vec<_>>());
-    // The trainer states differ in their run directory alone.
-    let state = |bytes: &[u8]| {
-        let mut v: serde_json::Value = serde_json::from_slice(bytes).unwrap();
-        v["config"].as_object_mut().unwrap().remove("out");
-        v
-    };
-    for ((name, x), (_, y)) in a.iter().zip(&b) {
-        match name.as_str() {
-            "maddpg.json" => assert_eq!(state(x), state(y)),
-            // Its hash of maddpg.json differs with the directory.
-            "manifest.json" => {}
-            _ => assert!(x == y, "{name} differs"),
-        }
-    }
-    let lines = |dir: &std::path::Path| -> Vec<serde_json::Value> {
-        let text = std::fs::read_to_string(dir.join("metrics.jsonl")).unwrap();
-        text.lines()
-            .map(|l| {
-                let mut v: serde_json::Value = serde_json::from_str(l).unwrap();
-                v.as_object_mut().unwrap().remove("seconds");
-                v
-            })
-            .collect()
-    };
-    assert_eq!(lines(straight.path()), lines(stopped.path()));
+    let names = same_runs(straight.path(), stopped.path(), "maddpg.json");
+    assert!(names.iter().any(|n| n == "replay.safetensors"));
+    assert!(names.iter().any(|n| n == "optimizers.safetensors"));
     // Another config than the checkpoint's (but for total_env_steps) is refused.
     let other = MaddpgConfig {
         tau: 0.01,
@@ -145,4 +105,52 @@ fn maddpg_refuses_discrete_actions() {
     let c = config("test:cue-game", dir.path());
     let e = train_maddpg_on(&c, false, &indicatif::ProgressBar::hidden(), &make).unwrap_err();
     assert!(e.to_string().contains("continuous"), "{e}");
+}
+
+/// Asserts that the runs in `a` and `b` wrote the same: every checkpoint file byte for byte
+/// but the trainer state `state_file` (the same but for the run directory) and the manifest
+/// (whose hash of that file differs with it), and the same metrics but for their wall times.
+/// Returns the checkpoint's file names.
+pub(crate) fn same_runs(a: &std::path::Path, b: &std::path::Path, state_file: &str) -> Vec<String> {
+    let files = |dir: &std::path::Path| -> Vec<(String, Vec<u8>)> {
+        let mut files: Vec<(String, Vec<u8>)> = std::fs::read_dir(dir.join("checkpoint"))
+            .unwrap()
+            .map(|e| e.unwrap())
+            .map(|e| {
+                (
+                    e.file_name().into_string().unwrap(),
+                    std::fs::read(e.path()).unwrap(),
+                )
+            })
+            .collect();
+        files.sort();
+        files
+    };
+    let (x, y) = (files(a), files(b));
+    let names: Vec<String> = x.iter().map(|(n, _)| n.clone()).collect();
+    assert_eq!(names, y.iter().map(|(n, _)| n.clone()).collect::<Vec<_>>());
+    let state = |bytes: &[u8]| {
+        let mut v: serde_json::Value = serde_json::from_slice(bytes).unwrap();
+        v["config"].as_object_mut().unwrap().remove("out");
+        v
+    };
+    for ((name, p), (_, q)) in x.iter().zip(&y) {
+        match name.as_str() {
+            n if n == state_file => assert_eq!(state(p), state(q)),
+            "manifest.json" => {}
+            _ => assert!(p == q, "{name} differs"),
+        }
+    }
+    let lines = |dir: &std::path::Path| -> Vec<serde_json::Value> {
+        let text = std::fs::read_to_string(dir.join("metrics.jsonl")).unwrap();
+        text.lines()
+            .map(|l| {
+                let mut v: serde_json::Value = serde_json::from_str(l).unwrap();
+                v.as_object_mut().unwrap().remove("seconds");
+                v
+            })
+            .collect()
+    };
+    assert_eq!(lines(a), lines(b));
+    names
 }

@@ -115,26 +115,12 @@ pub fn train_maddpg_on(
         action: n * dim,
     };
     let ckpt = config.out.join("checkpoint");
-    if !resume {
-        crate::run_dir::ensure_fresh(&config.out)?;
-    }
-    std::fs::create_dir_all(&config.out)?;
-    crate::run_dir::recover(&ckpt)?;
-    let resume = resume && crate::run_dir::resume_from(&config.out, &ckpt, config, "train")?;
     let metrics_path = config.out.join("metrics.jsonl");
-    let saved = if resume {
-        let saved = checkpoint::resume(&mut learner, dims, &ckpt, &spec, config)?;
-        crate::run_dir::truncate_metrics(&metrics_path, "env_steps", saved.1)?;
-        Some(saved)
-    } else {
-        std::fs::write(&metrics_path, b"")?;
-        None
-    };
-    // The same config, `total_env_steps` perhaps raised.
-    crate::run_dir::write_json(&config.out.join("config.json"), config)?;
-    let mut metrics = std::fs::OpenOptions::new()
-        .append(true)
-        .open(&metrics_path)?;
+    let (saved, mut metrics) = crate::run_dir::open_online_run(&config.out, resume, config, |c| {
+        let saved = checkpoint::resume(&mut learner, dims, c, &spec, config)?;
+        let env_steps = saved.1;
+        Ok((saved, env_steps))
+    })?;
 
     let mut buffer = ReplayBuffer::new(dims, config.buffer_size);
     let mut batch = Batch::default();

@@ -5,7 +5,6 @@
 use std::collections::HashMap;
 use std::path::Path;
 
-use anyhow::Context;
 use candle_core::{Device, Tensor};
 use rand::Rng;
 
@@ -159,39 +158,18 @@ impl ReplayBuffer {
         path: &Path,
         next: usize,
     ) -> anyhow::Result<Self> {
-        let tensors = candle_core::safetensors::load(path, &Device::Cpu)
-            .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
-        anyhow::ensure!(
-            tensors.len() == 7,
-            "{}: {} tensors, a replay buffer has 7",
-            path.display(),
-            tensors.len()
-        );
-        let rows = tensors
-            .get("reward")
-            .with_context(|| format!("{}: no `reward`", path.display()))?
-            .dim(0)?;
-        anyhow::ensure!(
-            rows <= capacity && next < capacity && (rows == capacity || next == rows),
-            "{}: {rows} transitions with the next at slot {next} do not fit a buffer of {capacity}",
-            path.display()
-        );
-        let read = |name: &str, width: usize| -> anyhow::Result<Tensor> {
-            let t = tensors
-                .get(name)
-                .with_context(|| format!("{}: no `{name}`", path.display()))?;
-            anyhow::ensure!(
-                t.dims() == [rows, width],
-                "{}: `{name}` is {:?}, not [{rows}, {width}]",
-                path.display(),
-                t.dims()
-            );
-            Ok(t.clone())
-        };
+        let file = crate::run_dir::RingTensors::load(
+            path,
+            7,
+            "reward",
+            (capacity, next),
+            "a replay buffer",
+        )?;
+        let rows = file.rows();
         let floats = |name: &str, width: usize| -> anyhow::Result<Vec<f32>> {
-            Ok(read(name, width)?.flatten_all()?.to_vec1::<f32>()?)
+            Ok(file.read(name, width)?.to_vec1::<f32>()?)
         };
-        let terminated = read("terminated", 1)?.flatten_all()?.to_vec1::<u8>()?;
+        let terminated = file.read("terminated", 1)?.to_vec1::<u8>()?;
         Ok(Self {
             dims,
             capacity,

@@ -48,6 +48,7 @@ pub use config::{LagrangianSection, MappoConfig, OnlineEvalSection, PpoSection, 
 pub use critic::{StateCritic, state_critic};
 pub use gaussian::{GaussianActor, GaussianTape, gaussian_actor};
 pub use trained::TrainedPolicy;
+pub(crate) use trunk::{NamedTensor, layout_of, load_tensors, mlp_tensors, save_tensors};
 pub use trunk::{Sequences, Trunk, TrunkTape};
 
 pub use crate::env_factory::EnvFactory;
@@ -399,27 +400,11 @@ pub fn train_mappo_on(
     let mut learner = Learner::new(config, &spec, k)?;
 
     let ckpt = config.out.join("checkpoint");
-    if !resume {
-        crate::run_dir::ensure_fresh(&config.out)?;
-    }
-    std::fs::create_dir_all(&config.out)?;
-    crate::run_dir::recover(&ckpt)?;
-    let resume = resume && crate::run_dir::resume_from(&config.out, &ckpt, config, "train")?;
     let metrics_path = config.out.join("metrics.jsonl");
-    let saved = if resume {
-        let (env_steps, run) = checkpoint::resume(&mut learner, &ckpt, &spec, config)?;
-        crate::run_dir::truncate_metrics(&metrics_path, "env_steps", env_steps)?;
-        // The same config, `total_env_steps` perhaps raised.
-        crate::run_dir::write_json(&config.out.join("config.json"), config)?;
-        Some((env_steps, run))
-    } else {
-        crate::run_dir::write_json(&config.out.join("config.json"), config)?;
-        std::fs::write(&metrics_path, b"")?;
-        None
-    };
-    let mut metrics = std::fs::OpenOptions::new()
-        .append(true)
-        .open(&metrics_path)?;
+    let (saved, mut metrics) = crate::run_dir::open_online_run(&config.out, resume, config, |c| {
+        let (env_steps, run) = checkpoint::resume(&mut learner, c, &spec, config)?;
+        Ok(((env_steps, run), env_steps))
+    })?;
     let mut rollout = Rollout::new(RolloutDims {
         steps: config.rollout_steps,
         envs: config.envs,

@@ -231,26 +231,13 @@ impl Trunk {
     /// The weights as named tensors: an MLP's `l{i}.weight` `[out, in]` and `l{i}.bias`; the
     /// recurrent network's `encoder.l0.*`, `gru.{weight_ih, bias_ih, weight_hh, bias_hh}`
     /// (PyTorch's names and shapes, gates r, z, n) and `head.l{i}.*`.
-    fn tensors(&self) -> Vec<(String, Vec<usize>, &[f32])> {
-        fn mlp<'a>(
-            prefix: &str,
-            net: &'a FusedMlp,
-            out: &mut Vec<(String, Vec<usize>, &'a [f32])>,
-        ) {
-            let p = net.params();
-            for l in 0..net.n_layers() {
-                let (w, b) = net.layer_ranges(l);
-                let (fan_in, width) = (net.dims()[l], net.dims()[l + 1]);
-                out.push((format!("{prefix}l{l}.weight"), vec![width, fan_in], &p[w]));
-                out.push((format!("{prefix}l{l}.bias"), vec![width], &p[b]));
-            }
-        }
+    fn tensors(&self) -> Vec<NamedTensor<'_>> {
         let mut out = Vec::new();
         match self {
-            Trunk::Mlp(net) => mlp("", net, &mut out),
+            Trunk::Mlp(net) => mlp_tensors("", net, &mut out),
             Trunk::Gru(net) => {
                 let (encoder, gru, head) = net.parts();
-                mlp("encoder.", encoder, &mut out);
+                mlp_tensors("encoder.", encoder, &mut out);
                 let (g, i, h) = (3 * gru.hidden(), gru.in_dim(), gru.hidden());
                 let p = gru.params();
                 let (w_i, rest) = p.split_at(g * i);
@@ -260,7 +247,7 @@ impl Trunk {
                 out.push(("gru.bias_ih".into(), vec![g], b_i));
                 out.push(("gru.weight_hh".into(), vec![g, h], w_h));
                 out.push(("gru.bias_hh".into(), vec![g], b_h));
-                mlp("head.", head, &mut out);
+                mlp_tensors("head.", head, &mut out);
             }
         }
         out
@@ -269,67 +256,114 @@ impl Trunk {
     /// Writes the weights ([`Trunk::tensors`]'s names) and each of `extras` (a named vector)
     /// beside them.
     pub fn save(&self, extras: &[(&str, &[f32])], path: &Path) -> anyhow::Result<()> {
-        let mut tensors = HashMap::new();
-        for (name, values) in extras {
-            tensors.insert(
-                (*name).to_owned(),
-                Tensor::from_slice(values, values.len(), &Device::Cpu)?,
-            );
-        }
-        for (name, shape, values) in self.tensors() {
-            tensors.insert(name, Tensor::from_slice(values, shape, &Device::Cpu)?);
-        }
-        candle_core::safetensors::save(&tensors, path)?;
-        Ok(())
+        save_tensors(self.tensors(), extras, path)
     }
 
     /// Reads what [`save`](Self::save) wrote into the trunk and `extras` (each sized as it
     /// must be), refusing a missing, extra or mis-shaped tensor.
     pub fn load(&mut self, extras: &mut [(&str, &mut [f32])], path: &Path) -> anyhow::Result<()> {
-        let tensors = candle_core::safetensors::load(path, &Device::Cpu)
-            .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
-        let layout: Vec<(String, Vec<usize>, usize)> = self
-            .tensors()
-            .into_iter()
-            .map(|(name, shape, values)| (name, shape, values.len()))
-            .collect();
-        anyhow::ensure!(
-            tensors.len() == layout.len() + extras.len(),
-            "{}: {} tensors, the network has {}",
-            path.display(),
-            tensors.len(),
-            layout.len() + extras.len()
-        );
-        let read = |name: &str, shape: &[usize]| -> anyhow::Result<Vec<f32>> {
-            let t = tensors
-                .get(name)
-                .ok_or_else(|| anyhow::anyhow!("{}: no tensor `{name}`", path.display()))?;
-            anyhow::ensure!(
-                t.dims() == shape,
-                "{}: `{name}` is {:?}, the network needs {shape:?}",
-                path.display(),
-                t.dims()
-            );
-            Ok(t.to_dtype(candle_core::DType::F32)?
-                .flatten_all()?
-                .to_vec1::<f32>()?)
-        };
-        for (name, slot) in extras.iter_mut() {
-            slot.copy_from_slice(&read(name, &[slot.len()])?);
-        }
-        // The tensors in the order of the parameters, part after part.
-        let mut flat = Vec::with_capacity(self.n_params());
-        for (name, shape, _) in &layout {
-            flat.extend(read(name, shape)?);
-        }
-        let mut rest = flat.as_slice();
-        for part in self.params_mut() {
-            let (head, tail) = rest.split_at(part.len());
-            part.copy_from_slice(head);
-            rest = tail;
-        }
-        Ok(())
+        let layout = layout_of(&self.tensors());
+        load_tensors(&layout, self.params_mut(), extras, path)
     }
+}
+
+/// A tensor of a network's weights: its safetensors name, shape and values.
+pub(crate) type NamedTensor<'a> = (String, Vec<usize>, &'a [f32]);
+
+/// An MLP's layers as `{prefix}l{i}.weight` `[out, in]` and `{prefix}l{i}.bias`, in the order
+/// of its parameters.
+pub(crate) fn mlp_tensors<'a>(prefix: &str, net: &'a FusedMlp, out: &mut Vec<NamedTensor<'a>>) {
+    let p = net.params();
+    for l in 0..net.n_layers() {
+        let (w, b) = net.layer_ranges(l);
+        let (fan_in, width) = (net.dims()[l], net.dims()[l + 1]);
+        out.push((format!("{prefix}l{l}.weight"), vec![width, fan_in], &p[w]));
+        out.push((format!("{prefix}l{l}.bias"), vec![width], &p[b]));
+    }
+}
+
+/// The names, shapes and sizes of `tensors`, for [`load_tensors`].
+pub(crate) fn layout_of(tensors: &[NamedTensor<'_>]) -> Vec<(String, Vec<usize>, usize)> {
+    tensors
+        .iter()
+        .map(|(name, shape, values)| (name.clone(), shape.clone(), values.len()))
+        .collect()
+}
+
+/// Writes `tensors` and each of `extras` (a named vector) to the safetensors file `path`.
+pub(crate) fn save_tensors(
+    tensors: Vec<NamedTensor<'_>>,
+    extras: &[(&str, &[f32])],
+    path: &Path,
+) -> anyhow::Result<()> {
+    let mut named = HashMap::new();
+    for (name, values) in extras {
+        named.insert(
+            (*name).to_owned(),
+            Tensor::from_slice(values, values.len(), &Device::Cpu)?,
+        );
+    }
+    for (name, shape, values) in tensors {
+        named.insert(name, Tensor::from_slice(values, shape, &Device::Cpu)?);
+    }
+    candle_core::safetensors::save(&named, path)?;
+    Ok(())
+}
+
+/// Reads what [`save_tensors`] wrote into `parts` (the parameters of the network whose
+/// tensors `layout` lists, in its order) and `extras` (each sized as it must be), refusing a
+/// missing, extra or mis-shaped tensor.
+pub(crate) fn load_tensors(
+    layout: &[(String, Vec<usize>, usize)],
+    parts: Vec<&mut [f32]>,
+    extras: &mut [(&str, &mut [f32])],
+    path: &Path,
+) -> anyhow::Result<()> {
+    let tensors = candle_core::safetensors::load(path, &Device::Cpu)
+        .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    anyhow::ensure!(
+        tensors.len() == layout.len() + extras.len(),
+        "{}: {} tensors, the network has {}",
+        path.display(),
+        tensors.len(),
+        layout.len() + extras.len()
+    );
+    let read = |name: &str, shape: &[usize]| -> anyhow::Result<Vec<f32>> {
+        let t = tensors
+            .get(name)
+            .ok_or_else(|| anyhow::anyhow!("{}: no tensor `{name}`", path.display()))?;
+        anyhow::ensure!(
+            t.dims() == shape,
+            "{}: `{name}` is {:?}, the network needs {shape:?}",
+            path.display(),
+            t.dims()
+        );
+        Ok(t.to_dtype(candle_core::DType::F32)?
+            .flatten_all()?
+            .to_vec1::<f32>()?)
+    };
+    for (name, slot) in extras.iter_mut() {
+        slot.copy_from_slice(&read(name, &[slot.len()])?);
+    }
+    // The tensors in the order of the parameters, part after part.
+    let mut flat = Vec::with_capacity(layout.iter().map(|l| l.2).sum());
+    for (name, shape, _) in layout {
+        flat.extend(read(name, shape)?);
+    }
+    anyhow::ensure!(
+        flat.len() == parts.iter().map(|p| p.len()).sum::<usize>(),
+        "{}: {} values for parameters of {} in all",
+        path.display(),
+        flat.len(),
+        parts.iter().map(|p| p.len()).sum::<usize>()
+    );
+    let mut rest = flat.as_slice();
+    for part in parts {
+        let (head, tail) = rest.split_at(part.len());
+        part.copy_from_slice(head);
+        rest = tail;
+    }
+    Ok(())
 }
 
 #[cfg(test)]
