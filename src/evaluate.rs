@@ -3,8 +3,8 @@
 //!
 //! A Decision Transformer's checkpoint acts under its conditioning (return target and budgets,
 //! which the config may override); a `train` checkpoint's MLP actors (MAPPO, MAPPO-L, HAPPO)
-//! take no conditioning, and their episodes are judged against the budgets given, or else
-//! against MAPPO-L's own.
+//! and QMIX's agents (greedy on their Q values) take no conditioning, and their episodes are
+//! judged against the budgets given, or else against MAPPO-L's own.
 
 use std::path::{Path, PathBuf};
 
@@ -108,10 +108,13 @@ pub fn evaluate_on(
             .unwrap_or_default();
         return evaluate_trained(config, own, make_env, progress, start);
     }
+    if config.checkpoint.join(crate::qmix::TRAINER_STATE).is_file() {
+        return evaluate_qmix(config, make_env, progress, start);
+    }
     anyhow::ensure!(
         !config.checkpoint.join("maddpg.json").is_file(),
-        "{}: a MADDPG checkpoint; evaluate takes Decision Transformers' and MAPPO, MAPPO-L and \
-         HAPPO checkpoints and behaviour cloning's (MADDPG's training evaluates its actors \
+        "{}: a MADDPG checkpoint; evaluate takes Decision Transformers' and MAPPO, MAPPO-L, \
+         HAPPO and QMIX checkpoints and behaviour cloning's (MADDPG's training evaluates its actors \
          greedily)",
         config.checkpoint.display()
     );
@@ -189,14 +192,7 @@ fn evaluate_trained(
     );
     let (mut vec, spec) = eval_envs(config, make_env)?;
     // The budgets given override the checkpoint's own kind by kind; the others stay.
-    let mut budgets = own;
-    for (name, v) in config.budgets.iter().flatten() {
-        check_budget(&spec, name, *v, &format!("--budget {name}={v}"))?;
-        match budgets.iter_mut().find(|(n, _)| n == name) {
-            Some(b) => b.1 = *v,
-            None => budgets.push((name.clone(), *v)),
-        }
-    }
+    let budgets = given_budgets(&spec, own, config.budgets.as_deref())?;
     let sample = config.sample.unwrap_or(false);
     let mut policy = TrainedActors {
         policy: crate::mappo::load_policy(&config.checkpoint, &spec)?,
@@ -224,6 +220,56 @@ fn evaluate_trained(
         progress,
         start,
     )
+}
+
+/// A QMIX checkpoint's agents, greedy, their episodes judged against the budgets given.
+fn evaluate_qmix(
+    config: &EvalConfig,
+    make_env: EnvFactory<'_>,
+    progress: impl FnMut(usize, &[f64]),
+    start: std::time::Instant,
+) -> anyhow::Result<EvalReport> {
+    let dir = &config.checkpoint;
+    anyhow::ensure!(
+        config.target_return.is_none() && config.sample != Some(true),
+        "{}: QMIX's agents act greedily on their Q values: --target-return and --sample apply \
+         to other checkpoints",
+        dir.display()
+    );
+    let (mut vec, spec) = eval_envs(config, make_env)?;
+    let budgets = given_budgets(&spec, Vec::new(), config.budgets.as_deref())?;
+    let mut policy = crate::qmix::load_policy(dir, &spec, config.envs)?;
+    let judged = Judged {
+        target_return: None,
+        sample: false,
+        budgets,
+    };
+    play(
+        config,
+        &spec,
+        &mut vec,
+        &mut policy,
+        judged,
+        progress,
+        start,
+    )
+}
+
+/// `own` budgets with those `given` put over them kind by kind (each checked against `spec`).
+fn given_budgets(
+    spec: &EnvSpec,
+    own: Vec<(String, f32)>,
+    given: Option<&[(String, f32)]>,
+) -> anyhow::Result<Vec<(String, f32)>> {
+    let mut budgets = own;
+    for (name, v) in given.into_iter().flatten() {
+        check_budget(spec, name, *v, &format!("--budget {name}={v}"))?;
+        match budgets.iter_mut().find(|(n, _)| n == name) {
+            Some(b) => b.1 = *v,
+            None => budgets.push((name.clone(), *v)),
+        }
+    }
+    Ok(budgets)
 }
 
 /// Refuses a budget `v` of `kind` that `spec` has no such kind for, or that is not finite and
@@ -377,6 +423,9 @@ impl<E: MultiAgentEnv> BehaviourPolicy<E> for TrainedActors {
 /// The env id a checkpoint directory was trained for, from its trainer state if it has one.
 pub fn env_of_checkpoint(dir: &Path) -> Option<String> {
     if let Some(env) = crate::mappo::actors_env(dir) {
+        return Some(env);
+    }
+    if let Some(env) = crate::qmix::checkpoint_env(dir) {
         return Some(env);
     }
     let text = std::fs::read(dir.join(crate::pretrain::TRAINER_STATE)).ok()?;

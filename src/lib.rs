@@ -39,5 +39,6 @@ pub mod mappo;
 pub mod pipeline;
 pub mod policy;
 pub mod pretrain;
+pub mod qmix;
 pub mod report;
 pub mod run_dir;

@@ -184,3 +184,60 @@ fn maddpg_bench_and_resume() -> anyhow::Result<()> {
     assert_eq!(v["env_steps"], 1200);
     Ok(())
 }
+
+/// `train --algo qmix --env smac:3m` on its embedded config (shortened), `--resume` to extend
+/// it, and `evaluate` of its checkpoint, which finds the env in it and refuses `--sample`.
+#[test]
+fn qmix_trains_resumes_and_evaluates() -> anyhow::Result<()> {
+    let dir = tempfile::tempdir()?;
+    let out = format!(
+        "out={}",
+        toml::Value::String(dir.path().display().to_string())
+    );
+    let train = |steps: &str, resume: bool| {
+        let mut args = vec!["train", "--algo", "qmix", "--env", "smac:3m", "--set", &out];
+        args.extend([
+            "--set",
+            steps,
+            "--set",
+            "batch_size=4",
+            "--set",
+            "eval.every_steps=800",
+            "--set",
+            "eval.episodes=2",
+            "--json",
+        ]);
+        if resume {
+            args.push("--resume");
+        }
+        so2_madt(&args, None)
+    };
+    let (ok, out_text, err) = train("total_env_steps=800", false);
+    assert!(ok, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out_text)?;
+    assert!(v["gradient_steps"].as_u64().unwrap() > 0, "{v}");
+    let (ok, out_text, err) = train("total_env_steps=1600", true);
+    assert!(ok, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out_text)?;
+    assert_eq!(v["env_steps"], 1600);
+    let ckpt = dir.path().join("checkpoint");
+    let ckpt = ckpt.to_str().unwrap();
+    let eval = [
+        "evaluate",
+        "--checkpoint",
+        ckpt,
+        "--episodes",
+        "3",
+        "--json",
+    ];
+    let (ok, out_text, err) = so2_madt(&eval, None);
+    assert!(ok, "{err}");
+    let r: serde_json::Value = serde_json::from_str(out_text.lines().last().unwrap())?;
+    assert_eq!(
+        (r["env"].as_str(), r["episodes"].as_u64()),
+        (Some("smac:3m"), Some(3))
+    );
+    let (ok, _, err) = so2_madt(&["evaluate", "--checkpoint", ckpt, "--sample"], None);
+    assert!(!ok && err.contains("greedily"), "{err}");
+    Ok(())
+}

@@ -7,6 +7,7 @@ use so2_madt::finetune::FinetuneConfig;
 use so2_madt::maddpg::MaddpgConfig;
 use so2_madt::mappo::MappoConfig;
 use so2_madt::pretrain::PretrainConfig;
+use so2_madt::qmix::QmixConfig;
 
 #[test]
 fn shipped_configs_parse() -> anyhow::Result<()> {
@@ -25,6 +26,8 @@ fn shipped_configs_parse() -> anyhow::Result<()> {
             load::<BcConfig>(&path, &[])?.validate()?;
         } else if name.starts_with("maddpg-") {
             load::<MaddpgConfig>(&path, &[])?.validate()?;
+        } else if name.starts_with("qmix-") {
+            load::<QmixConfig>(&path, &[])?.validate()?;
         } else if name.starts_with("rmappo-") {
             let config = load::<MappoConfig>(&path, &[])?;
             assert!(

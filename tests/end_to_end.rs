@@ -19,3 +19,4 @@ mod mappo;
 mod online;
 mod pipeline;
 mod pretrain;
+mod qmix;

@@ -10,6 +10,7 @@ use crate::maddpg::MaddpgConfig;
 #[cfg(test)]
 use crate::mappo::RecurrentSection;
 use crate::mappo::{MappoConfig, MappoSummary, train_mappo};
+use crate::qmix::QmixConfig;
 
 /// The embedded default of the online learners but rMAPPO's (and on SMAC-compatible maps):
 /// MAPPO's 2s3z recipe, whose `[lagrangian]` section MAPPO-L uses.
@@ -29,6 +30,9 @@ const ENV_STEPS_BAR: &str = "{spinner} {bar:30} {pos}/{len} env steps  {msg}  ET
 
 /// The embedded default of `--algo maddpg`.
 pub const MADDPG_HALFCHEETAH: &str = include_str!("../../configs/maddpg-halfcheetah.toml");
+
+/// The embedded default of `--algo qmix`.
+pub const QMIX_3M: &str = include_str!("../../configs/qmix-3m.toml");
 
 /// The embedded default of `bench train --algo finetune`.
 pub const FINETUNE_2S3Z: &str = include_str!("../../configs/finetune-2s3z.toml");
@@ -55,6 +59,11 @@ pub enum Algo {
     /// own config, embedded configs/maddpg-halfcheetah.toml; `--resume` as the others; `bench
     /// train` times its gradient steps).
     Maddpg,
+    /// QMIX (Rashid et al., 2018): recurrent Q networks the agents share, mixed into the
+    /// team's value by a monotonic hypernetwork mixer, off-policy from a replay of whole
+    /// episodes with target networks and epsilon-greedy exploration (discrete actions; its own
+    /// config, embedded configs/qmix-3m.toml, pymarl's values; `--resume` as the others).
+    Qmix,
     /// SO2-MADT's online stage: PPO fine-tuning of a pre-trained checkpoint (`bench train`
     /// only; runs are `so2-madt finetune`).
     Finetune,
@@ -69,6 +78,7 @@ impl Algo {
             Algo::Rmappo => "rmappo",
             Algo::Happo => "happo",
             Algo::Maddpg => "maddpg",
+            Algo::Qmix => "qmix",
             Algo::Finetune => "finetune",
         }
     }
@@ -221,6 +231,9 @@ pub fn online_config(
             "MADDPG has its own config (configs/maddpg-halfcheetah.toml): `train --algo \
              maddpg` and `bench train --algo maddpg` read it"
         ),
+        Algo::Qmix => anyhow::bail!(
+            "QMIX has its own config (configs/qmix-3m.toml): `train --algo qmix` reads it"
+        ),
     }
     Ok(c)
 }
@@ -228,6 +241,9 @@ pub fn online_config(
 pub(crate) fn run_train(args: &TrainArgs, out: &mut dyn std::io::Write) -> anyhow::Result<()> {
     if args.learner.algo == Algo::Maddpg {
         return train_maddpg_and_report(args, out);
+    }
+    if args.learner.algo == Algo::Qmix {
+        return train_qmix_and_report(args, out);
     }
     train_and_report(
         &args.learner.config()?,
@@ -277,6 +293,46 @@ fn train_maddpg_and_report(args: &TrainArgs, out: &mut dyn std::io::Write) -> an
     })
 }
 
+/// QMIX's config: the file (or the embedded default), `--env`, then the overrides.
+pub fn qmix_config(args: &LearnerArgs) -> anyhow::Result<QmixConfig> {
+    let c: QmixConfig = learner_config(
+        Algo::Qmix,
+        ("configs/qmix-3m.toml", QMIX_3M),
+        args.env.as_deref(),
+        args.config.as_deref(),
+        &args.set,
+    )?;
+    c.validate()?;
+    Ok(c)
+}
+
+fn train_qmix_and_report(args: &TrainArgs, out: &mut dyn std::io::Write) -> anyhow::Result<()> {
+    let config = qmix_config(&args.learner)?;
+    let progress = super::train::bar(0, ENV_STEPS_BAR);
+    let summary = crate::qmix::train_qmix(&config, args.resume, &progress)?;
+    progress.finish_and_clear();
+    super::train::print_summary(&summary, args.json, out, |out| {
+        writeln!(
+            out,
+            "QMIX on {}: {} env steps, {} episodes, {} gradient steps in {:.0} s; run directory {}",
+            config.env,
+            summary.env_steps,
+            summary.episodes,
+            summary.gradient_steps,
+            summary.seconds,
+            summary.out.display()
+        )?;
+        if let Some(e) = &summary.eval {
+            writeln!(
+                out,
+                "  greedy: win rate {:.3}, return {:.2}",
+                e.win_rate, e.return_mean
+            )?;
+        }
+        Ok(())
+    })
+}
+
 /// Trains MAPPO or MAPPO-L (the `lagrangian` section decides) and prints the summary.
 pub(crate) fn train_and_report(
     config: &MappoConfig,
@@ -301,6 +357,7 @@ pub(crate) fn train_and_report(
             Algo::Rmappo => "rMAPPO",
             Algo::Happo => "HAPPO",
             Algo::Maddpg => "MADDPG",
+            Algo::Qmix => "QMIX",
             Algo::Finetune => "SO2-MADT fine-tuning",
         },
         config.env,
