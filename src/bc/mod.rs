@@ -129,7 +129,7 @@ fn run(
 ) -> anyhow::Result<BcSummary> {
     let start = std::time::Instant::now();
     let spec = data.manifest().env_spec.clone();
-    let (cols, dims) = (data.columns(), *data.dims());
+    let dims = *data.dims();
     let steps_in_data = data.steps();
     anyhow::ensure!(
         steps_in_data > 0,
@@ -153,95 +153,36 @@ fn run(
             spec.id
         );
     }
-    let adam = AdamWConfig {
-        weight_decay: 0.0,
-        max_grad_norm: Some(config.max_grad_norm),
-        ..AdamWConfig::default()
-    };
-    let mut opts = (actors.policies().iter())
-        .map(|p| FlatAdamW::new(p.n_params(), Vec::new(), adam.clone()))
-        .collect::<Result<Vec<_>, _>>()?;
-    let first = &actors.policies()[0];
-    let mut grads = vec![0f32; first.net().n_params()];
-    let mut log_std_grads = vec![0f32; first.act_dim()];
-    let mut tapes = vec![ActorTapes::default(); actors.policies().len()];
-    let mut batch = ActorBatch::default();
-    let (n, discrete) = (dims.n_agents, dims.discrete);
-    let per_agent_action = if discrete { 1 } else { dims.action_dim / n };
-    let batches_per_epoch = steps_in_data.div_ceil(config.batch_size);
-    progress.set_length((config.epochs * batches_per_epoch) as u64);
     std::fs::create_dir_all(&config.out)?;
     crate::run_dir::write_json(&config.out.join("config.json"), config)?;
     let mut metrics =
         std::io::BufWriter::new(std::fs::File::create(config.out.join("metrics.jsonl"))?);
 
     // 1-2. Epochs of minibatches of steps, each actor on its agents' rows.
-    let (mut steps, mut last_loss) = (0u64, f64::NAN);
-    for epoch in 0..config.epochs {
-        let mut order: Vec<usize> = (0..steps_in_data).collect();
-        let mut shuffle = SplitMix64::new(derive_seed(config.seed, 0xBC, epoch as u64));
-        for i in (1..order.len()).rev() {
-            order.swap(i, shuffle.below(i + 1));
-        }
-        let (mut loss_sum, mut rows_seen) = (0.0f64, 0usize);
-        for chunk in order.chunks(config.batch_size) {
-            for a in 0..actors.policies().len() {
-                let agents = actors.agents_of(a);
-                let rows = || chunk.iter().copied();
-                gather_agents(
-                    &mut batch.obs,
-                    &cols.obs,
-                    rows(),
-                    n,
-                    agents.clone(),
-                    dims.obs_dim,
-                );
-                if discrete {
-                    let na = dims.action_dim;
-                    gather_agents(&mut batch.avail, &cols.avail, rows(), n, agents.clone(), na);
-                    gather_agents(&mut batch.actions, &cols.actions_u32, rows(), n, agents, 1);
-                } else {
-                    let (out, src) = (&mut batch.continuous_actions, &cols.actions_f32);
-                    gather_agents(out, src, rows(), n, agents, per_agent_action);
-                }
-                forward_actor(&actors.policies()[a], &mut tapes[a], &mut batch, None)?;
-                let count = batch.log_probs.len();
-                let nll = -batch.log_probs.iter().map(|l| f64::from(*l)).sum::<f64>();
-                anyhow::ensure!(
-                    nll.is_finite(),
-                    "epoch {epoch}: the loss is not finite (an action the data took has \
-                     probability 0: is it outside its mask?)"
-                );
-                loss_sum += nll;
-                rows_seen += count;
-                batch.d_log_probs.clear();
-                batch.d_log_probs.resize(count, -1.0 / count as f32);
-                batch.d_entropy.clear();
-                batch.d_entropy.resize(count, 0.0);
-                backward_and_step(
-                    &mut actors.policies_mut()[a],
-                    &mut tapes[a],
-                    &batch,
-                    &mut grads,
-                    &mut log_std_grads,
-                    &mut opts[a],
-                    config.lr,
-                )?;
-            }
-            steps += 1;
-            progress.inc(1);
-        }
-        last_loss = loss_sum / rows_seen.max(1) as f64;
-        let line = BcMetrics {
-            kind: "train".into(),
-            epoch: epoch + 1,
-            step: steps,
-            loss: Some(last_loss),
-            eval: None,
-        };
-        writeln!(metrics, "{}", serde_json::to_string(&line)?)?;
-        metrics.flush()?;
-    }
+    let schedule = Schedule {
+        seed: config.seed,
+        epochs: config.epochs,
+        batch_size: config.batch_size,
+        lr: config.lr,
+        max_grad_norm: config.max_grad_norm,
+    };
+    let (steps, last_loss) = fit(
+        &mut actors,
+        &data,
+        &schedule,
+        progress,
+        |epoch, steps, loss| {
+            let line = BcMetrics {
+                kind: "train".into(),
+                epoch,
+                step: steps,
+                loss: Some(loss),
+                eval: None,
+            };
+            writeln!(metrics, "{}", serde_json::to_string(&line)?)?;
+            Ok(metrics.flush()?)
+        },
+    )?;
 
     // 3. The checkpoint, then the greedy episodes.
     let ckpt = config.out.join("checkpoint");
@@ -287,11 +228,112 @@ fn run(
     Ok(BcSummary {
         out: config.out.clone(),
         env: spec.id,
-        rows: steps_in_data * n,
+        rows: steps_in_data * dims.n_agents,
         epochs: config.epochs,
         steps,
         last_loss,
         eval,
         seconds: start.elapsed().as_secs_f64(),
     })
+}
+
+/// How the actors learn the data's actions: the seed of the minibatches' order, the passes,
+/// the dataset steps per minibatch, AdamW's rate and the gradient clip.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Schedule {
+    pub seed: u64,
+    pub epochs: usize,
+    pub batch_size: usize,
+    pub lr: f64,
+    pub max_grad_norm: f64,
+}
+
+/// Fits `actors` to the actions of `data` by maximum likelihood (steps 1-2 of the module's
+/// docs), `on_epoch(epochs done, steps, mean loss)` after each epoch; returns the steps each
+/// actor took and the last epoch's loss.
+pub(crate) fn fit(
+    actors: &mut Actors,
+    data: &Dataset,
+    schedule: &Schedule,
+    progress: &indicatif::ProgressBar,
+    mut on_epoch: impl FnMut(usize, u64, f64) -> anyhow::Result<()>,
+) -> anyhow::Result<(u64, f64)> {
+    let (cols, dims) = (data.columns(), *data.dims());
+    let steps_in_data = data.steps();
+    let adam = AdamWConfig {
+        weight_decay: 0.0,
+        max_grad_norm: Some(schedule.max_grad_norm),
+        ..AdamWConfig::default()
+    };
+    let mut opts = (actors.policies().iter())
+        .map(|p| FlatAdamW::new(p.n_params(), Vec::new(), adam.clone()))
+        .collect::<Result<Vec<_>, _>>()?;
+    let first = &actors.policies()[0];
+    let mut grads = vec![0f32; first.net().n_params()];
+    let mut log_std_grads = vec![0f32; first.act_dim()];
+    let mut tapes = vec![ActorTapes::default(); actors.policies().len()];
+    let mut batch = ActorBatch::default();
+    let (n, discrete) = (dims.n_agents, dims.discrete);
+    let per_agent_action = if discrete { 1 } else { dims.action_dim / n };
+    let batches_per_epoch = steps_in_data.div_ceil(schedule.batch_size);
+    progress.set_length((schedule.epochs * batches_per_epoch) as u64);
+    let (mut steps, mut last_loss) = (0u64, f64::NAN);
+    for epoch in 0..schedule.epochs {
+        let mut order: Vec<usize> = (0..steps_in_data).collect();
+        let mut shuffle = SplitMix64::new(derive_seed(schedule.seed, 0xBC, epoch as u64));
+        for i in (1..order.len()).rev() {
+            order.swap(i, shuffle.below(i + 1));
+        }
+        let (mut loss_sum, mut rows_seen) = (0.0f64, 0usize);
+        for chunk in order.chunks(schedule.batch_size) {
+            for a in 0..actors.policies().len() {
+                let agents = actors.agents_of(a);
+                let rows = || chunk.iter().copied();
+                gather_agents(
+                    &mut batch.obs,
+                    &cols.obs,
+                    rows(),
+                    n,
+                    agents.clone(),
+                    dims.obs_dim,
+                );
+                if discrete {
+                    let na = dims.action_dim;
+                    gather_agents(&mut batch.avail, &cols.avail, rows(), n, agents.clone(), na);
+                    gather_agents(&mut batch.actions, &cols.actions_u32, rows(), n, agents, 1);
+                } else {
+                    let (out, src) = (&mut batch.continuous_actions, &cols.actions_f32);
+                    gather_agents(out, src, rows(), n, agents, per_agent_action);
+                }
+                forward_actor(&actors.policies()[a], &mut tapes[a], &mut batch, None)?;
+                let count = batch.log_probs.len();
+                let nll = -batch.log_probs.iter().map(|l| f64::from(*l)).sum::<f64>();
+                anyhow::ensure!(
+                    nll.is_finite(),
+                    "epoch {epoch}: the loss is not finite (an action the data took has \
+                     probability 0: is it outside its mask?)"
+                );
+                loss_sum += nll;
+                rows_seen += count;
+                batch.d_log_probs.clear();
+                batch.d_log_probs.resize(count, -1.0 / count as f32);
+                batch.d_entropy.clear();
+                batch.d_entropy.resize(count, 0.0);
+                backward_and_step(
+                    &mut actors.policies_mut()[a],
+                    &mut tapes[a],
+                    &batch,
+                    &mut grads,
+                    &mut log_std_grads,
+                    &mut opts[a],
+                    schedule.lr,
+                )?;
+            }
+            steps += 1;
+            progress.inc(1);
+        }
+        last_loss = loss_sum / rows_seen.max(1) as f64;
+        on_epoch(epoch + 1, steps, last_loss)?;
+    }
+    Ok((steps, last_loss))
 }
