@@ -109,7 +109,10 @@ pub fn evaluate_on(
         return evaluate_trained(config, own, make_env, progress, start);
     }
     if config.checkpoint.join(crate::qmix::TRAINER_STATE).is_file() {
-        return evaluate_qmix(config, make_env, progress, start);
+        return evaluate_q(config, make_env, progress, start, crate::qmix::load_policy);
+    }
+    if config.checkpoint.join(crate::bcq::TRAINER_STATE).is_file() {
+        return evaluate_q(config, make_env, progress, start, crate::bcq::load_policy);
     }
     anyhow::ensure!(
         !config.checkpoint.join("maddpg.json").is_file(),
@@ -222,23 +225,25 @@ fn evaluate_trained(
     )
 }
 
-/// A QMIX checkpoint's agents, greedy, their episodes judged against the budgets given.
-fn evaluate_qmix(
+/// A QMIX or BCQ-MA checkpoint's agents (as `load` reads them), greedy on their Q values,
+/// their episodes judged against the budgets given.
+fn evaluate_q<P: BehaviourPolicy<Box<dyn MultiAgentEnv>>>(
     config: &EvalConfig,
     make_env: EnvFactory<'_>,
     progress: impl FnMut(usize, &[f64]),
     start: std::time::Instant,
+    load: impl FnOnce(&Path, &EnvSpec, usize) -> anyhow::Result<P>,
 ) -> anyhow::Result<EvalReport> {
     let dir = &config.checkpoint;
     anyhow::ensure!(
         config.target_return.is_none() && config.sample != Some(true),
-        "{}: QMIX's agents act greedily on their Q values: --target-return and --sample apply \
-         to other checkpoints",
+        "{}: QMIX's and BCQ-MA's agents act greedily on their Q values: --target-return and \
+         --sample apply to other checkpoints",
         dir.display()
     );
     let (mut vec, spec) = eval_envs(config, make_env)?;
     let budgets = given_budgets(&spec, Vec::new(), config.budgets.as_deref())?;
-    let mut policy = crate::qmix::load_policy(dir, &spec, config.envs)?;
+    let mut policy = load(dir, &spec, config.envs)?;
     let judged = Judged {
         target_return: None,
         sample: false,
@@ -426,6 +431,9 @@ pub fn env_of_checkpoint(dir: &Path) -> Option<String> {
         return Some(env);
     }
     if let Some(env) = crate::qmix::checkpoint_env(dir) {
+        return Some(env);
+    }
+    if let Some(env) = crate::bcq::checkpoint_env(dir) {
         return Some(env);
     }
     let text = std::fs::read(dir.join(crate::pretrain::TRAINER_STATE)).ok()?;

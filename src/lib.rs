@@ -28,6 +28,7 @@ pub use madt_ppo as ppo;
 pub use madt_safety as safety;
 
 pub mod bc;
+pub mod bcq;
 pub mod cli;
 pub mod collect;
 pub mod config;

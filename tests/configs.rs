@@ -2,6 +2,7 @@
 //! are errors), so a typo there fails here rather than at the start of a long run.
 
 use so2_madt::bc::BcConfig;
+use so2_madt::bcq::BcqConfig;
 use so2_madt::config::load;
 use so2_madt::finetune::FinetuneConfig;
 use so2_madt::maddpg::MaddpgConfig;
@@ -22,6 +23,8 @@ fn shipped_configs_parse() -> anyhow::Result<()> {
             load::<FinetuneConfig>(&path, &[])?;
         } else if name.starts_with("mappo-") {
             load::<MappoConfig>(&path, &[])?;
+        } else if name.starts_with("bcq-") {
+            load::<BcqConfig>(&path, &[])?.validate()?;
         } else if name.starts_with("bc-") {
             load::<BcConfig>(&path, &[])?.validate()?;
         } else if name.starts_with("maddpg-") {

@@ -9,6 +9,7 @@ mod common;
 mod games;
 
 mod bc;
+mod bcq;
 mod checkpoint_policy;
 mod configs;
 mod crash_resume;

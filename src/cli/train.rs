@@ -19,6 +19,10 @@ pub enum PretrainAlgo {
     So2Madt,
     /// Behaviour cloning of each agent's actions by an MLP actor.
     Bc,
+    /// BCQ-MA: batch-constrained Q-learning on QMIX's networks, the targets' actions among
+    /// those a behaviour-cloned model of the data supports.
+    #[value(name = "bcq-ma")]
+    BcqMa,
 }
 
 /// Arguments of `so2-madt pretrain`.
@@ -149,6 +153,9 @@ pub(crate) fn run_pretrain(
     if args.algo == PretrainAlgo::Bc {
         return run_bc(args, out);
     }
+    if args.algo == PretrainAlgo::BcqMa {
+        return run_bcq(args, out);
+    }
     let config: PretrainConfig = crate::config::load(&args.config, &args.set)?;
     let progress = bar(0, "{spinner} {bar:30} step {pos}/{len}  {msg}  ETA {eta}");
     let summary = pretrain(&config, args.resume, args.until_epoch, &progress)?;
@@ -200,6 +207,38 @@ fn run_bc(args: &PretrainArgs, out: &mut dyn std::io::Write) -> anyhow::Result<(
             summary.out.display()
         )?;
         writeln!(out, "  last loss {:.4}", summary.last_loss)?;
+        summary
+            .eval
+            .as_ref()
+            .map_or(Ok(()), |r| write_report(r, out))
+    })
+}
+
+fn run_bcq(args: &PretrainArgs, out: &mut dyn std::io::Write) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        !args.resume && args.until_epoch.is_none(),
+        "--algo bcq-ma has no --resume or --until-epoch: a run takes minutes; run it again into \
+         a new `out` (or after removing the stopped run's directory)"
+    );
+    let config: crate::bcq::BcqConfig = crate::config::load(&args.config, &args.set)?;
+    let progress = bar(0, "{spinner} {bar:30} step {pos}/{len}  {msg}  ETA {eta}");
+    let summary = crate::bcq::train_bcq(&config, &progress)?;
+    progress.finish_and_clear();
+    print_summary(&summary, args.json, out, |out| {
+        writeln!(
+            out,
+            "BCQ-MA on {} episodes of {}: {} gradient steps in {:.0} s; run directory {}",
+            summary.episodes,
+            summary.env,
+            summary.gradient_steps,
+            summary.seconds,
+            summary.out.display()
+        )?;
+        writeln!(
+            out,
+            "  behaviour model's loss {:.4}, last TD loss {:.4}",
+            summary.behaviour_loss, summary.last_loss
+        )?;
         summary
             .eval
             .as_ref()

@@ -61,11 +61,11 @@ pub(super) struct RunState {
     pub replay_next: usize,
 }
 
-fn save_net(net: &GruNet, path: &Path) -> anyhow::Result<()> {
+pub(crate) fn save_net(net: &GruNet, path: &Path) -> anyhow::Result<()> {
     Trunk::Gru(net.clone()).save(&[], path)
 }
 
-fn load_net(net: &mut GruNet, path: &Path) -> anyhow::Result<()> {
+pub(crate) fn load_net(net: &mut GruNet, path: &Path) -> anyhow::Result<()> {
     let mut trunk = Trunk::Gru(net.clone());
     trunk
         .load(&mut [], path)

@@ -172,6 +172,15 @@ impl QmixConfig {
         Ok(())
     }
 
+    /// The TD step's settings.
+    pub(crate) fn td(&self) -> crate::qmix::update::Td {
+        crate::qmix::update::Td {
+            gamma: self.gamma,
+            double_q: self.double_q,
+            lr: self.lr,
+        }
+    }
+
     /// The exploration's epsilon after `env_steps` steps: linear from `epsilon_start` to
     /// `epsilon_finish` over `epsilon_anneal_time` steps, then flat.
     pub fn epsilon(&self, env_steps: u64) -> f64 {

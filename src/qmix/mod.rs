@@ -18,11 +18,11 @@
 //! # Ok::<(), anyhow::Error>(())
 //! ```
 
-mod checkpoint;
+pub(crate) mod checkpoint;
 mod config;
-mod networks;
-mod replay;
-mod update;
+pub(crate) mod networks;
+pub(crate) mod replay;
+pub(crate) mod update;
 
 use std::io::Write;
 use std::time::Instant;
@@ -81,7 +81,16 @@ pub fn train_qmix(
 }
 
 /// The agents' input layout for `spec`, which must have one discrete action space for all.
-fn layout_of(spec: &EnvSpec, config: &QmixConfig) -> anyhow::Result<InputLayout> {
+pub(crate) fn layout_of(spec: &EnvSpec, config: &QmixConfig) -> anyhow::Result<InputLayout> {
+    layout_for(spec, config.obs_last_action, config.obs_agent_id)
+}
+
+/// The agents' input layout for `spec` with the last action and the id in or not.
+pub(crate) fn layout_for(
+    spec: &EnvSpec,
+    last_action: bool,
+    agent_id: bool,
+) -> anyhow::Result<InputLayout> {
     let a = spec
         .n_actions()
         .context("QMIX's Q values are over discrete actions: the env's are continuous")?;
@@ -96,8 +105,8 @@ fn layout_of(spec: &EnvSpec, config: &QmixConfig) -> anyhow::Result<InputLayout>
         n_agents: spec.n_agents(),
         obs_dim: spec.obs_dim(),
         n_actions: a,
-        last_action: config.obs_last_action,
-        agent_id: config.obs_agent_id,
+        last_action,
+        agent_id,
     })
 }
 
@@ -239,7 +248,9 @@ pub fn train_qmix_on(
         while episodes - episodes_at_update >= per_update {
             episodes_at_update += per_update;
             buffer.sample(config.batch_size, &mut rng, &mut batch)?;
-            last = learner.step(&batch, config, env_steps)?;
+            last = (learner.step(&batch, &config.td())).with_context(|| {
+                format!("after {env_steps} env steps; the last checkpoint is kept")
+            })?;
             gradient_steps += 1;
             if episodes - episodes_at_target >= config.target_update_interval {
                 learner.update_targets();
@@ -416,14 +427,38 @@ pub fn load_policy(
     let layout = layout_of(spec, &config)?;
     let mut agent = fused_gru_net(layout.width(), config.rnn_hidden_dim, layout.n_actions)?;
     checkpoint::load_agent(&mut agent, dir)?;
-    let acting = (0..envs)
-        .map(|_| (Acting::new(1, layout.n_agents, config.rnn_hidden_dim), true))
-        .collect();
-    Ok(QmixPolicy {
-        agent,
-        layout,
-        acting,
-    })
+    Ok(QmixPolicy::new(agent, layout, envs))
+}
+
+impl QmixPolicy {
+    /// The greedy agents of `agent` (inputs laid out as `layout`) for `envs` environments.
+    pub(crate) fn new(agent: GruNet, layout: InputLayout, envs: usize) -> Self {
+        let hidden = agent.hidden();
+        let acting = (0..envs)
+            .map(|_| (Acting::new(1, layout.n_agents, hidden), true))
+            .collect();
+        Self {
+            agent,
+            layout,
+            acting,
+        }
+    }
+
+    /// Env `i`'s joint action for its agents' observations `obs` `[N, obs]`, each agent's
+    /// greedy action among those `allowed` `[N, A]` (its available ones, or fewer).
+    pub(crate) fn act_env(
+        &mut self,
+        i: usize,
+        obs: &[f32],
+        allowed: &[u8],
+        out: &mut [u32],
+    ) -> anyhow::Result<()> {
+        let (acting, start) =
+            (self.acting.get_mut(i)).context("more environments than the policy was loaded for")?;
+        acting.act(&self.agent, &self.layout, obs, allowed, &[*start], out)?;
+        *start = false;
+        Ok(())
+    }
 }
 
 /// The env id of the QMIX checkpoint in `dir`, if it is one.
@@ -449,15 +484,7 @@ impl<E: madt_envs::MultiAgentEnv> madt_data::BehaviourPolicy<E> for QmixPolicy {
         let ActionsMut::Discrete(out) = out else {
             return Err(fail("QMIX's actions are discrete".into()));
         };
-        let (acting, start) = self
-            .acting
-            .get_mut(i)
-            .ok_or_else(|| fail("more environments than the policy was loaded for".into()))?;
-        acting
-            .act(&self.agent, &self.layout, &b.obs, &b.avail, &[*start], out)
-            .map_err(|e| fail(format!("{e:#}")))?;
-        *start = false;
-        Ok(())
+        (self.act_env(i, &b.obs, &b.avail, out)).map_err(|e| fail(format!("{e:#}")))
     }
 }
 

@@ -14,7 +14,6 @@
 use madt_model::FlatAdamW;
 use madt_model::kernels::{GruNet, GruNetTape};
 
-use super::config::QmixConfig;
 use super::networks::{InputLayout, Mixer, MixerTape, greedy};
 use super::replay::EpisodeBatch;
 
@@ -43,6 +42,17 @@ pub(crate) struct Learner {
     d_q: Vec<f32>,
     agent_grads: Vec<f32>,
     mixer_grads: Vec<f32>,
+}
+
+/// What a TD step needs of its learner's config.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Td {
+    /// Discount.
+    pub gamma: f32,
+    /// The target's action is the online network's greedy one.
+    pub double_q: bool,
+    /// Adam's rate.
+    pub lr: f64,
 }
 
 /// What a step measured (pymarl's `loss`, `q_taken_mean`, `target_mean`, `grad_norm`).
@@ -117,12 +127,9 @@ impl Learner {
     }
 
     /// One gradient step on `batch` (see the module's docs).
-    pub(crate) fn step(
-        &mut self,
-        batch: &EpisodeBatch,
-        c: &QmixConfig,
-        env_steps: u64,
-    ) -> anyhow::Result<StepStats> {
+    /// The greedy action at `t + 1` is among those `batch.avail` allows there: a caller that
+    /// allows fewer than the env (batch-constrained Q-learning) narrows them in the batch.
+    pub(crate) fn step(&mut self, batch: &EpisodeBatch, c: &Td) -> anyhow::Result<StepStats> {
         let l = self.layout;
         let (n, a, s) = (l.n_agents, l.n_actions, self.mixer.state_dim());
         let (t_len, b) = (batch.steps, batch.episodes);
@@ -205,11 +212,7 @@ impl Learner {
             self.d_q_tot.push((2.0 * f64::from(td) / played) as f32);
         }
         let loss = loss / played;
-        anyhow::ensure!(
-            loss.is_finite(),
-            "QMIX's TD loss is {loss} after {env_steps} env steps; the last checkpoint is kept; \
-             lower lr"
-        );
+        anyhow::ensure!(loss.is_finite(), "the TD loss is {loss}: lower lr");
 
         // 4. Back through the mixer and the agents' network, one step over both.
         self.d_chosen.resize(steps_rows, 0.0);
@@ -269,14 +272,12 @@ mod tests {
         Learner::new(agent, mixer, LAYOUT, &Default::default()).unwrap()
     }
 
-    fn config(double_q: bool) -> QmixConfig {
-        let mut c: QmixConfig = crate::config::from_table(
-            toml::from_str("env = \"x\"\nout = \"y\"\ntotal_env_steps = 1\n").unwrap(),
-        )
-        .unwrap();
-        c.double_q = double_q;
-        c.gamma = 0.9;
-        c
+    fn config(double_q: bool) -> Td {
+        Td {
+            gamma: 0.9,
+            double_q,
+            lr: 5e-4,
+        }
     }
 
     /// A batch of two episodes (3 steps terminated, 2 steps truncated), every action
@@ -383,7 +384,7 @@ mod tests {
                 }
             }
             assert_eq!(played, 5.0);
-            let stats = l.step(&batch, &c, 0).unwrap();
+            let stats = l.step(&batch, &c).unwrap();
             let want = sum / played;
             assert!(
                 (stats.loss - want).abs() <= 1e-5 * want.max(1.0),
@@ -412,7 +413,7 @@ mod tests {
     #[test]
     fn the_step_descends_the_td_loss_gradient() {
         let batch = batch();
-        let c = QmixConfig {
+        let c = Td {
             lr: 1e-30,
             ..config(true)
         };
@@ -421,7 +422,7 @@ mod tests {
         other.agent.init(5, 1.0);
         l.target_agent = other.agent;
         let mut base = copy_of(&l);
-        let loss = base.step(&batch, &c, 0).unwrap().loss;
+        let loss = base.step(&batch, &c).unwrap().loss;
         let h = 1e-3f32;
         let round_off = 8.0 * f64::from(f32::EPSILON) * loss / f64::from(h);
         let close = |fd: f64, g: f64, what: String| {
@@ -442,7 +443,7 @@ mod tests {
             let at = |d: f32| {
                 let mut m = copy_of(&l);
                 m.agent.parts_mut()[part][k] += d;
-                m.step(&batch, &c, 0).unwrap().loss
+                m.step(&batch, &c).unwrap().loss
             };
             let fd = (at(h) - at(-h)) / (2.0 * f64::from(h));
             let g = f64::from(base.agent.split_grads(&base.agent_grads)[part][k]);
@@ -458,7 +459,7 @@ mod tests {
             let at = |d: f32| {
                 let mut m = copy_of(&l);
                 m.mixer.params_mut()[part][k] += d;
-                m.step(&batch, &c, 0).unwrap().loss
+                m.step(&batch, &c).unwrap().loss
             };
             let fd = (at(h) - at(-h)) / (2.0 * f64::from(h));
             let g = f64::from(base.mixer.split_grads(&base.mixer_grads)[part][k]);
