@@ -200,18 +200,7 @@ fn run(
         crate::run_dir::write_json(&tmp.join(TRAINER_STATE), &trainer)
     })?;
     let eval = if config.eval.episodes > 0 {
-        let e = EvalConfig {
-            checkpoint: ckpt,
-            env: spec.id.clone(),
-            episodes: config.eval.episodes,
-            envs: 8,
-            seed: config.eval.seed,
-            target_return: None,
-            budgets: (!config.budget.is_empty())
-                .then(|| config.budget.iter().map(|(k, v)| (k.clone(), *v)).collect()),
-            sample: None,
-        };
-        let report = evaluate_on(&e, make_env, |_, _| {})?;
+        let report = final_evaluation(ckpt, &spec, &config.eval, &config.budget, make_env)?;
         let line = BcMetrics {
             kind: "eval".into(),
             epoch: config.epochs,
@@ -235,6 +224,29 @@ fn run(
         eval,
         seconds: start.elapsed().as_secs_f64(),
     })
+}
+
+/// The greedy episodes `eval` asks for of the offline learner's checkpoint `ckpt` (on
+/// environments of `spec`), judged against `budget`.
+pub(crate) fn final_evaluation(
+    ckpt: std::path::PathBuf,
+    spec: &madt_envs::EnvSpec,
+    eval: &BcEvalSection,
+    budget: &std::collections::BTreeMap<String, f32>,
+    make_env: EnvFactory<'_>,
+) -> anyhow::Result<EvalReport> {
+    let e = EvalConfig {
+        checkpoint: ckpt,
+        env: spec.id.clone(),
+        episodes: eval.episodes,
+        envs: 8,
+        seed: eval.seed,
+        target_return: None,
+        budgets: (!budget.is_empty())
+            .then(|| budget.iter().map(|(k, v)| (k.clone(), *v)).collect()),
+        sample: None,
+    };
+    evaluate_on(&e, make_env, |_, _| {})
 }
 
 /// How the actors learn the data's actions: the seed of the minibatches' order, the passes,

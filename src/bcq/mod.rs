@@ -25,7 +25,6 @@ use anyhow::Context;
 use madt_data::{ActionsMut, Dataset, EpisodeActions};
 use madt_envs::EnvSpec;
 use madt_envs::seed::derive_seed;
-use madt_model::AdamWConfig;
 use madt_model::kernels::fused_gru_net;
 use rand::SeedableRng;
 use rand_chacha::ChaCha12Rng;
@@ -34,9 +33,9 @@ use serde::{Deserialize, Serialize};
 pub use config::{BcqConfig, BehaviourSection};
 
 use crate::env_factory::EnvFactory;
-use crate::evaluate::{EvalConfig, EvalReport, check_budget, evaluate_on};
+use crate::evaluate::{EvalReport, check_budget};
 use crate::mappo::{ActorTape, Actors, CategoricalActor, Policy};
-use crate::qmix::networks::{InputLayout, Mixer};
+use crate::qmix::networks::InputLayout;
 use crate::qmix::replay::{Episode, EpisodeBatch, EpisodeBuffer, EpisodeDims};
 use crate::qmix::update::{Learner, Td};
 use crate::qmix::{QmixPolicy, layout_for};
@@ -283,14 +282,7 @@ fn run(
 
     // 2. The replay of the data's episodes.
     let (n, a) = (layout.n_agents, layout.n_actions);
-    let dims = EpisodeDims {
-        agents: n,
-        obs: layout.obs_dim,
-        state: spec.state_dim,
-        actions: a,
-        limit: spec.episode_limit,
-    };
-    let mut buffer = EpisodeBuffer::new(dims, data.len());
+    let mut buffer = EpisodeBuffer::new(EpisodeDims::of(&layout, &spec), data.len());
     for i in 0..data.len() {
         if let Some(e) = replay_episode(&data.episode(i)) {
             buffer.push(&e)?;
@@ -305,23 +297,13 @@ fn run(
     );
 
     // 3. Batch-constrained TD steps.
-    let mut agent = fused_gru_net(layout.width(), config.rnn_hidden_dim, a)?;
-    agent.init(derive_seed(config.seed, 0xA6, 0), 1.0);
-    let mixer = Mixer::new(
-        n,
-        spec.state_dim,
+    let widths = (
+        config.rnn_hidden_dim,
         config.mixing_embed_dim,
         config.hypernet_embed,
-        derive_seed(config.seed, 0x313, 0),
-    )?;
-    let adam = AdamWConfig {
-        weight_decay: 0.0,
-        max_grad_norm: Some(config.grad_norm_clip),
-        beta2: 0.999,
-        eps: 1e-8,
-        ..AdamWConfig::default()
-    };
-    let mut learner = Learner::new(agent, mixer, layout, &adam)?;
+    );
+    let (state_dim, clip) = (spec.state_dim, config.grad_norm_clip);
+    let mut learner = Learner::fresh(layout, state_dim, widths, clip, config.seed)?;
     let td = Td {
         gamma: config.gamma,
         double_q: config.double_q,
@@ -375,18 +357,8 @@ fn run(
         crate::run_dir::write_json(&tmp.join(TRAINER_STATE), &state)
     })?;
     let eval = if config.eval.episodes > 0 {
-        let e = EvalConfig {
-            checkpoint: ckpt,
-            env: spec.id.clone(),
-            episodes: config.eval.episodes,
-            envs: 8,
-            seed: config.eval.seed,
-            target_return: None,
-            budgets: (!config.budget.is_empty())
-                .then(|| config.budget.iter().map(|(k, v)| (k.clone(), *v)).collect()),
-            sample: None,
-        };
-        let report = evaluate_on(&e, make_env, |_, _| {})?;
+        let report =
+            crate::bc::final_evaluation(ckpt, &spec, &config.eval, &config.budget, make_env)?;
         write(&BcqMetrics {
             kind: "eval".into(),
             step: config.gradient_steps,

@@ -31,7 +31,6 @@ use anyhow::Context;
 use madt_data::ActionsMut;
 use madt_envs::seed::derive_seed;
 use madt_envs::{Actions, EnvSpec};
-use madt_model::AdamWConfig;
 use madt_model::kernels::{GruNet, GruNetTape, fused_gru_net};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha12Rng;
@@ -42,7 +41,7 @@ use crate::evaluate::EpisodeTally;
 use crate::mappo::{GreedyEpisodes, OnlineMetrics, eval_after, greedy_episodes, line};
 pub(crate) use checkpoint::TRAINER_STATE;
 pub use config::QmixConfig;
-use networks::{InputLayout, Mixer, greedy};
+use networks::{InputLayout, greedy};
 use replay::{Episode, EpisodeBatch, EpisodeBuffer, EpisodeDims};
 use update::Learner;
 
@@ -125,30 +124,14 @@ pub fn train_qmix_on(
     let spec = vec.spec().clone();
     let layout = layout_of(&spec, config)?;
     let (n, a) = (layout.n_agents, layout.n_actions);
-    let mut agent = fused_gru_net(layout.width(), config.rnn_hidden_dim, a)?;
-    agent.init(derive_seed(config.seed, 0xA6, 0), 1.0);
-    let mixer = Mixer::new(
-        n,
-        spec.state_dim,
+    let widths = (
+        config.rnn_hidden_dim,
         config.mixing_embed_dim,
         config.hypernet_embed,
-        derive_seed(config.seed, 0x313, 0),
-    )?;
-    let adam = AdamWConfig {
-        weight_decay: 0.0,
-        max_grad_norm: Some(config.grad_norm_clip),
-        beta2: 0.999,
-        eps: 1e-8,
-        ..AdamWConfig::default()
-    };
-    let mut learner = Learner::new(agent, mixer, layout, &adam)?;
-    let dims = EpisodeDims {
-        agents: n,
-        obs: layout.obs_dim,
-        state: spec.state_dim,
-        actions: a,
-        limit: spec.episode_limit,
-    };
+    );
+    let (state_dim, clip) = (spec.state_dim, config.grad_norm_clip);
+    let mut learner = Learner::fresh(layout, state_dim, widths, clip, config.seed)?;
+    let dims = EpisodeDims::of(&layout, &spec);
 
     let ckpt = config.out.join("checkpoint");
     let metrics_path = config.out.join("metrics.jsonl");

@@ -23,6 +23,20 @@ pub(crate) struct EpisodeDims {
 }
 
 impl EpisodeDims {
+    /// The sizes of episodes of agents laid out as `layout` in environments of `spec`.
+    pub(crate) fn of(
+        layout: &crate::qmix::networks::InputLayout,
+        spec: &madt_envs::EnvSpec,
+    ) -> Self {
+        Self {
+            agents: layout.n_agents,
+            obs: layout.obs_dim,
+            state: spec.state_dim,
+            actions: layout.n_actions,
+            limit: spec.episode_limit,
+        }
+    }
+
     fn widths(&self) -> [usize; 3] {
         let l = self.limit + 1;
         [

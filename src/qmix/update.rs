@@ -12,7 +12,7 @@
 //! The targets are copies that [`Learner::update_targets`] refreshes.
 
 use madt_model::FlatAdamW;
-use madt_model::kernels::{GruNet, GruNetTape};
+use madt_model::kernels::{GruNet, GruNetTape, fused_gru_net};
 
 use super::networks::{InputLayout, Mixer, MixerTape, greedy};
 use super::replay::EpisodeBatch;
@@ -97,6 +97,35 @@ impl Learner {
             d_chosen: Vec::new(),
             d_q: Vec::new(),
         })
+    }
+
+    /// Fresh networks for agents laid out as `layout` and a state of `state_dim`: the agents'
+    /// `rnn_hidden_dim` wide, the mixer `mixing_embed_dim` with hypernetworks
+    /// `hypernet_embed` wide, drawn from `seed`; Adam (epymarl's) clipped at `grad_norm_clip`.
+    pub(crate) fn fresh(
+        layout: InputLayout,
+        state_dim: usize,
+        (rnn_hidden_dim, mixing_embed_dim, hypernet_embed): (usize, usize, usize),
+        grad_norm_clip: f64,
+        seed: u64,
+    ) -> anyhow::Result<Self> {
+        let mut agent = fused_gru_net(layout.width(), rnn_hidden_dim, layout.n_actions)?;
+        agent.init(madt_envs::seed::derive_seed(seed, 0xA6, 0), 1.0);
+        let mixer = Mixer::new(
+            layout.n_agents,
+            state_dim,
+            mixing_embed_dim,
+            hypernet_embed,
+            madt_envs::seed::derive_seed(seed, 0x313, 0),
+        )?;
+        let adam = madt_model::AdamWConfig {
+            weight_decay: 0.0,
+            max_grad_norm: Some(grad_norm_clip),
+            beta2: 0.999,
+            eps: 1e-8,
+            ..madt_model::AdamWConfig::default()
+        };
+        Self::new(agent, mixer, layout, &adam)
     }
 
     /// The targets become copies of the online networks.
@@ -255,7 +284,6 @@ impl Learner {
 mod tests {
     use super::*;
     use crate::qmix::replay::{Episode, EpisodeBuffer, EpisodeDims};
-    use madt_model::kernels::fused_gru_net;
 
     const LAYOUT: InputLayout = InputLayout {
         n_agents: 2,
