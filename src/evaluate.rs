@@ -117,7 +117,7 @@ pub fn evaluate_on(
     anyhow::ensure!(
         !config.checkpoint.join("maddpg.json").is_file(),
         "{}: a MADDPG checkpoint; evaluate takes Decision Transformers' and MAPPO, MAPPO-L, \
-         HAPPO and QMIX checkpoints and behaviour cloning's (MADDPG's training evaluates its actors \
+         HAPPO and QMIX checkpoints, and BC's and BCQ-MA's (MADDPG's training evaluates its actors \
          greedily)",
         config.checkpoint.display()
     );

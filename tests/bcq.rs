@@ -92,4 +92,13 @@ fn bcq_learns_the_optimum_from_random_episodes() {
     assert!(evaluate_on(&sampled, &make, |_, _| {}).is_err());
     // A second run into the same directory is refused, not written over.
     assert!(train_bcq_on(&config, &indicatif::ProgressBar::hidden(), &make).is_err());
+    // A dataset of fewer episodes than a batch is refused before anything is written.
+    let small = BcqConfig {
+        batch_size: 500,
+        out: dir.path().join("too-few"),
+        ..config.clone()
+    };
+    let e = train_bcq_on(&small, &indicatif::ProgressBar::hidden(), &make).unwrap_err();
+    assert!(format!("{e:#}").contains("fewer than batch_size"), "{e:#}");
+    assert!(!small.out.exists());
 }

@@ -138,8 +138,9 @@ impl BcqConfig {
     pub fn validate(&self) -> anyhow::Result<()> {
         let b = &self.behaviour;
         anyhow::ensure!(
-            b.hidden > 0 && b.epochs > 0 && b.batch_size > 0,
-            "behaviour.hidden, behaviour.epochs and behaviour.batch_size must be > 0"
+            b.hidden > 0 && b.epochs > 0 && b.batch_size > 0 && self.gradient_steps > 0,
+            "behaviour.hidden, behaviour.epochs, behaviour.batch_size and gradient_steps must be \
+             > 0"
         );
         anyhow::ensure!(
             self.rnn_hidden_dim > 0
@@ -153,14 +154,57 @@ impl BcqConfig {
         );
         let positive = |x: f64| x.is_finite() && x > 0.0;
         anyhow::ensure!(
-            positive(self.lr) && positive(self.grad_norm_clip) && positive(b.lr),
-            "lr, grad_norm_clip and behaviour.lr must be finite and > 0"
+            positive(self.lr)
+                && positive(self.grad_norm_clip)
+                && positive(b.lr)
+                && positive(b.max_grad_norm),
+            "lr, grad_norm_clip, behaviour.lr and behaviour.max_grad_norm must be finite and > 0"
         );
         anyhow::ensure!(
             (0.0..1.0).contains(&self.threshold),
-            "threshold must be in [0, 1): 1 would allow no action"
+            "threshold must be in [0, 1): at 1 or more only the likeliest action would be allowed \
+             (behaviour cloning, not Q-learning)"
         );
         anyhow::ensure!((0.0..=1.0).contains(&self.gamma), "gamma must be in [0, 1]");
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn config() -> BcqConfig {
+        crate::config::from_table(toml::from_str("dataset = \"d\"\nout = \"o\"\n").unwrap())
+            .unwrap()
+    }
+
+    #[test]
+    fn bad_values_are_refused() {
+        config().validate().unwrap();
+        let behaviour = BehaviourSection {
+            max_grad_norm: f64::NAN,
+            ..BehaviourSection::default()
+        };
+        for bad in [
+            BcqConfig {
+                threshold: 1.0,
+                ..config()
+            },
+            BcqConfig {
+                gradient_steps: 0,
+                ..config()
+            },
+            BcqConfig {
+                behaviour,
+                ..config()
+            },
+            BcqConfig {
+                gamma: 1.5,
+                ..config()
+            },
+        ] {
+            assert!(bad.validate().is_err(), "{bad:?}");
+        }
     }
 }

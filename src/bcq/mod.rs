@@ -246,6 +246,24 @@ fn run(
             spec.id
         );
     }
+    // The replay of the data's episodes (step 2), built first: a dataset it cannot hold is
+    // refused before anything is written.
+    let (n, a) = (layout.n_agents, layout.n_actions);
+    let mut buffer = EpisodeBuffer::new(EpisodeDims::of(&layout, &spec), data.len());
+    for i in 0..data.len() {
+        if let Some(e) = replay_episode(&data.episode(i)) {
+            buffer
+                .push(&e)
+                .with_context(|| format!("{}: episode {i}", config.dataset.display()))?;
+        }
+    }
+    anyhow::ensure!(
+        buffer.len() >= config.batch_size,
+        "{}: {} episodes to learn from, fewer than batch_size = {}",
+        config.dataset.display(),
+        buffer.len(),
+        config.batch_size
+    );
     std::fs::create_dir_all(&config.out)?;
     crate::run_dir::write_json(&config.out.join("config.json"), config)?;
     let mut metrics =
@@ -279,22 +297,6 @@ fn run(
         tape: ActorTape::default(),
         model_avail: Vec::new(),
     };
-
-    // 2. The replay of the data's episodes.
-    let (n, a) = (layout.n_agents, layout.n_actions);
-    let mut buffer = EpisodeBuffer::new(EpisodeDims::of(&layout, &spec), data.len());
-    for i in 0..data.len() {
-        if let Some(e) = replay_episode(&data.episode(i)) {
-            buffer.push(&e)?;
-        }
-    }
-    anyhow::ensure!(
-        buffer.len() >= config.batch_size,
-        "{}: {} episodes to learn from, fewer than batch_size = {}",
-        config.dataset.display(),
-        buffer.len(),
-        config.batch_size
-    );
 
     // 3. Batch-constrained TD steps.
     let widths = (

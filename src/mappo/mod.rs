@@ -675,6 +675,13 @@ pub(crate) struct GreedyEpisodes<'a> {
     pub seed: u64,
 }
 
+impl GreedyEpisodes<'_> {
+    /// The environments the episodes run on: `envs`, no more than there are episodes.
+    pub(crate) fn envs_used(&self) -> usize {
+        self.envs.min(self.episodes).max(1)
+    }
+}
+
 /// A learner's joint actions for every environment's step: raw observations `[E, N,
 /// obs_dim]`, masks `[E, N, n_actions]`, which environments start an episode `[E]`, and where
 /// the actions go (discrete `[E, N]`, or continuous `[E, sum(action_dims)]` in the box).
@@ -690,7 +697,7 @@ pub(crate) fn greedy_episodes(
     constrained: &[(usize, f32)],
     act: &mut ActGreedy<'_>,
 ) -> anyhow::Result<EpisodeTally> {
-    let e = at.envs.min(at.episodes).max(1);
+    let e = at.envs_used();
     let envs = (0..e)
         .map(|_| make_env())
         .collect::<anyhow::Result<Vec<_>>>()?;

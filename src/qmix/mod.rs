@@ -1,5 +1,6 @@
 //! QMIX (Rashid et al., 2018), the value-based baseline every SMAC user compares with first,
-//! written top to bottom as pymarl runs it: step the `VecEnv` with every agent's
+//! written top to bottom as pymarl runs it (but for the choices docs/architecture.md names:
+//! parallel environments, Adam, one layer more in the agents' head): step the `VecEnv` with every agent's
 //! epsilon-greedy action from the recurrent Q network they share (`networks`), keep whole
 //! episodes in a replay (`replay`), and once `episodes_per_update` episodes have ended, take
 //! a gradient step on `batch_size` of them (`update`: the TD loss of the monotonic mixer's
@@ -195,6 +196,8 @@ pub fn train_qmix_on(
         }
         let epsilon = config.epsilon(env_steps);
         acting.act(&learner.agent, &layout, &obs, &avail, &starts, &mut actions)?;
+        // (`acting.last` holds the greedy actions now; the next step reads the executed ones
+        // back from the running episodes above.)
         explore(&mut actions, &avail, a, epsilon, &mut rng);
         vec.step(Actions::Discrete(&actions))?;
 
@@ -485,8 +488,7 @@ fn evaluate_greedy(
         episodes: config.eval.episodes,
         seed: derive_seed(config.seed, 0xE7A1, 0),
     };
-    let e = config.envs.min(config.eval.episodes).max(1);
-    let mut acting = Acting::new(e, layout.n_agents, agent.hidden());
+    let mut acting = Acting::new(at.envs_used(), layout.n_agents, agent.hidden());
     let mut act = |obs: &[f32], avail: &[u8], starts: &[bool], out: ActionsMut<'_>| match out {
         ActionsMut::Discrete(out) => acting.act(agent, layout, obs, avail, starts, out),
         ActionsMut::Continuous(_) => anyhow::bail!("QMIX's actions are discrete"),

@@ -149,11 +149,12 @@ impl EpisodeBuffer {
                 && [e.obs.len(), e.state.len(), e.avail.len()] == per_step.map(|w| (t + 1) * w)
                 && e.actions.len() == t * d.agents,
             "an episode of {t} steps ({} observation, {} state, {} mask and {} action values) \
-             does not fit {d:?}",
+             does not fit the replay's 1..={} steps (the env's episode_limit) of {d:?}",
             e.obs.len(),
             e.state.len(),
             e.avail.len(),
-            e.actions.len()
+            e.actions.len(),
+            d.limit
         );
         fn put<T: Copy + Default>(v: &mut Vec<T>, at: usize, width: usize, row: &[T]) {
             if v.len() < (at + 1) * width {
