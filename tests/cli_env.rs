@@ -186,7 +186,8 @@ fn maddpg_bench_and_resume() -> anyhow::Result<()> {
 }
 
 /// `train --algo qmix --env smac:3m` on its embedded config (shortened), `--resume` to extend
-/// it, and `evaluate` of its checkpoint, which finds the env in it and refuses `--sample`.
+/// it, `evaluate` of its checkpoint, which finds the env in it and refuses `--sample`, and
+/// `bench train --algo qmix`.
 #[test]
 fn qmix_trains_resumes_and_evaluates() -> anyhow::Result<()> {
     let dir = tempfile::tempdir()?;
@@ -239,5 +240,23 @@ fn qmix_trains_resumes_and_evaluates() -> anyhow::Result<()> {
     );
     let (ok, _, err) = so2_madt(&["evaluate", "--checkpoint", ckpt, "--sample"], None);
     assert!(!ok && err.contains("greedily"), "{err}");
+    // `bench train` times its gradient steps, and says when there was none to time.
+    let bench = [
+        "bench",
+        "train",
+        "--algo",
+        "qmix",
+        "--env",
+        "smac:3m",
+        "--set",
+        "batch_size=4",
+    ];
+    let (ok, out_text, err) = so2_madt(&[&bench[..], &["--steps", "800", "--json"]].concat(), None);
+    assert!(ok, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out_text)?;
+    assert!(v["update_ms"].as_f64().unwrap() > 0.0, "{v}");
+    assert!(v["update_gflop_per_s"].as_f64().unwrap() > 0.0, "{v}");
+    let (ok, _, err) = so2_madt(&[&bench[..], &["--steps", "16"]].concat(), None);
+    assert!(!ok && err.contains("took no gradient step"), "{err}");
     Ok(())
 }

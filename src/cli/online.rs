@@ -62,7 +62,8 @@ pub enum Algo {
     /// QMIX (Rashid et al., 2018): recurrent Q networks the agents share, mixed into the
     /// team's value by a monotonic hypernetwork mixer, off-policy from a replay of whole
     /// episodes with target networks and epsilon-greedy exploration (discrete actions; its own
-    /// config, embedded configs/qmix-3m.toml, pymarl's values; `--resume` as the others).
+    /// config, embedded configs/qmix-3m.toml, pymarl's values; `--resume` as the others; `bench
+    /// train` times its gradient steps).
     Qmix,
     /// SO2-MADT's online stage: PPO fine-tuning of a pre-trained checkpoint (`bench train`
     /// only; runs are `so2-madt finetune`).
@@ -499,6 +500,81 @@ fn bench_maddpg(args: &BenchTrainArgs) -> anyhow::Result<TrainBenchReport> {
     })
 }
 
+/// FLOPs of QMIX's gradient steps that put `rows` through the networks: each agent-step
+/// through the agents' network trained (encoder `[in, H]`, the GRU's two `[H, 3H]`, the head's
+/// `[H, H]` and `[H, A]`) and through its target, each team step through the four
+/// hypernetworks trained and through their targets (the mixing itself, `O(N E)` a row, left
+/// out).
+fn qmix_flops(
+    config: &QmixConfig,
+    spec: &madt_envs::EnvSpec,
+    rows: crate::qmix::TrainedRows,
+) -> f64 {
+    let (h, n, a) = (
+        config.rnn_hidden_dim,
+        spec.n_agents(),
+        spec.n_actions().unwrap_or(0),
+    );
+    let input = spec.obs_dim()
+        + if config.obs_last_action { a } else { 0 }
+        + if config.obs_agent_id { n } else { 0 };
+    let agent = [(input, h), (h, 3 * h), (h, 3 * h), (h, h), (h, a)];
+    let (s, e, he) = (
+        spec.state_dim,
+        config.mixing_embed_dim,
+        config.hypernet_embed,
+    );
+    let hypernets: [&[(usize, usize)]; 4] = [
+        &[(s, he), (he, n * e)],
+        &[(s, he), (he, e)],
+        &[(s, e)],
+        &[(s, e), (e, 1)],
+    ];
+    let mixer: f64 = hypernets
+        .iter()
+        .map(|m| trained_row_flops(m) + forward_row_flops(m))
+        .sum();
+    let agent = trained_row_flops(&agent) + forward_row_flops(&agent);
+    rows.agent as f64 * agent + rows.mixer as f64 * mixer
+}
+
+/// `bench train --algo qmix`: the loop from its first episodes (epsilon's anneal as
+/// configured), no evaluation.
+fn bench_qmix(args: &BenchTrainArgs) -> anyhow::Result<TrainBenchReport> {
+    let mut config = qmix_config(&args.learner)?;
+    let scratch = scratch_dir()?;
+    config.out = scratch.clone();
+    config.total_env_steps = args.steps;
+    config.eval.episodes = 0;
+    config.eval.every_steps = u64::MAX;
+    let spec = madt_envs::make_env(&config.env)?.spec().clone();
+    let result = crate::qmix::train_qmix(&config, false, &indicatif::ProgressBar::hidden());
+    // The directory is this command's own: nothing else is in it.
+    let _ = std::fs::remove_dir_all(&scratch);
+    let s = result?;
+    anyhow::ensure!(
+        s.gradient_steps > 0,
+        "--steps {} took no gradient step: the replay needs batch_size = {} episodes first",
+        args.steps,
+        config.batch_size
+    );
+    let steps = s.gradient_steps as f64;
+    Ok(TrainBenchReport {
+        algo: Algo::Qmix,
+        env: config.env.clone(),
+        env_steps: s.env_steps,
+        env_steps_per_s: s.env_steps as f64 / s.seconds,
+        rollout_env_steps_per_s: s.env_steps as f64 / (s.seconds - s.update_seconds),
+        update_ms: 1e3 * s.update_seconds / steps,
+        update_gflop_per_s: Some(
+            qmix_flops(&config, &spec, s.trained_rows) / s.update_seconds / 1e9,
+        ),
+        threads: rayon::current_num_threads(),
+        simd_tier: madt_model::kernels::simd_tier().name(),
+        gemm_tier: madt_model::kernels::gemm_tier().name(),
+    })
+}
+
 /// A fresh scratch run directory's path under the system's temporary directory.
 fn scratch_dir() -> anyhow::Result<PathBuf> {
     let scratch = std::env::temp_dir().join(format!(
@@ -529,6 +605,9 @@ pub fn bench_train(args: &BenchTrainArgs) -> anyhow::Result<TrainBenchReport> {
     );
     if args.learner.algo == Algo::Maddpg {
         return bench_maddpg(args);
+    }
+    if args.learner.algo == Algo::Qmix {
+        return bench_qmix(args);
     }
     let mut config = args.learner.config()?;
     let scratch = scratch_dir()?;

@@ -25,6 +25,8 @@ pub(crate) mod networks;
 pub(crate) mod replay;
 pub(crate) mod update;
 
+pub use update::TrainedRows;
+
 use std::io::Write;
 use std::time::Instant;
 
@@ -61,6 +63,8 @@ pub struct QmixSummary {
     pub gradient_steps: u64,
     /// Of the wall time, in gradient steps (sampling the replay included).
     pub update_seconds: f64,
+    /// Rows the gradient steps of this invocation put through the networks.
+    pub trained_rows: update::TrainedRows,
     /// The last greedy evaluation.
     pub eval: Option<OnlineMetrics>,
 }
@@ -292,6 +296,7 @@ pub fn train_qmix_on(
         seconds: start.elapsed().as_secs_f64(),
         gradient_steps,
         update_seconds,
+        trained_rows: learner.rows,
         eval: last_eval,
     })
 }

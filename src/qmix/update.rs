@@ -42,6 +42,19 @@ pub(crate) struct Learner {
     d_q: Vec<f32>,
     agent_grads: Vec<f32>,
     mixer_grads: Vec<f32>,
+    /// Rows through the agents' network (each once online, trained, and once through the
+    /// target) and through the mixers, over every step so far: what a step's FLOPs are
+    /// counted from.
+    pub rows: TrainedRows,
+}
+
+/// Rows the TD steps put through the networks.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct TrainedRows {
+    /// Agent-steps through the agents' network (and its target).
+    pub agent: u64,
+    /// Team steps through the mixer (and its target).
+    pub mixer: u64,
 }
 
 /// What a TD step needs of its learner's config.
@@ -96,6 +109,7 @@ impl Learner {
             d_q_tot: Vec::new(),
             d_chosen: Vec::new(),
             d_q: Vec::new(),
+            rows: TrainedRows::default(),
         })
     }
 
@@ -271,6 +285,8 @@ impl Learner {
             .chain(self.mixer.params_mut())
             .collect();
         let step = self.opt.step_parts(&mut params, &grads, c.lr)?;
+        self.rows.agent += cells as u64;
+        self.rows.mixer += t_rows as u64;
         Ok(StepStats {
             loss,
             q_taken_mean: q_taken / played,
