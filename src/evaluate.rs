@@ -114,10 +114,13 @@ pub fn evaluate_on(
     if config.checkpoint.join(crate::bcq::TRAINER_STATE).is_file() {
         return evaluate_q(config, make_env, progress, start, crate::bcq::load_policy);
     }
+    if config.checkpoint.join(crate::coma::TRAINER_STATE).is_file() {
+        return evaluate_q(config, make_env, progress, start, crate::coma::load_policy);
+    }
     anyhow::ensure!(
         !config.checkpoint.join("maddpg.json").is_file(),
         "{}: a MADDPG checkpoint; evaluate takes Decision Transformers' and MAPPO, MAPPO-L, \
-         HAPPO and QMIX checkpoints, and BC's and BCQ-MA's (MADDPG's training evaluates its actors \
+         HAPPO, QMIX and COMA checkpoints, and BC's and BCQ-MA's (MADDPG's training evaluates its actors \
          greedily)",
         config.checkpoint.display()
     );
@@ -225,7 +228,7 @@ fn evaluate_trained(
     )
 }
 
-/// A QMIX or BCQ-MA checkpoint's agents (as `load` reads them), greedy on their Q values,
+/// A QMIX, BCQ-MA or COMA checkpoint's agents (as `load` reads them), acting greedily,
 /// their episodes judged against the budgets given.
 fn evaluate_q<P: BehaviourPolicy<Box<dyn MultiAgentEnv>>>(
     config: &EvalConfig,
@@ -237,8 +240,8 @@ fn evaluate_q<P: BehaviourPolicy<Box<dyn MultiAgentEnv>>>(
     let dir = &config.checkpoint;
     anyhow::ensure!(
         config.target_return.is_none() && config.sample != Some(true),
-        "{}: QMIX's and BCQ-MA's agents act greedily on their Q values: --target-return and \
-         --sample apply to other checkpoints",
+        "{}: QMIX's, BCQ-MA's and COMA's agents act greedily (on their Q values, or COMA's most \
+         probable action): --target-return and --sample apply to other checkpoints",
         dir.display()
     );
     let (mut vec, spec) = eval_envs(config, make_env)?;
@@ -434,6 +437,9 @@ pub fn env_of_checkpoint(dir: &Path) -> Option<String> {
         return Some(env);
     }
     if let Some(env) = crate::bcq::checkpoint_env(dir) {
+        return Some(env);
+    }
+    if let Some(env) = crate::coma::checkpoint_env(dir) {
         return Some(env);
     }
     let text = std::fs::read(dir.join(crate::pretrain::TRAINER_STATE)).ok()?;

@@ -31,6 +31,7 @@ pub mod bc;
 pub mod bcq;
 pub mod cli;
 pub mod collect;
+pub mod coma;
 pub mod config;
 pub mod env_factory;
 pub mod evaluate;

@@ -1,6 +1,7 @@
 //! `so2-madt report RUN_DIR...`: learning curves and a summary table from run directories.
 //!
-//! Every run directory's `metrics.jsonl` evaluation lines (`"kind": "eval"`) become a curve of
+//! Every run directory's `metrics.jsonl` evaluation lines (`"kind": "eval"`; `--lines train`: an
+//! online learner's training lines) become a curve of
 //! win rate, return and episode cost per safety kind against environment steps (pre-training
 //! runs, which take none, against optimiser steps). Runs whose directory names differ only by
 //! a `-seed<N>` suffix form one group, drawn as its mean with the interquartile band, as the
@@ -75,7 +76,7 @@ impl Default for CostMean {
     }
 }
 
-fn read_run(dir: &Path) -> anyhow::Result<Run> {
+fn read_run(dir: &Path, lines: &str) -> anyhow::Result<Run> {
     let path = dir.join("metrics.jsonl");
     let text = std::fs::read_to_string(&path)
         .with_context(|| format!("{}: not a run directory (no metrics.jsonl)", dir.display()))?;
@@ -90,7 +91,7 @@ fn read_run(dir: &Path) -> anyhow::Result<Run> {
     for (i, line) in text.lines().enumerate() {
         let at = || format!("{} line {}", path.display(), i + 1);
         let kind: LineKind = serde_json::from_str(line).with_context(at)?;
-        if kind.kind != "eval" {
+        if kind.kind != lines {
             continue;
         }
         let v: EvalLine = serde_json::from_str(line).with_context(at)?;
@@ -123,7 +124,7 @@ fn read_run(dir: &Path) -> anyhow::Result<Run> {
     }
     anyhow::ensure!(
         !curve.x.is_empty(),
-        "{}: no evaluation lines to plot",
+        "{}: no {lines} lines to plot",
         path.display()
     );
     let mut budget = BTreeMap::new();
@@ -324,13 +325,20 @@ where
     Ok(())
 }
 
-/// Renders the curves of `runs` and `summary.md` into `out`; returns the files written.
+/// Renders the evaluation curves of `runs` and `summary.md` into `out`; returns the files
+/// written.
 pub fn render(runs: &[PathBuf], out: &Path) -> anyhow::Result<Vec<PathBuf>> {
+    render_lines(runs, out, "eval")
+}
+
+/// [`render`] from the lines of kind `lines` (`eval`, or `train`: an online learner's own
+/// episodes, its exploration included).
+pub fn render_lines(runs: &[PathBuf], out: &Path, lines: &str) -> anyhow::Result<Vec<PathBuf>> {
     anyhow::ensure!(!runs.is_empty(), "report needs at least one run directory");
     std::fs::create_dir_all(out)?;
     let runs: Vec<Run> = runs
         .iter()
-        .map(|d| read_run(d))
+        .map(|d| read_run(d, lines))
         .collect::<anyhow::Result<_>>()?;
     let mut groups: BTreeMap<String, Vec<&Run>> = BTreeMap::new();
     for r in &runs {

@@ -185,18 +185,18 @@ fn maddpg_bench_and_resume() -> anyhow::Result<()> {
     Ok(())
 }
 
-/// `train --algo qmix --env smac:3m` on its embedded config (shortened), `--resume` to extend
-/// it, `evaluate` of its checkpoint, which finds the env in it and refuses `--sample`, and
-/// `bench train --algo qmix`.
-#[test]
-fn qmix_trains_resumes_and_evaluates() -> anyhow::Result<()> {
+/// `train --algo ALGO --env smac:3m` on its embedded config (shortened to a batch of 4
+/// episodes), `--resume` to extend it, and `evaluate` of its checkpoint, which finds the env
+/// in it and refuses `--sample`; `updates` names the summary's count of updates, which must
+/// be positive.
+fn trains_resumes_and_evaluates(algo: &str, updates: &str) -> anyhow::Result<()> {
     let dir = tempfile::tempdir()?;
     let out = format!(
         "out={}",
         toml::Value::String(dir.path().display().to_string())
     );
     let train = |steps: &str, resume: bool| {
-        let mut args = vec!["train", "--algo", "qmix", "--env", "smac:3m", "--set", &out];
+        let mut args = vec!["train", "--algo", algo, "--env", "smac:3m", "--set", &out];
         args.extend([
             "--set",
             steps,
@@ -216,7 +216,7 @@ fn qmix_trains_resumes_and_evaluates() -> anyhow::Result<()> {
     let (ok, out_text, err) = train("total_env_steps=800", false);
     assert!(ok, "{err}");
     let v: serde_json::Value = serde_json::from_str(&out_text)?;
-    assert!(v["gradient_steps"].as_u64().unwrap() > 0, "{v}");
+    assert!(v[updates].as_u64().unwrap() > 0, "{v}");
     let (ok, out_text, err) = train("total_env_steps=1600", true);
     assert!(ok, "{err}");
     let v: serde_json::Value = serde_json::from_str(&out_text)?;
@@ -240,6 +240,28 @@ fn qmix_trains_resumes_and_evaluates() -> anyhow::Result<()> {
     );
     let (ok, _, err) = so2_madt(&["evaluate", "--checkpoint", ckpt, "--sample"], None);
     assert!(!ok && err.contains("greedily"), "{err}");
+    Ok(())
+}
+
+/// COMA through the binary: [`trains_resumes_and_evaluates`], and `bench train --algo coma`.
+#[test]
+fn coma_trains_resumes_and_evaluates() -> anyhow::Result<()> {
+    trains_resumes_and_evaluates("coma", "updates")?;
+    let bench = ["bench", "train", "--algo", "coma", "--env", "smac:3m"];
+    let (ok, out_text, err) = so2_madt(&[&bench[..], &["--steps", "800", "--json"]].concat(), None);
+    assert!(ok, "{err}");
+    let v: serde_json::Value = serde_json::from_str(&out_text)?;
+    assert!(v["update_ms"].as_f64().unwrap() > 0.0, "{v}");
+    assert!(v["update_gflop_per_s"].as_f64().unwrap() > 0.0, "{v}");
+    let (ok, _, err) = so2_madt(&[&bench[..], &["--steps", "16"]].concat(), None);
+    assert!(!ok && err.contains("took no update"), "{err}");
+    Ok(())
+}
+
+/// QMIX through the binary: [`trains_resumes_and_evaluates`], and `bench train --algo qmix`.
+#[test]
+fn qmix_trains_resumes_and_evaluates() -> anyhow::Result<()> {
+    trains_resumes_and_evaluates("qmix", "gradient_steps")?;
     // `bench train` times its gradient steps, and says when there was none to time.
     let bench = [
         "bench",

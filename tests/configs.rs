@@ -3,6 +3,7 @@
 
 use so2_madt::bc::BcConfig;
 use so2_madt::bcq::BcqConfig;
+use so2_madt::coma::ComaConfig;
 use so2_madt::config::load;
 use so2_madt::finetune::FinetuneConfig;
 use so2_madt::maddpg::MaddpgConfig;
@@ -29,6 +30,8 @@ fn shipped_configs_parse() -> anyhow::Result<()> {
             load::<BcConfig>(&path, &[])?.validate()?;
         } else if name.starts_with("maddpg-") {
             load::<MaddpgConfig>(&path, &[])?.validate()?;
+        } else if name.starts_with("coma-") {
+            load::<ComaConfig>(&path, &[])?.validate()?;
         } else if name.starts_with("qmix-") {
             load::<QmixConfig>(&path, &[])?.validate()?;
         } else if name.starts_with("rmappo-") {

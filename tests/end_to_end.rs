@@ -11,6 +11,7 @@ mod games;
 mod bc;
 mod bcq;
 mod checkpoint_policy;
+mod coma;
 mod configs;
 mod crash_resume;
 mod custom_env;

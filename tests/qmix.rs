@@ -66,23 +66,33 @@ fn qmix_learns_the_cue_and_recall_games() {
         let again = train_qmix_on(&c, false, &indicatif::ProgressBar::hidden(), &make);
         assert!(again.is_err());
         // `evaluate` plays the checkpoint's agents greedily on episodes of another seed.
-        let eval_config = so2_madt::evaluate::EvalConfig {
-            checkpoint: ckpt,
-            env: c.env.clone(),
-            episodes: 12,
-            envs: 3,
-            seed: 77,
-            target_return: None,
-            budgets: None,
-            sample: None,
-        };
-        let report = so2_madt::evaluate::evaluate_on(&eval_config, &make, |_, _| {}).unwrap();
+        let report = greedy_episodes(ckpt, &c.env, &make);
         assert!(
             report.return_mean >= 0.9 * STEPS as f64 && report.episodes == 12,
             "recall {recall}: evaluate's greedy return {}",
             report.return_mean
         );
     }
+}
+
+/// 12 episodes of seed 77 (no run's) of the agents of the checkpoint `ckpt` on `make`'s
+/// environments `env`, through `evaluate`.
+pub(crate) fn greedy_episodes(
+    ckpt: std::path::PathBuf,
+    env: &str,
+    make: so2_madt::env_factory::EnvFactory<'_>,
+) -> so2_madt::evaluate::EvalReport {
+    let eval_config = so2_madt::evaluate::EvalConfig {
+        checkpoint: ckpt,
+        env: env.to_owned(),
+        episodes: 12,
+        envs: 3,
+        seed: 77,
+        target_return: None,
+        budgets: None,
+        sample: None,
+    };
+    so2_madt::evaluate::evaluate_on(&eval_config, make, |_, _| {}).unwrap()
 }
 
 /// A run stopped at a checkpoint (mid-episode in some environments) and resumed writes what

@@ -38,7 +38,7 @@ use crate::mappo::{ActorTape, Actors, CategoricalActor, Policy};
 use crate::qmix::networks::InputLayout;
 use crate::qmix::replay::{Episode, EpisodeBatch, EpisodeBuffer, EpisodeDims};
 use crate::qmix::update::{Learner, Td};
-use crate::qmix::{QmixPolicy, layout_for};
+use crate::qmix::{GreedyAgents, layout_for};
 
 /// The trainer's own file in the checkpoint.
 pub(crate) const TRAINER_STATE: &str = "bcq.json";
@@ -385,7 +385,7 @@ fn run(
 
 /// A BCQ-MA checkpoint's agents, each greedy among its allowed actions.
 pub struct BcqPolicy {
-    q: QmixPolicy,
+    q: GreedyAgents,
     filter: Filter,
     mask: Vec<u8>,
 }
@@ -412,7 +412,7 @@ pub fn load_policy(dir: &Path, spec: &EnvSpec, envs: usize) -> anyhow::Result<Bc
     let mut agent = fused_gru_net(layout.width(), config.rnn_hidden_dim, layout.n_actions)?;
     crate::qmix::checkpoint::load_net(&mut agent, &dir.join(AGENT))?;
     Ok(BcqPolicy {
-        q: QmixPolicy::new(agent, layout, envs),
+        q: GreedyAgents::new(agent, layout, envs),
         filter: Filter {
             actor,
             threshold: config.threshold,

@@ -82,6 +82,10 @@ pub struct ReportArgs {
     /// Where the SVG files and summary.md go.
     #[arg(long, default_value = "runs/report")]
     pub out: std::path::PathBuf,
+    /// Which lines to draw: `eval` (the greedy or conditioned evaluations) or `train` (an
+    /// online learner's own episodes, its exploration included).
+    #[arg(long, default_value = "eval", value_parser = ["eval", "train"])]
+    pub lines: String,
 }
 
 /// `so2-madt bench ...`.
@@ -116,7 +120,7 @@ pub fn run(cli: Cli, out: &mut dyn std::io::Write) -> anyhow::Result<()> {
         Command::TrainMappo(args) => train::run_train_mappo(&args, out),
         Command::Finetune(args) => train::run_finetune(&args, out),
         Command::Report(args) => {
-            let files = crate::report::render(&args.runs, &args.out)?;
+            let files = crate::report::render_lines(&args.runs, &args.out, &args.lines)?;
             for f in files {
                 writeln!(out, "{}", f.display())?;
             }

@@ -34,6 +34,9 @@ pub const MADDPG_HALFCHEETAH: &str = include_str!("../../configs/maddpg-halfchee
 /// The embedded default of `--algo qmix`.
 pub const QMIX_3M: &str = include_str!("../../configs/qmix-3m.toml");
 
+/// The embedded default of `--algo coma`.
+pub const COMA_3M: &str = include_str!("../../configs/coma-3m.toml");
+
 /// The embedded default of `bench train --algo finetune`.
 pub const FINETUNE_2S3Z: &str = include_str!("../../configs/finetune-2s3z.toml");
 
@@ -65,6 +68,12 @@ pub enum Algo {
     /// config, embedded configs/qmix-3m.toml, pymarl's values; `--resume` as the others; `bench
     /// train` times its gradient steps).
     Qmix,
+    /// COMA (Foerster et al., 2018): a recurrent stochastic policy the agents share, trained
+    /// on-policy from the latest episodes with the counterfactual baseline of a centralised
+    /// critic over joint actions, TD(lambda) critic targets from a target network (discrete
+    /// actions; its own config, embedded configs/coma-3m.toml, pymarl's values; `--resume` as
+    /// the others).
+    Coma,
     /// SO2-MADT's online stage: PPO fine-tuning of a pre-trained checkpoint (`bench train`
     /// only; runs are `so2-madt finetune`).
     Finetune,
@@ -80,6 +89,7 @@ impl Algo {
             Algo::Happo => "happo",
             Algo::Maddpg => "maddpg",
             Algo::Qmix => "qmix",
+            Algo::Coma => "coma",
             Algo::Finetune => "finetune",
         }
     }
@@ -235,6 +245,9 @@ pub fn online_config(
         Algo::Qmix => anyhow::bail!(
             "QMIX has its own config (configs/qmix-3m.toml): `train --algo qmix` reads it"
         ),
+        Algo::Coma => anyhow::bail!(
+            "COMA has its own config (configs/coma-3m.toml): `train --algo coma` reads it"
+        ),
     }
     Ok(c)
 }
@@ -245,6 +258,9 @@ pub(crate) fn run_train(args: &TrainArgs, out: &mut dyn std::io::Write) -> anyho
     }
     if args.learner.algo == Algo::Qmix {
         return train_qmix_and_report(args, out);
+    }
+    if args.learner.algo == Algo::Coma {
+        return train_coma_and_report(args, out);
     }
     train_and_report(
         &args.learner.config()?,
@@ -334,6 +350,48 @@ fn train_qmix_and_report(args: &TrainArgs, out: &mut dyn std::io::Write) -> anyh
     })
 }
 
+/// COMA's config: the file (or the embedded default), `--env`, then the overrides.
+pub fn coma_config(args: &LearnerArgs) -> anyhow::Result<crate::coma::ComaConfig> {
+    let c: crate::coma::ComaConfig = learner_config(
+        Algo::Coma,
+        ("configs/coma-3m.toml", COMA_3M),
+        args.env.as_deref(),
+        args.config.as_deref(),
+        &args.set,
+    )?;
+    c.validate()?;
+    Ok(c)
+}
+
+fn train_coma_and_report(args: &TrainArgs, out: &mut dyn std::io::Write) -> anyhow::Result<()> {
+    let config = coma_config(&args.learner)?;
+    let progress = super::train::bar(0, ENV_STEPS_BAR);
+    let summary = crate::coma::train_coma(&config, args.resume, &progress)?;
+    progress.finish_and_clear();
+    super::train::print_summary(&summary, args.json, out, |out| {
+        writeln!(
+            out,
+            "COMA on {}: {} env steps, {} episodes, {} updates ({} critic steps) in {:.0} s; run \
+             directory {}",
+            config.env,
+            summary.env_steps,
+            summary.episodes,
+            summary.updates,
+            summary.critic_steps,
+            summary.seconds,
+            summary.out.display()
+        )?;
+        if let Some(e) = &summary.eval {
+            writeln!(
+                out,
+                "  greedy: win rate {:.3}, return {:.2}",
+                e.win_rate, e.return_mean
+            )?;
+        }
+        Ok(())
+    })
+}
+
 /// Trains MAPPO or MAPPO-L (the `lagrangian` section decides) and prints the summary.
 pub(crate) fn train_and_report(
     config: &MappoConfig,
@@ -359,6 +417,7 @@ pub(crate) fn train_and_report(
             Algo::Happo => "HAPPO",
             Algo::Maddpg => "MADDPG",
             Algo::Qmix => "QMIX",
+            Algo::Coma => "COMA",
             Algo::Finetune => "SO2-MADT fine-tuning",
         },
         config.env,
@@ -472,32 +531,27 @@ fn bench_maddpg(args: &BenchTrainArgs) -> anyhow::Result<TrainBenchReport> {
         args.steps,
         config.batch_size
     );
-    let scratch = scratch_dir()?;
-    config.out = scratch.clone();
     config.total_env_steps = args.steps;
     config.learning_starts = config.batch_size as u64;
     config.eval.episodes = 0;
     config.eval.every_steps = u64::MAX;
     let spec = madt_envs::make_env(&config.env)?.spec().clone();
-    let result = crate::maddpg::train_maddpg(&config, false, &indicatif::ProgressBar::hidden());
-    // The directory is this command's own: nothing else is in it.
-    let _ = std::fs::remove_dir_all(&scratch);
-    let s = result?;
-    let steps = s.gradient_steps.max(1) as f64;
-    Ok(TrainBenchReport {
-        algo: Algo::Maddpg,
-        env: config.env.clone(),
-        env_steps: s.env_steps,
-        env_steps_per_s: s.env_steps as f64 / s.seconds,
-        rollout_env_steps_per_s: s.env_steps as f64 / (s.seconds - s.update_seconds),
-        update_ms: 1e3 * s.update_seconds / steps,
-        update_gflop_per_s: Some(
-            maddpg_step_flops(&config, &spec) * steps / s.update_seconds / 1e9,
-        ),
-        threads: rayon::current_num_threads(),
-        simd_tier: madt_model::kernels::simd_tier().name(),
-        gemm_tier: madt_model::kernels::gemm_tier().name(),
-    })
+    let s = in_scratch(|out| {
+        config.out = out;
+        crate::maddpg::train_maddpg(&config, false, &indicatif::ProgressBar::hidden())
+    })?;
+    let steps = s.gradient_steps.max(1);
+    let flops = maddpg_step_flops(&config, &spec) * steps as f64;
+    let times = (s.seconds, s.seconds - s.update_seconds, s.update_seconds);
+    let env = config.env.clone();
+    Ok(TrainBenchReport::of(
+        Algo::Maddpg,
+        env,
+        s.env_steps,
+        times,
+        steps,
+        Some(flops),
+    ))
 }
 
 /// FLOPs of QMIX's gradient steps that put `rows` through the networks: each agent-step
@@ -510,15 +564,9 @@ fn qmix_flops(
     spec: &madt_envs::EnvSpec,
     rows: crate::qmix::TrainedRows,
 ) -> f64 {
-    let (h, n, a) = (
-        config.rnn_hidden_dim,
-        spec.n_agents(),
-        spec.n_actions().unwrap_or(0),
-    );
-    let input = spec.obs_dim()
-        + if config.obs_last_action { a } else { 0 }
-        + if config.obs_agent_id { n } else { 0 };
-    let agent = [(input, h), (h, 3 * h), (h, 3 * h), (h, h), (h, a)];
+    let n = spec.n_agents();
+    let ids = (config.obs_last_action, config.obs_agent_id);
+    let agent = recurrent_agent_matrices(spec, config.rnn_hidden_dim, ids);
     let (s, e, he) = (
         spec.state_dim,
         config.mixing_embed_dim,
@@ -542,40 +590,132 @@ fn qmix_flops(
 /// configured), no evaluation.
 fn bench_qmix(args: &BenchTrainArgs) -> anyhow::Result<TrainBenchReport> {
     let mut config = qmix_config(&args.learner)?;
-    let scratch = scratch_dir()?;
-    config.out = scratch.clone();
     config.total_env_steps = args.steps;
     config.eval.episodes = 0;
     config.eval.every_steps = u64::MAX;
     let spec = madt_envs::make_env(&config.env)?.spec().clone();
-    let result = crate::qmix::train_qmix(&config, false, &indicatif::ProgressBar::hidden());
-    // The directory is this command's own: nothing else is in it.
-    let _ = std::fs::remove_dir_all(&scratch);
-    let s = result?;
+    let s = in_scratch(|out| {
+        config.out = out;
+        crate::qmix::train_qmix(&config, false, &indicatif::ProgressBar::hidden())
+    })?;
     anyhow::ensure!(
         s.gradient_steps > 0,
         "--steps {} took no gradient step: the replay needs batch_size = {} episodes first",
         args.steps,
         config.batch_size
     );
-    let steps = s.gradient_steps as f64;
-    Ok(TrainBenchReport {
-        algo: Algo::Qmix,
-        env: config.env.clone(),
-        env_steps: s.env_steps,
-        env_steps_per_s: s.env_steps as f64 / s.seconds,
-        rollout_env_steps_per_s: s.env_steps as f64 / (s.seconds - s.update_seconds),
-        update_ms: 1e3 * s.update_seconds / steps,
-        update_gflop_per_s: Some(
-            qmix_flops(&config, &spec, s.trained_rows) / s.update_seconds / 1e9,
-        ),
-        threads: rayon::current_num_threads(),
-        simd_tier: madt_model::kernels::simd_tier().name(),
-        gemm_tier: madt_model::kernels::gemm_tier().name(),
-    })
+    let flops = qmix_flops(&config, &spec, s.trained_rows);
+    let times = (s.seconds, s.seconds - s.update_seconds, s.update_seconds);
+    let (env, steps) = (config.env.clone(), s.gradient_steps);
+    Ok(TrainBenchReport::of(
+        Algo::Qmix,
+        env,
+        s.env_steps,
+        times,
+        steps,
+        Some(flops),
+    ))
 }
 
 /// A fresh scratch run directory's path under the system's temporary directory.
+/// The matrices of QMIX's and COMA's shared recurrent network, `hidden` wide, on `spec` (its
+/// input with the previous action and the id as `(last_action, agent_id)` say).
+fn recurrent_agent_matrices(
+    spec: &madt_envs::EnvSpec,
+    h: usize,
+    (last_action, agent_id): (bool, bool),
+) -> [(usize, usize); 5] {
+    let (n, a) = (spec.n_agents(), spec.n_actions().unwrap_or(0));
+    let input = spec.obs_dim() + if last_action { a } else { 0 } + if agent_id { n } else { 0 };
+    [(input, h), (h, 3 * h), (h, 3 * h), (h, h), (h, a)]
+}
+
+/// FLOPs of the COMA updates that put `rows` through the networks of `config` on `spec`: each
+/// agent-step through the policy network trained, through the critic trained and through the
+/// target critic's forward.
+fn coma_flops(
+    config: &crate::coma::ComaConfig,
+    spec: &madt_envs::EnvSpec,
+    rows: crate::coma::TrainedRows,
+) -> f64 {
+    let (c, n, a) = (
+        config.critic_hidden_dim,
+        spec.n_agents(),
+        spec.n_actions().unwrap_or(0),
+    );
+    let ids = (config.obs_last_action, config.obs_agent_id);
+    let agent = recurrent_agent_matrices(spec, config.rnn_hidden_dim, ids);
+    let critic_in = spec.state_dim + spec.obs_dim() + 2 * n * a + n;
+    let critic = [(critic_in, c), (c, c), (c, a)];
+    rows.agent as f64 * trained_row_flops(&agent)
+        + rows.critic as f64 * trained_row_flops(&critic)
+        + rows.target as f64 * forward_row_flops(&critic)
+}
+
+fn bench_coma(args: &BenchTrainArgs) -> anyhow::Result<TrainBenchReport> {
+    let mut config = coma_config(&args.learner)?;
+    config.total_env_steps = args.steps;
+    config.eval.episodes = 0;
+    config.eval.every_steps = u64::MAX;
+    let spec = madt_envs::make_env(&config.env)?.spec().clone();
+    let s = in_scratch(|out| {
+        config.out = out;
+        crate::coma::train_coma(&config, false, &indicatif::ProgressBar::hidden())
+    })?;
+    anyhow::ensure!(
+        s.updates > 0,
+        "--steps {} took no update: one needs batch_size = {} episodes",
+        args.steps,
+        config.batch_size
+    );
+    let flops = coma_flops(&config, &spec, s.trained_rows);
+    let times = (s.seconds, s.seconds - s.update_seconds, s.update_seconds);
+    let (env, updates) = (config.env.clone(), s.updates);
+    Ok(TrainBenchReport::of(
+        Algo::Coma,
+        env,
+        s.env_steps,
+        times,
+        updates,
+        Some(flops),
+    ))
+}
+
+/// Runs `train` on a scratch run directory of this command's own (nothing else is in it),
+/// removed after.
+fn in_scratch<S>(train: impl FnOnce(PathBuf) -> anyhow::Result<S>) -> anyhow::Result<S> {
+    let scratch = scratch_dir()?;
+    let result = train(scratch.clone());
+    let _ = std::fs::remove_dir_all(&scratch);
+    result
+}
+
+impl TrainBenchReport {
+    /// `algo`'s report on `env`: `env_steps` in `seconds`, of which `rollout_seconds` acting
+    /// and `update_seconds` in `updates` updates of `flops` FLOPs in all (where counted).
+    fn of(
+        algo: Algo,
+        env: String,
+        env_steps: u64,
+        (seconds, rollout_seconds, update_seconds): (f64, f64, f64),
+        updates: u64,
+        flops: Option<f64>,
+    ) -> Self {
+        Self {
+            algo,
+            env,
+            env_steps,
+            env_steps_per_s: env_steps as f64 / seconds,
+            rollout_env_steps_per_s: env_steps as f64 / rollout_seconds,
+            update_ms: 1e3 * update_seconds / updates.max(1) as f64,
+            update_gflop_per_s: flops.map(|f| f / update_seconds / 1e9),
+            threads: rayon::current_num_threads(),
+            simd_tier: madt_model::kernels::simd_tier().name(),
+            gemm_tier: madt_model::kernels::gemm_tier().name(),
+        }
+    }
+}
+
 fn scratch_dir() -> anyhow::Result<PathBuf> {
     let scratch = std::env::temp_dir().join(format!(
         "so2-madt-bench-train-{}-{}",
@@ -609,30 +749,30 @@ pub fn bench_train(args: &BenchTrainArgs) -> anyhow::Result<TrainBenchReport> {
     if args.learner.algo == Algo::Qmix {
         return bench_qmix(args);
     }
+    if args.learner.algo == Algo::Coma {
+        return bench_coma(args);
+    }
     let mut config = args.learner.config()?;
-    let scratch = scratch_dir()?;
-    config.out = scratch.clone();
     config.total_env_steps = args.steps;
     config.eval.episodes = 0;
     config.eval.every_steps = u64::MAX;
     let spec = madt_envs::make_env(&config.env)?.spec().clone();
-    let result = train_mappo(&config, false, &indicatif::ProgressBar::hidden());
-    // The directory is this command's own: nothing else is in it.
-    let _ = std::fs::remove_dir_all(&scratch);
-    let s: MappoSummary = result?;
-    let updates = s.iterations.max(1) as f64;
-    Ok(TrainBenchReport {
-        algo: args.learner.algo,
-        env: config.env.clone(),
-        env_steps: s.env_steps,
-        env_steps_per_s: s.env_steps as f64 / s.seconds,
-        rollout_env_steps_per_s: s.env_steps as f64 / s.rollout_seconds,
-        update_ms: 1e3 * s.update_seconds / updates,
-        update_gflop_per_s: Some(update_flops(&config, &spec) * updates / s.update_seconds / 1e9),
-        threads: rayon::current_num_threads(),
-        simd_tier: madt_model::kernels::simd_tier().name(),
-        gemm_tier: madt_model::kernels::gemm_tier().name(),
-    })
+    let s: MappoSummary = in_scratch(|out| {
+        config.out = out;
+        train_mappo(&config, false, &indicatif::ProgressBar::hidden())
+    })?;
+    let updates = s.iterations.max(1);
+    let flops = update_flops(&config, &spec) * updates as f64;
+    let times = (s.seconds, s.rollout_seconds, s.update_seconds);
+    let env = config.env.clone();
+    Ok(TrainBenchReport::of(
+        args.learner.algo,
+        env,
+        s.env_steps,
+        times,
+        updates,
+        Some(flops),
+    ))
 }
 
 /// `bench train --algo finetune`: fine-tunes the checkpoint for `args.steps` env steps (the
@@ -664,32 +804,27 @@ fn bench_finetune(args: &BenchTrainArgs) -> anyhow::Result<TrainBenchReport> {
             "--env {e}: the checkpoint was trained on {env}; fine-tuning runs there"
         );
     }
-    let scratch = scratch_dir()?;
-    config.out = scratch.clone();
     config.iterations = u64::MAX;
     config.eval.episodes = 0;
-    let result = crate::finetune::finetune_until(
-        &config,
-        false,
-        &indicatif::ProgressBar::hidden(),
-        &crate::env_factory::registry(&env),
-        args.steps,
-    );
-    // The directory is this command's own: nothing else is in it.
-    let _ = std::fs::remove_dir_all(&scratch);
-    let s = result?;
-    Ok(TrainBenchReport {
-        algo: Algo::Finetune,
+    let s = in_scratch(|out| {
+        config.out = out;
+        crate::finetune::finetune_until(
+            &config,
+            false,
+            &indicatif::ProgressBar::hidden(),
+            &crate::env_factory::registry(&env),
+            args.steps,
+        )
+    })?;
+    let times = (s.seconds, s.rollout_seconds, s.update_seconds);
+    Ok(TrainBenchReport::of(
+        Algo::Finetune,
         env,
-        env_steps: s.env_steps,
-        env_steps_per_s: s.env_steps as f64 / s.seconds,
-        rollout_env_steps_per_s: s.env_steps as f64 / s.rollout_seconds,
-        update_ms: 1e3 * s.update_seconds / s.iterations.max(1) as f64,
-        update_gflop_per_s: None,
-        threads: rayon::current_num_threads(),
-        simd_tier: madt_model::kernels::simd_tier().name(),
-        gemm_tier: madt_model::kernels::gemm_tier().name(),
-    })
+        s.env_steps,
+        times,
+        s.iterations,
+        None,
+    ))
 }
 
 pub(crate) fn run_bench(args: &BenchTrainArgs, out: &mut dyn std::io::Write) -> anyhow::Result<()> {

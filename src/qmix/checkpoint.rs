@@ -61,6 +61,25 @@ pub(super) struct RunState {
     pub replay_next: usize,
 }
 
+/// Refuses a trainer state at `path` whose running episodes and recurrent states (`width`
+/// values) are not those of `envs` environments.
+pub(crate) fn check_running(
+    path: &Path,
+    running: &[Episode],
+    hidden: &[f32],
+    envs: usize,
+    width: usize,
+) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        running.len() == envs && hidden.len() == width,
+        "{}: {} running episodes and {} recurrent-state values for {envs} environments",
+        path.display(),
+        running.len(),
+        hidden.len(),
+    );
+    Ok(())
+}
+
 pub(crate) fn save_net(net: &GruNet, path: &Path) -> anyhow::Result<()> {
     Trunk::Gru(net.clone()).save(&[], path)
 }
@@ -139,15 +158,14 @@ pub(super) fn resume(
     };
     crate::run_dir::ensure_same_config(dir, &same, config, "total_env_steps")?;
     let run = state.run;
-    let hidden = learner.agent.hidden();
-    anyhow::ensure!(
-        run.running.len() == config.envs && run.hidden.len() == config.envs * dims.agents * hidden,
-        "{}: {} running episodes and {} recurrent-state values for {} environments",
-        dir.join(TRAINER_STATE).display(),
-        run.running.len(),
-        run.hidden.len(),
-        config.envs
-    );
+    let width = config.envs * dims.agents * learner.agent.hidden();
+    check_running(
+        &dir.join(TRAINER_STATE),
+        &run.running,
+        &run.hidden,
+        config.envs,
+        width,
+    )?;
     load_net(&mut learner.agent, &dir.join(AGENT))?;
     load_net(&mut learner.target_agent, &dir.join(TARGET_AGENT))?;
     learner.mixer.load(&dir.join(MIXER))?;

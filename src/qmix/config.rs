@@ -184,12 +184,22 @@ impl QmixConfig {
     /// The exploration's epsilon after `env_steps` steps: linear from `epsilon_start` to
     /// `epsilon_finish` over `epsilon_anneal_time` steps, then flat.
     pub fn epsilon(&self, env_steps: u64) -> f64 {
-        if self.epsilon_anneal_time == 0 {
-            return self.epsilon_finish;
-        }
-        let done = (env_steps as f64 / self.epsilon_anneal_time as f64).min(1.0);
-        self.epsilon_start + done * (self.epsilon_finish - self.epsilon_start)
+        linear_anneal(
+            (self.epsilon_start, self.epsilon_finish),
+            self.epsilon_anneal_time,
+            env_steps,
+        )
     }
+}
+
+/// pymarl's `DecayThenFlatSchedule` (linear): `start` to `finish` over `steps` environment
+/// steps, then `finish`.
+pub(crate) fn linear_anneal((start, finish): (f64, f64), steps: u64, env_steps: u64) -> f64 {
+    if steps == 0 {
+        return finish;
+    }
+    let done = (env_steps as f64 / steps as f64).min(1.0);
+    start + done * (finish - start)
 }
 
 #[cfg(test)]

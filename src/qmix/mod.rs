@@ -33,7 +33,7 @@ use std::time::Instant;
 use anyhow::Context;
 use madt_data::ActionsMut;
 use madt_envs::seed::derive_seed;
-use madt_envs::{Actions, EnvSpec};
+use madt_envs::{Actions, EnvSpec, MultiAgentEnv, VecEnv};
 use madt_model::kernels::{GruNet, GruNetTape, fused_gru_net};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha12Rng;
@@ -44,6 +44,7 @@ use crate::evaluate::EpisodeTally;
 use crate::mappo::{GreedyEpisodes, OnlineMetrics, eval_after, greedy_episodes, line};
 pub(crate) use checkpoint::TRAINER_STATE;
 pub use config::QmixConfig;
+pub(crate) use config::linear_anneal;
 use networks::{InputLayout, greedy};
 use replay::{Episode, EpisodeBatch, EpisodeBuffer, EpisodeDims};
 use update::Learner;
@@ -95,14 +96,14 @@ pub(crate) fn layout_for(
     last_action: bool,
     agent_id: bool,
 ) -> anyhow::Result<InputLayout> {
-    let a = spec
-        .n_actions()
-        .context("QMIX's Q values are over discrete actions: the env's are continuous")?;
+    let a = spec.n_actions().context(
+        "the agents' network outputs one value per discrete action: the env's are continuous",
+    )?;
     anyhow::ensure!(
         spec.action_spaces
             .iter()
             .all(|s| *s == spec.action_spaces[0]),
-        "QMIX's agents share one network: {}'s agents have different action spaces",
+        "the agents share one network: {}'s agents have different action spaces",
         spec.id
     );
     Ok(InputLayout {
@@ -188,16 +189,12 @@ pub fn train_qmix_on(
     }
     while env_steps < config.total_env_steps {
         // 1. Act: epsilon-greedy on the shared network's values, the recurrent states carried.
-        obs.clear();
-        avail.clear();
-        for (i, episode) in running.iter().enumerate() {
-            obs.extend_from_slice(&vec.buffers(i).obs);
-            avail.extend_from_slice(&vec.buffers(i).avail);
-            starts[i] = episode.steps() == 0;
-            if let Some(tail) = episode.actions.len().checked_sub(n) {
-                acting.last[i * n..(i + 1) * n].copy_from_slice(&episode.actions[tail..]);
-            }
-        }
+        next_inputs(
+            &vec,
+            &running,
+            &mut acting,
+            (&mut obs, &mut avail, &mut starts),
+        );
         let epsilon = config.epsilon(env_steps);
         acting.act(&learner.agent, &layout, &obs, &avail, &starts, &mut actions)?;
         // (`acting.last` holds the greedy actions now; the next step reads the executed ones
@@ -206,25 +203,7 @@ pub fn train_qmix_on(
         vec.step(Actions::Discrete(&actions))?;
 
         // 2. Keep the steps; an ended episode goes into the replay, its env's next begins.
-        for (i, episode) in running.iter_mut().enumerate() {
-            let (b, ended) = match vec.terminal(i) {
-                Some(t) => (t, true),
-                None => (vec.buffers(i), false),
-            };
-            episode
-                .actions
-                .extend_from_slice(&actions[i * n..(i + 1) * n]);
-            episode.rewards.push(b.reward);
-            episode.terminated = b.terminated;
-            episode.observe(b);
-            if ended {
-                tally.add(&b.info, true);
-                buffer.push(episode)?;
-                episodes += 1;
-                *episode = Episode::default();
-                episode.observe(vec.buffers(i));
-            }
-        }
+        episodes += keep_steps(&vec, &mut running, &actions, &mut tally, &mut buffer)?;
         env_steps += e as u64;
         progress.set_position(env_steps.min(config.total_env_steps));
 
@@ -266,7 +245,8 @@ pub fn train_qmix_on(
         if env_steps >= next_eval || env_steps >= config.total_env_steps {
             next_eval = eval_after(env_steps, config.eval.every_steps);
             if config.eval.episodes > 0 {
-                let eval = evaluate_greedy(&learner.agent, &layout, &spec, config, make_env)?;
+                let at = (config.envs, config.eval.episodes, config.seed);
+                let eval = evaluate_greedy(&learner.agent, &layout, &spec, at, make_env)?;
                 let l = line(&eval, "eval", env_steps, seconds, Vec::new(), 0.0);
                 progress.set_message(format!("greedy win rate {:.3}", l.win_rate));
                 writeln!(metrics, "{}", serde_json::to_string(&l)?)?;
@@ -301,13 +281,70 @@ pub fn train_qmix_on(
     })
 }
 
-/// The agents' greedy actions step by step: their inputs (with each one's previous action),
-/// the shared network on every agent's row at once, and the recurrent states it carries.
-struct Acting {
+/// What the agents see at the next step of every env into `obs` `[E, N, obs]`, `avail`
+/// `[E, N, A]` and `starts` `[E]` (the env's episode begins), and each agent's previous
+/// action, the one its running episode executed, into `acting.last`.
+pub(crate) fn next_inputs(
+    vec: &VecEnv<Box<dyn MultiAgentEnv>>,
+    running: &[Episode],
+    acting: &mut Acting,
+    (obs, avail, starts): (&mut Vec<f32>, &mut Vec<u8>, &mut [bool]),
+) {
+    let n = acting.n;
+    obs.clear();
+    avail.clear();
+    for (i, episode) in running.iter().enumerate() {
+        obs.extend_from_slice(&vec.buffers(i).obs);
+        avail.extend_from_slice(&vec.buffers(i).avail);
+        starts[i] = episode.steps() == 0;
+        if let Some(tail) = episode.actions.len().checked_sub(n) {
+            acting.last[i * n..(i + 1) * n].copy_from_slice(&episode.actions[tail..]);
+        }
+    }
+}
+
+/// Keeps the step `vec` just took with `actions` `[E, N]` in each env's running episode; an
+/// ended one is tallied and goes into `buffer`, and its env's next begins. Returns how many
+/// ended.
+pub(crate) fn keep_steps(
+    vec: &VecEnv<Box<dyn MultiAgentEnv>>,
+    running: &mut [Episode],
+    actions: &[u32],
+    tally: &mut EpisodeTally,
+    buffer: &mut EpisodeBuffer,
+) -> anyhow::Result<u64> {
+    let n = actions.len() / running.len().max(1);
+    let mut ended_here = 0;
+    for (i, episode) in running.iter_mut().enumerate() {
+        let (b, ended) = match vec.terminal(i) {
+            Some(t) => (t, true),
+            None => (vec.buffers(i), false),
+        };
+        episode
+            .actions
+            .extend_from_slice(&actions[i * n..(i + 1) * n]);
+        episode.rewards.push(b.reward);
+        episode.terminated = b.terminated;
+        episode.observe(b);
+        if ended {
+            tally.add(&b.info, true);
+            buffer.push(episode)?;
+            ended_here += 1;
+            *episode = Episode::default();
+            episode.observe(vec.buffers(i));
+        }
+    }
+    Ok(ended_here)
+}
+
+/// The agents' actions step by step: their inputs (with each one's previous action), the
+/// shared network on every agent's row at once, and the recurrent states it carries (QMIX's
+/// Q values and COMA's policy logits alike).
+pub(crate) struct Acting {
     /// `[E, N, H]`, zeroed where an episode starts.
-    hidden: Vec<f32>,
+    pub hidden: Vec<f32>,
     /// Each agent's previous action, `[E, N]` (read where no episode starts).
-    last: Vec<u32>,
+    pub last: Vec<u32>,
     inputs: Vec<f32>,
     q: Vec<f32>,
     row_starts: Vec<bool>,
@@ -316,7 +353,7 @@ struct Acting {
 }
 
 impl Acting {
-    fn new(envs: usize, n: usize, hidden: usize) -> Self {
+    pub(crate) fn new(envs: usize, n: usize, hidden: usize) -> Self {
         Self {
             hidden: vec![0.0; envs * n * hidden],
             last: vec![0; envs * n],
@@ -340,6 +377,30 @@ impl Acting {
         starts: &[bool],
         out: &mut [u32],
     ) -> anyhow::Result<()> {
+        let a = layout.n_actions;
+        self.forward(agent, layout, obs, starts)?;
+        let mut picked = Vec::with_capacity(out.len());
+        greedy(&self.q, avail, a, &mut picked);
+        anyhow::ensure!(
+            picked.len() == out.len(),
+            "{} actions for {} agents' rows",
+            out.len(),
+            picked.len()
+        );
+        out.copy_from_slice(&picked);
+        self.last.copy_from_slice(&picked);
+        Ok(())
+    }
+
+    /// The network's outputs `[E, N, A]` for `obs` `[E, N, obs]` (each env's episode starting
+    /// or not as `starts` `[E]` says), the recurrent states carried on.
+    pub(crate) fn forward(
+        &mut self,
+        agent: &GruNet,
+        layout: &InputLayout,
+        obs: &[f32],
+        starts: &[bool],
+    ) -> anyhow::Result<&[f32]> {
         let (n, o, a) = (self.n, layout.obs_dim, layout.n_actions);
         self.inputs.clear();
         self.row_starts.clear();
@@ -357,17 +418,7 @@ impl Acting {
             &mut self.q,
         )?;
         self.hidden.copy_from_slice(self.tape.last_state());
-        let mut picked = Vec::with_capacity(out.len());
-        greedy(&self.q, avail, a, &mut picked);
-        anyhow::ensure!(
-            picked.len() == out.len(),
-            "{} actions for {} agents' rows",
-            out.len(),
-            picked.len()
-        );
-        out.copy_from_slice(&picked);
-        self.last.copy_from_slice(&picked);
-        Ok(())
+        Ok(&self.q)
     }
 }
 
@@ -396,9 +447,10 @@ fn explore(actions: &mut [u32], avail: &[u8], a: usize, epsilon: f64, rng: &mut 
     }
 }
 
-/// A QMIX checkpoint's agents acting greedily (epsilon 0) for `evaluate`, each env's
-/// recurrent states and previous actions their own.
-pub struct QmixPolicy {
+/// The shared recurrent network of a QMIX, BCQ-MA or COMA checkpoint acting greedily for
+/// `evaluate` (each agent's available action of the highest output: Q value, or COMA's
+/// policy logit), each env's recurrent states and previous actions its own.
+pub struct GreedyAgents {
     agent: GruNet,
     layout: InputLayout,
     /// Per env, its agents' acting and whether its episode starts at the next step.
@@ -411,17 +463,17 @@ pub fn load_policy(
     dir: &std::path::Path,
     spec: &EnvSpec,
     envs: usize,
-) -> anyhow::Result<QmixPolicy> {
+) -> anyhow::Result<GreedyAgents> {
     crate::run_dir::verify(dir)?;
     crate::run_dir::check_env(dir, spec)?;
     let config = checkpoint::trained_config(dir)?;
     let layout = layout_of(spec, &config)?;
     let mut agent = fused_gru_net(layout.width(), config.rnn_hidden_dim, layout.n_actions)?;
     checkpoint::load_agent(&mut agent, dir)?;
-    Ok(QmixPolicy::new(agent, layout, envs))
+    Ok(GreedyAgents::new(agent, layout, envs))
 }
 
-impl QmixPolicy {
+impl GreedyAgents {
     /// The greedy agents of `agent` (inputs laid out as `layout`) for `envs` environments.
     pub(crate) fn new(agent: GruNet, layout: InputLayout, envs: usize) -> Self {
         let hidden = agent.hidden();
@@ -457,7 +509,7 @@ pub fn checkpoint_env(dir: &std::path::Path) -> Option<String> {
     checkpoint::trained_config(dir).ok().map(|c| c.env)
 }
 
-impl<E: madt_envs::MultiAgentEnv> madt_data::BehaviourPolicy<E> for QmixPolicy {
+impl<E: madt_envs::MultiAgentEnv> madt_data::BehaviourPolicy<E> for GreedyAgents {
     fn begin_episode(&mut self, i: usize, _env: &E) {
         if let Some((_, start)) = self.acting.get_mut(i) {
             *start = true;
@@ -471,32 +523,33 @@ impl<E: madt_envs::MultiAgentEnv> madt_data::BehaviourPolicy<E> for QmixPolicy {
         b: &madt_envs::StepBuffers,
         out: ActionsMut<'_>,
     ) -> madt_data::Result<()> {
-        let fail = |e: String| madt_data::DataError::Policy(format!("QMIX agents in env {i}: {e}"));
+        let fail = |e: String| madt_data::DataError::Policy(format!("agents in env {i}: {e}"));
         let ActionsMut::Discrete(out) = out else {
-            return Err(fail("QMIX's actions are discrete".into()));
+            return Err(fail("the agents' actions are discrete".into()));
         };
         (self.act_env(i, &b.obs, &b.avail, out)).map_err(|e| fail(format!("{e:#}")))
     }
 }
 
-/// The agents' greedy episodes (epsilon 0).
-fn evaluate_greedy(
+/// The agents' greedy episodes (epsilon 0): `episodes` of them on `envs` environments of
+/// the run seeded `seed`.
+pub(crate) fn evaluate_greedy(
     agent: &GruNet,
     layout: &InputLayout,
     spec: &EnvSpec,
-    config: &QmixConfig,
+    (envs, episodes, seed): (usize, usize, u64),
     make_env: EnvFactory<'_>,
 ) -> anyhow::Result<EpisodeTally> {
     let at = GreedyEpisodes {
         spec,
-        envs: config.envs,
-        episodes: config.eval.episodes,
-        seed: derive_seed(config.seed, 0xE7A1, 0),
+        envs,
+        episodes,
+        seed: derive_seed(seed, 0xE7A1, 0),
     };
     let mut acting = Acting::new(at.envs_used(), layout.n_agents, agent.hidden());
     let mut act = |obs: &[f32], avail: &[u8], starts: &[bool], out: ActionsMut<'_>| match out {
         ActionsMut::Discrete(out) => acting.act(agent, layout, obs, avail, starts, out),
-        ActionsMut::Continuous(_) => anyhow::bail!("QMIX's actions are discrete"),
+        ActionsMut::Continuous(_) => anyhow::bail!("the agents' actions are discrete"),
     };
     greedy_episodes(&at, make_env, &[], &mut act)
 }

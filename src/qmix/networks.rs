@@ -12,6 +12,7 @@ use std::path::Path;
 
 use madt_model::kernels::{FusedMlp, MlpTape, fused_mlp, he_std};
 
+use super::replay::EpisodeBatch;
 use crate::mappo::{NamedTensor, layout_of, load_tensors, mlp_tensors, save_tensors};
 
 /// What an agent's Q network reads: its observation, then (as configured) its previous
@@ -56,6 +57,27 @@ impl InputLayout {
     /// [`push`](Self::push)'s rows of an absent step (a padded episode's): zeros.
     pub(crate) fn push_zeros(&self, out: &mut Vec<f32>) {
         out.resize(out.len() + self.n_agents * self.width(), 0.0);
+    }
+
+    /// The agents' inputs over `batch` into `out`, `[T + 1, B * N, in]`: each step's
+    /// observation, the action before it (none at the first step and past an episode's end)
+    /// and the id.
+    pub(crate) fn batch_inputs(&self, batch: &EpisodeBatch, out: &mut Vec<f32>) {
+        let (n, o, b) = (self.n_agents, self.obs_dim, batch.episodes);
+        out.clear();
+        for t in 0..=batch.steps {
+            for e in 0..b {
+                // Step t exists when the episode played step t - 1 (or t = 0).
+                let exists = t == 0 || batch.mask[(t - 1) * b + e];
+                if !exists {
+                    self.push_zeros(out);
+                    continue;
+                }
+                let obs = &batch.obs[(t * b + e) * n * o..][..n * o];
+                let last = (t > 0).then(|| &batch.actions[((t - 1) * b + e) * n..][..n]);
+                self.push(obs, last, out);
+            }
+        }
     }
 }
 

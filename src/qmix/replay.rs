@@ -194,6 +194,20 @@ impl EpisodeBuffer {
         Ok(())
     }
 
+    /// Every episode held, oldest first, into `out` (an on-policy learner's batch: the ring
+    /// as long as the batch holds the latest episodes).
+    pub(crate) fn latest(&self, out: &mut EpisodeBatch) -> anyhow::Result<()> {
+        anyhow::ensure!(self.len > 0, "a batch from an empty replay");
+        let first = if self.len < self.capacity {
+            0
+        } else {
+            self.next
+        };
+        let slots: Vec<usize> = (0..self.len).map(|k| (first + k) % self.capacity).collect();
+        self.gather(&slots, out);
+        Ok(())
+    }
+
     /// The episodes in slots `picked`, cut to the longest, into `out`.
     fn gather(&self, picked: &[usize], out: &mut EpisodeBatch) {
         let d = self.dims;
@@ -395,6 +409,10 @@ mod tests {
         let mut batch = EpisodeBatch::default();
         buf.gather(&[0], &mut batch);
         assert_eq!(batch.state, [30.0, 31.0, 32.0, 33.0]);
+        // The latest episodes, oldest first: episode 2 (in slot 1), then episode 3, padded.
+        buf.latest(&mut batch).unwrap();
+        assert_eq!(batch.state, [20.0, 30.0, 21.0, 31.0, 22.0, 32.0, 0.0, 33.0]);
+        assert!(EpisodeBuffer::new(DIMS, 2).latest(&mut batch).is_err());
         // Too long, or of another width, is refused.
         assert!(buf.push(&episode(4, 5, false)).is_err());
         let mut short = episode(4, 2, false);

@@ -77,6 +77,18 @@ pub(crate) struct StepStats {
     pub grad_norm: f64,
 }
 
+/// epymarl's Adam (torch's defaults, no weight decay), the global gradient norm clipped at
+/// `grad_norm_clip`.
+pub(crate) fn epymarl_adam(grad_norm_clip: f64) -> madt_model::AdamWConfig {
+    madt_model::AdamWConfig {
+        weight_decay: 0.0,
+        max_grad_norm: Some(grad_norm_clip),
+        beta2: 0.999,
+        eps: 1e-8,
+        ..madt_model::AdamWConfig::default()
+    }
+}
+
 impl Learner {
     pub(crate) fn new(
         agent: GruNet,
@@ -132,41 +144,13 @@ impl Learner {
             hypernet_embed,
             madt_envs::seed::derive_seed(seed, 0x313, 0),
         )?;
-        let adam = madt_model::AdamWConfig {
-            weight_decay: 0.0,
-            max_grad_norm: Some(grad_norm_clip),
-            beta2: 0.999,
-            eps: 1e-8,
-            ..madt_model::AdamWConfig::default()
-        };
-        Self::new(agent, mixer, layout, &adam)
+        Self::new(agent, mixer, layout, &epymarl_adam(grad_norm_clip))
     }
 
     /// The targets become copies of the online networks.
     pub(crate) fn update_targets(&mut self) {
         self.target_agent.clone_from(&self.agent);
         self.target_mixer.clone_from(&self.mixer);
-    }
-
-    /// The agents' inputs over the batch, `[T + 1, B * N, in]`: each step's observation, the
-    /// action before it (none at the first step and past an episode's end) and the id.
-    fn build_inputs(&mut self, batch: &EpisodeBatch) {
-        let l = self.layout;
-        let (n, o, b) = (l.n_agents, l.obs_dim, batch.episodes);
-        self.inputs.clear();
-        for t in 0..=batch.steps {
-            for e in 0..b {
-                // Step t exists when the episode played step t - 1 (or t = 0).
-                let exists = t == 0 || batch.mask[(t - 1) * b + e];
-                if !exists {
-                    l.push_zeros(&mut self.inputs);
-                    continue;
-                }
-                let obs = &batch.obs[(t * b + e) * n * o..][..n * o];
-                let last = (t > 0).then(|| &batch.actions[((t - 1) * b + e) * n..][..n]);
-                l.push(obs, last, &mut self.inputs);
-            }
-        }
     }
 
     /// One gradient step on `batch` (see the module's docs).
@@ -183,7 +167,7 @@ impl Learner {
         starts[..rows].fill(true);
 
         // 1. Every step's values, online and target.
-        self.build_inputs(batch);
+        l.batch_inputs(batch, &mut self.inputs);
         self.q.resize(cells * a, 0.0);
         self.target_q.resize(cells * a, 0.0);
         self.agent
@@ -377,7 +361,7 @@ mod tests {
             let (b, n, a) = (batch.episodes, 2, 3);
             let rows = b * n;
             // The networks' outputs before the step moves them.
-            l.build_inputs(&batch);
+            LAYOUT.batch_inputs(&batch, &mut l.inputs);
             let cells = (batch.steps + 1) * rows;
             let mut starts = vec![false; cells];
             starts[..rows].fill(true);
