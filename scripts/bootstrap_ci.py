@@ -35,6 +35,14 @@ def last_value(run, kind, metric, index, window):
     return sum(value(l) * l.get("episodes", 1) for l in recent) / total
 
 
+def bootstrap(xs, resamples=10_000):
+    """The mean of `xs` and its 95 % percentile-bootstrap interval, `(mean, lo, hi)`."""
+    rng = random.Random(0)
+    means = sorted(sum(rng.choice(xs) for _ in xs) / len(xs) for _ in range(resamples))
+    lo, hi = means[int(0.025 * resamples)], means[int(0.975 * resamples) - 1]
+    return sum(xs) / len(xs), lo, hi
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("values", nargs="+", help="one value per seed, or run directories with --last")
@@ -50,12 +58,8 @@ def main():
         if a.last
         else [float(v) for v in a.values]
     )
-    rng = random.Random(0)
-    means = sorted(
-        sum(rng.choice(xs) for _ in xs) / len(xs) for _ in range(a.resamples)
-    )
-    lo, hi = means[int(0.025 * a.resamples)], means[int(0.975 * a.resamples) - 1]
-    print(f"n {len(xs)}  mean {sum(xs) / len(xs):.4g}  95% bootstrap [{lo:.4g}, {hi:.4g}]  "
+    mean, lo, hi = bootstrap(xs, a.resamples)
+    print(f"n {len(xs)}  mean {mean:.4g}  95% bootstrap [{lo:.4g}, {hi:.4g}]  "
           f"values {', '.join(f'{x:.4g}' for x in xs)}")
 
 
