@@ -249,7 +249,7 @@ fn run(
     // The replay of the data's episodes (step 2), built first: a dataset it cannot hold is
     // refused before anything is written.
     let (n, a) = (layout.n_agents, layout.n_actions);
-    let mut buffer = EpisodeBuffer::new(EpisodeDims::of(&layout, &spec), data.len());
+    let mut buffer = EpisodeBuffer::new(EpisodeDims::of(&layout, &spec)?, data.len());
     for i in 0..data.len() {
         if let Some(e) = replay_episode(&data.episode(i)) {
             buffer

@@ -58,6 +58,8 @@ pub(super) struct RunState {
     pub hidden: Vec<f32>,
     /// The batch ring's next slot.
     pub batch_next: usize,
+    /// The last update's policy entropy, which the train lines report until the next one.
+    pub last_entropy: f64,
 }
 
 fn trainer_state(dir: &Path) -> anyhow::Result<TrainerState> {
@@ -129,13 +131,8 @@ pub(super) fn resume(
     crate::run_dir::ensure_same_config(dir, &same, config, "total_env_steps")?;
     let run = state.run;
     let width = config.envs * dims.agents * learner.agent.hidden();
-    check_running(
-        &dir.join(TRAINER_STATE),
-        &run.running,
-        &run.hidden,
-        config.envs,
-        width,
-    )?;
+    let running = (&run.running[..], &run.hidden[..]);
+    check_running(&dir.join(TRAINER_STATE), running, config.envs, width, &dims)?;
     load_net(&mut learner.agent, &dir.join(AGENT))?;
     super::critic::load(&mut learner.critic, &dir.join(CRITIC))?;
     super::critic::load(&mut learner.target_critic, &dir.join(TARGET_CRITIC))?;

@@ -1,5 +1,7 @@
 //! COMA's settings, under pymarl's names (`coma.yaml` and `default.yaml`), pymarl's values as
 //! the defaults but where the engine's parallel episodes and Adam change them (named below).
+//! The policy is pymarl's with `mask_before_softmax = true` (its `coma.yaml` has false): the
+//! softmax and the uniform share are over the available actions only.
 
 use std::path::PathBuf;
 

@@ -115,7 +115,7 @@ pub fn train_coma_on(
     let widths = (config.rnn_hidden_dim, config.critic_hidden_dim);
     let critic = critic_layout(&spec, a);
     let mut learner = Learner::fresh(layout, critic, widths, config.grad_norm_clip, config.seed)?;
-    let dims = EpisodeDims::of(&layout, &spec);
+    let dims = EpisodeDims::of(&layout, &spec)?;
 
     let ckpt = config.out.join("checkpoint");
     let metrics_path = config.out.join("metrics.jsonl");
@@ -154,6 +154,7 @@ pub fn train_coma_on(
                 (run.updates, run.episodes, run.episodes_at_update);
             (next_log, tally) = (run.next_log, run.tally);
             (running, acting.hidden) = (run.running, run.hidden);
+            last.entropy = run.last_entropy;
             next_eval = eval_after(env_steps, config.eval.every_steps);
             last_eval = crate::mappo::last_eval_line(&metrics_path)?;
             progress.set_position(env_steps.min(config.total_env_steps));
@@ -239,6 +240,7 @@ pub fn train_coma_on(
                 running: running.clone(),
                 hidden: acting.hidden.clone(),
                 batch_next: gathered.next(),
+                last_entropy: last.entropy,
             };
             checkpoint::save(&learner, &gathered, &ckpt, &spec, config, env_steps, run)
                 .with_context(|| format!("saving {}", ckpt.display()))?;

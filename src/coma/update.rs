@@ -347,8 +347,13 @@ impl Learner {
                 let cell = k * n + j;
                 let u = self.joint[cell] as usize;
                 let (q, pi) = (&self.q_vals[cell * a..][..a], &self.pi[cell * a..][..a]);
+                if pi[u] <= 0.0 {
+                    // An agent with no action available (its 0 taken): no gradient, and no
+                    // log-probability to count.
+                    continue;
+                }
                 let adv = counterfactual_advantage(q, pi, u);
-                loss -= adv * f64::from(pi[u].max(f32::MIN_POSITIVE)).ln();
+                loss -= adv * f64::from(pi[u]).ln();
                 adv_sum += adv;
                 pi_max += pi.iter().fold(0f32, |m, p| m.max(*p)) as f64;
                 h_sum += entropy(pi);

@@ -62,13 +62,13 @@ pub(super) struct RunState {
 }
 
 /// Refuses a trainer state at `path` whose running episodes and recurrent states (`width`
-/// values) are not those of `envs` environments.
+/// values) are not those of `envs` environments, or whose episodes do not fit `dims`.
 pub(crate) fn check_running(
     path: &Path,
-    running: &[Episode],
-    hidden: &[f32],
+    (running, hidden): (&[Episode], &[f32]),
     envs: usize,
     width: usize,
+    dims: &EpisodeDims,
 ) -> anyhow::Result<()> {
     anyhow::ensure!(
         running.len() == envs && hidden.len() == width,
@@ -77,6 +77,13 @@ pub(crate) fn check_running(
         running.len(),
         hidden.len(),
     );
+    if let Some(i) = running.iter().position(|e| !e.fits(dims)) {
+        anyhow::bail!(
+            "{}: running episode {i} ({} steps) does not fit the env's sizes {dims:?}",
+            path.display(),
+            running[i].steps()
+        );
+    }
     Ok(())
 }
 
@@ -159,13 +166,8 @@ pub(super) fn resume(
     crate::run_dir::ensure_same_config(dir, &same, config, "total_env_steps")?;
     let run = state.run;
     let width = config.envs * dims.agents * learner.agent.hidden();
-    check_running(
-        &dir.join(TRAINER_STATE),
-        &run.running,
-        &run.hidden,
-        config.envs,
-        width,
-    )?;
+    let running = (&run.running[..], &run.hidden[..]);
+    check_running(&dir.join(TRAINER_STATE), running, config.envs, width, &dims)?;
     load_net(&mut learner.agent, &dir.join(AGENT))?;
     load_net(&mut learner.target_agent, &dir.join(TARGET_AGENT))?;
     learner.mixer.load(&dir.join(MIXER))?;

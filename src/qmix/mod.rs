@@ -137,7 +137,7 @@ pub fn train_qmix_on(
     );
     let (state_dim, clip) = (spec.state_dim, config.grad_norm_clip);
     let mut learner = Learner::fresh(layout, state_dim, widths, clip, config.seed)?;
-    let dims = EpisodeDims::of(&layout, &spec);
+    let dims = EpisodeDims::of(&layout, &spec)?;
 
     let ckpt = config.out.join("checkpoint");
     let metrics_path = config.out.join("metrics.jsonl");

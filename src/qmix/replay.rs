@@ -23,18 +23,24 @@ pub(crate) struct EpisodeDims {
 }
 
 impl EpisodeDims {
-    /// The sizes of episodes of agents laid out as `layout` in environments of `spec`.
+    /// The sizes of episodes of agents laid out as `layout` in environments of `spec`, whose
+    /// episode limit (the replay's padding) must be at least 1.
     pub(crate) fn of(
         layout: &crate::qmix::networks::InputLayout,
         spec: &madt_envs::EnvSpec,
-    ) -> Self {
-        Self {
+    ) -> anyhow::Result<Self> {
+        anyhow::ensure!(
+            spec.episode_limit > 0,
+            "{}: episode_limit 0; whole-episode replays pad to the env's limit",
+            spec.id
+        );
+        Ok(Self {
             agents: layout.n_agents,
             obs: layout.obs_dim,
             state: spec.state_dim,
             actions: layout.n_actions,
             limit: spec.episode_limit,
-        }
+        })
     }
 
     fn widths(&self) -> [usize; 3] {
@@ -71,6 +77,18 @@ impl Episode {
     /// Steps played.
     pub(crate) fn steps(&self) -> usize {
         self.rewards.len()
+    }
+
+    /// Whether its values are those of at most `d.limit` steps of `d`'s sizes: `steps() + 1`
+    /// observations, states and masks, `steps()` joint actions, each action below
+    /// `d.actions`.
+    pub(crate) fn fits(&self, d: &EpisodeDims) -> bool {
+        let t = self.steps();
+        let per_step = [d.agents * d.obs, d.state, d.agents * d.actions];
+        t <= d.limit
+            && [self.obs.len(), self.state.len(), self.avail.len()] == per_step.map(|w| (t + 1) * w)
+            && self.actions.len() == t * d.agents
+            && self.actions.iter().all(|&u| (u as usize) < d.actions)
     }
 }
 
@@ -143,11 +161,8 @@ impl EpisodeBuffer {
         let d = self.dims;
         let t = e.steps();
         let [obs_w, state_w, avail_w] = d.widths();
-        let per_step = [d.agents * d.obs, d.state, d.agents * d.actions];
         anyhow::ensure!(
-            (1..=d.limit).contains(&t)
-                && [e.obs.len(), e.state.len(), e.avail.len()] == per_step.map(|w| (t + 1) * w)
-                && e.actions.len() == t * d.agents,
+            t >= 1 && e.fits(&d),
             "an episode of {t} steps ({} observation, {} state, {} mask and {} action values) \
              does not fit the replay's 1..={} steps (the env's episode_limit) of {d:?}",
             e.obs.len(),
@@ -418,6 +433,11 @@ mod tests {
         let mut short = episode(4, 2, false);
         short.obs.pop();
         assert!(buf.push(&short).is_err());
+        // An action beyond the env's is refused too (a corrupt checkpoint's running episode).
+        let mut beyond = episode(4, 2, false);
+        assert!(beyond.fits(&DIMS));
+        beyond.actions[0] = 3;
+        assert!(!beyond.fits(&DIMS) && buf.push(&beyond).is_err());
 
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("replay.safetensors");
