@@ -4,22 +4,26 @@
 //! right joint action (a team reward 1 in 9 of the data's steps); the checkpoint is one
 //! `evaluate` takes, and a run directory is never written over.
 
-use crate::games::{CueGame, STEPS};
+use crate::games::{CueGame, MirrorGame, STEPS};
 use madt_envs::MultiAgentEnv;
 use so2_madt::bcq::{BcqConfig, train_bcq_on};
 use so2_madt::collect::{CollectConfig, Quality, collect_on};
 use so2_madt::evaluate::{EvalConfig, env_of_checkpoint, evaluate_on};
 use so2_madt::mappo::{MappoConfig, PpoSection, train_mappo_on};
 
-#[test]
-fn bcq_learns_the_optimum_from_random_episodes() {
-    let dir = tempfile::tempdir().unwrap();
-    let make = || -> anyhow::Result<Box<dyn MultiAgentEnv>> { Ok(Box::new(CueGame::new())) };
-    // One rollout at a negligible rate: the actor stays at its near-uniform start.
-    let run = dir.path().join("mappo");
+/// `episodes` episodes (collection seed and environments as given) of a MAPPO actor on
+/// `env` that one rollout at a negligible rate left at its near-uniform start, recorded under
+/// `dir`; returns the dataset's directory.
+fn untrained_episodes(
+    dir: &std::path::Path,
+    env: &str,
+    make: so2_madt::env_factory::EnvFactory<'_>,
+    (episodes, seed, envs): (usize, u64, usize),
+) -> std::path::PathBuf {
+    let run = dir.join("mappo");
     let untrained = MappoConfig {
         total_env_steps: 256,
-        ..crate::mappo::config_for("test:cue-game", &run, "")
+        ..crate::mappo::config_for(env, &run, "")
     };
     let untrained = MappoConfig {
         ppo: PpoSection {
@@ -28,21 +32,49 @@ fn bcq_learns_the_optimum_from_random_episodes() {
         },
         ..untrained
     };
-    train_mappo_on(&untrained, false, &indicatif::ProgressBar::hidden(), &make).unwrap();
-    let data = dir.path().join("data");
+    train_mappo_on(&untrained, false, &indicatif::ProgressBar::hidden(), make).unwrap();
+    let data = dir.join("data");
     let collect = CollectConfig {
-        env: "test:cue-game".into(),
+        env: env.into(),
         policy: format!("mappo:{}", run.join("checkpoint").display())
             .parse()
             .unwrap(),
         quality: Quality::Good,
-        episodes: 200,
-        seed: 3,
-        envs: 4,
+        episodes,
+        seed,
+        envs,
         shard_bytes: 1 << 20,
         out: data.clone(),
     };
-    collect_on(&collect, &make, |_, _| {}).unwrap();
+    collect_on(&collect, make, |_, _| {}).unwrap();
+    data
+}
+
+/// Continuous actions have no Q value per action: a dataset of them is refused before
+/// anything is written.
+#[test]
+fn bcq_refuses_a_dataset_of_continuous_actions() {
+    let dir = tempfile::tempdir().unwrap();
+    let make = || -> anyhow::Result<Box<dyn MultiAgentEnv>> { Ok(Box::new(MirrorGame::new())) };
+    // A dataset of continuous actions: an untrained MAPPO actor's (Gaussian) samples.
+    let data = untrained_episodes(dir.path(), "test:mirror-game", &make, (4, 1, 2));
+    let out = dir.path().join("bcq");
+    let text = format!(
+        "dataset = \"{}\"\nout = \"{}\"\nbatch_size = 2\n",
+        data.display(),
+        out.display()
+    );
+    let config: BcqConfig = so2_madt::config::from_table(toml::from_str(&text).unwrap()).unwrap();
+    let e = train_bcq_on(&config, &indicatif::ProgressBar::hidden(), &make).unwrap_err();
+    assert!(format!("{e:#}").contains("discrete"), "{e:#}");
+    assert!(!out.exists());
+}
+
+#[test]
+fn bcq_learns_the_optimum_from_random_episodes() {
+    let dir = tempfile::tempdir().unwrap();
+    let make = || -> anyhow::Result<Box<dyn MultiAgentEnv>> { Ok(Box::new(CueGame::new())) };
+    let data = untrained_episodes(dir.path(), "test:cue-game", &make, (200, 3, 4));
     let out = dir.path().join("bcq");
     // The game's future does not depend on the actions (its cues are drawn anew each step,
     // and episodes are truncated, so bootstrapped): a short horizon keeps the values, and

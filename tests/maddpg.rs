@@ -54,6 +54,19 @@ fn maddpg_learns_the_continuous_game() {
     // A second run into the same directory is refused, not written over.
     let again = train_maddpg_on(&c, false, &indicatif::ProgressBar::hidden(), &make);
     assert!(again.is_err());
+    // `evaluate` refuses its checkpoint with the reason, not a missing file's error.
+    let eval = so2_madt::evaluate::EvalConfig {
+        checkpoint: ckpt,
+        env: c.env.clone(),
+        episodes: 2,
+        envs: 1,
+        seed: 5,
+        target_return: None,
+        budgets: None,
+        sample: None,
+    };
+    let e = so2_madt::evaluate::evaluate_on(&eval, &make, |_, _| {}).unwrap_err();
+    assert!(format!("{e:#}").contains("a MADDPG checkpoint"), "{e:#}");
 }
 
 /// A run stopped at a checkpoint and resumed (`--resume`) writes what an uninterrupted one
