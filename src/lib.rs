@@ -44,3 +44,4 @@ pub mod pretrain;
 pub mod qmix;
 pub mod report;
 pub mod run_dir;
+pub mod stats;

@@ -6,6 +6,7 @@ mod bench_transformer;
 mod data;
 mod env;
 mod online;
+mod stats;
 mod stg;
 mod train;
 
@@ -69,6 +70,10 @@ pub enum Command {
     /// run grouped as mean and interquartile band) as SVG, and a markdown summary
     /// (`report runs/mappo-3m-seed0 runs/mappo-3m-seed1 --out runs/report`).
     Report(ReportArgs),
+    /// Held-out scores aggregated as rliable does: per task and over tasks, the mean and the
+    /// interquartile mean with stratified-bootstrap intervals, and the probability of
+    /// improvement (`stats 2s3z=docs/figures/baselines-2s3z.csv 3s5z=... --compare A,B`).
+    Stats(stats::StatsArgs),
     /// Safety-To-Go of a recorded trajectory of violations: STG_t = V - sum_{k<t} c_k per kind.
     Stg(StgArgs),
 }
@@ -126,6 +131,7 @@ pub fn run(cli: Cli, out: &mut dyn std::io::Write) -> anyhow::Result<()> {
             }
             Ok(())
         }
+        Command::Stats(args) => stats::run(&args, out),
         Command::Stg(args) => stg::run(&args, out),
     }
 }
