@@ -116,9 +116,16 @@ pub fn train_bc_on(
 
 fn open(config: &BcConfig) -> anyhow::Result<Dataset> {
     config.validate()?;
-    crate::run_dir::ensure_fresh(&config.out)?;
-    Dataset::open(&config.dataset)
-        .with_context(|| format!("opening the dataset {}", config.dataset.display()))
+    open_for(&config.dataset, &config.out)
+}
+
+/// The dataset at `dataset` for an offline run into `out`, which must hold no run yet.
+pub(crate) fn open_for(
+    dataset: &std::path::Path,
+    out: &std::path::Path,
+) -> anyhow::Result<Dataset> {
+    crate::run_dir::ensure_fresh(out)?;
+    Dataset::open(dataset).with_context(|| format!("opening the dataset {}", dataset.display()))
 }
 
 fn run(

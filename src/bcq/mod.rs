@@ -25,7 +25,6 @@ use anyhow::Context;
 use madt_data::{ActionsMut, Dataset, EpisodeActions};
 use madt_envs::EnvSpec;
 use madt_envs::seed::derive_seed;
-use madt_model::kernels::fused_gru_net;
 use rand::SeedableRng;
 use rand_chacha::ChaCha12Rng;
 use serde::{Deserialize, Serialize};
@@ -116,9 +115,7 @@ pub fn train_bcq_on(
 
 fn open(config: &BcqConfig) -> anyhow::Result<Dataset> {
     config.validate()?;
-    crate::run_dir::ensure_fresh(&config.out)?;
-    Dataset::open(&config.dataset)
-        .with_context(|| format!("opening the dataset {}", config.dataset.display()))
+    crate::bc::open_for(&config.dataset, &config.out)
 }
 
 /// The shared behaviour actor of `spec` (BC's), its weights drawn from `seed`.
@@ -409,10 +406,9 @@ pub fn load_policy(dir: &Path, spec: &EnvSpec, envs: usize) -> anyhow::Result<Bc
     let actors = behaviour_actors(spec, config.behaviour.hidden, 0)?;
     let mut actor = categorical(&actors)?.clone();
     actor.load(&dir.join(BEHAVIOUR))?;
-    let mut agent = fused_gru_net(layout.width(), config.rnn_hidden_dim, layout.n_actions)?;
-    crate::qmix::checkpoint::load_net(&mut agent, &dir.join(AGENT))?;
+    let q = GreedyAgents::load(&dir.join(AGENT), layout, config.rnn_hidden_dim, envs)?;
     Ok(BcqPolicy {
-        q: GreedyAgents::new(agent, layout, envs),
+        q,
         filter: Filter {
             actor,
             threshold: config.threshold,

@@ -7,7 +7,6 @@
 use std::path::Path;
 
 use madt_envs::{EnvSpec, VecEnvState};
-use madt_model::kernels::GruNet;
 use serde::{Deserialize, Serialize};
 
 use super::ComaConfig;
@@ -72,9 +71,9 @@ pub(super) fn trained_config(dir: &Path) -> anyhow::Result<ComaConfig> {
     Ok(trainer_state(dir)?.config)
 }
 
-/// The agents' network of the checkpoint in `dir` into `agent` (built for its config).
-pub(super) fn load_agent(agent: &mut GruNet, dir: &Path) -> anyhow::Result<()> {
-    load_net(agent, &dir.join(AGENT))
+/// The file of the agents' policy network in the checkpoint `dir`.
+pub(super) fn agent_file(dir: &Path) -> std::path::PathBuf {
+    dir.join(AGENT)
 }
 
 /// Replaces `dir` with the learner's networks, optimisers, the gathered episodes and the

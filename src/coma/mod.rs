@@ -32,7 +32,6 @@ use std::time::Instant;
 use anyhow::Context;
 use madt_envs::seed::derive_seed;
 use madt_envs::{Actions, EnvSpec};
-use madt_model::kernels::fused_gru_net;
 use rand::SeedableRng;
 use rand_chacha::ChaCha12Rng;
 use serde::{Deserialize, Serialize};
@@ -271,9 +270,8 @@ pub fn load_policy(
     crate::run_dir::check_env(dir, spec)?;
     let config = checkpoint::trained_config(dir)?;
     let layout = layout_for(spec, config.obs_last_action, config.obs_agent_id)?;
-    let mut agent = fused_gru_net(layout.width(), config.rnn_hidden_dim, layout.n_actions)?;
-    checkpoint::load_agent(&mut agent, dir)?;
-    Ok(GreedyAgents::new(agent, layout, envs))
+    let path = checkpoint::agent_file(dir);
+    GreedyAgents::load(&path, layout, config.rnn_hidden_dim, envs)
 }
 
 /// The env id of the COMA checkpoint in `dir`, if it is one.

@@ -112,9 +112,9 @@ pub(super) fn trained_config(dir: &Path) -> anyhow::Result<QmixConfig> {
     Ok(trainer_state(dir)?.config)
 }
 
-/// The agents' network of the checkpoint in `dir` into `agent` (built for its config).
-pub(super) fn load_agent(agent: &mut GruNet, dir: &Path) -> anyhow::Result<()> {
-    load_net(agent, &dir.join(AGENT))
+/// The file of the agents' network in the checkpoint `dir`.
+pub(super) fn agent_file(dir: &Path) -> std::path::PathBuf {
+    dir.join(AGENT)
 }
 
 /// Replaces `dir` with the learner's networks, optimiser, the replay and the run's state

@@ -468,12 +468,24 @@ pub fn load_policy(
     crate::run_dir::check_env(dir, spec)?;
     let config = checkpoint::trained_config(dir)?;
     let layout = layout_of(spec, &config)?;
-    let mut agent = fused_gru_net(layout.width(), config.rnn_hidden_dim, layout.n_actions)?;
-    checkpoint::load_agent(&mut agent, dir)?;
-    Ok(GreedyAgents::new(agent, layout, envs))
+    let path = checkpoint::agent_file(dir);
+    GreedyAgents::load(&path, layout, config.rnn_hidden_dim, envs)
 }
 
 impl GreedyAgents {
+    /// The shared network saved at `path`, `hidden` wide, for agents laid out as `layout`,
+    /// to act in `envs` environments.
+    pub(crate) fn load(
+        path: &std::path::Path,
+        layout: InputLayout,
+        hidden: usize,
+        envs: usize,
+    ) -> anyhow::Result<Self> {
+        let mut agent = fused_gru_net(layout.width(), hidden, layout.n_actions)?;
+        checkpoint::load_net(&mut agent, path)?;
+        Ok(Self::new(agent, layout, envs))
+    }
+
     /// The greedy agents of `agent` (inputs laid out as `layout`) for `envs` environments.
     pub(crate) fn new(agent: GruNet, layout: InputLayout, envs: usize) -> Self {
         let hidden = agent.hidden();
