@@ -180,3 +180,45 @@ pub(super) fn resume(
     let buffer = EpisodeBuffer::load(dims, config.buffer_size, &dir.join(REPLAY), run.replay_next)?;
     Ok((buffer, state.env_steps, run))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A trainer state's running episodes must be the environments' and of the env's sizes:
+    /// a miscounted one, or one whose action is beyond the env's, is refused with the file.
+    #[test]
+    fn running_episodes_of_another_shape_are_refused() {
+        let dims = EpisodeDims {
+            agents: 2,
+            obs: 1,
+            state: 1,
+            actions: 3,
+            limit: 4,
+        };
+        let start = Episode {
+            obs: vec![0.5; 2],
+            state: vec![0.0],
+            avail: vec![1; 6],
+            ..Episode::default()
+        };
+        let mut stepped = start.clone();
+        stepped.actions = vec![2, 1];
+        stepped.rewards = vec![1.0];
+        stepped.obs.extend([0.0; 2]);
+        stepped.state.push(0.0);
+        stepped.avail.extend([1; 6]);
+        let path = Path::new("ckpt/qmix.json");
+        let ok = [start.clone(), stepped.clone()];
+        check_running(path, (&ok, &[0.0; 8]), 2, 8, &dims).unwrap();
+        let e = check_running(path, (&ok[..1], &[0.0; 8]), 2, 8, &dims).unwrap_err();
+        assert!(format!("{e:#}").contains("1 running episodes"), "{e:#}");
+        stepped.actions[0] = 3;
+        let beyond = [start, stepped];
+        let e = check_running(path, (&beyond, &[0.0; 8]), 2, 8, &dims).unwrap_err();
+        assert!(
+            format!("{e:#}").contains("ckpt/qmix.json: running episode 1"),
+            "{e:#}"
+        );
+    }
+}

@@ -460,4 +460,21 @@ mod tests {
     }
 
     use rand::SeedableRng;
+
+    /// An env without an episode limit has no length to pad to: refused with its id.
+    #[test]
+    fn an_env_without_an_episode_limit_is_refused() {
+        let mut spec = madt_envs::make_env("smac:3m").unwrap().spec().clone();
+        let layout = crate::qmix::layout_for(&spec, true, true).unwrap();
+        assert_eq!(
+            EpisodeDims::of(&layout, &spec).unwrap().limit,
+            spec.episode_limit
+        );
+        spec.episode_limit = 0;
+        let e = EpisodeDims::of(&layout, &spec).unwrap_err();
+        assert!(
+            format!("{e:#}").contains("smac:3m: episode_limit 0"),
+            "{e:#}"
+        );
+    }
 }
