@@ -71,6 +71,15 @@ for tier in "${tiers[@]}"; do
             CARGO_MANIFEST_DIR="$PWD" "$exe")
     done
 done
+# The Python package (python/): built by PyPI's maturin into a virtual environment of its
+# own, then its tests (PettingZoo's API and seed tests on every map, SMAC's v1 loop, VecEnv
+# against its environments, datasets replayed bit for bit). SO2_MADT_SKIP_PYTHON=1 skips
+# them on a machine without PyPI.
+if [[ "${SO2_MADT_SKIP_PYTHON:-0}" != 1 ]]; then
+    ./scripts/test-python.sh
+else
+    echo "test.sh: SO2_MADT_SKIP_PYTHON=1: the Python package's tests were skipped" >&2
+fi
 if [[ "${SO2_MADT_SKIP_MUJOCO:-0}" == 1 ]]; then
     echo "test.sh: SO2_MADT_SKIP_MUJOCO=1: the multi-agent MuJoCo tests were skipped" >&2
     exit 0

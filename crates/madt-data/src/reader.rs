@@ -128,6 +128,12 @@ impl Dataset {
         &self.columns
     }
 
+    /// The manifest, the arrays and the episodes' places, moved out (a reader that hands
+    /// the arrays on, as the Python package does, need not copy them).
+    pub fn into_parts(self) -> (Manifest, Columns, Vec<EpisodeRange>) {
+        (self.manifest, self.columns, self.episodes)
+    }
+
     /// Where each episode lies.
     pub fn episode_ranges(&self) -> &[EpisodeRange] {
         &self.episodes

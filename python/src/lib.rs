@@ -1,0 +1,61 @@
+//! `so2_madt._core`: the Rust side of the Python package.
+//!
+//! Thin bindings over `madt-envs` and `madt-data`: [`Env`] (one environment of any id the
+//! registry knows), [`VecEnv`] (a batch stepped on Rust threads, the GIL released) and the
+//! dataset reader. The Python modules around it (`so2_madt.smac`, `so2_madt.datasets`) give
+//! the interfaces Python users know: SMAC v1's method set, PettingZoo's `ParallelEnv`, D4RL's
+//! key names.
+
+use pyo3::create_exception;
+use pyo3::exceptions::PyValueError;
+use pyo3::prelude::*;
+
+mod dataset;
+mod env;
+mod spec;
+mod vec_env;
+
+create_exception!(
+    so2_madt,
+    EnvError,
+    PyValueError,
+    "An environment refused a call: an unknown id, a bad action, a step before reset."
+);
+create_exception!(
+    so2_madt,
+    DatasetError,
+    PyValueError,
+    "A dataset file is missing, unreadable or fails validation; the message names the file."
+);
+
+fn env_error(e: madt_envs::EnvError) -> PyErr {
+    EnvError::new_err(e.to_string())
+}
+
+/// The seed of item `index` of `stream` under a base `seed`: episode `k` of environment `i`
+/// of a batch seeded `seed` is reset with `derive_seed(seed, i, k)`, in Rust and here.
+#[pyfunction]
+fn derive_seed(seed: u64, stream: u64, index: u64) -> u64 {
+    madt_envs::seed::derive_seed(seed, stream, index)
+}
+
+/// Every environment id this build knows (`smac:<map>`, and `mamujoco:<Robot>-<conf>` in a
+/// build with the `mujoco` feature).
+#[pyfunction]
+fn env_ids() -> Vec<String> {
+    madt_envs::env_ids()
+}
+
+#[pymodule]
+fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add("__version__", env!("CARGO_PKG_VERSION"))?;
+    m.add("EnvError", m.py().get_type::<EnvError>())?;
+    m.add("DatasetError", m.py().get_type::<DatasetError>())?;
+    m.add_function(wrap_pyfunction!(derive_seed, m)?)?;
+    m.add_function(wrap_pyfunction!(env_ids, m)?)?;
+    m.add_class::<env::Env>()?;
+    m.add_class::<vec_env::VecEnv>()?;
+    m.add_function(wrap_pyfunction!(dataset::load_dataset, m)?)?;
+    m.add_function(wrap_pyfunction!(dataset::read_manifest, m)?)?;
+    Ok(())
+}
