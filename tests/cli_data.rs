@@ -118,3 +118,91 @@ fn collect_then_inspect() -> anyhow::Result<()> {
     );
     Ok(())
 }
+
+#[test]
+fn export_to_npz_and_import_back() -> anyhow::Result<()> {
+    let dir = tempfile::tempdir()?;
+    let path = |name: &str| dir.path().join(name).to_str().unwrap().to_owned();
+    let (data, archive, back) = (path("data"), path("data.npz"), path("back"));
+    let (ok, _, err) = so2_madt(
+        &[
+            "collect",
+            "--env",
+            "smac:3m",
+            "--quality",
+            "medium",
+            "--episodes",
+            "6",
+            "--envs",
+            "2",
+            "--seed",
+            "3",
+            "--out",
+            &data,
+        ],
+        None,
+    );
+    assert!(ok, "{err}");
+    let (ok, out, err) = so2_madt(&["dataset", "export", &data, "--out", &archive], None);
+    assert!(ok && out.contains("6 episodes"), "{out}{err}");
+    let (ok, _, err) = so2_madt(&["dataset", "export", &data, "--out", &archive], None);
+    assert!(!ok && err.contains("exists"), "{err}");
+    let (ok, out, err) = so2_madt(&["dataset", "import", &archive, "--out", &back], None);
+    assert!(ok && out.contains("6 episodes"), "{out}{err}");
+    let (a, b) = (
+        madt_data::Dataset::open(&data)?,
+        madt_data::Dataset::open(&back)?,
+    );
+    assert_eq!(a.columns(), b.columns());
+    assert_eq!(a.episode_ranges(), b.episode_ranges());
+    let (ma, mb) = (a.manifest(), b.manifest());
+    assert_eq!(
+        (
+            &ma.env_spec,
+            &ma.quality,
+            &ma.behaviour,
+            ma.seed,
+            &ma.measured
+        ),
+        (
+            &mb.env_spec,
+            &mb.quality,
+            &mb.behaviour,
+            mb.seed,
+            &mb.measured
+        )
+    );
+    // Nothing is written over: not a dataset, not an archive.
+    let (ok, _, err) = so2_madt(&["dataset", "import", &archive, "--out", &back], None);
+    assert!(!ok && err.contains("already holds a dataset"), "{err}");
+    // The archive's env is checked against the one named.
+    let (ok, _, err) = so2_madt(
+        &[
+            "dataset",
+            "import",
+            &archive,
+            "--env",
+            "smac:8m",
+            "--out",
+            &path("other"),
+        ],
+        None,
+    );
+    assert!(!ok && err.contains("smac:8m"), "{err}");
+    std::fs::write(path("junk.npz"), b"not a zip")?;
+    let (ok, _, err) = so2_madt(
+        &[
+            "dataset",
+            "import",
+            &path("junk.npz"),
+            "--out",
+            &path("junk"),
+        ],
+        None,
+    );
+    assert!(
+        !ok && err.contains("junk.npz") && err.contains("zip"),
+        "{err}"
+    );
+    Ok(())
+}

@@ -94,3 +94,37 @@ def test_a_damaged_dataset_is_an_error_that_names_the_file(recorded, tmp_path):
         so2_madt.datasets.manifest(broken)
     with pytest.raises(so2_madt.DatasetError, match="nowhere"):
         so2_madt.datasets.load(tmp_path / "nowhere")
+
+
+def test_npz_export_reads_with_numpy_alone_and_a_foreign_archive_imports(cli, recorded, tmp_path):
+    archive = tmp_path / "data.npz"
+    cli("dataset", "export", str(recorded), "--out", str(archive))
+    ours = so2_madt.datasets.load(recorded)
+    with np.load(archive) as npz:
+        assert set(npz.files) == set(ours) | {"manifest"}
+        for key, value in ours.items():
+            assert npz[key].dtype == value.dtype, key
+            assert np.array_equal(npz[key], value), key
+        assert json.loads(npz["manifest"].tobytes()) == so2_madt.datasets.manifest(recorded)
+    # As another library would write it: compressed, float flags, int64 actions, and no
+    # manifest, episode offsets or outcomes.
+    foreign = tmp_path / "foreign.npz"
+    np.savez_compressed(
+        foreign,
+        observations=ours["observations"],
+        states=ours["states"].astype(np.float64),
+        actions=ours["actions"].astype(np.int64),
+        action_masks=ours["action_masks"].astype(bool),
+        rewards=ours["rewards"],
+        costs=ours["costs"],
+        terminals=ours["terminals"].astype(np.float32),
+        timeouts=ours["timeouts"],
+    )
+    back = tmp_path / "back"
+    cli("dataset", "import", str(foreign), "--env", "smac:3m", "--out", str(back))
+    again = so2_madt.datasets.load(back)
+    for key in ("observations", "states", "actions", "action_masks", "rewards", "costs"):
+        assert np.array_equal(again[key], ours[key]), key
+    assert np.array_equal(again["episode_starts"], ours["episode_starts"])
+    assert not again["won"].any()
+    assert so2_madt.datasets.manifest(back)["behaviour"]["policy"] == "imported"

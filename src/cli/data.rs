@@ -1,4 +1,4 @@
-//! `so2-madt collect` and `so2-madt dataset info`.
+//! `so2-madt collect` and `so2-madt dataset info|export|import`.
 
 use std::path::PathBuf;
 
@@ -59,6 +59,41 @@ pub enum DatasetCommand {
         #[arg(long)]
         json: bool,
     },
+    /// Writes a dataset as one NumPy archive (`numpy.load` reads it; keys as D4RL's:
+    /// observations, states, actions, action_masks, rewards, costs, terminals, timeouts,
+    /// episode_starts, won, manifest).
+    Export {
+        /// Dataset directory.
+        dir: PathBuf,
+        /// Archive format.
+        #[arg(long, value_enum, default_value = "npz")]
+        format: ArchiveFormat,
+        /// The archive to write (must not exist).
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Reads a NumPy archive (ours, or `np.savez[_compressed]` of the same keys from
+    /// elsewhere) into a dataset directory, validating every episode.
+    Import {
+        /// The archive.
+        file: PathBuf,
+        /// The environment it was recorded on; needed when the archive has no manifest.
+        #[arg(long)]
+        env: Option<String>,
+        /// Shard size, MiB of arrays.
+        #[arg(long, default_value_t = 64)]
+        shard_mib: usize,
+        /// Output directory (must not hold a dataset already).
+        #[arg(long)]
+        out: PathBuf,
+    },
+}
+
+/// Archive formats of `dataset export`.
+#[derive(Debug, Clone, Copy, clap::ValueEnum)]
+pub enum ArchiveFormat {
+    /// NumPy's `.npz`: a zip of `.npy` arrays.
+    Npz,
 }
 
 pub(crate) fn run_collect(args: &CollectArgs, out: &mut dyn std::io::Write) -> anyhow::Result<()> {
@@ -108,7 +143,50 @@ pub(crate) fn run_dataset(
     command: &DatasetCommand,
     out: &mut dyn std::io::Write,
 ) -> anyhow::Result<()> {
-    let DatasetCommand::Info { dir, budget, json } = command;
+    let (dir, budget, json) = match command {
+        DatasetCommand::Info { dir, budget, json } => (dir, budget, json),
+        DatasetCommand::Export {
+            dir,
+            format,
+            out: file,
+        } => {
+            let ArchiveFormat::Npz = format;
+            let data = Dataset::open(dir)
+                .with_context(|| format!("reading the dataset in {}", dir.display()))?;
+            madt_data::npz::export(&data, file)?;
+            writeln!(
+                out,
+                "{}: {} episodes, {} steps",
+                file.display(),
+                data.len(),
+                data.steps()
+            )?;
+            return Ok(());
+        }
+        DatasetCommand::Import {
+            file,
+            env,
+            shard_mib,
+            out: dir,
+        } => {
+            let spec = env
+                .as_deref()
+                .map(|id| madt_envs::make_env(id).map(|e| e.spec().clone()))
+                .transpose()?;
+            let manifest =
+                madt_data::npz::import(file, spec.as_ref(), dir, shard_mib.max(&1) << 20)?;
+            writeln!(
+                out,
+                "{}: {} episodes, {} steps of {} in {} shard(s)",
+                dir.display(),
+                manifest.episodes,
+                manifest.steps,
+                manifest.env_id,
+                manifest.shards.len()
+            )?;
+            return Ok(());
+        }
+    };
     let data =
         Dataset::open(dir).with_context(|| format!("reading the dataset in {}", dir.display()))?;
     let spec = if budget.is_empty() {

@@ -4,6 +4,7 @@
 mod episode;
 mod error;
 pub mod format;
+pub mod npz;
 mod reader;
 mod record;
 mod sampler;
