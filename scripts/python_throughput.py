@@ -14,8 +14,9 @@ alternated rounds so that the machine's drift falls on all of them alike:
 - ``pettingzoo``: the ParallelEnv, ``action_space(a).sample(mask)`` per agent;
 - ``vec-E``: ``VecEnv`` of E environments on all cores, NumPy's draws over the batch.
 
-Other simulators: ``--smaclite`` (SMAClite, installed in this Python) and ``--smax`` (JaxMARL's
-SMAX on the CPU, jitted, one env and vmapped batches) add rows of their own.
+``--smaclite`` adds SMAClite (uoe-agents/smaclite, not on PyPI: ``pip install`` a checkout
+into this Python; its Rtree needs Debian's libspatialindex) with ``smac-v1-numpy``'s loop on
+its Gymnasium env, the NumPy port of RVO2 (its default).
 """
 
 import argparse
@@ -89,12 +90,26 @@ def vec_env(num_envs):
     return run
 
 
+def smaclite_loop(map_name, steps, rng):
+    import gymnasium as gym
+    import smaclite  # noqa: F401  (registers the smaclite/ envs)
+
+    env = gym.make(f"smaclite/{map_name}-v0")
+    env.reset(seed=0)
+    for _ in range(steps):
+        masks = np.asarray(env.unwrapped.get_avail_actions())
+        _, _, terminated, truncated, _ = env.step(draw(rng, masks).tolist())
+        if terminated or truncated:
+            env.reset()
+
+
 def main():
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--map", default="2s3z")
     p.add_argument("--steps", type=int, default=200_000)
     p.add_argument("--rounds", type=int, default=3)
     p.add_argument("--envs", default="8,64,256", help="VecEnv sizes")
+    p.add_argument("--smaclite", action="store_true", help="add SMAClite's row")
     p.add_argument("--json", action="store_true")
     args = p.parse_args()
     loops = {
@@ -108,6 +123,8 @@ def main():
     }
     for e in map(int, args.envs.split(",")):
         loops[f"vec-{e}"] = (vec_env(e), args.steps * 4)
+    if args.smaclite:
+        loops["smaclite"] = (smaclite_loop, max(1, args.steps // 2000))
     rates = {name: [] for name in loops}
     for r in range(args.rounds):
         for name, (loop, steps) in loops.items():

@@ -14,8 +14,13 @@ fi
 "$venv/bin/pip" install --quiet --disable-pip-version-check -r python/requirements-test.txt
 # The dev profile (optimised, see Cargo.toml) that the Rust tests built: the workspace's
 # crates are compiled already. A user's `pip install ./python` builds the release profile.
-PATH="$venv/bin:$PATH" MATURIN_PEP517_ARGS="--profile dev" "$venv/bin/pip" install --quiet --disable-pip-version-check \
-    --no-build-isolation --force-reinstall --no-deps ./python
+# With multi-agent MuJoCo unless the MuJoCo tests are skipped too (scripts/test.sh).
+args="--profile dev"
+if [[ "${SO2_MADT_SKIP_MUJOCO:-0}" != 1 ]]; then
+    args+=" --features mujoco"
+fi
+PATH="$venv/bin:$PATH" MATURIN_PEP517_ARGS="$args" "$venv/bin/pip" install --quiet \
+    --disable-pip-version-check --no-build-isolation --force-reinstall --no-deps ./python
 # The dataset tests record data with the CLI: the debug build `cargo test` made (or one
 # made here when this runs alone).
 bin="$target/debug/so2-madt"

@@ -124,36 +124,11 @@ pub fn evaluate_on(
          greedily)",
         config.checkpoint.display()
     );
-    let mut conditioning = Conditioning::load(&config.checkpoint)?;
-    if let Some(r) = config.target_return {
-        anyhow::ensure!(r.is_finite(), "--target-return must be finite");
-        conditioning.target_return = r;
-    }
-    if let Some(b) = &config.budgets {
-        let merged = conditioning
-            .budgets
-            .iter()
-            .map(|(name, v)| {
-                let v = b.iter().find(|(n, _)| n == name).map_or(*v, |(_, v)| *v);
-                (name.clone(), v)
-            })
-            .collect();
-        for (name, _) in b {
-            anyhow::ensure!(
-                conditioning.budgets.iter().any(|(n, _)| n == name),
-                "--budget {name}: not a safety kind of this checkpoint ({:?})",
-                conditioning
-                    .budgets
-                    .iter()
-                    .map(|(n, _)| n)
-                    .collect::<Vec<_>>()
-            );
-        }
-        conditioning = conditioning.with_budgets(merged)?;
-    }
-    if let Some(s) = config.sample {
-        conditioning.sample = s;
-    }
+    let conditioning = Conditioning::load(&config.checkpoint)?.overridden(
+        config.target_return,
+        config.budgets.as_deref(),
+        config.sample,
+    )?;
     let (mut vec, spec) = eval_envs(config, make_env)?;
     let mut policy = CheckpointPolicy::with_conditioning(
         &config.checkpoint,

@@ -81,6 +81,41 @@ impl Conditioning {
             ..self.clone()
         })
     }
+
+    /// The same conditioning with what a caller asks for instead: a return target, budgets
+    /// for some kinds (the others keep theirs; a name that is no kind is an error), sampling
+    /// or the most likely action. `None` keeps the checkpoint's.
+    pub fn overridden(
+        mut self,
+        target_return: Option<f32>,
+        budgets: Option<&[(String, f32)]>,
+        sample: Option<bool>,
+    ) -> anyhow::Result<Self> {
+        if let Some(r) = target_return {
+            anyhow::ensure!(r.is_finite(), "a target return must be finite, got {r}");
+            self.target_return = r;
+        }
+        if let Some(b) = budgets {
+            for (name, _) in b {
+                anyhow::ensure!(
+                    self.budgets.iter().any(|(n, _)| n == name),
+                    "budget {name}: not a safety kind of this checkpoint ({:?})",
+                    self.budgets.iter().map(|(n, _)| n).collect::<Vec<_>>()
+                );
+            }
+            let merged = (self.budgets.iter())
+                .map(|(name, v)| {
+                    let v = b.iter().find(|(n, _)| n == name).map_or(*v, |(_, v)| *v);
+                    (name.clone(), v)
+                })
+                .collect();
+            self = self.with_budgets(merged)?;
+        }
+        if let Some(s) = sample {
+            self.sample = s;
+        }
+        Ok(self)
+    }
 }
 
 /// The task sizes a model for `spec` must have.
@@ -517,6 +552,12 @@ impl CheckpointPolicy {
             actor,
             start_errors: vec![None; envs],
         })
+    }
+
+    /// The actor, for a caller that feeds its rows without a `VecEnv` (the Python bindings):
+    /// `begin_episode(row)` at each episode's start, then `act(rows, buffers)` every step.
+    pub fn actor_mut(&mut self) -> &mut DtActor {
+        &mut self.actor
     }
 }
 

@@ -1,8 +1,8 @@
 //! `so2_madt._core`: the Rust side of the Python package.
 //!
-//! Thin bindings over `madt-envs` and `madt-data`: [`Env`] (one environment of any id the
-//! registry knows), [`VecEnv`] (a batch stepped on Rust threads, the GIL released) and the
-//! dataset reader. The Python modules around it (`so2_madt.smac`, `so2_madt.datasets`) give
+//! Thin bindings over `madt-envs`, `madt-data` and the `so2-madt` library: `Env` (one
+//! environment of any id the registry knows), `VecEnv` (a batch stepped on Rust threads, the
+//! GIL released), the dataset reader and `Policy` (a saved Decision Transformer acting). The Python modules around it (`so2_madt.smac`, `so2_madt.datasets`) give
 //! the interfaces Python users know: SMAC v1's method set, PettingZoo's `ParallelEnv`, D4RL's
 //! key names.
 
@@ -12,6 +12,7 @@ use pyo3::prelude::*;
 
 mod dataset;
 mod env;
+mod policy;
 mod spec;
 mod vec_env;
 
@@ -26,6 +27,13 @@ create_exception!(
     DatasetError,
     PyValueError,
     "A dataset file is missing, unreadable or fails validation; the message names the file."
+);
+create_exception!(
+    so2_madt,
+    CheckpointError,
+    PyValueError,
+    "A checkpoint is missing, altered, or does not fit the environment; or a policy was fed \
+     what it cannot act on."
 );
 
 fn env_error(e: madt_envs::EnvError) -> PyErr {
@@ -51,10 +59,12 @@ fn _core(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     m.add("EnvError", m.py().get_type::<EnvError>())?;
     m.add("DatasetError", m.py().get_type::<DatasetError>())?;
+    m.add("CheckpointError", m.py().get_type::<CheckpointError>())?;
     m.add_function(wrap_pyfunction!(derive_seed, m)?)?;
     m.add_function(wrap_pyfunction!(env_ids, m)?)?;
     m.add_class::<env::Env>()?;
     m.add_class::<vec_env::VecEnv>()?;
+    m.add_class::<policy::Policy>()?;
     m.add_function(wrap_pyfunction!(dataset::load_dataset, m)?)?;
     m.add_function(wrap_pyfunction!(dataset::read_manifest, m)?)?;
     Ok(())

@@ -89,10 +89,15 @@ pub fn joint_actions(spec: &EnvSpec, actions: &Bound<'_, PyAny>) -> PyResult<Own
             .collect();
         Ok(OwnedActions::Discrete(values))
     } else {
-        let flat = flatten(py, actions)?.call_method1("astype", ("float32",))?;
-        let flat = flat.cast::<PyArray1<f32>>()?.readonly();
-        Ok(OwnedActions::Continuous(flat.as_slice()?.to_vec()))
+        Ok(OwnedActions::Continuous(flat_vec(actions, "float32")?))
     }
+}
+
+/// `x` (any array-like) flattened and converted to NumPy's `dtype`, as a vector.
+pub fn flat_vec<T: numpy::Element + Copy>(x: &Bound<'_, PyAny>, dtype: &str) -> PyResult<Vec<T>> {
+    let flat = flatten(x.py(), x)?.call_method1("astype", (dtype,))?;
+    let flat = flat.cast::<PyArray1<T>>()?.readonly();
+    Ok(flat.as_slice()?.to_vec())
 }
 
 /// `numpy.ascontiguousarray(x).reshape(-1)`.

@@ -11,7 +11,7 @@ def smac_readme_loop(env, n_episodes, rng):
     # SMAC's README example (smac/examples/random_agents.py), np.random replaced by a seeded
     # generator.
     env_info = env.get_env_info()
-    n_actions = env_info["n_actions"]
+    n_actions = env_info["n_actions"]  # noqa: F841  (the README's line)
     n_agents = env_info["n_agents"]
     returns, wins = [], 0
     for _ in range(n_episodes):
