@@ -21,6 +21,7 @@ Action indices out of range are always an error.
 from __future__ import annotations
 
 import functools
+import operator
 import os
 from typing import Any
 
@@ -129,7 +130,8 @@ def _parallel_class():
                 joint = np.zeros(self._n, np.uint32)  # no-op for the dead
                 n_actions = self._masks.shape[1]
                 for a in acting:
-                    i, action = self._index[a], int(actions[a])
+                    # operator.index: NumPy's and Python's integers, not floats.
+                    i, action = self._index[a], operator.index(actions[a])
                     if not 0 <= action < n_actions:
                         raise ValueError(f"{a}: action {action} is not in [0, {n_actions})")
                     if not self._masks[i, action]:

@@ -68,9 +68,16 @@ _IGNORED = {
 MAPS = [i.removeprefix("smac:") for i in env_ids() if i.startswith("smac:")]
 
 
-def parallel_env(map_name: str = "8m", seed: int | None = None, render_mode: str | None = None):
+def parallel_env(
+    map_name: str = "8m",
+    seed: int | None = None,
+    render_mode: str | None = None,
+    invalid_action: str = "stop",
+):
     """SMAC map ``map_name`` as a PettingZoo ``ParallelEnv`` (see :mod:`so2_madt.parallel`)."""
-    return _parallel_env(f"smac:{map_name}", seed=seed, render_mode=render_mode)
+    return _parallel_env(
+        f"smac:{map_name}", seed=seed, render_mode=render_mode, invalid_action=invalid_action
+    )
 
 
 class SMACEnv:
@@ -113,10 +120,8 @@ class SMACEnv:
         self.safety_kinds = list(spec["safety_kinds"])
         self._obs_size = spec["obs_dim"]
         self._state_size = spec["state_dim"]
-        self._running = False
         self.battles_won = 0
         self.battles_game = 0
-        self.battles_draw = 0
         self.timeouts = 0
         self.restarts = 0
 
@@ -124,21 +129,13 @@ class SMACEnv:
     def reset(self):
         """Starts the next episode; returns ``(obs, state)`` as SMAC does."""
         self._env.reset()
-        self._running = True
         return self.get_obs(), self.get_state()
 
     def step(self, actions):
-        """Applies one action per agent (a list, an array or a CPU tensor); returns
+        """Applies one action per agent (a list, an array, a tensor on any device); returns
         ``(reward, terminated, info)``. ``terminated`` is true at a win, a loss or the step
         limit, as in SMAC."""
-        joint = np.asarray(actions)
-        if joint.dtype != np.uint32:
-            if joint.dtype.kind not in "iu":
-                raise TypeError(f"actions must be integers, got dtype {joint.dtype}")
-            if joint.size and (joint.min() < 0 or joint.max() >= self.n_actions):
-                raise ValueError(f"actions must lie in [0, {self.n_actions}): {joint.tolist()}")
-            joint = joint.astype(np.uint32)
-        reward, terminated, truncated = self._env.step(joint.reshape(-1))
+        reward, terminated, truncated = self._env.step(actions)
         info = self._env.info()
         costs = self._env.violations().tolist()
         out = {
@@ -148,14 +145,11 @@ class SMACEnv:
             "costs": dict(zip(self.safety_kinds, costs)),
         }
         if terminated or truncated:
-            self._running = False
             self.battles_game += 1
             if info["battle_won"]:
                 self.battles_won += 1
             elif truncated:
                 self.timeouts += 1
-            elif info["dead_allies"] == self.n_agents and info["dead_enemies"] == self.n_enemies:
-                self.battles_draw += 1
             if truncated and self.continuing_episode:
                 out["episode_limit"] = True
         return float(reward), bool(terminated or truncated), out
@@ -198,10 +192,11 @@ class SMACEnv:
         }
 
     def get_stats(self) -> dict[str, float]:
+        # As SMAC v1's: the episodes cut off by the limit are its draws.
         return {
             "battles_won": self.battles_won,
             "battles_game": self.battles_game,
-            "battles_draw": self.battles_draw,
+            "battles_draw": self.timeouts,
             "win_rate": self.battles_won / self.battles_game if self.battles_game else 0.0,
             "timeouts": self.timeouts,
             "restarts": self.restarts,
@@ -218,4 +213,4 @@ class SMACEnv:
         raise NotImplementedError("the SMAC-compatible simulator writes no StarCraft II replays")
 
     def close(self):
-        self._running = False
+        pass

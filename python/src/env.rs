@@ -28,11 +28,8 @@ struct Inner {
 }
 
 impl Env {
-    fn with<R>(&self, f: impl FnOnce(&mut Inner) -> R) -> R {
-        // A panic inside a call poisons nothing worth refusing: the buffers are rewritten by
-        // the next reset.
-        let mut inner = self.inner.lock().unwrap_or_else(|e| e.into_inner());
-        f(&mut inner)
+    fn with<R>(&self, py: Python<'_>, f: impl FnOnce(&mut Inner) -> R) -> R {
+        f(&mut crate::lock(py, &self.inner))
     }
 }
 
@@ -58,7 +55,7 @@ impl Env {
     /// The spec (see `VecEnv.spec`).
     #[getter]
     fn spec<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
-        self.with(|i| spec_dict(py, i.env.spec()))
+        self.with(py, |i| spec_dict(py, i.env.spec()))
     }
 
     /// Starts the next episode; `seed` restarts the numbering from episode 0 of that seed.
@@ -66,8 +63,8 @@ impl Env {
     /// `k` of environment `i` of a batch seeded `s` is `derive_seed(s, i, k)`). Returns the
     /// seed the episode was reset with.
     #[pyo3(signature = (seed = None, *, episode_seed = None))]
-    fn reset(&self, seed: Option<u64>, episode_seed: Option<u64>) -> PyResult<u64> {
-        self.with(|i| {
+    fn reset(&self, py: Python<'_>, seed: Option<u64>, episode_seed: Option<u64>) -> PyResult<u64> {
+        self.with(py, |i| {
             let s = match (seed, episode_seed) {
                 (Some(_), Some(_)) => {
                     return Err(pyo3::exceptions::PyValueError::new_err(
@@ -93,8 +90,10 @@ impl Env {
     /// Applies a joint action: one index per agent (discrete) or every agent's vector
     /// concatenated (continuous). Returns `(reward, terminated, truncated)`.
     fn step(&self, actions: &Bound<'_, PyAny>) -> PyResult<(f32, bool, bool)> {
-        self.with(|i| {
-            let actions = joint_actions(i.env.spec(), actions)?;
+        let py = actions.py();
+        // Converted before locking: the conversion may run Python code.
+        let actions = joint_actions(&self.with(py, |i| i.env.spec().clone()), actions)?;
+        self.with(py, |i| {
             i.env
                 .step(actions.as_actions(), &mut i.out)
                 .map_err(env_error)?;
@@ -105,7 +104,7 @@ impl Env {
     /// Every agent's observation, `[n_agents, obs_dim]` (rows zero-padded past an agent's
     /// own size).
     fn obs<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyArray2<f32>>> {
-        self.with(|i| {
+        self.with(py, |i| {
             let shape = [i.env.spec().n_agents(), i.env.spec().obs_dim()];
             PyArray1::from_slice(py, &i.out.obs).reshape(shape)
         })
@@ -113,7 +112,7 @@ impl Env {
 
     /// Agent `agent`'s observation, its own size.
     fn obs_agent<'py>(&self, py: Python<'py>, agent: usize) -> PyResult<Bound<'py, PyArray1<f32>>> {
-        self.with(|i| {
+        self.with(py, |i| {
             let dims = &i.env.spec().obs_dims;
             check_agent(agent, dims.len())?;
             Ok(PyArray1::from_slice(
@@ -125,13 +124,13 @@ impl Env {
 
     /// The global state, `[state_dim]`.
     fn state<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<f32>> {
-        self.with(|i| PyArray1::from_slice(py, &i.out.state))
+        self.with(py, |i| PyArray1::from_slice(py, &i.out.state))
     }
 
     /// Action masks, `[n_agents, n_actions]` as `int8` (1: available), as Gymnasium's masked
     /// `Discrete.sample` takes them; `[n_agents, 0]` for continuous actions.
     fn avail<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyArray2<i8>>> {
-        self.with(|i| {
+        self.with(py, |i| {
             let n = i.env.spec().n_agents();
             let masks: Vec<i8> = i.out.avail.iter().map(|&a| a as i8).collect();
             let per_agent = masks.len() / n.max(1);
@@ -141,13 +140,13 @@ impl Env {
 
     /// The last step's violations per safety kind, `[n_safety]`.
     fn violations<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<f32>> {
-        self.with(|i| PyArray1::from_slice(py, &i.out.violations))
+        self.with(py, |i| PyArray1::from_slice(py, &i.out.violations))
     }
 
     /// `{"episode_step", "episode_return", "episode_cost" (per kind), "battle_won",
     /// "dead_allies", "dead_enemies"}` as the last step left them.
     fn info<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
-        self.with(|i| {
+        self.with(py, |i| {
             let info = &i.out.info;
             let d = PyDict::new(py);
             d.set_item("episode_step", info.episode_step)?;
@@ -162,8 +161,8 @@ impl Env {
 
     /// Episodes started since the last seeded reset.
     #[getter]
-    fn episodes(&self) -> u64 {
-        self.with(|i| i.episodes)
+    fn episodes(&self, py: Python<'_>) -> u64 {
+        self.with(py, |i| i.episodes)
     }
 }
 

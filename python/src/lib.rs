@@ -6,9 +6,12 @@
 //! the interfaces Python users know: SMAC v1's method set, PettingZoo's `ParallelEnv`, D4RL's
 //! key names.
 
+use std::sync::{Mutex, MutexGuard};
+
 use pyo3::create_exception;
 use pyo3::exceptions::PyValueError;
 use pyo3::prelude::*;
+use pyo3::sync::MutexExt;
 
 mod dataset;
 mod env;
@@ -35,6 +38,14 @@ create_exception!(
     "A checkpoint is missing, altered, or does not fit the environment; or a policy was fed \
      what it cannot act on."
 );
+
+/// Locks `m` without deadlocking with the interpreter: a thread that has to wait releases the
+/// GIL meanwhile, since the holder may be stepping with the GIL released or calling into
+/// Python (NumPy's conversions). A lock poisoned by a panic is taken over: every call
+/// rewrites what it reads before using it.
+fn lock<'a, T>(py: Python<'_>, m: &'a Mutex<T>) -> MutexGuard<'a, T> {
+    m.lock_py_attached(py).unwrap_or_else(|e| e.into_inner())
+}
 
 fn env_error(e: madt_envs::EnvError) -> PyErr {
     EnvError::new_err(e.to_string())

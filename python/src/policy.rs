@@ -40,8 +40,8 @@ struct Inner {
 }
 
 impl Policy {
-    fn lock(&self) -> std::sync::MutexGuard<'_, Inner> {
-        self.inner.lock().unwrap_or_else(|e| e.into_inner())
+    fn lock(&self, py: Python<'_>) -> std::sync::MutexGuard<'_, Inner> {
+        crate::lock(py, &self.inner)
     }
 }
 
@@ -109,20 +109,20 @@ impl Policy {
 
     /// The environment id the policy acts in.
     #[getter]
-    fn env_id(&self) -> String {
-        self.lock().spec.id.clone()
+    fn env_id(&self, py: Python<'_>) -> String {
+        self.lock(py).spec.id.clone()
     }
 
     /// The rows (episodes played side by side).
     #[getter]
-    fn num_envs(&self) -> usize {
-        self.lock().buffers.len()
+    fn num_envs(&self, py: Python<'_>) -> usize {
+        self.lock(py).buffers.len()
     }
 
     /// `{"target_return", "budgets" ({kind: V}), "sample", "apm_order"}`.
     #[getter]
     fn conditioning<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
-        let inner = self.lock();
+        let inner = self.lock(py);
         let c = &inner.conditioning;
         let d = PyDict::new(py);
         d.set_item("target_return", c.target_return)?;
@@ -138,8 +138,8 @@ impl Policy {
 
     /// Starts row `row`'s episode: its return and safety budgets to go start afresh.
     #[pyo3(signature = (row = 0))]
-    fn begin_episode(&self, row: usize) -> PyResult<()> {
-        self.lock()
+    fn begin_episode(&self, py: Python<'_>, row: usize) -> PyResult<()> {
+        self.lock(py)
             .policy
             .actor_mut()
             .begin_episode(row)
@@ -148,20 +148,28 @@ impl Policy {
 
     /// Row `row`'s joint action for `obs` (`[n_agents, obs_dim]`) and `action_mask`
     /// (`[n_agents, n_actions]`, discrete only), after a step that returned `reward` and
-    /// `costs` (`[n_safety]`; ignored at an episode's first step). Returns one index per agent
-    /// (`uint32`) or every agent's values concatenated (`float32`, clipped to `[-1, 1]`).
-    #[pyo3(signature = (obs, action_mask = None, reward = 0.0, costs = None, row = 0))]
+    /// `costs` (`[n_safety]`: needed after an episode's first step, where there is none).
+    /// Returns one index per agent (`uint32`) or every agent's values concatenated
+    /// (`float32`, clipped to `[-1, 1]`).
+    #[pyo3(signature = (obs, action_mask = None, reward = None, costs = None, row = 0))]
     fn act<'py>(
         &self,
         py: Python<'py>,
         obs: &Bound<'py, PyAny>,
         action_mask: Option<&Bound<'py, PyAny>>,
-        reward: f32,
+        reward: Option<f32>,
         costs: Option<&Bound<'py, PyAny>>,
         row: usize,
     ) -> PyResult<Bound<'py, PyAny>> {
-        let rewards = PyArray1::from_slice(py, &[reward]).into_any();
-        let out = self.act_batch(py, obs, action_mask, Some(&rewards), costs, Some(vec![row]))?;
+        let rewards = reward.map(|r| PyArray1::from_slice(py, &[r]).into_any());
+        let out = self.act_batch(
+            py,
+            obs,
+            action_mask,
+            rewards.as_ref(),
+            costs,
+            Some(vec![row]),
+        )?;
         out.call_method1("reshape", (-1,))
     }
 
@@ -179,12 +187,12 @@ impl Policy {
         costs: Option<&Bound<'py, PyAny>>,
         rows: Option<Vec<usize>>,
     ) -> PyResult<Bound<'py, PyAny>> {
-        let mut guard = self.lock();
-        let inner = &mut *guard;
-        let total = inner.buffers.len();
+        let (spec, total) = {
+            let inner = self.lock(py);
+            (inner.spec.clone(), inner.buffers.len())
+        };
         let rows = rows.unwrap_or_else(|| (0..total).collect());
         let r = rows.len();
-        let spec = &inner.spec;
         let (n, d, k) = (spec.n_agents(), spec.obs_dim(), spec.n_safety());
         let a = spec.n_actions().unwrap_or(0);
         let shape_error = |name: &str, got: usize, per_row: usize| {
@@ -192,6 +200,7 @@ impl Policy {
                 "{name}: {got} values for {r} rows of {per_row}"
             ))
         };
+        // Converted before locking: the conversions may run Python code.
         let obs: Vec<f32> = flat_vec(obs, "float32")?;
         if obs.len() != r * n * d {
             return Err(shape_error("obs", obs.len(), n * d));
@@ -208,26 +217,38 @@ impl Policy {
         if masks.len() != r * n * a {
             return Err(shape_error("action_mask", masks.len(), n * a));
         }
-        let rewards: Vec<f32> = match rewards {
-            Some(x) => flat_vec(x, "float32")?,
-            None => vec![0.0; r],
-        };
-        if rewards.len() != r {
-            return Err(shape_error("rewards", rewards.len(), 1));
+        let rewards: Option<Vec<f32>> = rewards.map(|x| flat_vec(x, "float32")).transpose()?;
+        if let Some(v) = &rewards
+            && v.len() != r
+        {
+            return Err(shape_error("rewards", v.len(), 1));
         }
-        let costs: Vec<f32> = match costs {
-            Some(x) => flat_vec(x, "float32")?,
-            None => vec![0.0; r * k],
-        };
-        if costs.len() != r * k {
-            return Err(shape_error("costs", costs.len(), k));
+        let costs: Option<Vec<f32>> = costs.map(|x| flat_vec(x, "float32")).transpose()?;
+        if let Some(v) = &costs
+            && v.len() != r * k
+        {
+            return Err(shape_error("costs", v.len(), k));
         }
+        let mut guard = self.lock(py);
+        let inner = &mut *guard;
+        for &row in &rows {
+            let started = inner
+                .policy
+                .actor_mut()
+                .episode_step(row)
+                .map_err(|e| pyo3::exceptions::PyIndexError::new_err(format!("{e:#}")))?
+                > 0;
+            if started && (rewards.is_none() || (k > 0 && costs.is_none())) {
+                return Err(pyo3::exceptions::PyValueError::new_err(format!(
+                    "row {row} is past its episode's first step: give the reward and costs the \
+                     last step returned (the return and safety budgets to go count them down)"
+                )));
+            }
+        }
+        let rewards = rewards.unwrap_or_else(|| vec![0.0; r]);
+        let costs = costs.unwrap_or_else(|| vec![0.0; r * k]);
         for (i, &row) in rows.iter().enumerate() {
-            let b = inner.buffers.get_mut(row).ok_or_else(|| {
-                pyo3::exceptions::PyIndexError::new_err(format!(
-                    "row {row} of a policy with {total} rows"
-                ))
-            })?;
+            let b = &mut inner.buffers[row];
             b.obs.copy_from_slice(&obs[i * n * d..(i + 1) * n * d]);
             b.avail.copy_from_slice(&masks[i * n * a..(i + 1) * n * a]);
             b.reward = rewards[i];

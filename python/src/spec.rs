@@ -80,13 +80,16 @@ pub fn joint_actions(spec: &EnvSpec, actions: &Bound<'_, PyAny>) -> PyResult<Own
         }
         let wide = flat.call_method1("astype", ("int64",))?;
         let wide = wide.cast::<PyArray1<i64>>()?.readonly();
-        let values = wide
-            .as_slice()?
-            .iter()
-            // Out of u32's range is out of every action space's range: the env's check
-            // names it with `u32::MAX`'s reason.
-            .map(|&a| u32::try_from(a).unwrap_or(u32::MAX))
-            .collect();
+        let values = (wide.as_slice()?.iter())
+            .map(|&a| {
+                u32::try_from(a).map_err(|_| {
+                    pyo3::exceptions::PyValueError::new_err(format!(
+                        "action {a} is not an action index of {}",
+                        spec.id
+                    ))
+                })
+            })
+            .collect::<PyResult<_>>()?;
         Ok(OwnedActions::Discrete(values))
     } else {
         Ok(OwnedActions::Continuous(flat_vec(actions, "float32")?))
@@ -100,9 +103,17 @@ pub fn flat_vec<T: numpy::Element + Copy>(x: &Bound<'_, PyAny>, dtype: &str) -> 
     Ok(flat.as_slice()?.to_vec())
 }
 
-/// `numpy.ascontiguousarray(x).reshape(-1)`.
+/// `numpy.ascontiguousarray(x).reshape(-1)`; a tensor is brought to the CPU first (pymarl
+/// passes CUDA tensors, which NumPy cannot read).
 fn flatten<'py>(py: Python<'py>, x: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyAny>> {
     let np = py.import("numpy")?;
+    let on_cpu;
+    let x = if x.hasattr("cpu")? && !x.is_instance_of::<numpy::PyUntypedArray>() {
+        on_cpu = x.call_method0("cpu")?;
+        &on_cpu
+    } else {
+        x
+    };
     let a = np.call_method1("ascontiguousarray", (x,))?;
     if a.cast::<numpy::PyUntypedArray>()?.ndim() == 0 {
         return Err(PyTypeError::new_err(

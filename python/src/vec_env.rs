@@ -60,13 +60,13 @@ impl VecEnv {
     /// "action_spaces", "safety_kinds", "episode_limit"}`.
     #[getter]
     fn spec<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
-        spec_dict(py, self.lock().batch.spec())
+        spec_dict(py, self.lock(py).batch.spec())
     }
 
     /// The number of environments.
     #[getter]
-    fn num_envs(&self) -> usize {
-        self.lock().batch.len()
+    fn num_envs(&self, py: Python<'_>) -> usize {
+        self.lock(py).batch.len()
     }
 
     /// Resets every environment; `seed` starts the batch afresh from episode 0 of that seed.
@@ -78,7 +78,7 @@ impl VecEnv {
         py: Python<'py>,
         seed: Option<u64>,
     ) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyDict>)> {
-        let mut inner = self.lock();
+        let mut inner = self.lock(py);
         if let Some(seed) = seed {
             let n = inner.batch.len();
             inner.batch = batch(&inner.env_id, n, seed, inner.threads)?;
@@ -95,7 +95,7 @@ impl VecEnv {
     /// `(obs, rewards, terminated, truncated, infos)`, `rewards` `[num_envs]` `float32`, the
     /// flags `[num_envs]` `bool`; `infos` holds `state`, `action_mask`, `costs`
     /// (`[num_envs, n_safety]`), `episode_return`, `episode_step`, `episode_cost`, `battle_won`
-    /// and, for the environments whose episode ended (`infos["_final"]`), `final_obs` and
+    /// and, for the environments whose episode ended (`infos["_final_obs"]`, Gymnasium's key), `final_obs` and
     /// `final_state` (zeros elsewhere).
     #[allow(clippy::type_complexity)]
     fn step<'py>(
@@ -109,9 +109,11 @@ impl VecEnv {
         Bound<'py, PyAny>,
         Bound<'py, PyDict>,
     )> {
-        let mut inner = self.lock();
+        // Converted before locking: the conversion may run Python code.
+        let spec = self.lock(py).batch.spec().clone();
+        let actions = joint_actions(&spec, actions)?;
+        let mut inner = self.lock(py);
         let batch = &mut inner.batch;
-        let actions = joint_actions(batch.spec(), actions)?;
         py.detach(|| batch.step(actions.as_actions()))
             .map_err(env_error)?;
         let infos = PyDict::new(py);
@@ -153,7 +155,7 @@ impl VecEnv {
             })?,
         )?;
         infos.set_item(
-            "_final",
+            "_final_obs",
             fill(py, [e], |i, row: &mut [bool]| {
                 row[0] = batch.terminal(i).is_some()
             })?,
@@ -182,8 +184,8 @@ impl VecEnv {
 }
 
 impl VecEnv {
-    fn lock(&self) -> std::sync::MutexGuard<'_, Inner> {
-        self.inner.lock().unwrap_or_else(|e| e.into_inner())
+    fn lock(&self, py: Python<'_>) -> std::sync::MutexGuard<'_, Inner> {
+        crate::lock(py, &self.inner)
     }
 }
 

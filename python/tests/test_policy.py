@@ -105,20 +105,25 @@ def test_batches_overrides_and_errors(checkpoint, tmp_path):
         env = so2_madt.Env("smac:3m", seed=1)
         env.reset()
         p.begin_episode()
-        chosen = []
+        chosen, reward, costs = [], None, None
         for _ in range(15):
-            a = p.act(env.obs(), env.avail(), 0.0, None)
+            a = p.act(env.obs(), env.avail(), reward, costs)
             chosen.append(a.tolist())
-            if any(env.step(a)[1:]):
+            reward, terminated, truncated = env.step(a)
+            costs = env.violations()
+            if terminated or truncated:
                 break
         return chosen
 
     assert sampled(3) == sampled(3)
     assert sampled(3) != sampled(4)
-    with pytest.raises(IndexError, match="row 3"):
+    with pytest.raises(IndexError, match=r"rows \[3\]"):
         policy.act(obs[0], infos["action_mask"][0], row=3)
     with pytest.raises(ValueError, match="action_mask"):
         policy.act(obs[0])
+    # Past an episode's first step the reward and costs are needed: the budgets count down.
+    with pytest.raises(ValueError, match="past its episode's first step"):
+        policy.act(obs[0], infos["action_mask"][0], row=0)
     with pytest.raises(so2_madt.CheckpointError, match="fuel"):
         so2_madt.Policy.load(checkpoint, budgets={"fuel": 1.0})
     with pytest.raises(so2_madt.CheckpointError):
@@ -128,8 +133,8 @@ def test_batches_overrides_and_errors(checkpoint, tmp_path):
     copy.mkdir()
     for f in checkpoint.iterdir():
         (copy / f.name).write_bytes(f.read_bytes())
-    (copy / "conditioning.json").write_text(
-        (copy / "conditioning.json").read_text().replace("true", "false")
-    )
+    altered = json.loads((copy / "conditioning.json").read_text())
+    altered["target_return"] += 1.0
+    (copy / "conditioning.json").write_text(json.dumps(altered))
     with pytest.raises(so2_madt.CheckpointError, match="conditioning.json"):
         so2_madt.Policy.load(copy)

@@ -81,7 +81,10 @@ def test_env_info_and_the_episode_limit_flag():
             cut_off += limit
         # Random play on 8m runs into the limit in about one episode in five.
         assert cut_off > 0
-        assert env.get_stats()["timeouts"] == cut_off
+        stats = env.get_stats()
+        assert stats["timeouts"] == cut_off
+        assert stats["battles_draw"] == cut_off  # as SMAC v1 counts draws
+        assert stats["battles_game"] == 30
 
 
 def test_options_the_simulator_does_not_implement_are_refused():
@@ -101,11 +104,24 @@ def test_bad_actions_raise_and_leave_the_episode_playable():
     env.reset()
     with pytest.raises(so2_madt.EnvError, match="masked out"):
         env.step([0, 1, 1])  # no-op is for the dead
-    with pytest.raises(ValueError, match=r"\[0, 9\)"):
+    with pytest.raises(so2_madt.EnvError, match="only 9 actions"):
         env.step([1, 1, 9])
+    with pytest.raises(ValueError, match="-1 is not an action index"):
+        env.step([1, 1, -1])
     with pytest.raises(so2_madt.EnvError):
         env.step([1, 1])
     with pytest.raises(TypeError):
         env.step([1.0, 1.0, 1.0])
     _, terminated, _ = env.step(np.array([1, 1, 1], dtype=np.int64))
+    assert not terminated
+
+    class CudaTensor:
+        # What pymarl passes: NumPy cannot read it, its .cpu() can be.
+        def __array__(self, *args, **kwargs):
+            raise TypeError("can't convert cuda:0 device type tensor to numpy")
+
+        def cpu(self):
+            return np.array([1, 1, 1])
+
+    _, terminated, _ = env.step(CudaTensor())
     assert not terminated

@@ -33,7 +33,7 @@ def test_a_batch_is_its_environments_stepped_one_by_one(threads):
             reward, term, trunc = env.step(actions[i])
             assert (rewards[i], terminated[i], truncated[i]) == (np.float32(reward), term, trunc)
             assert np.array_equal(infos["costs"][i], env.violations())
-            assert infos["_final"][i] == (term or trunc)
+            assert infos["_final_obs"][i] == (term or trunc)
             if term or trunc:
                 ended += 1
                 info = env.info()
@@ -84,3 +84,37 @@ def test_reset_with_a_seed_starts_that_seed_afresh():
         so2_madt.VecEnv("smac:nowhere", 2)
     with pytest.raises(so2_madt.EnvError):
         so2_madt.VecEnv("smac:3m", 0)
+
+
+def test_threads_sharing_a_batch_neither_hang_nor_race():
+    # Each call holds the batch's lock while the environments step with the GIL released; a
+    # second thread waiting for that lock must release the GIL (else both wait for ever).
+    import threading
+
+    batch = so2_madt.VecEnv("smac:3m", 8, seed=0)
+    _, infos = batch.reset()
+    masks = [infos["action_mask"]]
+    errors = []
+
+    def play(seed):
+        rng = np.random.default_rng(seed)
+        try:
+            for _ in range(300):
+                # Another thread may have stepped since: an action it made unavailable is an
+                # EnvError, never a crash or a hang.
+                try:
+                    *_, info = batch.step(random_actions(rng, masks[0]))
+                    masks[0] = info["action_mask"]
+                except so2_madt.EnvError:
+                    masks[0] = batch.reset()[1]["action_mask"]
+                assert batch.num_envs == 8 and batch.spec["n_agents"] == 3
+        except Exception as e:  # reported below: a thread's exception would be lost
+            errors.append(e)
+
+    threads = [threading.Thread(target=play, args=(s,)) for s in range(3)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=120)
+    assert not any(t.is_alive() for t in threads), "a thread hung"
+    assert not errors, errors

@@ -14,7 +14,7 @@ mod writer;
 pub use episode::{Episode, EpisodeActions, EpisodeDims};
 pub use error::{DataError, Result};
 pub use format::{Behaviour, Manifest, Measured, ShardInfo};
-pub use reader::{Columns, Dataset, EpisodeRange};
+pub use reader::{Columns, Dataset, EpisodeRange, read_manifest};
 pub use record::{ActionsMut, BehaviourPolicy, record};
 pub use sampler::{
     Batch, BudgetLabels, ParetoRelabel, Relabelled, SamplerConfig, Weighting, WindowSampler,

@@ -33,6 +33,74 @@ use crate::{
     write_atomically,
 };
 
+/// One array of a dataset under D4RL's key names.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Array {
+    /// The key (`observations`, `actions`, ...).
+    pub name: &'static str,
+    /// Its shape, row-major.
+    pub shape: Vec<usize>,
+    /// Its values.
+    pub data: ArrayData,
+}
+
+/// The values of an [`Array`], in the dtype the key table gives.
+#[derive(Debug, Clone, PartialEq)]
+pub enum ArrayData {
+    /// `float32`.
+    F32(Vec<f32>),
+    /// `uint32`.
+    U32(Vec<u32>),
+    /// `int8`.
+    I8(Vec<i8>),
+    /// `int64`.
+    I64(Vec<i64>),
+    /// `bool`.
+    Bool(Vec<bool>),
+}
+
+/// The dataset's arrays under the key table's names and dtypes (all but `manifest`), its
+/// columns moved where the dtypes agree (the masks and flags are converted).
+pub fn arrays(dataset: Dataset) -> (Manifest, Vec<Array>) {
+    let (manifest, c, episodes) = dataset.into_parts();
+    let d = manifest.dims;
+    let t = c.reward.len();
+    let (n, s) = (d.n_agents, d.n_safety);
+    let array = |name, shape, data| Array { name, shape, data };
+    let flags = |v: Vec<u8>| ArrayData::Bool(v.into_iter().map(|x| x != 0).collect());
+    let mut out = vec![
+        array("observations", vec![t, n, d.obs_dim], ArrayData::F32(c.obs)),
+        array("states", vec![t, d.state_dim], ArrayData::F32(c.state)),
+    ];
+    if d.discrete {
+        out.push(array("actions", vec![t, n], ArrayData::U32(c.actions_u32)));
+        let masks = c.avail.into_iter().map(|x| x as i8).collect();
+        out.push(array(
+            "action_masks",
+            vec![t, n, d.action_dim],
+            ArrayData::I8(masks),
+        ));
+    } else {
+        out.push(array(
+            "actions",
+            vec![t, d.action_dim],
+            ArrayData::F32(c.actions_f32),
+        ));
+    }
+    let mut starts: Vec<i64> = episodes.iter().map(|e| e.start as i64).collect();
+    starts.push(t as i64);
+    let won = episodes.iter().map(|e| e.won).collect::<Vec<_>>();
+    out.extend([
+        array("rewards", vec![t], ArrayData::F32(c.reward)),
+        array("costs", vec![t, s], ArrayData::F32(c.violations)),
+        array("terminals", vec![t], flags(c.terminated)),
+        array("timeouts", vec![t], flags(c.truncated)),
+        array("episode_starts", vec![starts.len()], ArrayData::I64(starts)),
+        array("won", vec![won.len()], ArrayData::Bool(won)),
+    ]);
+    (manifest, out)
+}
+
 /// Writes `dataset` to `path` as an `.npz` archive (uncompressed, as `np.savez`), atomically.
 /// Refuses a `path` that exists.
 pub fn export(dataset: &Dataset, path: &Path) -> Result<()> {
@@ -42,66 +110,25 @@ pub fn export(dataset: &Dataset, path: &Path) -> Result<()> {
             path.display()
         )));
     }
-    let m = dataset.manifest();
-    let d = m.dims;
-    let c = dataset.columns();
-    let t = c.reward.len();
-    let (n, s) = (d.n_agents, d.n_safety);
-    let mut starts: Vec<i64> = dataset
-        .episode_ranges()
-        .iter()
-        .map(|e| e.start as i64)
-        .collect();
-    starts.push(t as i64);
-    let won: Vec<u8> = dataset
-        .episode_ranges()
-        .iter()
-        .map(|e| e.won as u8)
-        .collect();
-    let manifest = serde_json::to_vec_pretty(m)
+    let (manifest, arrays) = arrays(dataset.clone());
+    let manifest = serde_json::to_vec_pretty(&manifest)
         .map_err(|e| DataError::Structure(format!("serialising the manifest: {e}")))?;
-    let mut arrays: Vec<(&str, &str, Vec<usize>, Vec<u8>)> = vec![
-        (
-            "observations",
-            "<f4",
-            vec![t, n, d.obs_dim],
-            le_bytes(&c.obs),
-        ),
-        ("states", "<f4", vec![t, d.state_dim], le_bytes(&c.state)),
-    ];
-    if d.discrete {
-        arrays.push(("actions", "<u4", vec![t, n], le_bytes(&c.actions_u32)));
-        arrays.push((
-            "action_masks",
-            "|i1",
-            vec![t, n, d.action_dim],
-            c.avail.clone(),
-        ));
-    } else {
-        arrays.push((
-            "actions",
-            "<f4",
-            vec![t, d.action_dim],
-            le_bytes(&c.actions_f32),
-        ));
-    }
-    arrays.extend([
-        ("rewards", "<f4", vec![t], le_bytes(&c.reward)),
-        ("costs", "<f4", vec![t, s], le_bytes(&c.violations)),
-        ("terminals", "|b1", vec![t], c.terminated.clone()),
-        ("timeouts", "|b1", vec![t], c.truncated.clone()),
-        (
-            "episode_starts",
-            "<i8",
-            vec![starts.len()],
-            le_bytes(&starts),
-        ),
-        ("won", "|b1", vec![won.len()], won),
-        ("manifest", "|u1", vec![manifest.len()], manifest),
-    ]);
     let fail = |e: zip::result::ZipError| DataError::Structure(format!("writing the npz: {e}"));
     let mut zip = zip::ZipWriter::new(Cursor::new(Vec::new()));
-    for (name, descr, shape, data) in arrays {
+    let entries = arrays
+        .into_iter()
+        .map(|a| {
+            let (descr, bytes) = match a.data {
+                ArrayData::F32(v) => ("<f4", le_bytes(&v)),
+                ArrayData::U32(v) => ("<u4", le_bytes(&v)),
+                ArrayData::I8(v) => ("|i1", le_bytes(&v)),
+                ArrayData::I64(v) => ("<i8", le_bytes(&v)),
+                ArrayData::Bool(v) => ("|b1", v.into_iter().map(u8::from).collect()),
+            };
+            (a.name, descr, a.shape, bytes)
+        })
+        .chain([("manifest", "|u1", vec![manifest.len()], manifest)]);
+    for (name, descr, shape, data) in entries {
         let npy = npy_bytes(descr, &shape, &data);
         let options = zip::write::SimpleFileOptions::default()
             .compression_method(zip::CompressionMethod::Stored)
@@ -171,8 +198,14 @@ pub fn import(
             .remove(name)
             .ok_or_else(|| corrupt(name, "missing".into()))
     };
-    let rewards = take("rewards")?.floats(path, "rewards")?;
-    let t = rewards.len();
+    let rewards = take("rewards")?;
+    let [t] = rewards.shape[..] else {
+        return Err(corrupt(
+            "rewards",
+            format!("shape {:?}, expected [T]", rewards.shape),
+        ));
+    };
+    let rewards = rewards.floats(path, "rewards")?;
     let (n, s) = (d.n_agents, d.n_safety);
     let obs = take("observations")?.shaped(path, "observations", &[t, n, d.obs_dim])?;
     let obs = obs.floats(path, "observations")?;
@@ -197,6 +230,12 @@ pub fn import(
         (Vec::new(), a.floats(path, "actions")?, Vec::new())
     };
     let starts = match arrays.remove("episode_starts") {
+        Some(a) if a.shape.len() != 1 => {
+            return Err(corrupt(
+                "episode_starts",
+                format!("shape {:?}, expected [E + 1]", a.shape),
+            ));
+        }
         Some(a) => a
             .integers(path, "episode_starts")?
             .into_iter()
@@ -416,6 +455,7 @@ fn parse_npy(raw: &[u8]) -> std::result::Result<Npy, String> {
             u32::from_le_bytes([raw[8], raw[9], raw[10], raw[11]]) as usize,
             12,
         ),
+        2 | 3 => return Err("a truncated .npy header".into()),
         v => return Err(format!(".npy version {v} is not one of 1, 2, 3")),
     };
     let header = raw
@@ -459,12 +499,13 @@ fn parse_npy(raw: &[u8]) -> std::result::Result<Npy, String> {
         return Err(format!("big-endian dtype `{descr}` is not read"));
     }
     let data = &raw[start + len..];
-    let count: usize = shape.iter().product();
-    if data.len() != count * item {
+    let bytes = (shape.iter())
+        .try_fold(item, |acc: usize, &d| acc.checked_mul(d))
+        .ok_or(format!("shape {shape:?} is too large"))?;
+    if data.len() != bytes {
         return Err(format!(
-            "{} data bytes for shape {shape:?} of `{descr}` ({} expected)",
-            data.len(),
-            count * item
+            "{} data bytes for shape {shape:?} of `{descr}` ({bytes} expected)",
+            data.len()
         ));
     }
     Ok(Npy {

@@ -53,16 +53,24 @@ pub struct Dataset {
     episodes: Vec<EpisodeRange>,
 }
 
+/// Reads and checks the manifest of the dataset in `dir` (schema, dims against the env spec,
+/// shard counts), not its shards: [`Dataset::open`] checks those too.
+pub fn read_manifest(dir: impl AsRef<Path>) -> Result<Manifest> {
+    let path = dir.as_ref().join(MANIFEST);
+    let text = std::fs::read(&path).map_err(|e| DataError::io(&path, e))?;
+    let manifest: Manifest = serde_json::from_slice(&text)
+        .map_err(|e| DataError::corrupt(&path, "manifest", e.to_string()))?;
+    check_manifest(&path, &manifest)?;
+    Ok(manifest)
+}
+
 impl Dataset {
     /// Opens and validates the dataset in `dir`. Any defect is a [`DataError::Corrupt`] that
     /// names the file and the field.
     pub fn open(dir: impl AsRef<Path>) -> Result<Self> {
         let dir = dir.as_ref().to_path_buf();
+        let manifest = read_manifest(&dir)?;
         let path = dir.join(MANIFEST);
-        let text = std::fs::read(&path).map_err(|e| DataError::io(&path, e))?;
-        let manifest: Manifest = serde_json::from_slice(&text)
-            .map_err(|e| DataError::corrupt(&path, "manifest", e.to_string()))?;
-        check_manifest(&path, &manifest)?;
         let mut columns = Columns::default();
         let mut episodes = Vec::new();
         for shard in &manifest.shards {
