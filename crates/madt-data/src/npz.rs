@@ -343,33 +343,16 @@ impl Npy {
     }
 
     fn integers(&self, file: &Path, name: &str) -> Result<Vec<i128>> {
-        let v: Vec<i128> = match self.descr.as_str() {
-            "|i1" => self.data.iter().map(|&b| b as i8 as i128).collect(),
-            "|u1" | "|b1" => self.data.iter().map(|&b| b as i128).collect(),
-            "<u2" => from_le(&self.data, u16::from_le_bytes)
-                .into_iter()
-                .map(i128::from)
-                .collect(),
-            "<i2" => from_le(&self.data, i16::from_le_bytes)
-                .into_iter()
-                .map(i128::from)
-                .collect(),
-            "<u4" => from_le(&self.data, u32::from_le_bytes)
-                .into_iter()
-                .map(i128::from)
-                .collect(),
-            "<i4" => from_le(&self.data, i32::from_le_bytes)
-                .into_iter()
-                .map(i128::from)
-                .collect(),
-            "<u8" => from_le(&self.data, u64::from_le_bytes)
-                .into_iter()
-                .map(i128::from)
-                .collect(),
-            "<i8" => from_le(&self.data, i64::from_le_bytes)
-                .into_iter()
-                .map(i128::from)
-                .collect(),
+        let d = &self.data;
+        let v = match self.descr.as_str() {
+            "|i1" => d.iter().map(|&b| i128::from(b as i8)).collect(),
+            "|u1" | "|b1" => d.iter().map(|&b| i128::from(b)).collect(),
+            "<u2" => widen(d, u16::from_le_bytes),
+            "<i2" => widen(d, i16::from_le_bytes),
+            "<u4" => widen(d, u32::from_le_bytes),
+            "<i4" => widen(d, i32::from_le_bytes),
+            "<u8" => widen(d, u64::from_le_bytes),
+            "<i8" => widen(d, i64::from_le_bytes),
             _ => return Err(self.kind_error(file, name, "integers")),
         };
         Ok(v)
@@ -544,6 +527,11 @@ fn le_bytes<T: bytemuck::Pod>(values: &[T]) -> Vec<u8> {
     // x86-64 and aarch64, the targets this crate runs on, are little-endian.
     const { assert!(cfg!(target_endian = "little")) };
     bytemuck::cast_slice(values).to_vec()
+}
+
+/// Little-endian integers of any width, widened to `i128` (which holds them all).
+fn widen<const N: usize, T: Into<i128>>(bytes: &[u8], f: fn([u8; N]) -> T) -> Vec<i128> {
+    from_le(bytes, f).into_iter().map(Into::into).collect()
 }
 
 fn from_le<const N: usize, T>(bytes: &[u8], f: fn([u8; N]) -> T) -> Vec<T> {
