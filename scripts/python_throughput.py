@@ -36,6 +36,7 @@ def smac_v1(map_name, steps, rng):
     env = SMACEnv(map_name=map_name, seed=0)
     n = env.get_env_info()["n_agents"]
     env.reset()
+    start = time.perf_counter()
     for _ in range(steps):
         actions = []
         for agent_id in range(n):
@@ -44,25 +45,30 @@ def smac_v1(map_name, steps, rng):
         _, terminated, _ = env.step(actions)
         if terminated:
             env.reset()
+    return time.perf_counter() - start
 
 
 def smac_v1_numpy(map_name, steps, rng):
     env = SMACEnv(map_name=map_name, seed=0)
     env.reset()
+    start = time.perf_counter()
     for _ in range(steps):
         masks = np.asarray(env.get_avail_actions())
         _, terminated, _ = env.step(draw(rng, masks))
         if terminated:
             env.reset()
+    return time.perf_counter() - start
 
 
 def core_env(map_name, steps, rng):
     env = so2_madt.Env(f"smac:{map_name}", seed=0)
     env.reset()
+    start = time.perf_counter()
     for _ in range(steps):
         _, terminated, truncated = env.step(draw(rng, env.avail()))
         if terminated or truncated:
             env.reset()
+    return time.perf_counter() - start
 
 
 def pettingzoo(map_name, steps, rng):
@@ -70,6 +76,7 @@ def pettingzoo(map_name, steps, rng):
     _, infos = env.reset(seed=0)
     for a in env.possible_agents:
         env.action_space(a).seed(int(rng.integers(1 << 31)))
+    start = time.perf_counter()
     for _ in range(steps):
         actions = {
             a: env.action_space(a).sample(infos[a]["action_mask"]) for a in env.agents
@@ -77,14 +84,17 @@ def pettingzoo(map_name, steps, rng):
         _, _, _, _, infos = env.step(actions)
         if not env.agents:
             _, infos = env.reset()
+    return time.perf_counter() - start
 
 
 def vec_env(num_envs):
     def run(map_name, steps, rng):
         env = so2_madt.VecEnv(f"smac:{map_name}", num_envs, seed=0)
         _, infos = env.reset()
+        start = time.perf_counter()
         for _ in range(max(1, steps // num_envs)):
             _, _, _, _, infos = env.step(draw(rng, infos["action_mask"]))
+        return time.perf_counter() - start
 
     run.per_step = num_envs
     return run
@@ -96,11 +106,13 @@ def smaclite_loop(map_name, steps, rng):
 
     env = gym.make(f"smaclite/{map_name}-v0")
     env.reset(seed=0)
+    start = time.perf_counter()
     for _ in range(steps):
         masks = np.asarray(env.unwrapped.get_avail_actions())
         _, _, terminated, truncated, _ = env.step(draw(rng, masks).tolist())
         if terminated or truncated:
             env.reset()
+    return time.perf_counter() - start
 
 
 def main():
@@ -124,14 +136,12 @@ def main():
     for e in map(int, args.envs.split(",")):
         loops[f"vec-{e}"] = (vec_env(e), args.steps * 4)
     if args.smaclite:
-        loops["smaclite"] = (smaclite_loop, max(1, args.steps // 2000))
+        loops["smaclite"] = (smaclite_loop, max(1, args.steps // 500))
     rates = {name: [] for name in loops}
     for r in range(args.rounds):
         for name, (loop, steps) in loops.items():
             rng = np.random.default_rng(r)
-            start = time.perf_counter()
-            loop(args.map, steps, rng)
-            elapsed = time.perf_counter() - start
+            elapsed = loop(args.map, steps, rng)  # timed after its set-up
             per = getattr(loop, "per_step", 1)
             rates[name].append(steps // per * per / elapsed)
     if args.json:

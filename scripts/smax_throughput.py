@@ -32,6 +32,9 @@ def main():
     agents = env.agents
 
     def act_and_step(key, state):
+        # Called with one key per env; the next step's key comes back out, so that no
+        # random-key work runs outside the jitted program.
+        key, next_key = jax.random.split(key)
         avail = env.get_avail_actions(state)
         keys = jax.random.split(key, len(agents) + 1)
         actions = {
@@ -39,7 +42,7 @@ def main():
             for a, k in zip(agents, keys[1:])
         }
         _, state, _, _, _ = env.step(keys[0], state, actions)
-        return state
+        return next_key, state
 
     def make_loop(n):
         if n == 1:
@@ -49,13 +52,13 @@ def main():
             step = jax.jit(jax.vmap(act_and_step))
             state = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(0), n))[1]
         key = jax.random.PRNGKey(1)
-        jax.block_until_ready(step(jax.random.split(key, n) if n > 1 else key, state))
+        key = jax.random.split(key, n) if n > 1 else key
+        key, state = jax.block_until_ready(step(key, state))  # compiles
 
         def run(steps):
             nonlocal state, key
             for _ in range(max(1, steps // n)):
-                key, sub = jax.random.split(key)
-                state = step(jax.random.split(sub, n) if n > 1 else sub, state)
+                key, state = step(key, state)
             jax.block_until_ready(state)
             return max(1, steps // n) * n
 

@@ -285,13 +285,13 @@ impl DtActor {
         Ok(())
     }
 
-    /// Checks that `rows` are distinct rows of the batch.
     /// Steps `row`'s episode has taken (0 before its first action).
     pub fn episode_step(&self, row: usize) -> anyhow::Result<usize> {
         self.check_rows(&[row])?;
         Ok(self.rows[row].t as usize)
     }
 
+    /// Checks that `rows` are distinct rows of the batch.
     fn check_rows(&self, rows: &[usize]) -> anyhow::Result<()> {
         let mut seen = vec![false; self.rows.len()];
         for &r in rows {

@@ -2,7 +2,7 @@
 
 use std::sync::Mutex;
 
-use madt_envs::{MultiAgentEnv, StepBuffers};
+use madt_envs::{EnvSpec, MultiAgentEnv, StepBuffers};
 use numpy::{PyArray1, PyArray2, PyArrayMethods};
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
@@ -17,6 +17,7 @@ use crate::spec::{joint_actions, spec_dict};
 /// Arrays it returns are copies the caller owns.
 #[pyclass(module = "so2_madt._core")]
 pub struct Env {
+    spec: EnvSpec,
     inner: Mutex<Inner>,
 }
 
@@ -28,8 +29,8 @@ struct Inner {
 }
 
 impl Env {
-    fn with<R>(&self, py: Python<'_>, f: impl FnOnce(&mut Inner) -> R) -> R {
-        f(&mut crate::lock(py, &self.inner))
+    fn with<R>(&self, py: Python<'_>, f: impl FnOnce(&mut Inner) -> PyResult<R>) -> PyResult<R> {
+        f(&mut *crate::lock(py, &self.inner)?)
     }
 }
 
@@ -43,6 +44,7 @@ impl Env {
         env.spec().validate().map_err(env_error)?;
         let out = StepBuffers::new(env.spec());
         Ok(Self {
+            spec: env.spec().clone(),
             inner: Mutex::new(Inner {
                 env,
                 out,
@@ -55,7 +57,7 @@ impl Env {
     /// The spec (see `VecEnv.spec`).
     #[getter]
     fn spec<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
-        self.with(py, |i| spec_dict(py, i.env.spec()))
+        spec_dict(py, &self.spec)
     }
 
     /// Starts the next episode; `seed` restarts the numbering from episode 0 of that seed.
@@ -92,7 +94,7 @@ impl Env {
     fn step(&self, actions: &Bound<'_, PyAny>) -> PyResult<(f32, bool, bool)> {
         let py = actions.py();
         // Converted before locking: the conversion may run Python code.
-        let actions = joint_actions(&self.with(py, |i| i.env.spec().clone()), actions)?;
+        let actions = joint_actions(&self.spec, actions)?;
         self.with(py, |i| {
             i.env
                 .step(actions.as_actions(), &mut i.out)
@@ -123,8 +125,8 @@ impl Env {
     }
 
     /// The global state, `[state_dim]`.
-    fn state<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<f32>> {
-        self.with(py, |i| PyArray1::from_slice(py, &i.out.state))
+    fn state<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyArray1<f32>>> {
+        self.with(py, |i| Ok(PyArray1::from_slice(py, &i.out.state)))
     }
 
     /// Action masks, `[n_agents, n_actions]` as `int8` (1: available), as Gymnasium's masked
@@ -139,8 +141,8 @@ impl Env {
     }
 
     /// The last step's violations per safety kind, `[n_safety]`.
-    fn violations<'py>(&self, py: Python<'py>) -> Bound<'py, PyArray1<f32>> {
-        self.with(py, |i| PyArray1::from_slice(py, &i.out.violations))
+    fn violations<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyArray1<f32>>> {
+        self.with(py, |i| Ok(PyArray1::from_slice(py, &i.out.violations)))
     }
 
     /// `{"episode_step", "episode_return", "episode_cost" (per kind), "battle_won",
@@ -161,8 +163,8 @@ impl Env {
 
     /// Episodes started since the last seeded reset.
     #[getter]
-    fn episodes(&self, py: Python<'_>) -> u64 {
-        self.with(py, |i| i.episodes)
+    fn episodes(&self, py: Python<'_>) -> PyResult<u64> {
+        self.with(py, |i| Ok(i.episodes))
     }
 }
 

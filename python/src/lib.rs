@@ -41,10 +41,14 @@ create_exception!(
 
 /// Locks `m` without deadlocking with the interpreter: a thread that has to wait releases the
 /// GIL meanwhile, since the holder may be stepping with the GIL released or calling into
-/// Python (NumPy's conversions). A lock poisoned by a panic is taken over: every call
-/// rewrites what it reads before using it.
-fn lock<'a, T>(py: Python<'_>, m: &'a Mutex<T>) -> MutexGuard<'a, T> {
-    m.lock_py_attached(py).unwrap_or_else(|e| e.into_inner())
+/// Python (NumPy's conversions). A lock poisoned by a panic is an error from then on: the
+/// object's state (episodes half stepped, a policy's budgets to go) cannot be trusted.
+fn lock<'a, T>(py: Python<'_>, m: &'a Mutex<T>) -> PyResult<MutexGuard<'a, T>> {
+    m.lock_py_attached(py).map_err(|_| {
+        pyo3::exceptions::PyRuntimeError::new_err(
+            "an earlier call on this object panicked and left it in an unknown state: make a new one",
+        )
+    })
 }
 
 fn env_error(e: madt_envs::EnvError) -> PyErr {

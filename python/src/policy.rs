@@ -29,18 +29,19 @@ fn checkpoint_error(e: anyhow::Error) -> PyErr {
 /// `seed=s`, rows fed `VecEnv(..., seed=s)`'s environments act as that command's do.
 #[pyclass(module = "so2_madt._core")]
 pub struct Policy {
+    spec: EnvSpec,
+    num_envs: usize,
     inner: Mutex<Inner>,
 }
 
 struct Inner {
     policy: CheckpointPolicy,
-    spec: EnvSpec,
     conditioning: Conditioning,
     buffers: Vec<StepBuffers>,
 }
 
 impl Policy {
-    fn lock(&self, py: Python<'_>) -> std::sync::MutexGuard<'_, Inner> {
+    fn lock(&self, py: Python<'_>) -> PyResult<std::sync::MutexGuard<'_, Inner>> {
         crate::lock(py, &self.inner)
     }
 }
@@ -101,28 +102,29 @@ impl Policy {
             inner: Mutex::new(Inner {
                 policy,
                 buffers: vec![StepBuffers::new(&spec); num_envs],
-                spec,
                 conditioning,
             }),
+            spec,
+            num_envs,
         })
     }
 
     /// The environment id the policy acts in.
     #[getter]
-    fn env_id(&self, py: Python<'_>) -> String {
-        self.lock(py).spec.id.clone()
+    fn env_id(&self) -> String {
+        self.spec.id.clone()
     }
 
     /// The rows (episodes played side by side).
     #[getter]
-    fn num_envs(&self, py: Python<'_>) -> usize {
-        self.lock(py).buffers.len()
+    fn num_envs(&self) -> usize {
+        self.num_envs
     }
 
     /// `{"target_return", "budgets" ({kind: V}), "sample", "apm_order"}`.
     #[getter]
     fn conditioning<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
-        let inner = self.lock(py);
+        let inner = self.lock(py)?;
         let c = &inner.conditioning;
         let d = PyDict::new(py);
         d.set_item("target_return", c.target_return)?;
@@ -139,7 +141,7 @@ impl Policy {
     /// Starts row `row`'s episode: its return and safety budgets to go start afresh.
     #[pyo3(signature = (row = 0))]
     fn begin_episode(&self, py: Python<'_>, row: usize) -> PyResult<()> {
-        self.lock(py)
+        self.lock(py)?
             .policy
             .actor_mut()
             .begin_episode(row)
@@ -187,10 +189,7 @@ impl Policy {
         costs: Option<&Bound<'py, PyAny>>,
         rows: Option<Vec<usize>>,
     ) -> PyResult<Bound<'py, PyAny>> {
-        let (spec, total) = {
-            let inner = self.lock(py);
-            (inner.spec.clone(), inner.buffers.len())
-        };
+        let (spec, total) = (&self.spec, self.num_envs);
         let rows = rows.unwrap_or_else(|| (0..total).collect());
         let r = rows.len();
         let (n, d, k) = (spec.n_agents(), spec.obs_dim(), spec.n_safety());
@@ -229,7 +228,7 @@ impl Policy {
         {
             return Err(shape_error("costs", v.len(), k));
         }
-        let mut guard = self.lock(py);
+        let mut guard = self.lock(py)?;
         let inner = &mut *guard;
         for &row in &rows {
             let started = inner

@@ -103,22 +103,30 @@ pub fn flat_vec<T: numpy::Element + Copy>(x: &Bound<'_, PyAny>, dtype: &str) -> 
     Ok(flat.as_slice()?.to_vec())
 }
 
-/// `numpy.ascontiguousarray(x).reshape(-1)`; a tensor is brought to the CPU first (pymarl
-/// passes CUDA tensors, which NumPy cannot read).
+/// `numpy.asarray(x)` flattened and contiguous, at least one value per agent. A tensor NumPy
+/// cannot read (pymarl passes CUDA tensors) is brought to the CPU first, detached from its
+/// graph where it has one.
 fn flatten<'py>(py: Python<'py>, x: &Bound<'py, PyAny>) -> PyResult<Bound<'py, PyAny>> {
     let np = py.import("numpy")?;
-    let on_cpu;
-    let x = if x.hasattr("cpu")? && !x.is_instance_of::<numpy::PyUntypedArray>() {
-        on_cpu = x.call_method0("cpu")?;
-        &on_cpu
-    } else {
-        x
+    let a = match np.call_method1("asarray", (x,)) {
+        Ok(a) => a,
+        Err(e) => {
+            let method = |name| x.getattr(name).ok().filter(|m| m.is_callable());
+            let Some(cpu) = method("cpu") else {
+                return Err(e);
+            };
+            let on_cpu = match method("detach") {
+                Some(detach) => detach.call0()?.call_method0("cpu")?,
+                None => cpu.call0()?,
+            };
+            np.call_method1("asarray", (on_cpu,))?
+        }
     };
-    let a = np.call_method1("ascontiguousarray", (x,))?;
     if a.cast::<numpy::PyUntypedArray>()?.ndim() == 0 {
         return Err(PyTypeError::new_err(
             "actions must be a sequence, one per agent (or per value of a continuous action)",
         ));
     }
-    a.call_method1("reshape", (-1,))
+    np.call_method1("ascontiguousarray", (a,))?
+        .call_method1("reshape", (-1,))
 }

@@ -2,7 +2,7 @@
 
 use std::sync::Mutex;
 
-use madt_envs::{MultiAgentEnv, StepBuffers};
+use madt_envs::{EnvSpec, MultiAgentEnv, StepBuffers};
 use numpy::{PyArray, PyArrayMethods, ndarray::Dim};
 use pyo3::prelude::*;
 use pyo3::types::PyDict;
@@ -21,6 +21,8 @@ type Batch = madt_envs::VecEnv<Box<dyn MultiAgentEnv>>;
 /// from the environments' buffers: no copy per agent, nothing shared with the next step.
 #[pyclass(module = "so2_madt._core")]
 pub struct VecEnv {
+    spec: EnvSpec,
+    num_envs: usize,
     inner: Mutex<Inner>,
 }
 
@@ -47,11 +49,14 @@ impl VecEnv {
     fn new(env_id: &str, num_envs: usize, seed: u64, threads: Option<usize>) -> PyResult<Self> {
         let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
         let threads = threads.unwrap_or_else(|| num_envs.min(cores).max(1));
+        let batch = batch(env_id, num_envs, seed, threads)?;
         Ok(Self {
+            spec: batch.spec().clone(),
+            num_envs,
             inner: Mutex::new(Inner {
                 env_id: env_id.to_owned(),
                 threads,
-                batch: batch(env_id, num_envs, seed, threads)?,
+                batch,
             }),
         })
     }
@@ -60,13 +65,13 @@ impl VecEnv {
     /// "action_spaces", "safety_kinds", "episode_limit"}`.
     #[getter]
     fn spec<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
-        spec_dict(py, self.lock(py).batch.spec())
+        spec_dict(py, &self.spec)
     }
 
     /// The number of environments.
     #[getter]
-    fn num_envs(&self, py: Python<'_>) -> usize {
-        self.lock(py).batch.len()
+    fn num_envs(&self) -> usize {
+        self.num_envs
     }
 
     /// Resets every environment; `seed` starts the batch afresh from episode 0 of that seed.
@@ -78,7 +83,7 @@ impl VecEnv {
         py: Python<'py>,
         seed: Option<u64>,
     ) -> PyResult<(Bound<'py, PyAny>, Bound<'py, PyDict>)> {
-        let mut inner = self.lock(py);
+        let mut inner = self.lock(py)?;
         if let Some(seed) = seed {
             let n = inner.batch.len();
             inner.batch = batch(&inner.env_id, n, seed, inner.threads)?;
@@ -110,9 +115,8 @@ impl VecEnv {
         Bound<'py, PyDict>,
     )> {
         // Converted before locking: the conversion may run Python code.
-        let spec = self.lock(py).batch.spec().clone();
-        let actions = joint_actions(&spec, actions)?;
-        let mut inner = self.lock(py);
+        let actions = joint_actions(&self.spec, actions)?;
+        let mut inner = self.lock(py)?;
         let batch = &mut inner.batch;
         py.detach(|| batch.step(actions.as_actions()))
             .map_err(env_error)?;
@@ -184,7 +188,7 @@ impl VecEnv {
 }
 
 impl VecEnv {
-    fn lock(&self, py: Python<'_>) -> std::sync::MutexGuard<'_, Inner> {
+    fn lock(&self, py: Python<'_>) -> PyResult<std::sync::MutexGuard<'_, Inner>> {
         crate::lock(py, &self.inner)
     }
 }

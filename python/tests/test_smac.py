@@ -116,12 +116,17 @@ def test_bad_actions_raise_and_leave_the_episode_playable():
     assert not terminated
 
     class CudaTensor:
-        # What pymarl passes: NumPy cannot read it, its .cpu() can be.
+        # What pymarl passes: NumPy cannot read it; detached and on the CPU it can be.
         def __array__(self, *args, **kwargs):
             raise TypeError("can't convert cuda:0 device type tensor to numpy")
+
+        def detach(self):
+            return self
 
         def cpu(self):
             return np.array([1, 1, 1])
 
     _, terminated, _ = env.step(CudaTensor())
     assert not terminated
+    with pytest.raises(TypeError, match="one per agent"):
+        env.step(1)

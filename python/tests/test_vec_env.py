@@ -111,10 +111,15 @@ def test_threads_sharing_a_batch_neither_hang_nor_race():
         except Exception as e:  # reported below: a thread's exception would be lost
             errors.append(e)
 
+    # A deadlock holds the GIL: no assertion of this thread could run, so the process ends
+    # itself (with every thread's traceback) instead of hanging the test run.
+    import faulthandler
+
+    faulthandler.dump_traceback_later(120, exit=True)
     threads = [threading.Thread(target=play, args=(s,)) for s in range(3)]
     for t in threads:
         t.start()
     for t in threads:
-        t.join(timeout=120)
-    assert not any(t.is_alive() for t in threads), "a thread hung"
+        t.join()
+    faulthandler.cancel_dump_traceback_later()
     assert not errors, errors

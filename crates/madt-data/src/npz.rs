@@ -583,6 +583,61 @@ mod tests {
         assert!(parse_npy(&odd).unwrap_err().contains("<c8"));
     }
 
+    /// An archive of `.npy` entries, as `np.savez` writes one.
+    fn archive(dir: &Path, entries: &[(&str, &str, Vec<usize>, Vec<u8>)]) -> std::path::PathBuf {
+        let path = dir.join("a.npz");
+        let mut zip = zip::ZipWriter::new(std::fs::File::create(&path).unwrap());
+        for (name, descr, shape, data) in entries {
+            zip.start_file(
+                format!("{name}.npy"),
+                zip::write::SimpleFileOptions::default(),
+            )
+            .unwrap();
+            zip.write_all(&npy_bytes(descr, shape, data)).unwrap();
+        }
+        zip.finish().unwrap();
+        path
+    }
+
+    #[test]
+    fn misshapen_rewards_and_offsets_and_huge_shapes_are_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let spec = madt_envs::make_env("smac:3m").unwrap().spec().clone();
+        let rewards = ("rewards", "<f4", vec![2, 1], le_bytes(&[0.0f32, 1.0]));
+        let path = archive(dir.path(), &[rewards]);
+        let err = import(&path, Some(&spec), &dir.path().join("out"), 1 << 20).unwrap_err();
+        assert!(err.to_string().contains("expected [T]"), "{err}");
+        let rewards = ("rewards", "<f4", vec![2], le_bytes(&[0.0f32, 1.0]));
+        let t = 2;
+        let (n, o, s) = (3, spec.obs_dim(), spec.state_dim);
+        let a = spec.n_actions().unwrap();
+        let entries = [
+            rewards,
+            (
+                "observations",
+                "<f4",
+                vec![t, n, o],
+                le_bytes(&vec![0f32; t * n * o]),
+            ),
+            ("states", "<f4", vec![t, s], le_bytes(&vec![0f32; t * s])),
+            ("costs", "<f4", vec![t, 4], le_bytes(&vec![0f32; t * 4])),
+            ("terminals", "|b1", vec![t], vec![0, 1]),
+            ("timeouts", "|b1", vec![t], vec![0, 0]),
+            ("actions", "<u4", vec![t, n], le_bytes(&vec![1u32; t * n])),
+            ("action_masks", "|i1", vec![t, n, a], vec![1; t * n * a]),
+            ("episode_starts", "<i8", vec![1, 2], le_bytes(&[0i64, 2])),
+        ];
+        let path = archive(dir.path(), &entries);
+        let err = import(&path, Some(&spec), &dir.path().join("out"), 1 << 20).unwrap_err();
+        assert!(err.to_string().contains("expected [E + 1]"), "{err}");
+        // A header whose shape overflows the address space.
+        let mut huge = npy_bytes("<f8", &[1 << 40, 1 << 40], &[]);
+        assert!(parse_npy(&huge).unwrap_err().contains("too large"));
+        huge.truncate(11);
+        huge[6] = 2;
+        assert!(parse_npy(&huge).unwrap_err().contains("truncated"));
+    }
+
     #[test]
     fn flags_and_indices_convert_or_name_the_bad_value() {
         let file = Path::new("x.npz");
