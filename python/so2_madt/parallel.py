@@ -86,7 +86,9 @@ def _parallel_class():
             self._safety_kinds = list(spec["safety_kinds"])
             spaces = spec["action_spaces"]
             self._discrete = all(s["kind"] == "discrete" for s in spaces)
-            self._action_dims = [1 if s["kind"] == "discrete" else s["dim"] for s in spaces]
+            # Where each agent's values start in a continuous joint action.
+            dims = [1 if s["kind"] == "discrete" else s["dim"] for s in spaces]
+            self._action_starts = np.cumsum([0] + dims)
             self._observation_spaces = {
                 a: gymnasium.spaces.Box(-np.inf, np.inf, (d,), np.float32)
                 for a, d in zip(self.possible_agents, spec["obs_dims"])
@@ -142,7 +144,7 @@ def _parallel_class():
                         action = 1
                     joint[i] = action
             else:
-                starts = np.cumsum([0] + self._action_dims)
+                starts = self._action_starts
                 joint = np.zeros(starts[-1], np.float32)
                 for a in acting:
                     i = self._index[a]
