@@ -40,3 +40,18 @@ def test_dead_agents_leave_and_the_team_reward_is_everyones():
     with pytest.raises(ValueError, match="not playing"):
         env.reset(seed=0)
         env.step({"agent_7": 1})
+
+
+def test_bad_settings_and_masked_actions_under_raise():
+    with pytest.raises(ValueError, match="invalid_action"):
+        so2_madt.smac.parallel_env("3m", invalid_action="ignore")
+    with pytest.raises(ValueError, match="no renderer"):
+        so2_madt.smac.parallel_env("3m", render_mode="human")
+    env = so2_madt.smac.parallel_env("3m", seed=0, invalid_action="raise")
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="masked out"):
+        env.step({a: 0 for a in env.agents})  # no-op is for the dead
+    with pytest.raises(ValueError, match="not in"):
+        env.step({a: 9 for a in env.agents})
+    with pytest.raises(TypeError):
+        env.step({a: 1.5 for a in env.agents})

@@ -130,3 +130,14 @@ def test_bad_actions_raise_and_leave_the_episode_playable():
     assert not terminated
     with pytest.raises(TypeError, match="one per agent"):
         env.step(1)
+
+
+def test_core_env_refuses_two_seeds_and_agents_out_of_range():
+    env = so2_madt.Env("smac:3m", seed=0)
+    with pytest.raises(ValueError, match="not both"):
+        env.reset(seed=1, episode_seed=2)
+    env.reset()
+    with pytest.raises(IndexError, match="agent 3 of 3"):
+        env.obs_agent(3)
+    with pytest.raises(IndexError, match="agent 3 of 3"):
+        SMACEnv("3m", seed=0).get_avail_agent_actions(3)
