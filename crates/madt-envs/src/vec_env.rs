@@ -63,6 +63,42 @@ pub struct VecEnvState {
     pub fingerprints: Vec<u64>,
 }
 
+impl VecEnvState {
+    /// Environments `envs` of the state: what a batch [`numbered_from`](VecEnv::numbered_from)
+    /// `envs.start` restores.
+    pub fn slice(&self, envs: std::ops::Range<usize>) -> Result<Self> {
+        let n = self.episodes.len();
+        if envs.start > envs.end || envs.end > n {
+            return Err(EnvError::InvalidVecEnv(format!(
+                "environments {envs:?} of a state of {n}"
+            )));
+        }
+        Ok(Self {
+            seed: self.seed,
+            episodes: self.episodes[envs.clone()].to_vec(),
+            journals: self.journals[envs.clone()].to_vec(),
+            fingerprints: self.fingerprints[envs].to_vec(),
+        })
+    }
+
+    /// The states of consecutive shares of one batch (of one seed) as the whole batch's.
+    pub fn joined(parts: &[Self]) -> Result<Self> {
+        let seed = parts.first().map_or(0, |p| p.seed);
+        if let Some(p) = parts.iter().find(|p| p.seed != seed) {
+            return Err(EnvError::InvalidVecEnv(format!(
+                "shares of seeds {seed} and {} are not one batch",
+                p.seed
+            )));
+        }
+        Ok(Self {
+            seed,
+            episodes: parts.iter().flat_map(|p| p.episodes.clone()).collect(),
+            journals: parts.iter().flat_map(|p| p.journals.clone()).collect(),
+            fingerprints: parts.iter().flat_map(|p| p.fingerprints.clone()).collect(),
+        })
+    }
+}
+
 /// FNV-1a over the observations, state and masks of `b`: what the next step starts from.
 pub fn fingerprint(b: &StepBuffers) -> u64 {
     let mut h = 0xcbf2_9ce4_8422_2325u64;
@@ -87,11 +123,14 @@ pub fn fingerprint(b: &StepBuffers) -> u64 {
 /// (needed to bootstrap truncated episodes) are in [`terminal`](Self::terminal).
 ///
 /// Episode `k` of environment `i` is reset with `derive_seed(seed, i, k)`: results do not
-/// depend on the number of threads or on scheduling.
+/// depend on the number of threads or on scheduling. A batch split across processes numbers
+/// its environments from where its share starts ([`numbered_from`](Self::numbered_from)).
 pub struct VecEnv<E: MultiAgentEnv> {
     slots: Vec<Slot<E>>,
     spec: EnvSpec,
     seed: u64,
+    /// The number of environment 0 in its seeds.
+    first: u64,
     pool: Option<rayon::ThreadPool>,
     started: bool,
     journal: bool,
@@ -147,10 +186,20 @@ impl<E: MultiAgentEnv> VecEnv<E> {
             slots,
             spec,
             seed,
+            first: 0,
             pool,
             started: false,
             journal: false,
         })
+    }
+
+    /// The batch as environments `first..first + len` of a larger one of the same seed: its
+    /// environment `i` plays the episodes of that batch's `first + i` (seeds
+    /// `derive_seed(seed, first + i, k)`). A batch split across processes, each with its
+    /// share, plays the episodes of the whole one. Set before the first reset.
+    pub fn numbered_from(mut self, first: usize) -> Self {
+        self.first = first as u64;
+        self
     }
 
     /// Records each running episode's actions from the next reset on (the batch must be reset
@@ -199,7 +248,7 @@ impl<E: MultiAgentEnv> VecEnv<E> {
         }
         let per_step = self.spec.joint_action_len().max(1);
         let discrete = self.spec.n_actions().is_some();
-        let (seed, spec) = (self.seed, &self.spec);
+        let (seed, first, spec) = (self.seed, self.first, &self.spec);
         self.started = false;
         let replay = |i: usize, slot: &mut Slot<E>| -> Result<()> {
             let journal = &state.journals[i];
@@ -220,7 +269,7 @@ impl<E: MultiAgentEnv> VecEnv<E> {
             }
             let k = state.episodes[i];
             slot.env
-                .reset(derive_seed(seed, i as u64, k), &mut slot.out)?;
+                .reset(derive_seed(seed, first + i as u64, k), &mut slot.out)?;
             slot.episodes = k
                 .checked_add(1)
                 .ok_or_else(|| fail(format!("episode index {k} is out of range")))?;
@@ -283,12 +332,12 @@ impl<E: MultiAgentEnv> VecEnv<E> {
 
     /// Resets every environment to a fresh episode.
     pub fn reset(&mut self) -> Result<()> {
-        let seed = self.seed;
+        let (seed, first) = (self.seed, self.first);
         self.run(
             |i, slot, _| {
                 slot.ended = false;
                 slot.journal.clear();
-                let s = derive_seed(seed, i as u64, slot.episodes);
+                let s = derive_seed(seed, first + i as u64, slot.episodes);
                 slot.episodes += 1;
                 slot.env.reset(s, &mut slot.out)
             },
@@ -329,7 +378,7 @@ impl<E: MultiAgentEnv> VecEnv<E> {
                 }
             }?;
         }
-        let (seed, journal) = (self.seed, self.journal);
+        let (seed, first, journal) = (self.seed, self.first, self.journal);
         let step_one = move |i: usize, slot: &mut Slot<E>, a: Actions<'_>| -> Result<()> {
             slot.env.step(a, &mut slot.out)?;
             slot.ended = slot.out.done();
@@ -339,7 +388,7 @@ impl<E: MultiAgentEnv> VecEnv<E> {
             if slot.ended {
                 slot.journal.clear();
                 std::mem::swap(&mut slot.out, &mut slot.terminal);
-                let s = derive_seed(seed, i as u64, slot.episodes);
+                let s = derive_seed(seed, first + i as u64, slot.episodes);
                 slot.episodes += 1;
                 slot.env.reset(s, &mut slot.out)?;
                 slot.out.copy_outcome_from(&slot.terminal);

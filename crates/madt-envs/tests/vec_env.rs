@@ -273,6 +273,68 @@ fn a_restored_batch_goes_on_as_the_original() {
     }
 }
 
+/// A batch of four split into shares of one and three, numbered from where each starts,
+/// plays the whole batch's episodes; the shares' states joined are the whole batch's, and a
+/// share restored from its slice of that state goes on as the whole batch does.
+#[test]
+fn shares_numbered_from_their_start_play_the_whole_batch() {
+    let make = |envs: usize, first: usize| {
+        let envs = (0..envs)
+            .map(|_| madt_envs::make_env("smac:3m").unwrap())
+            .collect();
+        let mut v = VecEnv::new(envs, 5, 1).unwrap().numbered_from(first);
+        v.keep_journal();
+        v.reset().unwrap();
+        v
+    };
+    let (mut whole, mut shares) = (make(4, 0), [make(1, 0), make(3, 1)]);
+    let per_env = whole.spec().joint_action_len();
+    let step_all = |whole: &mut VecEnv<_>, shares: &mut [VecEnv<_>], t: usize| {
+        let actions = some_actions(whole, t);
+        whole.step(Actions::Discrete(&actions)).unwrap();
+        shares[0]
+            .step(Actions::Discrete(&actions[..per_env]))
+            .unwrap();
+        shares[1]
+            .step(Actions::Discrete(&actions[per_env..]))
+            .unwrap();
+    };
+    let check = |whole: &VecEnv<_>, shares: &[VecEnv<_>], t: usize| {
+        for g in 0..4 {
+            let (share, i) = if g == 0 {
+                (&shares[0], 0)
+            } else {
+                (&shares[1], g - 1)
+            };
+            let (a, b) = (whole.buffers(g), share.buffers(i));
+            assert_eq!(
+                (&a.obs, &a.state, &a.avail, a.reward, a.terminated, &a.info),
+                (&b.obs, &b.state, &b.avail, b.reward, b.terminated, &b.info),
+                "env {g} at step {t}"
+            );
+        }
+    };
+    for t in 0..70 {
+        step_all(&mut whole, &mut shares, t);
+        check(&whole, &shares, t);
+    }
+    assert!((0..4).any(|i| whole.episodes_started(i) > 1));
+    let state = whole.state().unwrap();
+    let parts = [shares[0].state().unwrap(), shares[1].state().unwrap()];
+    assert_eq!(VecEnvState::joined(&parts).unwrap(), state);
+    let mut restored = [make(1, 0), make(3, 1)];
+    restored[0].restore(&state.slice(0..1).unwrap()).unwrap();
+    restored[1].restore(&state.slice(1..4).unwrap()).unwrap();
+    for t in 70..120 {
+        step_all(&mut whole, &mut restored, t);
+        check(&whole, &restored, t);
+    }
+    assert!(state.slice(2..5).is_err());
+    let mut other = parts[1].clone();
+    other.seed += 1;
+    assert!(VecEnvState::joined(&[parts[0].clone(), other]).is_err());
+}
+
 #[test]
 fn a_state_that_does_not_replay_is_refused() {
     let make = || {
