@@ -74,13 +74,25 @@ pub fn gae(
 
 /// Normalises advantages to mean 0 and standard deviation 1 (in place).
 pub fn normalise(advantages: &mut [f32]) {
-    let n = advantages.len().max(1) as f64;
-    let mean = advantages.iter().map(|a| f64::from(*a)).sum::<f64>() / n;
-    let var = advantages
+    normalise_across(advantages, &crate::Alone);
+}
+
+/// [`normalise`] with the mean and standard deviation of the whole batch that `advantages`
+/// is this process's share of.
+pub fn normalise_across(advantages: &mut [f32], across: &dyn crate::Collective) {
+    let mut sums = [
+        advantages.len() as f64,
+        advantages.iter().map(|a| f64::from(*a)).sum::<f64>(),
+    ];
+    across.sum(&mut sums);
+    let n = sums[0].max(1.0);
+    let mean = sums[1] / n;
+    let mut squares = [advantages
         .iter()
         .map(|a| (f64::from(*a) - mean).powi(2))
-        .sum::<f64>()
-        / n;
+        .sum::<f64>()];
+    across.sum(&mut squares);
+    let var = squares[0] / n;
     let std = var.sqrt().max(1e-8);
     for a in advantages {
         *a = ((f64::from(*a) - mean) / std) as f32;

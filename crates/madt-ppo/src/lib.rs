@@ -2,6 +2,7 @@
 #![warn(missing_docs)]
 
 pub mod categorical;
+mod collective;
 mod entropy;
 mod error;
 mod gae;
@@ -14,9 +15,10 @@ mod reward_scale;
 mod rollout;
 mod sequential;
 
+pub use collective::{Alone, Collective, share_of};
 pub use entropy::EntropyCoefficient;
 pub use error::{PpoError, Result};
-pub use gae::{Segment, gae, normalise};
+pub use gae::{Segment, gae, normalise, normalise_across};
 pub use loss::{
     approx_kl, approx_kl_of, clipped_surrogate, clipped_surrogate_grad, clipped_value_loss,
     clipped_value_loss_grad,
@@ -24,7 +26,10 @@ pub use loss::{
 pub use obs_norm::ObsNorm;
 pub use policy::{Acted, ActionMode, Actor, Critic, Evaluated, PolicyBatch};
 pub use reward_scale::RewardScale;
-pub use rollout::{Rollout, RolloutDims, ValueNorm, constrained_advantages, lagrangian_advantages};
+pub use rollout::{
+    Rollout, RolloutDims, Share, SharedMinibatch, ValueNorm, constrained_advantages,
+    constrained_advantages_across, lagrangian_advantages,
+};
 pub use sequential::{sequential_weights, update_order};
 
 /// This crate's version, as checkpoints record it.

@@ -16,7 +16,7 @@
 //! # Ok::<(), madt_ppo::PpoError>(())
 //! ```
 
-use crate::moments::pool_moments;
+use crate::moments::{column_moments_across, pool, pool_moments};
 use crate::{PpoError, Result};
 
 /// The running mean and variance of each of `dim` features (parallel Welford from Gymnasium's
@@ -124,6 +124,25 @@ impl ObsNorm {
             pool_moments(mean, var, self.count, column);
         }
         self.count += rows as f64;
+        Ok(())
+    }
+
+    /// [`update`](Self::update) with this process's share of a batch split across processes:
+    /// each feature's moments over the whole batch enter the statistics.
+    pub fn update_across(&mut self, batch: &[f32], across: &dyn crate::Collective) -> Result<()> {
+        if across.size() == 1 {
+            return self.update(batch);
+        }
+        self.check(batch)?;
+        if batch.iter().any(|x| !x.is_finite()) {
+            return Err(input("an observation is not finite".into()));
+        }
+        let moments = column_moments_across(batch, self.dim(), across);
+        let rows = moments.first().map_or(0.0, |m| m.0);
+        for ((mean, var), m) in self.mean.iter_mut().zip(&mut self.var).zip(moments) {
+            pool(mean, var, self.count, m);
+        }
+        self.count += rows;
         Ok(())
     }
 

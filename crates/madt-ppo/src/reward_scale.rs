@@ -89,17 +89,67 @@ impl RewardScale {
     /// env `i`'s episode terminated at this step. Rewards beyond the first `envs` are scaled
     /// without entering any return.
     pub fn apply(&mut self, rewards: &mut [f32], terminated: &[bool]) {
+        self.apply_across(rewards, terminated, &crate::Alone);
+    }
+
+    /// [`apply`](Self::apply) to this process's share of a batch split across processes:
+    /// the statistics take every process's returns, so that each divides by the same
+    /// standard deviation.
+    pub fn apply_across(
+        &mut self,
+        rewards: &mut [f32],
+        terminated: &[bool],
+        across: &dyn crate::Collective,
+    ) {
         for ((ret, r), end) in self.returns.iter_mut().zip(rewards.iter()).zip(terminated) {
             let carried = if *end { 0.0 } else { self.gamma };
             *ret = *ret * carried + f64::from(*r);
         }
         self.scratch.clear();
         self.scratch.extend(self.returns.iter().map(|r| *r as f32));
-        self.stats.update(&self.scratch);
+        self.stats.update_across(&self.scratch, across);
         let std = self.stats.std();
         for r in rewards.iter_mut() {
             *r = ((f64::from(*r) / std) as f32).clamp(-self.clip, self.clip);
         }
+    }
+
+    /// The scale of environments `envs` alone (their running returns, the same statistics):
+    /// what the process holding that share of a batch split across processes goes on from.
+    pub fn slice(&self, envs: std::ops::Range<usize>) -> Result<Self> {
+        let n = self.returns.len();
+        if envs.start > envs.end || envs.end > n {
+            return Err(PpoError::Input {
+                name: "RewardScale",
+                message: format!("environments {envs:?} of a scale of {n}"),
+            });
+        }
+        let mut part = Self::new(envs.len(), self.gamma as f32, self.clip)?;
+        (part.gamma, part.stats) = (self.gamma, self.stats.clone());
+        part.returns = self.returns[envs].to_vec();
+        Ok(part)
+    }
+
+    /// The scales of consecutive shares of one batch as the whole batch's, with the first
+    /// share's statistics (the shares' agree but for the rounding of their sums).
+    pub fn joined(parts: &[Self]) -> Result<Self> {
+        let first = parts.first().ok_or_else(|| PpoError::Input {
+            name: "RewardScale",
+            message: "no shares to join".into(),
+        })?;
+        let of = |s: &Self| (s.gamma, s.clip, s.stats.moments().2);
+        if let Some(p) = parts.iter().find(|p| of(p) != of(first)) {
+            return Err(PpoError::Input {
+                name: "RewardScale",
+                message: format!(
+                    "shares with statistics {:?} and {:?} are not one batch's",
+                    first.stats, p.stats
+                ),
+            });
+        }
+        let mut whole = first.slice(0..0)?;
+        whole.returns = parts.iter().flat_map(|p| p.returns.clone()).collect();
+        Ok(whole)
     }
 
     /// The standard deviation the rewards are divided by now.
@@ -133,6 +183,47 @@ mod tests {
             assert_ne!(bad, text, "{from}");
             assert!(serde_json::from_str::<RewardScale>(&bad).is_err(), "{bad}");
         }
+    }
+
+    /// Shares of a scale, each applied with the other's returns gathered, go on as the whole
+    /// scale does; joined, they are the whole one.
+    #[test]
+    fn shares_of_a_scale_go_on_as_the_whole() {
+        use crate::collective::Beside;
+        let mut whole = RewardScale::new(3, 0.9, 10.0).unwrap();
+        whole.apply(&mut [1.0, 2.0, -1.0], &[false; 3]);
+        let (mut first, mut second) = (whole.slice(0..1).unwrap(), whole.slice(1..3).unwrap());
+        assert!(whole.slice(2..4).is_err());
+        for t in 0..4 {
+            let (rewards, ends) = ([0.5f32 * t as f32, 1.0, -2.0], [t == 2, false, t == 1]);
+            let mut all = rewards;
+            whole.apply(&mut all, &ends);
+            let returns = |s: &RewardScale| s.returns.iter().map(|r| *r as f32).collect::<Vec<_>>();
+            // Each share's returns after this step, as the whole scale has them.
+            let after = returns(&whole);
+            let mut a = [rewards[0]];
+            let (mine, other) = after.split_at(1);
+            first.apply_across(&mut a, &ends[..1], &Beside { mine, other });
+            let mut b = [rewards[1], rewards[2]];
+            let beside = Beside {
+                mine: other,
+                other: mine,
+            };
+            second.apply_across(&mut b, &ends[1..], &beside);
+            for (got, want) in [a[0], b[0], b[1]].iter().zip(all) {
+                assert!((got - want).abs() < 1e-6, "step {t}: {got} against {want}");
+            }
+        }
+        let joined = RewardScale::joined(&[first, second]).unwrap();
+        assert_eq!(joined.returns, whole.returns);
+        let (j, w) = (joined.stats.moments(), whole.stats.moments());
+        assert_eq!(j.2, w.2);
+        assert!(
+            (j.0 - w.0).abs() < 1e-9 && (j.1 - w.1).abs() < 1e-9,
+            "{j:?} {w:?}"
+        );
+        let other = RewardScale::new(1, 0.9, 10.0).unwrap();
+        assert!(RewardScale::joined(&[whole, other]).is_err());
     }
 
     #[test]

@@ -3,8 +3,9 @@
 //! masks, actions and their log-probabilities, reward and cost values, rewards, per-kind
 //! costs, terminated vs truncated, and the bootstrap values of the states after each step.
 
-use crate::gae::{Segment, gae, normalise};
-use crate::moments::pool_moments;
+use crate::gae::{Segment, gae, normalise_across};
+use crate::moments::{column_moments_across, pool, pool_moments};
+use crate::{Alone, Collective};
 use crate::{PpoError, Result};
 
 /// Sizes of a rollout.
@@ -26,6 +27,37 @@ pub struct RolloutDims {
     pub act_dim: usize,
     /// Cost signals (safety kinds) with a cost critic each (0 for plain PPO).
     pub n_costs: usize,
+}
+
+/// The environments `first..first + E` of a batch of `total` that a rollout of `E` holds (a
+/// batch split across processes, [`share_of`](crate::share_of)); the whole batch is
+/// `first = 0, total = E`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Share {
+    /// The whole batch's index of the rollout's environment 0.
+    pub first: usize,
+    /// The whole batch's environments.
+    pub total: usize,
+}
+
+impl Share {
+    /// The whole batch of `envs`.
+    pub fn whole(envs: usize) -> Self {
+        Self {
+            first: 0,
+            total: envs,
+        }
+    }
+}
+
+/// One minibatch of the whole batch, as a process holding a [`Share`] of it sees it.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct SharedMinibatch {
+    /// The rollout's samples in it, in the whole minibatch's order.
+    pub samples: Vec<usize>,
+    /// The whole minibatch's samples, over every share: a mean's gradient over it is each
+    /// share's mean's gradient times `samples.len() / whole`, summed.
+    pub whole: usize,
 }
 
 /// Rollout storage; sample `i = t * E + e` is environment `e` at step `t`.
@@ -161,14 +193,58 @@ impl Rollout {
 
     /// The samples split into `n` minibatches in an order shuffled by `rng`.
     pub fn minibatches(&self, n: usize, rng: &mut dyn rand::RngCore) -> Result<Vec<Vec<usize>>> {
-        if n == 0 || n > self.len() {
+        let whole = Share::whole(self.dims.envs);
+        let batches = self.minibatches_in(n, whole, rng)?;
+        Ok(batches.into_iter().map(|b| b.samples).collect())
+    }
+
+    /// [`minibatches`](Self::minibatches) of the whole batch that this rollout is the
+    /// `share` of: every process draws the same split of the whole batch (from an `rng` in
+    /// the same state) and keeps its own samples of each minibatch.
+    pub fn minibatches_in(
+        &self,
+        n: usize,
+        share: Share,
+        rng: &mut dyn rand::RngCore,
+    ) -> Result<Vec<SharedMinibatch>> {
+        let (t, e) = (self.dims.steps, self.dims.envs);
+        let len = t * check_share(share, e)?;
+        if n == 0 || n > len {
             return Err(PpoError::Input {
                 name: "minibatches",
-                message: format!("{n} minibatches of {} samples", self.len()),
+                message: format!("{n} minibatches of {len} samples"),
             });
         }
-        Ok(shuffled_split(self.len(), n, rng))
+        let mine = share.first..share.first + e;
+        // Whole-batch sample `i` is environment `i % total` at step `i / total`.
+        Ok(shuffled_split(len, n, rng)
+            .into_iter()
+            .map(|batch| SharedMinibatch {
+                whole: batch.len(),
+                samples: batch
+                    .into_iter()
+                    .filter(|i| mine.contains(&(i % share.total)))
+                    .map(|i| (i / share.total) * e + i % share.total - share.first)
+                    .collect(),
+            })
+            .collect())
     }
+}
+
+/// The whole batch's environments, when `share` can hold the rollout's `envs`.
+fn check_share(share: Share, envs: usize) -> Result<usize> {
+    if share.first + envs > share.total {
+        return Err(PpoError::Input {
+            name: "share",
+            message: format!(
+                "environments {}..{} of a batch of {}",
+                share.first,
+                share.first + envs,
+                share.total
+            ),
+        });
+    }
+    Ok(share.total)
 }
 
 impl Rollout {
@@ -183,31 +259,55 @@ impl Rollout {
         n: usize,
         rng: &mut dyn rand::RngCore,
     ) -> Result<Vec<Vec<usize>>> {
+        let whole = Share::whole(self.dims.envs);
+        let batches = self.sequence_minibatches_in(chunk_length, n, whole, rng)?;
+        Ok(batches.into_iter().map(|b| b.samples).collect())
+    }
+
+    /// [`sequence_minibatches`](Self::sequence_minibatches) of the whole batch that this
+    /// rollout is the `share` of (see [`minibatches_in`](Self::minibatches_in)); each
+    /// minibatch's samples are time-major over the sequences this process holds.
+    pub fn sequence_minibatches_in(
+        &self,
+        chunk_length: usize,
+        n: usize,
+        share: Share,
+        rng: &mut dyn rand::RngCore,
+    ) -> Result<Vec<SharedMinibatch>> {
         let (t, e) = (self.dims.steps, self.dims.envs);
+        let total = check_share(share, e)?;
         if chunk_length == 0 || !t.is_multiple_of(chunk_length) {
             return Err(PpoError::Input {
                 name: "chunk_length",
                 message: format!("{chunk_length} does not divide the rollout's {t} steps"),
             });
         }
-        let sequences = e * (t / chunk_length);
+        let sequences = total * (t / chunk_length);
         if n == 0 || n > sequences {
             return Err(PpoError::Input {
                 name: "minibatches",
                 message: format!("{n} minibatches of {sequences} sequences"),
             });
         }
-        // Sequence `q` is environment `q % E` from step `(q / E) * chunk_length`.
+        let mine = share.first..share.first + e;
+        // Whole-batch sequence `q` is environment `q % total` from step
+        // `(q / total) * chunk_length`.
         Ok(shuffled_split(sequences, n, rng)
             .into_iter()
             .map(|batch| {
-                (0..chunk_length)
+                let whole = batch.len() * chunk_length;
+                let kept: Vec<usize> = batch
+                    .into_iter()
+                    .filter(|q| mine.contains(&(q % total)))
+                    .collect();
+                let samples = (0..chunk_length)
                     .flat_map(|s| {
-                        batch
-                            .iter()
-                            .map(move |q| ((q / e) * chunk_length + s) * e + q % e)
+                        kept.iter().map(move |q| {
+                            ((q / total) * chunk_length + s) * e + q % total - share.first
+                        })
                     })
-                    .collect()
+                    .collect();
+                SharedMinibatch { samples, whole }
             })
             .collect())
     }
@@ -259,21 +359,32 @@ pub fn lagrangian_advantages(reward: &[f32], costs: &[f32], lambda: &[f32]) -> R
 /// # Shapes
 /// - `reward`: `[M]`; `costs`: `[M, K]` row-major; `lambda`: `[K]`; output `[M]`
 pub fn constrained_advantages(reward: &[f32], costs: &[f32], lambda: &[f32]) -> Result<Vec<f32>> {
+    constrained_advantages_across(reward, costs, lambda, &Alone)
+}
+
+/// [`constrained_advantages`] of this process's share of a batch, standardised with the
+/// whole batch's moments.
+pub fn constrained_advantages_across(
+    reward: &[f32],
+    costs: &[f32],
+    lambda: &[f32],
+    across: &dyn Collective,
+) -> Result<Vec<f32>> {
     let k = lambda.len();
     let mut advantages = reward.to_vec();
-    normalise(&mut advantages);
+    normalise_across(&mut advantages, across);
     if k > 0 {
         check_costs(reward, costs, k)?;
         let mut costs = costs.to_vec();
         for j in 0..k {
             let mut column: Vec<f32> = costs.iter().skip(j).step_by(k).copied().collect();
-            normalise(&mut column);
+            normalise_across(&mut column, across);
             for (i, a) in column.into_iter().enumerate() {
                 costs[i * k + j] = a;
             }
         }
         advantages = lagrangian_advantages(&advantages, &costs, lambda)?;
-        normalise(&mut advantages);
+        normalise_across(&mut advantages, across);
     }
     Ok(advantages)
 }
@@ -351,6 +462,22 @@ impl ValueNorm {
         let batch = targets.iter().map(|x| f64::from(*x));
         pool_moments(&mut self.mean, &mut self.var, self.count, batch);
         self.count += targets.len() as f64;
+    }
+
+    /// [`update`](Self::update) with this process's share of a batch split across
+    /// processes: the whole batch's moments enter the statistics.
+    pub fn update_across(&mut self, targets: &[f32], across: &dyn Collective) {
+        if across.size() == 1 {
+            return self.update(targets);
+        }
+        let moments = column_moments_across(targets, 1, across)[0];
+        pool(&mut self.mean, &mut self.var, self.count, moments);
+        self.count += moments.0;
+    }
+
+    /// `(mean, variance, count)`.
+    pub(crate) fn moments(&self) -> (f64, f64, f64) {
+        (self.mean, self.var, self.count)
     }
 
     /// `(x - mean) / std`.
@@ -445,6 +572,106 @@ mod tests {
         assert!(r.sequence_minibatches(4, 1, &mut rng).is_err());
         assert!(r.sequence_minibatches(0, 1, &mut rng).is_err());
         assert!(r.sequence_minibatches(2, 10, &mut rng).is_err());
+    }
+
+    /// The whole batch's sample of a share's sample `i` (`e` envs from `first` of `total`).
+    fn whole_index(i: usize, e: usize, first: usize, total: usize) -> usize {
+        (i / e) * total + first + i % e
+    }
+
+    /// Shares of 1 and 3 environments of a batch of 4 see, minibatch by minibatch, the whole
+    /// batch's samples (in its order), and the sizes of its minibatches.
+    #[test]
+    fn shares_keep_their_samples_of_the_whole_batchs_minibatches() {
+        use rand::SeedableRng;
+        let (t, shares) = (6, [(0, 1), (1, 3)]);
+        let whole = Rollout::new(dims(t, 4, 0));
+        for recurrent in [false, true] {
+            let split = |r: &Rollout, share: Share| {
+                let mut rng = rand::rngs::StdRng::seed_from_u64(7);
+                match recurrent {
+                    true => r.sequence_minibatches_in(2, 3, share, &mut rng).unwrap(),
+                    false => r.minibatches_in(3, share, &mut rng).unwrap(),
+                }
+            };
+            let all = split(&whole, Share::whole(4));
+            let parts: Vec<Vec<SharedMinibatch>> = shares
+                .iter()
+                .map(|&(first, e)| split(&Rollout::new(dims(t, e, 0)), Share { first, total: 4 }))
+                .collect();
+            for (b, batch) in all.iter().enumerate() {
+                assert_eq!(batch.whole, batch.samples.len());
+                let mut seen = Vec::new();
+                for (&(first, e), part) in shares.iter().zip(&parts) {
+                    assert_eq!(part[b].whole, batch.whole);
+                    let mapped: Vec<usize> = part[b]
+                        .samples
+                        .iter()
+                        .map(|&i| whole_index(i, e, first, 4))
+                        .collect();
+                    let kept: Vec<usize> = batch
+                        .samples
+                        .iter()
+                        .copied()
+                        .filter(|i| (first..first + e).contains(&(i % 4)))
+                        .collect();
+                    if recurrent {
+                        // Time-major over the share's sequences: the same samples.
+                        let (mut a, mut k) = (mapped.clone(), kept);
+                        a.sort_unstable();
+                        k.sort_unstable();
+                        assert_eq!(a, k, "minibatch {b}");
+                    } else {
+                        assert_eq!(mapped, kept, "minibatch {b}");
+                    }
+                    seen.extend(mapped);
+                }
+                seen.sort_unstable();
+                let mut want = batch.samples.clone();
+                want.sort_unstable();
+                assert_eq!(seen, want);
+            }
+        }
+        let mut rng = rand::rngs::StdRng::seed_from_u64(7);
+        let r = Rollout::new(dims(t, 3, 0));
+        assert!(
+            r.minibatches_in(2, Share { first: 2, total: 4 }, &mut rng)
+                .is_err()
+        );
+    }
+
+    /// A value norm fed a share of each batch, with the other share's sums beside it, keeps
+    /// the statistics of the whole batches.
+    #[test]
+    fn value_norms_across_shares_keep_the_whole_batchs_statistics() {
+        let (mut whole, mut share) = (ValueNorm::default(), ValueNorm::default());
+        for batch in [[1.0f32, 4.0, -2.0, 0.5], [3.0, 3.5, 10.0, -1.0]] {
+            whole.update(&batch);
+            let (mine, other) = batch.split_at(1);
+            share.update_across(mine, &crate::collective::Beside { mine, other });
+        }
+        let (a, b) = (whole.moments(), share.moments());
+        assert_eq!(a.2, b.2);
+        assert!(
+            (a.0 - b.0).abs() < 1e-12 && (a.1 - b.1).abs() < 1e-12,
+            "{a:?} {b:?}"
+        );
+    }
+
+    /// Advantages standardised across shares: with [`Alone`] the whole batch's; the shares'
+    /// sums give the same values to rounding.
+    #[test]
+    fn advantages_across_shares_are_the_whole_batchs() {
+        let all = [0.5f32, -2.0, 3.0, 1.0, 0.25, 7.0];
+        let whole = constrained_advantages(&all, &[], &[]).unwrap();
+        let beside = crate::collective::Beside {
+            mine: &all[..2],
+            other: &all[2..],
+        };
+        let first = constrained_advantages_across(&all[..2], &[], &[], &beside);
+        for (a, b) in first.unwrap().iter().zip(&whole) {
+            assert!((a - b).abs() < 1e-6, "{a} {b}");
+        }
     }
 
     #[test]
