@@ -18,6 +18,11 @@ fi
 if [[ "${SO2_MADT_SKIP_MUJOCO:-0}" != 1 ]]; then
     ./scripts/setup-mujoco.sh
 fi
+# OpenMPI for the `mpi` feature, from Debian's packages (idempotent). SO2_MADT_SKIP_MPI=1 runs
+# everything else on a machine without them.
+if [[ "${SO2_MADT_SKIP_MPI:-0}" != 1 ]]; then
+    ./scripts/setup-mpi.sh
+fi
 
 # Every test target and the doc tests, not the examples: `cargo test` alone also builds them
 # (about 40 s of CPU), and clippy's `--all-targets` in CI already checks them. Arguments that
@@ -80,13 +85,24 @@ if [[ "${SO2_MADT_SKIP_PYTHON:-0}" != 1 ]]; then
 else
     echo "test.sh: SO2_MADT_SKIP_PYTHON=1: the Python package's tests were skipped" >&2
 fi
+# The features' tests, in one workspace-wide invocation so that the rebuild they cause happens
+# once: with `mujoco`, madt-envs' MuJoCo tests (parity with Gymnasium-Robotics, checker,
+# VecEnv, no allocation) and the CLI's env commands; with `mpi`, `mpirun -np 2` against one
+# process (tests/distributed.rs).
+features=() targets=()
 if [[ "${SO2_MADT_SKIP_MUJOCO:-0}" == 1 ]]; then
     echo "test.sh: SO2_MADT_SKIP_MUJOCO=1: the multi-agent MuJoCo tests were skipped" >&2
-    exit 0
+else
+    features+=(so2-madt/mujoco)
+    targets+=(--test mamujoco --test mamujoco_parity --test mamujoco_missing_assets --test no_alloc
+        --test cli_env)
 fi
-# Multi-agent MuJoCo with the feature on: madt-envs' MuJoCo tests (parity with
-# Gymnasium-Robotics, checker, VecEnv, no allocation) and the CLI's env commands. One
-# workspace-wide invocation, so the rebuild the feature causes happens once.
-cargo test --workspace --locked --features so2-madt/mujoco \
-    --test mamujoco --test mamujoco_parity --test mamujoco_missing_assets --test no_alloc \
-    --test cli_env "$@"
+if [[ "${SO2_MADT_SKIP_MPI:-0}" == 1 ]]; then
+    echo "test.sh: SO2_MADT_SKIP_MPI=1: the data-parallel (MPI) tests were skipped" >&2
+else
+    features+=(so2-madt/mpi)
+    targets+=(--test distributed)
+fi
+if ((${#features[@]} > 0)); then
+    cargo test --workspace --locked --features "$(IFS=,; echo "${features[*]}")" "${targets[@]}" "$@"
+fi

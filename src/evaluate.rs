@@ -452,6 +452,26 @@ impl EpisodeTally {
         self.n
     }
 
+    /// The tally of every process's episodes (of envs with `kinds` safety kinds), on every
+    /// process, when a batch is split across processes.
+    pub fn sum_across(&mut self, across: &dyn madt_ppo::Collective, kinds: usize) {
+        if across.size() == 1 {
+            return;
+        }
+        self.cost.resize(kinds, 0.0);
+        let mut sums = vec![
+            self.n as f64,
+            self.wins as f64,
+            self.ret,
+            self.within as f64,
+        ];
+        sums.extend_from_slice(&self.cost);
+        across.sum(&mut sums);
+        (self.n, self.wins, self.within) = (sums[0] as usize, sums[1] as usize, sums[3] as usize);
+        self.ret = sums[2];
+        self.cost.copy_from_slice(&sums[4..]);
+    }
+
     /// Fraction won (0 without episodes).
     pub fn win_rate(&self) -> f64 {
         self.wins as f64 / self.n.max(1) as f64

@@ -33,6 +33,7 @@ pub mod cli;
 pub mod collect;
 pub mod coma;
 pub mod config;
+pub mod distributed;
 pub mod env_factory;
 pub mod evaluate;
 pub mod finetune;

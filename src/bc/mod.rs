@@ -40,8 +40,8 @@ pub use config::{BcConfig, BcEvalSection};
 use crate::env_factory::EnvFactory;
 use crate::evaluate::{EvalConfig, EvalReport, check_budget, evaluate_on};
 use crate::mappo::{
-    ActorBatch, ActorTapes, Actors, ActorsState, backward_and_step, forward_actor, gather_agents,
-    save_actors_checkpoint,
+    ActorBatch, ActorTapes, Actors, ActorsState, GradShare, backward_and_step, forward_actor,
+    gather_agents, save_actors_checkpoint,
 };
 
 /// The trainer's own file in the checkpoint: the config it ran and how far.
@@ -346,6 +346,7 @@ pub(crate) fn fit(
                     &mut log_std_grads,
                     &mut opts[a],
                     schedule.lr,
+                    GradShare::ALONE,
                 )?;
             }
             steps += 1;

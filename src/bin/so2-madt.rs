@@ -19,10 +19,27 @@ fn main() -> std::process::ExitCode {
         unsafe { std::env::set_var("CANDLE_NUM_THREADS", "1") };
     }
     let cli = Cli::parse();
+    // Under `mpirun`, join the job before anything else (MPI ends when `world` drops).
+    let world = match so2_madt::distributed::init() {
+        Ok(world) => world,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            return std::process::ExitCode::FAILURE;
+        }
+    };
     let result = rayon::scope(|_| run(cli, &mut std::io::stdout().lock()));
     match result {
-        Ok(()) => std::process::ExitCode::SUCCESS,
+        Ok(()) => {
+            drop(world);
+            std::process::ExitCode::SUCCESS
+        }
         Err(e) => {
+            let group = so2_madt::distributed::world();
+            if group.size() > 1 {
+                // The other ranks wait in a collective for this one: end them all.
+                eprintln!("error (rank {} of {}): {e:#}", group.rank(), group.size());
+                group.abort(1);
+            }
             eprintln!("error: {e:#}");
             std::process::ExitCode::FAILURE
         }

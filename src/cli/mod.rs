@@ -109,8 +109,42 @@ pub enum BenchCommand {
     Peak(BenchPeakArgs),
 }
 
-/// Runs a parsed command line, writing its report to `out`.
+/// Runs a parsed command line, writing its report to `out`. In a process group (under
+/// `mpirun`) only the commands that run across processes are taken, and rank 0 alone
+/// reports.
 pub fn run(cli: Cli, out: &mut dyn std::io::Write) -> anyhow::Result<()> {
+    let group = crate::distributed::world();
+    if group.size() > 1 {
+        anyhow::ensure!(
+            runs_across_processes(&cli.command),
+            "this command runs in one process: of the trainers, `train` and `bench train` \
+             with --algo mappo, mappo-l, rmappo or happo (and `train-mappo`) run across the \
+             processes of `mpirun` (docs/distributed.md); run the others without it"
+        );
+        if !group.is_root() {
+            return dispatch(cli, &mut std::io::sink());
+        }
+    }
+    dispatch(cli, out)
+}
+
+/// Whether `command` runs as one run split across the processes of a group.
+fn runs_across_processes(command: &Command) -> bool {
+    let family = |algo: Algo| {
+        matches!(
+            algo,
+            Algo::Mappo | Algo::MappoL | Algo::Rmappo | Algo::Happo
+        )
+    };
+    match command {
+        Command::Train(args) => family(args.learner.algo),
+        Command::Bench(BenchCommand::Train(args)) => family(args.learner.algo),
+        Command::TrainMappo(_) => true,
+        _ => false,
+    }
+}
+
+fn dispatch(cli: Cli, out: &mut dyn std::io::Write) -> anyhow::Result<()> {
     match cli.command {
         Command::Collect(args) => data::run_collect(&args, out),
         Command::Dataset(command) => data::run_dataset(&command, out),

@@ -459,6 +459,10 @@ pub struct TrainBenchReport {
     pub simd_tier: &'static str,
     /// SIMD tier of the GEMM.
     pub gemm_tier: &'static str,
+    /// Processes the run is split across (`mpirun -np`); the figures are the whole run's.
+    pub ranks: usize,
+    /// Rank 0's collectives per update (calls, bytes, seconds), across processes only.
+    pub collectives_per_update: Option<crate::distributed::CollectiveCost>,
 }
 
 /// FLOPs of one update of `config` on an env with these sizes: per PPO epoch, every row of
@@ -701,6 +705,15 @@ impl TrainBenchReport {
         updates: u64,
         flops: Option<f64>,
     ) -> Self {
+        let group = crate::distributed::world();
+        let per_update = |c: crate::distributed::CollectiveCost| {
+            let u = updates.max(1);
+            crate::distributed::CollectiveCost {
+                calls: c.calls / u,
+                bytes: c.bytes / u,
+                seconds: c.seconds / u as f64,
+            }
+        };
         Self {
             algo,
             env,
@@ -712,6 +725,8 @@ impl TrainBenchReport {
             threads: rayon::current_num_threads(),
             simd_tier: madt_model::kernels::simd_tier().name(),
             gemm_tier: madt_model::kernels::gemm_tier().name(),
+            ranks: group.size(),
+            collectives_per_update: (group.size() > 1).then(|| per_update(group.cost())),
         }
     }
 }
@@ -848,6 +863,17 @@ pub(crate) fn run_bench(args: &BenchTrainArgs, out: &mut dyn std::io::Write) -> 
             r.simd_tier,
             r.gemm_tier
         )?;
+        if let Some(c) = &r.collectives_per_update {
+            writeln!(
+                out,
+                "  across {} processes: {} collectives of {} bytes in all, {:.2} ms, an update \
+                 (rank 0)",
+                r.ranks,
+                c.calls,
+                c.bytes,
+                1e3 * c.seconds
+            )?;
+        }
     }
     Ok(())
 }

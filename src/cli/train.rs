@@ -141,6 +141,10 @@ pub(crate) fn parse_budgets(args: &[String]) -> anyhow::Result<Vec<(String, f32)
 }
 
 pub(crate) fn bar(len: u64, template: &str) -> ProgressBar {
+    // In a process group, rank 0's bar alone.
+    if !crate::distributed::world().is_root() {
+        return ProgressBar::hidden();
+    }
     let bar = ProgressBar::new(len);
     bar.set_style(ProgressStyle::with_template(template).expect("a valid template"));
     bar

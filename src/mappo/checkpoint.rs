@@ -103,7 +103,8 @@ pub(super) struct RunState {
 }
 
 /// Replaces `dir` with the learner's networks, optimisers and the run's state after
-/// `env_steps` steps, atomically.
+/// `env_steps` steps, atomically; `reward_scale` is the whole batch's (the learner's holds
+/// this process's share of it).
 pub(super) fn save(
     learner: &Learner,
     dir: &Path,
@@ -111,6 +112,7 @@ pub(super) fn save(
     config: &MappoConfig,
     env_steps: u64,
     run: RunState,
+    reward_scale: Option<&RewardScale>,
 ) -> anyhow::Result<()> {
     crate::run_dir::replace_dir(dir, Some(spec), |tmp| {
         save_actors(&learner.actors, tmp)?;
@@ -122,7 +124,7 @@ pub(super) fn save(
             config: config.clone(),
             env_steps,
             value_norms: learner.norms.clone(),
-            reward_scale: learner.reward_scale.clone(),
+            reward_scale: reward_scale.cloned(),
             input_norm: learner.input_norm.clone(),
             optimizer_steps: optimizers(learner).iter().map(|(_, o)| o.steps()).collect(),
             run: Some(run),

@@ -14,6 +14,7 @@ mod config;
 mod critic;
 mod gaussian;
 mod rollout;
+mod shares;
 mod trained;
 mod trunk;
 mod update;
@@ -28,7 +29,7 @@ use madt_envs::{Actions, EnvSpec, VecEnv};
 use madt_model::{AdamWConfig, FlatAdamW};
 use madt_ppo::{
     ActionMode, EntropyCoefficient, RewardScale, Rollout, RolloutDims, ValueNorm,
-    constrained_advantages,
+    constrained_advantages_across,
 };
 use madt_safety::{LagrangeMultiplier, in_budget_units};
 use rand::SeedableRng;
@@ -40,7 +41,7 @@ use actors::AgentRows;
 pub(crate) use actors::{ActorTapes, Actors, gather_agents, scatter_agent_rows};
 pub(crate) use checkpoint::{ActorsState, save_actors_checkpoint};
 use rollout::{InputNorm, Memory, within};
-pub(crate) use update::{ActorBatch, backward_and_step, forward_actor};
+pub(crate) use update::{ActorBatch, GradShare, backward_and_step, forward_actor};
 
 pub use categorical::{ActorTape, CategoricalActor, categorical_actor};
 pub use checkpoint::{actors_env, holds_actors, load_actor, load_policy, trained_config};
@@ -165,6 +166,26 @@ impl Policy {
         }
     }
 
+    /// The parameters, in the optimiser's parts.
+    pub(crate) fn params(&self) -> Vec<&[f32]> {
+        match self {
+            Policy::Categorical(a) => a.net().params(),
+            Policy::Gaussian(a) => {
+                let mut parts = a.net().params();
+                parts.push(a.log_std());
+                parts
+            }
+        }
+    }
+
+    /// The parameters, in the optimiser's parts.
+    pub(crate) fn params_mut(&mut self) -> Vec<&mut [f32]> {
+        match self {
+            Policy::Categorical(a) => a.net_mut().params_mut(),
+            Policy::Gaussian(a) => a.params_mut(),
+        }
+    }
+
     /// Parameters in all.
     pub(crate) fn n_params(&self) -> usize {
         match self {
@@ -229,7 +250,9 @@ pub(crate) struct Learner {
 }
 
 impl Learner {
-    fn new(config: &MappoConfig, spec: &EnvSpec, k: usize) -> anyhow::Result<Self> {
+    /// The networks of `config` for `spec` with `k` cost critics, the rewards' scale (if
+    /// any) for `envs` environments.
+    fn new(config: &MappoConfig, spec: &EnvSpec, k: usize, envs: usize) -> anyhow::Result<Self> {
         let adam = AdamWConfig {
             weight_decay: 0.0,
             max_grad_norm: Some(config.ppo.max_grad_norm),
@@ -278,7 +301,7 @@ impl Learner {
             reward_scale: config
                 .ppo
                 .reward_scaling
-                .then(|| RewardScale::new(config.envs, config.ppo.gamma, 10.0))
+                .then(|| RewardScale::new(envs, config.ppo.gamma, 10.0))
                 .transpose()?,
             input_norm: config
                 .ppo
@@ -353,6 +376,10 @@ pub fn train_mappo(
 ///
 /// A checkpoint is taken at every evaluation; a resumed run replays the environments'
 /// running episodes from their recorded actions and goes on exactly as an uninterrupted one.
+///
+/// In a process group ([`crate::distributed::world`], under `mpirun`), each process steps
+/// its share of the `envs` and the run is the one process's, split (see
+/// [`crate::distributed`]); rank 0 writes the run directory.
 pub fn train_mappo_on(
     config: &MappoConfig,
     resume: bool,
@@ -365,7 +392,11 @@ pub fn train_mappo_on(
     let mut entropy_coef =
         EntropyCoefficient::new(p.entropy_coef, p.entropy_target, p.entropy_coef_lr)
             .context("ppo.entropy_coef, ppo.entropy_target, ppo.entropy_coef_lr")?;
-    let mut vec = crate::env_factory::vec_env_of(make_env, config.envs, config.seed, &config.env)?;
+    let group = crate::distributed::world();
+    let sharing = shares::Sharing::new(group, config.envs)?;
+    let e = sharing.envs.len();
+    let mut vec = crate::env_factory::vec_env_of(make_env, e, config.seed, &config.env)?
+        .numbered_from(sharing.envs.start);
     let spec = vec.spec().clone();
     let n_actions = spec.n_actions().unwrap_or(0);
     let (n, o, sd) = (spec.n_agents(), spec.obs_dim(), spec.state_dim);
@@ -397,17 +428,29 @@ pub fn train_mappo_on(
         None => Vec::new(),
     };
     let k = constrained.len();
-    let mut learner = Learner::new(config, &spec, k)?;
+    let mut learner = Learner::new(config, &spec, k, e)?;
 
     let ckpt = config.out.join("checkpoint");
     let metrics_path = config.out.join("metrics.jsonl");
-    let (saved, mut metrics) = crate::run_dir::open_online_run(&config.out, resume, config, |c| {
-        let (env_steps, run) = checkpoint::resume(&mut learner, c, &spec, config)?;
-        Ok(((env_steps, run), env_steps))
-    })?;
+    // Rank 0 opens (or starts) the run directory, then tells the others whether it resumes;
+    // they read the same checkpoint.
+    let (mut saved, mut metrics) = (None, None);
+    if group.is_root() {
+        let (s, m) = crate::run_dir::open_online_run(&config.out, resume, config, |c| {
+            let (env_steps, run) = checkpoint::resume(&mut learner, c, &spec, config)?;
+            Ok(((env_steps, run), env_steps))
+        })?;
+        (saved, metrics) = (s, Some(m));
+    }
+    let mut resuming = [f32::from(u8::from(saved.is_some()))];
+    group.broadcast(&mut resuming);
+    if !group.is_root() && resuming[0] == 1.0 {
+        saved = Some(checkpoint::resume(&mut learner, &ckpt, &spec, config)?);
+    }
+    learner.take_roots_parameters(group);
     let mut rollout = Rollout::new(RolloutDims {
         steps: config.rollout_steps,
-        envs: config.envs,
+        envs: e,
         n_agents: n,
         obs_dim: o,
         critic_dim: sd,
@@ -430,13 +473,22 @@ pub fn train_mappo_on(
     let (mut rollout_seconds, mut update_seconds, mut iterations) = (0.0, 0.0, 0u64);
     match saved {
         Some((steps, run)) => {
-            vec.restore(&run.envs)
+            // The checkpoint holds the whole batch: this process goes on from its share.
+            let mine = shares::ShareState {
+                envs: run.envs,
+                memory: run.memory,
+                reward_scale: learner.reward_scale.take(),
+            }
+            .share(&sharing)
+            .with_context(|| format!("{}", ckpt.display()))?;
+            learner.reward_scale = mine.reward_scale;
+            vec.restore(&mine.envs)
                 .context("--resume: bringing the environments back to the checkpoint")?;
-            if let (Some((m, _)), Some(state)) = (memory.as_mut(), &run.memory) {
+            if let (Some((m, _)), Some(state)) = (memory.as_mut(), &mine.memory) {
                 m.restore(state)?;
             }
             anyhow::ensure!(
-                memory.is_some() == run.memory.is_some(),
+                memory.is_some() == mine.memory.is_some(),
                 "{}: the recurrent states do not match the config's `recurrent`",
                 ckpt.display()
             );
@@ -461,6 +513,7 @@ pub fn train_mappo_on(
             memory.as_mut().map(|(m, _)| m),
             &constrained,
             &mut rng,
+            &sharing,
         )?;
         rollout_seconds += t0.elapsed().as_secs_f64();
         env_steps += per_iteration;
@@ -482,8 +535,12 @@ pub fn train_mappo_on(
             }
         }
         let lambda: Vec<f32> = multipliers.iter().map(|m| m.value() as f32).collect();
-        let advantages =
-            constrained_advantages(&rollout.advantages, &rollout.cost_advantages, &lambda)?;
+        let advantages = constrained_advantages_across(
+            &rollout.advantages,
+            &rollout.cost_advantages,
+            &lambda,
+            group,
+        )?;
 
         // 3. PPO epochs.
         let stats = update::update(
@@ -496,8 +553,12 @@ pub fn train_mappo_on(
             &mut rng,
             &mut minibatch,
             env_steps,
+            &sharing,
         )?;
         update_seconds += t1.elapsed().as_secs_f64();
+        if iterations.is_multiple_of(crate::distributed::CHECK_EVERY) {
+            learner.check_agreement(group, env_steps)?;
+        }
         let seconds = start.elapsed().as_secs_f64();
         let lambdas: Vec<f64> = multipliers.iter().map(LagrangeMultiplier::value).collect();
         if finished.episodes() > 0 {
@@ -513,15 +574,18 @@ pub fn train_mappo_on(
             line.active_entropy = stats.active_entropy;
             line.entropy_coef = entropy_coef.value();
             line.first_ratio_error = stats.first_ratio_error;
-            writeln!(metrics, "{}", serde_json::to_string(&line)?)?;
+            if let Some(metrics) = metrics.as_mut() {
+                writeln!(metrics, "{}", serde_json::to_string(&line)?)?;
+            }
         }
         entropy_coef.update(stats.active_entropy);
 
         // 4. Greedy evaluation.
         if env_steps >= next_eval || env_steps >= config.total_env_steps {
             next_eval = eval_after(env_steps, config.eval.every_steps);
-            // `eval.episodes = 0` turns evaluation off; the checkpoint is still saved.
-            if config.eval.episodes > 0 {
+            // `eval.episodes = 0` turns evaluation off; the checkpoint is still saved. Rank 0
+            // evaluates, the others go on to their next rollout.
+            if let (true, Some(metrics)) = (config.eval.episodes > 0, metrics.as_mut()) {
                 let eval = evaluate_greedy(
                     &learner.actors,
                     learner.input_norm.as_ref(),
@@ -550,15 +614,24 @@ pub fn train_mappo_on(
                 writeln!(metrics, "{}", serde_json::to_string(&line)?)?;
                 last_eval = Some(line);
             }
-            let run = checkpoint::RunState {
-                iterations,
-                entropy_coef,
-                multipliers: multipliers.clone(),
-                rng: crate::run_dir::RngState::of(&rng),
+            let whole = shares::ShareState {
                 envs: vec.state()?,
                 memory: memory.as_ref().map(|(m, _)| m.state()),
-            };
-            checkpoint::save(&learner, &ckpt, &spec, config, env_steps, run)?;
+                reward_scale: learner.reward_scale.clone(),
+            }
+            .joined_across(&sharing)?;
+            if group.is_root() {
+                let run = checkpoint::RunState {
+                    iterations,
+                    entropy_coef,
+                    multipliers: multipliers.clone(),
+                    rng: crate::run_dir::RngState::of(&rng),
+                    envs: whole.envs,
+                    memory: whole.memory,
+                };
+                let scale = whole.reward_scale.as_ref();
+                checkpoint::save(&learner, &ckpt, &spec, config, env_steps, run, scale)?;
+            }
         }
     }
     Ok(MappoSummary {
@@ -761,6 +834,11 @@ pub(crate) fn greedy_episodes(
 mod tests {
     use super::*;
 
+    /// A process alone with all `envs` environments.
+    fn alone(envs: usize) -> shares::Sharing<'static> {
+        shares::Sharing::new(crate::distributed::world(), envs).unwrap()
+    }
+
     #[test]
     fn greedy_evaluation_depends_on_the_actor() {
         let config: MappoConfig = crate::config::from_table(
@@ -798,7 +876,7 @@ mod tests {
         let config: MappoConfig = crate::config::from_table(toml::from_str(text).unwrap()).unwrap();
         let mut vec = madt_envs::make_vec_env("smac:3m", 3, 4).unwrap();
         let spec = vec.spec().clone();
-        let mut learner = Learner::new(&config, &spec, 0).unwrap();
+        let mut learner = Learner::new(&config, &spec, 0, 3).unwrap();
         let mut rollout = Rollout::new(RolloutDims {
             steps: 40,
             envs: 3,
@@ -821,13 +899,14 @@ mod tests {
                 Some(&mut memory),
                 &[],
                 &mut rng,
+                &alone(3),
             )
             .unwrap();
         }
         rollout.compute_advantages(0.99, 0.95).unwrap();
-        let adv = constrained_advantages(&rollout.advantages, &[], &[]).unwrap();
+        let adv = madt_ppo::constrained_advantages(&rollout.advantages, &[], &[]).unwrap();
         let ratio_error = |memory: &Memory| {
-            let mut learner = Learner::new(&config, &spec, 0).unwrap();
+            let mut learner = Learner::new(&config, &spec, 0, 3).unwrap();
             let mut rng = rand::rngs::StdRng::seed_from_u64(1);
             update::update(
                 &mut learner,
@@ -839,6 +918,7 @@ mod tests {
                 &mut rng,
                 &mut update::Minibatch::default(),
                 0,
+                &alone(3),
             )
             .unwrap()
             .first_ratio_error
@@ -880,7 +960,7 @@ mod tests {
             let spec = vec.spec().clone();
             let k = usize::from(lagrangian);
             let (n, o, a, sd) = (3, spec.obs_dim(), spec.n_actions().unwrap(), spec.state_dim);
-            let mut learner = Learner::new(&config, &spec, k).unwrap();
+            let mut learner = Learner::new(&config, &spec, k, 3).unwrap();
             let mut rollout = Rollout::new(RolloutDims {
                 steps: 40,
                 envs: 3,
@@ -901,10 +981,11 @@ mod tests {
                 None,
                 &constrained,
                 &mut rng,
+                &alone(3),
             )
             .unwrap();
             rollout.compute_advantages(0.99, 0.95).unwrap();
-            let adv = constrained_advantages(
+            let adv = madt_ppo::constrained_advantages(
                 &rollout.advantages,
                 &rollout.cost_advantages,
                 &vec![0.5; k],
@@ -920,6 +1001,7 @@ mod tests {
                 &mut rng,
                 &mut update::Minibatch::default(),
                 0,
+                &alone(3),
             )
             .unwrap();
             assert!(

@@ -5,8 +5,9 @@
 //! records each step's for the update.
 
 use madt_envs::{Actions, EnvSpec, MultiAgentEnv, VecEnv};
-use madt_ppo::{ActionMode, ObsNorm, Rollout, RolloutDims};
+use madt_ppo::{ActionMode, Collective, ObsNorm, Rollout, RolloutDims};
 
+use super::shares::Sharing;
 use super::{Learner, Sequences};
 use crate::evaluate::EpisodeTally;
 
@@ -44,10 +45,23 @@ impl InputNorm {
     }
 
     /// One step's observations `[E, N * obs_dim]` and states `[E, state_dim]` folded into the
-    /// statistics, then normalised in place.
-    fn train(&mut self, obs: &mut [f32], state: &mut [f32]) -> anyhow::Result<()> {
-        self.obs.update_and_normalise(obs)?;
-        self.state.update_and_normalise(state)?;
+    /// statistics (every process's, when the batch is split across processes), then
+    /// normalised in place.
+    fn train(
+        &mut self,
+        obs: &mut [f32],
+        state: &mut [f32],
+        across: &dyn Collective,
+    ) -> anyhow::Result<()> {
+        if across.size() == 1 {
+            self.obs.update_and_normalise(obs)?;
+            self.state.update_and_normalise(state)?;
+            return Ok(());
+        }
+        for (norm, local) in [(&mut self.obs, obs), (&mut self.state, state)] {
+            norm.update_across(local, across)?;
+            norm.normalise(local)?;
+        }
         Ok(())
     }
 
@@ -93,6 +107,51 @@ pub(super) struct MemoryState {
     actor: Vec<f32>,
     critics: Vec<Vec<f32>>,
     starts: Vec<bool>,
+}
+
+impl MemoryState {
+    /// Environments `envs` of the state of `total`.
+    pub(super) fn slice(&self, envs: std::ops::Range<usize>, total: usize) -> anyhow::Result<Self> {
+        let part = |v: &[f32]| -> anyhow::Result<Vec<f32>> {
+            anyhow::ensure!(
+                total > 0 && v.len().is_multiple_of(total) && envs.end <= total,
+                "recurrent states of {} values for {total} environments (taking {envs:?})",
+                v.len()
+            );
+            let w = v.len() / total;
+            Ok(v[envs.start * w..envs.end * w].to_vec())
+        };
+        anyhow::ensure!(
+            self.starts.len() == total,
+            "recurrent states for {} environments, not {total}",
+            self.starts.len()
+        );
+        Ok(Self {
+            actor: part(&self.actor)?,
+            critics: self
+                .critics
+                .iter()
+                .map(|c| part(c))
+                .collect::<anyhow::Result<_>>()?,
+            starts: self.starts[envs].to_vec(),
+        })
+    }
+
+    /// Consecutive shares' states as the whole batch's.
+    pub(super) fn joined(parts: &[Self]) -> anyhow::Result<Self> {
+        let critics = parts.first().map_or(0, |p| p.critics.len());
+        anyhow::ensure!(
+            parts.iter().all(|p| p.critics.len() == critics),
+            "shares of recurrent states with different numbers of critics"
+        );
+        Ok(Self {
+            actor: parts.iter().flat_map(|p| p.actor.clone()).collect(),
+            critics: (0..critics)
+                .map(|c| parts.iter().flat_map(|p| p.critics[c].clone()).collect())
+                .collect(),
+            starts: parts.iter().flat_map(|p| p.starts.clone()).collect(),
+        })
+    }
 }
 
 impl Memory {
@@ -146,7 +205,8 @@ impl Memory {
 }
 
 /// Fills `rollout` from `vec` (already reset, left where the rollout ends) and returns the
-/// episodes that ended in it; with recurrent networks, `memory` carries their states.
+/// episodes that ended in it (in every process's share of the batch); with recurrent
+/// networks, `memory` carries their states.
 pub(super) fn collect<E: MultiAgentEnv>(
     vec: &mut VecEnv<E>,
     learner: &mut Learner,
@@ -154,7 +214,9 @@ pub(super) fn collect<E: MultiAgentEnv>(
     mut memory: Option<&mut Memory>,
     constrained: &Constrained,
     rng: &mut dyn rand::RngCore,
+    sharing: &Sharing<'_>,
 ) -> anyhow::Result<EpisodeTally> {
+    let group = sharing.group;
     let d = rollout.dims;
     let (e, n, o, sd, na, k) = (
         d.envs,
@@ -180,6 +242,7 @@ pub(super) fn collect<E: MultiAgentEnv>(
             norm.train(
                 &mut rollout.obs[base * n * o..(base + e) * n * o],
                 &mut rollout.critic_input[base * sd..(base + e) * sd],
+                group,
             )?;
         }
         let agents = base * n..(base + e) * n;
@@ -205,6 +268,14 @@ pub(super) fn collect<E: MultiAgentEnv>(
             agent_rows,
             ..
         } = &mut *learner;
+        let rows_per_env = if actors.is_shared() { n } else { 1 };
+        let mut draws;
+        let rng: &mut dyn rand::RngCore = if sharing.is_whole() {
+            &mut *rng
+        } else {
+            draws = sharing.draws(&mut *rng, rows_per_env, if ad == 0 { 1 } else { 2 * ad });
+            &mut draws
+        };
         actors.act(
             &rollout.obs[agents.start * o..agents.end * o],
             &rollout.avail[agents.start * na..agents.end * na],
@@ -271,7 +342,11 @@ pub(super) fn collect<E: MultiAgentEnv>(
         }
         if let Some(scale) = learner.reward_scale.as_mut() {
             let (rewards, terminated) = (&mut rollout.rewards, &rollout.terminated);
-            scale.apply(&mut rewards[base..base + e], &terminated[base..base + e]);
+            scale.apply_across(
+                &mut rewards[base..base + e],
+                &terminated[base..base + e],
+                group,
+            );
         }
         // The next state's values go on from the states after this step: the same episode,
         // to its final state when this step truncated it.
@@ -293,6 +368,7 @@ pub(super) fn collect<E: MultiAgentEnv>(
             }
         }
     }
+    finished.sum_across(group, vec.spec().safety_kinds.len());
     Ok(finished)
 }
 

@@ -12,12 +12,13 @@ use std::ops::Range;
 
 use anyhow::bail;
 use madt_ppo::{
-    Rollout, ValueNorm, approx_kl_of, categorical, clipped_surrogate_grad, clipped_value_loss_grad,
-    sequential_weights, update_order,
+    Alone, Collective, Rollout, SharedMinibatch, ValueNorm, approx_kl_of, categorical,
+    clipped_surrogate_grad, clipped_value_loss_grad, sequential_weights, update_order,
 };
 use rand::RngCore;
 
 use super::actors::{ActorTapes, gather_agents};
+use super::shares::Sharing;
 use super::{Learner, Memory, Policy, PpoSection, Sequences};
 
 /// What an update measured.
@@ -95,6 +96,8 @@ fn raw(rollout: &Rollout, c: usize, i: usize) -> (f32, f32) {
 /// `p.epochs` epochs of `p.minibatches` minibatches over `rollout` with the (combined,
 /// standardised) `advantages`; `entropy_coef` weighs the entropy bonus. Recurrent networks
 /// get `(memory, chunk_length)`: the rollout's states and the length of their sequences.
+/// `rollout` is this process's share of the whole batch (`sharing`): the minibatches are
+/// the whole batch's, and every statistic and gradient is the whole minibatch's.
 #[allow(clippy::too_many_arguments)]
 pub(super) fn update(
     learner: &mut Learner,
@@ -106,11 +109,12 @@ pub(super) fn update(
     rng: &mut dyn RngCore,
     mb: &mut Minibatch,
     env_steps: u64,
+    sharing: &Sharing<'_>,
 ) -> anyhow::Result<UpdateStats> {
     let old_norms = learner.norms.clone();
     for (c, norm) in learner.norms.iter_mut().enumerate() {
         let targets: Vec<f32> = (0..rollout.len()).map(|i| raw(rollout, c, i).1).collect();
-        norm.update(&targets);
+        norm.update_across(&targets, sharing.group);
     }
     mb.actors
         .resize_with(learner.actors.policies().len(), ActorBatch::default);
@@ -121,6 +125,7 @@ pub(super) fn update(
         entropy_coef,
         old_norms: &old_norms,
         env_steps,
+        sharing,
     };
     if learner.sequential {
         anyhow::ensure!(recurrent.is_none(), "HAPPO's update is for MLP networks");
@@ -138,6 +143,69 @@ struct Step<'a> {
     /// The value norms the rollout's values were recorded under.
     old_norms: &'a [ValueNorm],
     env_steps: u64,
+    sharing: &'a Sharing<'a>,
+}
+
+impl Step<'_> {
+    /// The whole batch's minibatches of this epoch, this process's samples of each.
+    fn minibatches(
+        &self,
+        recurrent: Option<(&Memory, usize)>,
+        rng: &mut dyn RngCore,
+    ) -> anyhow::Result<Vec<SharedMinibatch>> {
+        let (n, share) = (self.p.minibatches, self.sharing.share());
+        Ok(match recurrent {
+            Some((_, chunk)) => self.rollout.sequence_minibatches_in(chunk, n, share, rng)?,
+            None => self.rollout.minibatches_in(n, share, rng)?,
+        })
+    }
+}
+
+/// How this process's gradient of a minibatch's mean loss enters the whole minibatch's: its
+/// share of the rows, and the processes to sum over.
+#[derive(Clone, Copy)]
+pub(crate) struct GradShare<'a> {
+    across: &'a dyn Collective,
+    /// This process's rows over the whole minibatch's.
+    weight: f32,
+}
+
+impl<'a> GradShare<'a> {
+    /// A process holding the whole minibatch.
+    pub(crate) const ALONE: GradShare<'static> = GradShare {
+        across: &Alone,
+        weight: 1.0,
+    };
+
+    fn of(across: &'a dyn Collective, batch: &SharedMinibatch) -> Self {
+        Self {
+            across,
+            weight: batch.samples.len() as f32 / batch.whole.max(1) as f32,
+        }
+    }
+
+    /// `parts` (gradients of this process's mean) become the whole minibatch's mean's.
+    fn reduce(self, parts: &mut [&mut [f32]]) {
+        if self.across.size() == 1 {
+            return;
+        }
+        for part in parts.iter_mut() {
+            for g in part.iter_mut() {
+                *g *= self.weight;
+            }
+            self.across.sum_f32(part);
+        }
+    }
+
+    /// A mean of this process's rows (a KL) as the whole minibatch's.
+    fn mean(self, local: f64) -> f64 {
+        if self.across.size() == 1 {
+            return local;
+        }
+        let mut v = [local * f64::from(self.weight)];
+        self.across.sum(&mut v);
+        v[0]
+    }
 }
 
 /// MAPPO's: every actor and critic steps on every minibatch.
@@ -153,12 +221,11 @@ fn joint_update(
     let actors = mb.actors.len();
     let mut stats = UpdateStats::default();
     let mut first = true;
+    let across = s.sharing.group;
     'epochs: for _ in 0..p.epochs {
-        let batches = match recurrent {
-            Some((_, chunk)) => rollout.sequence_minibatches(chunk, p.minibatches, rng)?,
-            None => rollout.minibatches(p.minibatches, rng)?,
-        };
-        for idx in batches {
+        for batch in s.minibatches(recurrent, rng)? {
+            let share = GradShare::of(across, &batch);
+            let idx = batch.samples;
             let m = idx.len();
             // Time-major sequences: the first `idx.len() / chunk` samples are their starts.
             if let Some((memory, chunk)) = recurrent {
@@ -177,7 +244,7 @@ fn joint_update(
                 starts: &mb.actor_starts,
             });
             let mut entropy = EntropySums::default();
-            stats.kl = 0.0;
+            let mut kl = 0.0;
             for (a, batch) in mb.actors.iter_mut().enumerate() {
                 actor_forward(learner, a, batch, s, &idx, None, actor_seq)?;
                 if first {
@@ -185,21 +252,25 @@ fn joint_update(
                     stats.first_ratio_error = stats.first_ratio_error.max(ratio_error(batch));
                 }
                 // The actors' rows are as many each: the mean of their means is the mean.
-                stats.kl += approx_kl_of(&batch.log_probs, &batch.old_log_probs)? / actors as f64;
+                kl += kl_of(batch)? / actors as f64;
             }
+            stats.kl = share.mean(kl);
             if first {
                 first = false;
-                (stats.entropy, stats.active_entropy) = entropy.means();
+                (stats.entropy, stats.active_entropy) = entropy.means_across(across);
+                let mut error = [stats.first_ratio_error];
+                across.max(&mut error);
+                stats.first_ratio_error = error[0];
             }
             // Past the KL target the actors take no more steps; this minibatch still trains
             // the critics, then the update ends.
             let stop = p.target_kl.is_some_and(|t| stats.kl > t);
             if !stop {
                 for (a, batch) in mb.actors.iter_mut().enumerate() {
-                    actor_step(learner, a, batch, s)?;
+                    actor_step(learner, a, batch, s, share)?;
                 }
             }
-            critic_steps(learner, s, &idx, recurrent, mb)?;
+            critic_steps(learner, s, &idx, recurrent, mb, share)?;
             if stop {
                 break 'epochs;
             }
@@ -228,13 +299,15 @@ fn sequential_update(
         "HAPPO's sequential update needs an actor per agent"
     );
     let order = update_order(n, rng);
+    let across = s.sharing.group;
     for (position, &j) in order.iter().enumerate() {
         let (mut first, mut kl) = (true, 0.0);
         'epochs: for _ in 0..p.epochs {
-            for idx in rollout.minibatches(p.minibatches, rng)? {
+            for shared in s.minibatches(None, rng)? {
+                let share = GradShare::of(across, &shared);
                 let batch = &mut mb.actors[j];
                 let weights = Some(mb.sample_weights.as_slice());
-                actor_forward(learner, j, batch, s, &idx, weights, None)?;
+                actor_forward(learner, j, batch, s, &shared.samples, weights, None)?;
                 // Agent j's actor is as the rollout left it until its turn: its first ratio
                 // is 1.
                 if first {
@@ -242,11 +315,11 @@ fn sequential_update(
                     entropy.add(batch, rollout.dims.n_actions);
                     stats.first_ratio_error = stats.first_ratio_error.max(ratio_error(batch));
                 }
-                kl = approx_kl_of(&batch.log_probs, &batch.old_log_probs)?;
+                kl = share.mean(kl_of(batch)?);
                 if p.target_kl.is_some_and(|t| kl > t) {
                     break 'epochs;
                 }
-                actor_step(learner, j, batch, s)?;
+                actor_step(learner, j, batch, s, share)?;
             }
         }
         stats.kl += kl / n as f64;
@@ -261,10 +334,14 @@ fn sequential_update(
             )?;
         }
     }
-    (stats.entropy, stats.active_entropy) = entropy.means();
+    (stats.entropy, stats.active_entropy) = entropy.means_across(across);
+    let mut error = [stats.first_ratio_error];
+    across.max(&mut error);
+    stats.first_ratio_error = error[0];
     for _ in 0..p.epochs {
-        for idx in rollout.minibatches(p.minibatches, rng)? {
-            critic_steps(learner, s, &idx, None, mb)?;
+        for shared in s.minibatches(None, rng)? {
+            let share = GradShare::of(across, &shared);
+            critic_steps(learner, s, &shared.samples, None, mb, share)?;
         }
     }
     Ok(stats)
@@ -285,6 +362,15 @@ fn actor_forward(
     fill_actor_batch(batch, s, idx, learner.actors.agents_of(a), weights);
     let policy = &learner.actors.policies()[a];
     forward_actor(policy, &mut learner.actor_tapes[a], batch, seq)
+}
+
+/// `KL(rollout policy || policy)` over a batch's rows (0 without any: a process may hold
+/// none of a minibatch of the whole batch).
+fn kl_of(batch: &ActorBatch) -> anyhow::Result<f64> {
+    if batch.log_probs.is_empty() {
+        return Ok(0.0);
+    }
+    Ok(approx_kl_of(&batch.log_probs, &batch.old_log_probs)?)
 }
 
 /// `batch` filled with the rows of `agents` of the samples `idx`, each sample's advantage
@@ -336,6 +422,9 @@ pub(crate) fn forward_actor(
 ) -> anyhow::Result<()> {
     batch.log_probs.clear();
     batch.entropy.clear();
+    if batch.obs.is_empty() {
+        return Ok(());
+    }
     match policy {
         Policy::Categorical(actor) => {
             let tape = &mut tapes.categorical;
@@ -402,13 +491,18 @@ impl EntropySums {
         }
     }
 
-    /// The mean entropy over all the rows and over the active ones (0 without any).
-    fn means(&self) -> (f64, f64) {
-        let mean = |sum: f64, rows: usize| if rows > 0 { sum / rows as f64 } else { 0.0 };
-        (
-            mean(self.sum, self.rows),
-            mean(self.active, self.active_rows),
-        )
+    /// The mean entropy over all the rows and over the active ones (0 without any), over
+    /// every process's rows.
+    fn means_across(&self, across: &dyn Collective) -> (f64, f64) {
+        let mut sums = [
+            self.sum,
+            self.rows as f64,
+            self.active,
+            self.active_rows as f64,
+        ];
+        across.sum(&mut sums);
+        let mean = |sum: f64, rows: f64| if rows > 0.0 { sum / rows } else { 0.0 };
+        (mean(sums[0], sums[1]), mean(sums[2], sums[3]))
     }
 }
 
@@ -419,9 +513,13 @@ fn actor_step(
     a: usize,
     batch: &mut ActorBatch,
     s: &Step<'_>,
+    share: GradShare<'_>,
 ) -> anyhow::Result<()> {
     let (p, entropy_coef) = (s.p, s.entropy_coef);
     let rows = batch.log_probs.len();
+    if rows == 0 {
+        return step_without_rows(learner, a, share, p.actor_lr);
+    }
     batch.d_log_probs.resize(rows, 0.0);
     let weights = (!batch.weights.is_empty()).then_some(batch.weights.as_slice());
     let surrogate = clipped_surrogate_grad(
@@ -454,13 +552,43 @@ fn actor_step(
         log_std_grads,
         &mut actor_opts[a],
         p.actor_lr,
+        share,
+    )
+}
+
+/// Actor `a`'s step on a minibatch of which this process holds no row: a zero gradient into
+/// the whole minibatch's.
+fn step_without_rows(
+    learner: &mut Learner,
+    a: usize,
+    share: GradShare<'_>,
+    lr: f64,
+) -> anyhow::Result<()> {
+    let Learner {
+        actors,
+        actor_opts,
+        actor_grads,
+        log_std_grads,
+        ..
+    } = learner;
+    actor_grads.fill(0.0);
+    log_std_grads.fill(0.0);
+    apply_step(
+        &mut actors.policies_mut()[a],
+        actor_grads,
+        log_std_grads,
+        &mut actor_opts[a],
+        lr,
+        share,
     )
 }
 
 /// The gradient of `sum d_log_probs log p(action) + sum d_entropy H` through `policy`'s last
 /// [`forward_actor`] on `batch`, then one step of `opt` at `lr`: PPO's actor step and
 /// behaviour cloning's alike. `actor_grads` and `log_std_grads` are scratch of the network's
-/// and the log-std's sizes.
+/// and the log-std's sizes; `share` makes the gradient the whole minibatch's
+/// ([`GradShare::ALONE`] for a process holding all of it).
+#[allow(clippy::too_many_arguments)]
 pub(crate) fn backward_and_step(
     policy: &mut Policy,
     tapes: &mut ActorTapes,
@@ -469,29 +597,45 @@ pub(crate) fn backward_and_step(
     log_std_grads: &mut [f32],
     opt: &mut madt_model::FlatAdamW,
     lr: f64,
+    share: GradShare<'_>,
 ) -> anyhow::Result<()> {
     match policy {
+        Policy::Categorical(actor) => actor.backward(
+            &mut tapes.categorical,
+            &batch.actions,
+            &batch.d_log_probs,
+            &batch.d_entropy,
+            actor_grads,
+        )?,
+        Policy::Gaussian(actor) => actor.backward(
+            &mut tapes.gaussian,
+            &batch.continuous_actions,
+            &batch.d_log_probs,
+            &batch.d_entropy,
+            actor_grads,
+            log_std_grads,
+        )?,
+    }
+    apply_step(policy, actor_grads, log_std_grads, opt, lr, share)
+}
+
+/// One step of `opt` on `policy` with its gradients, made the whole minibatch's by `share`.
+fn apply_step(
+    policy: &mut Policy,
+    actor_grads: &mut [f32],
+    log_std_grads: &mut [f32],
+    opt: &mut madt_model::FlatAdamW,
+    lr: f64,
+    share: GradShare<'_>,
+) -> anyhow::Result<()> {
+    share.reduce(&mut [&mut *actor_grads, &mut *log_std_grads]);
+    match policy {
         Policy::Categorical(actor) => {
-            actor.backward(
-                &mut tapes.categorical,
-                &batch.actions,
-                &batch.d_log_probs,
-                &batch.d_entropy,
-                actor_grads,
-            )?;
             let net = actor.net_mut();
             let parts = net.grad_parts(actor_grads);
             opt.step_parts(&mut net.params_mut(), &parts, lr)?;
         }
         Policy::Gaussian(actor) => {
-            actor.backward(
-                &mut tapes.gaussian,
-                &batch.continuous_actions,
-                &batch.d_log_probs,
-                &batch.d_entropy,
-                actor_grads,
-                log_std_grads,
-            )?;
             let mut parts = actor.net().grad_parts(actor_grads);
             parts.push(log_std_grads);
             opt.step_parts(&mut actor.params_mut(), &parts, lr)?;
@@ -508,6 +652,7 @@ fn critic_steps(
     idx: &[usize],
     recurrent: Option<(&Memory, usize)>,
     mb: &mut Minibatch,
+    share: GradShare<'_>,
 ) -> anyhow::Result<()> {
     let (rollout, p) = (s.rollout, s.p);
     let m = idx.len();
@@ -524,6 +669,15 @@ fn critic_steps(
         .zip(&mut learner.critic_grads)
         .zip(s.old_norms.iter().zip(&learner.norms));
     for (c, (((critic, opt), grads), (old_norm, norm))) in critics.enumerate() {
+        if m == 0 {
+            // None of the minibatch's rows is this process's: a zero gradient into the whole's.
+            grads.fill(0.0);
+            share.reduce(&mut [&mut grads[..]]);
+            let net = critic.net_mut();
+            let parts = net.grad_parts(grads);
+            opt.step_parts(&mut net.params_mut(), &parts, p.critic_lr)?;
+            continue;
+        }
         mb.old_values.clear();
         mb.targets.clear();
         for &i in idx {
@@ -560,6 +714,7 @@ fn critic_steps(
         critic
             .net()
             .backward(&mut learner.critic_tape, &mb.d_values, grads)?;
+        share.reduce(&mut [&mut grads[..]]);
         let net = critic.net_mut();
         let parts = net.grad_parts(grads);
         opt.step_parts(&mut net.params_mut(), &parts, p.critic_lr)?;
