@@ -10,8 +10,9 @@ set -euo pipefail
 has_mpi() { command -v mpicc >/dev/null && command -v mpirun >/dev/null; }
 has_libclang() {
     [[ -n "${LIBCLANG_PATH:-}" ]] && return 0
+    # libclang itself, not libclang-cpp (which other packages bring and bindgen cannot use).
     compgen -G "/usr/lib/llvm-*/lib/libclang.so*" >/dev/null ||
-        compgen -G "/usr/lib/*/libclang-*.so*" >/dev/null
+        compgen -G "/usr/lib/*/libclang-[0-9]*.so*" >/dev/null
 }
 packages=()
 has_mpi || packages+=(libopenmpi-dev openmpi-bin)
