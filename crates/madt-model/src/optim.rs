@@ -221,18 +221,44 @@ impl AdamW {
     /// updated in one pass over its values, the arithmetic of [`FlatAdamW`]: a dozen graph
     /// ops per variable cost more than the update itself on a small model.
     pub fn step(&mut self, grads: &GradStore, lr: f64) -> Result<StepStats> {
-        let values = |t: &Tensor| t.flatten_all()?.to_dtype(DType::F32)?.to_vec1::<f32>();
+        let gs = self.gradients(grads)?;
+        self.step_values(&gs, lr)
+    }
+
+    /// Every parameter's gradient in `grads`, its values flat, in the optimiser's order
+    /// (`None`: the parameter has none): what [`step_values`](Self::step_values) takes, for a
+    /// caller that combines gradients first (data-parallel training sums them across
+    /// processes).
+    pub fn gradients(&self, grads: &GradStore) -> Result<Vec<Option<Vec<f32>>>> {
         let gs = (self.params.iter())
-            .map(|p| grads.get(p.var.as_tensor()).map(values).transpose())
+            .map(|p| grads.get(p.var.as_tensor()).map(flat_values).transpose())
             .collect::<candle_core::Result<Vec<_>>>()?;
+        Ok(gs)
+    }
+
+    /// [`step`](Self::step) from the values [`gradients`](Self::gradients) gave.
+    pub fn step_values(&mut self, gs: &[Option<Vec<f32>>], lr: f64) -> Result<StepStats> {
+        if gs.len() != self.params.len() {
+            return Err(ModelError::Input {
+                name: "gradients",
+                message: format!("{} for {} parameters", gs.len(), self.params.len()),
+            });
+        }
+        let values = flat_values;
         let grad_norm = global_norm(gs.iter().flatten().map(Vec::as_slice));
         let clip_scale = self.config.clip_scale(grad_norm)?;
         self.steps += 1;
         let coefs = StepCoefs::new(&self.config, self.steps, clip_scale, lr);
-        for (p, g) in self.params.iter_mut().zip(&gs) {
+        for (p, g) in self.params.iter_mut().zip(gs) {
             let Some(g) = g else {
                 continue;
             };
+            if g.len() != p.m.len() {
+                return Err(ModelError::Input {
+                    name: "gradients",
+                    message: format!("{} values for {} of {}", g.len(), p.name, p.m.len()),
+                });
+            }
             let t = p.var.as_tensor();
             let mut w = values(t)?;
             for (((w, &g), m), v) in w.iter_mut().zip(g).zip(&mut p.m).zip(&mut p.v) {
@@ -245,6 +271,29 @@ impl AdamW {
             grad_norm,
             clip_scale,
         })
+    }
+
+    /// Every parameter's values, flat, in the optimiser's order.
+    pub fn parameter_values(&self) -> Result<Vec<Vec<f32>>> {
+        let vs = self.params.iter().map(|p| flat_values(p.var.as_tensor()));
+        Ok(vs.collect::<candle_core::Result<_>>()?)
+    }
+
+    /// Sets every parameter to `values` ([`parameter_values`](Self::parameter_values)'
+    /// order and sizes).
+    pub fn set_parameter_values(&mut self, values: &[Vec<f32>]) -> Result<()> {
+        if values.len() != self.params.len() {
+            return Err(ModelError::Input {
+                name: "parameters",
+                message: format!("{} for {} parameters", values.len(), self.params.len()),
+            });
+        }
+        for (p, v) in self.params.iter().zip(values) {
+            let t = p.var.as_tensor();
+            let w = Tensor::from_slice(v, t.shape(), t.device())?.to_dtype(t.dtype())?;
+            p.var.set(&w)?;
+        }
+        Ok(())
     }
 
     /// The moments as tensors `m.<name>` and `v.<name>`, to save beside the weights.
@@ -464,6 +513,11 @@ impl LrSchedule {
         let cosine = 0.5 * (1.0 + (std::f64::consts::PI * progress).cos());
         self.peak * (self.min_ratio + (1.0 - self.min_ratio) * cosine)
     }
+}
+
+/// A tensor's values, flat, as f32.
+fn flat_values(t: &Tensor) -> candle_core::Result<Vec<f32>> {
+    t.flatten_all()?.to_dtype(DType::F32)?.to_vec1::<f32>()
 }
 
 #[cfg(test)]

@@ -68,6 +68,20 @@ impl SafetyPenalty {
         mask: &Tensor,
         lambda: &[f32],
     ) -> Result<Tensor> {
+        self.forward_over(prior_cost, expected_cost, mask, lambda, None)
+    }
+
+    /// [`forward`](Self::forward) over `real_steps` real steps (`None`: `mask`'s), for a
+    /// batch whose share this is: data-parallel training divides each process's sum by the
+    /// whole batch's count, so that the processes' penalties add up to the whole one.
+    pub fn forward_over(
+        &self,
+        prior_cost: &Tensor,
+        expected_cost: &Tensor,
+        mask: &Tensor,
+        lambda: &[f32],
+        real_steps: Option<f64>,
+    ) -> Result<Tensor> {
         let (b, t, s) = prior_cost
             .dims3()
             .map_err(|_| shape_err("prior_cost", prior_cost, "[batch, steps, S]"))?;
@@ -107,7 +121,10 @@ impl SafetyPenalty {
             .relu()?
             .broadcast_mul(&lambda)?
             .sum(2)?;
-        let real_steps = mask.sum_all()?.to_dtype(DType::F64)?.to_scalar::<f64>()?;
+        let real_steps = match real_steps {
+            Some(n) => n,
+            None => mask.sum_all()?.to_dtype(DType::F64)?.to_scalar::<f64>()?,
+        };
         let total = (overshoot * mask)?.sum_all()?;
         Ok((total / real_steps.max(1.0))?)
     }
