@@ -44,7 +44,7 @@ fn weights(dir: &Path) -> Vec<(String, Tensor)> {
         .unwrap()
         .map(|e| e.unwrap().path())
         .filter(|p| p.extension().is_some_and(|x| x == "safetensors"))
-        .filter(|p| !p.to_string_lossy().contains("optimizers"))
+        .filter(|p| !p.to_string_lossy().contains("optimizer"))
         .collect();
     files.sort();
     assert!(!files.is_empty(), "no weights in {}", dir.display());
@@ -144,6 +144,99 @@ fn two_ranks_train_the_weights_of_one_process() {
     }
 }
 
+/// The Decision Transformer's pre-training on two ranks (each batch of windows split, its
+/// loss over the whole batch's counts, the APM weights normalised by the whole batch's mean,
+/// the adaptive penalty's multipliers on the whole batch's predicted cost) trains the weights
+/// of one process: with an odd batch, split 7 and 8, and with batches of one window, which
+/// rank 0 takes part in without holding any.
+#[test]
+fn two_ranks_pretrain_the_weights_of_one_process() {
+    let tmp = tempfile::tempdir().unwrap();
+    let data = tmp.path().join("data").display().to_string();
+    let collect = [
+        "collect",
+        "--env",
+        "smac:3m",
+        "--policy",
+        "heuristic",
+        "--quality",
+        "mixed",
+        "--episodes",
+        "24",
+        "--seed",
+        "5",
+        "--envs",
+        "4",
+        "--out",
+        &data,
+    ];
+    ok(&run(1, &collect));
+    for batch in [15, 1] {
+        let dirs: Vec<String> = (1..=2)
+            .map(|n| {
+                tmp.path()
+                    .join(format!("pre-{batch}-{n}"))
+                    .display()
+                    .to_string()
+            })
+            .collect();
+        for (ranks, dir) in [1, 2].into_iter().zip(&dirs) {
+            let config = tmp.path().join(format!("pretrain-{batch}-{ranks}.toml"));
+            std::fs::write(&config, pretrain_config(&data, dir, batch)).unwrap();
+            let config = config.display().to_string();
+            ok(&run(ranks, &["pretrain", "--config", &config]));
+        }
+        let [one, two] = [0, 1].map(|i| Path::new(&dirs[i]).join("checkpoint"));
+        let d = largest_difference(&one, &two);
+        assert!(d < 1e-5, "batch {batch}: the weights differ by {d}");
+        let lines = |d: &str| std::fs::read_to_string(Path::new(d).join("metrics.jsonl")).unwrap();
+        let last = |d: &str| -> serde_json::Value {
+            serde_json::from_str(lines(d).lines().last().unwrap()).unwrap()
+        };
+        let (a, b) = (last(&dirs[0]), last(&dirs[1]));
+        for key in ["loss", "action", "penalty"] {
+            let (x, y) = (a[key].as_f64().unwrap(), b[key].as_f64().unwrap());
+            assert!(
+                (x - y).abs() < 1e-4 * x.abs().max(1.0),
+                "{key}: {x} against {y}"
+            );
+        }
+        assert_eq!(a["step"], b["step"]);
+    }
+}
+
+/// A small pre-training config: smac:3m's budgets, two epochs of at most six steps of
+/// `batch` windows, the adaptive penalty, no evaluation.
+fn pretrain_config(data: &str, out: &str, batch: usize) -> String {
+    format!(
+        r#"
+        dataset = "{data}"
+        out = "{out}"
+        [budget]
+        unit_lost = 2.0
+        resource_waste = 1.0
+        dangerous_area = 10.0
+        exposed_low_health = 4.0
+        [model]
+        d_model = 16
+        n_layers = 1
+        n_heads = 2
+        context_len = 3
+        max_timestep = 64
+        [train]
+        epochs = 2
+        batch_size = {batch}
+        max_steps_per_epoch = 6
+        warmup_steps = 2
+        log_every = 1
+        [loss]
+        penalty = {{ kind = "adaptive", multiplier = {{ init = 0.1, rule = "gradient_ascent", lr = 0.05 }} }}
+        [eval]
+        episodes = 0
+        "#
+    )
+}
+
 /// A checkpoint holds the whole batch: a run of two ranks goes on in one process, and one
 /// process's run in two, as the run of one process does.
 #[test]
@@ -195,6 +288,17 @@ fn what_does_not_run_across_ranks_is_refused() {
     let err = String::from_utf8_lossy(&qmix.stderr);
     assert!(!qmix.status.success());
     assert!(err.contains("this command runs in one process"), "{err}");
+    let bc = run(
+        2,
+        &[
+            "pretrain",
+            "--algo",
+            "bc",
+            "--set",
+            &format!("out=\"{out}\""),
+        ],
+    );
+    assert!(!bc.status.success());
     assert!(!Path::new(&out).exists(), "a refused run wrote {out}");
 }
 

@@ -117,9 +117,10 @@ pub fn run(cli: Cli, out: &mut dyn std::io::Write) -> anyhow::Result<()> {
     if group.size() > 1 {
         anyhow::ensure!(
             runs_across_processes(&cli.command),
-            "this command runs in one process: of the trainers, `train` and `bench train` \
-             with --algo mappo, mappo-l, rmappo or happo (and `train-mappo`) run across the \
-             processes of `mpirun` (docs/distributed.md); run the others without it"
+            "this command runs in one process: of the trainers, `pretrain` (the Decision \
+             Transformer's), and `train` and `bench train` with --algo mappo, mappo-l, rmappo \
+             or happo (and `train-mappo`) run across the processes of `mpirun` \
+             (docs/distributed.md); run the others without it"
         );
         if !group.is_root() {
             return dispatch(cli, &mut std::io::sink());
@@ -140,6 +141,7 @@ fn runs_across_processes(command: &Command) -> bool {
         Command::Train(args) => family(args.learner.algo),
         Command::Bench(BenchCommand::Train(args)) => family(args.learner.algo),
         Command::TrainMappo(_) => true,
+        Command::Pretrain(args) => args.algo == train::PretrainAlgo::So2Madt,
         _ => false,
     }
 }

@@ -26,6 +26,7 @@ use madt_data::{Batch, EpisodeDims};
 use madt_model::{
     AgentMode, DecisionTransformer, DtInput, DtOutput, Kernels, gaussian_log_prob, masked_logits,
 };
+use madt_ppo::{Alone, Collective};
 use madt_safety::SafetyPenalty;
 
 use super::config::LossConfig;
@@ -152,8 +153,11 @@ impl BatchTensors {
 /// The loss and its terms.
 #[derive(Debug)]
 pub struct OfflineLoss {
-    /// The scalar to differentiate.
+    /// The scalar to differentiate (this process's share of it, in a batch split across
+    /// processes).
     pub total: Tensor,
+    /// Its value over the whole batch (every process's share added).
+    pub total_value: f32,
     /// Terms (unweighted, except that the action term carries the APM weights).
     pub action: f32,
     /// Q-head regression.
@@ -175,11 +179,24 @@ fn scalar(t: &Tensor) -> candle_core::Result<f32> {
     t.to_dtype(DType::F32)?.to_scalar::<f32>()
 }
 
-/// `sum(x * mask) / max(1, sum(mask))`, `mask` broadcast to `x`.
-fn masked_mean(x: &Tensor, mask: &Tensor) -> candle_core::Result<Tensor> {
+/// `sum(x * mask) / max(1, count)`, `mask` broadcast to `x`: the mean over the real entries
+/// of a batch that holds `count` of them, over every process's share.
+fn masked_mean_of(x: &Tensor, mask: &Tensor, count: f64) -> candle_core::Result<Tensor> {
     let m = mask.broadcast_as(x.shape())?;
-    let count = m.sum_all()?.to_scalar::<f32>()?.max(1.0);
-    (x * m)?.sum_all()? / f64::from(count)
+    (x * m)?.sum_all()? / count.max(1.0)
+}
+
+/// The real entries of `mask` broadcast to `shape`, summed over every process's share.
+fn count_across(
+    mask: &Tensor,
+    shape: &candle_core::Shape,
+    across: &dyn Collective,
+) -> candle_core::Result<f64> {
+    let mut count = [f64::from(
+        mask.broadcast_as(shape)?.sum_all()?.to_scalar::<f32>()?,
+    )];
+    across.sum(&mut count);
+    Ok(count[0])
 }
 
 /// `alpha [B, K, N]`: the APM's credit, or uniform where agents do not attend to each other.
@@ -231,11 +248,28 @@ pub fn offline_loss(
     penalty: Option<(&SafetyPenalty, &[f32])>,
     limits: &Tensor,
 ) -> anyhow::Result<OfflineLoss> {
+    offline_loss_across(model, x, config, penalty, limits, &Alone)
+}
+
+/// [`offline_loss`] of this process's share of a batch split across processes: every mean
+/// is over the whole batch's real entries and the APM weights are normalised by the whole
+/// batch's mean, so that the processes' losses (and their gradients) add up to the whole
+/// batch's; the terms it reports are the whole batch's.
+pub fn offline_loss_across(
+    model: &DecisionTransformer,
+    x: &BatchTensors,
+    config: &LossConfig,
+    penalty: Option<(&SafetyPenalty, &[f32])>,
+    limits: &Tensor,
+    across: &dyn Collective,
+) -> anyhow::Result<OfflineLoss> {
     let (b, k, n, _) = x.obs.dims4()?;
     let joint = model.config().agent_mode == AgentMode::Joint;
     let out = model.forward(&x.input(), Kernels::Fused, config.apm_weights && joint)?;
     let mask = &x.mask; // [B, K]
     let mask_n = mask.unsqueeze(2)?.broadcast_as((b, k, n))?.contiguous()?;
+    let agent_steps = count_across(&mask_n, mask_n.shape(), across)?;
+    let masked_mean = |x: &Tensor, m: &Tensor| masked_mean_of(x, m, agent_steps);
 
     // Log-likelihood of the data's actions, [B, K, N].
     let mut log_prob_all = None; // [B, K, N, A], discrete
@@ -256,10 +290,18 @@ pub fn offline_loss(
         let v = out.value.narrow(1, 0, k)?;
         let a = advantage(&credit(model, &out)?, &out.q.detach(), &v.detach())?;
         let w = loss_weights(&a, config.apm_beta, config.apm_w_max)?;
-        let mean = scalar(&masked_mean(&w, &mask_n)?)?.max(1e-6);
+        let mean = if across.size() == 1 {
+            scalar(&masked_mean(&w, &mask_n)?)?
+        } else {
+            let mut sum = [f64::from(scalar(&(&w * &mask_n)?.sum_all()?)?)];
+            across.sum(&mut sum);
+            (sum[0] / agent_steps.max(1.0)) as f32
+        }
+        .max(1e-6);
         let w = (w / f64::from(mean))?;
-        let max = scalar(&(&w * &mask_n)?.max_all()?)?;
-        (w, max)
+        let mut max = [f64::from(scalar(&(&w * &mask_n)?.max_all()?)?)];
+        across.max(&mut max);
+        (w, max[0] as f32)
     } else {
         (Tensor::ones((b, k, n), DType::F32, x.obs.device())?, 1.0)
     };
@@ -269,7 +311,12 @@ pub fn offline_loss(
     let q = masked_mean(&out.q.broadcast_sub(&x.rtg.unsqueeze(2)?)?.sqr()?, &mask_n)?;
     let value_target = Tensor::cat(&[&x.rtg, &x.next_rtg.unsqueeze(1)?], 1)?;
     let value_mask = Tensor::cat(&[mask, &mask.narrow(1, k - 1, 1)?], 1)?;
-    let value = masked_mean(&(&out.value - value_target)?.sqr()?, &value_mask)?;
+    let value_steps = count_across(&value_mask, value_mask.shape(), across)?;
+    let value = masked_mean_of(
+        &(&out.value - value_target)?.sqr()?,
+        &value_mask,
+        value_steps,
+    )?;
     let target = x.cost_to_go.unsqueeze(2)?; // [B, K, 1, S]
     let mut cost_err = out.cost.broadcast_sub(&target)?.sqr()?.mean(3)?; // [B, K, N]
     if let Some(per_action) = &out.action_cost {
@@ -304,16 +351,23 @@ pub fn offline_loss(
         }
     };
     let predicted_episode = (&x.prior_cost + predicted.mean(2)?)?; // [B, K, S]
-    let count = f64::from(mask.sum_all()?.to_scalar::<f32>()?.max(1.0));
-    let predicted_cost = (predicted_episode
+    let steps = count_across(mask, mask.shape(), across)?;
+    let cost_sums = predicted_episode
         .broadcast_mul(&mask.unsqueeze(2)?)?
-        .sum((0, 1))?
-        / count)?
-        .to_dtype(DType::F64)?
-        .to_vec1::<f64>()?;
+        .sum((0, 1))?;
+    let predicted_cost = if across.size() == 1 {
+        (cost_sums / steps.max(1.0))?
+            .to_dtype(DType::F64)?
+            .to_vec1::<f64>()?
+    } else {
+        let mut sums = cost_sums.to_dtype(DType::F64)?.to_vec1::<f64>()?;
+        across.sum(&mut sums);
+        sums.iter().map(|s| s / steps.max(1.0)).collect()
+    };
     let penalty_term = match penalty {
         Some((p, lambda)) if lambda.iter().any(|l| *l > 0.0) => {
-            Some(p.forward(&x.prior_cost, &expected, mask, lambda)?)
+            let over = (across.size() > 1).then_some(steps);
+            Some(p.forward_over(&x.prior_cost, &expected, mask, lambda, over)?)
         }
         _ => None,
     };
@@ -325,12 +379,24 @@ pub fn offline_loss(
         total = (total + p)?;
         penalty_value = scalar(p)?;
     }
+    // Each process's terms are its share of the whole batch's sums: theirs added up.
+    let mut values = [
+        scalar(&total)?,
+        scalar(&action)?,
+        scalar(&q)?,
+        scalar(&value)?,
+        scalar(&cost)?,
+        penalty_value,
+    ]
+    .map(f64::from);
+    across.sum(&mut values);
     Ok(OfflineLoss {
-        action: scalar(&action)?,
-        q: scalar(&q)?,
-        value: scalar(&value)?,
-        cost: scalar(&cost)?,
-        penalty: penalty_value,
+        total_value: values[0] as f32,
+        action: values[1] as f32,
+        q: values[2] as f32,
+        value: values[3] as f32,
+        cost: values[4] as f32,
+        penalty: values[5] as f32,
         predicted_cost,
         max_weight,
         total,

@@ -20,13 +20,14 @@ use madt_data::{Batch, Dataset, WindowSampler};
 use madt_model::{
     AdamW, LrSchedule, decision_transformer, load_checkpoint, reinitialise, save_checkpoint,
 };
+use madt_ppo::Collective;
 use madt_safety::{LagrangeMultiplier, SafetyPenalty};
 use serde::{Deserialize, Serialize};
 
 pub use config::{
     Ablation, EvalSection, LossConfig, Penalty, PretrainConfig, SamplerSection, TrainSection,
 };
-pub use loss::{BatchTensors, OfflineLoss, offline_loss, window_orders};
+pub use loss::{BatchTensors, OfflineLoss, offline_loss, offline_loss_across, window_orders};
 
 use crate::evaluate::{EvalConfig, EvalReport, evaluate};
 use crate::policy::{CONDITIONING, Conditioning, task_of};
@@ -124,6 +125,11 @@ pub fn device() -> anyhow::Result<Device> {
 /// Runs (or with `resume`, continues) the offline stage; with `until_epoch`, stops after
 /// that epoch (of the configured schedule), to be resumed later. `progress` is ticked once
 /// per step and gets a short message.
+///
+/// In a process group ([`crate::distributed::world`], under `mpirun`), each batch of windows
+/// is split across the processes, each computing its share of the loss over the whole
+/// batch's counts; the gradients are summed before every step, so the run is the one
+/// process's (see docs/distributed.md). Rank 0 writes the run directory and evaluates.
 pub fn pretrain(
     config: &PretrainConfig,
     resume: bool,
@@ -149,24 +155,33 @@ pub fn pretrain(
     let limits = Tensor::new(spec.limits(), &device)?;
     let safety_penalty = SafetyPenalty::new(&spec, &device)?;
 
-    // Model, optimiser and multipliers: fresh, or as the last checkpoint left them.
+    // Model, optimiser and multipliers: fresh, or as the last checkpoint left them. Rank 0
+    // opens the run directory and says whether the run resumes; the others read the same
+    // checkpoint.
+    let group = crate::distributed::world();
     let out = &cfg.out;
     let ckpt = out.join(CHECKPOINT);
-    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
-    recover(&ckpt)?;
-    let resume = resume && crate::run_dir::resume_from(out, &ckpt, &cfg, "pretrain")?;
+    let mut resuming = [0f32];
+    if group.is_root() {
+        std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+        recover(&ckpt)?;
+        let resume = resume && crate::run_dir::resume_from(out, &ckpt, &cfg, "pretrain")?;
+        if !resume && ckpt.exists() {
+            bail!(
+                "{} already holds a run: pass --resume to continue it, or choose another `out`",
+                out.display()
+            );
+        }
+        resuming[0] = f32::from(u8::from(resume));
+    }
+    group.broadcast(&mut resuming);
+    let resume = resuming[0] == 1.0;
     let (model, varmap, state) = if resume {
         crate::run_dir::verify(&ckpt)?;
         let state = load_state(&ckpt, &cfg)?;
         let (model, varmap) = load_checkpoint(&ckpt, Some(&task), &device)?;
         (model, varmap, Some(state))
     } else {
-        if ckpt.exists() {
-            bail!(
-                "{} already holds a run: pass --resume to continue it, or choose another `out`",
-                out.display()
-            );
-        }
         let varmap = VarMap::new();
         let vb = VarBuilder::from_varmap(&varmap, DType::F32, &device);
         let model = decision_transformer(&cfg.model, &task, vb)?;
@@ -189,11 +204,14 @@ pub fn pretrain(
         opt.load_state(&moments, state.step)?;
         multipliers = state.multipliers.clone();
         (epoch, step) = (state.epochs_done, state.step);
-        crate::run_dir::truncate_metrics(&out.join(METRICS), "step", step)?;
-    } else {
+        if group.is_root() {
+            crate::run_dir::truncate_metrics(&out.join(METRICS), "step", step)?;
+        }
+    } else if group.is_root() {
         write_json(&out.join("config.json"), &cfg)?;
         std::fs::write(out.join(METRICS), b"")?;
     }
+    take_roots_parameters(&mut opt, group)?;
     let windows = sampler.windows() as u64;
     let per_epoch = {
         let all = windows.div_ceil(cfg.train.batch_size as u64);
@@ -214,9 +232,14 @@ pub fn pretrain(
     progress.set_length(per_epoch * cfg.train.epochs);
     progress.set_position(step);
 
-    let mut metrics = std::fs::OpenOptions::new()
-        .append(true)
-        .open(out.join(METRICS))?;
+    let mut metrics = match group.is_root() {
+        true => Some(
+            std::fs::OpenOptions::new()
+                .append(true)
+                .open(out.join(METRICS))?,
+        ),
+        false => None,
+    };
     let mut batch = Batch::default();
     let mut last = None;
     let mut window_start = (std::time::Instant::now(), 0u64);
@@ -224,7 +247,13 @@ pub fn pretrain(
     while epoch < stop {
         let order = sampler.epoch(cfg.train.seed, epoch);
         for ends in order.chunks(cfg.train.batch_size).take(per_epoch as usize) {
-            sampler.fill(ends, &mut batch);
+            let (mine, none) = share_of_windows(ends, group);
+            sampler.fill(mine, &mut batch);
+            if none {
+                // This process holds none of the batch's windows: it takes part in the
+                // step's collectives with one window whose every step is padding.
+                batch.mask.fill(0.0);
+            }
             // The acting order of each window, then the loss with agents in that order.
             let last_good = || {
                 format!(
@@ -250,14 +279,15 @@ pub fn pretrain(
                 (Penalty::Adaptive { .. }, Some(m)) => m.iter().map(|m| m.value() as f32).collect(),
                 _ => vec![0.0; spec.len()],
             };
-            let loss = offline_loss(
+            let loss = offline_loss_across(
                 &model,
                 &x,
                 &cfg.loss,
                 Some((&safety_penalty, &lambda)),
                 &limits,
+                group,
             )?;
-            let total = loss.total.to_scalar::<f32>()?;
+            let total = loss.total_value;
             let terms = [
                 ("action", loss.action),
                 ("q", loss.q),
@@ -269,9 +299,11 @@ pub fn pretrain(
                 bail!("the {name} loss is {v}: {}", last_good());
             }
             let lr = schedule.at(step);
-            let stats = opt
-                .step(&loss.total.backward()?, lr)
-                .with_context(last_good)?;
+            let mut gradients = opt.gradients(&loss.total.backward()?)?;
+            for g in gradients.iter_mut().flatten() {
+                group.sum_f32(g);
+            }
+            let stats = opt.step_values(&gradients, lr).with_context(last_good)?;
             if let Some(m) = &mut multipliers {
                 for ((m, c), v) in m.iter_mut().zip(&loss.predicted_cost).zip(spec.limits()) {
                     m.update(*c, f64::from(*v))?;
@@ -279,6 +311,14 @@ pub fn pretrain(
             }
             step += 1;
             progress.inc(1);
+            if group.size() > 1 && step.is_multiple_of(crate::distributed::CHECK_EVERY) {
+                let sum =
+                    crate::distributed::checksum(opt.parameter_values()?.iter().map(Vec::as_slice));
+                group.agree(&format!("the parameters after step {step}"), sum)?;
+            }
+            let Some(metrics) = metrics.as_mut() else {
+                continue;
+            };
             if step % cfg.train.log_every == 0 {
                 let (t0, s0) = window_start;
                 let tokens =
@@ -312,6 +352,9 @@ pub fn pretrain(
             }
         }
         epoch += 1;
+        let Some(metrics) = metrics.as_mut() else {
+            continue;
+        };
         save_all(
             &ckpt,
             &env_spec,
@@ -333,7 +376,10 @@ pub fn pretrain(
             writeln!(metrics, "{}", eval_line(epoch, step, &report)?)?;
         }
     }
-    let eval = if cfg.eval.episodes > 0 && epoch == cfg.train.epochs {
+    let eval = if let (true, Some(metrics)) = (
+        cfg.eval.episodes > 0 && epoch == cfg.train.epochs,
+        metrics.as_mut(),
+    ) {
         progress.set_message("evaluating");
         let report = run_eval(&cfg, &ckpt, &env)?;
         writeln!(metrics, "{}", eval_line(epoch, step, &report)?)?;
@@ -351,6 +397,32 @@ pub fn pretrain(
         eval,
         seconds: started.elapsed().as_secs_f64(),
     })
+}
+
+/// This process's share of a batch's windows `ends` (consecutive, by rank), and whether it
+/// holds none (then the first window, to be masked out).
+fn share_of_windows<'a>(
+    ends: &'a [u32],
+    group: &crate::distributed::Group,
+) -> (&'a [u32], bool) {
+    let (r, n, len) = (group.rank(), group.size(), ends.len());
+    let mine = &ends[r * len / n..(r + 1) * len / n];
+    match mine.is_empty() {
+        true => (&ends[..1], true),
+        false => (mine, false),
+    }
+}
+
+/// Every parameter set to rank 0's.
+fn take_roots_parameters(opt: &mut AdamW, group: &crate::distributed::Group) -> anyhow::Result<()> {
+    if group.size() == 1 {
+        return Ok(());
+    }
+    let mut values = opt.parameter_values()?;
+    for v in &mut values {
+        group.broadcast(v);
+    }
+    Ok(opt.set_parameter_values(&values)?)
 }
 
 /// How the trained checkpoint is asked to act: the configured (or the data's best) return,
