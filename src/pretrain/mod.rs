@@ -401,10 +401,7 @@ pub fn pretrain(
 
 /// This process's share of a batch's windows `ends` (consecutive, by rank), and whether it
 /// holds none (then the first window, to be masked out).
-fn share_of_windows<'a>(
-    ends: &'a [u32],
-    group: &crate::distributed::Group,
-) -> (&'a [u32], bool) {
+fn share_of_windows<'a>(ends: &'a [u32], group: &crate::distributed::Group) -> (&'a [u32], bool) {
     let (r, n, len) = (group.rank(), group.size(), ends.len());
     let mine = &ends[r * len / n..(r + 1) * len / n];
     match mine.is_empty() {
