@@ -64,7 +64,7 @@ for line in sys.stdin:
         print(m["executable"])')
 [[ $(wc -w <<<"$kernel_tests") == 3 ]] || { echo "test.sh: kernel test binaries not found" >&2; exit 1; }
 for tier in "${tiers[@]}"; do
-    echo "test.sh: kernel checks on the $tier tier (${KERNEL_CASES:-2000} cases each)" >&2
+    echo "test.sh: [$SECONDS s] kernel checks on the $tier tier (${KERNEL_CASES:-2000} cases each)" >&2
     if [[ "$tier" != avx512 && " ${tiers[*]} " == *" avx512 "* ]]; then
         MADT_SIMD=$tier PROPTEST_CASES="${KERNEL_CASES:-2000}" cargo test -p madt-model \
             --no-default-features --locked --test kernels --test gru --test gru_net "$@"
@@ -81,6 +81,7 @@ done
 # against its environments, datasets replayed bit for bit). SO2_MADT_SKIP_PYTHON=1 skips
 # them on a machine without PyPI.
 if [[ "${SO2_MADT_SKIP_PYTHON:-0}" != 1 ]]; then
+    echo "test.sh: [$SECONDS s] the Python package" >&2
     ./scripts/test-python.sh
 else
     echo "test.sh: SO2_MADT_SKIP_PYTHON=1: the Python package's tests were skipped" >&2
@@ -104,5 +105,6 @@ else
     targets+=(--test distributed)
 fi
 if ((${#features[@]} > 0)); then
+    echo "test.sh: [$SECONDS s] with the features ${features[*]}" >&2
     cargo test --workspace --locked --features "$(IFS=,; echo "${features[*]}")" "${targets[@]}" "$@"
 fi
