@@ -204,7 +204,7 @@ impl Group {
 
 /// What this process's collectives have cost so far: calls, bytes it sent, and seconds in
 /// them (waiting for the other ranks included).
-#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct CollectiveCost {
     /// Collectives called.
     pub calls: u64,

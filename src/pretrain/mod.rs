@@ -110,6 +110,8 @@ pub struct PretrainSummary {
     pub eval: Option<EvalReport>,
     /// Wall time of this invocation in seconds.
     pub seconds: f64,
+    /// Rank 0's collectives over the run, in a process group (`mpirun`).
+    pub collectives: Option<crate::distributed::CollectiveCost>,
 }
 
 /// The device training runs on: the first CUDA GPU with the `cuda` feature, else the CPU.
@@ -396,6 +398,7 @@ pub fn pretrain(
         last,
         eval,
         seconds: started.elapsed().as_secs_f64(),
+        collectives: (group.size() > 1).then(|| group.cost()),
     })
 }
 
