@@ -15,9 +15,17 @@ fi
 # The dev profile (optimised, see Cargo.toml) that the Rust tests built: the workspace's
 # crates are compiled already. A user's `pip install ./python` builds the release profile.
 # With multi-agent MuJoCo unless the MuJoCo tests are skipped too (scripts/test.sh).
+# With `mpi` as the Rust builds have it (scripts/test.sh), so that they share their crates.
 args="--profile dev"
+features=()
 if [[ "${SO2_MADT_SKIP_MUJOCO:-0}" != 1 ]]; then
-    args+=" --features mujoco"
+    features+=(mujoco)
+fi
+if [[ "${SO2_MADT_SKIP_MPI:-0}" != 1 ]]; then
+    features+=(mpi)
+fi
+if ((${#features[@]} > 0)); then
+    args+=" --features $(IFS=,; echo "${features[*]}")"
 fi
 PATH="$venv/bin:$PATH" MATURIN_PEP517_ARGS="$args" "$venv/bin/pip" install --quiet \
     --disable-pip-version-check --no-build-isolation --force-reinstall --no-deps ./python

@@ -19,9 +19,13 @@ if [[ "${SO2_MADT_SKIP_MUJOCO:-0}" != 1 ]]; then
     ./scripts/setup-mujoco.sh
 fi
 # OpenMPI for the `mpi` feature, from Debian's packages (idempotent). SO2_MADT_SKIP_MPI=1 runs
-# everything else on a machine without them.
+# everything else on a machine without them. Every build below has the feature on: it brings
+# bindgen, whose features on the build-time crates (syn, libc, memchr) would otherwise differ
+# from one build to the next and rebuild the whole graph (candle included) each time.
+mpi=()
 if [[ "${SO2_MADT_SKIP_MPI:-0}" != 1 ]]; then
     ./scripts/setup-mpi.sh
+    mpi=(--features so2-madt/mpi)
 fi
 
 # Every test target and the doc tests, not the examples: `cargo test` alone also builds them
@@ -36,10 +40,11 @@ for arg in "$@"; do
     esac
 done
 if $picks; then
-    cargo test --workspace --locked "$@"
+    cargo test --workspace --locked "${mpi[@]}" "$@"
 else
-    cargo test --workspace --locked --tests "$@"
-    cargo test --workspace --locked --doc "$@"
+    # With `mpi`, tests/distributed.rs too: `mpirun -np 2` against one process.
+    cargo test --workspace --locked --tests "${mpi[@]}" "$@"
+    cargo test --workspace --locked --doc "${mpi[@]}" "$@"
 fi
 
 # The fused kernels on every instruction-set tier this CPU runs, not only the widest that
@@ -54,7 +59,7 @@ if has avx512f && has avx512vl && has avx512bw && has avx512dq; then tiers+=(avx
 # The tier runs execute the test binaries the run above built: a cargo invocation that selects
 # fewer targets resolves features anew (resolver 2 leaves the other packages' dev-dependencies
 # out) and rebuilds candle and madt-model, minutes on two cores.
-kernel_tests=$(cargo test --workspace --locked --tests --no-run --message-format=json "$@" 2>/dev/null |
+kernel_tests=$(cargo test --workspace --locked --tests --no-run --message-format=json "${mpi[@]}" "$@" 2>/dev/null |
     python3 -c '
 import json, sys
 for line in sys.stdin:
@@ -86,25 +91,17 @@ if [[ "${SO2_MADT_SKIP_PYTHON:-0}" != 1 ]]; then
 else
     echo "test.sh: SO2_MADT_SKIP_PYTHON=1: the Python package's tests were skipped" >&2
 fi
-# The features' tests, in one workspace-wide invocation so that the rebuild they cause happens
-# once: with `mujoco`, madt-envs' MuJoCo tests (parity with Gymnasium-Robotics, checker,
-# VecEnv, no allocation) and the CLI's env commands; with `mpi`, `mpirun -np 2` against one
-# process (tests/distributed.rs).
-features=() targets=()
-if [[ "${SO2_MADT_SKIP_MUJOCO:-0}" == 1 ]]; then
-    echo "test.sh: SO2_MADT_SKIP_MUJOCO=1: the multi-agent MuJoCo tests were skipped" >&2
-else
-    features+=(so2-madt/mujoco)
-    targets+=(--test mamujoco --test mamujoco_parity --test mamujoco_missing_assets --test no_alloc
-        --test cli_env)
-fi
 if [[ "${SO2_MADT_SKIP_MPI:-0}" == 1 ]]; then
     echo "test.sh: SO2_MADT_SKIP_MPI=1: the data-parallel (MPI) tests were skipped" >&2
-else
-    features+=(so2-madt/mpi)
-    targets+=(--test distributed)
 fi
-if ((${#features[@]} > 0)); then
-    echo "test.sh: [$SECONDS s] with the features ${features[*]}" >&2
-    cargo test --workspace --locked --features "$(IFS=,; echo "${features[*]}")" "${targets[@]}" "$@"
+if [[ "${SO2_MADT_SKIP_MUJOCO:-0}" == 1 ]]; then
+    echo "test.sh: SO2_MADT_SKIP_MUJOCO=1: the multi-agent MuJoCo tests were skipped" >&2
+    exit 0
 fi
+# Multi-agent MuJoCo with the feature on: madt-envs' MuJoCo tests (parity with
+# Gymnasium-Robotics, checker, VecEnv, no allocation) and the CLI's env commands. One
+# workspace-wide invocation, so the rebuild the feature causes happens once.
+echo "test.sh: [$SECONDS s] the mujoco feature" >&2
+cargo test --workspace --locked --features so2-madt/mujoco "${mpi[@]}" \
+    --test mamujoco --test mamujoco_parity --test mamujoco_missing_assets --test no_alloc \
+    --test cli_env "$@"
