@@ -205,36 +205,12 @@ fn two_ranks_pretrain_the_weights_of_one_process() {
     }
 }
 
-/// A small pre-training config: smac:3m's budgets, two epochs of at most six steps of
-/// `batch` windows, the adaptive penalty, no evaluation.
+/// tests/common/tiny-pretrain.toml with `batch` windows a step.
 fn pretrain_config(data: &str, out: &str, batch: usize) -> String {
-    format!(
-        r#"
-        dataset = "{data}"
-        out = "{out}"
-        [budget]
-        unit_lost = 2.0
-        resource_waste = 1.0
-        dangerous_area = 10.0
-        exposed_low_health = 4.0
-        [model]
-        d_model = 16
-        n_layers = 1
-        n_heads = 2
-        context_len = 3
-        max_timestep = 64
-        [train]
-        epochs = 2
-        batch_size = {batch}
-        max_steps_per_epoch = 6
-        warmup_steps = 2
-        log_every = 1
-        [loss]
-        penalty = {{ kind = "adaptive", multiplier = {{ init = 0.1, rule = "gradient_ascent", lr = 0.05 }} }}
-        [eval]
-        episodes = 0
-        "#
-    )
+    include_str!("common/tiny-pretrain.toml")
+        .replace("@DATASET@", data)
+        .replace("@OUT@", out)
+        .replace("@BATCH@", &batch.to_string())
 }
 
 /// A checkpoint holds the whole batch: a run of two ranks goes on in one process, and one

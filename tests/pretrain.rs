@@ -41,35 +41,10 @@ fn dataset(dir: &Path) -> PathBuf {
 }
 
 fn tiny(dataset: &Path, out: &Path) -> PretrainConfig {
-    let text = format!(
-        r#"
-        dataset = "{}"
-        out = "{}"
-        [budget]
-        unit_lost = 2.0
-        resource_waste = 1.0
-        dangerous_area = 10.0
-        exposed_low_health = 4.0
-        [model]
-        d_model = 16
-        n_layers = 1
-        n_heads = 2
-        context_len = 3
-        max_timestep = 64
-        [train]
-        epochs = 2
-        batch_size = 16
-        max_steps_per_epoch = 6
-        warmup_steps = 2
-        log_every = 1
-        [loss]
-        penalty = {{ kind = "adaptive", multiplier = {{ init = 0.1, rule = "gradient_ascent", lr = 0.05 }} }}
-        [eval]
-        episodes = 0
-        "#,
-        dataset.display(),
-        out.display()
-    );
+    let text = include_str!("common/tiny-pretrain.toml")
+        .replace("@DATASET@", &dataset.display().to_string())
+        .replace("@OUT@", &out.display().to_string())
+        .replace("@BATCH@", "16");
     so2_madt::config::from_table(toml::from_str(&text).unwrap()).unwrap()
 }
 
