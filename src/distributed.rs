@@ -92,10 +92,9 @@ pub fn launched_size() -> Option<usize> {
 /// the thread support the trainers need (calls from one thread at a time, not only the
 /// main one), or when called twice.
 pub fn init() -> anyhow::Result<World> {
-    let size = launched_size().unwrap_or(1);
     #[cfg(feature = "mpi")]
     {
-        if size > 1 || launched_size().is_some() {
+        if launched_size().is_some() {
             let (universe, group) = mpi_group::MpiGroup::init()?;
             WORLD
                 .set(Group { mpi: Some(group) })
@@ -108,15 +107,23 @@ pub fn init() -> anyhow::Result<World> {
     }
     #[cfg(not(feature = "mpi"))]
     {
-        anyhow::ensure!(
-            size <= 1,
-            "started by an MPI launcher as one of {size} processes, but this so2-madt was \
-             built without the `mpi` feature: each process would run the whole command alone \
-             over the same files. Build with `--features mpi` (scripts/setup-mpi.sh installs \
-             OpenMPI), or run one process"
-        );
+        refuse_without_mpi(launched_size().unwrap_or(1))?;
         Ok(World {})
     }
+}
+
+/// A build without the `mpi` feature started as one of `size` processes: refused unless
+/// alone.
+#[cfg_attr(feature = "mpi", allow(dead_code))]
+fn refuse_without_mpi(size: usize) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        size <= 1,
+        "started by an MPI launcher as one of {size} processes, but this so2-madt was built \
+         without the `mpi` feature: each process would run the whole command alone over the \
+         same files. Build with `--features mpi` (scripts/setup-mpi.sh installs OpenMPI), or \
+         run one process"
+    );
+    Ok(())
 }
 
 impl Group {
@@ -420,6 +427,52 @@ mod mpi_group {
 
         pub(super) fn abort(&self, code: i32) -> ! {
             self.world().abort(code)
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_job_of_several_processes_is_refused_without_the_feature() {
+        assert!(refuse_without_mpi(1).is_ok());
+        let e = refuse_without_mpi(4).unwrap_err().to_string();
+        assert!(
+            e.contains("one of 4 processes") && e.contains("--features mpi"),
+            "{e}"
+        );
+    }
+
+    /// A process alone: every collective leaves its values, the checks pass.
+    #[test]
+    fn alone_every_collective_is_the_identity() {
+        let g = Group::alone();
+        assert_eq!((g.rank(), g.size(), g.is_root()), (0, 1, true));
+        let (mut a, mut b, mut c) = ([1.5f64, -2.0], [3.0f32], [0.25f32, 4.0]);
+        Collective::sum(&g, &mut a);
+        Collective::max(&g, &mut a);
+        Collective::sum_f32(&g, &mut b);
+        g.broadcast(&mut c);
+        assert_eq!((a, b, c), ([1.5, -2.0], [3.0], [0.25, 4.0]));
+        assert_eq!(g.gather_bytes(b"abc"), vec![b"abc".to_vec()]);
+        assert!(g.agree("anything", 7).is_ok());
+        assert_eq!(g.cost(), CollectiveCost::default());
+    }
+
+    /// The parameters' checksum sees every bit and the order of the values.
+    #[test]
+    fn the_checksum_sees_every_bit_and_the_order() {
+        let base = checksum([&[1.0f32, 2.0][..], &[3.0][..]]);
+        assert_eq!(base, checksum([&[1.0f32, 2.0][..], &[3.0][..]]));
+        let next = f32::from_bits(2.0f32.to_bits() + 1);
+        for other in [
+            checksum([&[1.0f32, next][..], &[3.0][..]]),
+            checksum([&[2.0f32, 1.0][..], &[3.0][..]]),
+            checksum([&[1.0f32, 2.0, 3.0][..], &[-0.0][..]]),
+        ] {
+            assert_ne!(base, other);
         }
     }
 }

@@ -376,6 +376,27 @@ pub(super) fn collect<E: MultiAgentEnv>(
 mod tests {
     use super::*;
 
+    /// Shares of the recurrent states join into the whole batch's and slice back; sizes that
+    /// do not fit are refused.
+    #[test]
+    fn recurrent_states_slice_and_join() {
+        // Three environments, two values of the actor's state and one of each critic's each.
+        let whole = MemoryState {
+            actor: (0..6).map(|v| v as f32).collect(),
+            critics: vec![vec![10.0, 11.0, 12.0], vec![20.0, 21.0, 22.0]],
+            starts: vec![true, false, true],
+        };
+        let parts = [whole.slice(0..1, 3).unwrap(), whole.slice(1..3, 3).unwrap()];
+        assert_eq!(parts[1].actor, [2.0, 3.0, 4.0, 5.0]);
+        assert_eq!(parts[1].critics[1], [21.0, 22.0]);
+        assert_eq!(MemoryState::joined(&parts).unwrap(), whole);
+        assert!(whole.slice(2..4, 3).is_err());
+        assert!(whole.slice(0..1, 4).is_err());
+        let mut fewer = parts[1].clone();
+        fewer.critics.pop();
+        assert!(MemoryState::joined(&[parts[0].clone(), fewer]).is_err());
+    }
+
     /// A resumed run's input statistics must be of its environment's sizes: those of another
     /// map (other observation and state widths) do not fit.
     #[test]
